@@ -29,7 +29,8 @@ ROUND = _s("RoundMarker", robot=str, round=int, event=str, frames=int, info=dict
 PREDICTION = _s("Prediction", robot=str, round=int, seq=int, frame_id=str, label=int,
                 conf=bytes, embedding=bytes, model_version=int)  # conf, embedding: float32 arrays
 DECISION = _s("Decision", robot=str, sampler=str, round=int, seq=int, frame_id=str, cached=bool, score=NUM,
-              threshold=NUM, params_version=int, model_version=int, policy=str, label=int, conf=bytes)
+              threshold=NUM, params_version=int, model_version=int, policy=str, label=int, conf=bytes,
+              evicts=(str, Optional))  # evicts: a frame cached earlier this round that this one displaces
 CACHE_CLOSED = _s("CacheClosed", robot=str, sampler=str, round=int, path=str, items=int, bytes=int,
                   targets=(int, Optional))
 MANIFEST = _s("CacheManifest", robot=str, sampler=str, round=int, item_ids=list)
@@ -40,8 +41,10 @@ LABELLED = _s("Labelled", robot=str, sampler=str, round=int, items=int, new_item
               targets=int, dataset_version=int, dataset_size=int)
 MODEL = _s("Model", version=int, through_round=int, arch=str, payload=bytes, dataset_version=int, metrics=dict)
 METRICS = _s("Metrics", model_version=int, through_round=int, dataset_version=int, values=dict)
+# score: "confidence" (θ on conf[target]) or "distance" (ρ on the median squared L2 distance from a
+# frame's embedding to the references: the target images' embeddings under model_version).
 PARAMS = _s("Params", version=int, through_round=int, model_version=int, targets=list, threshold=NUM,
-            method=str, fit=dict)
+            method=str, fit=dict, score=str, references=(list, Optional))
 READY = _s("Ready", stage=str, through_round=int, version=int)  # a robot stage holds feedback for this round
 HEARTBEAT = _s("Heartbeat", stage=str, kind=str, host=str, pid=int, seq=int, uptime_s=NUM, state=str,
                counters=dict)

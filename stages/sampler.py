@@ -77,7 +77,7 @@ class Sampler(RoundFollower):
         self.publish("decisions", robot=msg["robot"], sampler=self.name, round=msg["round"], seq=msg["seq"],
                      frame_id=msg["frame_id"], cached=cached, score=score, threshold=self.threshold,
                      params_version=self.version, model_version=msg["model_version"], policy=self.params.policy,
-                     label=msg["label"], conf=msg["conf"])
+                     label=msg["label"], conf=msg["conf"], evicts=None)
         self.counters["cached" if cached else "skipped"] += 1
         self.cached[msg["round"]] += cached
         self.closer.count(msg["round"])

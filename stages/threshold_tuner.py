@@ -66,7 +66,7 @@ class ThresholdTuner(Stage):
                   "intercept": fit.intercept, "fallback": fit.fallback}
         self.publish("params", version=self.model_version + 1, through_round=msg["through_round"],
                      model_version=self.model_version, targets=self.params.targets, threshold=fit.threshold,
-                     method=self.params.method, fit=report)
+                     method=self.params.method, fit=report, score="confidence", references=None)
         auc = f"{fit.auc:.3f}" if fit.auc is not None else "n/a"
         self.log.info("θ v%d = %.4f for model v%d (fitted on %s: %d targets, %d others, AUC %s%s)",
                       self.model_version + 1, fit.threshold, self.model_version, split, fit.n_pos, fit.n_neg, auc,
