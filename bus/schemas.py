@@ -27,7 +27,8 @@ FRAME = _s("Frame", robot=str, round=int, seq=int, frame_id=str, t_ns=int, image
            shape=list, truth=(int, Optional))  # truth rides along for the oracle and annotator only
 ROUND = _s("RoundMarker", robot=str, round=int, event=str, frames=int, info=dict)  # event: start|end|done
 PREDICTION = _s("Prediction", robot=str, round=int, seq=int, frame_id=str, label=int,
-                conf=bytes, embedding=bytes, model_version=int)  # conf, embedding: float32 arrays
+                conf=bytes, embedding=bytes, model_version=int,  # conf, embedding: float32 arrays
+                truth=(int, Optional))  # the frame's truth, passed on for the oracle sampler only
 DECISION = _s("Decision", robot=str, sampler=str, round=int, seq=int, frame_id=str, cached=bool, score=NUM,
               threshold=NUM, params_version=int, model_version=int, policy=str, label=int, conf=bytes,
               evicts=(str, Optional))  # evicts: a frame cached earlier this round that this one displaces

@@ -1,22 +1,84 @@
-"""Sampling policies (paper eq. 2, Algorithm 1 line 8) as pure functions, and the per-round budget.
+"""Sampling policies (paper eq. 2, Algorithm 1 line 8, and the baselines of section 4.3).
 
-A policy maps a frame's score to "cache it?"; the budget caps a round's cache at N_cache.
+A policy is two choices: a *score* of the frame and a *rule* that turns scores into "cache it?"
+within the round's N_cache. The scores and rules are pure functions below; `RoundPolicy` is the
+thin per-round state (budget, queue, reservoir, random generator) the sampler stage holds.
+
+scores:  confidence  conf[target] (several targets: the most confident of them)
+         distance    median squared L2 distance from the embedding to the target images' embeddings
+         entropy     normalised entropy of the softmax, for weak points nobody has named yet
+rules:   threshold     HarvestNet: score beats θ (distance: below ρ); first N that pass
+         priority      HarvestNet priority queue: the round's N best scores; evicts the weakest
+         non_adaptive  cache with probability = confidence (distance: by its quantile)
+         random        uniform over the round although its length is unknown (reservoir sampling)
+         oracle        the true label is a target (the upper bound; needs ground truth)
 """
 from __future__ import annotations
 
+import heapq
+from collections import deque
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
+Score = Literal["confidence", "distance", "entropy"]
+Rule = Literal["threshold", "priority", "non_adaptive", "random", "oracle"]
+RULES: tuple[str, ...] = Rule.__args__
+SCORES: tuple[str, ...] = Score.__args__
+
+
+# ---- scores ----
 
 def target_score(conf: np.ndarray, targets: list[int] | tuple[int, ...]) -> float:
     """conf[target]; with several target classes, the most confident of them."""
-    return float(conf[list(targets)].max())
+    return float(conf[targets[0]]) if len(targets) == 1 else float(conf[list(targets)].max())
 
 
-def confidence_threshold(score: float, threshold: float) -> bool:
-    """HarvestNet, variant 2: cache iff conf[target] > θ_conf."""
-    return score > threshold
+def median_sq_distance(embedding: np.ndarray, references: np.ndarray) -> float:
+    """Median over the K target images of ||emb - ref_k||² (references: (K, D))."""
+    diff = references - embedding
+    return float(np.median(np.einsum("kd,kd->k", diff, diff)))
+
+
+def median_sq_distances(embeddings: np.ndarray, references: np.ndarray) -> np.ndarray:
+    """median_sq_distance for a batch (N, D) at once: what the tuner fits ρ on."""
+    sq = (embeddings ** 2).sum(1, keepdims=True) - 2 * embeddings @ references.T + (references ** 2).sum(1)
+    return np.median(np.maximum(sq, 0.0), axis=1)
+
+
+def normalised_entropy(conf: np.ndarray) -> float:
+    """-Σ p log p / log C, in [0, 1]: 1 when the model cannot tell the classes apart."""
+    p = np.clip(conf, 1e-12, 1.0)
+    return float(-(p * np.log(p)).sum() / np.log(len(conf)))
+
+
+def is_target(truth: int | None, targets: list[int] | tuple[int, ...]) -> bool:
+    return truth is not None and truth in targets
+
+
+# ---- rules ----
+
+def passes(score: float, threshold: float, lower_is_better: bool) -> bool:
+    """HarvestNet: cache iff conf[target] > θ_conf (eq. 2), or the distance is below ρ."""
+    return score < threshold if lower_is_better else score > threshold
+
+
+def cache_probability(score: float, lower_is_better: bool, history: np.ndarray) -> float:
+    """Non-adaptive: the confidence itself is the probability. A distance has no scale of its own,
+    so its probability is the share of recently seen distances it beats (its quantile)."""
+    if not lower_is_better:
+        return min(max(score, 0.0), 1.0)
+    return 0.5 if len(history) == 0 else float((history > score).mean())
+
+
+def reservoir_slot(seen: int, size: int, u: float) -> int | None:
+    """Algorithm R: after `seen` earlier frames, the slot the next frame takes (None: not kept).
+    Every frame of a round ends up cached with the same probability size/length."""
+    if seen < size:
+        return seen
+    slot = int(u * (seen + 1))
+    return slot if slot < size else None
 
 
 @dataclass
@@ -35,3 +97,100 @@ class RoundBudget:
     @property
     def full(self) -> bool:
         return self.used >= self.size
+
+
+class PriorityCache:
+    """The round's `size` best frames by priority: a min-heap whose root is the weakest kept."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self._heap: list[tuple[float, int, str]] = []
+        self._n = 0  # tie-break: among equal priorities the earlier frame stays
+
+    def offer(self, frame_id: str, priority: float) -> tuple[bool, str | None]:
+        """(kept, frame_id of the frame it evicted)."""
+        self._n += 1
+        entry = (priority, -self._n, frame_id)
+        if len(self._heap) < self.size:
+            heapq.heappush(self._heap, entry)
+            return True, None
+        if self.size == 0 or entry <= self._heap[0]:
+            return False, None
+        return True, heapq.heapreplace(self._heap, entry)[2]
+
+    def __len__(self) -> int:
+        return len(self._heap)
+
+
+@dataclass(frozen=True)
+class Choice:
+    cached: bool
+    score: float
+    evicts: str | None = None
+
+
+class RoundPolicy:
+    """One sampler's rule and score for one round; make a new one at every round boundary."""
+
+    HISTORY = 512  # distances remembered for the non-adaptive quantile (kept across rounds)
+
+    def __init__(self, rule: Rule, score: Score, targets: list[int], cache_size: int, threshold: float,
+                 rng: np.random.Generator, references: np.ndarray | None = None,
+                 history: deque | None = None) -> None:
+        if rule not in RULES or score not in SCORES:
+            raise ValueError(f"unknown policy {rule!r}/{score!r}; rules {RULES}, scores {SCORES}")
+        if score == "distance" and references is None:
+            raise ValueError("the distance score needs reference embeddings of the target images")
+        self.rule, self.score_kind, self.targets = rule, score, list(targets)
+        self.threshold, self.rng, self.references = threshold, rng, references
+        self.lower_is_better = score == "distance"
+        self.budget = RoundBudget(cache_size)
+        self.queue = PriorityCache(cache_size)
+        self.reservoir: list[str] = []
+        self.seen = 0
+        self.history = history if history is not None else deque(maxlen=self.HISTORY)
+
+    def score(self, conf: np.ndarray, embedding: np.ndarray | None) -> float:
+        if self.score_kind == "confidence":
+            return target_score(conf, self.targets)
+        if self.score_kind == "entropy":
+            return normalised_entropy(conf)
+        return median_sq_distance(embedding, self.references)
+
+    def decide(self, frame_id: str, conf: np.ndarray, embedding: np.ndarray | None = None,
+               truth: int | None = None) -> Choice:
+        s = self.score(conf, embedding) if self.rule != "oracle" else float(is_target(truth, self.targets))
+        self.seen += 1
+        if self.rule == "priority":
+            kept, evicted = self.queue.offer(frame_id, -s if self.lower_is_better else s)
+            return Choice(kept, s, evicted)
+        if self.rule == "random":
+            return self._reservoir(frame_id, s)
+        if self.rule == "threshold":
+            wanted = passes(s, self.threshold, self.lower_is_better)
+        elif self.rule == "non_adaptive":
+            wanted = self.rng.random() < cache_probability(s, self.lower_is_better, np.asarray(self.history))
+            if self.lower_is_better:
+                self.history.append(s)
+        else:  # oracle
+            wanted = s > 0
+        return Choice(wanted and self.budget.take(), s)
+
+    def _reservoir(self, frame_id: str, s: float) -> Choice:
+        slot = reservoir_slot(self.seen - 1, self.budget.size, self.rng.random())
+        if slot is None:
+            return Choice(False, s)
+        if slot == len(self.reservoir):
+            self.reservoir.append(frame_id)
+            return Choice(True, s)
+        evicted, self.reservoir[slot] = self.reservoir[slot], frame_id
+        return Choice(True, s, evicted)
+
+    @property
+    def kept(self) -> int:
+        """Frames in the round's cache now (after evictions)."""
+        if self.rule == "priority":
+            return len(self.queue)
+        if self.rule == "random":
+            return len(self.reservoir)
+        return self.budget.used

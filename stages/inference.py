@@ -86,7 +86,8 @@ class Inference(RoundFollower):
         for m, label, c, e in zip(batch, labels, conf, emb):
             self.publish("predictions", robot=m["robot"], round=m["round"], seq=m["seq"], frame_id=m["frame_id"],
                          label=int(label), conf=c.astype(np.float32).tobytes(),
-                         embedding=e.astype(np.float32).tobytes(), model_version=self.version)
+                         embedding=e.astype(np.float32).tobytes(), model_version=self.version,
+                         truth=m["truth"])
             self.closer.count(m["round"])
         self.counters["batches"] += 1
         self.close_due()

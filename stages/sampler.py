@@ -1,15 +1,16 @@
 """sampler: a^t = π_sample(x^t, y^t, targets, θ^i); cache x^t iff a^t = 1, within N_cache (Algorithm 1, line 8).
 
-θ^i comes from the cloud (the threshold tuner) and, like the model, changes only at a round
-boundary. Every decision records the threshold and the version it used.
+θ^i (and, for the distance score, the target images' embeddings under the current model) comes
+from the cloud's threshold tuner and, like the model, changes only at a round boundary. Every
+decision records its score, the threshold and the versions it used; a priority-queue or random
+policy's decision names the earlier frame it evicts, so the cache writer drops that one.
 """
 from __future__ import annotations
 
-from collections import Counter
-from typing import Literal
+from collections import Counter, deque
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from harvestnet import policies
 from harvestnet.bus import schemas
@@ -19,10 +20,18 @@ from harvestnet.stages.rounds import RoundFollower
 
 
 class Params(NoParams):
-    policy: Literal["threshold"] = "threshold"  # the other policies: see the robot-side issue
+    policy: policies.Rule = "threshold"
+    score: policies.Score = "confidence"
     targets: list[int] = Field(default_factory=lambda: [3], min_length=1)
     cache_size: int = Field(40, ge=0)  # N_cache: frames cached per round
-    threshold: float = Field(0.5, ge=0, le=1)  # θ^0 until the tuner publishes one
+    threshold: float = 0.5  # θ^0 (ρ^0 for distances) until the tuner publishes one
+    seed: int = 0  # random and non-adaptive draws, per round, so a rerun decides alike
+
+    @model_validator(mode="after")
+    def _confidence_in_unit_interval(self):
+        if self.score != "distance" and not 0 <= self.threshold <= 1:
+            raise ValueError(f"threshold must be in [0, 1] for the {self.score} score, got {self.threshold}")
+        return self
 
 
 class Sampler(RoundFollower):
@@ -38,16 +47,21 @@ class Sampler(RoundFollower):
 
     def setup(self) -> None:
         super().setup()
-        self.threshold, self.version = self.params.threshold, 0
+        self.threshold, self.version, self.references = self.params.threshold, 0, None
         self.pending: dict | None = None
         self.round: int | None = None
-        self.budget = policies.RoundBudget(self.params.cache_size)
-        self.cached: Counter = Counter()  # per round
+        self.policy: policies.RoundPolicy | None = None
+        self.history: deque = deque(maxlen=policies.RoundPolicy.HISTORY)
+        self.kept: dict[int, policies.RoundPolicy | None] = {}  # per round, until it closes
+        self.decided: Counter = Counter()  # per round: decisions that cached (before evictions)
         self.in_force: dict[int, dict] = {}  # per round: θ, its version, the model version
 
     def on_params(self, msg: dict) -> None:
-        if sorted(msg["targets"]) != sorted(self.params.targets):
-            self.counters["params_for_other_targets"] += 1
+        if sorted(msg["targets"]) != sorted(self.params.targets) or msg["score"] != self.params.score:
+            self.counters["params_for_other_samplers"] += 1
+            return
+        if self.params.score == "distance" and not msg["references"]:
+            self.counters["params_without_references"] += 1
             return
         if msg["version"] <= max(self.version, self.pending["version"] if self.pending else 0):
             return
@@ -59,33 +73,61 @@ class Sampler(RoundFollower):
         self.publish("ready", stage=self.name, through_round=msg["through_round"], version=msg["version"])
 
     def _apply(self) -> None:
-        self.threshold, self.version = float(self.pending["threshold"]), self.pending["version"]
-        self.pending = None
+        msg, self.pending = self.pending, None
+        self.threshold, self.version = float(msg["threshold"]), msg["version"]
+        if msg["references"]:
+            self.references = np.stack([np.frombuffer(r, dtype=np.float32) for r in msg["references"]])
         self.state = f"θ v{self.version}={self.threshold:.3f}"
+
+    def _start_round(self, r: int, model_version: int) -> None:
+        if self.pending is not None:
+            self._apply()  # the round boundary
+        self.round = r
+        if self.params.score == "distance" and self.references is None:
+            self.log.warning("round %d: no reference embeddings from the tuner yet; caching nothing", r)
+            self.policy = None
+        else:
+            self.policy = policies.RoundPolicy(
+                self.params.policy, self.params.score, self.params.targets, self.params.cache_size, self.threshold,
+                np.random.default_rng([self.params.seed, r]), references=self.references, history=self.history)
+        self.kept[r] = self.policy
+        self.in_force[r] = {"threshold": self.threshold, "params_version": self.version,
+                            "model_version": model_version}
 
     def on_predictions(self, msg: dict) -> None:
         if msg["round"] != self.round:
-            if self.pending is not None:
-                self._apply()  # the round boundary
-            self.round = msg["round"]
-            self.budget = policies.RoundBudget(self.params.cache_size)
-            self.in_force[self.round] = {"threshold": self.threshold, "params_version": self.version,
-                                         "model_version": msg["model_version"]}
-        conf = np.frombuffer(msg["conf"], dtype=np.float32)
-        score = policies.target_score(conf, self.params.targets)
-        cached = policies.confidence_threshold(score, self.threshold) and self.budget.take()
+            self._start_round(msg["round"], msg["model_version"])
+        choice = self._decide(msg)
         self.publish("decisions", robot=msg["robot"], sampler=self.name, round=msg["round"], seq=msg["seq"],
-                     frame_id=msg["frame_id"], cached=cached, score=score, threshold=self.threshold,
+                     frame_id=msg["frame_id"], cached=choice.cached, score=choice.score, threshold=self.threshold,
                      params_version=self.version, model_version=msg["model_version"], policy=self.params.policy,
-                     label=msg["label"], conf=msg["conf"], evicts=None)
-        self.counters["cached" if cached else "skipped"] += 1
-        self.cached[msg["round"]] += cached
+                     label=msg["label"], conf=msg["conf"], evicts=choice.evicts)
+        self.counters["cached" if choice.cached else "skipped"] += 1
+        self.counters["evicted"] += choice.evicts is not None
+        self.decided[msg["round"]] += choice.cached
         self.closer.count(msg["round"])
         self.close_due()
 
+    def _decide(self, msg: dict) -> policies.Choice:
+        conf = np.frombuffer(msg["conf"], dtype=np.float32)
+        embedding = None
+        if self.params.score == "distance":
+            embedding = np.frombuffer(msg["embedding"], dtype=np.float32)
+            if self.policy is not None and embedding.shape[0] != self.references.shape[1]:
+                self.counters["embedding_size_mismatch"] += 1  # a model the references were not made with
+                return policies.Choice(False, float("nan"))
+        if self.policy is None:
+            return policies.Choice(False, float("nan"))
+        return self.policy.decide(msg["frame_id"], conf, embedding, msg["truth"])
+
     def close_round(self, r: int, robot: str, missing: int) -> None:
         used = self.in_force.pop(r, {"threshold": self.threshold, "params_version": self.version, "model_version": -1})
+        policy = self.kept.pop(r, None)
+        kept = policy.kept if policy is not None else 0
+        decided = self.decided.pop(r, 0)
+        # cached: what the round's cache holds; decided: cached decisions, evicted ones included —
+        # the writes the cache writer waits for.
         self.publish("rounds", robot=robot, round=r, event="end", frames=self.closer.handled[r],
-                     info={"cached": self.cached[r], "lost": missing, **used})
-        self.log.info("round %d: %d frames seen, %d cached (θ v%d = %.3f)", r, self.closer.handled[r],
-                      self.cached.pop(r, 0), used["params_version"], used["threshold"])
+                     info={"cached": kept, "decided": decided, "lost": missing, **used})
+        self.log.info("round %d: %d frames seen, %d cached (%d evicted; θ v%d = %.3f)", r, self.closer.handled[r],
+                      kept, decided - kept, used["params_version"], used["threshold"])

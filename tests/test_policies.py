@@ -1,12 +1,27 @@
+from collections import Counter
+
 import numpy as np
+import pytest
 
-from harvestnet.policies import RoundBudget, confidence_threshold, target_score
+from harvestnet.policies import (PriorityCache, RoundBudget, RoundPolicy, cache_probability, median_sq_distance,
+                                 median_sq_distances, normalised_entropy, passes, reservoir_slot, target_score)
 
 
-def test_confidence_threshold_is_strictly_above():
-    assert confidence_threshold(0.51, 0.5)
-    assert not confidence_threshold(0.5, 0.5)
-    assert not confidence_threshold(0.1, 0.5)
+def conf_with(target_conf: float, classes: int = 4, target: int = 3) -> np.ndarray:
+    conf = np.full(classes, (1 - target_conf) / (classes - 1), dtype=np.float32)
+    conf[target] = target_conf
+    return conf
+
+
+def policy(rule, score="confidence", size=3, threshold=0.5, seed=0, references=None):
+    return RoundPolicy(rule, score, [3], size, threshold, np.random.default_rng(seed), references=references)
+
+
+def test_threshold_is_strict_and_lower_is_better_for_distances():
+    assert passes(0.51, 0.5, lower_is_better=False)
+    assert not passes(0.5, 0.5, lower_is_better=False)
+    assert passes(0.4, 0.5, lower_is_better=True)
+    assert not passes(0.5, 0.5, lower_is_better=True)
 
 
 def test_target_score_takes_the_most_confident_target():
@@ -15,8 +30,130 @@ def test_target_score_takes_the_most_confident_target():
     assert target_score(conf, [1, 2]) == np.float32(0.3)
 
 
+def test_median_squared_distance_matches_its_definition_and_the_batch_form():
+    rng = np.random.default_rng(1)
+    refs, embs = rng.normal(size=(5, 8)), rng.normal(size=(20, 8))
+    by_hand = [np.median([((e - r) ** 2).sum() for r in refs]) for e in embs]
+    assert np.allclose([median_sq_distance(e, refs) for e in embs], by_hand)
+    assert np.allclose(median_sq_distances(embs, refs), by_hand)
+    assert median_sq_distance(refs[0], refs[:1]) == 0.0
+
+
+def test_entropy_is_zero_when_sure_and_one_when_lost():
+    assert normalised_entropy(np.array([1.0, 0, 0, 0])) == pytest.approx(0.0, abs=1e-9)
+    assert normalised_entropy(np.full(4, 0.25)) == pytest.approx(1.0)
+    assert 0 < normalised_entropy(conf_with(0.7)) < 1
+
+
 def test_budget_caps_a_round():
     b = RoundBudget(2)
     assert [b.take() for _ in range(4)] == [True, True, False, False]
     assert b.full and b.used == 2
     assert not RoundBudget(0).take()
+
+
+def test_priority_cache_keeps_the_best_and_evicts_the_weakest():
+    q = PriorityCache(2)
+    assert q.offer("a", 0.5) == (True, None)
+    assert q.offer("b", 0.9) == (True, None)
+    assert q.offer("c", 0.1) == (False, None)  # weaker than everything kept
+    assert q.offer("d", 0.5) == (False, None)  # a tie keeps the earlier frame
+    assert q.offer("e", 0.7) == (True, "a")
+    assert len(q) == 2
+    assert PriorityCache(0).offer("x", 1.0) == (False, None)
+
+
+def test_reservoir_slot_fills_first_then_replaces_with_falling_odds():
+    assert [reservoir_slot(i, 3, 0.99) for i in range(3)] == [0, 1, 2]
+    assert reservoir_slot(3, 3, 0.0) == 0
+    assert reservoir_slot(3, 3, 0.99) is None  # u*(4) = 3.96 -> slot 3, not in a cache of 3
+
+
+def test_random_is_uniform_over_a_round_of_unknown_length():
+    # Every position of a 30-frame round should end up cached size/30 of the time.
+    kept = Counter()
+    trials = 3000
+    for seed in range(trials):
+        p = policy("random", size=3, seed=seed)
+        cache = set()
+        for i in range(30):
+            choice = p.decide(f"f{i}", conf_with(0.1))
+            if choice.cached:
+                cache.add(f"f{i}")
+            cache.discard(choice.evicts)
+        assert len(cache) == 3 == p.kept
+        kept.update(cache)
+    shares = np.array([kept[f"f{i}"] / trials for i in range(30)])
+    assert np.abs(shares - 0.1).max() < 0.03  # binomial sd ~0.0055
+
+
+def test_threshold_rule_caches_the_first_n_that_pass():
+    p = policy("threshold", size=2, threshold=0.6)
+    got = [p.decide(str(i), conf_with(c)).cached for i, c in enumerate([0.9, 0.2, 0.7, 0.95, 0.99])]
+    assert got == [True, False, True, False, False]
+    assert p.kept == 2
+
+
+def test_distance_threshold_uses_the_references():
+    refs = np.array([[1.0, 0.0], [1.1, 0.0], [0.9, 0.1]], dtype=np.float32)
+    p = policy("threshold", score="distance", size=5, threshold=0.5, references=refs)
+    near, far = np.array([1.0, 0.05], np.float32), np.array([-1.0, 0.0], np.float32)
+    assert p.decide("near", conf_with(0.0), near).cached
+    assert not p.decide("far", conf_with(1.0), far).cached
+    with pytest.raises(ValueError, match="reference embeddings"):
+        policy("threshold", score="distance")
+
+
+def test_priority_rule_reports_what_it_evicts():
+    p = policy("priority", size=2)
+    choices = [p.decide(str(i), conf_with(c)) for i, c in enumerate([0.3, 0.6, 0.2, 0.9])]
+    assert [c.cached for c in choices] == [True, True, False, True]
+    assert choices[3].evicts == "0"
+    assert p.kept == 2
+
+
+def test_priority_by_distance_prefers_the_nearest():
+    refs = np.zeros((3, 2), np.float32)
+    p = policy("priority", score="distance", size=1, references=refs)
+    assert p.decide("far", conf_with(0.5), np.array([3.0, 0], np.float32)).cached
+    nearer = p.decide("near", conf_with(0.5), np.array([1.0, 0], np.float32))
+    assert nearer.cached and nearer.evicts == "far"
+
+
+def test_non_adaptive_caches_with_probability_equal_to_confidence():
+    p = policy("non_adaptive", size=10_000, seed=3)
+    cached = sum(p.decide(str(i), conf_with(0.3)).cached for i in range(5000))
+    assert 0.27 < cached / 5000 < 0.33
+
+
+def test_non_adaptive_distance_uses_the_quantile_of_recent_distances():
+    history = np.array([1.0, 2.0, 3.0, 4.0])
+    assert cache_probability(0.5, True, history) == 1.0
+    assert cache_probability(2.5, True, history) == 0.5
+    assert cache_probability(9.0, True, history) == 0.0
+    assert cache_probability(2.0, True, np.array([])) == 0.5
+    assert cache_probability(1.7, False, history) == 1.0  # a confidence is clipped into [0, 1]
+
+
+def test_oracle_caches_true_targets_only():
+    p = policy("oracle", size=2)
+    got = [p.decide(str(i), conf_with(0.0), truth=t).cached for i, t in enumerate([3, 0, None, 3, 3])]
+    assert got == [True, False, False, True, False]
+
+
+def test_entropy_threshold_takes_uncertain_frames():
+    p = policy("threshold", score="entropy", size=5, threshold=0.9)
+    assert p.decide("lost", np.full(4, 0.25, np.float32)).cached
+    assert not p.decide("sure", np.array([0.97, 0.01, 0.01, 0.01], np.float32)).cached
+
+
+def test_several_targets():
+    p = RoundPolicy("threshold", "confidence", [1, 3], 5, 0.5, np.random.default_rng(0))
+    assert p.decide("a", np.array([0.1, 0.8, 0.05, 0.05], np.float32)).cached
+    assert RoundPolicy("oracle", "confidence", [1, 3], 5, 0.5, np.random.default_rng(0)).decide(
+        "b", conf_with(0.0), truth=1).cached
+
+
+def test_unknown_rule_is_refused():
+    with pytest.raises(ValueError, match="unknown policy"):
+        policy("greedy")

@@ -107,7 +107,7 @@ class Traffic(threading.Thread):
                                    image=PNG, format="png", shape=[32, 32, 3], truth=3))
             self.predictions.put(encode(schemas.PREDICTION, robot="local", round=0, seq=seq, frame_id=fid, label=3,
                                         conf=CONF.tobytes(), embedding=np.zeros(16, np.float32).tobytes(),
-                                        model_version=0))
+                                        model_version=0, truth=None))
             if seq % 10 == 0:
                 self.junk.put(JUNK)
             seq += 1
