@@ -16,7 +16,6 @@ rules:   threshold     HarvestNet: score beats θ (distance: below ρ); first N 
 from __future__ import annotations
 
 import heapq
-from collections import deque
 from dataclasses import dataclass
 from typing import Literal
 
@@ -38,7 +37,9 @@ def target_score(conf: np.ndarray, targets: list[int] | tuple[int, ...]) -> floa
 def median_sq_distance(embedding: np.ndarray, references: np.ndarray) -> float:
     """Median over the K target images of ||emb - ref_k||² (references: (K, D))."""
     diff = references - embedding
-    return float(np.median(np.einsum("kd,kd->k", diff, diff)))
+    sq = np.sort(np.einsum("kd,kd->k", diff, diff))  # np.median costs ~15 µs of overhead on a handful
+    k = len(sq)
+    return float(sq[k // 2]) if k % 2 else float(sq[k // 2 - 1] + sq[k // 2]) / 2
 
 
 def median_sq_distances(embeddings: np.ndarray, references: np.ndarray) -> np.ndarray:
@@ -49,8 +50,8 @@ def median_sq_distances(embeddings: np.ndarray, references: np.ndarray) -> np.nd
 
 def normalised_entropy(conf: np.ndarray) -> float:
     """-Σ p log p / log C, in [0, 1]: 1 when the model cannot tell the classes apart."""
-    p = np.clip(conf, 1e-12, 1.0)
-    return float(-(p * np.log(p)).sum() / np.log(len(conf)))
+    p = np.maximum(conf, 1e-12)
+    return float(-(p @ np.log(p)) / np.log(len(conf)))
 
 
 def is_target(truth: int | None, targets: list[int] | tuple[int, ...]) -> bool:
@@ -70,6 +71,21 @@ def cache_probability(score: float, lower_is_better: bool, history: np.ndarray) 
     if not lower_is_better:
         return min(max(score, 0.0), 1.0)
     return 0.5 if len(history) == 0 else float((history > score).mean())
+
+
+class RecentScores:
+    """The last `size` scores in a numpy ring (a deque converted per frame would cost ~20 µs)."""
+
+    def __init__(self, size: int = 512) -> None:
+        self._ring = np.empty(size)
+        self._n = 0
+
+    def add(self, score: float) -> None:
+        self._ring[self._n % len(self._ring)] = score
+        self._n += 1
+
+    def values(self) -> np.ndarray:
+        return self._ring[:min(self._n, len(self._ring))]
 
 
 def reservoir_slot(seen: int, size: int, u: float) -> int | None:
@@ -132,11 +148,9 @@ class Choice:
 class RoundPolicy:
     """One sampler's rule and score for one round; make a new one at every round boundary."""
 
-    HISTORY = 512  # distances remembered for the non-adaptive quantile (kept across rounds)
-
     def __init__(self, rule: Rule, score: Score, targets: list[int], cache_size: int, threshold: float,
                  rng: np.random.Generator, references: np.ndarray | None = None,
-                 history: deque | None = None) -> None:
+                 history: RecentScores | None = None) -> None:
         if rule not in RULES or score not in SCORES:
             raise ValueError(f"unknown policy {rule!r}/{score!r}; rules {RULES}, scores {SCORES}")
         if score == "distance" and references is None:
@@ -148,7 +162,8 @@ class RoundPolicy:
         self.queue = PriorityCache(cache_size)
         self.reservoir: list[str] = []
         self.seen = 0
-        self.history = history if history is not None else deque(maxlen=self.HISTORY)
+        # distances remembered for the non-adaptive quantile; the stage keeps one across rounds
+        self.history = history if history is not None else RecentScores()
 
     def score(self, conf: np.ndarray, embedding: np.ndarray | None) -> float:
         if self.score_kind == "confidence":
@@ -169,9 +184,9 @@ class RoundPolicy:
         if self.rule == "threshold":
             wanted = passes(s, self.threshold, self.lower_is_better)
         elif self.rule == "non_adaptive":
-            wanted = self.rng.random() < cache_probability(s, self.lower_is_better, np.asarray(self.history))
+            wanted = self.rng.random() < cache_probability(s, self.lower_is_better, self.history.values())
             if self.lower_is_better:
-                self.history.append(s)
+                self.history.add(s)
         else:  # oracle
             wanted = s > 0
         return Choice(wanted and self.budget.take(), s)

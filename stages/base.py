@@ -107,6 +107,7 @@ class Stage:
         self._beats_done = threading.Event()
         self._beat_seq = 0
         self._loop_at = 0.0
+        self._next_tick = 0.0
 
     # ---- for subclasses ----
     def output_qos(self, port: str) -> str:
@@ -115,6 +116,10 @@ class Stage:
     def setup(self) -> None: ...
     def tick(self) -> None: ...
     def teardown(self) -> None: ...
+
+    def tick_by(self, at: float) -> None:
+        """Run tick() no later than time.monotonic() value `at` (sooner than TICK_S if need be)."""
+        self._next_tick = min(self._next_tick, at)
 
     def publish(self, port: str, **fields: Any) -> None:
         self._publishers[port].put(encode(self.OUTPUTS[port].schema, **fields))
@@ -161,13 +166,13 @@ class Stage:
             self.log.info("up (pid %d) on host %s", os.getpid(), self.host)
             beating = threading.Thread(target=self._heartbeat, args=(hb, started, parent_pid), daemon=True)
             beating.start()
-            next_tick = 0.0
+            self._next_tick = 0.0
             while not self.stopping:
                 self._loop_at = time.monotonic()
-                if self._loop_at >= next_tick:
+                if self._loop_at >= self._next_tick:
+                    self._next_tick = self._loop_at + self.TICK_S
                     self.tick()
-                    next_tick = self._loop_at + self.TICK_S
-                item = self.inbox.get(timeout=max(0.0, next_tick - time.monotonic()))
+                item = self.inbox.get(timeout=max(0.0, self._next_tick - time.monotonic()))
                 if item is not None:
                     self._dispatch(*item)
             self.state = "stopping"

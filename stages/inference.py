@@ -1,10 +1,12 @@
 """inference: y^t = [ŷ, conf, emb] = f^i(x^t) for every frame (Algorithm 1, line 7).
 
-Frames are batched while more are queued (never waiting for a batch to fill, so latency stays at
-one forward pass). A new model from the bus is decoded without executing code and swapped in at
+Frames are batched while more are queued; with batch_wait_ms > 0 a batch also waits that long
+for more frames before it runs (throughput for a bounded latency), never longer. A new model from the bus is decoded without executing code and swapped in at
 the round boundary: the first frame of a later round switches to it.
 """
 from __future__ import annotations
+
+import time
 
 import numpy as np
 import torch
@@ -20,6 +22,7 @@ from harvestnet.stages.rounds import RoundFollower
 
 class Params(NoParams):
     batch_max: int = Field(32, ge=1)
+    batch_wait_ms: float = Field(0.0, ge=0)  # 0: run as soon as nothing more is queued
     threads: int = Field(1, ge=1)  # torch intra-op threads; the robot shares its CPU with other stages
 
 
@@ -43,6 +46,7 @@ class Inference(RoundFollower):
         self.pending = None  # (version, through_round, model) waiting for the round boundary
         self.round = None  # the round being processed
         self.batch: list[dict] = []
+        self.batch_due = 0.0  # when the batch being gathered must run
 
     def on_model(self, msg: dict) -> None:
         if msg["version"] <= max(self.version, self.pending[0] if self.pending else -1):
@@ -73,8 +77,12 @@ class Inference(RoundFollower):
         if self.model is None:
             self.counters["no_model"] += 1
             return
+        if not self.batch:
+            self.batch_due = time.monotonic() + self.params.batch_wait_ms / 1000
+            self.tick_by(self.batch_due)
         self.batch.append(msg)
-        if len(self.batch) >= self.params.batch_max or self.inbox.pending() == 0:
+        if len(self.batch) >= self.params.batch_max or (
+                self.inbox.pending() == 0 and time.monotonic() >= self.batch_due):
             self._flush()
 
     def _flush(self) -> None:
@@ -93,7 +101,8 @@ class Inference(RoundFollower):
         self.close_due()
 
     def tick(self) -> None:
-        self._flush()
+        if self.batch and time.monotonic() >= self.batch_due:
+            self._flush()
         super().tick()
 
     def busy(self) -> bool:

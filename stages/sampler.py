@@ -7,7 +7,7 @@ policy's decision names the earlier frame it evicts, so the cache writer drops t
 """
 from __future__ import annotations
 
-from collections import Counter, deque
+from collections import Counter
 
 import numpy as np
 from pydantic import Field, model_validator
@@ -51,7 +51,7 @@ class Sampler(RoundFollower):
         self.pending: dict | None = None
         self.round: int | None = None
         self.policy: policies.RoundPolicy | None = None
-        self.history: deque = deque(maxlen=policies.RoundPolicy.HISTORY)
+        self.history = policies.RecentScores()
         self.kept: dict[int, policies.RoundPolicy | None] = {}  # per round, until it closes
         self.decided: Counter = Counter()  # per round: decisions that cached (before evictions)
         self.in_force: dict[int, dict] = {}  # per round: θ, its version, the model version

@@ -1,8 +1,10 @@
 """threshold_tuner: θ^{i+1} <- AdaptThresh(D^{i+1}, f^{i+1}) (Algorithm 1, line 15; paper eq. 3).
 
 For every new model it scores the dataset's validation split (data the model was not fitted on)
-and fits a decision boundary between target and non-target confidences; the boundary is the new
-θ_conf, published with its version and how well it separates (ROC AUC).
+and fits a decision boundary between target and non-target scores; the boundary is the new θ,
+published with its version and how well it separates (ROC AUC). Scores are conf[target], or the
+median squared embedding distance to a few target images (then θ is ρ, and the target images'
+embeddings under the new model travel with it: every model has its own embedding space).
 """
 from __future__ import annotations
 
@@ -12,7 +14,7 @@ import numpy as np
 import torch
 from pydantic import Field
 
-from harvestnet import adapt, perception
+from harvestnet import adapt, perception, policies
 from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.stages.base import NoParams, Stage
@@ -22,6 +24,8 @@ from harvestnet.storage.layout import dataset_path
 
 class Params(NoParams):
     method: Literal["logistic", "svm"] = "logistic"
+    score: Literal["confidence", "distance"] = "confidence"
+    references: int = Field(5, ge=1)  # distance: how many target images the robot compares with
     class_weight: Literal["balanced", "none"] = "balanced"  # unbalanced fits put θ too high on rare targets
     targets: list[int] = Field(default_factory=lambda: [3], min_length=1)
     threshold: float = Field(0.5, ge=0, le=1)  # θ kept when a fit is impossible
@@ -55,23 +59,43 @@ class ThresholdTuner(Stage):
             return
         self.model_version = msg["version"]
         images, labels, split = self._fit_data()
-        _, conf, _ = perception.predict(model, images)
-        scores = conf[:, self.params.targets].max(axis=1)
+        _, conf, embeddings = perception.predict(model, images)
+        references = None
+        if self.params.score == "distance":
+            references = self._references(model)
+            if references is None:
+                self.log.warning("model v%d: no target images in the dataset to take references from", msg["version"])
+                return
+            scores = policies.median_sq_distances(embeddings, references)
+        else:
+            scores = conf[:, self.params.targets].max(axis=1)
         is_target = np.isin(labels, self.params.targets)
         fit = adapt.adapt_threshold(scores, is_target, method=self.params.method,
                                     class_weight=None if self.params.class_weight == "none" else "balanced",
+                                    direction="below" if references is not None else "above",
                                     previous=self.threshold)
         self.threshold = fit.threshold
         report = {"on": split, "auc": fit.auc, "n_pos": fit.n_pos, "n_neg": fit.n_neg, "coef": fit.coef,
                   "intercept": fit.intercept, "fallback": fit.fallback}
         self.publish("params", version=self.model_version + 1, through_round=msg["through_round"],
                      model_version=self.model_version, targets=self.params.targets, threshold=fit.threshold,
-                     method=self.params.method, fit=report, score="confidence", references=None)
+                     method=self.params.method, fit=report, score=self.params.score,
+                     references=None if references is None else [r.tobytes() for r in references])
         auc = f"{fit.auc:.3f}" if fit.auc is not None else "n/a"
         self.log.info("θ v%d = %.4f for model v%d (fitted on %s: %d targets, %d others, AUC %s%s)",
                       self.model_version + 1, fit.threshold, self.model_version, split, fit.n_pos, fit.n_neg, auc,
                       f"; kept the previous θ: {fit.fallback}" if fit.fallback else "")
         self.state = f"θ v{self.model_version + 1}={fit.threshold:.3f}"
+
+    def _references(self, model) -> np.ndarray | None:
+        """The embeddings of a few training targets: a fixed draw (items are keyed by content hash),
+        so the robot compares with the same images under every model."""
+        images, labels, ids = self.dataset.arrays("train")
+        chosen = sorted((i for i, label in enumerate(labels) if label in self.params.targets), key=lambda i: ids[i])
+        if not chosen:
+            return None
+        _, _, embeddings = perception.predict(model, images[chosen[:self.params.references]])
+        return embeddings.astype(np.float32)
 
     def _fit_data(self):
         """The validation split, unless it holds too few targets to draw a boundary through."""

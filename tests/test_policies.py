@@ -157,3 +157,12 @@ def test_several_targets():
 def test_unknown_rule_is_refused():
     with pytest.raises(ValueError, match="unknown policy"):
         policy("greedy")
+
+
+def test_recent_scores_keeps_the_last_n():
+    from harvestnet.policies import RecentScores
+    r = RecentScores(3)
+    assert len(r.values()) == 0
+    for x in [1.0, 2.0, 3.0, 4.0]:
+        r.add(x)
+    assert sorted(r.values()) == [2.0, 3.0, 4.0]
