@@ -36,7 +36,7 @@ def wait_for(predicate, timeout=30.0):
 def prediction(seq: int) -> bytes:
     conf = np.array([0.05, 0.05, 0.1, 0.8], dtype=np.float32).tobytes()
     return encode(schemas.PREDICTION, robot="local", round=0, seq=seq, frame_id=f"f{seq}", label=3, conf=conf,
-                  embedding=b"", model_version=0)
+                  embedding=b"", model_version=0, truth=None)
 
 
 def test_a_stage_counts_and_drops_malformed_messages_and_keeps_running(tmp_path, router_endpoint):
