@@ -24,7 +24,7 @@ stages:
   # ---- robot side ----
   source:
     kind: frame_source
-    params: {scenario: builtin, seed: 0, encoding: png}
+    params: {source: {kind: builtin}, seed: 0, encoding: png}
     inputs:
       ready: [inference.ready, sampler.ready]   # lockstep: who must hold the new feedback
       progress: inference.predictions           # pace: at most `window` frames in flight

@@ -1,5 +1,7 @@
 """frame_source: emits round i's frames, then an end-of-round marker (DESIGN §5 step 1).
 
+Frames come from a source (harvestnet.sources: the built-in scenario, a class-per-folder tree, video
+files, a camera, an MCAP recording); ground truth, where the source has it, rides with the frame.
 In lockstep mode it starts round i+1 only when every stage listed in `ready` holds the model and
 threshold fitted after round i (Algorithm 1: the robot runs f^{i+1}, θ^{i+1} in round i+1).
 """
@@ -8,9 +10,9 @@ from __future__ import annotations
 import time
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
-from harvestnet import scenario
+from harvestnet import scenario, sources
 from harvestnet.bus import keys, schemas
 from harvestnet.bus.session import Port
 from harvestnet.images import encode_image
@@ -18,13 +20,22 @@ from harvestnet.stages.base import NoParams, Stage
 
 
 class Params(NoParams):
-    scenario: Literal["builtin"] = "builtin"  # image folders, videos, cameras, MCAP: see the robot-side issue
+    source: sources.SourceSpec = sources.BuiltinSpec()
     seed: int = 0
-    prevalence: list[float] | None = None  # target share per round; None: the scenario's schedule
-    drift: float = Field(0.2, ge=0)  # how far the target's look moves per round
+    prevalence: list[float] | None = None  # built-in scenario: target share per round (None: its schedule)
+    drift: float = Field(0.2, ge=0)  # built-in scenario: how far the target's look moves per round
     encoding: Literal["png", "jpeg", "raw"] = "png"
-    fps: float = Field(0.0, ge=0)  # 0: as fast as the pipeline takes (paced by `progress`)
+    # 0: as fast as the pipeline takes (paced by `progress`); "native": the source's own rate
+    # (a video's fps); a number: that many frames per second.
+    fps: float | Literal["native"] = 0.0
     window: int = Field(32, ge=1)  # frames in flight when paced by `progress`
+
+    @field_validator("fps")
+    @classmethod
+    def _non_negative(cls, v):
+        if v != "native" and v < 0:
+            raise ValueError(f"fps must be >= 0 or 'native', got {v}")
+        return v
 
 
 def builtin_scenario(topo) -> scenario.ScenarioConfig:
@@ -53,12 +64,23 @@ class FrameSource(Stage):
     def output_qos(self, port: str) -> str:
         # A paced source (a replay) must not lose frames: its window already bounds what is queued,
         # so it blocks instead of dropping. A camera (fps > 0, live) keeps latest-wins.
-        if port == "frames" and "progress" in self.spec.inputs and self.params.fps == 0:
+        if port == "frames" and "progress" in self.spec.inputs and self.params.fps in (0, 0.0):
             return "stream"
         return super().output_qos(port)
 
     def setup(self) -> None:
-        self.scenario = builtin_scenario(self.topo)
+        self.source = sources.open_source(self.params.source, frames_per_round=self.rounds.frames_per_round,
+                                          rounds=self.rounds.count, seed=self.params.seed,
+                                          builtin=builtin_scenario(self.topo), base_dir=self.topo.path.parent)
+        self.n_rounds = self.rounds.count
+        if self.source.rounds() is not None and self.source.rounds() < self.n_rounds:
+            self.log.warning("the source holds %d rounds, the topology asks for %d: running %d",
+                             self.source.rounds(), self.n_rounds, self.source.rounds())
+            self.n_rounds = self.source.rounds()
+        fps = self.source.fps if self.params.fps == "native" else self.params.fps
+        if fps is None:
+            raise ValueError(f"fps: native, but the {self.params.source.kind} source has no rate of its own")
+        self.interval = 1.0 / fps if fps else 0.0
         self.ready: dict[str, int] = {}  # stage -> the last round whose feedback it holds
         self.round = 0
         self.frames = None  # iterator over the current round's frames
@@ -82,6 +104,7 @@ class FrameSource(Stage):
 
     def teardown(self) -> None:
         self._tokens.undeclare()
+        self.source.close()
 
     def on_ready(self, msg: dict) -> None:
         self.ready[msg["stage"]] = max(msg["through_round"], self.ready.get(msg["stage"], -2))
@@ -116,19 +139,21 @@ class FrameSource(Stage):
         if self.frames is None:
             if not self._feedback_in():
                 return
-            self.frames = scenario.round_stream(self.scenario, self.round)
+            self.frames = self.source.round_frames(self.round)
             self.seq = 0
             self.state = f"round {self.round}"
             self.publish("rounds", robot=self.host, round=self.round, event="start", frames=0, info={})
             self.log.info("round %d: start", self.round)
-        while self.seq < self.rounds.frames_per_round:
+        while True:
             if not self._may_send():
-                return
-            image, label = next(self.frames)
+                return  # paced: the rest of the round goes out as the pipeline takes it
+            frame = next(self.frames, None)
+            if frame is None:
+                break
             self.publish("frames", robot=self.host, round=self.round, seq=self.seq,
                          frame_id=f"{self.host}-r{self.round}-{self.seq:06d}", t_ns=time.time_ns(),
-                         image=encode_image(image, self.params.encoding), format=self.params.encoding,
-                         shape=list(image.shape), truth=int(label))
+                         image=encode_image(frame.image, self.params.encoding), format=self.params.encoding,
+                         shape=list(frame.image.shape), truth=frame.truth)
             self.seq += 1
             self.sent += 1
             self.counters["frames"] += 1
@@ -137,17 +162,17 @@ class FrameSource(Stage):
         self.frames = None
         self.round += 1
         self.waiting_since = time.monotonic()
-        if self.round == self.rounds.count:
+        if self.round == self.n_rounds:
             self.publish("rounds", robot=self.host, round=self.round - 1, event="done", frames=0, info={})
             self.state = "done"
             self.done = True
 
     def _may_send(self) -> bool:
         now = time.monotonic()
-        if self.params.fps > 0:
+        if self.interval:
             if now < self.next_frame_at:
                 return False
-            self.next_frame_at = max(now, self.next_frame_at) + 1.0 / self.params.fps
+            self.next_frame_at = max(now, self.next_frame_at) + self.interval
         if self.paced and self.sent - self.taken >= self.params.window:
             if now - self.last_taken_at < self.STALL_S:
                 return False
