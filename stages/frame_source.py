@@ -12,7 +12,8 @@ from typing import Literal
 
 from pydantic import Field, field_validator
 
-from harvestnet import scenario, sources
+from harvestnet import sources
+from harvestnet.initial_data import builtin_scenario
 from harvestnet.bus import keys, schemas
 from harvestnet.bus.session import Port
 from harvestnet.images import encode_image
@@ -36,18 +37,6 @@ class Params(NoParams):
         if v != "native" and v < 0:
             raise ValueError(f"fps must be >= 0 or 'native', got {v}")
         return v
-
-
-def builtin_scenario(topo) -> scenario.ScenarioConfig:
-    """The scenario of the topology's frame source, over the run's rounds; the trainer draws D^0
-    and the held-out test set from the same one."""
-    src = next((st for st in topo.stages.values() if st.kind == "frame_source"), None)
-    p = src.params if src else Params()
-    cfg = dict(seed=p.seed, frames_per_round=topo.model.rounds.frames_per_round, drift=p.drift,
-               rounds=topo.model.rounds.count)
-    if p.prevalence is not None:
-        cfg["prevalence"] = tuple(p.prevalence)
-    return scenario.ScenarioConfig(**cfg)
 
 
 class FrameSource(Stage):

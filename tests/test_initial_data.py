@@ -1,0 +1,86 @@
+"""D^0 and the test set: from the scenario, from a folder source's splits, or from trees the trainer names."""
+from pathlib import Path
+from types import SimpleNamespace
+
+import cv2
+import numpy as np
+import pytest
+
+from harvestnet import scenario, sources, topology
+from harvestnet.initial_data import initial_data
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def trainer_params(**kw):
+    p = dict(bootstrap_per_class=20, bootstrap_targets=4, bootstrap_target_tracks=1, test_per_class=10, targets=[2],
+             bootstrap_dir=None, test_dir=None, seed=0)
+    p.update(kw)
+    return SimpleNamespace(**p)
+
+
+def write_tree(root: Path, classes=3, tracks=6, frames=5) -> Path:
+    for c in range(classes):
+        (root / f"c{c}").mkdir(parents=True)
+        for t in range(tracks):
+            for f in range(frames):
+                img = np.full((8, 8, 3), 40 * c + t, np.uint8)
+                cv2.imwrite(str(root / f"c{c}" / f"{t:05d}_{f:05d}.png"), img)
+    return root
+
+
+def folder_topology(tmp_path, source: str) -> topology.Topology:
+    text = (ROOT / "topology.yaml").read_text().replace(
+        "params: {source: {kind: builtin}, seed: 0, encoding: png}", f"params: {{source: {source}, seed: 0}}")
+    path = tmp_path / "topo.yaml"
+    path.write_text(text)
+    return topology.load(path)
+
+
+def test_builtin_scenario_gives_every_class_and_few_targets(tmp_path):
+    topo = topology.load(ROOT / "topology.yaml", [f"storage.root={tmp_path}"])
+    data = initial_data(topo, trainer_params(targets=[scenario.TARGET_CLASS]))
+    assert data.classes == scenario.CLASSES
+    _, labels = data.bootstrap
+    assert (labels == scenario.TARGET_CLASS).sum() == 4
+    assert set(np.unique(data.test[1])) == set(range(len(scenario.CLASSES)))
+
+
+def test_folder_source_splits_by_track_and_keeps_the_target_rare(tmp_path):
+    write_tree(tmp_path / "tree")
+    topo = folder_topology(tmp_path, "{kind: folder, root: tree, targets: [c2], split: stream, "
+                                     "fractions: {bootstrap: 0.34, test: 0.33, stream: 0.33}, size: 8}")
+    data = initial_data(topo, trainer_params())
+    assert data.classes == ("c0", "c1", "c2")
+    images, labels = data.bootstrap
+    assert images.shape[1:] == (8, 8, 3)
+    assert (labels == 2).sum() == 5  # one whole track of the target
+    assert (labels == 0).sum() == 10  # both bootstrap tracks of c0 (2 of 6 tracks)
+    # no track is in two places: a track's pixel value is unique per class, so compare values
+    tracks_of = lambda arr: {int(x) for x in arr[:, 0, 0, 0]}
+    assert not tracks_of(data.bootstrap[0]) & tracks_of(data.test[0])
+    stream = sources.open_source(topo.stages["source"].params.source, frames_per_round=20, rounds=1, seed=0,
+                                 base_dir=tmp_path)
+    played = {int(f.image[0, 0, 0]) for f in stream.round_frames(0)}
+    assert not played & (tracks_of(data.bootstrap[0]) | tracks_of(data.test[0]))
+
+
+def test_a_source_without_splits_needs_trees_named_by_the_trainer(tmp_path):
+    write_tree(tmp_path / "tree")
+    write_tree(tmp_path / "d0")
+    write_tree(tmp_path / "held_out", tracks=2)
+    topo = folder_topology(tmp_path, "{kind: folder, root: tree, targets: [c2], size: 8}")
+    with pytest.raises(ValueError, match="bootstrap_dir"):
+        initial_data(topo, trainer_params())
+    with pytest.raises(ValueError, match="test_dir"):
+        initial_data(topo, trainer_params(bootstrap_dir=Path("d0")))
+    data = initial_data(topo, trainer_params(bootstrap_dir=Path("d0"), test_dir=Path("held_out")))
+    assert len(data.test[1]) == 3 * 2 * 5
+
+
+def test_trees_with_other_classes_are_refused(tmp_path):
+    write_tree(tmp_path / "tree")
+    write_tree(tmp_path / "d0", classes=2)
+    topo = folder_topology(tmp_path, "{kind: folder, root: tree, targets: [c2], size: 8}")
+    with pytest.raises(ValueError, match="share one class list"):
+        initial_data(topo, trainer_params(bootstrap_dir=Path("d0"), test_dir=Path("tree")))
