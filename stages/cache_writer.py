@@ -1,12 +1,47 @@
 """cache_writer: C^i.Append(x^t) iff a^t = 1 (Algorithm 1, line 9) — one MCAP file per round.
 
-Decisions and frames arrive on separate keys, so each waits here for the other by frame id. The
-round's file is closed (flushed, fsynced, renamed) when the sampler's end-of-round marker says
-how many frames it cached and all of them are written.
+Decisions and frames arrive on separate keys, so each waits here for the other by frame id, in
+either order. Each joined item is appended to the round's journal at once (storage/round_cache.py);
+the round's file is compacted, fsynced and renamed when the round closes.
+
+The contract with the sampler:
+
+- A decision with ``cached=True`` asks for its frame to be written. One with ``evicts=<frame id>``
+  also displaces that earlier cached frame of the same round (a priority-queue or reservoir policy
+  with a full N_cache): the evicted frame is not in the closed cache, whether its frame came before
+  this decision or comes after it (it is then not written at all). The journal records it on
+  "/evicted" as {frame_id, by}, so a crash does not bring the frame back.
+- The sampler's end-of-round marker carries in ``info``: ``cached``, the frames its closed cache
+  must hold (cached decisions less evictions), and ``decided``, its decisions with ``cached=True``.
+  A sampler that never evicts may leave ``decided`` out: it equals ``cached``.
+- The writer closes the round once it has dealt with ``decided`` frames — each written, refused
+  (over a budget, or its write failed), or made unnecessary by its eviction coming first — or, if
+  some never arrived, once the marker is in and nothing of the round came for the grace period
+  (counted as ``frames_missing``).
+
+Budgets: ``max_items`` (default: the sampler's N_cache) bounds the items in the cache at any time;
+``max_bytes`` bounds the round's final file. An item over either is not written; the stage counts
+it and warns once per round. A failed write (a full disk) is logged once per round and counted;
+the round's journal keeps every item written before it, and the stage keeps going.
+
+Restart: the journal of a round this writer did not close is resumed at start — its intact prefix
+stands (evictions applied), and the round goes on with the frames and decisions still to come.
+It closes at its end marker, or, since a marker published while the writer was down is lost, when
+a later round shows up: at once on a later round's decision or marker (the sampler has finished
+this one), or once this round is quiet for the grace period after a later round's frame (a live
+source runs ahead of the sampler). Frames missed while down are never waited for: they are counted
+missing when the marker says how many there were. A decision that came before the crash for a frame
+that had not is lost with the process (decisions are not journaled). A round whose final file exists
+is never rewritten.
 """
 from __future__ import annotations
 
+import signal
+import threading
+import time
 from collections import OrderedDict
+from pathlib import Path
+
 import numpy as np
 from pydantic import Field
 
@@ -15,9 +50,17 @@ from harvestnet.bus.session import Port
 from harvestnet.stages.base import NoParams
 from harvestnet.stages.rounds import RoundFollower
 from harvestnet.storage.layout import cache_dir
-from harvestnet.storage.round_cache import CachedItem, RoundCacheWriter, recover_partial, round_cache_path
+from harvestnet.storage.round_cache import (
+    PART_SUFFIX,
+    Added,
+    CachedItem,
+    RoundCacheWriter,
+    journal_path,
+    round_cache_path,
+)
 
 FRAME_BUFFER = 2048  # frames kept while their decision is on its way
+RETRY_CLOSE_S = 5.0  # a round whose file could not be finished (disk full) is tried again this often
 
 
 def sampler_of(topo, writer):
@@ -36,7 +79,7 @@ def cache_names(topo) -> set[str]:
 
 class Params(NoParams):
     max_items: int | None = Field(None, ge=0)  # None: the cache_size of the sampler feeding it
-    max_bytes: int | None = Field(None, ge=1)
+    max_bytes: int | None = Field(None, ge=1)  # the round's final file
 
 
 class CacheWriter(RoundFollower):
@@ -60,20 +103,65 @@ class CacheWriter(RoundFollower):
         self.frames: OrderedDict[str, dict] = OrderedDict()
         self.waiting: dict[str, dict] = {}  # cached decisions whose frame has not arrived yet
         self.writers: dict[int, RoundCacheWriter] = {}
-        self.targets_cached: dict[int, int] = {}
-        self._recover()
+        self.promised: dict[int, int] = {}  # the marker's info.cached, to check the closed cache against
+        self.unended: dict[int, str] = {}  # resumed rounds whose end marker may have been lost: robot
+        self.later_frame_at: dict[int, float] = {}  # ... and when a later round's frame last showed
+        self.unfinished: dict[int, tuple[str, RoundCacheWriter, float]] = {}  # closing failed: retry at
+        self.told: set[tuple[int, str]] = set()  # (round, what): warnings given once per round
+        if threading.current_thread() is threading.main_thread():
+            # A file size limit then fails the write (EFBIG, handled like a full disk) instead of
+            # killing the process.
+            signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        self._resume()
 
-    def _recover(self) -> None:
-        """A previous run of this writer crashed mid-round: keep the intact prefix as the round's cache."""
-        for part in sorted(self.storage.glob(f"robots/*/caches/{self.sampler_name}/round-*.mcap.part")):
+    # ---- restart --------------------------------------------------------------------------------
+    def _resume(self) -> None:
+        """Reopen the rounds a previous run left open (killed, or stopped mid-round)."""
+        for part in sorted(self.storage.glob(f"robots/*/caches/{self.sampler_name}/round-*.mcap{PART_SUFFIX}")):
+            final = part.with_name(part.name.removesuffix(PART_SUFFIX))
+            if final.exists():  # killed between finishing the round's file and removing its journal
+                part.unlink()
+                self.log.warning("%s: removed a leftover journal; %s is complete", part.name, final.name)
+                continue
             try:
-                path = recover_partial(part)
-                self.log.warning("recovered %s from a crashed run", path.name)
+                writer = RoundCacheWriter.resume(part, max_items=self.max_items, max_bytes=self.params.max_bytes)
             except ValueError as exc:
                 self.log.warning("%s holds no items (%s); removing it", part.name, exc)
                 part.unlink()
+                continue
+            except OSError as exc:
+                self.log.error("%s: cannot reopen it (%s); its round is left as it is", part.name, exc)
+                self.counters["write_failed"] += 1
+                continue
+            r = writer.round_index
+            self.writers[r] = writer
+            self.unended[r] = writer.robot
+            self.closer.handled[r] = writer.arrived
+            self.counters["rounds_resumed"] += 1
+            self.log.warning("round %d: resumed from a previous run with %d items (%d evicted); continuing it",
+                             r, writer.count, writer.evicted_count)
 
+    def _later_round(self, r: int, *, by_frame: bool) -> None:
+        """Round r showed up: a resumed round before it whose marker may have been lost is over."""
+        for q in [q for q in self.unended if q < r]:
+            if by_frame:
+                self.later_frame_at.setdefault(q, time.monotonic())
+            else:
+                self._end_without_marker(q, f"round {r} began")
+
+    def _end_without_marker(self, r: int, why: str) -> None:
+        robot = self.unended.pop(r)
+        self.later_frame_at.pop(r, None)
+        self.counters["rounds_ended_without_marker"] += 1
+        self.log.warning("round %d: its end marker was lost while this writer was down; closing it as %s "
+                         "(frames cached while it was down are missing)", r, why)
+        self._robots[r] = robot
+        self.closer.expect(r, self.closer.handled[r])
+        self.close_due()
+
+    # ---- inputs ---------------------------------------------------------------------------------
     def on_frames(self, msg: dict) -> None:
+        self._later_round(msg["round"], by_frame=True)
         decision = self.waiting.pop(msg["frame_id"], None)
         if decision is not None:
             self._write(msg, decision)
@@ -83,23 +171,65 @@ class CacheWriter(RoundFollower):
             self.frames.popitem(last=False)
 
     def on_decisions(self, msg: dict) -> None:
+        self._later_round(msg["round"], by_frame=False)
         frame = self.frames.pop(msg["frame_id"], None)
         if not msg["cached"]:
             return
+        if msg["evicts"] is not None:
+            self._evict(msg)  # first: the displaced frame makes room for this one
         if frame is None:
             self.waiting[msg["frame_id"]] = msg
         else:
             self._write(frame, msg)
 
+    def on_rounds(self, msg: dict) -> None:
+        r = msg["round"]
+        self._later_round(r, by_frame=False)
+        if msg["event"] == "end":
+            self.unended.pop(r, None)
+            self.later_frame_at.pop(r, None)
+            self.promised[r] = int(msg["info"].get("cached", 0))
+        elif msg["event"] == "done":
+            for q in list(self.unended):
+                self._end_without_marker(q, "the source is done")
+        super().on_rounds(msg)
+
+    def expected(self, marker: dict) -> int:
+        info = marker["info"]
+        return int(info.get("decided", info.get("cached", 0)))
+
+    # ---- writing --------------------------------------------------------------------------------
     def _writer(self, robot: str, r: int) -> RoundCacheWriter | None:
-        if r not in self.writers:
-            if round_cache_path(cache_dir(self.storage, robot), self.sampler_name, r).exists():
-                return None  # closed (or recovered) by an earlier run: a restart does not rewrite it
-            self.writers[r] = RoundCacheWriter(cache_dir(self.storage, robot), robot=robot, sampler=self.sampler_name,
-                                               round_index=r, max_items=self.max_items,
-                                               max_bytes=self.params.max_bytes)
-            self.targets_cached[r] = 0
+        """The round's open writer; None once the round is closed (by this run or an earlier one)."""
+        if r in self.writers:
+            return self.writers[r]
+        directory = cache_dir(self.storage, robot)
+        if r in self.unfinished or round_cache_path(directory, self.sampler_name, r).exists():
+            return None
+        self.writers[r] = RoundCacheWriter(directory, robot=robot, sampler=self.sampler_name, round_index=r,
+                                           max_items=self.max_items, max_bytes=self.params.max_bytes)
         return self.writers[r]
+
+    def _evict(self, decision: dict) -> None:
+        r, victim = decision["round"], decision["evicts"]
+        self.waiting.pop(victim, None)  # its frame is not needed any more
+        self.frames.pop(victim, None)
+        try:
+            writer = self._writer(decision["robot"], r)
+        except OSError as exc:  # the round's journal cannot even be created
+            self._write_failed(r, decision["robot"], exc)
+            self._progress(r, 1)
+            return
+        if writer is None:
+            self.counters["round_already_closed"] += 1
+            return
+        arrived = writer.arrived
+        self.counters["evicted"] += 1
+        try:
+            writer.evict(victim, by=decision["frame_id"])
+        except OSError as exc:  # it still holds for this run: close() leaves the frame out
+            self._write_failed(r, decision["robot"], exc)
+        self._progress(r, writer.arrived - arrived)
 
     def _write(self, frame: dict, decision: dict) -> None:
         r = frame["round"]
@@ -111,40 +241,109 @@ class CacheWriter(RoundFollower):
             decision={"frame_id": frame["frame_id"], "seq": frame["seq"], "cached": True, "score": decision["score"],
                       "threshold": decision["threshold"], "params_version": decision["params_version"],
                       "policy": decision["policy"]})
-        writer = self._writer(frame["robot"], r)
-        if writer is None:
-            self.counters["round_already_closed"] += 1
-        elif writer.add(item):
+        writer = None
+        try:
+            writer = self._writer(frame["robot"], r)
+            if writer is None:
+                self.counters["round_already_closed"] += 1
+                self._progress(r, 1)
+                return
+            arrived = writer.arrived
+            added = writer.add(item)
+        except OSError as exc:
+            self._write_failed(r, frame["robot"], exc)
+            self._progress(r, 1 if writer is None else writer.arrived - arrived)
+            return
+        except ValueError as exc:  # a duplicate, or an image that cannot be stored as it says
+            self.counters["unwritable"] += 1
+            self._once(r, "unwritable", "round %d: frame %s not cached: %s", r, frame["frame_id"], exc)
+            self._progress(r, writer.arrived - arrived)
+            return
+        if added is Added.WRITTEN:
             self.counters["cached"] += 1
-            self.targets_cached[r] += frame["truth"] in self.targets
+        elif added is Added.ALREADY_EVICTED:
+            self.counters["evicted_before_written"] += 1
         else:
-            self.counters["over_budget"] += 1
-        self.closer.count(r)
+            self.counters[added.value] += 1
+            limit = self.max_items if added is Added.OVER_MAX_ITEMS else self.params.max_bytes
+            self._once(r, added.value, "round %d: the cache is full (%s = %s); cached frames beyond it are "
+                       "dropped and counted as %s", r, added.value.removeprefix("over_"), limit, added.value)
+        self._progress(r, writer.arrived - arrived)
+
+    def _progress(self, r: int, arrived: int) -> None:
+        for _ in range(arrived):
+            self.closer.count(r)
+        if arrived and r in self.later_frame_at:
+            self.later_frame_at[r] = time.monotonic()  # still busy: the later round's frame ran ahead
         self.close_due()
 
-    def expected(self, marker: dict) -> int:
-        return int(marker["info"].get("cached", 0))  # the sampler's marker counts frames seen and cached
+    def _write_failed(self, r: int, robot: str, exc: OSError) -> None:
+        self.counters["write_failed"] += 1
+        journal = journal_path(round_cache_path(cache_dir(self.storage, robot), self.sampler_name, r))
+        self._once(r, "write_failed", "round %d: cannot write to %s (%s); the frames written so far are kept, "
+                   "frames that cannot be written are dropped (counted as write_failed)", r, journal, exc, error=True)
 
+    def _once(self, r: int, what: str, message: str, *args, error: bool = False) -> None:
+        if (r, what) not in self.told:
+            self.told.add((r, what))
+            (self.log.error if error else self.log.warning)(message, *args)
+
+    # ---- closing --------------------------------------------------------------------------------
     def close_round(self, r: int, robot: str, missing: int) -> None:
         if missing:
             self.log.warning("round %d: %d cached frames never arrived; closing without them", r, missing)
             self.counters["frames_missing"] += missing
         self.waiting = {k: d for k, d in self.waiting.items() if d["round"] != r}
-        writer = self._writer(robot, r)
+        try:
+            writer = self._writer(robot, r)  # a round that cached nothing still gets its (empty) file
+        except OSError as exc:
+            self.counters["close_failed"] += 1
+            self.log.error("round %d: cannot create its cache file (%s); the round is not announced", r, exc)
+            return
         if writer is None:
             self.log.warning("round %d: its cache was closed by an earlier run; not announcing it again", r)
             return
-        path = writer.close()
         del self.writers[r]
-        targets = self.targets_cached.pop(r)
+        self._finish(r, robot, writer)
+
+    def _finish(self, r: int, robot: str, writer: RoundCacheWriter) -> None:
+        started = time.monotonic()
+        try:
+            path = writer.close()
+        except OSError as exc:
+            self.counters["close_failed"] += 1
+            self._once(r, "close_failed", "round %d: cannot finish its cache file (%s); its journal is kept and "
+                       "finishing is retried every %.0f s", r, exc, RETRY_CLOSE_S, error=True)
+            self.unfinished[r] = (robot, writer, time.monotonic() + RETRY_CLOSE_S)
+            return
+        self.unfinished.pop(r, None)
+        self.told = {(q, what) for q, what in self.told if q != r}
+        promised = self.promised.pop(r, None)
+        if promised is not None and promised != writer.count:
+            self.log.warning("round %d: the sampler cached %d frames, the cache holds %d (see the counters)",
+                             r, promised, writer.count)
+        targets = sum(truth in self.targets for truth in writer.truths)
+        size = Path(path).stat().st_size
         self.publish("closed", robot=robot, sampler=self.sampler_name, round=r, path=str(path),
-                     items=writer.count, bytes=writer.bytes_written, targets=targets)
-        self.log.info("round %d: cache closed, %d frames (%d true targets) in %s", r, writer.count, targets, path)
+                     items=writer.count, bytes=size, targets=targets)
+        self.log.info("round %d: cache closed, %d frames (%d true targets, %d evicted) in %s, %d bytes; "
+                      "compacted in %.0f ms", r, writer.count, targets, writer.evicted_count, path, size,
+                      1000 * (time.monotonic() - started))
+
+    def tick(self) -> None:
+        now = time.monotonic()
+        for r, seen in list(self.later_frame_at.items()):
+            if now - seen > self.closer.grace_s:
+                self._end_without_marker(r, "a later round's frames came and this one went quiet")
+        for r, (robot, writer, retry_at) in list(self.unfinished.items()):
+            if now >= retry_at:
+                self._finish(r, robot, writer)
+        super().tick()
 
     def teardown(self) -> None:
-        # Every add() was flushed; an open round stays a .part file for recovery, not a finished cache.
-        for r in self.writers:
-            self.log.warning("round %d: stopped with its cache still open (kept as .part)", r)
+        # Every item is in its journal already; an open round is resumed by the next run.
+        for r in list(self.writers) + list(self.unfinished):
+            self.log.warning("round %d: stopped with its cache still open; the next start resumes its journal", r)
 
 
 def _floats(conf: bytes) -> list[float]:

@@ -1,26 +1,60 @@
 """The robot's per-round cache: one MCAP file per (sampler, round), readable by MCAP tools and Foxglove.
 
-Each cached item is written as consecutive JSON messages: the image ("/camera/image" as
-foxglove.CompressedImage, or "/camera/image_raw" as foxglove.RawImage), "/prediction",
-"/ground_truth" (only when the truth is known) and "/decision". The decision comes last and acts as
-the item's commit marker: after a crash an item counts only if its decision was written whole.
+Each cached item is a run of JSON messages: the image ("/camera/image" as foxglove.CompressedImage,
+or "/camera/image_raw" as foxglove.RawImage), "/prediction", "/ground_truth" (only when the truth is
+known) and "/decision". The decision comes last and is the item's commit marker: after a crash an
+item counts only if its decision was written whole.
+
+A round lives in two files:
+
+- While it is open, its journal ``round-NNNNN.mcap.part``: unchunked MCAP records, each item appended
+  whole and handed to the OS at once (no user-space buffer), so a kill -9 loses nothing written; a
+  power loss loses at most what was not yet synced. An eviction (a priority-queue sampler displacing
+  a frame cached earlier in the round) is appended as a record of its own on "/evicted"
+  {frame_id, by}, also a commit. It may name a frame not written yet (frames and decisions travel
+  separately); that frame is then never written.
+- When it closes, the cache ``round-NNNNN.mcap``, made by compaction: only the items not evicted, in
+  seq order, chunked (zstd) and indexed so Foxglove and the mcap CLI can seek in it. It is written
+  as ``round-NNNNN.mcap.compacting``, fsynced, renamed into place, the folder fsynced, and only then
+  is the journal removed: a crash at any point leaves the journal, the finished cache, or both (the
+  journal is then stale).
+
+After a crash, ``RoundCacheWriter.resume`` cuts the journal back to its last commit and appends to it
+again; ``recover_partial`` closes it as it is. Either applies the journal's evictions.
+
+Budgets: ``max_items`` bounds the live (not evicted) items; ``max_bytes`` bounds the final file, each
+item counted at its uncompressed size plus its index entries so the compressed file stays under it.
+An item over either is refused and nothing is written. A write that fails (disk full, file size
+limit, I/O error) cuts the journal back to where it was and raises OSError: the journal stays a run of
+whole items, and later writes may succeed.
 """
 from __future__ import annotations
 
 import base64
+import errno
+import io
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 from typing import IO, Any
 
+from mcap.data_stream import RecordBuilder
 from mcap.exceptions import EndOfFile, McapError
-from mcap.records import Channel, Message, Metadata
+from mcap.records import Channel, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
-from mcap.writer import CompressionType, Writer
+from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
+from zstandard import ZstdError
 
 METADATA_NAME = "harvestnet.round"
 COMPRESSED_FORMATS = ("png", "jpeg")
+PART_SUFFIX = ".part"
+COMPACTING_SUFFIX = ".compacting"
+# The final file's layout. zstd takes about a quarter off base64 images (its entropy coder undoes
+# base64's 8-bits-for-6); see docs/design.md for the measured cost.
+CHUNK_SIZE = 1024 * 1024
+COMPRESSION = CompressionType.ZSTD
 
 _TIME = {
     "type": "object",
@@ -56,6 +90,10 @@ _CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
         "params_version": {"type": "integer"}, "policy": {"type": "string"},
     }),
 }
+# Journal only: registered with the round's first eviction, never copied into the final file.
+_EVICTED = "/evicted"
+_EVICTION = ("harvestnet.Eviction", {"frame_id": {"type": "string"}, "by": {"type": "string"}})
+_IMAGE_TOPICS = ("/camera/image", "/camera/image_raw")
 
 # Keys of the prediction/decision messages that the writer fills in from the item itself.
 _PREDICTION_OWN = ("frame_id", "seq")
@@ -63,6 +101,11 @@ _DECISION_OWN = ("frame_id", "seq", "cached")
 
 # Opcode (1) + record length (8) + channel id (2) + sequence (4) + log time (8) + publish time (8).
 _MESSAGE_OVERHEAD = 31
+# What the final file adds beyond its records, for the max_bytes bound: per message an index entry
+# (log time + offset); per chunk its record header, a message index per channel and its index entry
+# in the summary (about 260 bytes with all five channels, plus statistics per channel; rounded up).
+_INDEX_ENTRY = 16
+_CHUNK_OVERHEAD = 512
 
 
 @dataclass(frozen=True)
@@ -78,93 +121,242 @@ class CachedItem:
     decision: dict  # score, threshold, params_version, policy (frame_id, seq, cached likewise)
 
 
+class Added(StrEnum):
+    """What add() did with an item."""
+    WRITTEN = "written"
+    ALREADY_EVICTED = "already_evicted"  # its eviction came before its frame: it is not needed
+    OVER_MAX_ITEMS = "over_max_items"
+    OVER_MAX_BYTES = "over_max_bytes"
+
+
 def round_cache_path(directory: Path, sampler: str, round_index: int) -> Path:
     return Path(directory) / sampler / f"round-{round_index:05d}.mcap"
 
 
+def journal_path(final: Path) -> Path:
+    return final.with_name(final.name + PART_SUFFIX)
+
+
+@dataclass(frozen=True)
+class _Live:
+    """What the writer keeps of a written, not evicted item: enough for the budgets and the report."""
+    seq: int
+    size: int  # bytes of its message records
+    messages: int
+    truth: int | None
+
+
 class RoundCacheWriter:
-    """Writes one round's cache to <directory>/<sampler>/round-NNNNN.mcap.part, renamed on close."""
+    """Writes one round's cache: a journal while it is open, compacted into the final file on close().
+
+    Not thread-safe; one writer per round file (a second one for the same round is refused).
+    """
 
     def __init__(self, directory: Path, *, robot: str, sampler: str, round_index: int,
                  max_items: int | None = None, max_bytes: int | None = None):
-        self._path = round_cache_path(directory, sampler, round_index)
-        self._part = self._path.with_name(self._path.name + ".part")
-        if self._path.exists():
-            raise FileExistsError(f"round cache {self._path} is already closed")
-        self._path.parent.mkdir(parents=True, exist_ok=True)
-        _fsync_dir(self._path.parent.parent)  # so a new sampler folder survives a power loss
+        final = round_cache_path(directory, sampler, round_index)
+        if final.exists():
+            raise FileExistsError(f"round cache {final} is already closed")
+        final.parent.mkdir(parents=True, exist_ok=True)
+        _fsync_dir(final.parent.parent)  # so a new sampler folder survives a power loss
+        meta = {"robot": robot, "sampler": sampler, "round": str(round_index)}
+        # Exclusive create: an existing journal holds a crashed writer's items; resume it, never truncate it.
+        journal = _Journal.create(journal_path(final), meta)
+        self._setup(final, journal, meta, _JournalScan(meta=meta), max_items, max_bytes)
+
+    @classmethod
+    def resume(cls, part: Path, *, max_items: int | None = None,
+               max_bytes: int | None = None) -> RoundCacheWriter:
+        """Reopens a crashed writer's journal: its complete items and evictions stand, and the cut
+        tail (a half-written item, or garbage after a power loss) is removed before appending.
+
+        Raises ValueError when the journal ends before its metadata (it holds no items) and
+        FileExistsError when the round's final file exists (the journal is a leftover).
+        """
+        part = Path(part)
+        final = _final_path(part)
+        if final.exists():
+            raise FileExistsError(f"round cache {final} is already closed; {part.name} is left over")
+        _compacting_path(final).unlink(missing_ok=True)  # a compaction the crash cut short
+        scan = _scan_journal(part)
+        writer = cls.__new__(cls)
+        writer._setup(final, _Journal.reopen(part, scan), scan.meta, scan, max_items, max_bytes)
+        return writer
+
+    def _setup(self, final: Path, journal: _Journal, meta: dict[str, str], scan: _JournalScan,
+               max_items: int | None, max_bytes: int | None) -> None:
+        self._final = final
+        self._journal = journal
+        self._meta = meta
         self._max_items = max_items
         self._max_bytes = max_bytes
-        self._frame_ids: set[str] = set()
-        # "x": an existing .part holds a crashed writer's items; recover_partial it, never truncate it.
-        self._file = open(self._part, "xb")
-        self._writer, self._channel_ids = _start(self._file, robot, sampler, round_index)
-        self._bytes_written = self._file.tell()
+        self._written = {found.item.frame_id for found in scan.items}  # live or evicted since
+        self._evicted: dict[str, str] = dict(scan.evicted)  # frame id -> the frame that displaced it
+        self._refused: set[str] = set()  # arrived but not written: over budget or a failed write
+        self._live = {f.item.frame_id: _Live(f.item.seq, f.size, len(f.messages), f.item.truth)
+                      for f in scan.items if f.item.frame_id not in self._evicted}
+        self._empty_final = _empty_final_size(meta)
+        self._closed = False
+
+    # ---- what the stage reads ----
+    @property
+    def round_index(self) -> int:
+        return int(self._meta["round"])
+
+    @property
+    def robot(self) -> str:
+        return self._meta["robot"]
 
     @property
     def count(self) -> int:
-        return len(self._frame_ids)
+        """Items in the cache now: written and not evicted."""
+        return len(self._live)
+
+    @property
+    def evicted_count(self) -> int:
+        return len(self._evicted)
+
+    @property
+    def arrived(self) -> int:
+        """Cached frames this round has dealt with: written (evicted since or not), refused, or made
+        unnecessary by an eviction that came first. A resumed writer counts what its journal proves."""
+        return len(self._written | self._evicted.keys() | self._refused)
+
+    @property
+    def truths(self) -> list[int | None]:
+        return [live.truth for live in self._live.values()]
 
     @property
     def bytes_written(self) -> int:
-        """Size of the file so far; close() then appends the MCAP summary (about 1 KiB)."""
-        return self._bytes_written
+        """Size of the journal so far."""
+        return self._journal.end
 
-    def add(self, item: CachedItem) -> bool:
-        if item.frame_id in self._frame_ids:
+    @property
+    def final_size_bound(self) -> int:
+        """The most the final file can take if the round closed now; max_bytes applies to this."""
+        return self._bound(0, 0)
+
+    # ---- writing ----
+    def add(self, item: CachedItem) -> Added:
+        """Appends an item to the journal unless its eviction came first or a budget refuses it.
+
+        Raises ValueError for an item already seen (or one that cannot be encoded) and OSError when
+        the write fails; the journal is then as it was before the call.
+        """
+        self._check_open()
+        if item.frame_id in self._written or item.frame_id in self._refused:
             raise ValueError(f"frame {item.frame_id!r} is already in this round's cache")
-        messages = _item_messages(item)  # encode first: a bad item leaves the file untouched
-        size = sum(_MESSAGE_OVERHEAD + len(data) for _, data in messages)
-        if self._max_items is not None and self.count + 1 > self._max_items:
+        if item.frame_id in self._evicted:
+            return Added.ALREADY_EVICTED
+        try:
+            messages = _item_messages(item)  # encode first: a bad item leaves the file untouched
+        except ValueError:
+            self._refused.add(item.frame_id)
+            raise
+        data = _message_records(self._journal.channel_ids, item.t_ns, messages)
+        if self._max_items is not None and len(self._live) + 1 > self._max_items:
+            self._refused.add(item.frame_id)
+            return Added.OVER_MAX_ITEMS
+        if self._max_bytes is not None and self._bound(len(data), len(messages)) > self._max_bytes:
+            self._refused.add(item.frame_id)
+            return Added.OVER_MAX_BYTES
+        try:
+            self._journal.append(data)
+        except OSError:
+            self._refused.add(item.frame_id)
+            raise
+        self._written.add(item.frame_id)
+        self._live[item.frame_id] = _Live(item.seq, len(data), len(messages), item.truth)
+        return Added.WRITTEN
+
+    def evict(self, frame_id: str, by: str) -> bool:
+        """Takes a frame out of the round's cache, whether it is written yet or not. True if it was.
+
+        Raises OSError when the eviction record cannot be written: the eviction still holds for
+        this writer (close() leaves the frame out) but a crash before then would bring it back.
+        """
+        self._check_open()
+        if frame_id in self._evicted:
             return False
-        if self._max_bytes is not None and self._bytes_written + size > self._max_bytes:
-            return False
-        _write_messages(self._writer, self._channel_ids, item.t_ns, messages)
-        # Flush so a crash loses at most the item being written; fsync is left to close().
-        self._file.flush()
-        self._frame_ids.add(item.frame_id)
-        self._bytes_written = self._file.tell()
-        return True
+        self._evicted[frame_id] = by
+        removed = self._live.pop(frame_id, None) is not None
+        self._journal.append_eviction(frame_id, by)
+        return removed
 
     def close(self) -> Path:
-        _finish(self._writer, self._file, self._part, self._path)
-        return self._path
+        """Compacts the journal into the round's final file and removes the journal.
+
+        On OSError (no room for the final file, say) nothing changed: the journal is intact and
+        still open, and close() may be called again.
+        """
+        self._check_open()
+        on_disk = {found.item.frame_id: found for found in _scan_journal(self._journal.path).items}
+        # The journal holds every live item unless the disk lost what it had acknowledged; then
+        # the cache holds what can still be read, and says so by its count.
+        survivors = sorted((on_disk[fid] for fid in self._live if fid in on_disk),
+                           key=lambda f: (f.item.seq, f.item.frame_id))
+        self._live = {fid: live for fid, live in self._live.items() if fid in on_disk}
+        _compact(self._final, self._meta, survivors)
+        self._closed = True  # the round's file is on disk, synced: the journal is only a leftover now
+        self._journal.close()
+        try:
+            self._journal.path.unlink(missing_ok=True)
+            _fsync_dir(self._final.parent)
+        except OSError:
+            pass  # a journal left next to its finished cache is removed when a writer next starts
+        return self._final
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise ValueError(f"round cache {self._final} is closed")
+
+    def _bound(self, extra_bytes: int, extra_messages: int) -> int:
+        data = sum(live.size for live in self._live.values()) + extra_bytes
+        messages = sum(live.messages for live in self._live.values()) + extra_messages
+        chunks = 1 + data // CHUNK_SIZE  # a chunk closes once it passes CHUNK_SIZE
+        return self._empty_final + data + _INDEX_ENTRY * messages + _CHUNK_OVERHEAD * chunks
 
 
 def read_round_cache(path: Path) -> list[CachedItem]:
-    """Items of a closed round cache in write order.
+    """Items of a closed round cache in file order (seq order for a compacted one).
 
-    Raises McapError for a truncated file (a .part: use recover_partial) and ValueError when the
-    data section's CRC does not match.
+    Raises McapError for a truncated file (a journal: use recover_partial or RoundCacheWriter.resume)
+    and ValueError when a CRC does not match or a chunk does not decompress.
     """
     with open(path, "rb") as f:
-        _, items = _scan(f, tolerate_truncation=False)
-    return items
+        try:
+            scan = _scan(f, tolerate_truncation=False)
+        except ZstdError as exc:
+            raise ValueError(f"{path}: a chunk does not decompress ({exc}); the file is corrupt") from None
+    return [found.item for found in scan.items if found.item.frame_id not in scan.evicted]
+
+
+def read_journal(part: Path) -> tuple[list[CachedItem], set[str]]:
+    """What an open (or crashed) round's journal holds now: its complete items in write order, and
+    the frame ids evicted so far (some may never have been written). Never changes the file, so it
+    may read a journal that is being written."""
+    scan = _scan_journal(Path(part))
+    return [found.item for found in scan.items], set(scan.evicted)
 
 
 def recover_partial(part_path: Path) -> Path:
-    """Rewrites the complete items of a crashed writer's .part file as a closed cache; removes the .part.
+    """Closes a crashed writer's journal as the round's cache: its complete items, less the evicted ones.
 
-    The recovered file is built under a temporary name and renamed into place before the .part is
-    deleted, so a crash during recovery leaves the .part to recover again.
+    The cache is built under a temporary name and renamed into place before the journal is
+    deleted, so a crash during recovery leaves the journal to recover again. Raises ValueError for
+    a journal cut before its metadata (it holds no items; it is left in place).
     """
-    part_path = Path(part_path)
-    if not part_path.name.endswith(".part"):
-        raise ValueError(f"{part_path} is not a .part file")
-    with open(part_path, "rb") as f:
-        meta, items = _scan(f, tolerate_truncation=True)
-    if meta is None:
-        raise ValueError(f"{part_path} ends before its {METADATA_NAME} metadata: it holds no items")
-    final = part_path.with_name(part_path.name.removesuffix(".part"))
-    tmp = final.with_name(final.name + ".recovering")
-    with open(tmp, "wb") as f:
-        writer, channel_ids = _start(f, meta["robot"], meta["sampler"], int(meta["round"]))
-        for item in items:
-            _write_messages(writer, channel_ids, item.t_ns, _item_messages(item))
-        _finish(writer, f, tmp, final)
-    part_path.unlink()
-    _fsync_dir(final.parent)
-    return final
+    return RoundCacheWriter.resume(part_path).close()
+
+
+def _final_path(part: Path) -> Path:
+    if not part.name.endswith(".mcap" + PART_SUFFIX):
+        raise ValueError(f"{part} is not a round cache journal (.mcap.part)")
+    return part.with_name(part.name.removesuffix(PART_SUFFIX))
+
+
+def _compacting_path(final: Path) -> Path:
+    return final.with_name(final.name + COMPACTING_SUFFIX)
 
 
 def _fsync_dir(directory: Path) -> None:
@@ -175,33 +367,159 @@ def _fsync_dir(directory: Path) -> None:
         os.close(fd)
 
 
-def _start(file: IO[bytes], robot: str, sampler: str, round_index: int) -> tuple[Writer, dict[str, int]]:
-    # Unchunked: each message goes to the file as its own record the moment it is added, so a flush
-    # puts every finished item on disk and a truncated file is a run of whole records plus one cut
-    # record. Chunking would hold up to a chunk (1 MiB) of messages in memory, lost on a crash, and
-    # a cut compressed chunk loses all of its messages. The cost is no message index: readers scan
-    # the file linearly, which is fine for a size-bounded round.
-    writer = Writer(file, use_chunking=False, compression=CompressionType.NONE, enable_data_crcs=True)
+# ---- the journal ------------------------------------------------------------------------------
+
+class _Journal:
+    """An open round's .part file: MCAP records appended whole, each write going straight to the OS.
+
+    Unchunked on purpose: a chunk would hold its messages in memory until it closes (lost on a
+    crash), and a cut compressed chunk loses all of them; here a cut file is a run of whole records
+    plus one cut record.
+    """
+
+    def __init__(self, path: Path, file: io.FileIO, end: int, channel_ids: dict[str, int], next_schema_id: int):
+        self.path = path
+        self.channel_ids = channel_ids
+        self.end = end  # everything before this offset is whole records
+        self._file = file
+        self._next_schema_id = next_schema_id
+        self._broken: OSError | None = None
+
+    @classmethod
+    def create(cls, path: Path, meta: dict[str, str]) -> _Journal:
+        builder = RecordBuilder()
+        Header(profile="", library="harvestnet").write(builder)
+        channel_ids = {}
+        for schema_id, (topic, (name, properties)) in enumerate(_CHANNELS.items(), start=1):
+            Schema(id=schema_id, name=name, encoding="jsonschema", data=_json_schema(name, properties)).write(builder)
+            Channel(id=schema_id, topic=topic, message_encoding="json", schema_id=schema_id, metadata={}).write(builder)
+            channel_ids[topic] = schema_id
+        # Written up front so even a crashed round's prefix says whose round it is.
+        Metadata(name=METADATA_NAME, metadata=meta).write(builder)
+        file = open(path, "xb", buffering=0)
+        journal = cls(path, file, 0, channel_ids, len(_CHANNELS) + 1)
+        try:
+            journal.append(MCAP0_MAGIC + builder.end())
+        except OSError:
+            file.close()
+            path.unlink(missing_ok=True)  # it holds nothing yet; a retry must be able to create it
+            raise
+        return journal
+
+    @classmethod
+    def reopen(cls, path: Path, scan: _JournalScan) -> _Journal:
+        file = open(path, "r+b", buffering=0)
+        try:
+            os.ftruncate(file.fileno(), scan.commit_end)
+            # Synced, so a power loss cannot bring the cut tail back in front of new records.
+            os.fsync(file.fileno())
+            file.seek(scan.commit_end)
+        except OSError:
+            file.close()
+            raise
+        return cls(path, file, scan.commit_end, dict(scan.channel_ids), scan.next_schema_id)
+
+    def append_eviction(self, frame_id: str, by: str) -> None:
+        builder = RecordBuilder()
+        channel_id = self.channel_ids.get(_EVICTED)
+        new_channel = channel_id is None
+        if new_channel:
+            name, properties = _EVICTION
+            channel_id = max(self.channel_ids.values()) + 1
+            Schema(id=self._next_schema_id, name=name, encoding="jsonschema",
+                   data=_json_schema(name, properties)).write(builder)
+            Channel(id=channel_id, topic=_EVICTED, message_encoding="json", schema_id=self._next_schema_id,
+                    metadata={}).write(builder)
+        body = json.dumps({"frame_id": frame_id, "by": by}, separators=(",", ":")).encode()
+        Message(channel_id=channel_id, log_time=0, data=body, publish_time=0, sequence=0).write(builder)
+        self.append(builder.end())
+        if new_channel:
+            self.channel_ids[_EVICTED] = channel_id
+            self._next_schema_id += 1
+
+    def append(self, data: bytes) -> None:
+        if self._broken is not None:
+            raise OSError(errno.EIO, f"{self.path.name} takes no more writes: it could not be cut back "
+                                     f"after a failed write ({self._broken})")
+        view = memoryview(data)
+        try:
+            while view:
+                written = self._file.write(view)  # a short write (file size limit) is followed by an error
+                if not written:
+                    raise OSError(errno.EIO, f"write to {self.path.name} made no progress")
+                view = view[written:]
+        except OSError:
+            self._cut_back()
+            raise
+        self.end += len(data)
+
+    def _cut_back(self) -> None:
+        """Removes a failed write's partial record, so later records follow whole ones."""
+        try:
+            os.ftruncate(self._file.fileno(), self.end)
+            self._file.seek(self.end)
+        except OSError as exc:
+            # Records appended after a cut one would be unreadable: stop writing to this journal.
+            self._broken = exc
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def _json_schema(name: str, properties: dict[str, Any]) -> bytes:
+    return json.dumps({"title": name, "type": "object", "properties": properties}).encode()
+
+
+def _message_records(channel_ids: dict[str, int], t_ns: int, messages: list[tuple[str, bytes]]) -> bytes:
+    builder = RecordBuilder()
+    for topic, data in messages:
+        Message(channel_id=channel_ids[topic], log_time=t_ns, data=data, publish_time=t_ns, sequence=0).write(builder)
+    return builder.end()
+
+
+# ---- the final file ---------------------------------------------------------------------------
+
+def _start_final(file: IO[bytes], meta: dict[str, str], *, chunked: bool = True) -> tuple[Writer, dict[str, int]]:
+    writer = Writer(file, chunk_size=CHUNK_SIZE, compression=COMPRESSION if chunked else CompressionType.NONE,
+                    use_chunking=chunked, enable_data_crcs=True)
     writer.start(profile="", library="harvestnet")
     channel_ids = {}
-    for topic, (schema_name, properties) in _CHANNELS.items():
-        schema = {"title": schema_name, "type": "object", "properties": properties}
-        schema_id = writer.register_schema(schema_name, "jsonschema", json.dumps(schema).encode())
+    for topic, (name, properties) in _CHANNELS.items():
+        schema_id = writer.register_schema(name, "jsonschema", _json_schema(name, properties))
         channel_ids[topic] = writer.register_channel(topic, "json", schema_id)
-    # Written up front so even a crashed round's prefix says whose round it is.
-    writer.add_metadata(METADATA_NAME, {"robot": robot, "sampler": sampler, "round": str(round_index)})
-    file.flush()
+    writer.add_metadata(METADATA_NAME, meta)
     return writer, channel_ids
 
 
-def _finish(writer: Writer, file: IO[bytes], part: Path, final: Path) -> None:
-    writer.finish()
-    file.flush()
-    os.fsync(file.fileno())
-    file.close()
-    os.replace(part, final)
+def _compact(final: Path, meta: dict[str, str], items: list[_Found]) -> None:
+    """Writes the final file under a temporary name, syncs it and renames it into place."""
+    tmp = _compacting_path(final)
+    try:
+        with open(tmp, "wb") as f:
+            writer, channel_ids = _start_final(f, meta)
+            for found in items:
+                for topic, message in found.messages:  # copied as they are: no re-encoding
+                    writer.add_message(channel_ids[topic], log_time=message.log_time, data=message.data,
+                                       publish_time=message.publish_time)
+            writer.finish()
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, final)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     _fsync_dir(final.parent)
 
+
+def _empty_final_size(meta: dict[str, str]) -> int:
+    """An item-less final file, unchunked: header, schemas, channels, metadata and summary."""
+    buffer = io.BytesIO()
+    writer, _ = _start_final(buffer, meta, chunked=False)
+    writer.finish()
+    return buffer.tell()
+
+
+# ---- items ------------------------------------------------------------------------------------
 
 def _item_messages(item: CachedItem) -> list[tuple[str, bytes]]:
     """(topic, JSON bytes) in write order; the decision last, as the item's commit marker."""
@@ -235,10 +553,28 @@ def _with_own(fields: dict, own: dict) -> dict:
     return {**fields, **own}
 
 
-def _write_messages(writer: Writer, channel_ids: dict[str, int], t_ns: int,
-                    messages: list[tuple[str, bytes]]) -> None:
-    for topic, data in messages:
-        writer.add_message(channel_ids[topic], log_time=t_ns, data=data, publish_time=t_ns)
+# ---- reading ----------------------------------------------------------------------------------
+
+@dataclass
+class _Found:
+    """An item as read from a file: decoded, and its message records to copy as they are."""
+    item: CachedItem
+    messages: list[tuple[str, Message]]
+
+    @property
+    def size(self) -> int:
+        return sum(_MESSAGE_OVERHEAD + len(message.data) for _, message in self.messages)
+
+
+@dataclass
+class _JournalScan:
+    meta: dict[str, str] | None = None
+    items: list[_Found] = field(default_factory=list)  # complete items, first of each frame id
+    evicted: dict[str, str] = field(default_factory=dict)
+    # As of the last commit: where the whole records end, and the channels declared before it.
+    commit_end: int = 0
+    channel_ids: dict[str, int] = field(default_factory=dict)
+    next_schema_id: int = 1
 
 
 class _ExactReads:
@@ -255,38 +591,69 @@ class _ExactReads:
         return data
 
 
-def _scan(file: IO[bytes], *, tolerate_truncation: bool) -> tuple[dict[str, str] | None, list[CachedItem]]:
+def _scan_journal(part: Path) -> _JournalScan:
+    with open(part, "rb") as f:
+        scan = _scan(f, tolerate_truncation=True)
+    if scan.meta is None:
+        raise ValueError(f"{part} ends before its {METADATA_NAME} metadata: it holds no items")
+    return scan
+
+
+def _scan(file: IO[bytes], *, tolerate_truncation: bool) -> _JournalScan:
     """Reads records in file order, joining each item's messages by frame_id.
 
     With tolerate_truncation, stops at the first unreadable record (a crash's cut) and keeps the
-    items whose decision was read; otherwise any error propagates.
+    items whose decision was read; otherwise any error propagates. commit_end is meaningful for an
+    unchunked journal only: the stream reader has read exactly up to the end of each record it yields.
     """
-    meta: dict[str, str] | None = None
+    scan = _JournalScan()
     topics: dict[int, str] = {}
+    next_schema_id = 1
     pending: dict[str, dict[str, Any]] = {}
-    items: list[CachedItem] = []
-    reader = StreamReader(_ExactReads(file), validate_crcs=not tolerate_truncation)
+    seen: set[str] = set()
+    # A cut or garbage length cannot be larger than the file: without this limit a garbage length
+    # up to 4 GiB would be allocated before the read fails.
+    size_limit = os.fstat(file.fileno()).st_size
+    reader = StreamReader(_ExactReads(file), validate_crcs=not tolerate_truncation, record_size_limit=size_limit)
+
+    def commit() -> None:
+        scan.commit_end = file.tell()
+        scan.channel_ids = {topic: cid for cid, topic in topics.items()}
+        scan.next_schema_id = next_schema_id
+
     try:
         for record in reader.records:
-            if isinstance(record, Metadata) and record.name == METADATA_NAME:
-                meta = record.metadata
+            if isinstance(record, Schema):
+                next_schema_id = max(next_schema_id, record.id + 1)
+            elif isinstance(record, Metadata) and record.name == METADATA_NAME:
+                scan.meta = record.metadata
+                commit()
             elif isinstance(record, Channel):
                 topics[record.id] = record.topic
             elif isinstance(record, Message):
                 topic = topics[record.channel_id]
                 body = json.loads(record.data)
-                parts = pending.setdefault(body["frame_id"], {})
+                if topic == _EVICTED:
+                    scan.evicted.setdefault(body["frame_id"], body["by"])
+                    commit()
+                    continue
+                parts = pending.setdefault(body["frame_id"], {"messages": []})
                 parts[topic] = body
-                if topic in ("/camera/image", "/camera/image_raw"):
+                parts["messages"].append((topic, record))
+                if topic in _IMAGE_TOPICS:
                     parts["t_ns"] = record.log_time
                 elif topic == "/decision":
-                    items.append(_item(pending.pop(body["frame_id"])))
+                    del pending[body["frame_id"]]
+                    if body["frame_id"] not in seen:
+                        seen.add(body["frame_id"])
+                        scan.items.append(_Found(_item(parts), parts["messages"]))
+                    commit()
     except (McapError, ValueError, KeyError):
         # A crash cuts the last record (EndOfFile). After a power loss the tail may also be garbage:
         # a bad record length (McapError), undecodable JSON (ValueError) or an unknown channel id.
         if not tolerate_truncation:
             raise
-    return meta, items
+    return scan
 
 
 def _item(parts: dict[str, Any]) -> CachedItem:

@@ -8,7 +8,7 @@ from harvestnet.bus import schemas
 from harvestnet.bus.codec import MAX_PAYLOAD, MalformedMessage, decode, encode, schema_of
 
 FIELDS = dict(robot="r", round=2, seq=5, frame_id="r-2-5", label=3, conf=b"\x00" * 16, embedding=b"\x01" * 8,
-              model_version=4)
+              model_version=4, truth=None)
 
 
 def test_round_trip_keeps_every_field():
