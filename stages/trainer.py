@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import copy
 import time
-from typing import Literal
+from typing import Annotated, Literal
 
 import torch
 from pydantic import Field
@@ -35,7 +35,8 @@ class Params(NoParams):
     lr: float = Field(1e-3, gt=0)
     batch_size: int = Field(64, ge=1)
     patience: int = Field(5, ge=1)
-    fine_tune: Literal["all", "head"] = "all"  # "head": frozen backbone, only the classifier learns
+    # "head": frozen backbone, only the classifier learns; k: the last k backbone blocks and the head
+    fine_tune: Literal["all", "head"] | Annotated[int, Field(strict=True, ge=1)] = "all"
     class_weight: Literal["balanced", "none"] = "balanced"
     threads: int = Field(2, ge=1)
     seed: int = 0
@@ -98,7 +99,7 @@ class Trainer(Stage):
         self.log.info("pre-training f^0 on D^0: %d items", self.dataset.count(["train", "val"]))
         torch.manual_seed(self.params.seed)  # build() initialises weights from torch's global RNG
         model = perception.build(self.params.arch, len(scenario.CLASSES))
-        if self._fit(model, self.params.epochs_bootstrap, freeze=False):
+        if self._fit(model, self.params.epochs_bootstrap, fine_tune="all"):
             self._release(model, through_round=-1)
 
     def on_labelled(self, msg: dict) -> None:
@@ -112,13 +113,13 @@ class Trainer(Stage):
 
     def _train_round(self, r: int) -> None:
         model = copy.deepcopy(self.model)
-        if not self._fit(model, self.params.epochs, freeze=self.params.fine_tune == "head"):
+        if not self._fit(model, self.params.epochs, fine_tune=self.params.fine_tune):
             return
         self._release(model, through_round=r)
         if self.labelled.get(r + 1, set()) >= self.expected:
             self._train_round(r + 1)
 
-    def _fit(self, model, epochs: int, freeze: bool) -> bool:
+    def _fit(self, model, epochs: int, fine_tune: perception.FineTune) -> bool:
         """Train in place; False when a stop arrived mid-training (the model is then discarded)."""
         train = self.dataset.arrays("train")
         val = self.dataset.arrays("val")
@@ -136,7 +137,7 @@ class Trainer(Stage):
                 model, train[0], train[1], epochs=epochs, lr=self.params.lr, batch_size=self.params.batch_size,
                 class_weight=None if self.params.class_weight == "none" else "balanced",
                 val=(val[0], val[1]) if len(val[1]) else None, patience=self.params.patience,
-                seed=self.params.seed + self.version + 1, freeze_backbone=freeze, progress=progress)
+                seed=self.params.seed + self.version + 1, fine_tune=fine_tune, progress=progress)
         except _Stopped:
             return False
         self.fit_report["train_s"] = round(time.monotonic() - started, 3)
