@@ -47,17 +47,22 @@ class Upload:
 class Uploader(Stage):
     kind = "uploader"
     Params = Params
-    INPUTS = {"caches": Port(schemas.CACHE_CLOSED), "acks": Port(schemas.ACK, required=True)}
+    # caches: any cache writers' announcements make it look at once; it also rescans the folder every
+    # SCAN_S, so caches of writers it is not wired to (an attached sampler's) go up as well.
+    INPUTS = {"caches": Port(schemas.CACHE_CLOSED, many=True), "acks": Port(schemas.ACK, required=True)}
     OUTPUTS = {"manifests": Port(schemas.MANIFEST), "items": Port(schemas.ITEM)}
     TICK_S = 0.25
+    SCAN_S = 1.0
 
     def setup(self) -> None:
         self.root = cache_dir(self.storage, self.host)
         self.uploads: dict[Path, Upload] = {}
+        self.scanned_at = 0.0
         self._scan()
 
     def _scan(self) -> None:
         """Enqueue every closed cache not yet uploaded, oldest round first."""
+        self.scanned_at = time.monotonic()
         for path in sorted(self.root.glob("*/round-*.mcap")):
             if path in self.uploads or path.with_name(path.name + ".uploaded").exists():
                 continue
@@ -97,6 +102,8 @@ class Uploader(Stage):
         self.log.info("round %d: %s uploaded, %d items acknowledged", up.round, up.path.name, len(up.items))
 
     def tick(self) -> None:
+        if time.monotonic() - self.scanned_at > self.SCAN_S:
+            self._scan()
         self._send()
         self.counters["items_pending"] = sum(len(u.pending) for u in self.uploads.values())
         self.counters["bytes_pending"] = sum(len(u.items[i].image) for u in self.uploads.values()

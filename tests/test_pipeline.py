@@ -3,13 +3,11 @@ import json
 import threading
 
 import pytest
-import zenoh
 from mcap.reader import make_reader
 
-from conftest import ROOT, launch
+from conftest import ROOT, launch, listen
 from harvestnet import topology
 from harvestnet.bus import schemas
-from harvestnet.bus.codec import decode
 from harvestnet.storage import layout
 from harvestnet.storage.dataset import Dataset, content_hash
 from harvestnet.storage.models import ModelRegistry
@@ -24,7 +22,8 @@ def test_default_topology_closes_the_loop(tmp_path, router_endpoint):
                  f"zenoh.router.listen=[{router_endpoint}]", f"stages.sampler.params.cache_size={N_CACHE}"]
     topo = topology.load(ROOT / "topology.yaml", overrides)
     decisions, stop = [], threading.Event()
-    listener = threading.Thread(target=listen_for_decisions, args=(topo, router_endpoint, decisions, stop))
+    listener = threading.Thread(target=listen, args=(router_endpoint, topo.stages["sampler"].outputs["decisions"],
+                                                     schemas.DECISION, decisions, stop))
     listener.start()
     try:
         run = launch("topology.yaml", *sum((["--set", o] for o in overrides), []), timeout=600)
@@ -74,26 +73,3 @@ def test_default_topology_closes_the_loop(tmp_path, router_endpoint):
     # the model after round 0
     f1 = [report["rows"][str(r)]["metrics"]["target_f1"] for r in range(-1, ROUNDS)]
     assert f1[-1] > max(f1[0], f1[1]), out[-3000:]
-
-
-def listen_for_decisions(topo, endpoint, decisions, stop):
-    """A tap of our own on the bus: every decision the sampler publishes."""
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"client"')
-    cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    key = topo.stages["sampler"].outputs["decisions"]
-    session = None
-    while session is None and not stop.is_set():
-        try:
-            session = zenoh.open(cfg)
-        except zenoh.ZError:  # the launcher's router is not up yet
-            stop.wait(0.2)
-    if session is None:
-        return
-    try:
-        sub = session.declare_subscriber(key, lambda s: decisions.append(decode(s.payload.to_bytes(), schemas.DECISION)))
-        stop.wait()
-        sub.undeclare()
-    finally:
-        session.close()

@@ -1,0 +1,80 @@
+"""Several sampler stages, each with its own policy, budget and cache, on one prediction stream:
+real processes through the launcher, checked against every decision they published."""
+import json
+import threading
+
+import pytest
+
+from conftest import ROOT, launch, listen
+from harvestnet import topology
+from harvestnet.bus import keys, schemas
+from harvestnet.storage import layout
+from harvestnet.storage.round_cache import read_round_cache
+
+ROUNDS, FRAMES, N = 2, 400, 8
+ARMS = {"pq": "priority", "rand": "random", "oracle": "oracle"}
+
+
+def topology_with_arms(tmp_path):
+    text = (ROOT / "topology.yaml").read_text()
+    text = text.replace("ready: [inference.ready, sampler.ready]",
+                        "ready: [inference.ready, sampler.ready, " + ", ".join(f"{a}.ready" for a in ARMS) + "]")
+    for arm, rule in ARMS.items():
+        text += f"""  {arm}:
+    kind: sampler
+    params: {{policy: {rule}, targets: [3], cache_size: {N}, seed: 7}}
+    inputs: {{predictions: inference.predictions, rounds: inference.rounds, params: tuner.params}}
+  {arm}_cache:
+    kind: cache_writer
+    inputs: {{frames: source.frames, decisions: {arm}.decisions, rounds: {arm}.rounds}}
+"""
+    path = tmp_path / "arms.yaml"
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.integration
+def test_each_policy_fills_its_own_cache_as_it_should(tmp_path, router_endpoint):
+    path = topology_with_arms(tmp_path)
+    overrides = [f"rounds.count={ROUNDS}", f"rounds.frames_per_round={FRAMES}", f"storage.root={tmp_path / 'run'}",
+                 f"zenoh.router.listen=[{router_endpoint}]", "stages.trainer.params.epochs_bootstrap=5",
+                 "stages.trainer.params.epochs=2",
+                 "stages.source.params.prevalence=[0.05,0.1]"]  # targets in every round, for the oracle
+    topo = topology.load(path, overrides)
+    decisions, stop = [], threading.Event()
+    listener = threading.Thread(target=listen, args=(router_endpoint, keys.pipeline_wildcard(topo.pipeline, "decisions"),
+                                                     schemas.DECISION, decisions, stop))
+    listener.start()
+    try:
+        run = launch(str(path), *sum((["--set", o] for o in overrides), []), timeout=600)
+    finally:
+        stop.set()
+        listener.join()
+    out = run.stdout + run.stderr
+    assert run.returncode == 0, out[-4000:]
+
+    caches = layout.cache_dir(tmp_path / "run", "local")
+    for r in range(ROUNDS):
+        seen = {arm: [d for d in decisions if d["sampler"] == arm and d["round"] == r] for arm in ARMS}
+        assert all(len(v) == FRAMES for v in seen.values()), {a: len(v) for a, v in seen.items()}
+        items = {arm: read_round_cache(caches / arm / f"round-{r:05d}.mcap") for arm in ARMS}
+
+        # priority queue: exactly the round's N highest target confidences
+        best = sorted(seen["pq"], key=lambda d: (-d["score"], d["seq"]))[:N]
+        assert sorted(it.seq for it in items["pq"]) == sorted(d["seq"] for d in best)
+        assert sum(d["evicts"] is not None for d in seen["pq"]) == sum(d["cached"] for d in seen["pq"]) - N
+
+        # random: a full cache drawn from the whole round, not its first N frames
+        assert len(items["rand"]) == N
+        assert max(it.seq for it in items["rand"]) >= N
+
+        # oracle: true targets only, first come
+        assert 0 < len(items["oracle"]) <= N
+        assert all(it.truth == 3 for it in items["oracle"])
+        first_targets = [d["seq"] for d in sorted(seen["oracle"], key=lambda d: d["seq"]) if d["cached"]]
+        assert sorted(it.seq for it in items["oracle"]) == first_targets
+
+    # every cache was uploaded and labelled before its round's model was trained
+    report = json.loads((tmp_path / "run" / "report.json").read_text())
+    for r in range(ROUNDS):
+        assert set(report["rows"][str(r)]["caches"]) == {"sampler", *ARMS}
