@@ -6,27 +6,34 @@ from __future__ import annotations
 
 import copy
 import time
+from pathlib import Path
 from typing import Annotated, Literal
 
 import torch
 from pydantic import Field
 
 from harvestnet import perception, scenario
+from harvestnet.initial_data import initial_data
 from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.stages.base import NoParams, Stage
 from harvestnet.stages.cache_writer import cache_names
-from harvestnet.stages.frame_source import builtin_scenario
 from harvestnet.storage.dataset import Dataset
 from harvestnet.storage.layout import dataset_path, models_dir
 from harvestnet.storage.models import ModelRegistry
 
 
 class Params(NoParams):
-    arch: Literal["small_cnn"] = "small_cnn"
+    arch: Literal[tuple(perception.ARCHITECTURES)] = "small_cnn"
+    # a state dict to start from (relative to the topology file), e.g. the pretrained ResNet-20:
+    # its backbone is loaded, its head too when it has our number of classes
+    weights: Path | None = None
     targets: list[int] = Field(default_factory=lambda: [scenario.TARGET_CLASS], min_length=1)
     bootstrap_per_class: int = Field(120, ge=1)  # D^0: plenty of every other class ...
-    bootstrap_targets: int = Field(12, ge=0)  # ... and only a few targets
+    bootstrap_targets: int = Field(12, ge=0)  # ... and only a few targets (built-in scenario: images)
+    bootstrap_target_tracks: int = Field(2, ge=0)  # ... (image trees: whole tracks)
+    bootstrap_dir: Path | None = None  # D^0 from this class-per-folder tree (see harvestnet/initial_data.py)
+    test_dir: Path | None = None  # the independent test set from this tree
     test_per_class: int = Field(100, ge=1)
     # Measured on the built-in scenario (5 seeds, 4 rounds): shorter runs leave the small CNN
     # undertrained, and the round-to-round F1 is then dominated by retraining noise.
@@ -79,13 +86,12 @@ class Trainer(Stage):
             self._train_round(r)
 
     def _bootstrap(self) -> None:
-        cfg = builtin_scenario(self.topo)
+        data = initial_data(self.topo, self.params)
+        self.classes = data.classes
         if self.dataset.count() == 0:
-            images, labels = scenario.bootstrap_set(cfg, per_class=self.params.bootstrap_per_class,
-                                                    target_count=self.params.bootstrap_targets)
-            self.dataset.bootstrap(images, labels)
+            self.dataset.bootstrap(*data.bootstrap)
         if self.dataset.count("test") == 0:
-            self.dataset.add_test_set(*scenario.test_set(cfg, per_class=self.params.test_per_class))
+            self.dataset.add_test_set(*data.test)
         self.test = self.dataset.arrays("test")[:2]
         latest = self.registry.latest()
         if latest is not None:  # a restarted trainer resumes from its registry
@@ -98,7 +104,10 @@ class Trainer(Stage):
             return
         self.log.info("pre-training f^0 on D^0: %d items", self.dataset.count(["train", "val"]))
         torch.manual_seed(self.params.seed)  # build() initialises weights from torch's global RNG
-        model = perception.build(self.params.arch, len(scenario.CLASSES))
+        weights = self.params.weights
+        if weights is not None and not weights.is_absolute():
+            weights = self.topo.path.parent / weights
+        model = perception.load_model(self.params.arch, len(self.classes), weights)
         if self._fit(model, self.params.epochs_bootstrap, fine_tune="all"):
             self._release(model, through_round=-1)
 
@@ -150,8 +159,8 @@ class Trainer(Stage):
                        epochs=self.fit_report["epochs_run"])
         data_version = self.dataset.version()
         meta = {"version": self.version, "through_round": through_round, "dataset_version": data_version,
-                "metrics": metrics}
-        payload = perception.model_to_bytes(model, self.params.arch, {"num_classes": len(scenario.CLASSES)}, meta)
+                "classes": list(self.classes), "metrics": metrics}
+        payload = perception.model_to_bytes(model, self.params.arch, {"num_classes": len(self.classes)}, meta)
         self.registry.save(self.version, payload, meta)
         self.log.info("model v%d (through round %d): %d epochs (best %d) on %d items in %.1f s; test accuracy %.3f, "
                       "target F1 %.3f", self.version, through_round, self.fit_report["epochs_run"],
