@@ -108,6 +108,8 @@ class Trainer(Stage):
         if weights is not None and not weights.is_absolute():
             weights = self.topo.path.parent / weights
         model = perception.load_model(self.params.arch, len(self.classes), weights)
+        if weights is not None:
+            self.log.info("%s: backbone from %s", self.params.arch, weights.name)
         if self._fit(model, self.params.epochs_bootstrap, fine_tune="all"):
             self._release(model, through_round=-1)
 
