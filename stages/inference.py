@@ -7,6 +7,8 @@ the round boundary: the first frame of a later round switches to it.
 from __future__ import annotations
 
 import time
+from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -20,7 +22,17 @@ from harvestnet.stages.base import NoParams
 from harvestnet.stages.rounds import RoundFollower
 
 
+class LocalModel(NoParams):
+    """A model file on the robot: runs until the cloud's first model arrives (or for good, when no
+    `model` input is wired). TorchScript carries code, so it is taken from a local file only."""
+    arch: str = "small_cnn"  # the architecture of a state dict; only a name for TorchScript
+    weights: Path  # relative to the topology file
+    format: Literal["state_dict", "torchscript"] = "state_dict"
+    num_classes: int = Field(ge=2)
+
+
 class Params(NoParams):
+    model: LocalModel | None = None
     batch_max: int = Field(32, ge=1)
     batch_wait_ms: float = Field(0.0, ge=0)  # 0: run as soon as nothing more is queued
     threads: int = Field(1, ge=1)  # torch intra-op threads; the robot shares its CPU with other stages
@@ -32,7 +44,7 @@ class Inference(RoundFollower):
     INPUTS = {
         "frames": Port(schemas.FRAME, qos="frames", required=True, ring=256),
         "rounds": Port(schemas.ROUND, required=True),
-        "model": Port(schemas.MODEL, qos="state", required=True),
+        "model": Port(schemas.MODEL, qos="state"),
     }
     OUTPUTS = {"predictions": Port(schemas.PREDICTION), "rounds": Port(schemas.ROUND),
                "ready": Port(schemas.READY, qos="state")}
@@ -47,6 +59,14 @@ class Inference(RoundFollower):
         self.round = None  # the round being processed
         self.batch: list[dict] = []
         self.batch_due = 0.0  # when the batch being gathered must run
+        local = self.params.model
+        if local is None and "model" not in self.spec.inputs:
+            raise ValueError(f"stage {self.name}: no model: wire the `model` input or give params.model")
+        if local is not None:
+            path = local.weights if local.weights.is_absolute() else self.topo.path.parent / local.weights
+            self.model = perception.load_model(local.arch, local.num_classes, path, local.format, head="load")
+            self.state = f"local model {path.name}"  # version -1: any model from the cloud replaces it
+            self.log.info("running the local model %s (%s) until the cloud sends one", path, local.format)
 
     def on_model(self, msg: dict) -> None:
         if msg["version"] <= max(self.version, self.pending[0] if self.pending else -1):
