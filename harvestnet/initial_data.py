@@ -61,24 +61,22 @@ def initial_data(topo, params) -> InitialData:
         if tree.classes != classes:
             raise ValueError(f"{tree.root} has classes {tree.classes[:5]}..., {trees[0].root} has {classes[:5]}...: "
                              "D^0, the test set and the stream must share one class list")
-    if bootstrap_tree is not None:
-        bootstrap = bootstrap_tree.entries
-    elif splits and "bootstrap" in splits[1]:
-        bootstrap = splits[1]["bootstrap"]
-    else:
-        raise ValueError("the trainer needs D^0: give it bootstrap_dir (a class-per-folder tree), or split the "
-                         "folder source with a 'bootstrap' fraction")
-    if test_tree is not None:
-        test = test_tree.entries
-    elif splits and "test" in splits[1]:
-        test = splits[1]["test"]
-    else:
-        raise ValueError("the trainer needs an independent test set: give it test_dir, or split the folder source "
-                         "with a 'test' fraction")
+    bootstrap = _entries(bootstrap_tree, splits, "bootstrap", "D^0", "bootstrap_dir")
+    test = _entries(test_tree, splits, "test", "an independent test set", "test_dir")
     targets = {t: params.bootstrap_target_tracks for t in params.targets}
     d0 = sources.select(bootstrap, per_class=params.bootstrap_per_class, tracks_per_class=targets, seed=params.seed)
     held_out = sources.select(test, per_class=params.test_per_class, seed=params.seed)
     return InitialData(classes, sources.load_arrays(d0, size), sources.load_arrays(held_out, size))
+
+
+def _entries(tree, splits, split: str, what: str, field: str) -> list[sources.Entry]:
+    """A tree the trainer names wins over the folder source's split of the same role."""
+    if tree is not None:
+        return tree.entries
+    if splits and split in splits[1]:
+        return splits[1][split]
+    raise ValueError(f"the trainer needs {what}: give it {field} (a class-per-folder tree), or split the folder "
+                     f"source with a {split!r} fraction")
 
 
 def _tree(path: Path | None, base: Path) -> sources.ImageTree | None:

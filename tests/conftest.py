@@ -1,6 +1,7 @@
 import json
 import socket
 import subprocess
+import time
 import sys
 from pathlib import Path
 
@@ -51,3 +52,13 @@ def listen(endpoint: str, key: str, schema, out: list, stop) -> None:
         sub.undeclare()
     finally:
         session.close()
+
+
+def wait_for(predicate, timeout: float = 30.0) -> bool:
+    """Poll until predicate() is true; False after `timeout` seconds."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.05)
+    return False

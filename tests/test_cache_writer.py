@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from conftest import ROOT
+from conftest import ROOT, wait_for
 from harvestnet import topology
 from harvestnet.bus import keys, schemas
 from harvestnet.bus.codec import decode, encode
@@ -46,15 +46,6 @@ stages:
     inputs: {{frames: {frames}, decisions: sampler.decisions, rounds: sampler.rounds}}
 """
 CONF = np.array([0.05, 0.05, 0.1, 0.8], dtype=np.float32).tobytes()
-
-
-def wait_for(predicate, timeout: float = 15.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return True
-        time.sleep(0.05)
-    return False
 
 
 def frame_id(r: int, seq: int) -> str:

@@ -10,7 +10,7 @@ import time
 import numpy as np
 import zenoh
 
-from conftest import ROOT, launch
+from conftest import ROOT, launch, wait_for
 from harvestnet import topology
 from harvestnet.bus import keys, schemas
 from harvestnet.bus.codec import decode, encode
@@ -23,14 +23,6 @@ def start_stage(topo_overrides, name):
         argv += ["--set", o]
     return subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
-
-def wait_for(predicate, timeout=30.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return True
-        time.sleep(0.05)
-    return False
 
 
 def prediction(seq: int) -> bytes:

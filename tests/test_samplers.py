@@ -12,7 +12,7 @@ from harvestnet.storage import layout
 from harvestnet.storage.round_cache import read_round_cache
 
 ROUNDS, FRAMES, N = 2, 400, 8
-ARMS = {"pq": "priority", "rand": "random", "oracle": "oracle"}
+ARMS = {"pq": "priority", "rand": "random", "oracle": "oracle", "near": "threshold"}
 
 
 def topology_with_arms(tmp_path):
@@ -20,13 +20,20 @@ def topology_with_arms(tmp_path):
     text = text.replace("ready: [inference.ready, sampler.ready]",
                         "ready: [inference.ready, sampler.ready, " + ", ".join(f"{a}.ready" for a in ARMS) + "]")
     for arm, rule in ARMS.items():
+        # near: the embedding-distance threshold ρ, fitted and sent (with the references) by a tuner of its own
+        score, tuner = ("distance", "tuner_near") if arm == "near" else ("confidence", "tuner")
         text += f"""  {arm}:
     kind: sampler
-    params: {{policy: {rule}, targets: [3], cache_size: {N}, seed: 7}}
-    inputs: {{predictions: inference.predictions, rounds: inference.rounds, params: tuner.params}}
+    params: {{policy: {rule}, score: {score}, targets: [3], cache_size: {N}, seed: 7, threshold: 1.0}}
+    inputs: {{predictions: inference.predictions, rounds: inference.rounds, params: {tuner}.params}}
   {arm}_cache:
     kind: cache_writer
     inputs: {{frames: source.frames, decisions: {arm}.decisions, rounds: {arm}.rounds}}
+"""
+    text += """  tuner_near:
+    kind: threshold_tuner
+    params: {score: distance, references: 5, targets: [3]}
+    inputs: {model: trainer.model}
 """
     path = tmp_path / "arms.yaml"
     path.write_text(text)
@@ -73,6 +80,13 @@ def test_each_policy_fills_its_own_cache_as_it_should(tmp_path, router_endpoint)
         assert all(it.truth == 3 for it in items["oracle"])
         first_targets = [d["seq"] for d in sorted(seen["oracle"], key=lambda d: d["seq"]) if d["cached"]]
         assert sorted(it.seq for it in items["oracle"]) == first_targets
+
+        # distance threshold: every frame got a distance; it cached exactly those below ρ (within N)
+        near = sorted(seen["near"], key=lambda d: d["seq"])
+        assert all(d["score"] >= 0 for d in near)
+        passing = [d["seq"] for d in near if d["score"] < d["threshold"]][:N]
+        assert sorted(it.seq for it in items["near"]) == passing
+        assert {d["params_version"] for d in near} == {r + 1}  # ρ and references fitted after round r-1
 
     # every cache was uploaded and labelled before its round's model was trained
     report = json.loads((tmp_path / "run" / "report.json").read_text())
