@@ -23,6 +23,11 @@ from harvestnet.bus.codec import MalformedMessage, decode, encode
 from harvestnet.bus.session import BusUnreachable, Port, Publisher, open_session, subscribe
 
 HEARTBEAT_S = 1.0
+EXIT_CANNOT_START = 2  # bad configuration (a missing file, a wrong path): restarting will not help
+
+
+class CannotStart(Exception):
+    """setup() found the stage's configuration unusable; the message says what and where."""
 
 
 class NoParams(BaseModel):
@@ -153,7 +158,10 @@ class Stage:
             for port, key in self.spec.outputs.items():
                 self._publishers[port] = Publisher(self.session, key, self.output_qos(port))
             hb = Publisher(self.session, keys.heartbeat_key(self.topo.pipeline, self.host, self.name), "state")
-            self.setup()
+            try:
+                self.setup()
+            except (ValueError, OSError) as exc:  # a source folder that does not exist, a bad model file
+                raise CannotStart(str(exc)) from exc
             for port, key_list in self.spec.inputs.items():
                 spec = self.INPUTS[port]
                 if spec.qos == "frames":
@@ -258,6 +266,9 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     try:
         return stage.run(args.parent_pid)
+    except CannotStart as exc:
+        logging.getLogger(stage.name).error("cannot start: %s", exc)
+        return EXIT_CANNOT_START
     except BusUnreachable as exc:
         logging.getLogger(stage.name).error("cannot start: %s", exc)
         return 1

@@ -71,6 +71,13 @@ class Trainer(Stage):
         # A round is complete when the cache of every cache_writer in the topology is labelled;
         # caches of stages attached later join the dataset but are not waited for.
         self.expected = cache_names(self.topo)
+        self.initial = initial_data(self.topo, self.params)  # here, so a wrong path stops the start
+        self.classes = self.initial.classes
+        self.weights = self.params.weights
+        if self.weights is not None:
+            self.weights = self.weights if self.weights.is_absolute() else self.topo.path.parent / self.weights
+            if not self.weights.is_file():
+                raise ValueError(f"weights: {self.weights} does not exist")
 
     def teardown(self) -> None:
         self.dataset.close()
@@ -86,8 +93,7 @@ class Trainer(Stage):
             self._train_round(r)
 
     def _bootstrap(self) -> None:
-        data = initial_data(self.topo, self.params)
-        self.classes = data.classes
+        data, self.initial = self.initial, None
         if self.dataset.count() == 0:
             self.dataset.bootstrap(*data.bootstrap)
         if self.dataset.count("test") == 0:
@@ -104,9 +110,7 @@ class Trainer(Stage):
             return
         self.log.info("pre-training f^0 on D^0: %d items", self.dataset.count(["train", "val"]))
         torch.manual_seed(self.params.seed)  # build() initialises weights from torch's global RNG
-        weights = self.params.weights
-        if weights is not None and not weights.is_absolute():
-            weights = self.topo.path.parent / weights
+        weights = self.weights
         model = perception.load_model(self.params.arch, len(self.classes), weights)
         if weights is not None:
             self.log.info("%s: backbone from %s", self.params.arch, weights.name)

@@ -168,3 +168,13 @@ def test_a_stage_that_ignores_the_stop_is_terminated_then_killed(tmp_path, route
     assert "[launch] sampler ignored SIGTERM: SIGKILL" in run.out
     assert not _alive(sampler)
     assert "cache      INFO  stopping: SIGINT" in run.out  # the stages after it were still stopped
+
+
+def test_a_stage_that_cannot_start_says_why_once_and_is_not_restarted(tmp_path, router_endpoint):
+    run = launch("topology.yaml", "--set", f"storage.root={tmp_path}", "--set", f"zenoh.router.listen=[{router_endpoint}]",
+                 "--set", f"stages.source.params.source={{kind: folder, root: {tmp_path / 'nowhere'}}}", timeout=120)
+    out = run.stdout + run.stderr
+    assert run.returncode == 1, out[-3000:]
+    assert f"source     ERROR cannot start: image folder {tmp_path / 'nowhere'} does not exist" in out
+    assert "stage source failed for good (exit 2, 0 restarts)" in out
+    assert "Traceback" not in out

@@ -19,6 +19,7 @@ from harvestnet.bus import keys, schemas
 from harvestnet.bus.codec import MalformedMessage, decode
 from harvestnet.bus.session import BusUnreachable, open_router, open_session, subscribe
 from harvestnet.stages import registry
+from harvestnet.stages.base import EXIT_CANNOT_START
 from harvestnet.storage import layout
 from harvestnet.tools.report import HEADER, RoundReport
 
@@ -208,6 +209,7 @@ class Launcher:
                     continue
                 policy = p.spec.config.restart
                 wants = policy.policy == "always" or (policy.policy == "on-failure" and code != 0)
+                wants = wants and code != EXIT_CANNOT_START  # its configuration is wrong: say so once
                 if wants and p.restarts < policy.max_restarts:
                     delay = min(policy.backoff_s * 2 ** p.restarts, policy.backoff_max_s)
                     p.restarts += 1
