@@ -1,6 +1,7 @@
 """annotator: {(x, y)} = Annotate(C^i); D^{i+1} = D^i ∪ {(x, y)} (Algorithm 1, lines 11-12).
 
-Ground-truth mode labels each uploaded item with the truth that rode along with a replayed frame.
+Ground-truth mode labels each uploaded item with the truth that rode along with a replayed frame;
+teacher mode with the prediction of a larger model from a local checkpoint.
 Every item is acknowledged once it is in the dataset (a resent item is stored once: items are
 keyed by content); when all items of a cache's manifest are in, the round's cache is `labelled`.
 """
@@ -8,15 +9,30 @@ from __future__ import annotations
 
 from typing import Literal
 
+import numpy as np
+import torch
+from pydantic import Field, model_validator
+
+from harvestnet import perception
 from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
+from harvestnet.images import decode_image
 from harvestnet.stages.base import NoParams, Stage
+from harvestnet.stages.inference import LocalModel
 from harvestnet.storage.dataset import Dataset
 from harvestnet.storage.layout import dataset_path
 
 
 class Params(NoParams):
-    mode: Literal["ground_truth"] = "ground_truth"  # web and teacher modes: see the cloud-side issue
+    mode: Literal["ground_truth", "teacher"] = "ground_truth"  # the web mode: see the cloud-side issue
+    teacher: LocalModel | None = None  # teacher mode: the checkpoint whose predictions are the labels
+    threads: int = Field(1, ge=1)
+
+    @model_validator(mode="after")
+    def _teacher_for_teacher_mode(self):
+        if (self.mode == "teacher") != (self.teacher is not None):
+            raise ValueError("mode: teacher needs a `teacher` model, and only that mode takes one")
+        return self
 
 
 class Annotator(Stage):
@@ -32,6 +48,13 @@ class Annotator(Stage):
         self.new_items: dict[tuple, int] = {}
         self.done: set[tuple] = set()
         self.targets = self._targets()
+        self.teacher, self.annotator = None, "ground_truth"
+        if self.params.teacher is not None:
+            torch.set_num_threads(self.params.threads)
+            t = self.params.teacher
+            path = t.weights if t.weights.is_absolute() else self.topo.path.parent / t.weights
+            self.teacher = perception.load_model(t.arch, t.num_classes, path, t.format, head="load")
+            self.annotator = f"teacher:{path.name}"
 
     def _targets(self) -> set[int]:
         return {t for st in self.topo.stages.values() if st.kind == "sampler" for t in st.params.targets}
@@ -48,13 +71,26 @@ class Annotator(Stage):
         self._ack(msg, "", "manifest")
         self._maybe_done(cache)
 
+    def _label(self, msg: dict) -> int | None:
+        if self.teacher is None:
+            return msg["truth"]
+        image = decode_image(msg["image"], msg["format"], tuple(msg["shape"]) or None)
+        labels, _, _ = perception.predict(self.teacher, image[np.newaxis])
+        return int(labels[0])
+
     def on_items(self, msg: dict) -> None:
-        if msg["truth"] is None:
+        try:
+            label = self._label(msg)
+        except ValueError as exc:  # an image the teacher cannot decode: not acknowledged, kept robot-side
+            self.counters["undecodable"] += 1
+            self.log.warning("item %s: %s", msg["item_id"], exc)
+            return
+        if label is None:
             self.counters["unlabellable"] += 1  # no ground truth: not acknowledged, so it is kept robot-side
             return
         item_id, inserted = self.dataset.add(
-            image=msg["image"], image_format=msg["format"], label=msg["truth"], round_index=msg["round"],
-            robot=msg["robot"], annotator="ground_truth", shape=tuple(msg["shape"]) or None)
+            image=msg["image"], image_format=msg["format"], label=label, round_index=msg["round"],
+            robot=msg["robot"], annotator=self.annotator, shape=tuple(msg["shape"]) or None)
         if item_id != msg["item_id"]:
             self.counters["hash_mismatch"] += 1
             self.log.warning("item %s arrived as %s (corrupted in transit?); not acknowledged", msg["item_id"], item_id)
