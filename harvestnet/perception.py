@@ -18,7 +18,7 @@ from typing import Literal
 import msgpack
 import numpy as np
 import torch
-from sklearn.metrics import accuracy_score, balanced_accuracy_score, precision_recall_fscore_support
+from sklearn.metrics import accuracy_score, balanced_accuracy_score, precision_recall_fscore_support, roc_auc_score
 from torch import nn
 from torch.nn import functional as F
 
@@ -481,13 +481,15 @@ def _validate(model: PerceptionModel, criterion: nn.Module, x: torch.Tensor, y: 
 
 
 def evaluate(model: PerceptionModel, images: np.ndarray, labels: np.ndarray, target: int | Sequence[int]) -> dict:
-    """Overall accuracy, and target-vs-rest scores on the predicted labels."""
+    """Overall accuracy, target-vs-rest scores on the predicted labels, and the ROC AUC of
+    conf[target] (how well the sampler's score can separate targets, whatever θ)."""
     targets = np.atleast_1d(np.asarray(target))
     labels = np.asarray(labels, dtype=np.int64)
-    predicted, _, _ = predict(model, images)
+    predicted, conf, _ = predict(model, images)
     truth, hit = np.isin(labels, targets), np.isin(predicted, targets)
     precision, recall, f1, _ = precision_recall_fscore_support(truth, hit, average="binary", zero_division=0)
+    auc = float(roc_auc_score(truth, conf[:, targets].max(axis=1))) if 0 < truth.sum() < len(truth) else None
     return {"accuracy": float(accuracy_score(labels, predicted)),
             "balanced_accuracy": float(balanced_accuracy_score(truth, hit)),
             "target_precision": float(precision), "target_recall": float(recall), "target_f1": float(f1),
-            "n": len(labels)}
+            "target_auc": auc, "n": len(labels)}

@@ -5,6 +5,7 @@ an independent test set that is never trained on. Publishes model v(i+1) and its
 from __future__ import annotations
 
 import copy
+import logging
 import time
 from pathlib import Path
 from typing import Annotated, Literal
@@ -68,6 +69,7 @@ class Trainer(Stage):
         self.through_round = -1
         self.labelled: dict[int, set[str]] = {}  # round -> caches labelled
         self.first_label_at: dict[int, float] = {}
+        self.harvest: dict[int, dict] = {}  # round -> items labelled (all caches), new to the dataset, targets
         # A round is complete when the cache of every cache_writer in the topology is labelled;
         # caches of stages attached later join the dataset but are not waited for.
         self.expected = cache_names(self.topo)
@@ -122,6 +124,10 @@ class Trainer(Stage):
         if msg["sampler"] not in self.expected:
             return
         self.labelled.setdefault(r, set()).add(msg["sampler"])
+        got = self.harvest.setdefault(r, {"labelled": 0, "new_items": 0, "targets_labelled": 0})
+        got["labelled"] += msg["items"]
+        got["new_items"] += msg["new_items"]
+        got["targets_labelled"] += msg["targets"]
         self.first_label_at.setdefault(r, time.monotonic())
         if self.model is not None and r == self.through_round + 1 and self.labelled[r] >= self.expected:
             self._train_round(r)
@@ -140,9 +146,13 @@ class Trainer(Stage):
         val = self.dataset.arrays("val")
 
         def progress(p: dict) -> None:
-            self.state = f"training v{self.version + 1} epoch {p['epoch']}"
-            self.log.debug("v%d epoch %d: train loss %.4f, val loss %.4f, val acc %.3f", self.version + 1,
-                          p["epoch"], p["train_loss"], p["val_loss"] or float("nan"), p["val_acc"] or float("nan"))
+            done = round(20 * p["epoch"] / epochs)
+            self.state = f"training v{self.version + 1} epoch {p['epoch']}/{epochs}"
+            # the bar at every quarter in the log (the console shows it), every epoch at DEBUG
+            level = logging.INFO if p["epoch"] % max(1, epochs // 4) == 0 else logging.DEBUG
+            self.log.log(level, "v%d [%s%s] epoch %d/%d: train loss %.4f, val loss %.4f, val acc %.3f", self.version + 1,
+                          "#" * done, "." * (20 - done), p["epoch"], epochs, p["train_loss"],
+                          p["val_loss"] or float("nan"), p["val_acc"] or float("nan"))
             if self.stopping:
                 raise _Stopped
 
@@ -162,7 +172,8 @@ class Trainer(Stage):
         self.model, self.version, self.through_round = model, self.version + 1, through_round
         metrics = perception.evaluate(model, *self.test, target=self.params.targets)
         metrics.update(n_train=int(self.dataset.count("train")), train_s=self.fit_report["train_s"],
-                       epochs=self.fit_report["epochs_run"])
+                       epochs=self.fit_report["epochs_run"],
+                       **self.harvest.pop(through_round, {"labelled": 0, "new_items": 0, "targets_labelled": 0}))
         data_version = self.dataset.version()
         meta = {"version": self.version, "through_round": through_round, "dataset_version": data_version,
                 "classes": list(self.classes), "metrics": metrics}

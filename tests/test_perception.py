@@ -165,6 +165,9 @@ def test_training_on_d0_learns_the_classes():
     assert after["accuracy"] > 0.5 and after["accuracy"] > before["accuracy"] + 0.2
     assert after["target_f1"] > 0.5
     assert after["n"] == len(test_labels) and 0 <= after["balanced_accuracy"] <= 1
+    assert after["target_auc"] > max(0.8, before["target_auc"])  # conf[target] separates targets once trained
+    assert evaluate(model, test_images[test_labels != TARGET_CLASS], test_labels[test_labels != TARGET_CLASS],
+                    TARGET_CLASS)["target_auc"] is None  # no targets: no AUC
     assert [r["epoch"] for r in reports] == [1, 2, 3, 4, 5, 6] and reports[-1]["train_loss"] < reports[0]["train_loss"]
     assert result["epochs_run"] == 6 and result["n_train"] == len(labels) and result["best_val_loss"] is None
 
