@@ -28,6 +28,7 @@ MANIFEST = ""  # the item id an ack of the manifest carries
 
 class Params(NoParams):
     resend_s: float = Field(2.0, gt=0)  # resend what is unacknowledged after this long
+    max_bytes_per_s: float | None = Field(None, gt=0)  # the uplink's share for uploads; None: no limit
 
 
 @dataclass
@@ -58,6 +59,9 @@ class Uploader(Stage):
         self.root = cache_dir(self.storage, self.host)
         self.uploads: dict[Path, Upload] = {}
         self.scanned_at = 0.0
+        # token bucket: up to one second's worth of bytes may go at once, then the rate holds
+        self.allowance = self.params.max_bytes_per_s or 0.0
+        self.refilled_at = time.monotonic()
         self._scan()
 
     def _scan(self) -> None:
@@ -111,10 +115,17 @@ class Uploader(Stage):
 
     def _send(self) -> None:
         now = time.monotonic()
+        rate = self.params.max_bytes_per_s
+        if rate:
+            self.allowance = min(rate, self.allowance + rate * (now - self.refilled_at))
+            self.refilled_at = now
         for up in list(self.uploads.values()):
             for item_id in sorted(up.pending):
                 if now - up.sent_at.get(item_id, -1e9) < self.params.resend_s:
                     continue
+                if rate and item_id != MANIFEST and self.allowance <= 0:
+                    self.counters["rate_limited"] += 1
+                    return  # the next tick goes on where this one stopped
                 if item_id in up.sent_at:
                     self.counters["resent"] += 1
                 up.sent_at[item_id] = now
@@ -127,3 +138,4 @@ class Uploader(Stage):
                              image=it.image, format=it.image_format, shape=list(it.shape or ()), truth=it.truth,
                              prediction=it.prediction)
                 self.counters["bytes_sent"] += len(it.image)
+                self.allowance -= len(it.image)
