@@ -160,7 +160,9 @@ class Stage:
             hb = Publisher(self.session, keys.heartbeat_key(self.topo.pipeline, self.host, self.name), "state")
             try:
                 self.setup()
-            except (ValueError, OSError) as exc:  # a source folder that does not exist, a bad model file
+            except (ValueError, FileNotFoundError, NotADirectoryError, PermissionError) as exc:
+                # a source folder that does not exist, a bad model file; other OSErrors may pass
+                # (a busy device, a full disk) and take the restart policy
                 raise CannotStart(str(exc)) from exc
             for port, key_list in self.spec.inputs.items():
                 spec = self.INPUTS[port]
@@ -176,12 +178,15 @@ class Stage:
             beating.start()
             self._next_tick = 0.0
             while not self.stopping:
-                self._loop_at = time.monotonic()
-                if self._loop_at >= self._next_tick:
-                    self._next_tick = self._loop_at + self.TICK_S
+                # _loop_at: when the work in hand began (0 while waiting), for the heartbeat's loop lag
+                self._loop_at = now = time.monotonic()
+                if now >= self._next_tick:
+                    self._next_tick = now + self.TICK_S
                     self.tick()
+                self._loop_at = 0.0
                 item = self.inbox.get(timeout=max(0.0, self._next_tick - time.monotonic()))
                 if item is not None:
+                    self._loop_at = time.monotonic()
                     self._dispatch(*item)
             self.state = "stopping"
             self.log.info("stopping: %s", self._stop_reason)
@@ -207,7 +212,13 @@ class Stage:
                 self.log.warning("dropped a malformed message on %s (%s): %s", port, key, exc)
             return
         self.counters[f"in.{port}"] += 1
-        getattr(self, f"on_{port}")(msg)
+        try:
+            getattr(self, f"on_{port}")(msg)
+        except Exception:  # a message its handler cannot take (an undecodable image, say) must not end the stage
+            tag = f"handler_failed.{port}"
+            self.counters[tag] += 1
+            if self.counters[tag] == 1:
+                self.log.exception("handling a message on %s (%s) failed; dropped it and went on", port, key)
 
     def _heartbeat(self, hb: Publisher, started: float, parent_pid: int | None) -> None:
         """On its own thread, so a long handler (training) still beats; loop_lag_s shows it is busy."""

@@ -158,14 +158,14 @@ class FrameSource(Stage):
 
     def _may_send(self) -> bool:
         now = time.monotonic()
-        if self.interval:
-            if now < self.next_frame_at:
-                return False
-            self.next_frame_at = max(now, self.next_frame_at) + self.interval
+        if self.interval and now < self.next_frame_at:
+            return False
         if self.paced and self.sent - self.taken >= self.params.window:
             if now - self.last_taken_at < self.STALL_S:
                 return False
             self.counters["stalls"] += 1  # frames were lost downstream; don't wait for them forever
             self.taken = self.sent
             self.last_taken_at = now
+        if self.interval:  # the slot is spent only when a frame may go
+            self.next_frame_at = max(now, self.next_frame_at) + self.interval
         return True

@@ -56,9 +56,17 @@ class Sampler(RoundFollower):
         self.decided: Counter = Counter()  # per round: decisions that cached (before evictions)
         self.in_force: dict[int, dict] = {}  # per round: θ, its version, the model version
 
+    @property
+    def uses_cloud_params(self) -> bool:
+        """θ matters to a threshold on confidence; a distance needs the references; the other policies
+        (and entropy, whose θ is the topology's) decide without anything from the tuner."""
+        return self.params.score == "distance" or (self.params.policy == "threshold" and self.params.score == "confidence")
+
     def on_params(self, msg: dict) -> None:
         if sorted(msg["targets"]) != sorted(self.params.targets) or msg["score"] != self.params.score:
             self.counters["params_for_other_samplers"] += 1
+            if not self.uses_cloud_params:  # still tell the source this round's feedback is in
+                self.publish("ready", stage=self.name, through_round=msg["through_round"], version=msg["version"])
             return
         if self.params.score == "distance" and not msg["references"]:
             self.counters["params_without_references"] += 1

@@ -44,6 +44,7 @@ class ThresholdTuner(Stage):
         self.dataset = Dataset(dataset_path(self.storage))
         self.threshold = self.params.threshold
         self.model_version = -1
+        self.reference_ids: list[str] = []  # distance: the target images the robot compares with
 
     def teardown(self) -> None:
         self.dataset.close()
@@ -88,13 +89,19 @@ class ThresholdTuner(Stage):
         self.state = f"θ v{self.model_version + 1}={fit.threshold:.3f}"
 
     def _references(self, model) -> np.ndarray | None:
-        """The embeddings of a few training targets: a fixed draw (items are keyed by content hash),
-        so the robot compares with the same images under every model."""
+        """The embeddings of a few training targets. The first draw (the lowest content hashes) is
+        kept while those items stay, so the robot compares with the same images under every model."""
         images, labels, ids = self.dataset.arrays("train")
-        chosen = sorted((i for i, label in enumerate(labels) if label in self.params.targets), key=lambda i: ids[i])
-        if not chosen:
+        targets = {ids[i]: i for i, label in enumerate(labels) if label in self.params.targets}
+        self.reference_ids = [i for i in self.reference_ids if i in targets]
+        for item_id in sorted(targets):
+            if len(self.reference_ids) >= self.params.references:
+                break
+            if item_id not in self.reference_ids:
+                self.reference_ids.append(item_id)
+        if not self.reference_ids:
             return None
-        _, _, embeddings = perception.predict(model, images[chosen[:self.params.references]])
+        _, _, embeddings = perception.predict(model, images[[targets[i] for i in self.reference_ids]])
         return embeddings.astype(np.float32)
 
     def _fit_data(self):

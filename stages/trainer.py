@@ -75,6 +75,11 @@ class Trainer(Stage):
         self.expected = cache_names(self.topo)
         self.initial = initial_data(self.topo, self.params)  # here, so a wrong path stops the start
         self.classes = self.initial.classes
+        if isinstance(self.params.fine_tune, int):  # fail at the start, not after the bootstrap
+            blocks = len(perception.build(self.params.arch, len(self.classes)).blocks())
+            if self.params.fine_tune > blocks:
+                raise ValueError(f"fine_tune: {self.params.arch} has {blocks} backbone blocks, "
+                                 f"cannot fine-tune the last {self.params.fine_tune}")
         self.weights = self.params.weights
         if self.weights is not None:
             self.weights = self.weights if self.weights.is_absolute() else self.topo.path.parent / self.weights

@@ -1,0 +1,485 @@
+"""The bus hop, measured in one run: harvestnet's bus layer vs raw Zenoh, and a stage's latency.
+
+    python -m harvestnet.tools.bench_bus [--frames N] [--predictions N] [--repeats R] [--shm both|on|off]
+
+1. Throughput: 150 KB frames and ~200 B predictions from a publisher process to a subscriber
+   process over an embedded router on loopback. harvestnet side: Publisher + encode() per message
+   on the sender, subscribe() -> Inbox -> one worker thread decode() on the receiver (what a stage
+   does per message); raw side: session.declare_publisher() with the same reliability/congestion
+   settings and a subscriber that only counts the bytes (payloads of the same size). Messages
+   received are counted against messages sent: losses are printed, never hidden. Each case runs
+   with Zenoh's shared memory transport (`transport/shared_memory/enabled`) on and off.
+2. Latency: prediction in -> decision out through a real sampler stage process
+   (`python -m harvestnet.stages TOPOLOGY sampler`), at a modest rate, vs a raw Zenoh echo process
+   (republishes what it gets) as the floor.
+
+Not a test: it prints figures. Absolute times depend on the machine and its load; compare the
+ratios printed in one run, not figures across machines.
+"""
+from __future__ import annotations
+
+import argparse
+from importlib import metadata
+import multiprocessing as mp
+import os
+import platform
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import zenoh
+
+from harvestnet import topology
+from harvestnet.bus import keys, schemas
+from harvestnet.bus.codec import decode, encode
+from harvestnet.bus.session import Publisher, open_router, open_session, subscribe
+from harvestnet.stages.base import Inbox
+
+ROOT = Path(__file__).resolve().parents[1]
+FRAME_BYTES = 150_000
+EMBEDDING = 8  # float32s: a ~200 B prediction message
+SHM_KEY = "transport/shared_memory/enabled"
+RING = 256  # the inference stage's frames ring
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def overrides(port: int, shm: bool | None, root: str) -> list[str]:
+    out = [f"zenoh.router.listen=[tcp/127.0.0.1:{port}]", f"storage.root={root}"]
+    if shm is not None:
+        out.append(f"zenoh.config={{{SHM_KEY}: {'true' if shm else 'false'}}}")
+    return out
+
+
+# ---- messages ------------------------------------------------------------------------------------
+def frame_message(seq: int, image: bytes) -> bytes:
+    return encode(schemas.FRAME, robot="local", round=0, seq=seq, frame_id=f"local-r0-{seq:06d}",
+                  t_ns=time.time_ns(), image=image, format="raw", shape=[250, 200, 3], truth=None)
+
+
+CONF = np.array([0.05, 0.05, 0.1, 0.8], dtype=np.float32).tobytes()
+EMB = np.zeros(EMBEDDING, dtype=np.float32).tobytes()
+
+
+def prediction_message(seq: int) -> bytes:
+    return encode(schemas.PREDICTION, robot="local", round=0, seq=seq, frame_id=f"local-r0-{seq:06d}", label=3,
+                  conf=CONF, embedding=EMB, model_version=0, truth=None)
+
+
+def message_size(kind: str) -> int:
+    return len(frame_message(0, bytes(FRAME_BYTES)) if kind == "frame" else prediction_message(0))
+
+
+def raw_publisher(session: zenoh.Session, key: str, qos: str):
+    """A plain Zenoh publisher with the settings harvestnet's Publisher uses for `qos`."""
+    if qos == "frames":
+        return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
+                                         priority=zenoh.Priority.DATA)
+    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                     reliability=zenoh.Reliability.RELIABLE)
+
+
+# ---- worker processes (spawned: a Zenoh session is never carried across a fork) -----------------
+def _open(topo_path: str, ovr: list[str]) -> zenoh.Session:
+    return open_session(topology.load(topo_path, ovr), "local")
+
+
+def sub_worker(conn, topo_path: str, ovr: list[str]) -> None:
+    session = _open(topo_path, ovr)
+    conn.send("up")
+    while True:
+        cmd = conn.recv()
+        if cmd is None:
+            break
+        side, qos, key, kind = cmd
+        schema = schemas.FRAME if kind == "frame" else schemas.PREDICTION
+        lock = threading.Lock()
+        st = {"count": 0, "bytes": 0, "malformed": 0, "disorder": 0, "first": 0, "last": 0}
+        inbox = Inbox()
+        if side == "harvestnet":
+            if qos == "frames":
+                inbox.add_ring("in", RING)
+            sub = subscribe(session, key, qos, lambda k, p: inbox.put("in", k, p))
+        else:
+            def count(sample: zenoh.Sample) -> None:
+                n = len(sample.payload)
+                now = time.monotonic_ns()
+                with lock:
+                    st["count"] += 1
+                    st["bytes"] += n
+                    st["last"] = now
+                    st["first"] = st["first"] or now
+            sub = session.declare_subscriber(key, count)
+        conn.send("ready")
+        stopping_at = None
+        last_seq = -1
+        while True:
+            if stopping_at is None and conn.poll():
+                conn.recv()  # the publisher is done: drain, then report
+                stopping_at = time.monotonic()
+            if side == "harvestnet":
+                item = inbox.get(timeout=0.1)
+                if item is not None:
+                    try:
+                        msg = decode(item[2], schema)
+                    except Exception:
+                        st["malformed"] += 1
+                        continue
+                    now = time.monotonic_ns()
+                    st["count"] += 1
+                    st["bytes"] += len(item[2])
+                    st["disorder"] += msg["seq"] < last_seq
+                    last_seq = msg["seq"]
+                    st["last"] = now
+                    st["first"] = st["first"] or now
+                    continue
+            else:
+                time.sleep(0.05)
+            if stopping_at is not None:
+                with lock:
+                    quiet = (time.monotonic_ns() - st["last"]) / 1e9 if st["last"] else 1e9
+                if quiet > 0.5 and time.monotonic() - stopping_at > 0.5:
+                    break
+        sub.undeclare()
+        st["dropped_in_ring"] = sum(inbox.dropped.values())
+        conn.send(st)
+    session.close()
+
+
+def pub_worker(conn, topo_path: str, ovr: list[str]) -> None:
+    session = _open(topo_path, ovr)
+    conn.send("up")
+    image = np.random.default_rng(0).integers(0, 256, FRAME_BYTES, dtype=np.uint8).tobytes()
+    while True:
+        cmd = conn.recv()
+        if cmd is None:
+            break
+        side, qos, key, kind, n = cmd
+        if side == "harvestnet":
+            hp = Publisher(session, key, qos)
+            zpub = hp._pub
+        else:
+            zpub = raw_publisher(session, key, qos)
+            payload = frame_message(0, image) if kind == "frame" else prediction_message(0)
+        deadline = time.monotonic() + 5
+        while not zpub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.01)
+        matched = zpub.matching_status.matching
+        time.sleep(0.2)  # let the subscriber's interest settle on every link
+        t0 = time.monotonic_ns()
+        if side == "harvestnet":
+            if kind == "frame":
+                for seq in range(n):
+                    hp.put(frame_message(seq, image))
+            else:
+                for seq in range(n):
+                    hp.put(prediction_message(seq))
+        else:
+            for _ in range(n):
+                zpub.put(payload)
+        t1 = time.monotonic_ns()
+        conn.send({"t0": t0, "t1": t1, "matched": matched})
+        conn.recv()  # the subscriber has reported: undeclare
+        zpub.undeclare()
+        conn.send("ok")
+    session.close()
+
+
+def echo_worker(conn, topo_path: str, ovr: list[str], key_in: str, key_out: str) -> None:
+    session = _open(topo_path, ovr)
+    pub = raw_publisher(session, key_out, "stream")
+    sub = session.declare_subscriber(key_in, lambda s: pub.put(s.payload))
+    conn.send("up")
+    conn.recv()
+    sub.undeclare()
+    pub.undeclare()
+    session.close()
+
+
+# ---- throughput ----------------------------------------------------------------------------------
+def throughput(topo_path: str, shm: bool | None, cases, sides, repeats: int, tmp: str) -> list[dict]:
+    port = free_port()
+    ovr = overrides(port, shm, tmp)
+    router = open_router(topology.load(topo_path, ovr))
+    ctx = mp.get_context("spawn")
+    sub_conn, sub_child = ctx.Pipe()
+    pub_conn, pub_child = ctx.Pipe()
+    procs = [ctx.Process(target=sub_worker, args=(sub_child, topo_path, ovr), daemon=True),
+             ctx.Process(target=pub_worker, args=(pub_child, topo_path, ovr), daemon=True)]
+    for p in procs:
+        p.start()
+    assert sub_conn.recv() == "up" and pub_conn.recv() == "up"
+    rows = []
+    trial = 0
+    try:
+        for qos, kind, n in cases:
+            size = message_size(kind)
+            results = {side: [] for side in sides}
+            for _ in range(repeats):
+                for side in sides:  # interleaved, so a change in the machine's load hits both alike
+                    trial += 1
+                    key = f"bench/{os.getpid()}/{trial}"
+                    sub_conn.send((side, qos, key, kind))
+                    assert sub_conn.recv() == "ready"
+                    pub_conn.send((side, qos, key, kind, n))
+                    sent = pub_conn.recv()
+                    sub_conn.send("done")
+                    got = sub_conn.recv()
+                    pub_conn.send("undeclare")
+                    pub_conn.recv()
+                    span = max(got["last"], sent["t1"]) - sent["t0"]
+                    results[side].append({"n": n, "got": got, "span_s": span / 1e9,
+                                          "rate": got["count"] / (span / 1e9) if got["count"] else 0.0,
+                                          "matched": sent["matched"]})
+            for side in sides:
+                best = max(results[side], key=lambda r: r["rate"])
+                rows.append({"shm": shm, "qos": qos, "kind": kind, "size": size, "side": side,
+                             "rate": best["rate"], "mbps": best["rate"] * size / 1e6,
+                             "sent": n * repeats, "received": sum(r["got"]["count"] for r in results[side]),
+                             "malformed": sum(r["got"]["malformed"] for r in results[side]),
+                             "disorder": sum(r["got"]["disorder"] for r in results[side]),
+                             "ring_drops": sum(r["got"].get("dropped_in_ring", 0) for r in results[side]),
+                             "unmatched": sum(not r["matched"] for r in results[side]),
+                             "per_repeat_received": [r["got"]["count"] for r in results[side]]})
+    finally:
+        for c in (sub_conn, pub_conn):
+            try:
+                c.send(None)
+            except (BrokenPipeError, OSError):
+                pass
+        for p in procs:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.kill()
+        router.close()
+    return rows
+
+
+# ---- latency -------------------------------------------------------------------------------------
+class Probe:
+    """Publishes predictions at a fixed rate on `key_in`, stamps each, and times its answer on `key_out`."""
+
+    def __init__(self, session: zenoh.Session, key_in: str, key_out: str):
+        self.recv: dict[int, int] = {}
+        self.pub = Publisher(session, key_in, "stream")
+
+        def on_answer(sample: zenoh.Sample) -> None:
+            now = time.monotonic_ns()
+            msg = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+            self.recv[msg["seq"]] = now
+
+        self.sub = session.declare_subscriber(key_out, on_answer)
+
+    def run(self, n: int, rate: float, warmup: int, base: int) -> dict:
+        interval = 1.0 / rate
+        sent: dict[int, int] = {}
+        start = time.perf_counter()
+        for i in range(warmup + n):
+            at = start + i * interval
+            while (left := at - time.perf_counter()) > 0:
+                time.sleep(left if left > 0.0005 else 0)
+            seq = base + i
+            payload = prediction_message(seq)
+            sent[seq] = time.monotonic_ns()
+            self.pub.put(payload)
+        end = time.monotonic() + 5
+        while len([s for s in sent if s in self.recv]) < len(sent) and time.monotonic() < end:
+            time.sleep(0.05)
+        measured = [s for s in sent if s >= base + warmup]
+        lat = np.array([(self.recv[s] - sent[s]) / 1e6 for s in measured if s in self.recv])
+        return {"n": len(measured), "lost": len(measured) - len(lat),
+                "p50": float(np.percentile(lat, 50)) if len(lat) else float("nan"),
+                "p99": float(np.percentile(lat, 99)) if len(lat) else float("nan"),
+                "max": float(lat.max()) if len(lat) else float("nan"),
+                "achieved_rate": (warmup + n) / (time.perf_counter() - start)}
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.pub.undeclare()
+
+
+def latency(topo_path: str, shm: bool | None, n: int, rate: float, repeats: int, tmp: str) -> list[tuple[str, dict]]:
+    port = free_port()
+    ovr = overrides(port, shm, tmp)
+    topo = topology.load(topo_path, ovr)
+    router = open_router(topo)
+    session = open_session(topo, "local")
+    sampler = topo.stages["sampler"]
+    rows = []
+    proc = None
+    ctx = mp.get_context("spawn")
+    echo_conn, echo_child = ctx.Pipe()
+    echo_in, echo_out = f"bench/{os.getpid()}/echo/in", f"bench/{os.getpid()}/echo/out"
+    echo = ctx.Process(target=echo_worker, args=(echo_child, topo_path, ovr, echo_in, echo_out), daemon=True)
+    try:
+        # the sampler stage, as the launcher starts it
+        beats: list[dict] = []
+        hb = subscribe(session, keys.heartbeat_key(topo.pipeline, "local", "sampler"), "state",
+                       lambda k, p: beats.append(decode(p, schemas.HEARTBEAT)))
+        argv = [sys.executable, "-m", "harvestnet.stages", topo_path, "sampler"]
+        for o in ovr:
+            argv += ["--set", o]
+        proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                start_new_session=True)
+        echo.start()
+        assert echo_conn.recv() == "up"
+        end = time.monotonic() + 60
+        while not any(b["state"] == "running" for b in beats):
+            if proc.poll() is not None or time.monotonic() > end:
+                raise RuntimeError(f"the sampler stage did not come up: {proc.stderr.read()[-2000:] if proc.poll() is not None else 'timeout'}")
+            time.sleep(0.05)
+        stage = Probe(session, sampler.inputs["predictions"][0], sampler.outputs["decisions"])
+        floor = Probe(session, echo_in, echo_out)
+        time.sleep(0.5)
+        results = {"sampler stage": [], "raw Zenoh echo": []}
+        base = 0
+        for _ in range(repeats):
+            for name, probe in (("sampler stage", stage), ("raw Zenoh echo", floor)):
+                results[name].append(probe.run(n, rate, warmup=100, base=base))
+                base += n + 100
+        for name, rs in results.items():
+            best = min(rs, key=lambda r: r["p50"])
+            best = {**best, "lost": sum(r["lost"] for r in rs), "n": sum(r["n"] for r in rs)}
+            rows.append((name, best))
+        counters = beats[-1]["counters"] if beats else {}
+        rows.append(("sampler counters", {k: v for k, v in counters.items() if k.startswith(("in.", "out.", "malformed"))}))
+        stage.close()
+        floor.close()
+        hb.undeclare()
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+        try:
+            echo_conn.send("stop")
+        except (BrokenPipeError, OSError):
+            pass
+        echo.join(timeout=10)
+        if echo.is_alive():
+            echo.kill()
+        session.close()
+        router.close()
+    return rows
+
+
+def codec_costs(repeats: int = 5) -> list[tuple]:
+    image = np.random.default_rng(0).integers(0, 256, FRAME_BYTES, dtype=np.uint8).tobytes()
+    rows = []
+    for kind, n, make, schema in (("frame", 300, lambda i: frame_message(i, image), schemas.FRAME),
+                                  ("prediction", 20000, prediction_message, schemas.PREDICTION)):
+        payload = make(0)
+        zb = zenoh.ZBytes(payload)
+
+        def best(fn):
+            times = []
+            for _ in range(repeats):
+                t = time.perf_counter()
+                for i in range(n):
+                    fn(i)
+                times.append(time.perf_counter() - t)
+            return min(times) / n * 1e6
+        rows.append((kind, len(payload), best(make), best(lambda i: zb.to_bytes()),
+                     best(lambda i: decode(payload, schema))))
+    return rows
+
+
+# ---- main ----------------------------------------------------------------------------------------
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m harvestnet.tools.bench_bus", description=__doc__.splitlines()[0])
+    ap.add_argument("--topology", default=str(ROOT / "topology.yaml"))
+    ap.add_argument("--frames", type=int, default=1000, help="150 KB frames per throughput run")
+    ap.add_argument("--predictions", type=int, default=20000, help="predictions per throughput run")
+    ap.add_argument("--repeats", type=int, default=3, help="best of R for rates; losses summed over all R")
+    ap.add_argument("--shm", choices=["both", "on", "off"], default="both")
+    ap.add_argument("--no-frames-qos", action="store_true", help="skip the latest-wins (frames) case")
+    ap.add_argument("--latency-n", type=int, default=2000, help="predictions per latency run")
+    ap.add_argument("--latency-rate", type=float, default=500.0, help="predictions/s sent in the latency runs")
+    ap.add_argument("--skip-latency", action="store_true")
+    ap.add_argument("--skip-throughput", action="store_true")
+    args = ap.parse_args(argv)
+    load = os.getloadavg()
+    print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cpus, load {load[0]:.1f}/{load[1]:.1f}, "
+          f"python {platform.python_version()}, eclipse-zenoh {metadata.version('eclipse-zenoh')}, "
+          f"msgpack {'.'.join(map(str, msgpack.version))}; loopback TCP via an embedded router, peer sessions")
+    tmp = tempfile.mkdtemp(prefix="bench-bus-")
+    shms = {"both": [True, False], "on": [True], "off": [False]}[args.shm]
+    sides = ["harvestnet", "raw"]
+
+    if not args.skip_throughput:
+        cases = [("stream", "frame", args.frames), ("stream", "prediction", args.predictions)]
+        if not args.no_frames_qos:
+            cases.append(("frames", "frame", args.frames))
+        print(f"\n## throughput: one publisher process -> one subscriber process, best of {args.repeats}")
+        print("   received/sent summed over all repeats; rate = received / (last receipt - first send)")
+        hdr = (f"{'shm':4s} {'qos':7s} {'message':>10s} {'side':10s} {'msgs/s':>9s} {'MB/s':>8s} {'recv/sent':>13s} "
+               f"{'lost':>5s} {'hn/raw':>7s}")
+        print(hdr)
+        for shm in shms:
+            rows = throughput(args.topology, shm, cases, sides, args.repeats, tmp)
+            for qos, kind, _ in cases:
+                pair = {r["side"]: r for r in rows if r["qos"] == qos and r["kind"] == kind}
+                for side in sides:
+                    r = pair[side]
+                    ratio = f"{r['rate'] / pair['raw']['rate']:7.2f}" if side == "harvestnet" and pair["raw"]["rate"] else ""
+                    lost = r["sent"] - r["received"]
+                    print(f"{'on' if shm else 'off':4s} {qos:7s} {r['size']:>8,d} B {side:10s} {r['rate']:9,.0f} "
+                          f"{r['mbps']:8.1f} {r['received']:>6d}/{r['sent']:<6d} {lost:5d} {ratio}")
+                    extras = []
+                    if r["ring_drops"]:
+                        extras.append(f"{r['ring_drops']} dropped by the reader's ring ({RING})")
+                    if r["malformed"]:
+                        extras.append(f"{r['malformed']} malformed")
+                    if r["disorder"]:
+                        extras.append(f"{r['disorder']} out of order")
+                    if r["unmatched"]:
+                        extras.append(f"{r['unmatched']} runs without a matched subscriber")
+                    if lost and qos == "stream":
+                        extras.append(f"RELIABLE LOSS; per repeat received {r['per_repeat_received']}")
+                    if qos == "frames":
+                        extras.append(f"delivered share {r['received'] / r['sent']:.2f}")
+                    if extras:
+                        print(f"{'':>27s}-> " + "; ".join(extras))
+            sys.stdout.flush()
+
+    if not args.skip_throughput:
+        print("\n## in-process cost per message of what the harvestnet side adds (no bus), best of 5")
+        print(f"{'message':>10s} {'encode µs':>10s} {'to_bytes µs':>12s} {'decode µs':>10s} {'sum µs':>8s} {'msgs/s ceiling':>15s}")
+        for kind, size, enc_us, tb_us, dec_us in codec_costs():
+            total = enc_us + tb_us + dec_us
+            print(f"{size:>8,d} B {enc_us:10.1f} {tb_us:12.1f} {dec_us:10.1f} {total:8.1f} {1e6 / max(enc_us, tb_us + dec_us):15,.0f}")
+        print("   ceiling: one message per max(sender's encode, receiver's copy-out + decode), both on their own core")
+
+    if not args.skip_latency:
+        shm = shms[-1]
+        print(f"\n## latency: prediction in -> decision out, {args.latency_rate:.0f}/s, {args.latency_n} per run "
+              f"(+100 warm-up), best p50 of {args.repeats}; shm {'on' if shm else 'off'}")
+        print(f"{'path':22s} {'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} {'lost':>5s} {'sent/s':>7s}")
+        rows = latency(args.topology, shm, args.latency_n, args.latency_rate, args.repeats, tmp)
+        for name, r in rows:
+            if name == "sampler counters":
+                print(f"   sampler heartbeat counters: {r}")
+                continue
+            print(f"{name:22s} {r['p50']:8.3f} {r['p99']:8.3f} {r['max']:8.3f} {r['lost']:5d} {r['achieved_rate']:7.0f}")
+        (s, sr), (e, er) = rows[0], rows[1]
+        print(f"   stage - floor: p50 {sr['p50'] - er['p50']:+.3f} ms, p99 {sr['p99'] - er['p99']:+.3f} ms")
+    shutil.rmtree(tmp, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
