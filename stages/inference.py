@@ -34,7 +34,9 @@ class LocalModel(NoParams):
 class Params(NoParams):
     model: LocalModel | None = None
     batch_max: int = Field(32, ge=1)
-    batch_wait_ms: float = Field(0.0, ge=0)  # 0: run as soon as nothing more is queued
+    # Measured (docs/benchmarks.md): 0 ms runs batch 1 behind a paced source; 2 ms doubles the robot
+    # pipeline's frames/s (743 -> 1,489 on 2 cores) for at most 2 ms more latency. 0: never wait.
+    batch_wait_ms: float = Field(2.0, ge=0)
     threads: int = Field(1, ge=1)  # torch intra-op threads; the robot shares its CPU with other stages
 
 
