@@ -1,8 +1,9 @@
 """inference: y^t = [ŷ, conf, emb] = f^i(x^t) for every frame (Algorithm 1, line 7).
 
 Frames are batched while more are queued; with batch_wait_ms > 0 a batch also waits that long
-for more frames before it runs (throughput for a bounded latency), never longer. A new model from the bus is decoded without executing code and swapped in at
-the round boundary: the first frame of a later round switches to it.
+for more frames before it runs (throughput for a bounded latency), never longer. A new model
+from the bus is decoded without executing code and swapped in at the round boundary: the first
+frame of a later round switches to it.
 """
 from __future__ import annotations
 

@@ -60,7 +60,8 @@ class Sampler(RoundFollower):
     def uses_cloud_params(self) -> bool:
         """θ matters to a threshold on confidence; a distance needs the references; the other policies
         (and entropy, whose θ is the topology's) decide without anything from the tuner."""
-        return self.params.score == "distance" or (self.params.policy == "threshold" and self.params.score == "confidence")
+        p = self.params
+        return p.score == "distance" or (p.policy == "threshold" and p.score == "confidence")
 
     def on_params(self, msg: dict) -> None:
         if sorted(msg["targets"]) != sorted(self.params.targets) or msg["score"] != self.params.score:
