@@ -53,7 +53,7 @@ class FrameSource(Stage):
     def output_qos(self, port: str) -> str:
         # A paced source (a replay) must not lose frames: its window already bounds what is queued,
         # so it blocks instead of dropping. A camera (fps > 0, live) keeps latest-wins.
-        if port == "frames" and "progress" in self.spec.inputs and self.params.fps in (0, 0.0):
+        if port == "frames" and "progress" in self.spec.inputs and self.params.fps == 0:
             return "stream"
         return super().output_qos(port)
 

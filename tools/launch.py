@@ -104,7 +104,8 @@ class Launcher:
 
     # ---- watching the bus ----
     def _watch_rounds(self, session) -> None:
-        handlers = {"sampler": ("rounds", schemas.ROUND, self.report.on_sampler_round),
+        handlers = {"frame_source": ("rounds", schemas.ROUND, lambda _s, m: self.report.on_source_round(m)),
+                    "sampler": ("rounds", schemas.ROUND, self.report.on_sampler_round),
                     "cache_writer": ("closed", schemas.CACHE_CLOSED, lambda _s, m: self.report.on_cache_closed(m)),
                     "trainer": ("metrics", schemas.METRICS, lambda _s, m: self.report.on_metrics(m)),
                     "threshold_tuner": ("params", schemas.PARAMS, lambda _s, m: self.report.on_params(m))}

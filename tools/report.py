@@ -29,6 +29,12 @@ class RoundReport:
     def _row(self, r: int) -> Row:
         return self.rows.setdefault(r, Row(r))
 
+    def on_source_round(self, msg: dict) -> None:
+        """A source with fewer rounds than the topology asks for (a folder of two days' clips) ends
+        the run early: its `done` marker names the last round."""
+        if msg["event"] == "done":
+            self.rounds = min(self.rounds, msg["round"] + 1)
+
     def on_sampler_round(self, stage: str, msg: dict) -> None:
         if msg["event"] == "end":
             self._row(msg["round"]).sampler[stage] = {"seen": msg["frames"], **msg["info"]}
