@@ -91,3 +91,9 @@ def test_describe_lists_every_key():
     text = topology.describe(topology.load(ROOT / "topology.yaml"))
     assert "in  frames       <- harvestnet/demo/local/source/frames" in text
     assert "out params       -> harvestnet/demo/local/tuner/params" in text
+
+
+def test_the_gtsrb_example_is_a_valid_topology():
+    topo = topology.load(ROOT / "docs" / "examples" / "gtsrb-road-work.yaml")
+    assert topo.stages["trainer"].params.arch == "resnet20"
+    assert topo.stages["source"].params.source.targets == ["00025"]  # quoted, so not the octal 21
