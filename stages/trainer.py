@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import copy
 import logging
+from collections import Counter, defaultdict
 import time
 from pathlib import Path
 from typing import Annotated, Literal
@@ -69,7 +70,9 @@ class Trainer(Stage):
         self.through_round = -1
         self.labelled: dict[int, set[str]] = {}  # round -> caches labelled
         self.first_label_at: dict[int, float] = {}
-        self.harvest: dict[int, dict] = {}  # round -> items labelled (all caches), new to the dataset, targets
+        # round -> items labelled (all caches), new to the dataset, targets among them
+        self.harvest: defaultdict[int, Counter] = defaultdict(lambda: Counter(labelled=0, new_items=0,
+                                                                              targets_labelled=0))
         # A round is complete when the cache of every cache_writer in the topology is labelled;
         # caches of stages attached later join the dataset but are not waited for.
         self.expected = cache_names(self.topo)
@@ -129,10 +132,7 @@ class Trainer(Stage):
         if msg["sampler"] not in self.expected:
             return
         self.labelled.setdefault(r, set()).add(msg["sampler"])
-        got = self.harvest.setdefault(r, {"labelled": 0, "new_items": 0, "targets_labelled": 0})
-        got["labelled"] += msg["items"]
-        got["new_items"] += msg["new_items"]
-        got["targets_labelled"] += msg["targets"]
+        self.harvest[r].update(labelled=msg["items"], new_items=msg["new_items"], targets_labelled=msg["targets"])
         self.first_label_at.setdefault(r, time.monotonic())
         if self.model is not None and r == self.through_round + 1 and self.labelled[r] >= self.expected:
             self._train_round(r)
@@ -178,7 +178,7 @@ class Trainer(Stage):
         metrics = perception.evaluate(model, *self.test, target=self.params.targets)
         metrics.update(n_train=int(self.dataset.count("train")), train_s=self.fit_report["train_s"],
                        epochs=self.fit_report["epochs_run"],
-                       **self.harvest.pop(through_round, {"labelled": 0, "new_items": 0, "targets_labelled": 0}))
+                       **self.harvest.pop(through_round, self.harvest.default_factory()))
         data_version = self.dataset.version()
         meta = {"version": self.version, "through_round": through_round, "dataset_version": data_version,
                 "classes": list(self.classes), "metrics": metrics}
