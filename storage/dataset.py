@@ -153,12 +153,14 @@ class Dataset:
             entry["labels"][label] = n
         return list(summary.values())
 
-    def export(self, directory: Path, class_names: Sequence[str] | None = None) -> int:
-        """Writes <directory>/<split>/<class>/<item id>.png|jpg, class named by class_names[label] or
-        the label number; returns how many files were written."""
+    def export(self, directory: Path, class_names: Sequence[str] | None = None,
+               splits: Sequence[str] = SPLITS) -> int:
+        """Writes <directory>/<split>/<class>/<item id>.png|jpg for the items of `splits`, class
+        named by class_names[label] or the label number; returns how many files were written."""
+        where, params = _split_filter(splits)
         written = 0
         for item_id, image, fmt, shape, label, split in self._conn.execute(
-                "SELECT id, image, image_format, shape, label, split FROM items ORDER BY seq"):
+                f"SELECT id, image, image_format, shape, label, split FROM items WHERE {where} ORDER BY seq", params):
             folder = Path(directory) / split / (class_names[label] if class_names is not None else str(label))
             folder.mkdir(parents=True, exist_ok=True)
             if fmt == "raw":

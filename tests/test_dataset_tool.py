@@ -1,0 +1,83 @@
+"""harvestnet-dataset as a user runs it: a real process on a real SQLite dataset and model registry."""
+import subprocess
+import sys
+
+import numpy as np
+
+from harvestnet.images import decode_image, encode_image
+from harvestnet.storage import layout
+from harvestnet.storage.dataset import Dataset
+from harvestnet.storage.models import ModelRegistry
+
+from conftest import ROOT
+
+
+def tool(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "harvestnet.tools.dataset", *args], capture_output=True,
+                          text=True, timeout=60, cwd=ROOT)
+
+
+def make_run(root, classes=("road", "vehicle", "road_work")):
+    rng = np.random.default_rng(0)
+    rgbs = rng.integers(0, 256, size=(5, 8, 8, 3), dtype=np.uint8)
+    ds = Dataset(layout.dataset_path(root))
+    ds.bootstrap(rgbs[:2], np.array([0, 1]))
+    ds.add(image=encode_image(rgbs[2], "png"), image_format="png", label=2, round_index=0, robot="r1",
+           annotator="ground_truth")
+    ds.add(image=encode_image(rgbs[3], "jpeg"), image_format="jpeg", label=2, round_index=1, robot="r1",
+           annotator="ground_truth")
+    ds.add_test_set(rgbs[4:], np.array([1]))
+    ds.close()
+    if classes:
+        ModelRegistry(layout.models_dir(root)).save(1, b"model", {"classes": list(classes)})
+    return rgbs
+
+
+def test_export_names_classes_as_the_trainer_did(tmp_path):
+    rgbs = make_run(tmp_path / "run")
+    out = tmp_path / "tree"
+    done = tool("export", str(out), "--storage", str(tmp_path / "run"))
+    assert done.returncode == 0, done.stderr
+    assert "wrote 5 images" in done.stdout
+    files = {p.relative_to(out).parent.as_posix() for p in out.rglob("*.*")}
+    assert files <= {"train/road", "train/vehicle", "train/road_work", "val/road", "val/vehicle",
+                     "val/road_work", "test/vehicle"}
+    assert "test/vehicle" in files
+    test_file = next((out / "test" / "vehicle").iterdir())
+    assert np.array_equal(decode_image(test_file.read_bytes(), "png"), rgbs[4])
+
+
+def test_export_one_split_by_number_and_refuses_a_full_folder(tmp_path):
+    make_run(tmp_path / "run")
+    out = tmp_path / "tree"
+    done = tool("export", str(out), "--storage", str(tmp_path / "run"), "--split", "test", "--numbers")
+    assert done.returncode == 0, done.stderr
+    assert [p.relative_to(out).parent.as_posix() for p in out.rglob("*.*")] == ["test/1"]
+    again = tool("export", str(out), "--storage", str(tmp_path / "run"))
+    assert again.returncode == 1
+    assert f"error: {out} is not empty" in again.stderr
+    assert len(list(out.rglob("*.*"))) == 1  # nothing added to the first export
+
+
+def test_summary_per_round(tmp_path):
+    make_run(tmp_path / "run")
+    done = tool("summary", "--storage", str(tmp_path / "run"))
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.splitlines()
+    assert lines[0].startswith("5 items") and "test 1" in lines[0]
+    assert "D0:" in lines[1] and "road 1" in lines[1] and "vehicle 1" in lines[1]
+    assert "round 1:" in lines[3] and "road_work 1" in lines[3]
+
+
+def test_no_dataset_is_a_clear_error(tmp_path):
+    done = tool("summary", "--storage", str(tmp_path / "nothing"))
+    assert done.returncode == 1
+    assert "no dataset at" in done.stderr and "dataset.sqlite" in done.stderr
+    assert not (tmp_path / "nothing").exists()  # looked, created nothing
+
+
+def test_labels_beyond_the_named_classes_are_refused(tmp_path):
+    make_run(tmp_path / "run", classes=("road", "vehicle"))
+    done = tool("export", str(tmp_path / "tree"), "--storage", str(tmp_path / "run"))
+    assert done.returncode == 1
+    assert "label 2 has no name" in done.stderr and "--numbers" in done.stderr
