@@ -1,5 +1,7 @@
 """The uploader's bandwidth limit, with the real uploader and annotator processes on a real router."""
+import re
 import sqlite3
+import time
 
 import numpy as np
 
@@ -8,17 +10,19 @@ from harvestnet import topology
 from harvestnet.bus.session import open_router
 from harvestnet.images import encode_image
 from harvestnet.storage import layout
-from harvestnet.storage.round_cache import CachedItem, RoundCacheWriter
+from harvestnet.storage.dataset import content_hash
+from harvestnet.storage.round_cache import CachedItem, RoundCacheWriter, read_round_cache
 from test_runtime import ROOT, start_stage
 
 RATE = 20_000  # bytes/s
 
 
-def write_cache(storage, n: int) -> tuple:
-    writer = RoundCacheWriter(layout.cache_dir(storage, "local"), robot="local", sampler="sampler", round_index=0)
+def write_cache(storage, n: int, round_index: int = 0) -> tuple:
+    writer = RoundCacheWriter(layout.cache_dir(storage, "local"), robot="local", sampler="sampler",
+                              round_index=round_index)
     sizes = []
     for i in range(n):
-        png = encode_image(np.random.default_rng(i).integers(0, 256, (32, 32, 3), dtype=np.uint8), "png")
+        png = encode_image(np.random.default_rng((round_index, i)).integers(0, 256, (32, 32, 3), dtype=np.uint8), "png")
         sizes.append(len(png))
         writer.add(CachedItem(frame_id=f"f{i}", seq=i, t_ns=i, image=png, image_format="png", shape=None, truth=i % 4,
                               prediction={"label": 0, "confidences": [1.0, 0, 0, 0], "model_version": 0},
@@ -47,3 +51,44 @@ def test_a_bandwidth_limit_holds_the_upload_to_its_rate_and_loses_nothing(tmp_pa
     # One second's worth may go at once (the bucket), then the rate holds: storing the rest took at
     # least (bytes - burst) / rate, less a tick's slack.
     assert stored[-1] - stored[0] >= (sum(sizes) - RATE - max(sizes)) / RATE - 0.3, stored[-1] - stored[0]
+
+
+def acked(cache) -> set[str]:
+    acks = cache.with_name(cache.name + ".acks")
+    return set(acks.read_text().splitlines()) if acks.exists() else set()
+
+
+def test_uploads_survive_a_cloud_outage_and_kill_9_of_both_ends_and_store_each_item_once(tmp_path, router_endpoint):
+    caches = [write_cache(tmp_path, 30, round_index=r)[0] for r in (0, 1)]
+    item_ids = {content_hash(it.image) for c in caches for it in read_round_cache(c)}
+    # ~3 KB items at 15 KB/s: the upload spans several seconds, so the kills land in the middle of it
+    overrides = [f"storage.root={tmp_path}", f"zenoh.router.listen=[{router_endpoint}]",
+                 "stages.uploader.params.max_bytes_per_s=15000", "stages.uploader.params.resend_s=0.5"]
+    router = open_router(topology.load(ROOT / "topology.yaml", overrides))
+    procs = {"uploader": start_stage(overrides, "uploader")}
+    try:
+        time.sleep(3)  # the cloud is down: items go out, nobody acknowledges them, nothing is marked
+        assert not any(acked(c) for c in caches)
+        assert not any(c.with_name(c.name + ".uploaded").exists() for c in caches)
+        procs["annotator"] = start_stage(overrides, "annotator")
+        assert wait_for(lambda: len(acked(caches[0])) >= 5, timeout=60)
+        for p in procs.values():  # robot and cloud die mid-upload, without a chance to clean up
+            p.kill()
+            p.wait(timeout=10)
+        before = acked(caches[0]) | acked(caches[1])
+        assert before and not caches[1].with_name(caches[1].name + ".uploaded").exists()
+        procs = {name: start_stage(overrides, name) for name in ("annotator", "uploader")}
+        assert wait_for(lambda: all(c.with_name(c.name + ".uploaded").exists() for c in caches), timeout=90)
+    finally:
+        for p in procs.values():
+            p.terminate()
+            p.wait(timeout=30)
+        router.close()
+    log = procs["uploader"].stdout.read()
+    assert re.search(r"round 0: queued round-00000\.mcap \(30 items, [1-9]\d* already acknowledged\)", log), log
+    db = sqlite3.connect(layout.dataset_path(tmp_path))
+    rows = db.execute("SELECT id, round FROM items WHERE round >= 0").fetchall()
+    db.close()
+    assert sorted(i for i, _ in rows) == sorted(item_ids)  # every item, each once
+    assert {r for _, r in rows} == {0, 1}
+    assert all(acked(c) == {"", *(content_hash(it.image) for it in read_round_cache(c))} for c in caches)
