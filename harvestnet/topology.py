@@ -210,6 +210,23 @@ def attach_stages(data: dict, lines: Lines, extra: Path) -> list[str]:
     return list(more["stages"])
 
 
+def read_model(path: str | Path, model: type[BaseModel], overrides: tuple[str, ...] | list[str] = ()) -> BaseModel:
+    """Read a YAML file (this one's format, or another of ours, e.g. a bench spec), apply ``--set``
+    overrides and validate it as `model`; errors name the file, the line and the field."""
+    path = Path(path)
+    data, lines = _read(path)
+    if not isinstance(data, dict):
+        raise TopologyError(str(path), 1, "", "expected a mapping at the top level")
+    for assignment in overrides:
+        apply_override(data, assignment, lines)
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where, line = _where(lines, tuple(first["loc"]), str(path))
+        raise TopologyError(where, line, _dotted(tuple(first["loc"])), first["msg"]) from None
+
+
 def load(path: str | Path, overrides: tuple[str, ...] | list[str] = (),
          attach: tuple[str | Path, ...] | list[str | Path] = ()) -> Topology:
     """Read, override (``--set``), attach extra stages, validate and resolve keys."""

@@ -1,0 +1,181 @@
+"""harvestnet-bench's output: per-round tables (mean ± sd over seeds), the final-round ratios, the
+cost table (the paper's Table I), PNG plots (Figs. 5-7) and results.json with every number.
+
+Row "f0" is the model trained on D^0 before any round; row i is the model trained after round i's
+cache was labelled, scored on the independent test set.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+SCORES = (("target_f1", "target F1"), ("balanced_accuracy", "balanced accuracy (target vs rest)"),
+          ("target_recall", "target recall"), ("accuracy", "accuracy (all classes)"))
+HEADLINE = "harvestnet"
+
+
+def aggregate(spec, runs: dict[int, dict[str, dict]]) -> dict:
+    """Per arm: per-row mean/sd of every score over seeds, cache fullness and purity, costs."""
+    seeds = sorted(runs)
+    arms = {}
+    for arm in spec.arms:
+        results = [runs[s][arm] for s in seeds]
+        rows = len(results[0]["metrics"])
+        per_score = {}
+        for key, _ in SCORES:
+            values = np.array([[r["metrics"][i][key] for i in range(rows)] for r in results], dtype=float)
+            per_score[key] = {"mean": values.mean(0).tolist(), "sd": values.std(0).tolist(),
+                              "per_seed": values.tolist()}
+        cached = np.array([[rd["cached"] for rd in r["rounds"]] for r in results], dtype=float)
+        targets = np.array([[rd["targets_cached"] for rd in r["rounds"]] for r in results], dtype=float)
+        arms[arm] = {
+            "scores": per_score,
+            "cache_fullness": float(cached.mean() / spec.cache_size),
+            "target_share_of_cached": float(targets.sum() / max(cached.sum(), 1)),
+            "thresholds": [[rd["threshold"] for rd in r["rounds"]] for r in results],
+            "costs": _mean_costs(results),
+        }
+    final = {arm: a["scores"]["target_f1"]["mean"][-1] for arm, a in arms.items()}
+    ratios = {}
+    if HEADLINE in final:
+        ratios = {other: final[HEADLINE] / f if f > 0 else None for other, f in final.items() if other != HEADLINE}
+    everything = _mean_costs([runs[s][spec.arms[0]] for s in seeds], everything=True)
+    return {"seeds": seeds, "arms": arms, "final_target_f1": final, "ratios": ratios, "everything": everything}
+
+
+def _mean_costs(results: list[dict], everything: bool = False) -> dict:
+    def total(r, key):
+        return sum(rd[key] for rd in r["rounds"])
+
+    costs = []
+    for r in results:
+        seen = total(r, "seen")
+        # the frames' bytes as the tap saw them, scaled by the share it caught (it joins at start-up)
+        tapped = total(r, "frames_tapped")
+        frame_bytes = total(r, "frame_bytes") * seen / tapped if tapped else float("nan")
+        if everything:
+            costs.append({"seen": seen, "cached": seen, "uploaded_bytes": frame_bytes, "labelled": seen,
+                          "stored_bytes": frame_bytes, "train_s": float("nan")})
+        else:
+            costs.append({"seen": seen, "cached": total(r, "cached"), "uploaded_bytes": total(r, "stored_bytes"),
+                          "labelled": total(r, "labelled"), "stored_bytes": total(r, "stored_bytes"),
+                          "train_s": sum(m["train_s"] for m in r["metrics"][1:])})
+    return {k: float(np.mean([c[k] for c in costs])) for k in costs[0]}
+
+
+def _pm(mean: float, sd: float, seeds: int) -> str:
+    return f"{mean:.3f} ± {sd:.3f}" if seeds > 1 else f"{mean:.3f}"
+
+
+def tables(spec, agg: dict) -> str:
+    arms, n = spec.arms, len(agg["seeds"])
+    rows = len(agg["arms"][arms[0]]["scores"]["target_f1"]["mean"])
+    labels = ["f0"] + [str(i) for i in range(rows - 1)]
+    out = [f"# harvestnet-bench: {spec.name}", "",
+           f"{n} seed(s) {agg['seeds']}, {spec.rounds} rounds × {spec.frames_per_round} frames, "
+           f"N_cache {spec.cache_size}, score {spec.score}, targets {spec.targets}. Scores on the independent test "
+           "set; row i: the model trained after round i (f0: on D^0 only)" + (", mean ± sd over seeds." if n > 1 else ".")]
+    for key, title in SCORES:
+        out += ["", f"## {title}", "", "| round | " + " | ".join(arms) + " |", "|---" * (len(arms) + 1) + "|"]
+        for i, label in enumerate(labels):
+            cells = [_pm(agg["arms"][a]["scores"][key]["mean"][i], agg["arms"][a]["scores"][key]["sd"][i], n)
+                     for a in arms]
+            out.append(f"| {label} | " + " | ".join(cells) + " |")
+    if agg["ratios"]:
+        out += ["", "## Final round: harvestnet's target F1 over each arm's", "",
+                "| " + " | ".join(f"/ {a}" for a in agg["ratios"]) + " |", "|---" * len(agg["ratios"]) + "|",
+                "| " + " | ".join("-" if v is None else f"{v:.2f}" for v in agg["ratios"].values()) + " |"]
+    out += ["", "## The caches", "", "| arm | cache fullness | true targets among cached | θ per round (seed "
+            f"{agg['seeds'][0]}) |", "|---|---|---|---|"]
+    for a in arms:
+        info = agg["arms"][a]
+        thetas = ", ".join(f"{t:.3g}" for t in info["thresholds"][0]) if a == HEADLINE else "-"
+        out.append(f"| {a} | {info['cache_fullness']:.0%} | {info['target_share_of_cached']:.0%} | {thetas} |")
+    every = agg["everything"]
+    out += ["", "## Cost (the paper's Table I), mean per run", "",
+            "| arm | frames seen | cached | uploaded | labelled | stored | training time |",
+            "|---|---|---|---|---|---|---|",
+            f"| everything | {every['seen']:,.0f} | {every['cached']:,.0f} | {_mb(every['uploaded_bytes'])} | "
+            f"{every['labelled']:,.0f} | {_mb(every['stored_bytes'])} | not run |"]
+    for a in arms:
+        c = agg["arms"][a]["costs"]
+        out.append(f"| {a} | {c['seen']:,.0f} | {c['cached']:,.0f} | {_mb(c['uploaded_bytes'])} | "
+                   f"{c['labelled']:,.0f} ({1 - c['labelled'] / every['labelled']:.1%} less) | "
+                   f"{_mb(c['stored_bytes'])} ({1 - c['stored_bytes'] / every['stored_bytes']:.1%} less) | "
+                   f"{c['train_s']:.0f} s |")
+    return "\n".join(out) + "\n"
+
+
+def _mb(n: float) -> str:
+    return f"{n / 1e6:.2f} MB"
+
+
+def plots(out: Path, spec, agg: dict, runs: dict) -> list[Path]:
+    import matplotlib
+    matplotlib.use("Agg")  # files only: no screen
+    import matplotlib.pyplot as plt
+
+    written = []
+    for key, title in SCORES[:1] + SCORES[3:]:
+        fig, ax = plt.subplots(figsize=(7, 4.2))
+        for a in spec.arms:
+            s = agg["arms"][a]["scores"][key]
+            x = np.arange(len(s["mean"]))
+            ax.plot(x, s["mean"], marker="o", label=a, linewidth=2.5 if a == HEADLINE else 1.5)
+            ax.fill_between(x, np.subtract(s["mean"], s["sd"]), np.add(s["mean"], s["sd"]), alpha=0.15)
+        ax.set_xticks(x, ["f0"] + [str(i) for i in range(len(x) - 1)])
+        ax.set_xlabel("round (model trained after it)")
+        ax.set_ylabel(title)
+        ax.set_title(f"{spec.name}: {title}, {len(agg['seeds'])} seed(s)")
+        ax.grid(alpha=0.3)
+        ax.legend()
+        fig.tight_layout()
+        path = out / f"{key}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written.append(path)
+    if HEADLINE in spec.arms:
+        written.append(_score_distributions(out, spec, runs[agg["seeds"][0]][HEADLINE], plt))
+    return written
+
+
+def _score_distributions(out: Path, spec, run: dict, plt) -> Path:
+    """Fig. 5: per round, the score of target and other frames, with the θ the robot used."""
+    rounds = run["rounds"]
+    cols = min(3, len(rounds))
+    rows = -(-len(rounds) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3 * rows), squeeze=False)
+    for ax, rd in zip(axes.flat, rounds):
+        scores, target = np.array(rd["scores"], dtype=float), np.array(rd["is_target"], dtype=bool)
+        finite = np.isfinite(scores)
+        bins = np.linspace(np.nanmin(scores[finite]), np.nanmax(scores[finite]), 31) if finite.any() else 30
+        ax.hist(scores[finite & ~target], bins=bins, alpha=0.6, label="other", density=True)
+        if (finite & target).any():
+            ax.hist(scores[finite & target], bins=bins, alpha=0.6, label="target", density=True)
+        ax.axvline(rd["threshold"], color="k", linestyle="--", label=f"θ = {rd['threshold']:.3g}")
+        ax.set_title(f"round {rd['round']}: {int(target.sum())} targets of {len(target)}")
+        ax.set_xlabel(spec.score)
+        ax.legend(fontsize=7)
+    for ax in list(axes.flat)[len(rounds):]:
+        ax.axis("off")
+    fig.tight_layout()
+    path = out / "score_distributions.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def write(out: Path, spec, targets: list[int], classes, runs: dict) -> str:
+    agg = aggregate(spec, runs)
+    text = tables(spec, agg)
+    (out / "report.md").write_text(text)
+    pngs = plots(out, spec, agg, runs)
+    slim = {s: {a: {k: v for k, v in r.items() if k != "rounds"} | {"rounds": [
+        {k: v for k, v in rd.items() if k not in ("scores", "is_target", "score_cached")} for rd in r["rounds"]]}
+        for a, r in arms.items()} for s, arms in runs.items()}
+    (out / "results.json").write_text(json.dumps({
+        "spec": json.loads(spec.model_dump_json()), "target_indices": targets,
+        "classes": list(classes) if classes else None, "summary": agg, "runs": slim}, indent=1))
+    return text + "\nplots: " + ", ".join(str(p) for p in pngs) + f"\nevery number: {out / 'results.json'}"
