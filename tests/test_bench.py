@@ -1,0 +1,130 @@
+"""harvestnet-bench: its spec, the topologies it runs, its aggregation, and one small real run."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import ROOT, SHARED
+from harvestnet import topology
+from harvestnet.images import encode_image
+from harvestnet.tools import bench_report, bench_spec
+
+
+def tree(root, classes):
+    for name in classes:
+        (root / name).mkdir(parents=True)
+        (root / name / "00000_00000.png").write_bytes(encode_image(np.zeros((4, 4, 3), np.uint8), "png"))
+
+
+def write(tmp_path, text: str):
+    path = tmp_path / "spec.yaml"
+    path.write_text(text)
+    return path
+
+
+def test_a_bad_spec_names_its_file_line_and_field(tmp_path):
+    path = write(tmp_path, "name: x\nrounds: 2\ncache_size: many\n")
+    with pytest.raises(topology.TopologyError) as err:
+        bench_spec.load(path)
+    assert str(err.value).startswith(f"{path}:3: cache_size: ")
+    path = write(tmp_path, "arms: [harvestnet, fifo]\n")
+    with pytest.raises(topology.TopologyError, match=r"spec.yaml:1: arms\.1: "):
+        bench_spec.load(path)
+    path = write(tmp_path, "seeds: [1, 1]\n")
+    with pytest.raises(topology.TopologyError, match="seeds: each may appear once"):
+        bench_spec.load(path)
+
+
+def test_targets_by_name_become_the_data_s_class_indices(tmp_path):
+    spec, base = bench_spec.load(write(tmp_path, "targets: [road_work]\n"))
+    classes = bench_spec.class_names(spec, base)
+    assert bench_spec.target_indices(spec, classes) == [3]
+    spec, base = bench_spec.load(write(tmp_path, "targets: [road_werk]\n"))
+    with pytest.raises(ValueError, match=r"no class 'road_werk' in the data \(classes: road, vehicle"):
+        bench_spec.target_indices(spec, bench_spec.class_names(spec, base))
+
+
+def test_a_folder_s_targets_are_its_folder_names(tmp_path):
+    tree(tmp_path / "tree", ("cats", "dogs"))
+    spec, base = bench_spec.load(write(tmp_path, "data: {kind: folder, root: tree}\ntargets: [dogs]\n"))
+    assert bench_spec.class_names(spec, base) == ("cats", "dogs")
+    assert bench_spec.target_indices(spec, bench_spec.class_names(spec, base)) == [1]
+
+
+def test_every_arm_s_topology_is_valid_and_differs_only_in_the_sampler_policy(tmp_path):
+    tree(tmp_path / "tree", ("a", "b"))
+    (tmp_path / "w.th").write_bytes(b"")
+    spec, base = bench_spec.load(write(tmp_path, (
+        "data: {kind: folder, root: tree, split: stream, fractions: {bootstrap: .3, test: .2, stream: .5}}\n"
+        "targets: [b]\nprevalence: [0.1, 0.0]\ncache_size: 7\ntrainer: {arch: resnet20, weights: w.th}\n")))
+    topos = {}
+    for arm in bench_spec.ARMS:
+        topo = bench_spec.topology_for(spec, base, [1], seed=4, arm=arm, storage=tmp_path / arm,
+                                       endpoint="tcp/127.0.0.1:7999")
+        path = tmp_path / f"{arm}.yaml"
+        path.write_text(json.dumps(topo))  # JSON is YAML
+        loaded = topology.load(path)
+        assert loaded.stages["sampler"].params.policy == bench_spec.POLICY[arm]
+        assert loaded.stages["sampler"].params.cache_size == 7
+        source = loaded.stages["source"].params
+        assert source.seed == 4 and source.source.root == tmp_path / "tree"
+        assert source.source.targets == [1] and source.source.prevalence == [0.1, 0.0]
+        assert loaded.stages["trainer"].params.weights == tmp_path / "w.th"
+        topos[arm] = topo
+    for topo in topos.values():
+        topo["stages"]["sampler"]["params"].pop("policy")
+        topo.pop("pipeline")
+        topo.pop("storage")
+    assert all(t == topos["harvestnet"] for t in topos.values())
+
+
+def fake_run(f1s, cached, targets):
+    metrics = [{"target_f1": f, "balanced_accuracy": f, "target_recall": f, "accuracy": f, "train_s": 2.0}
+               for f in f1s]
+    rounds = [{"seen": 100, "cached": c, "targets_cached": t, "stored_bytes": 10 * c, "labelled": c,
+               "frames_tapped": 50, "frame_bytes": 500, "threshold": 0.5} for c, t in zip(cached, targets)]
+    return {"metrics": metrics, "rounds": rounds}
+
+
+def test_aggregate_means_sds_ratios_and_costs(tmp_path):
+    spec = bench_spec.BenchSpec(arms=["harvestnet", "random"], seeds=[0, 1], rounds=2, cache_size=10)
+    runs = {0: {"harvestnet": fake_run([0.5, 0.6, 0.8], [10, 6], [8, 6]), "random": fake_run([0.5, 0.5, 0.4], [10, 10], [1, 1])},
+            1: {"harvestnet": fake_run([0.5, 0.7, 0.6], [10, 6], [8, 6]), "random": fake_run([0.5, 0.5, 0.6], [10, 10], [1, 1])}}
+    agg = bench_report.aggregate(spec, runs)
+    hn = agg["arms"]["harvestnet"]
+    assert hn["scores"]["target_f1"]["mean"] == pytest.approx([0.5, 0.65, 0.7])
+    assert hn["scores"]["target_f1"]["sd"] == pytest.approx([0.0, 0.05, 0.1])
+    assert agg["ratios"]["random"] == pytest.approx(0.7 / 0.5)
+    assert hn["cache_fullness"] == pytest.approx(0.8)
+    assert hn["target_share_of_cached"] == pytest.approx(28 / 32)
+    # everything: every frame seen, its bytes scaled from the tapped share (50 of 100 frames, 500 B)
+    assert agg["everything"]["labelled"] == 200 and agg["everything"]["stored_bytes"] == pytest.approx(2000)
+    assert hn["costs"]["labelled"] == 16 and hn["costs"]["train_s"] == 4.0
+    text = bench_report.tables(spec, agg)
+    assert "| 1 | 0.700 ± 0.100 | 0.500 ± 0.100 |" in text
+    assert "| 16 (92.0% less) |" in text
+
+
+def test_a_small_bench_runs_every_arm_through_the_pipeline_and_resumes(tmp_path):
+    out = tmp_path / "out"
+    args = [sys.executable, "-m", "harvestnet.tools.bench", "docs/examples/bench-builtin.yaml", "--seeds", "0",
+            "--arms", "harvestnet", "oracle", "--rounds", "2", "--frames-per-round", "300",
+            "--set", "trainer.epochs_bootstrap=4", "--set", "trainer.epochs=2", "--set", "d0.per_class=60",
+            "--set", "test_per_class=40", "--out", str(out)]
+    done = subprocess.run(args, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    results = json.loads((out / "results.json").read_text())
+    run = results["runs"]["0"]
+    hn, oracle = run["harvestnet"], run["oracle"]
+    assert hn["metrics"][0] == oracle["metrics"][0]  # one f^0 for both arms
+    assert [r["seen"] for r in hn["rounds"]] == [r["seen"] for r in oracle["rounds"]] == [300, 300]
+    assert all(r["targets_cached"] == r["cached"] for r in oracle["rounds"])  # the oracle caches targets only
+    assert len(hn["metrics"]) == 3 and results["target_indices"] == [3]
+    for name in ("report.md", "target_f1.png", "accuracy.png", "score_distributions.png"):
+        assert (out / name).stat().st_size > 0
+    assert "## Cost (the paper's Table I)" in (out / "report.md").read_text()
+    again = subprocess.run(args, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert again.returncode == 0, again.stderr
+    assert again.stdout.count("kept from an earlier run") == 2
