@@ -1,38 +1,80 @@
 """annotator: {(x, y)} = Annotate(C^i); D^{i+1} = D^i ∪ {(x, y)} (Algorithm 1, lines 11-12).
 
 Ground-truth mode labels each uploaded item with the truth that rode along with a replayed frame;
-teacher mode with the prediction of a larger model from a local checkpoint.
+teacher mode with the prediction of a larger model from a local checkpoint; web mode lets a person
+label it on a page served on localhost (stages/web_annotation.py), each label stored as it is given.
 Every item is acknowledged once it is in the dataset (a resent item is stored once: items are
 keyed by content); when all items of a cache's manifest are in, the round's cache is `labelled`.
 """
 from __future__ import annotations
 
+import os
+import secrets
+from pathlib import Path
 from typing import Literal
 
 import numpy as np
 import torch
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
-from harvestnet import perception
+from harvestnet import initial_data, perception, scenario, sources
 from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.images import decode_image
 from harvestnet.stages.base import NoParams, Stage
 from harvestnet.stages.inference import LocalModel
-from harvestnet.storage.dataset import Dataset
+from harvestnet.stages.web_annotation import LabelDesk, Offered, WebServer
+from harvestnet.storage.dataset import Dataset, content_hash
 from harvestnet.storage.layout import dataset_path
+
+WEB_FIELDS = ("host", "port", "token")
+TOKEN_CHARS = set("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789._~-")  # URL-safe as they are
 
 
 class Params(NoParams):
-    mode: Literal["ground_truth", "teacher"] = "ground_truth"  # the web mode: see the cloud-side issue
+    mode: Literal["ground_truth", "teacher", "web"] = "ground_truth"
     teacher: LocalModel | None = None  # teacher mode: the checkpoint whose predictions are the labels
     threads: int = Field(1, ge=1)
+    # web mode: where the page is served (this machine only, unless told otherwise) ...
+    host: str = "127.0.0.1"
+    port: int = Field(0, ge=0, le=65535)  # 0: a free port; the URL file says which
+    token: str | None = None  # ... and the secret every request carries; None: a new random one per start
+
+    @field_validator("token")
+    @classmethod
+    def _usable_token(cls, token: str | None) -> str | None:
+        if token is not None and (len(token) < 16 or not set(token) <= TOKEN_CHARS):
+            raise ValueError("a token is at least 16 characters, each a letter, a digit or one of . _ ~ -")
+        return token
 
     @model_validator(mode="after")
-    def _teacher_for_teacher_mode(self):
+    def _params_of_the_mode(self):
         if (self.mode == "teacher") != (self.teacher is not None):
             raise ValueError("mode: teacher needs a `teacher` model, and only that mode takes one")
+        if self.mode != "web" and (given := [f for f in WEB_FIELDS if f in self.model_fields_set]):
+            raise ValueError(f"{', '.join(given)}: only mode: web serves a page")
         return self
+
+
+def class_names(topo) -> tuple[str, ...] | None:
+    """The names of the class indices, found the way the trainer finds its classes
+    (harvestnet/initial_data.py): the built-in scenario's, else the class folders of the trainer's
+    bootstrap_dir or test_dir or of the folder source. None when nothing in the topology names them."""
+    trainer = next((st.params for st in topo.stages.values() if st.kind == "trainer"), None)
+    trees = [] if trainer is None else [trainer.bootstrap_dir, trainer.test_dir]
+    src = initial_data.source_params(topo)
+    spec = src.source if src is not None else sources.BuiltinSpec()
+    if isinstance(spec, sources.BuiltinSpec) and not any(trees):
+        return scenario.CLASSES
+    if isinstance(spec, sources.FolderSpec):
+        trees.append(spec.root)
+    for tree in filter(None, trees):
+        root = tree if tree.is_absolute() else topo.path.parent / tree
+        try:  # ImageTree's rule, without indexing every image: the sorted visible sub-folders
+            return tuple(sorted(e.name for e in os.scandir(root) if e.is_dir() and not e.name.startswith(".")))
+        except OSError:
+            return None  # the trainer reports the missing tree; the page falls back to numbers
+    return None
 
 
 class Annotator(Stage):
@@ -40,6 +82,7 @@ class Annotator(Stage):
     Params = Params
     INPUTS = {"manifests": Port(schemas.MANIFEST, required=True), "items": Port(schemas.ITEM, required=True)}
     OUTPUTS = {"acks": Port(schemas.ACK), "labelled": Port(schemas.LABELLED)}
+    WEB_TICK_S = 0.1  # web mode: how soon a label given on the page is acknowledged on the bus
 
     def setup(self) -> None:
         self.dataset = Dataset(dataset_path(self.storage))
@@ -55,12 +98,52 @@ class Annotator(Stage):
             path = t.weights if t.weights.is_absolute() else self.topo.path.parent / t.weights
             self.teacher = perception.load_model(t.arch, t.num_classes, path, t.format, head="load")
             self.annotator = f"teacher:{path.name}"
+        self.desk = self.web = None
+        if self.params.mode == "web":
+            self._serve_page()
+
+    def _serve_page(self) -> None:
+        """Starts the page's server; its URL, token included, goes to a file only this user can read."""
+        self.annotator = "web"
+        # a connection of its own, used only under the desk's lock from the server's threads
+        self.desk = LabelDesk(Dataset(dataset_path(self.storage), any_thread=True), class_names(self.topo),
+                              annotator=self.annotator)
+        token = self.params.token or secrets.token_urlsafe(24)
+        try:
+            self.web = WebServer(self.desk, host=self.params.host, port=self.params.port, token=token, log=self.log)
+        except OSError as exc:  # a taken port, an address this machine does not have
+            raise ValueError(f"web annotator: cannot serve on {self.params.host}:{self.params.port}: {exc}") from exc
+        self.web.start()
+        self.url_file = self.storage / "cloud" / f"{self.name}.url"
+        _write_private(self.url_file, self.web.url + "\n")
+        self.TICK_S = self.WEB_TICK_S  # the tick acknowledges what the page stored
+        if self.params.host not in ("127.0.0.1", "localhost", "::1"):
+            self.log.warning("web annotator: serving on %s, beyond this machine, over plain HTTP", self.params.host)
+        # the token stays out of the log (log files are not private); the URL file has it
+        self.log.info("web annotator: open the URL in %s (%s, with its token)", self.url_file,
+                      self.web.url.split("?")[0])
 
     def _targets(self) -> set[int]:
         return {t for st in self.topo.stages.values() if st.kind == "sampler" for t in st.params.targets}
 
     def teardown(self) -> None:
+        if self.web is not None:
+            self.web.close()
+            self.url_file.unlink(missing_ok=True)  # the URL is dead now; a stale file would mislead
+            self.tick()  # acknowledge the labels given up to the end
+            self.desk.close()
         self.dataset.close()
+
+    def tick(self) -> None:
+        if self.desk is None:
+            return
+        for stored in self.desk.take_stored():
+            if stored.relabelled:  # acknowledged already; the dataset's version grew for the trainer
+                self.counters["relabelled"] += 1
+                self.log.info("item %s relabelled %d", stored.item_id, stored.label)
+            else:
+                self._stored(stored.msg, stored.item_id, stored.inserted)
+        self.counters["waiting"] = self.desk.progress()["waiting"]
 
     def on_manifests(self, msg: dict) -> None:
         cache = (msg["robot"], msg["sampler"], msg["round"])
@@ -79,6 +162,9 @@ class Annotator(Stage):
         return int(labels[0])
 
     def on_items(self, msg: dict) -> None:
+        if self.desk is not None:
+            self._offer(msg)
+            return
         try:
             label = self._label(msg)
         except ValueError as exc:  # an image the teacher cannot decode: not acknowledged, kept robot-side
@@ -92,9 +178,38 @@ class Annotator(Stage):
             image=msg["image"], image_format=msg["format"], label=label, round_index=msg["round"],
             robot=msg["robot"], annotator=self.annotator, shape=tuple(msg["shape"]) or None)
         if item_id != msg["item_id"]:
-            self.counters["hash_mismatch"] += 1
-            self.log.warning("item %s arrived as %s (corrupted in transit?); not acknowledged", msg["item_id"], item_id)
+            self._hash_mismatch(msg, item_id)
             return
+        self._stored(msg, item_id, inserted)
+
+    def _offer(self, msg: dict) -> None:
+        """Web mode: the item waits for a person, unless the dataset has it already."""
+        if self.desk.is_waiting(msg["item_id"]):  # the uploader resends until the person has labelled it
+            return
+        item_id = content_hash(msg["image"])
+        if item_id != msg["item_id"]:
+            self._hash_mismatch(msg, item_id)
+            return
+        try:  # the person must see the image: refuse what no browser could show
+            decode_image(msg["image"], msg["format"], tuple(msg["shape"]) or None)
+        except ValueError as exc:
+            self.counters["undecodable"] += 1
+            self.log.warning("item %s: %s", msg["item_id"], exc)
+            return
+        if self.dataset.contains(item_id):
+            self._stored(msg, item_id, inserted=False)
+            return
+        offered = self.desk.offer(msg)
+        if offered is Offered.ALREADY_STORED:
+            self._stored(msg, item_id, inserted=False)
+        elif offered is Offered.QUEUED:
+            self.counters["queued"] += 1
+
+    def _hash_mismatch(self, msg: dict, item_id: str) -> None:
+        self.counters["hash_mismatch"] += 1
+        self.log.warning("item %s arrived as %s (corrupted in transit?); not acknowledged", msg["item_id"], item_id)
+
+    def _stored(self, msg: dict, item_id: str, inserted: bool) -> None:
         self.counters["stored" if inserted else "duplicates"] += 1
         self._ack(msg, item_id, "stored" if inserted else "duplicate")
         cache = (msg["robot"], msg["sampler"], msg["round"])
@@ -120,3 +235,16 @@ class Annotator(Stage):
                      dataset_size=size)
         self.log.info("round %d from %s/%s labelled: %d items (%d targets); dataset now %d items", r, robot,
                       sampler, len(labels), targets, size)
+
+
+def _write_private(path: Path, text: str) -> None:
+    """Writes a file only its owner may read, whole or not at all (a reader never sees half a URL)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    try:
+        os.fchmod(fd, 0o600)  # a leftover file keeps its old mode through O_CREAT
+        os.write(fd, text.encode())
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)

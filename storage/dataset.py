@@ -50,14 +50,16 @@ def content_hash(image: bytes) -> str:
 
 
 class Dataset:
-    def __init__(self, path: Path, *, val_fraction: float = 0.2):
+    def __init__(self, path: Path, *, val_fraction: float = 0.2, any_thread: bool = False):
+        """any_thread: the connection may be used from threads other than the one that opened it;
+        the caller then makes sure only one thread uses it at a time (the web annotator's lock)."""
         if not 0.0 <= val_fraction <= 1.0:
             raise ValueError(f"val_fraction must lie in [0, 1], got {val_fraction}")
         self._val_fraction = val_fraction
         # Every cloud stage may be the first to open it (the tuner raced the trainer here).
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         # Autocommit mode: transactions are opened explicitly by _transaction().
-        self._conn = sqlite3.connect(path, isolation_level=None)
+        self._conn = sqlite3.connect(path, isolation_level=None, check_same_thread=not any_thread)
         # Set first, so even switching to WAL waits for another process instead of failing.
         self._conn.execute("PRAGMA busy_timeout = 30000")
         # WAL: readers in other processes (the trainer) never block the annotator, nor it them.
@@ -137,8 +139,31 @@ class Dataset:
                 labels[item_id] = row[0]
         return labels
 
+    def relabel(self, item_id: str, label: int, *, annotator: str) -> bool:
+        """Gives a stored item another label (a person undid and corrected theirs); returns whether
+        the label changed. The test set is never relabelled.
+
+        A changed item moves to a new seq, max(seq) + 1, in the same statement, so version() grows
+        and a model tagged with the old version is known to predate the change. Deleting and
+        re-inserting would not do that for the newest item: SQLite would hand its seq out again.
+        The item then counts as added last (insertion order, added_at).
+        """
+        with self._transaction():
+            row = self._conn.execute("SELECT label, split FROM items WHERE id = ?", (item_id,)).fetchone()
+            if row is None:
+                raise KeyError(f"no item {item_id} in the dataset")
+            if row[1] == "test":
+                raise ValueError(f"item {item_id} is in the test set, which is never relabelled")
+            if row[0] == int(label):
+                return False
+            self._conn.execute(
+                "UPDATE items SET seq = (SELECT MAX(seq) FROM items) + 1, label = ?, annotator = ?, added_at = ?"
+                " WHERE id = ?", (int(label), annotator, time.time(), item_id))
+            return True
+
     def version(self) -> int:
-        """Grows with every new item (items are never deleted): tags a model with the data it saw."""
+        """Grows with every new item and every relabel (items are never deleted): tags a model with
+        the data it saw."""
         return self._conn.execute("SELECT COALESCE(MAX(seq), 0) FROM items").fetchone()[0]
 
     def rounds_summary(self) -> list[dict]:

@@ -1,0 +1,482 @@
+"""The annotator's web mode: a page on which a person labels each uploaded item.
+
+`LabelDesk` holds the items waiting for a person and writes each label to the dataset the moment
+it is given. The stage's thread offers it items and takes back what was stored, to acknowledge on
+the bus: the web server's threads never publish. `WebServer` serves the page and a small JSON API
+from a `ThreadingHTTPServer` in a daemon thread. Every request must carry the token, as the query
+parameter `token` or the header `X-Harvestnet-Token`; anything else gets 403.
+
+    GET  /?token=...           the page (inline HTML, CSS and JS: it loads nothing from elsewhere)
+    GET  /api/next             the item at the head of the queue, the classes, progress
+    GET  /api/image/<id>       a waiting item's image (raw images as PNG)
+    POST /api/label            {"item_id": ..., "label": <class index>}: store it, show the next
+    POST /api/undo             the last label's item goes back to the front; its next label replaces it
+
+Waiting items live in memory only: an item is acknowledged once labelled, so after a restart the
+uploader sends the unlabelled ones again.
+"""
+from __future__ import annotations
+
+import hmac
+import json
+import logging
+import socket
+import threading
+from collections import OrderedDict, deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import Enum
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from urllib.parse import parse_qs, quote, urlsplit
+
+from harvestnet.images import decode_image, encode_image
+from harvestnet.storage.dataset import Dataset
+
+TOKEN_HEADER = "X-Harvestnet-Token"
+# Digits first (1..9, 0), then letters; u and U are undo's, so they name no class.
+SHORTCUTS = "1234567890" + "abcdefghijklmnopqrstvwxyz" + "ABCDEFGHIJKLMNOPQRSTVWXYZ"
+UNDO_DEPTH = 100  # how many labels back undo can go
+MAX_BODY = 16 * 1024  # a label request is a few dozen bytes
+_CONTENT_TYPES = {"png": "image/png", "jpeg": "image/jpeg", "raw": "image/png"}
+
+
+class Offered(Enum):
+    QUEUED = "queued"
+    ALREADY_WAITING = "already_waiting"  # a resend of an item that waits for its label
+    ALREADY_STORED = "already_stored"  # labelled in the meantime: acknowledge it as a duplicate
+
+
+@dataclass(frozen=True)
+class Stored:
+    """A label the desk wrote to the dataset, for the stage to acknowledge."""
+    msg: dict  # the Item message
+    item_id: str
+    label: int
+    inserted: bool  # False: the item was already in the dataset (stored meanwhile by someone else)
+    relabelled: bool  # the label replaced one given before an undo
+
+
+@dataclass
+class _Waiting:
+    msg: dict
+    stored_label: int | None = None  # set after an undo: the item is in the dataset with this label
+
+
+class LabelDesk:
+    """The queue of items waiting for a person, shared by the stage's thread and the web threads.
+
+    One lock guards the queue and the dataset connection (opened with any_thread=True), so a label
+    is checked, stored and recorded as one step.
+    """
+
+    def __init__(self, dataset: Dataset, class_names: Sequence[str] | None = None, *, annotator: str = "web",
+                 undo_depth: int = UNDO_DEPTH):
+        self._dataset = dataset
+        self._class_names = tuple(class_names) if class_names else None
+        self._annotator = annotator
+        self._lock = threading.Lock()
+        self._waiting: OrderedDict[str, _Waiting] = OrderedDict()  # item id -> item, head first
+        self._history: deque[tuple[dict, int]] = deque(maxlen=undo_depth)  # (msg, label), newest last
+        self._stored: list[Stored] = []
+        self._labelled = 0
+
+    def offer(self, msg: dict) -> Offered:
+        """Queues an Item message whose image the caller checked: it hashes to its item_id and decodes."""
+        item_id = msg["item_id"]
+        with self._lock:
+            if item_id in self._waiting:
+                return Offered.ALREADY_WAITING
+            if self._dataset.contains(item_id):
+                return Offered.ALREADY_STORED
+            self._waiting[item_id] = _Waiting(msg)
+            return Offered.QUEUED
+
+    def is_waiting(self, item_id: str) -> bool:
+        with self._lock:
+            return item_id in self._waiting
+
+    def next(self) -> dict:
+        """What the page shows: the head of the queue (or None), its classes, progress, undo."""
+        with self._lock:
+            head = next(iter(self._waiting.values()), None)
+            classes = self._classes(head.msg) if head is not None else (self._class_names or ())
+            view = {"item": None if head is None else _item_view(head, classes),
+                    "classes": [{"label": i, "name": name, "key": SHORTCUTS[i] if i < len(SHORTCUTS) else None}
+                                for i, name in enumerate(classes)],
+                    "can_undo": bool(self._history)}
+            view["progress"] = self._progress()
+            return view
+
+    def label(self, item_id: object, label: object) -> Stored:
+        """Stores the label of a waiting item. LookupError: the item is not waiting; ValueError: not a class."""
+        with self._lock:
+            waiting = self._waiting.get(item_id) if isinstance(item_id, str) else None
+            if waiting is None:
+                raise LookupError(f"item {item_id!r} is not waiting for a label (labelled already, or unknown)")
+            classes = self._classes(waiting.msg)
+            if not classes:
+                raise ValueError("no classes are known for this item: the topology names none and the robot "
+                                 "sent no confidences to count them")
+            if isinstance(label, bool) or not isinstance(label, int) or not 0 <= label < len(classes):
+                raise ValueError(f"label must be a class index from 0 to {len(classes) - 1}, got {label!r}")
+            msg = waiting.msg
+            if waiting.stored_label is None:
+                stored_id, inserted = self._dataset.add(
+                    image=msg["image"], image_format=msg["format"], label=label, round_index=msg["round"],
+                    robot=msg["robot"], annotator=self._annotator, shape=tuple(msg["shape"]) or None)
+                if stored_id != item_id:  # offer() takes only items whose hash the stage checked
+                    raise RuntimeError(f"item {item_id} was stored as {stored_id}")
+                stored = Stored(msg, item_id, label, inserted, relabelled=False)
+            else:
+                self._dataset.relabel(item_id, label, annotator=self._annotator)
+                stored = Stored(msg, item_id, label, inserted=False, relabelled=True)
+            del self._waiting[item_id]
+            self._history.append((msg, label))
+            self._labelled += 1
+            self._stored.append(stored)
+            return stored
+
+    def undo(self) -> str:
+        """Puts the last labelled item back at the front of the queue; returns its id.
+        LookupError when there is nothing to undo."""
+        with self._lock:
+            if not self._history:
+                raise LookupError("nothing to undo")
+            msg, label = self._history.pop()
+            self._waiting[msg["item_id"]] = _Waiting(msg, stored_label=label)
+            self._waiting.move_to_end(msg["item_id"], last=False)
+            self._labelled -= 1
+            return msg["item_id"]
+
+    def image(self, item_id: str) -> tuple[bytes, str]:
+        """A waiting item's image and its content type; LookupError when it is not waiting."""
+        with self._lock:
+            waiting = self._waiting.get(item_id)
+            if waiting is None:
+                raise LookupError(f"item {item_id!r} is not waiting for a label")
+            msg = waiting.msg
+        if msg["format"] == "raw":  # browsers cannot show raw RGB
+            return encode_image(decode_image(msg["image"], "raw", tuple(msg["shape"])), "png"), "image/png"
+        return msg["image"], _CONTENT_TYPES[msg["format"]]
+
+    def take_stored(self) -> list[Stored]:
+        """The labels stored since the last call, oldest first (the stage acknowledges them)."""
+        with self._lock:
+            stored, self._stored = self._stored, []
+            return stored
+
+    def progress(self) -> dict:
+        with self._lock:
+            return self._progress()
+
+    def close(self) -> None:
+        with self._lock:
+            self._dataset.close()
+
+    def _progress(self) -> dict:
+        return {"labelled": self._labelled, "waiting": len(self._waiting)}
+
+    def _classes(self, msg: dict) -> tuple[str, ...]:
+        """The topology's class names, else numbers, as many as the robot gave confidences for."""
+        if self._class_names is not None:
+            return self._class_names
+        confidences = (msg.get("prediction") or {}).get("confidences")
+        return tuple(str(i) for i in range(len(confidences))) if isinstance(confidences, list) else ()
+
+
+def _item_view(waiting: _Waiting, classes: Sequence[str]) -> dict:
+    msg = waiting.msg
+    return {"id": msg["item_id"], "robot": msg["robot"], "sampler": msg["sampler"], "round": msg["round"],
+            "prediction": _prediction(msg.get("prediction"), classes), "stored_label": waiting.stored_label}
+
+
+def _prediction(prediction: object, classes: Sequence[str]) -> dict | None:
+    """The robot's guess as the page shows it; None when the item carries no usable one."""
+    if not isinstance(prediction, dict):
+        return None
+    label, confidences = prediction.get("label"), prediction.get("confidences")
+    if isinstance(label, bool) or not isinstance(label, int) or not 0 <= label < len(classes):
+        return None
+    confidence = None
+    if isinstance(confidences, list) and label < len(confidences) and isinstance(confidences[label], (int, float)):
+        confidence = float(confidences[label])
+    version = prediction.get("model_version")
+    return {"label": label, "name": classes[label], "confidence": confidence,
+            "model_version": version if isinstance(version, int) else None}
+
+
+class _ApiError(Exception):
+    def __init__(self, status: int, message: str):
+        super().__init__(message)
+        self.status = status
+
+
+class _Handler(BaseHTTPRequestHandler):
+    # set per server by WebServer
+    desk: LabelDesk
+    token: bytes
+    log: logging.Logger
+
+    server_version = "harvestnet-annotator"
+    sys_version = ""
+
+    def do_GET(self) -> None:
+        self._serve(self._get)
+
+    def do_POST(self) -> None:
+        self._serve(self._post)
+
+    def _serve(self, route) -> None:
+        url = urlsplit(self.path)
+        try:
+            self._check_token(url.query)
+            route(url.path)
+        except _ApiError as exc:
+            self._json(exc.status, {"error": str(exc)})
+        except Exception as exc:  # a bug must not take the server down; the person sees what failed
+            self.log.exception("web annotator: %s %s failed", self.command, url.path)
+            self._json(500, {"error": f"internal error: {exc}"})
+
+    def _check_token(self, query: str) -> None:
+        given = self.headers.get(TOKEN_HEADER) or next(iter(parse_qs(query).get("token", [])), "")
+        # compare_digest: the time taken does not tell how much of a guess was right
+        if not given or not hmac.compare_digest(given.encode(), self.token):
+            raise _ApiError(403, "missing or wrong token: open the URL the annotator wrote to its .url file")
+
+    def _get(self, path: str) -> None:
+        if path == "/":
+            self._send(200, PAGE, "text/html; charset=utf-8", {"Content-Security-Policy": _PAGE_CSP})
+        elif path == "/api/next":
+            self._json(200, self.desk.next())
+        elif path.startswith("/api/image/"):
+            try:
+                data, content_type = self.desk.image(path.removeprefix("/api/image/"))
+            except LookupError as exc:
+                raise _ApiError(404, str(exc)) from None
+            self._send(200, data, content_type)
+        else:
+            raise _ApiError(404, f"no such page: {path}")
+
+    def _post(self, path: str) -> None:
+        body = self._body()
+        if path == "/api/label":
+            try:
+                stored = self.desk.label(body.get("item_id"), body.get("label"))
+            except LookupError as exc:
+                raise _ApiError(404, str(exc)) from None
+            except ValueError as exc:
+                raise _ApiError(400, str(exc)) from None
+            self._json(200, {"item_id": stored.item_id, "label": stored.label, "relabelled": stored.relabelled,
+                             "progress": self.desk.progress()})
+        elif path == "/api/undo":
+            try:
+                item_id = self.desk.undo()
+            except LookupError as exc:
+                raise _ApiError(409, str(exc)) from None
+            self._json(200, {"item_id": item_id, "progress": self.desk.progress()})
+        else:
+            raise _ApiError(404, f"no such endpoint: POST {path}")
+
+    def _body(self) -> dict:
+        try:
+            length = int(self.headers.get("Content-Length", "0"))
+        except ValueError:
+            raise _ApiError(400, "Content-Length is not a number") from None
+        if not 0 <= length <= MAX_BODY:
+            raise _ApiError(413, f"a request body may hold at most {MAX_BODY} bytes")
+        raw = self.rfile.read(length) if length else b"{}"
+        try:
+            body = json.loads(raw)
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise _ApiError(400, f"the body is not JSON: {exc}") from None
+        if not isinstance(body, dict):
+            raise _ApiError(400, "the body must be a JSON object")
+        return body
+
+    def _json(self, status: int, payload: dict) -> None:
+        self._send(status, json.dumps(payload).encode(), "application/json")
+
+    def _send(self, status: int, data: bytes, content_type: str, headers: dict | None = None) -> None:
+        self.send_response(status)
+        for name, value in {"Content-Type": content_type, "Content-Length": str(len(data)),
+                            "Cache-Control": "no-store", "X-Content-Type-Options": "nosniff",
+                            "Referrer-Policy": "no-referrer", "X-Frame-Options": "DENY", **(headers or {})}.items():
+            self.send_header(name, value)
+        self.end_headers()
+        self.wfile.write(data)
+
+    def log_message(self, fmt: str, *args) -> None:
+        # the default writes every request to stderr, query string (the token) included
+        self.log.debug("web annotator: %s %s", self.command, urlsplit(self.path).path)
+
+
+class _Server6(ThreadingHTTPServer):
+    address_family = socket.AF_INET6
+
+
+class WebServer:
+    """Serves a LabelDesk's page on host:port (port 0: a free one) from a daemon thread."""
+
+    def __init__(self, desk: LabelDesk, *, host: str, port: int, token: str, log: logging.Logger):
+        handler = type("Handler", (_Handler,), {"desk": desk, "token": token.encode(), "log": log})
+        self._httpd = (_Server6 if ":" in host else ThreadingHTTPServer)((host, port), handler)
+        self._token = token
+        self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.2},
+                                        name="web-annotator", daemon=True)
+
+    @property
+    def port(self) -> int:
+        return self._httpd.server_address[1]
+
+    @property
+    def url(self) -> str:
+        host = self._httpd.server_address[0]
+        if host in ("0.0.0.0", "::"):  # bound to every interface: this machine reaches it on loopback
+            host = "127.0.0.1" if host == "0.0.0.0" else "::1"
+        if ":" in host:
+            host = f"[{host}]"
+        return f"http://{host}:{self.port}/?token={quote(self._token, safe='')}"
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def close(self) -> None:
+        if self._thread.is_alive():
+            self._httpd.shutdown()
+            self._thread.join()
+        self._httpd.server_close()
+
+
+_PAGE_CSP = ("default-src 'none'; img-src 'self'; style-src 'unsafe-inline'; script-src 'unsafe-inline'; "
+             "connect-src 'self'; base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
+
+PAGE = b"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>HarvestNet annotator</title>
+<link rel="icon" href="data:,">
+<meta name="viewport" content="width=device-width, initial-scale=1">
+<style>
+ [hidden] { display: none !important; }
+ body { font: 16px system-ui, sans-serif; margin: 0; background: #1d1f21; color: #e8e8e8; }
+ header { display: flex; justify-content: space-between; padding: .6em 1em; background: #2a2d30; }
+ main { display: flex; flex-direction: column; align-items: center; gap: .8em; padding: 1em; }
+ #image { width: min(62vh, 90vw); height: min(62vh, 90vw); object-fit: contain; image-rendering: pixelated;
+          background: #000; border: 1px solid #444; }
+ #empty { height: min(62vh, 90vw); display: flex; align-items: center; color: #aaa; }
+ #prediction { font-size: 1.2em; } #prediction b { color: #ffd479; }
+ #meta, #status { color: #aaa; font-size: .9em; min-height: 1.2em; } #status.error { color: #ff8080; }
+ #classes { display: flex; flex-wrap: wrap; justify-content: center; gap: .5em; max-width: 60em; }
+ button { font: inherit; padding: .5em .9em; border-radius: .4em; border: 1px solid #555; background: #33373b;
+          color: inherit; cursor: pointer; } button:hover:enabled { background: #45494e; }
+ button.predicted { border-color: #ffd479; } button:disabled { opacity: .4; cursor: default; }
+ kbd { font: .8em monospace; padding: .1em .35em; border: 1px solid #777; border-radius: .25em; margin-right: .3em; }
+</style></head>
+<body>
+<header><span>HarvestNet annotator</span><span id="progress">&hellip;</span></header>
+<main>
+ <img id="image" alt="the item to label" hidden>
+ <div id="empty">Loading&hellip;</div>
+ <div id="prediction"></div>
+ <div id="meta"></div>
+ <div id="classes"></div>
+ <button id="undo" disabled><kbd>u</kbd>Undo last label</button>
+ <div id="status"></div>
+</main>
+<script>
+"use strict";
+const token = new URLSearchParams(location.search).get("token") || "";
+const $ = (id) => document.getElementById(id);
+let current = null, busy = false, keys = {}, classesShown = "";
+
+async function api(method, path, body) {
+  const response = await fetch(path, {method, headers: {"X-Harvestnet-Token": token, "Content-Type": "application/json"},
+                                      body: body === undefined ? undefined : JSON.stringify(body)});
+  const data = await response.json();
+  if (!response.ok) throw new Error(data.error || ("HTTP " + response.status));
+  return data;
+}
+
+function status(text, isError) { $("status").textContent = text; $("status").className = isError ? "error" : ""; }
+
+function showClasses(classes, predicted) {
+  const signature = JSON.stringify(classes);
+  if (signature !== classesShown) {
+    classesShown = signature; keys = {};
+    const box = $("classes"); box.replaceChildren();
+    for (const c of classes) {
+      const button = document.createElement("button");
+      button.dataset.label = c.label;
+      if (c.key) { const k = document.createElement("kbd"); k.textContent = c.key; button.append(k); keys[c.key] = c.label; }
+      button.append(c.name);
+      button.addEventListener("click", () => label(c.label));
+      box.append(button);
+    }
+  }
+  for (const button of $("classes").children) {
+    button.disabled = !current;
+    button.classList.toggle("predicted", predicted !== null && Number(button.dataset.label) === predicted);
+  }
+}
+
+function show(view) {
+  const p = view.progress;
+  $("progress").textContent = p.labelled + " labelled / " + p.waiting + " waiting";
+  $("undo").disabled = !view.can_undo;
+  const item = view.item;
+  const changed = (item && item.id) !== (current && current.id) || (item && current && item.stored_label !== current.stored_label);
+  current = item;
+  if (changed) {
+    $("image").hidden = !item; $("empty").hidden = !!item;
+    $("empty").textContent = "Nothing waiting: new uploads appear here by themselves.";
+    if (item) $("image").src = "/api/image/" + encodeURIComponent(item.id) + "?token=" + encodeURIComponent(token);
+    const pred = item && item.prediction;
+    $("prediction").replaceChildren();
+    if (pred) {
+      const name = document.createElement("b"); name.textContent = pred.name;
+      $("prediction").append("Robot says ", name,
+        pred.confidence === null ? "" : " (" + (100 * pred.confidence).toFixed(1) + " % confident)");
+    } else if (item) {
+      $("prediction").textContent = "No prediction came with this item";
+    }
+    let meta = item ? "round " + item.round + " \\u00b7 " + item.robot + "/" + item.sampler : "";
+    if (item && pred && pred.model_version !== null) meta += " \\u00b7 model v" + pred.model_version;
+    if (item && item.stored_label !== null) {
+      const before = view.classes[item.stored_label];
+      meta += " \\u00b7 undone: you had labelled it " + (before ? before.name : item.stored_label) + "; your next label replaces that";
+    }
+    $("meta").textContent = meta;
+  }
+  showClasses(view.classes, item && item.prediction ? item.prediction.label : null);
+}
+
+async function act(work) {
+  if (busy) return;  // one action at a time: a label always belongs to the image on screen
+  busy = true;
+  try {
+    const text = await work();
+    if (text !== undefined) status(text, false);  // a plain refresh leaves the last message standing
+    show(await api("GET", "/api/next"));
+  }
+  catch (error) { status(error.message, true); }
+  finally { busy = false; }
+}
+
+function label(index) {
+  if (!current) return;
+  const item = current;
+  act(async () => { await api("POST", "/api/label", {item_id: item.id, label: index}); return ""; });
+}
+
+function undo() { act(async () => { await api("POST", "/api/undo", {}); return "Undone: label it again"; }); }
+
+$("undo").addEventListener("click", undo);
+document.addEventListener("keydown", (event) => {
+  if (event.ctrlKey || event.metaKey || event.altKey) return;
+  if (event.key === "u" || event.key === "U" || event.key === "Backspace") { event.preventDefault(); undo(); }
+  else if (event.key in keys) { event.preventDefault(); label(keys[event.key]); }
+});
+// New uploads and other tabs' labels show up without a reload.
+setInterval(() => { if (!busy) act(async () => undefined); }, 1500);
+act(async () => undefined);
+</script>
+</body></html>
+"""

@@ -1,0 +1,348 @@
+"""The annotator's web mode: the desk and its server over real HTTP, the page in a real headless
+Chromium, and the mode through the launcher until a round is labelled by "a person"."""
+import json
+import logging
+import os
+import stat
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from conftest import ROOT, wait_for
+from harvestnet import scenario, topology
+from harvestnet.images import decode_image, encode_image
+from harvestnet.stages.annotator import Params, class_names
+from harvestnet.stages.web_annotation import TOKEN_HEADER, LabelDesk, Offered, WebServer
+from harvestnet.storage import layout
+from harvestnet.storage.dataset import Dataset, content_hash
+
+TOKEN = "test-token-0123456789"
+CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
+
+
+def item_msg(seed: int, *, round_index: int = 0, predicted: int = 3, fmt: str = "png") -> dict:
+    """An Item message as the uploader sends it, with the prediction the cache kept."""
+    rgb = np.random.default_rng(seed).integers(0, 256, size=(32, 32, 3), dtype=np.uint8)
+    image = encode_image(rgb, fmt)
+    confidences = [0.1, 0.1, 0.1, 0.1]
+    confidences[predicted] = 0.7
+    return {"robot": "local", "sampler": "sampler", "round": round_index, "item_id": content_hash(image),
+            "image": image, "format": fmt, "shape": list(rgb.shape), "truth": None,
+            "prediction": {"label": predicted, "confidences": confidences, "model_version": 2}}
+
+
+@pytest.fixture
+def desk(tmp_path):
+    desk = LabelDesk(Dataset(tmp_path / "dataset.sqlite", any_thread=True), scenario.CLASSES)
+    yield desk
+    desk.close()
+
+
+@pytest.fixture
+def server(desk):
+    web = WebServer(desk, host="127.0.0.1", port=0, token=TOKEN, log=logging.getLogger("test"))
+    web.start()
+    yield web
+    web.close()
+
+
+def call(base: str, method: str, path: str, body=None, *, token: str | None = TOKEN, raw: bytes | None = None):
+    """(status, decoded JSON or raw bytes) of one request; the token travels as the header."""
+    data = raw if raw is not None else (None if body is None else json.dumps(body).encode())
+    request = urllib.request.Request(base + path, data=data, method=method)
+    if token is not None:
+        request.add_header(TOKEN_HEADER, token)
+    try:
+        with urllib.request.urlopen(request, timeout=10) as response:
+            status, content, kind = response.status, response.read(), response.headers["Content-Type"]
+    except urllib.error.HTTPError as exc:
+        status, content, kind = exc.code, exc.read(), exc.headers["Content-Type"]
+    return status, json.loads(content) if kind == "application/json" else content
+
+
+def base_of(server: WebServer) -> str:
+    return f"http://127.0.0.1:{server.port}"
+
+
+def stored(path, item_id):
+    db = Dataset(path)
+    try:
+        row = db._conn.execute("SELECT label, annotator, round FROM items WHERE id = ?", (item_id,)).fetchone()
+        return row, db.version(), db.count()
+    finally:
+        db.close()
+
+
+# ---- the desk and its server over real HTTP ----
+
+def test_every_request_needs_the_token(server, desk):
+    desk.offer(item_msg(0))
+    base = base_of(server)
+    for method, path, body in (("GET", "/", None), ("GET", "/api/next", None),
+                               ("GET", f"/api/image/{item_msg(0)['item_id']}", None),
+                               ("POST", "/api/label", {"item_id": item_msg(0)["item_id"], "label": 1}),
+                               ("POST", "/api/undo", {})):
+        for token in (None, "", "test-token-0123456788", TOKEN + "x"):
+            status, payload = call(base, method, path, body, token=token)
+            assert status == 403, (method, path, token)
+            assert "token" in payload["error"]
+    assert desk.progress() == {"labelled": 0, "waiting": 1}, "no refused request changed anything"
+    # the token as the query parameter (how the page itself is opened), or as the header
+    status, page = call(base, "GET", f"/?token={TOKEN}", token=None)
+    assert status == 200 and b"HarvestNet annotator" in page
+    assert call(base, "GET", "/api/next")[0] == 200
+    assert call(base, "GET", "/api/next?token=wrong-token-0123456789", token=None)[0] == 403
+
+
+def test_a_label_is_stored_as_it_is_given_and_handed_to_the_stage(server, desk, tmp_path):
+    first, second = item_msg(0, predicted=3), item_msg(1, predicted=0, round_index=1)
+    assert [desk.offer(m) for m in (first, second, first)] == [Offered.QUEUED, Offered.QUEUED,
+                                                                 Offered.ALREADY_WAITING]
+    base = base_of(server)
+    status, view = call(base, "GET", "/api/next")
+    assert status == 200
+    assert view["item"]["id"] == first["item_id"] and view["item"]["stored_label"] is None
+    assert view["item"]["prediction"] == {"label": 3, "name": "road_work", "confidence": pytest.approx(0.7),
+                                          "model_version": 2}
+    assert [(c["name"], c["key"]) for c in view["classes"]] == [("road", "1"), ("vehicle", "2"),
+                                                                 ("pedestrian", "3"), ("road_work", "4")]
+    assert view["progress"] == {"labelled": 0, "waiting": 2} and not view["can_undo"]
+    status, image = call(base, "GET", f"/api/image/{first['item_id']}")
+    assert status == 200 and image == first["image"]
+
+    status, answer = call(base, "POST", "/api/label", {"item_id": first["item_id"], "label": 1})
+    assert status == 200 and answer["progress"] == {"labelled": 1, "waiting": 1}
+    (label, annotator, round_index), _, _ = stored(tmp_path / "dataset.sqlite", first["item_id"])
+    assert (label, annotator, round_index) == (1, "web", 0), "in the dataset before the answer came"
+    assert call(base, "GET", "/api/next")[1]["item"]["id"] == second["item_id"]
+    taken = desk.take_stored()
+    assert [(s.item_id, s.label, s.inserted, s.relabelled) for s in taken] == [(first["item_id"], 1, True, False)]
+    assert desk.take_stored() == []
+    # a resend of what is stored now is acknowledged as a duplicate, never queued again
+    assert desk.offer(first) is Offered.ALREADY_STORED
+
+
+def test_undo_puts_the_item_back_first_and_its_next_label_replaces_the_stored_one(server, desk, tmp_path):
+    first, second = item_msg(0), item_msg(1)
+    desk.offer(first), desk.offer(second)
+    base = base_of(server)
+    assert call(base, "POST", "/api/label", {"item_id": first["item_id"], "label": 1})[0] == 200
+    _, version, size = stored(tmp_path / "dataset.sqlite", first["item_id"])
+
+    status, answer = call(base, "POST", "/api/undo", {})
+    assert status == 200 and answer["item_id"] == first["item_id"]
+    view = call(base, "GET", "/api/next")[1]
+    assert view["item"]["id"] == first["item_id"] and view["item"]["stored_label"] == 1
+    assert view["progress"] == {"labelled": 0, "waiting": 2}
+
+    assert call(base, "POST", "/api/label", {"item_id": first["item_id"], "label": 3})[0] == 200
+    (label, annotator, _), new_version, new_size = stored(tmp_path / "dataset.sqlite", first["item_id"])
+    assert (label, new_size) == (3, size), "replaced, not added"
+    assert new_version > version, "the trainer must see the dataset changed"
+    assert [(s.label, s.relabelled) for s in desk.take_stored()] == [(1, False), (3, True)]
+    assert call(base, "POST", "/api/undo", {})[0] == 200  # undo goes back more than one label too
+
+
+def test_bad_requests_get_a_clear_4xx_and_the_server_goes_on(server, desk):
+    msg = item_msg(0)
+    desk.offer(msg)
+    base = base_of(server)
+    cases = [
+        ("POST", "/api/label", {"item_id": msg["item_id"], "label": 4}, 400, "class index from 0 to 3"),
+        ("POST", "/api/label", {"item_id": msg["item_id"], "label": "road"}, 400, "class index"),
+        ("POST", "/api/label", {"item_id": msg["item_id"], "label": True}, 400, "class index"),
+        ("POST", "/api/label", {"item_id": msg["item_id"]}, 400, "class index"),
+        ("POST", "/api/label", {"item_id": "f" * 64, "label": 0}, 404, "not waiting"),
+        ("POST", "/api/label", [msg["item_id"], 0], 400, "JSON object"),
+        ("POST", "/api/undo", {}, 409, "nothing to undo"),
+        ("GET", "/api/image/nope", None, 404, "not waiting"),
+        ("GET", "/api/other", None, 404, "no such page"),
+        ("POST", "/api/next", {}, 404, "no such endpoint"),
+    ]
+    for method, path, body, expected, message in cases:
+        status, payload = call(base, method, path, body)
+        assert (status, message in payload["error"]) == (expected, True), (path, body, payload)
+    status, payload = call(base, "POST", "/api/label", raw=b"{not json")
+    assert status == 400 and "not JSON" in payload["error"]
+    assert desk.progress() == {"labelled": 0, "waiting": 1}
+    assert call(base, "POST", "/api/label", {"item_id": msg["item_id"], "label": 0})[0] == 200
+
+
+def test_raw_images_are_served_as_png(server, desk):
+    msg = item_msg(5, fmt="raw")
+    desk.offer(msg)
+    status, png = call(base_of(server), "GET", f"/api/image/{msg['item_id']}")
+    assert status == 200
+    assert np.array_equal(decode_image(png, "png"), decode_image(msg["image"], "raw", tuple(msg["shape"])))
+
+
+def test_without_class_names_the_classes_are_numbers(tmp_path):
+    desk = LabelDesk(Dataset(tmp_path / "dataset.sqlite", any_thread=True), None)
+    desk.offer(item_msg(0, predicted=2))
+    view = desk.next()
+    assert [c["name"] for c in view["classes"]] == ["0", "1", "2", "3"]
+    assert view["item"]["prediction"]["name"] == "2"
+    desk.close()
+
+
+def test_relabel_grows_the_version_even_for_the_newest_item(tmp_path):
+    db = Dataset(tmp_path / "dataset.sqlite")
+    ids = [db.add(image=item_msg(i)["image"], image_format="png", label=0, round_index=0, robot="r",
+                  annotator="web")[0] for i in range(3)]
+    version = db.version()
+    assert db.relabel(ids[-1], 2, annotator="web") is True  # the newest row: delete + insert would reuse its seq
+    assert db.version() == version + 1 and db.count() == 3
+    assert db.labels(ids) == {ids[0]: 0, ids[1]: 0, ids[2]: 2}
+    assert db.relabel(ids[0], 0, annotator="web") is False and db.version() == version + 1
+    with pytest.raises(KeyError, match="no item"):
+        db.relabel("0" * 64, 1, annotator="web")
+    db.add_test_set(np.zeros((1, 4, 4, 3), np.uint8), np.array([1]))
+    test_id = db._conn.execute("SELECT id FROM items WHERE split = 'test'").fetchone()[0]
+    with pytest.raises(ValueError, match="test set"):
+        db.relabel(test_id, 0, annotator="web")
+    db.close()
+
+
+def test_web_params_are_checked():
+    assert Params(mode="web").host == "127.0.0.1"
+    with pytest.raises(ValidationError, match="at least 16 characters"):
+        Params(mode="web", token="short")
+    with pytest.raises(ValidationError, match="at least 16 characters"):
+        Params(mode="web", token="has spaces in it, see")
+    with pytest.raises(ValidationError, match="only mode: web serves a page"):
+        Params(mode="ground_truth", port=8080)
+
+
+def test_class_names_come_from_the_topology():
+    assert class_names(topology.load(ROOT / "topology.yaml")) == scenario.CLASSES
+
+
+# ---- the page in a real headless browser ----
+
+@pytest.fixture
+def browser(tmp_path):
+    if not (os.access(CHROMIUM, os.X_OK) and os.access(CHROMEDRIVER, os.X_OK)):
+        pytest.skip(f"needs Debian's chromium and chromium-driver ({CHROMIUM}, {CHROMEDRIVER}); .ci/run installs them")
+    webdriver = pytest.importorskip("selenium.webdriver", reason="needs selenium (the test extra)")
+    from selenium.webdriver.chrome.service import Service
+
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                f"--user-data-dir={tmp_path / 'chromium-profile'}", "--window-size=1000,900"):
+        options.add_argument(arg)
+    driver = webdriver.Chrome(options=options, service=Service(CHROMEDRIVER))
+    yield driver
+    driver.quit()
+
+
+def test_a_person_labels_in_the_browser_with_keys_clicks_and_undo(server, desk, browser, tmp_path):
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    items = [item_msg(0, predicted=3), item_msg(1, predicted=1), item_msg(2, predicted=0)]
+    for msg in items:
+        desk.offer(msg)
+    wait = WebDriverWait(browser, 15)
+    browser.get(server.url)
+    image_loaded = "const i = document.getElementById('image'); return !i.hidden && i.complete && i.naturalWidth"
+    wait.until(lambda d: d.execute_script(image_loaded) == 32)
+    assert items[0]["item_id"] in browser.find_element(By.ID, "image").get_attribute("src")
+    assert browser.find_element(By.ID, "image").value_of_css_property("image-rendering") == "pixelated"
+    assert browser.find_element(By.ID, "prediction").text == "Robot says road_work (70.0 % confident)"
+    assert browser.find_element(By.ID, "progress").text == "0 labelled / 3 waiting"
+    buttons = browser.find_elements(By.CSS_SELECTOR, "#classes button")
+    # each button shows its shortcut key, then the class name
+    assert [(b.find_element(By.TAG_NAME, "kbd").text, b.text) for b in buttons] == [
+        ("1", "1road"), ("2", "2vehicle"), ("3", "3pedestrian"), ("4", "4road_work")]
+    body = browser.find_element(By.TAG_NAME, "body")
+    db_path = tmp_path / "dataset.sqlite"
+
+    def label_of(msg):
+        row = stored(db_path, msg["item_id"])[0]
+        return None if row is None else row[0]
+
+    def showing(msg):
+        return lambda d: msg["item_id"] in d.find_element(By.ID, "image").get_attribute("src")
+
+    body.send_keys("2")  # the keyboard shortcut of "vehicle"
+    wait.until(showing(items[1]))
+    assert label_of(items[0]) == 1
+    assert browser.find_element(By.ID, "prediction").text == "Robot says vehicle (70.0 % confident)"
+
+    buttons[3].click()  # road_work, with the mouse
+    wait.until(showing(items[2]))
+    assert label_of(items[1]) == 3
+    wait.until(lambda d: d.find_element(By.ID, "progress").text == "2 labelled / 1 waiting")
+
+    body.send_keys("u")  # undo: the last labelled item comes back, with what it was labelled
+    wait.until(showing(items[1]))
+    assert "you had labelled it road_work" in browser.find_element(By.ID, "meta").text
+    assert browser.find_element(By.ID, "progress").text == "1 labelled / 2 waiting"
+    body.send_keys("1")  # relabelled: road
+    wait.until(showing(items[2]))
+    assert label_of(items[1]) == 0
+
+    body.send_keys("3")
+    wait.until(lambda d: d.find_element(By.ID, "empty").is_displayed())
+    assert "Nothing waiting" in browser.find_element(By.ID, "empty").text
+    assert browser.find_element(By.ID, "progress").text == "3 labelled / 0 waiting"
+    assert [label_of(m) for m in items] == [1, 0, 2]
+    assert stored(db_path, items[0]["item_id"])[2] == 3, "three items, relabelled in place"
+
+
+# ---- the mode through the launcher ----
+
+@pytest.mark.integration
+def test_web_mode_labels_a_round_through_the_pipeline(tmp_path, router_endpoint):
+    run_root = tmp_path / "run"
+    overrides = [f"storage.root={run_root}", f"zenoh.router.listen=[{router_endpoint}]", "rounds.count=1",
+                 "rounds.frames_per_round=200", "stages.sampler.params.policy=random",
+                 "stages.sampler.params.cache_size=4", "stages.trainer.params.epochs_bootstrap=2",
+                 "stages.trainer.params.epochs=1", "stages.trainer.params.bootstrap_per_class=30",
+                 "stages.trainer.params.test_per_class=20", "stages.annotator.params.mode=web",
+                 f"stages.annotator.params.token={TOKEN}"]
+    launcher = subprocess.Popen([sys.executable, "-m", "harvestnet.tools.launch", "topology.yaml",
+                                 *sum((["--set", o] for o in overrides), [])],
+                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    url_file = run_root / "cloud" / "annotator.url"
+    labelled = []
+    try:
+        assert wait_for(url_file.exists, timeout=60), "the annotator wrote no URL file"
+        assert stat.S_IMODE(url_file.stat().st_mode) == 0o600
+        url = url_file.read_text().strip()
+        assert url.startswith("http://127.0.0.1:") and url.endswith(f"/?token={TOKEN}")
+        base = url.split("/?")[0]
+        deadline = time.monotonic() + 150
+        while launcher.poll() is None and time.monotonic() < deadline:
+            try:
+                view = call(base, "GET", "/api/next")[1]
+            except OSError:  # the pipeline is done and the annotator has stopped serving
+                break
+            if view["item"] is None:
+                time.sleep(0.2)
+                continue
+            guess = view["item"]["prediction"]["label"]  # the robot's guess, taken as the person's label
+            assert call(base, "POST", "/api/label", {"item_id": view["item"]["id"], "label": guess})[0] == 200
+            labelled.append((view["item"]["id"], guess))
+        out = launcher.communicate(timeout=60)[0]
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.communicate()
+    assert launcher.returncode == 0, out[-4000:]
+    assert len(labelled) == 4, out[-4000:]
+    assert "round 0 from local/sampler labelled: 4 items" in out
+    assert not url_file.exists(), "the URL is removed once the page is gone"
+    db = Dataset(layout.dataset_path(run_root))
+    rows = db._conn.execute("SELECT id, label, annotator FROM items WHERE round >= 0").fetchall()
+    db.close()
+    assert sorted(rows) == sorted((item_id, label, "web") for item_id, label in labelled)
+    assert (layout.cache_dir(run_root, "local") / "sampler" / "round-00000.mcap.uploaded").exists()
