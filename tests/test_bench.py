@@ -128,3 +128,12 @@ def test_a_small_bench_runs_every_arm_through_the_pipeline_and_resumes(tmp_path)
     again = subprocess.run(args, capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert again.returncode == 0, again.stderr
     assert again.stdout.count("kept from an earlier run") == 2
+
+
+def test_runs_are_reused_only_under_the_spec_that_made_them(tmp_path):
+    from harvestnet.tools.bench import keep_only_runs_of
+
+    keep_only_runs_of(tmp_path, bench_spec.BenchSpec(seeds=[0], cache_size=10))
+    keep_only_runs_of(tmp_path, bench_spec.BenchSpec(seeds=[0, 1], arms=["oracle"], cache_size=10))  # more seeds: fine
+    with pytest.raises(ValueError, match="holds runs of another spec .it differs in cache_size, rounds."):
+        keep_only_runs_of(tmp_path, bench_spec.BenchSpec(seeds=[0], cache_size=20, rounds=2))

@@ -37,6 +37,7 @@ from harvestnet.storage.models import ModelRegistry
 from harvestnet.tools import bench_report, bench_spec
 
 BOOTSTRAP_POLL_S = 0.5
+PORT_ATTEMPTS = 3
 
 
 def say(line: str) -> None:
@@ -119,24 +120,30 @@ class Bench:
 
     # ---- one arm ----
     def _run_arm(self, seed: int, arm: str, folder: Path, f0: Path) -> dict:
-        shutil.rmtree(folder, ignore_errors=True)
-        path = self._topology(seed, arm, folder)
-        topo = topology.load(path)
-        storage = topo.storage_root
-        _copy_cloud(f0, storage)
-        tap = Tap(topo, self.targets)
-        started = time.monotonic()
-        with open(folder / "launch.log", "w") as log:
-            proc = subprocess.Popen([sys.executable, "-m", "harvestnet.tools.launch", str(path)], stdout=log,
-                                    stderr=subprocess.STDOUT)
-            tap.start(lambda line: say(f"seed {seed} {arm}: {line}"))
-            try:
-                code = proc.wait(timeout=self.spec.rounds * self.spec.deadline_s + 600)
-            finally:
-                if proc.poll() is None:
-                    proc.terminate()
-                    proc.wait(timeout=60)
-                tap.stop()
+        for attempt in range(1, PORT_ATTEMPTS + 1):
+            shutil.rmtree(folder, ignore_errors=True)
+            path = self._topology(seed, arm, folder)
+            topo = topology.load(path)
+            storage = topo.storage_root
+            _copy_cloud(f0, storage)
+            tap = Tap(topo, self.targets)
+            started = time.monotonic()
+            with open(folder / "launch.log", "w") as log:
+                proc = subprocess.Popen([sys.executable, "-m", "harvestnet.tools.launch", str(path)], stdout=log,
+                                        stderr=subprocess.STDOUT)
+                tap.start(lambda line: say(f"seed {seed} {arm}: {line}"))
+                try:
+                    code = proc.wait(timeout=self.spec.rounds * self.spec.deadline_s + 600)
+                finally:
+                    if proc.poll() is None:
+                        proc.terminate()
+                        proc.wait(timeout=60)
+                    tap.stop()
+            # the free port we picked was taken before the router bound it (a busy machine): another one
+            if code != 0 and "the port is taken" in (folder / "launch.log").read_text() and attempt < PORT_ATTEMPTS:
+                say(f"seed {seed} {arm}: the router's port was taken meanwhile; again on another")
+                continue
+            break
         if code != 0 or not (storage / "report.json").exists():
             raise RuntimeError(f"seed {seed} {arm}: the pipeline exited with {code}; see {folder / 'launch.log'}")
         result = collect(storage, tap, self.targets)
@@ -271,6 +278,22 @@ def collect(storage: Path, tap: Tap, targets: list[int]) -> dict:
     return {"metrics": metrics, "rounds": rounds, "tap_malformed": tap.malformed}
 
 
+def keep_only_runs_of(out: Path, spec: bench_spec.BenchSpec) -> None:
+    """Finished runs are reused only under the spec that made them: any change but the seeds and
+    arms asked for would mix two experiments in one table."""
+    out.mkdir(parents=True, exist_ok=True)
+    saved = out / "spec.json"
+    mine = json.loads(spec.model_dump_json())
+    if saved.exists():
+        theirs = json.loads(saved.read_text())
+        changed = sorted(k for k in mine.keys() | theirs.keys()
+                         if k not in ("seeds", "arms") and mine.get(k) != theirs.get(k))
+        if changed:
+            raise ValueError(f"{out} holds runs of another spec (it differs in {', '.join(changed)}); "
+                             "give another --out, or delete the folder")
+    saved.write_text(json.dumps(mine, indent=2))
+
+
 def overrides_from(args) -> list[str]:
     """The common fields' flags, as --set assignments on the spec."""
     sets = []
@@ -306,8 +329,11 @@ def main(argv: list[str] | None = None) -> int:
     except (topology.TopologyError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    bench.out.mkdir(parents=True, exist_ok=True)
-    (bench.out / "spec.json").write_text(spec.model_dump_json(indent=2))
+    try:
+        keep_only_runs_of(bench.out, spec)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     say(f"{spec.name}: {len(spec.seeds)} seed(s) x {len(spec.arms)} arms ({', '.join(spec.arms)}), "
         f"{spec.rounds} rounds of {spec.frames_per_round} frames, N_cache {spec.cache_size}; output in {bench.out}")
     started = time.monotonic()

@@ -12,7 +12,9 @@ from pathlib import Path
 import numpy as np
 
 SCORES = (("target_f1", "target F1"), ("balanced_accuracy", "balanced accuracy (target vs rest)"),
-          ("target_recall", "target recall"), ("accuracy", "accuracy (all classes)"))
+          ("target_recall", "target recall"), ("accuracy", "accuracy (all classes)"),
+          # the ROC AUC of conf[target] on the test set: how well the score separates targets, whatever θ
+          ("target_auc", "target AUC"))
 HEADLINE = "harvestnet"
 
 
@@ -25,7 +27,8 @@ def aggregate(spec, runs: dict[int, dict[str, dict]]) -> dict:
         rows = len(results[0]["metrics"])
         per_score = {}
         for key, _ in SCORES:
-            values = np.array([[r["metrics"][i][key] for i in range(rows)] for r in results], dtype=float)
+            # None (an AUC with one class in the test set) counts as missing
+            values = np.array([[_number(r["metrics"][i].get(key)) for i in range(rows)] for r in results], dtype=float)
             per_score[key] = {"mean": values.mean(0).tolist(), "sd": values.std(0).tolist(),
                               "per_seed": values.tolist()}
         cached = np.array([[rd["cached"] for rd in r["rounds"]] for r in results], dtype=float)
@@ -43,6 +46,10 @@ def aggregate(spec, runs: dict[int, dict[str, dict]]) -> dict:
         ratios = {other: final[HEADLINE] / f if f > 0 else None for other, f in final.items() if other != HEADLINE}
     everything = _mean_costs([runs[s][spec.arms[0]] for s in seeds], everything=True)
     return {"seeds": seeds, "arms": arms, "final_target_f1": final, "ratios": ratios, "everything": everything}
+
+
+def _number(value) -> float:
+    return float("nan") if value is None else float(value)
 
 
 def _mean_costs(results: list[dict], everything: bool = False) -> dict:
@@ -118,7 +125,7 @@ def plots(out: Path, spec, agg: dict, runs: dict) -> list[Path]:
     import matplotlib.pyplot as plt
 
     written = []
-    for key, title in SCORES[:1] + SCORES[3:]:
+    for key, title in SCORES[:1] + SCORES[3:4]:
         fig, ax = plt.subplots(figsize=(7, 4.2))
         for a in spec.arms:
             s = agg["arms"][a]["scores"][key]
