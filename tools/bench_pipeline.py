@@ -20,16 +20,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import shutil
-import signal
-import socket
 import subprocess
-import sys
 import tempfile
 import threading
 import time
-from importlib import metadata
 from pathlib import Path
 
 import msgpack
@@ -43,16 +38,10 @@ from harvestnet.bus.codec import decode
 from harvestnet.bus.session import open_router, open_session, subscribe
 from harvestnet.images import decode_image, encode_image
 from harvestnet.initial_data import builtin_scenario
+from harvestnet.tools.bench_common import (cpu_s, free_port, log_tails, machine_line, start_stage, stop_stages,
+                                           thread_cpu_s)
 
-ROOT = Path(__file__).resolve().parents[1]
 ROBOT = ["cache", "sampler", "inference", "source"]  # start order: consumers first
-TICKS = os.sysconf("SC_CLK_TCK")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def write_topology(folder: Path, port: int, frames: int, rounds: int, threads: int, batch_max: int,
@@ -89,32 +78,6 @@ def write_topology(folder: Path, port: int, frames: int, rounds: int, threads: i
     path = folder / "robot.yaml"
     path.write_text(yaml.safe_dump(topo, sort_keys=False))
     return path
-
-
-def cpu_s(pid: int | str = "self") -> float:
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / TICKS  # utime, stime
-
-
-def thread_cpu_s(pid: int) -> dict[str, float]:
-    """CPU seconds per thread name (/proc/<pid>/task/*/comm): the Python main thread vs Zenoh's runtime."""
-    out: dict[str, float] = {}
-    try:
-        tasks = os.listdir(f"/proc/{pid}/task")
-    except FileNotFoundError:
-        return out
-    for tid in tasks:
-        try:
-            with open(f"/proc/{pid}/task/{tid}/comm") as f:
-                name = f.read().strip()
-            with open(f"/proc/{pid}/task/{tid}/stat") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-        except (FileNotFoundError, ProcessLookupError):
-            continue
-        group = "python main" if tid == str(pid) else name.rstrip("0123456789-_") or name
-        out[group] = out.get(group, 0.0) + (int(fields[11]) + int(fields[12])) / TICKS
-    return out
 
 
 # ---- the pipeline --------------------------------------------------------------------------------
@@ -162,18 +125,15 @@ def run_pipeline(topo_path: Path, warmup: int, timeout_s: float) -> dict:
                 end = time.monotonic() + timeout_s
                 while not all(beats.get(n, {}).get("state", "starting") not in ("starting",) for n in procs):
                     if time.monotonic() > end or any(p.poll() is not None for p in procs.values()):
-                        raise RuntimeError(f"stages did not come up: {_tails(logs)}")
+                        raise RuntimeError(f"stages did not come up: {log_tails(logs)}")
                     time.sleep(0.05)
                 time.sleep(0.5)
-            logs[name] = tempfile.TemporaryFile(mode="w+")
-            procs[name] = subprocess.Popen([sys.executable, "-m", "harvestnet.stages", str(topo_path), name],
-                                           cwd=ROOT, stdout=logs[name], stderr=subprocess.STDOUT,
-                                           start_new_session=True)
+            procs[name] = start_stage(topo_path, name, logs)
         started = time.monotonic()
         end = started + timeout_s
         while ("end" not in marks or len(state["closed"]) < topo.model.rounds.count) and time.monotonic() < end:
             if any(p.poll() is not None for p in procs.values()):
-                raise RuntimeError(f"a stage exited: {_tails(logs)}")
+                raise RuntimeError(f"a stage exited: {log_tails(logs)}")
             time.sleep(0.05)
         time.sleep(1.2)  # one more heartbeat with the final counters
         if "end" not in marks:
@@ -182,28 +142,12 @@ def run_pipeline(topo_path: Path, warmup: int, timeout_s: float) -> dict:
                   "rounds": dict(state["round_times"]), "decisions": state["decisions"],
                   "elapsed": time.monotonic() - started, "threads": threads}
     finally:
-        for name in reversed(ROBOT):  # source first, as the launcher stops them
-            p = procs.get(name)
-            if p is not None and p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        for p in procs.values():
-            try:
-                p.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_stages(procs, list(reversed(ROBOT)))  # source first, as the launcher stops them
         for s in subs:
             s.undeclare()
         session.close()
         router.close()
     return result
-
-
-def _tails(logs) -> str:
-    out = []
-    for name, f in logs.items():
-        f.seek(0)
-        out.append(f"--- {name}\n" + f.read()[-1500:])
-    return "\n".join(out)
 
 
 # ---- the model alone -----------------------------------------------------------------------------
@@ -275,10 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--shm", choices=["default", "on", "off"], default="default")
     ap.add_argument("--timeout", type=float, default=90.0)
     args = ap.parse_args(argv)
-    load = os.getloadavg()
-    print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cpus, load {load[0]:.1f}/{load[1]:.1f}, "
-          f"python {platform.python_version()}, torch {torch.__version__}, eclipse-zenoh "
-          f"{metadata.version('eclipse-zenoh')}, {args.threads} thread(s), small_cnn, 32x32 PNG frames; "
+    print(f"# {machine_line()}, {args.threads} thread(s), small_cnn, 32x32 PNG frames; "
           f"inference batch_max {args.batch_max}, batch_wait_ms {args.batch_wait_ms:g}; source window {args.window}; "
           f"shm {args.shm}")
     folder = Path(tempfile.mkdtemp(prefix="bench-pipeline-"))
