@@ -7,7 +7,7 @@ import msgpack
 
 from harvestnet.bus.schemas import ALL, Schema
 
-MAX_PAYLOAD = 64 * 1024 * 1024  # a model is the largest legitimate message
+MAX_PAYLOAD = max(s.max_bytes for s in ALL.values())  # the largest any schema accepts
 
 
 class MalformedMessage(ValueError):
@@ -26,8 +26,8 @@ def encode(schema: Schema, **fields: Any) -> bytes:
 
 
 def decode(payload: bytes, expected: Schema) -> dict[str, Any]:
-    if len(payload) > MAX_PAYLOAD:
-        raise MalformedMessage("oversized", f"{len(payload)} bytes > {MAX_PAYLOAD}")
+    if len(payload) > expected.max_bytes:  # checked first: parsing a huge payload is the cost to avoid
+        raise MalformedMessage("oversized", f"{len(payload)} bytes > {expected.max_bytes} for {expected.name}")
     try:
         msg = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated types on garbage

@@ -2,6 +2,7 @@
 
 A message is a msgpack map {"schema": name, "v": version, **fields}. Fields not listed are
 allowed (a newer minor writer may add some) and ignored; listed fields must be present and typed.
+Each schema has a size limit: a bigger payload is dropped unread (counted `malformed.<port>.oversized`).
 """
 from __future__ import annotations
 
@@ -15,15 +16,22 @@ class Schema:
     name: str
     version: int
     fields: dict[str, type | tuple[type, ...]]
+    max_bytes: int = 1 << 20  # larger payloads are refused before they are parsed
 
 
-def _s(name: str, **fields) -> Schema:
-    return Schema(f"harvestnet.{name}", 1, fields)
+def _s(name: str, max_bytes: int = 1 << 20, **fields) -> Schema:
+    return Schema(f"harvestnet.{name}", 1, fields, max_bytes)
+
+
+MiB = 1 << 20
+# Images are the big messages: a raw 4K RGB frame is 24.9 MiB. A model payload holds every
+# weight (ResNet-20: 1.1 MiB). A manifest lists up to ~60k item ids. Everything else is control.
+IMAGE_MAX, MODEL_MAX, LIST_MAX = 32 * MiB, 64 * MiB, 4 * MiB
 
 
 NUM = (int, float)
 
-FRAME = _s("Frame", robot=str, round=int, seq=int, frame_id=str, t_ns=int, image=bytes, format=str,
+FRAME = _s("Frame", IMAGE_MAX, robot=str, round=int, seq=int, frame_id=str, t_ns=int, image=bytes, format=str,
            shape=list, truth=(int, Optional))  # truth rides along for the oracle and annotator only
 ROUND = _s("RoundMarker", robot=str, round=int, event=str, frames=int, info=dict)  # event: start|end|done
 PREDICTION = _s("Prediction", robot=str, round=int, seq=int, frame_id=str, label=int,
@@ -34,17 +42,18 @@ DECISION = _s("Decision", robot=str, sampler=str, round=int, seq=int, frame_id=s
               evicts=(str, Optional))  # evicts: a frame cached earlier this round that this one displaces
 CACHE_CLOSED = _s("CacheClosed", robot=str, sampler=str, round=int, path=str, items=int, bytes=int,
                   targets=(int, Optional))
-MANIFEST = _s("CacheManifest", robot=str, sampler=str, round=int, item_ids=list)
-ITEM = _s("Item", robot=str, sampler=str, round=int, item_id=str, image=bytes, format=str, shape=list,
+MANIFEST = _s("CacheManifest", LIST_MAX, robot=str, sampler=str, round=int, item_ids=list)
+ITEM = _s("Item", IMAGE_MAX, robot=str, sampler=str, round=int, item_id=str, image=bytes, format=str, shape=list,
           truth=(int, Optional), prediction=dict)
 ACK = _s("Ack", robot=str, sampler=str, round=int, item_id=str, status=str)
 LABELLED = _s("Labelled", robot=str, sampler=str, round=int, items=int, new_items=int,
               targets=int, dataset_version=int, dataset_size=int)
-MODEL = _s("Model", version=int, through_round=int, arch=str, payload=bytes, dataset_version=int, metrics=dict)
+MODEL = _s("Model", MODEL_MAX, version=int, through_round=int, arch=str, payload=bytes, dataset_version=int,
+           metrics=dict)
 METRICS = _s("Metrics", model_version=int, through_round=int, dataset_version=int, values=dict)
 # score: "confidence" (θ on conf[target]) or "distance" (ρ on the median squared L2 distance from a
 # frame's embedding to the references: the target images' embeddings under model_version).
-PARAMS = _s("Params", version=int, through_round=int, model_version=int, targets=list, threshold=NUM,
+PARAMS = _s("Params", LIST_MAX, version=int, through_round=int, model_version=int, targets=list, threshold=NUM,
             method=str, fit=dict, score=str, references=(list, Optional))
 READY = _s("Ready", stage=str, through_round=int, version=int)  # a robot stage holds feedback for this round
 HEARTBEAT = _s("Heartbeat", stage=str, kind=str, host=str, pid=int, seq=int, uptime_s=NUM, state=str,

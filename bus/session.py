@@ -8,8 +8,10 @@
 from __future__ import annotations
 
 import json
+import re
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable, Literal
 
 import zenoh
@@ -27,10 +29,69 @@ class Port:
     required: bool = False  # an input the topology must connect
     many: bool = False  # an input that may list several sources
     ring: int = 64  # frames: how many the reader keeps before dropping the oldest
+    history: int = 1  # state: how many of the latest samples a late joiner (a restarted stage) gets
 
 
 class BusUnreachable(RuntimeError):
     pass
+
+
+class BusMisconfigured(BusUnreachable):
+    """A session's own configuration is wrong (a certificate file that is not there): retrying will not help."""
+
+
+# Raw config keys whose value is a file; a relative path is taken from the topology file's folder,
+# like every other path in the topology.
+FILE_KEYS = frozenset({"root_ca_certificate", "listen_private_key", "listen_certificate", "connect_private_key",
+                       "connect_certificate", "dictionary_file", "public_key_file", "private_key_file",
+                       "known_keys_file"})
+SECURE_PROTOCOLS = ("tls/", "quic/")
+
+
+@dataclass(frozen=True)
+class RawKey:
+    field: str  # where the topology set it: zenoh.config, zenoh.router.config or hosts.<name>.config
+    key: str  # a Zenoh config path, e.g. transport/link/tls/root_ca_certificate
+    value: object  # file paths made absolute
+
+
+def raw_keys(topo, host: str | None, *, router: bool = False) -> list[RawKey]:
+    """The raw Zenoh keys one session gets, in the order they apply: zenoh.config, then the router's
+    or the host's own config (a later key of the same path wins)."""
+    z = topo.model.zenoh
+    sections = [("zenoh.config", z.config)]
+    if router:
+        sections.append(("zenoh.router.config", z.router.config))
+    elif host:
+        sections.append((f"hosts.{host}.config", topo.model.hosts[host].config))
+    base = topo.path.parent
+    return [RawKey(field, key, _absolute_files(key, value, base)) for field, items in sections
+            for key, value in items.items()]
+
+
+def _absolute_files(key: str, value, base: Path):
+    if isinstance(value, dict):  # a key may also carry a whole sub-tree, e.g. transport/link/tls: {...}
+        return {k: _absolute_files(f"{key}/{k}", v, base) for k, v in value.items()}
+    if isinstance(value, str) and key.rstrip("/").rsplit("/", 1)[-1] in FILE_KEYS:
+        path = Path(value).expanduser()
+        return str(path if path.is_absolute() else base / path)
+    return value
+
+
+def _files(key: str, value) -> list[tuple[str, str]]:
+    if isinstance(value, dict):
+        return [f for k, v in value.items() for f in _files(f"{key}/{k}", v)]
+    return [(key, value)] if isinstance(value, str) and key.rsplit("/", 1)[-1] in FILE_KEYS else []
+
+
+def zenoh_reason(exc: Exception) -> str:
+    """Zenoh's message without the Rust source locations it appends (`... at /root/.cargo/...rs:86.`)."""
+    text = str(exc)
+    inner = re.search(r'msg: "(.*?)", location', text)  # a JSON5 error: the message alone
+    if inner:
+        return inner.group(1).replace('\\"', '"')
+    text = re.sub(r'^Str\("(.*)"\)', r"\1", re.sub(r"\s+at \S+\.rs:\d+\.?", "", text).strip())
+    return text or type(exc).__name__
 
 
 def zenoh_config(topo, host: str | None, *, router: bool = False) -> zenoh.Config:
@@ -50,41 +111,61 @@ def zenoh_config(topo, host: str | None, *, router: bool = False) -> zenoh.Confi
         listen = h.listen if h and h.listen else (["tcp/127.0.0.1:0"] if z.mode == "peer" else [])
         cfg.insert_json5("listen/endpoints", json.dumps(listen))
     cfg.insert_json5("connect/endpoints", json.dumps(connect))
-    for key, value in z.config.items():
-        cfg.insert_json5(key, json.dumps(value))
+    for raw in raw_keys(topo, host, router=router):
+        # Zenoh would only say "Unable to connect" for a missing certificate: say which one.
+        for key, path in _files(raw.key, raw.value):
+            if not Path(path).is_file():
+                raise BusMisconfigured(f"{raw.field}: {key}: no such file {path} (relative paths are taken from "
+                                       f"the topology file's folder)")
+        cfg.insert_json5(raw.key, json.dumps(raw.value))
     return cfg
 
 
 def open_session(topo, host: str | None, *, wait_s: float = 10.0) -> zenoh.Session:
     """Open a stage's session and check it reached a router: an unreachable bus fails loudly."""
-    cfg = zenoh_config(topo, host)
-    session = zenoh.open(cfg)
     deadline = time.monotonic() + wait_s
-    while not list(session.info.routers_zid()):
+    session = None
+    while True:
+        if session is None:
+            try:
+                session = zenoh.open(zenoh_config(topo, host))
+            except zenoh.ZError:
+                pass  # a client's open fails at once while no router answers (not up yet): try again
+        if session is not None and list(session.info.routers_zid()):
+            return session
         if time.monotonic() > deadline:
-            session.close()
-            z = topo.model.zenoh
-            where = z.router.listen if z.router.embedded else z.connect
-            raise BusUnreachable(f"no Zenoh router answered at {', '.join(where)} within {wait_s:.0f} s")
-        time.sleep(0.05)
-    return session
+            break
+        time.sleep(0.05 if session is not None else 0.25)
+    if session is not None:
+        session.close()
+    z = topo.model.zenoh
+    where = z.router.listen if z.router.embedded else z.connect
+    hint = ""
+    if any(e.startswith(SECURE_PROTOCOLS) for e in where):
+        # A refused TLS handshake reads exactly like a router that is down.
+        hint = (" (over TLS this is also what a refused handshake looks like: is the router's certificate signed "
+                "by root_ca_certificate and made out to the endpoint's name; with mTLS, has this host a certificate "
+                "of that CA?)")
+    raise BusUnreachable(f"no Zenoh router answered at {', '.join(where)} within {wait_s:.0f} s{hint}")
 
 
 def open_router(topo) -> zenoh.Session:
+    endpoints = ", ".join(topo.model.zenoh.router.listen)
     try:
         return zenoh.open(zenoh_config(topo, None, router=True))
     except zenoh.ZError as exc:
-        endpoints = ", ".join(topo.model.zenoh.router.listen)
-        reason = "the port is taken (another pipeline running?)" if "in use" in str(exc) else str(exc)
+        reason = "the port is taken (another pipeline running?)" if "in use" in str(exc) else zenoh_reason(exc)
         raise BusUnreachable(f"cannot start the embedded Zenoh router on {endpoints}: {reason}") from None
+    except BusMisconfigured as exc:
+        raise BusMisconfigured(f"cannot start the embedded Zenoh router on {endpoints}: {exc}") from None
 
 
 class Publisher:
-    def __init__(self, session: zenoh.Session, key: str, qos: QoS):
+    def __init__(self, session: zenoh.Session, key: str, qos: QoS, history: int = 1):
         self.key = key
         if qos == "state":
             self._pub = zx.declare_advanced_publisher(
-                session, key, cache=zx.CacheConfig(max_samples=1), publisher_detection=True,
+                session, key, cache=zx.CacheConfig(max_samples=history), publisher_detection=True,
                 congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
         elif qos == "frames":
             self._pub = session.declare_publisher(
@@ -100,12 +181,13 @@ class Publisher:
         self._pub.undeclare()
 
 
-def subscribe(session: zenoh.Session, key: str, qos: QoS, on_payload: Callable[[str, bytes], None]):
+def subscribe(session: zenoh.Session, key: str, qos: QoS, on_payload: Callable[[str, bytes], None],
+              history: int = 1):
     """The callback runs on a Zenoh thread: it must only hand the bytes over (see stages.base.Inbox)."""
     def callback(sample: zenoh.Sample) -> None:
         on_payload(str(sample.key_expr), sample.payload.to_bytes())
 
     if qos == "state":
         return zx.declare_advanced_subscriber(
-            session, key, callback, history=zx.HistoryConfig(detect_late_publishers=True, max_samples=1))
+            session, key, callback, history=zx.HistoryConfig(detect_late_publishers=True, max_samples=history))
     return session.declare_subscriber(key, callback)

@@ -5,6 +5,8 @@ Every error names the file, the line and the dotted field, e.g.
 """
 from __future__ import annotations
 
+import difflib
+import json
 import re
 import zlib
 from dataclasses import dataclass
@@ -12,9 +14,11 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
+import zenoh
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from harvestnet.bus import keys
+from harvestnet.bus.session import SECURE_PROTOCOLS, zenoh_reason
 
 NAME = r"^[A-Za-z0-9_-]+$"  # one Zenoh key chunk, no wildcards or separators
 
@@ -33,18 +37,24 @@ class Strict(BaseModel):
 class RouterConfig(Strict):
     embedded: bool = True  # the launcher runs a Zenoh router in-process
     listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    # raw Zenoh keys for the embedded router only, over zenoh.config: its TLS listen certificate,
+    # mTLS, access_control (the router is where every client link is checked)
+    config: dict[str, Any] = Field(default_factory=dict)
 
 
 class ZenohConfig(Strict):
     mode: Literal["peer", "client"] = "peer"
     router: RouterConfig = Field(default_factory=RouterConfig)
     connect: list[str] = Field(default_factory=list)  # an existing router when router.embedded is false
-    config: dict[str, Any] = Field(default_factory=dict)  # raw Zenoh config keys passed through (TLS, ACL)
+    config: dict[str, Any] = Field(default_factory=dict)  # raw Zenoh keys for every session and the router
 
 
 class HostConfig(Strict):
     listen: list[str] = Field(default_factory=list)
     connect: list[str] = Field(default_factory=list)
+    # raw Zenoh keys for this host's stages only, over zenoh.config: e.g. its own TLS client
+    # certificate and key (each host proves who it is; the router's access control keys on it)
+    config: dict[str, Any] = Field(default_factory=dict)
 
 
 class RoundsConfig(Strict):
@@ -155,8 +165,10 @@ def _compose(text: str, file: str) -> tuple[Any, Lines]:
                 if not isinstance(k, yaml.ScalarNode):
                     raise TopologyError(file, k.start_mark.line + 1, _dotted(path), "keys must be plain names")
                 key = k.value
-                if key in out:
-                    raise TopologyError(file, k.start_mark.line + 1, _dotted(path + (key,)), "duplicate key")
+                if key in out:  # YAML itself would silently keep the last one
+                    why = "; each stage needs a name of its own" if path == ("stages",) else ""
+                    raise TopologyError(file, k.start_mark.line + 1, _dotted(path + (key,)),
+                                        f"duplicate key {key!r}: already given at line {lines[path + (key,)][1]}{why}")
                 out[key] = build(v, path + (key,))
                 lines[path + (key,)] = (file, k.start_mark.line + 1)
             return out
@@ -193,6 +205,54 @@ def apply_override(data: dict, assignment: str, lines: Lines) -> None:
     lines[path] = ("--set", None)
 
 
+# ---- Zenoh configuration ----------------------------------------------------------------------
+
+# the topology's own fields set these (connect/timeout_ms and the like stay free)
+OWNED_ZENOH_KEYS = ("mode", "listen", "connect", "listen/endpoints", "connect/endpoints")
+
+
+def check_zenoh(model: TopologyModel, error) -> None:
+    """The raw Zenoh keys, checked by Zenoh itself (names, types, values) so a typo fails here with
+    its line rather than at start; and the links the topology secures must not be bypassed."""
+    z = model.zenoh
+    sections = [(("zenoh", "config"), z.config), (("zenoh", "router", "config"), z.router.config)]
+    sections += [(("hosts", name, "config"), host.config) for name, host in model.hosts.items()]
+    for loc, items in sections:
+        cfg = zenoh.Config()  # in order, as the sessions will: a later key may refine an earlier one
+        for key, value in items.items():
+            if key.strip("/") in OWNED_ZENOH_KEYS:
+                raise error(loc + (key,), "set by the topology's own fields (zenoh.mode, zenoh.router.listen, "
+                                          "zenoh.connect, hosts.<name>.listen/connect), not as a raw key")
+            try:
+                cfg.insert_json5(key, json.dumps(value))
+            except (TypeError, ValueError) as exc:
+                raise error(loc + (key,), f"not a JSON value: {exc}") from None
+            except zenoh.ZError as exc:
+                raise error(loc + (key,), f"Zenoh refuses it: {zenoh_reason(exc)}") from None
+    if z.router.config and not z.router.embedded:
+        raise error(("zenoh", "router", "config"), "only the embedded router takes a config (router.embedded is false)")
+    if z.mode != "peer":
+        return
+    if z.router.embedded and _acl_enabled(z.config, z.router.config):
+        # Measured: with gossip, peers open links to each other that never pass the router.
+        raise error(("zenoh", "mode"), "the router's access_control only sees links through the router, and peers "
+                                       "link to each other directly: use mode: client")
+    router_endpoints = z.router.listen if z.router.embedded else z.connect
+    for name, host in model.hosts.items():
+        if not host.listen and any(e.startswith(SECURE_PROTOCOLS) for e in router_endpoints + host.connect):
+            raise error(("hosts", name), "with tls/ endpoints, peers would still link to each other over their "
+                                         "default plain tcp/127.0.0.1:0 listener: give this host tls/ listen endpoints "
+                                         "(and a listen certificate in its config), or use zenoh.mode: client")
+
+
+def _acl_enabled(*configs: dict[str, Any]) -> bool:
+    cfg = zenoh.Config()
+    for items in configs:
+        for key, value in items.items():
+            cfg.insert_json5(key, json.dumps(value))
+    return json.loads(cfg.get_json("access_control/enabled")) is True
+
+
 # ---- validation -------------------------------------------------------------------------------
 
 def attach_stages(data: dict, lines: Lines, extra: Path) -> list[str]:
@@ -224,7 +284,7 @@ def read_model(path: str | Path, model: type[BaseModel], overrides: tuple[str, .
     except ValidationError as exc:
         first = exc.errors()[0]
         where, line = _where(lines, tuple(first["loc"]), str(path))
-        raise TopologyError(where, line, _dotted(tuple(first["loc"])), first["msg"]) from None
+        raise TopologyError(where, line, _dotted(tuple(first["loc"])), _message(first)) from None
 
 
 def load(path: str | Path, overrides: tuple[str, ...] | list[str] = (),
@@ -247,12 +307,13 @@ def load(path: str | Path, overrides: tuple[str, ...] | list[str] = (),
         model = TopologyModel.model_validate(data)
     except ValidationError as exc:
         first = exc.errors()[0]
-        raise error(tuple(first["loc"]), first["msg"]) from None
+        raise error(tuple(first["loc"]), _message(first)) from None
 
     from harvestnet.stages import registry  # stage kinds know their ports and parameters
 
     if not model.hosts:
         raise error(("hosts",), "at least one host is needed")
+    check_zenoh(model, error)
     resolved: dict[str, ResolvedStage] = {}
     outputs_by_stage: dict[str, dict[str, str]] = {}
     kinds = {}
@@ -263,7 +324,8 @@ def load(path: str | Path, overrides: tuple[str, ...] | list[str] = (),
         try:
             kinds[name] = registry.kind(st.kind)
         except KeyError:
-            raise error(loc + ("kind",), f"unknown stage kind {st.kind!r}; known: {', '.join(registry.KINDS)}") from None
+            raise error(loc + ("kind",), f"unknown stage kind {st.kind!r}{_did_you_mean(st.kind, registry.KINDS)}; "
+                                         f"known: {', '.join(registry.KINDS)}") from None
         host = st.host
         if host is None:
             if len(model.hosts) != 1:
@@ -276,7 +338,7 @@ def load(path: str | Path, overrides: tuple[str, ...] | list[str] = (),
             params = kinds[name].Params.model_validate(st.params)
         except ValidationError as exc:
             first = exc.errors()[0]
-            raise error(loc + ("params",) + tuple(first["loc"]), first["msg"]) from None
+            raise error(loc + ("params",) + tuple(first["loc"]), _message(first)) from None
         resolved[name] = ResolvedStage(name, st.kind, host, st, params, {}, outputs_by_stage[name])
 
     for name, st in model.stages.items():
@@ -294,7 +356,7 @@ def load(path: str | Path, overrides: tuple[str, ...] | list[str] = (),
             ]
         for port, spec in cls.INPUTS.items():
             if spec.required and port not in st.inputs:
-                raise error(("stages", name, "inputs"), f"{st.kind} needs input {port!r} ({spec.schema})")
+                raise error(("stages", name, "inputs"), f"{st.kind} needs input {port!r} ({spec.schema.name})")
     return Topology(path.resolve(), tuple(overrides), model, resolved,
                     tuple(Path(a).resolve() for a in attach), tuple(attached))
 
@@ -302,12 +364,12 @@ def load(path: str | Path, overrides: tuple[str, ...] | list[str] = (),
 def _resolve_ref(ref, spec, model, kinds, outputs_by_stage, fail) -> str:
     """An input names ``stage.port`` (checked against the stage's outputs) or a raw key expression."""
     if "/" in ref:
-        return ref
+        return _raw_key(ref, spec, model, kinds, outputs_by_stage, fail)
     stage, sep, port = ref.partition(".")
     if not sep:
         raise fail(f"{ref!r} should be 'stage.port' or a key expression")
     if stage not in model.stages:
-        raise fail(f"no stage named {stage!r}")
+        raise fail(f"no stage named {stage!r}{_did_you_mean(stage, model.stages)}; stages: {', '.join(model.stages)}")
     out = kinds[stage].OUTPUTS.get(port)
     if out is None:
         raise fail(f"stage {stage!r} ({model.stages[stage].kind}) publishes no {port!r}; it publishes: "
@@ -315,6 +377,45 @@ def _resolve_ref(ref, spec, model, kinds, outputs_by_stage, fail) -> str:
     if out.schema != spec.schema:
         raise fail(f"{ref} carries {out.schema.name}, this input expects {spec.schema.name}")
     return outputs_by_stage[stage][port]
+
+
+def _raw_key(ref, spec, model, kinds, outputs_by_stage, fail) -> str:
+    """A raw key expression must be one; one in this pipeline's key space that names a stage of this
+    topology must be a key that stage publishes (a stage not in the topology may be a replay's or an
+    attached stage's)."""
+    try:
+        zenoh.KeyExpr(ref)
+    except zenoh.ZError as exc:
+        raise fail(f"{ref!r} is not a Zenoh key expression: {zenoh_reason(exc)}") from None
+    parts = ref.split("/")
+    if len(parts) != 5 or parts[:2] != [keys.ROOT, model.pipeline] or parts[3] not in outputs_by_stage \
+            or any("*" in p or "$" in p for p in parts):
+        return ref
+    stage = parts[3]
+    port = next((p for p, key in outputs_by_stage[stage].items() if key == ref), None)
+    if port is None:
+        raise fail(f"no stage publishes {ref}: stage {stage!r} ({model.stages[stage].kind}) publishes "
+                   f"{', '.join(outputs_by_stage[stage].values())}")
+    return _resolve_ref(f"{stage}.{port}", spec, model, kinds, outputs_by_stage, fail)
+
+
+def _did_you_mean(word: str, known) -> str:
+    close = difflib.get_close_matches(word, list(known), n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _message(error: dict) -> str:
+    """pydantic's message, in the file's terms where pydantic names its own classes."""
+    if error["type"] in ("model_type", "dict_type"):
+        return f"should be a mapping, got {_yaml_type(error['input'])}"
+    return error["msg"]
+
+
+def _yaml_type(value: Any) -> str:
+    if isinstance(value, str):
+        return f"the string {value!r}"
+    return {bool: "a boolean", int: "a number", float: "a number", list: "a list", type(None): "nothing (null)"}.get(
+        type(value), type(value).__name__)
 
 
 def describe(topo: Topology, host: str | None = None) -> str:

@@ -23,6 +23,7 @@ from harvestnet.bus.session import Port
 from harvestnet.images import decode_image
 from harvestnet.stages.base import NoParams, Stage
 from harvestnet.stages.inference import LocalModel
+from harvestnet.stages.rounds import labelled_port
 from harvestnet.stages.web_annotation import LabelDesk, Offered, WebServer
 from harvestnet.storage.dataset import Dataset, content_hash
 from harvestnet.storage.layout import dataset_path
@@ -81,7 +82,7 @@ class Annotator(Stage):
     kind = "annotator"
     Params = Params
     INPUTS = {"manifests": Port(schemas.MANIFEST, required=True), "items": Port(schemas.ITEM, required=True)}
-    OUTPUTS = {"acks": Port(schemas.ACK), "labelled": Port(schemas.LABELLED)}
+    OUTPUTS = {"acks": Port(schemas.ACK), "labelled": labelled_port()}
     WEB_TICK_S = 0.1  # web mode: how soon a label given on the page is acknowledged on the bus
 
     def setup(self) -> None:
@@ -151,8 +152,12 @@ class Annotator(Stage):
             self.manifests[cache] = list(msg["item_ids"])
             self.missing[cache] = {i for i in msg["item_ids"] if not self.dataset.contains(i)}
             self.new_items[cache] = 0
-        self._ack(msg, "", "manifest")
-        self._maybe_done(cache)
+        # The manifest is acknowledged only once its cache is complete (in _maybe_done): until then the
+        # uploader resends it, so an annotator restarted mid-cache learns the cache again.
+        if cache in self.done:
+            self._ack(msg, "", "manifest")
+        else:
+            self._maybe_done(cache)
 
     def _label(self, msg: dict) -> int | None:
         if self.teacher is None:
@@ -235,6 +240,8 @@ class Annotator(Stage):
                      dataset_size=size)
         self.log.info("round %d from %s/%s labelled: %d items (%d targets); dataset now %d items", r, robot,
                       sampler, len(labels), targets, size)
+        # after `labelled`: a kill in between gets the manifest resent, and the cache announced again
+        self._ack({"robot": robot, "sampler": sampler, "round": r}, "", "manifest")
 
 
 def _write_private(path: Path, text: str) -> None:

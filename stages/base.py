@@ -46,6 +46,7 @@ class Inbox:
         self._fifo: deque = deque()
         self._rings: dict[str, deque] = {}
         self.dropped: Counter = Counter()
+        self.oversized: Counter = Counter()  # per port: payloads over the schema's limit, never queued
         self._woken = False
 
     def add_ring(self, port: str, size: int) -> None:
@@ -61,6 +62,12 @@ class Inbox:
                     self.dropped[port] += 1
                 ring.append((port, key, payload))
             self._cv.notify()
+
+    def refuse(self, port: str) -> int:
+        """Counts a payload dropped before queueing; returns how many the port has dropped so."""
+        with self._cv:
+            self.oversized[port] += 1
+            return self.oversized[port]
 
     def wake(self) -> None:
         with self._cv:
@@ -82,6 +89,11 @@ class Inbox:
                     self._woken = False
                     return None
                 self._cv.wait(left)
+
+    def drop_counts(self) -> tuple[dict, dict]:
+        """(dropped, oversized) per port, copied under the lock: Zenoh threads add to them."""
+        with self._cv:
+            return dict(self.dropped), dict(self.oversized)
 
     def pending(self) -> int:
         with self._cv:
@@ -109,6 +121,10 @@ class Stage:
         self._publishers: dict[str, Publisher] = {}
         self.inbox = Inbox()
         self.session = None
+        # Set by the launcher, the same for every start of this stage in one run: a stage that finds
+        # its own run's progress on disk was restarted and resumes; None (started by hand): never resumes.
+        self.run_id: str | None = None
+        self.restarts = 0  # how often the launcher restarted this stage before this start
         self._beats_done = threading.Event()
         self._beat_seq = 0
         self._loop_at = 0.0
@@ -156,7 +172,8 @@ class Stage:
         token = None
         try:
             for port, key in self.spec.outputs.items():
-                self._publishers[port] = Publisher(self.session, key, self.output_qos(port))
+                self._publishers[port] = Publisher(self.session, key, self.output_qos(port),
+                                                   history=self.OUTPUTS[port].history)
             hb = Publisher(self.session, keys.heartbeat_key(self.topo.pipeline, self.host, self.name), "state")
             try:
                 self.setup()
@@ -170,7 +187,8 @@ class Stage:
                     self.inbox.add_ring(port, spec.ring)
                 for key in key_list:
                     subscribers.append(subscribe(self.session, key, spec.qos,
-                                                 lambda k, p, port=port: self.inbox.put(port, k, p)))
+                                                 lambda k, p, port=port: self._receive(port, k, p),
+                                                 history=spec.history))
             token = self.session.liveliness().declare_token(keys.alive_key(self.topo.pipeline, self.host, self.name))
             self.state = "running"
             self.log.info("up (pid %d) on host %s", os.getpid(), self.host)
@@ -202,6 +220,16 @@ class Stage:
             self.session.close()
         return self._exit_code
 
+    def _receive(self, port: str, key: str, payload: bytes) -> None:
+        """On a Zenoh thread. An oversized payload is dropped here, so a flood of them never fills the inbox."""
+        schema = self.INPUTS[port].schema
+        if len(payload) > schema.max_bytes:
+            if self.inbox.refuse(port) == 1:
+                self.log.warning("dropped a malformed message on %s (%s): oversized: %d bytes > %d for %s",
+                                 port, key, len(payload), schema.max_bytes, schema.name)
+            return
+        self.inbox.put(port, key, payload)
+
     def _dispatch(self, port: str, key: str, payload: bytes) -> None:
         try:
             msg = decode(payload, self.INPUTS[port].schema)
@@ -231,7 +259,9 @@ class Stage:
         self._beat_seq += 1
         now = time.monotonic()
         counters = dict(self.counters)
-        counters.update({f"dropped.{p}": n for p, n in self.inbox.dropped.items()})
+        dropped, oversized = self.inbox.drop_counts()
+        counters.update({f"dropped.{p}": n for p, n in dropped.items()})
+        counters.update({f"malformed.{p}.oversized": n for p, n in oversized.items()})
         counters["loop_lag_ms"] = int(1000 * (now - self._loop_at)) if self._loop_at else 0
         hb.put(encode(schemas.HEARTBEAT, stage=self.name, kind=self.kind, host=self.host, pid=os.getpid(),
                       seq=self._beat_seq, uptime_s=round(now - started, 3), state=self.state, counters=counters))
@@ -250,6 +280,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--attach", action="append", default=[], metavar="FILE")
     ap.add_argument("--parent-pid", type=int, default=None)
+    ap.add_argument("--run-id", default=None, help="the launcher's run: a restart within it resumes")
+    ap.add_argument("--restart", type=int, default=0, help="how often the launcher restarted this stage")
     args = ap.parse_args(argv)
     logging.basicConfig(level=os.environ.get("HARVESTNET_LOG", "INFO"), stream=sys.stderr,
                         format="%(asctime)s.%(msecs)03d %(name)-10s %(levelname)-5s %(message)s", datefmt="%H:%M:%S")
@@ -263,6 +295,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     spec = topo.stages[args.stage]
     stage = registry.kind(spec.kind)(topo, spec)
+    stage.run_id, stage.restarts = args.run_id, args.restart
     deadline = spec.config.stop_timeout_s
 
     def on_signal(signum, _frame):

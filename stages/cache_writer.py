@@ -36,6 +36,7 @@ is never rewritten.
 """
 from __future__ import annotations
 
+import re
 import signal
 import threading
 import time
@@ -48,7 +49,7 @@ from pydantic import Field
 from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.stages.base import NoParams
-from harvestnet.stages.rounds import RoundFollower
+from harvestnet.stages.rounds import RoundFollower, marker_port
 from harvestnet.storage.layout import cache_dir
 from harvestnet.storage.round_cache import (
     PART_SUFFIX,
@@ -59,6 +60,7 @@ from harvestnet.storage.round_cache import (
     round_cache_path,
 )
 
+ROUND_NUMBER = re.compile(r"round-(\d+)\.mcap$")
 FRAME_BUFFER = 2048  # frames kept while their decision is on its way
 RETRY_CLOSE_S = 5.0  # a round whose file could not be finished (disk full) is tried again this often
 
@@ -88,7 +90,7 @@ class CacheWriter(RoundFollower):
     INPUTS = {
         "frames": Port(schemas.FRAME, qos="frames", required=True, ring=512),
         "decisions": Port(schemas.DECISION, required=True),
-        "rounds": Port(schemas.ROUND, required=True),
+        "rounds": marker_port(required=True),
     }
     OUTPUTS = {"closed": Port(schemas.CACHE_CLOSED)}
 
@@ -134,12 +136,16 @@ class CacheWriter(RoundFollower):
                 self.counters["write_failed"] += 1
                 continue
             r = writer.round_index
+            self.seen_rounds.add(r)  # its marker may be a replay: it is this writer's round all the same
             self.writers[r] = writer
             self.unended[r] = writer.robot
             self.closer.handled[r] = writer.arrived
             self.counters["rounds_resumed"] += 1
             self.log.warning("round %d: resumed from a previous run with %d items (%d evicted); continuing it",
                              r, writer.count, writer.evicted_count)
+        # Rounds closed before: the sampler's replayed markers for them change nothing.
+        for final in self.storage.glob(f"robots/*/caches/{self.sampler_name}/round-*.mcap"):
+            self.closer.closed.add(int(ROUND_NUMBER.search(final.name).group(1)))
 
     def _later_round(self, r: int, *, by_frame: bool) -> None:
         """Round r showed up: a resumed round before it whose marker may have been lost is over."""
@@ -161,6 +167,7 @@ class CacheWriter(RoundFollower):
 
     # ---- inputs ---------------------------------------------------------------------------------
     def on_frames(self, msg: dict) -> None:
+        self.seen_rounds.add(msg["round"])
         self._later_round(msg["round"], by_frame=True)
         decision = self.waiting.pop(msg["frame_id"], None)
         if decision is not None:
@@ -171,6 +178,7 @@ class CacheWriter(RoundFollower):
             self.frames.popitem(last=False)
 
     def on_decisions(self, msg: dict) -> None:
+        self.seen_rounds.add(msg["round"])
         self._later_round(msg["round"], by_frame=False)
         frame = self.frames.pop(msg["frame_id"], None)
         if not msg["cached"]:
@@ -184,6 +192,11 @@ class CacheWriter(RoundFollower):
 
     def on_rounds(self, msg: dict) -> None:
         r = msg["round"]
+        if msg["event"] == "end" and r in self.closer.closed:
+            self.counters["repeated_markers"] += 1
+            return
+        if msg["event"] == "end" and self.from_before(msg):
+            return
         self._later_round(r, by_frame=False)
         if msg["event"] == "end":
             self.unended.pop(r, None)

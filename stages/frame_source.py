@@ -4,10 +4,21 @@ Frames come from a source (harvestnet.sources: the built-in scenario, a class-pe
 files, a camera, an MCAP recording); ground truth, where the source has it, rides with the frame.
 In lockstep mode it starts round i+1 only when every stage listed in `ready` holds the model and
 threshold fitted after round i (Algorithm 1: the robot runs f^{i+1}, θ^{i+1} in round i+1).
+
+Restart: before each frame goes out the source notes its round and the next frame's seq in
+`<storage>/robots/<host>/<stage>.progress` (with the launcher's run id), and after each end marker
+the round that is next. Restarted by the launcher, it resumes there: mid-round it sends the rest of
+the round (a replayed source skips what it sent; a camera sends what the round still lacks), so no
+frame id goes out twice; a frame noted but not yet sent is lost and the followers count it missing.
+A paced replay in lockstep also holds while a stage its frames pass through is off the bus (being
+restarted), so only the frames in flight to it are lost.
 """
 from __future__ import annotations
 
+import os
 import time
+from itertools import islice
+from pathlib import Path
 from typing import Literal
 
 from pydantic import Field, field_validator
@@ -18,6 +29,8 @@ from harvestnet.bus import keys, schemas
 from harvestnet.bus.session import Port
 from harvestnet.images import encode_image
 from harvestnet.stages.base import NoParams, Stage
+from harvestnet.stages.rounds import marker_port
+from harvestnet.storage.layout import progress_path
 
 
 class Params(NoParams):
@@ -39,6 +52,34 @@ class Params(NoParams):
         return v
 
 
+class Progress:
+    """Where the source is, rewritten in place: one small pwrite per frame. Not fsynced: a kill -9
+    keeps what the OS was handed, and a power loss ends the whole run anyway."""
+
+    SIZE = 128
+
+    def __init__(self, path: Path, run_id: str):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.run_id = run_id
+        self._fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+
+    def read(self) -> tuple[str, int, int] | None:
+        """(phase, round, next seq) as noted in this run; None when this run noted nothing yet."""
+        fields = os.pread(self._fd, self.SIZE, 0).decode(errors="replace").split()
+        if len(fields) != 4 or fields[0] != self.run_id or fields[1] not in ("sending", "waiting"):
+            return None
+        try:
+            return fields[1], int(fields[2]), int(fields[3])
+        except ValueError:
+            return None
+
+    def note(self, phase: str, round_index: int, next_seq: int) -> None:
+        os.pwrite(self._fd, f"{self.run_id} {phase} {round_index} {next_seq}\n".ljust(self.SIZE).encode(), 0)
+
+    def close(self) -> None:
+        os.close(self._fd)
+
+
 class FrameSource(Stage):
     kind = "frame_source"
     Params = Params
@@ -46,7 +87,7 @@ class FrameSource(Stage):
         "ready": Port(schemas.READY, qos="state", many=True),
         "progress": Port(schemas.PREDICTION),  # the consumer's output: frames it has taken
     }
-    OUTPUTS = {"frames": Port(schemas.FRAME, qos="frames"), "rounds": Port(schemas.ROUND)}
+    OUTPUTS = {"frames": Port(schemas.FRAME, qos="frames"), "rounds": marker_port()}
     TICK_S = 0.01
     STALL_S = 2.0  # no progress for this long with a full window: assume frames were dropped
 
@@ -83,6 +124,76 @@ class FrameSource(Stage):
         self.alive: set[str] = set()  # stages whose liveliness token is on the bus
         self._tokens = self.session.liveliness().declare_subscriber(
             keys.pipeline_wildcard(self.topo.pipeline, keys.ALIVE), self._on_token, history=True)
+        # A paced replay in lockstep loses nothing, so it also holds while a stage its frames go through
+        # is off the bus (being restarted) rather than send frames nobody takes; live mode never waits.
+        self.holds = self.paced and self.params.fps == 0 and self.rounds.mode == "lockstep"
+        self.frame_path = self._frame_path()
+        self.held_since: float | None = None
+        self.held_for: list[str] = []  # the stages it waits for
+        self.gave_up = False  # ... past the deadline
+        self.resumed_at = (-1, -1)  # (round, seq): progress for frames before it is a previous start's
+        self.progress = None
+        if self.run_id is not None:
+            self.progress = Progress(progress_path(self.storage, self.host, self.name), self.run_id)
+            noted = self.progress.read()
+            if noted is not None:
+                self._resume(*noted)
+
+    def _resume(self, phase: str, r: int, next_seq: int) -> None:
+        """A restart within the run: go on from the noted round and frame."""
+        self.round = r
+        if phase == "sending":
+            frames = self.source.round_frames(r)
+            if self.source.rounds() is None:  # live: nothing to replay; the round gets what it still lacks
+                frames = islice(frames, max(0, self.rounds.frames_per_round - next_seq))
+            else:  # replayed: the same frames again, so skip the ones already sent
+                frames = islice(frames, next_seq, None)
+            self.frames, self.seq, self.resumed_at = frames, next_seq, (r, next_seq)
+            self.state = f"round {r}"
+            self.log.warning("restarted: resuming round %d at frame %d", r, next_seq)
+        elif r < self.n_rounds:
+            self.log.warning("restarted: round %d is next", r)
+        if r >= self.n_rounds:  # its done marker may not have gone out: again (followers ignore a repeat)
+            self.publish("rounds", robot=self.host, round=self.n_rounds - 1, event="done", frames=0, info={})
+            self.state = "done"
+            self.done = True
+            self.log.warning("restarted: all %d rounds were sent already", self.n_rounds)
+
+    def _frame_path(self) -> set[str]:
+        """The stages that take this source's frames, and those it is paced and fed back by."""
+        frames = self.spec.outputs["frames"]
+        path = {st.name for st in self.topo.stages.values() if any(frames in ks for ks in st.inputs.values())}
+        for port in ("ready", "progress"):
+            for key in self.spec.inputs.get(port, []):
+                try:
+                    path.add(keys.parse(key)[2])
+                except ValueError:  # a raw key expression names no stage
+                    pass
+        return path - {self.name}
+
+    def _path_up(self, now: float) -> bool:
+        """False while a stage of the frame path is off the bus (for at most the round deadline)."""
+        missing = sorted(self.frame_path - self.alive)
+        if not missing:
+            if self.held_since is not None:
+                self.log.info("round %d: %s back after %.1f s; going on at frame %d", self.round,
+                              ", ".join(self.held_for), now - self.held_since, self.seq)
+                self.held_since = None
+                self.taken = self.sent  # frames in flight reached their stage or died with it
+                self.last_taken_at = now
+            return True
+        if self.held_since is None:
+            self.held_since, self.held_for, self.gave_up = now, missing, False
+            self.counters["holds"] += 1
+            self.log.warning("round %d: holding at frame %d: %s not on the bus", self.round, self.seq,
+                             ", ".join(missing))
+        if now - self.held_since <= self.rounds.deadline_s:
+            return False
+        if not self.gave_up:
+            self.log.warning("round %d: going on without %s: deadline %.0f s passed", self.round,
+                             ", ".join(missing), self.rounds.deadline_s)
+            self.gave_up = True
+        return True
 
     def _on_token(self, sample) -> None:  # a Zenoh thread: set operations only
         stage = keys.parse(str(sample.key_expr))[2]
@@ -94,12 +205,20 @@ class FrameSource(Stage):
     def teardown(self) -> None:
         self._tokens.undeclare()
         self.source.close()
+        if self.progress is not None:
+            self.progress.close()
+
+    def _note(self, phase: str, round_index: int, next_seq: int) -> None:
+        if self.progress is not None:
+            self.progress.note(phase, round_index, next_seq)
 
     def on_ready(self, msg: dict) -> None:
         self.ready[msg["stage"]] = max(msg["through_round"], self.ready.get(msg["stage"], -2))
         self._pump()
 
     def on_progress(self, msg: dict) -> None:
+        if (msg["round"], msg["seq"]) < self.resumed_at:
+            return  # a frame this stage sent before its restart: not in this window
         self.taken += 1
         self.last_taken_at = time.monotonic()
         self._pump()
@@ -130,6 +249,7 @@ class FrameSource(Stage):
                 return
             self.frames = self.source.round_frames(self.round)
             self.seq = 0
+            self._note("sending", self.round, 0)
             self.state = f"round {self.round}"
             self.publish("rounds", robot=self.host, round=self.round, event="start", frames=0, info={})
             self.log.info("round %d: start", self.round)
@@ -139,6 +259,8 @@ class FrameSource(Stage):
             frame = next(self.frames, None)
             if frame is None:
                 break
+            # noted before it goes: a kill in between loses this frame rather than sending it twice
+            self._note("sending", self.round, self.seq + 1)
             self.publish("frames", robot=self.host, round=self.round, seq=self.seq,
                          frame_id=f"{self.host}-r{self.round}-{self.seq:06d}", t_ns=time.time_ns(),
                          image=encode_image(frame.image, self.params.encoding), format=self.params.encoding,
@@ -150,6 +272,8 @@ class FrameSource(Stage):
         self.log.info("round %d: end after %d frames", self.round, self.seq)
         self.frames = None
         self.round += 1
+        # noted after the marker: a kill in between sends the marker again, which followers ignore
+        self._note("waiting", self.round, 0)
         self.waiting_since = time.monotonic()
         if self.round == self.n_rounds:
             self.publish("rounds", robot=self.host, round=self.round - 1, event="done", frames=0, info={})
@@ -158,6 +282,8 @@ class FrameSource(Stage):
 
     def _may_send(self) -> bool:
         now = time.monotonic()
+        if self.holds and not self._path_up(now):
+            return False
         if self.interval and now < self.next_frame_at:
             return False
         if self.paced and self.sent - self.taken >= self.params.window:

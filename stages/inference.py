@@ -20,7 +20,7 @@ from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.images import decode_image
 from harvestnet.stages.base import NoParams
-from harvestnet.stages.rounds import RoundFollower
+from harvestnet.stages.rounds import FEEDBACK_WAIT_S, RoundFollower, UntilFeedback, marker_port
 
 
 class LocalModel(NoParams):
@@ -46,10 +46,10 @@ class Inference(RoundFollower):
     Params = Params
     INPUTS = {
         "frames": Port(schemas.FRAME, qos="frames", required=True, ring=256),
-        "rounds": Port(schemas.ROUND, required=True),
+        "rounds": marker_port(required=True),
         "model": Port(schemas.MODEL, qos="state"),
     }
-    OUTPUTS = {"predictions": Port(schemas.PREDICTION), "rounds": Port(schemas.ROUND),
+    OUTPUTS = {"predictions": Port(schemas.PREDICTION), "rounds": marker_port(),
                "ready": Port(schemas.READY, qos="state")}
     TICK_S = 0.05
 
@@ -63,6 +63,9 @@ class Inference(RoundFollower):
         self.batch: list[dict] = []
         self.batch_due = 0.0  # when the batch being gathered must run
         local = self.params.model
+        # a restarted inference: frames may come before the replay of the cloud's latest model
+        self.early = UntilFeedback(self, self.restarts > 0 and local is None and "model" in self.spec.inputs,
+                                   most=self.INPUTS["frames"].ring)
         if local is None and "model" not in self.spec.inputs:
             raise ValueError(f"stage {self.name}: no model: wire the `model` input or give params.model")
         if local is not None:
@@ -85,6 +88,8 @@ class Inference(RoundFollower):
         if self.round is None or self.model is None:
             self._swap()
         self.publish("ready", stage=self.name, through_round=msg["through_round"], version=msg["version"])
+        for frame in self.early.release():
+            self.on_frames(frame)
 
     def _swap(self) -> None:
         self.version, _, self.model = self.pending
@@ -92,6 +97,10 @@ class Inference(RoundFollower):
         self.state = f"model v{self.version}"
 
     def on_frames(self, msg: dict) -> None:
+        self._no_model_in_time()
+        if self.model is None and self.early.hold(msg):
+            return
+        self.seen_rounds.add(msg["round"])
         if self.round is not None and msg["round"] != self.round:
             self._flush()
         if msg["round"] != self.round and self.pending is not None:
@@ -123,7 +132,15 @@ class Inference(RoundFollower):
         self.counters["batches"] += 1
         self.close_due()
 
+    def _no_model_in_time(self) -> None:
+        if self.early.expired():
+            self.log.warning("no model from the cloud within %.0f s of the start: the frames that came first "
+                             "are not predicted", FEEDBACK_WAIT_S)
+            for frame in self.early.release():
+                self.on_frames(frame)
+
     def tick(self) -> None:
+        self._no_model_in_time()
         if self.batch and time.monotonic() >= self.batch_due:
             self._flush()
         super().tick()
@@ -132,7 +149,10 @@ class Inference(RoundFollower):
         return bool(self.batch)
 
     def close_round(self, r: int, robot: str, missing: int) -> None:
-        if missing:
+        if missing and self.restarts:  # frames handled before the restart count as missing to this start
+            self.log.info("round %d: closed; %d of its frames not seen since the restart (handled before it, or "
+                          "lost with the stage)", r, missing)
+        elif missing:
             self.log.warning("round %d: %d frames never arrived (latest-wins link)", r, missing)
         self.publish("rounds", robot=robot, round=r, event="end", frames=self.closer.handled[r],
                      info={"model_version": self.version, "lost": missing})

@@ -1,12 +1,70 @@
 """When may a stage close round r? When it has handled as many items of r as the upstream stage
 said it sent (the count rides on the upstream end-of-round marker), or — if some were lost on a
-latest-wins link — when the marker is in and nothing of r has arrived for `grace_s`."""
+latest-wins link — when the marker is in and nothing of r has arrived for `grace_s`.
+
+Markers travel as state that keeps the last MARKER_HISTORY of them: a stage restarted mid-round (or
+cut off by a router outage) is handed the end marker it missed when it subscribes again. A marker
+of a round already closed (such a replay) is ignored and counted as `repeated_markers`."""
 from __future__ import annotations
 
 import time
-from collections import Counter
+from collections import Counter, deque
 
+from harvestnet.bus import schemas
+from harvestnet.bus.session import Port
 from harvestnet.stages.base import Stage
+
+# Two: the source's `done` follows its last round's `end` at once, and a replay must hold that `end`.
+MARKER_HISTORY = 2
+
+
+def marker_port(required: bool = False) -> Port:
+    """The `rounds` port of every stage that publishes or follows round markers."""
+    return Port(schemas.ROUND, qos="state", required=required, history=MARKER_HISTORY)
+
+
+# A restarted trainer must learn which caches are labelled already: the annotator's last few
+# `labelled` announcements (one per cache; a handful of rounds of several samplers) are replayed.
+LABELLED_HISTORY = 32
+
+
+def labelled_port(required: bool = False) -> Port:
+    return Port(schemas.LABELLED, qos="state", required=required, history=LABELLED_HISTORY)
+
+
+FEEDBACK_WAIT_S = 10.0  # how long a restarted stage's items wait for the feedback's replay
+
+
+class UntilFeedback:
+    """Items that reach a restarted stage before the replay of the cloud's latest feedback it runs
+    on (the model, θ): they wait here for it, at most FEEDBACK_WAIT_S, then go on as they always
+    would. A first start is never held (the source waits for the feedback before round 0)."""
+
+    def __init__(self, stage: Stage, active: bool, most: int = 256):
+        self.stage, self.active = stage, active
+        self.until = time.monotonic() + FEEDBACK_WAIT_S
+        self.items: deque = deque()
+        self.most = most
+
+    def hold(self, msg: dict) -> bool:
+        """True if msg is kept for later (call release() once the feedback is in)."""
+        if not self.active or time.monotonic() > self.until:
+            return False
+        if len(self.items) == self.most:
+            self.items.popleft()
+            self.stage.counters["dropped_waiting_for_feedback"] += 1
+        self.items.append(msg)
+        self.stage.counters["held_for_feedback"] += 1
+        self.stage.tick_by(self.until)
+        return True
+
+    def release(self) -> list[dict]:
+        self.active = False
+        items, self.items = list(self.items), deque()
+        return items
+
+    def expired(self) -> bool:
+        return self.active and time.monotonic() > self.until
 
 
 class RoundCloser:
@@ -15,15 +73,21 @@ class RoundCloser:
         self.handled: Counter = Counter()
         self._expected: dict[int, int] = {}
         self._last_progress: dict[int, float] = {}
+        self.closed: set[int] = set()
 
     def count(self, round_index: int) -> None:
         self.handled[round_index] += 1
         self._last_progress[round_index] = time.monotonic()
 
-    def expect(self, round_index: int, items: int) -> None:
+    def expect(self, round_index: int, items: int) -> bool:
+        """Takes the upstream count for a round; False (and nothing changes) for a round already
+        closed or already expected: the marker is a repeat."""
+        if round_index in self.closed or round_index in self._expected:
+            return False
         self._expected[round_index] = items
         self._last_progress.setdefault(round_index, time.monotonic())
         self._last_progress[round_index] = max(self._last_progress[round_index], time.monotonic())
+        return True
 
     def due(self) -> list[tuple[int, int]]:
         """Rounds ready to close, oldest first, as (round, items missing); each is returned once."""
@@ -35,6 +99,7 @@ class RoundCloser:
                 out.append((r, missing))
                 del self._expected[r]
                 self._last_progress.pop(r, None)
+                self.closed.add(r)
         return out
 
 
@@ -48,6 +113,7 @@ class RoundFollower(Stage):
     def setup(self) -> None:
         self.closer = RoundCloser()
         self._robots: dict[int, str] = {}
+        self.seen_rounds: set[int] = set()  # rounds this start got an item of (subclasses add to it)
 
     def expected(self, marker: dict) -> int:
         """How many items of the round the upstream marker promises."""
@@ -60,11 +126,23 @@ class RoundFollower(Stage):
     def close_round(self, r: int, robot: str, missing: int) -> None:
         raise NotImplementedError
 
+    def from_before(self, marker: dict) -> bool:
+        """A replayed marker of a round that ended before this stage first started (an attached
+        stage is handed the last two): it promises items and this start saw none of them. A
+        restarted stage takes every marker: its round may have ended while it was down."""
+        if self.restarts or marker["round"] in self.seen_rounds or not self.expected(marker):
+            return False
+        self.counters["markers_from_before_start"] += 1
+        return True
+
     def on_rounds(self, msg: dict) -> None:
-        if msg["event"] == "end":
-            self._robots[msg["round"]] = msg["robot"]
-            self.closer.expect(msg["round"], self.expected(msg))
-            self.close_due()
+        if msg["event"] != "end" or self.from_before(msg):
+            return
+        if not self.closer.expect(msg["round"], self.expected(msg)):
+            self.counters["repeated_markers"] += 1
+            return
+        self._robots[msg["round"]] = msg["robot"]
+        self.close_due()
 
     def tick(self) -> None:
         self.close_due()

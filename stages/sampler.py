@@ -16,7 +16,7 @@ from harvestnet import policies
 from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.stages.base import NoParams
-from harvestnet.stages.rounds import RoundFollower
+from harvestnet.stages.rounds import FEEDBACK_WAIT_S, RoundFollower, UntilFeedback, marker_port
 
 
 class Params(NoParams):
@@ -39,10 +39,10 @@ class Sampler(RoundFollower):
     Params = Params
     INPUTS = {
         "predictions": Port(schemas.PREDICTION, required=True),
-        "rounds": Port(schemas.ROUND, required=True),
+        "rounds": marker_port(required=True),
         "params": Port(schemas.PARAMS, qos="state"),
     }
-    OUTPUTS = {"decisions": Port(schemas.DECISION), "rounds": Port(schemas.ROUND),
+    OUTPUTS = {"decisions": Port(schemas.DECISION), "rounds": marker_port(),
                "ready": Port(schemas.READY, qos="state")}
 
     def setup(self) -> None:
@@ -55,6 +55,8 @@ class Sampler(RoundFollower):
         self.kept: dict[int, policies.RoundPolicy | None] = {}  # per round, until it closes
         self.decided: Counter = Counter()  # per round: decisions that cached (before evictions)
         self.in_force: dict[int, dict] = {}  # per round: θ, its version, the model version
+        # a restarted sampler: predictions may come before the replay of the tuner's latest θ
+        self.early = UntilFeedback(self, self.restarts > 0 and "params" in self.spec.inputs and self.uses_cloud_params)
 
     @property
     def uses_cloud_params(self) -> bool:
@@ -80,6 +82,8 @@ class Sampler(RoundFollower):
         if self.round is None:
             self._apply()
         self.publish("ready", stage=self.name, through_round=msg["through_round"], version=msg["version"])
+        for prediction in self.early.release():
+            self.on_predictions(prediction)
 
     def _apply(self) -> None:
         msg, self.pending = self.pending, None
@@ -104,6 +108,10 @@ class Sampler(RoundFollower):
                             "model_version": model_version}
 
     def on_predictions(self, msg: dict) -> None:
+        self._no_params_in_time()
+        if self.version == 0 and self.pending is None and self.early.hold(msg):
+            return
+        self.seen_rounds.add(msg["round"])
         if msg["round"] != self.round:
             self._start_round(msg["round"], msg["model_version"])
         choice = self._decide(msg)
@@ -138,5 +146,17 @@ class Sampler(RoundFollower):
         # the writes the cache writer waits for.
         self.publish("rounds", robot=robot, round=r, event="end", frames=self.closer.handled[r],
                      info={"cached": kept, "decided": decided, "lost": missing, **used})
-        self.log.info("round %d: %d frames seen, %d cached (%d evicted; θ v%d = %.3f)", r, self.closer.handled[r],
-                      kept, decided - kept, used["params_version"], used["threshold"])
+        since = " since the restart" if self.restarts else ""  # what the stage saw before it is not known
+        self.log.info("round %d: %d frames seen%s, %d cached (%d evicted; θ v%d = %.3f)", r, self.closer.handled[r],
+                      since, kept, decided - kept, used["params_version"], used["threshold"])
+
+    def _no_params_in_time(self) -> None:
+        if self.early.expired():
+            self.log.warning("no θ from the tuner within %.0f s of the start: deciding with the topology's θ = %.3f",
+                             FEEDBACK_WAIT_S, self.threshold)
+            for prediction in self.early.release():
+                self.on_predictions(prediction)
+
+    def tick(self) -> None:
+        self._no_params_in_time()
+        super().tick()

@@ -20,6 +20,7 @@ from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.stages.base import NoParams, Stage
 from harvestnet.stages.cache_writer import cache_names
+from harvestnet.stages.rounds import labelled_port
 from harvestnet.storage.dataset import Dataset
 from harvestnet.storage.layout import dataset_path, models_dir
 from harvestnet.storage.models import ModelRegistry
@@ -58,7 +59,7 @@ class _Stopped(Exception):
 class Trainer(Stage):
     kind = "trainer"
     Params = Params
-    INPUTS = {"labelled": Port(schemas.LABELLED, required=True)}
+    INPUTS = {"labelled": labelled_port(required=True)}
     OUTPUTS = {"model": Port(schemas.MODEL, qos="state"), "metrics": Port(schemas.METRICS)}
 
     def setup(self) -> None:
@@ -131,6 +132,8 @@ class Trainer(Stage):
         r = msg["round"]
         if msg["sampler"] not in self.expected:
             return
+        if r <= self.through_round or msg["sampler"] in self.labelled.get(r, ()):
+            return  # replayed to a restarted trainer (or after a router outage): counted already
         self.labelled.setdefault(r, set()).add(msg["sampler"])
         self.harvest[r].update(labelled=msg["items"], new_items=msg["new_items"], targets_labelled=msg["targets"])
         self.first_label_at.setdefault(r, time.monotonic())

@@ -19,3 +19,8 @@ def models_dir(root: Path) -> Path:
 
 def logs_dir(root: Path) -> Path:
     return root / "logs"
+
+
+def progress_path(root: Path, robot: str, stage: str) -> Path:
+    """Where a frame source notes the round and frame it is at, so a restart resumes there."""
+    return root / "robots" / robot / f"{stage}.progress"

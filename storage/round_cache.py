@@ -12,7 +12,8 @@ A round lives in two files:
   power loss loses at most what was not yet synced. An eviction (a priority-queue sampler displacing
   a frame cached earlier in the round) is appended as a record of its own on "/evicted"
   {frame_id, by}, also a commit. It may name a frame not written yet (frames and decisions travel
-  separately); that frame is then never written.
+  separately); that frame is then never written. A refused item (over a budget, or unencodable) is
+  noted on "/refused" {frame_id, why}, so a resumed writer still counts it as dealt with.
 - When it closes, the cache ``round-NNNNN.mcap``, made by compaction: only the items not evicted, in
   seq order, chunked (zstd) and indexed so Foxglove and the mcap CLI can seek in it. It is written
   as ``round-NNNNN.mcap.compacting``, fsynced, renamed into place, the folder fsynced, and only then
@@ -24,9 +25,9 @@ again; ``recover_partial`` closes it as it is. Either applies the journal's evic
 
 Budgets: ``max_items`` bounds the live (not evicted) items; ``max_bytes`` bounds the final file, each
 item counted at its uncompressed size plus its index entries so the compressed file stays under it.
-An item over either is refused and nothing is written. A write that fails (disk full, file size
-limit, I/O error) cuts the journal back to where it was and raises OSError: the journal stays a run of
-whole items, and later writes may succeed.
+An item over either is refused: none of it is written, only a note that it was refused. A write that
+fails (disk full, file size limit, I/O error) cuts the journal back to where it was and raises
+OSError: the journal stays a run of whole items, and later writes may succeed.
 """
 from __future__ import annotations
 
@@ -90,9 +91,11 @@ _CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
         "params_version": {"type": "integer"}, "policy": {"type": "string"},
     }),
 }
-# Journal only: registered with the round's first eviction, never copied into the final file.
+# Journal only: registered with the round's first eviction (refusal), never copied into the final file.
 _EVICTED = "/evicted"
 _EVICTION = ("harvestnet.Eviction", {"frame_id": {"type": "string"}, "by": {"type": "string"}})
+_REFUSED = "/refused"
+_REFUSAL = ("harvestnet.Refusal", {"frame_id": {"type": "string"}, "why": {"type": "string"}})
 _IMAGE_TOPICS = ("/camera/image", "/camera/image_raw")
 
 # Keys of the prediction/decision messages that the writer fills in from the item itself.
@@ -192,7 +195,7 @@ class RoundCacheWriter:
         self._max_bytes = max_bytes
         self._written = {found.item.frame_id for found in scan.items}  # live or evicted since
         self._evicted: dict[str, str] = dict(scan.evicted)  # frame id -> the frame that displaced it
-        self._refused: set[str] = set()  # arrived but not written: over budget or a failed write
+        self._refused: set[str] = set(scan.refused)  # arrived but not written: over budget or a failed write
         self._live = {f.item.frame_id: _Live(f.item.seq, f.size, len(f.messages), f.item.truth)
                       for f in scan.items if f.item.frame_id not in self._evicted}
         self._empty_final = _empty_final_size(meta)
@@ -251,14 +254,14 @@ class RoundCacheWriter:
         try:
             messages = _item_messages(item)  # encode first: a bad item leaves the file untouched
         except ValueError:
-            self._refused.add(item.frame_id)
+            self._refuse(item.frame_id, "unwritable")
             raise
         data = _message_records(self._journal.channel_ids, item.t_ns, messages)
         if self._max_items is not None and len(self._live) + 1 > self._max_items:
-            self._refused.add(item.frame_id)
+            self._refuse(item.frame_id, Added.OVER_MAX_ITEMS.value)
             return Added.OVER_MAX_ITEMS
         if self._max_bytes is not None and self._bound(len(data), len(messages)) > self._max_bytes:
-            self._refused.add(item.frame_id)
+            self._refuse(item.frame_id, Added.OVER_MAX_BYTES.value)
             return Added.OVER_MAX_BYTES
         try:
             self._journal.append(data)
@@ -268,6 +271,13 @@ class RoundCacheWriter:
         self._written.add(item.frame_id)
         self._live[item.frame_id] = _Live(item.seq, len(data), len(messages), item.truth)
         return Added.WRITTEN
+
+    def _refuse(self, frame_id: str, why: str) -> None:
+        self._refused.add(frame_id)
+        try:
+            self._journal.append_refusal(frame_id, why)
+        except OSError:
+            pass  # it still holds for this run; only a restart would count the item as not yet dealt with
 
     def evict(self, frame_id: str, by: str) -> bool:
         """Takes a frame out of the round's cache, whether it is written yet or not. True if it was.
@@ -420,21 +430,28 @@ class _Journal:
         return cls(path, file, scan.commit_end, dict(scan.channel_ids), scan.next_schema_id)
 
     def append_eviction(self, frame_id: str, by: str) -> None:
+        self._append_note(_EVICTED, _EVICTION, {"frame_id": frame_id, "by": by})
+
+    def append_refusal(self, frame_id: str, why: str) -> None:
+        self._append_note(_REFUSED, _REFUSAL, {"frame_id": frame_id, "why": why})
+
+    def _append_note(self, topic: str, schema: tuple[str, dict], fields: dict) -> None:
+        """A journal-only record (its channel declared with the first one), a commit of its own."""
         builder = RecordBuilder()
-        channel_id = self.channel_ids.get(_EVICTED)
+        channel_id = self.channel_ids.get(topic)
         new_channel = channel_id is None
         if new_channel:
-            name, properties = _EVICTION
+            name, properties = schema
             channel_id = max(self.channel_ids.values()) + 1
             Schema(id=self._next_schema_id, name=name, encoding="jsonschema",
                    data=_json_schema(name, properties)).write(builder)
-            Channel(id=channel_id, topic=_EVICTED, message_encoding="json", schema_id=self._next_schema_id,
+            Channel(id=channel_id, topic=topic, message_encoding="json", schema_id=self._next_schema_id,
                     metadata={}).write(builder)
-        body = json.dumps({"frame_id": frame_id, "by": by}, separators=(",", ":")).encode()
+        body = json.dumps(fields, separators=(",", ":")).encode()
         Message(channel_id=channel_id, log_time=0, data=body, publish_time=0, sequence=0).write(builder)
         self.append(builder.end())
         if new_channel:
-            self.channel_ids[_EVICTED] = channel_id
+            self.channel_ids[topic] = channel_id
             self._next_schema_id += 1
 
     def append(self, data: bytes) -> None:
@@ -571,6 +588,7 @@ class _JournalScan:
     meta: dict[str, str] | None = None
     items: list[_Found] = field(default_factory=list)  # complete items, first of each frame id
     evicted: dict[str, str] = field(default_factory=dict)
+    refused: set[str] = field(default_factory=set)
     # As of the last commit: where the whole records end, and the channels declared before it.
     commit_end: int = 0
     channel_ids: dict[str, int] = field(default_factory=dict)
@@ -635,6 +653,10 @@ def _scan(file: IO[bytes], *, tolerate_truncation: bool) -> _JournalScan:
                 body = json.loads(record.data)
                 if topic == _EVICTED:
                     scan.evicted.setdefault(body["frame_id"], body["by"])
+                    commit()
+                    continue
+                if topic == _REFUSED:
+                    scan.refused.add(body["frame_id"])
                     commit()
                     continue
                 parts = pending.setdefault(body["frame_id"], {"messages": []})

@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import ROOT, SHARED
+from conftest import ROOT
 from harvestnet import topology
 from harvestnet.images import encode_image
 from harvestnet.tools import bench_report, bench_spec

@@ -53,3 +53,13 @@ def test_oversized_payload_is_rejected_before_parsing():
 
 def test_extra_fields_from_a_newer_writer_are_ignored():
     assert decode(raw(extra_field=1), schemas.PREDICTION)["label"] == 3
+
+
+def test_each_schema_has_its_own_size_limit():
+    frame = encode(schemas.FRAME, robot="r", round=0, seq=0, frame_id="f", t_ns=0, image=b"\0" * (2 << 20),
+                   format="raw", shape=[1024, 683, 3], truth=None)
+    assert decode(frame, schemas.FRAME)["seq"] == 0  # 2 MiB: a big image is a frame's business
+    with pytest.raises(MalformedMessage) as err:
+        decode(frame, schemas.PREDICTION)  # ... but no prediction is that big
+    assert err.value.kind == "oversized" and "for harvestnet.Prediction" in str(err.value)
+    assert schemas.PREDICTION.max_bytes < schemas.FRAME.max_bytes <= schemas.MODEL.max_bytes == MAX_PAYLOAD

@@ -18,6 +18,7 @@ from harvestnet.storage.round_cache import (
     Added,
     CachedItem,
     RoundCacheWriter,
+    read_journal,
     read_round_cache,
     recover_partial,
     round_cache_path,
@@ -209,6 +210,20 @@ def test_max_items_counts_live_items(tmp_path):
     assert read_round_cache(writer.close()) == [items[1], items[3]]
 
 
+def test_a_refused_item_still_counts_as_arrived_after_a_crash(tmp_path):
+    items = [make_item(i) for i in range(4)]
+    writer = open_writer(tmp_path, max_items=2)
+    assert [writer.add(item) for item in items[:3]] == [Added.WRITTEN, Added.WRITTEN, Added.OVER_MAX_ITEMS]
+    # the writer is abandoned (a kill -9): the journal alone must say the third frame was dealt with
+    again = RoundCacheWriter.resume(part_of(tmp_path), max_items=2)
+    assert (again.count, again.arrived) == (2, 3)
+    with pytest.raises(ValueError, match="already in this round's cache"):
+        again.add(items[2])
+    assert again.add(items[3]) is Added.OVER_MAX_ITEMS
+    assert RoundCacheWriter.resume(part_of(tmp_path), max_items=2).arrived == 4
+    assert read_round_cache(again.close()) == items[:2]  # the refusal notes stay out of the final file
+
+
 def test_max_bytes_bounds_the_final_file_and_nothing_is_written_when_refused(tmp_path):
     probe = open_writer(tmp_path / "probe")
     empty = probe.final_size_bound
@@ -221,7 +236,9 @@ def test_max_bytes_bounds_the_final_file_and_nothing_is_written_when_refused(tmp
     assert writer.add(items[0]) is writer.add(items[1]) is Added.WRITTEN
     size = part_of(tmp_path).stat().st_size
     assert writer.add(items[2]) is Added.OVER_MAX_BYTES
-    assert writer.bytes_written == part_of(tmp_path).stat().st_size == size
+    # none of the refused item is written: only the note that it was refused, a fraction of an item
+    assert writer.bytes_written == part_of(tmp_path).stat().st_size < size + one_item // 2
+    assert read_journal(part_of(tmp_path))[0] == items[:2]
     writer.evict(items[0].frame_id, by=items[3].frame_id)
     assert writer.add(items[3]) is Added.WRITTEN  # the journal is larger now, the final file is not
     assert writer.final_size_bound <= budget

@@ -1,4 +1,9 @@
 """Topology validation: every error names the file, the line and the field."""
+import signal
+import socket
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -76,7 +81,7 @@ def test_missing_required_section_and_duplicates(tmp_path):
     with pytest.raises(TopologyError, match=r"topo.yaml:1: stages: Field required"):
         topology.load(write(tmp_path, "pipeline: x\n"))
     text = "pipeline: x\nstages:\n  a: {kind: trainer}\n  a: {kind: trainer}\n"
-    with pytest.raises(TopologyError, match=r"topo.yaml:4: stages.a: duplicate key"):
+    with pytest.raises(TopologyError, match=r"topo.yaml:4: stages.a: duplicate key 'a': already given at line 3"):
         topology.load(write(tmp_path, text))
 
 
@@ -97,3 +102,102 @@ def test_the_gtsrb_example_is_a_valid_topology():
     topo = topology.load(ROOT / "docs" / "examples" / "gtsrb-road-work.yaml")
     assert topo.stages["trainer"].params.arch == "resnet20"
     assert topo.stages["source"].params.source.targets == ["00025"]  # quoted, so not the octal 21
+
+
+def closed_port() -> int:
+    with socket.socket() as s:  # bound, then closed: nothing listens there
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def launch_until(args: list[str], line_start: str, timeout: float) -> tuple[str, int | None]:
+    """harvestnet-launch until it prints a line starting with `line_start` (then Ctrl-C) or exits."""
+    proc = subprocess.Popen([sys.executable, "-m", "harvestnet.tools.launch", *args], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines, end = [], time.monotonic() + timeout
+    try:
+        for line in proc.stdout:
+            lines.append(line)
+            if line.startswith(line_start) or time.monotonic() > end:
+                break
+        proc.send_signal(signal.SIGINT)
+        return "".join(lines) + proc.communicate(timeout=60)[0], proc.returncode
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+STAGE_KINDS = "frame_source, inference, sampler, cache_writer, uploader, annotator, trainer, threshold_tuner"
+STAGE_NAMES = "source, inference, sampler, cache, uploader, annotator, trainer, tuner"
+
+# (case, the change to the default topology, the line the error names, its message after "file:line: ")
+BAD_FILES = [
+    ("missing field", ("  sampler:\n    kind: sampler\n", "  sampler:\n"), "  sampler:",
+     "stages.sampler.kind: Field required"),
+    ("wrong type", ("cache_size: 40", "cache_size: many"), "cache_size: many",
+     "stages.sampler.params.cache_size: Input should be a valid integer, unable to parse string as an integer"),
+    ("a stage that is not a mapping", ("  tuner:\n    kind: threshold_tuner\n    params: {method: logistic, "
+                                       "class_weight: balanced, targets: [3]}\n    inputs: {model: trainer.model}",
+                                       "  tuner: threshold_tuner"), "  tuner: threshold_tuner",
+     "stages.tuner: should be a mapping, got the string 'threshold_tuner'"),
+    ("unknown stage kind", ("kind: sampler", "kind: samplr"), "kind: samplr",
+     f"stages.sampler.kind: unknown stage kind 'samplr' (did you mean 'sampler'?); known: {STAGE_KINDS}"),
+    ("duplicate stage names", ("  tuner:\n", "  sampler:\n"), ("  sampler:", 2),
+     "stages.sampler: duplicate key 'sampler': already given at line {first}; each stage needs a name of its own"),
+    ("an input from a stage that does not exist", ("model: trainer.model}", "model: trainr.model}"), "trainr.model",
+     f"stages.inference.inputs.model: no stage named 'trainr' (did you mean 'trainer'?); stages: {STAGE_NAMES}"),
+    ("a port no stage publishes", ("model: trainer.model}", "model: trainer.weights}"), "trainer.weights",
+     "stages.inference.inputs.model: stage 'trainer' (trainer) publishes no 'weights'; it publishes: model, metrics"),
+    ("a key no stage publishes", ("model: trainer.model}", "model: harvestnet/demo/local/trainer/weights}"),
+     "trainer/weights", "stages.inference.inputs.model: no stage publishes harvestnet/demo/local/trainer/weights: "
+                        "stage 'trainer' (trainer) publishes harvestnet/demo/local/trainer/model, "
+                        "harvestnet/demo/local/trainer/metrics"),
+    ("not a key expression", ("model: trainer.model}", "model: harvestnet//model}"), "harvestnet//model",
+     "stages.inference.inputs.model: 'harvestnet//model' is not a Zenoh key expression: Invalid Key Expr "
+     "`harvestnet//model`: empty chunks are forbidden, as well as leading and trailing slashes"),
+]
+
+
+@pytest.mark.parametrize("case,edit,needle,message", BAD_FILES, ids=[c[0] for c in BAD_FILES])
+def test_a_bad_topology_file_is_refused_with_its_line_and_a_plain_message(tmp_path, case, edit, needle, message):
+    old, new = edit
+    assert old in DEFAULT
+    text = DEFAULT.replace(old, new, 1)
+    path = write(tmp_path, text)
+    needle, nth = needle if isinstance(needle, tuple) else (needle, 1)
+    line = [i for i, text_line in enumerate(text.splitlines(), 1) if needle in text_line][nth - 1]
+    expected = f"{path}:{line}: " + message.format(first=line_of(text, "  sampler:"))
+    with pytest.raises(TopologyError) as err:
+        topology.load(path)
+    assert str(err.value) == expected
+
+
+def test_an_unreachable_router_is_named_at_once_and_the_launch_fails_within_seconds(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{closed_port()}"
+    out, code = launch_until(["topology.yaml", "--set", f"storage.root={tmp_path}",
+                              "--set", "zenoh.router.embedded=false", "--set", f"zenoh.connect=[{endpoint}]"],
+                             "error:", timeout=120)
+    assert code == 1, out
+    lines = out.splitlines()
+    assert lines[0] == (f"[launch] warning: the Zenoh router at {endpoint} does not answer (Connection refused): "
+                        "waiting up to 10 s for it")
+    assert lines[-1] == f"error: no Zenoh router answered at {endpoint} within 10 s"
+    assert not (tmp_path / "logs").exists() or not any((tmp_path / "logs").iterdir()), "a stage was started"
+
+
+def test_an_unreachable_host_link_is_named_before_the_stages_start(tmp_path, router_endpoint):
+    endpoint = f"tcp/127.0.0.1:{closed_port()}"
+    out, code = launch_until(["topology.yaml", "--set", f"storage.root={tmp_path}",
+                              "--set", f"zenoh.router.listen=[{router_endpoint}]",
+                              "--set", f"hosts.local.connect=[{endpoint}]"], "[launch] started", timeout=120)
+    lines = out.splitlines()
+    assert lines[1] == (f"[launch] warning: host local's link to {endpoint} does not answer (Connection refused): "
+                        "its stages reach the others only through the router"), out
+    assert code == 130, out  # stopped by the Ctrl-C
+    doctor = subprocess.run([sys.executable, "-m", "harvestnet.tools.doctor", "topology.yaml", "--wait", "1",
+                             "--set", f"zenoh.router.listen=[{router_endpoint}]",
+                             "--set", f"hosts.local.connect=[{endpoint}]"], cwd=ROOT, capture_output=True, text=True,
+                            timeout=120)
+    assert (f"FAIL  host local connects to {endpoint} does not answer (Connection refused): is the machine it "
+            "names up, and listening there?") in doctor.stdout, doctor.stdout
+    assert doctor.returncode == 1

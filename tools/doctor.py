@@ -10,7 +10,7 @@ import socket
 import sys
 
 from harvestnet import topology
-from harvestnet.tools.tap import Bus, Stopper, ToolError, live_stages, open_client
+from harvestnet.tools.tap import Bus, Stopper, ToolError, live_stages, open_client, tool_config
 
 TCP_BASED = ("tcp", "tls", "ws")  # endpoints a plain TCP connect can probe
 
@@ -48,10 +48,11 @@ def diagnose(topo: topology.Topology, wait_s: float) -> list[str]:
         elif why.startswith("not checked"):
             print(f"skip  {what} {ep}: {why}")
         else:
-            problems.append(f"{what} {ep} does not answer ({why}): is the pipeline running? "
-                            f"start it with `harvestnet-launch {topo.path.name}`")
+            hint = (f"is the pipeline running? start it with `harvestnet-launch {topo.path.name}`" if what == "router"
+                    else "is the machine it names up, and listening there?")  # a host's own extra link
+            problems.append(f"{what} {ep} does not answer ({why}): {hint}")
     z = topo.model.zenoh
-    bus = Bus(topo.pipeline, z.router.listen if z.router.embedded else z.connect, topo, z.config)
+    bus = Bus(topo.pipeline, z.router.listen if z.router.embedded else z.connect, topo, tool_config(topo))
     try:
         session = open_client(bus, wait_s)
     except ToolError as exc:

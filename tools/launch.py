@@ -21,9 +21,11 @@ from harvestnet.bus.session import BusUnreachable, open_router, open_session, su
 from harvestnet.stages import registry
 from harvestnet.stages.base import EXIT_CANNOT_START
 from harvestnet.storage import layout
+from harvestnet.tools.doctor import probe
 from harvestnet.tools.report import HEADER, RoundReport
 
 SIGTERM_GRACE_S = 3.0  # after SIGTERM, how long before SIGKILL
+CONNECT_WAIT_S = 10.0  # how long open_session waits for a router (its default)
 ATTACH_LOOK_S = 2.0  # how long an attach looks for stages of the same names on the bus
 
 
@@ -55,7 +57,8 @@ class StageProcess:
     def start(self) -> None:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         try:
-            self.proc = subprocess.Popen(self.argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env,
+            argv = self.argv + (["--restart", str(self.restarts)] if self.restarts else [])
+            self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env,
                                          start_new_session=True)  # Ctrl-C reaches the launcher only: it stops stages in order
         except OSError as exc:
             raise RuntimeError(f"stage {self.name} cannot start: {exc}") from None
@@ -85,6 +88,9 @@ class Launcher:
         self.stages = [topo.stages[n] for n in topo.attached] if topo.attached else topo.stages_on(host)
         root = topo.storage_root
         layout.logs_dir(root).mkdir(parents=True, exist_ok=True)
+        # Restarts of a stage within this run share it, so a restarted stage can tell its own progress
+        # on disk from an earlier run's.
+        self.run_id = f"{os.getpid()}-{time.time_ns()}"
         self.procs = [StageProcess(s, self._argv(s.name), layout.logs_dir(root) / f"{s.name}.log") for s in self.stages]
         samplers = sum(1 for s in topo.stages.values() if s.kind == "sampler")
         self.report = RoundReport(topo.model.rounds.count, samplers)
@@ -95,7 +101,8 @@ class Launcher:
         self._subs = []
 
     def _argv(self, name: str) -> list[str]:
-        argv = [sys.executable, "-m", "harvestnet.stages", str(self.topo.path), name, "--parent-pid", str(os.getpid())]
+        argv = [sys.executable, "-m", "harvestnet.stages", str(self.topo.path), name, "--parent-pid", str(os.getpid()),
+                "--run-id", self.run_id]
         for s in self.topo.overrides:
             argv += ["--set", s]
         for f in self.topo.attach_files:
@@ -158,14 +165,30 @@ class Launcher:
         say(f"[launch] attaching {', '.join(s.name for s in self.stages)} to the running pipeline "
             f"{self.topo.pipeline!r}; Ctrl-C detaches them")
 
+    def _probe_endpoints(self) -> None:
+        """Says at once which endpoints the topology names do not answer, rather than let the sessions
+        wait for them in silence: the router to connect to, and the extra links of this run's hosts."""
+        z = self.topo.model.zenoh
+        ends = [] if z.router.embedded else [("the Zenoh router at", e, f"waiting up to {CONNECT_WAIT_S:.0f} s for it")
+                                             for e in z.connect]
+        for h in sorted({s.host for s in self.stages}):
+            ends += [(f"host {h}'s link to", e, "its stages reach the others only through the router")
+                     for e in self.topo.model.hosts[h].connect]
+        for what, endpoint, meaning in ends:
+            why = probe(endpoint)
+            if why is not None and not why.startswith("not checked"):
+                say(f"[launch] warning: {what} {endpoint} does not answer ({why}): {meaning}")
+
     # ---- running ----
     def run(self) -> int:
         z = self.topo.model.zenoh
         if z.router.embedded and not self.topo.attached:
             session = open_router(self.topo)
             say(f"[launch] embedded Zenoh router listening on {', '.join(z.router.listen)}")
+            self._probe_endpoints()
         else:
-            session = open_session(self.topo, self.host or self.stages[0].host)
+            self._probe_endpoints()  # first: opening the session waits for the router
+            session = open_session(self.topo, self.host or self.stages[0].host, wait_s=CONNECT_WAIT_S)
         try:
             if self.topo.attached:
                 self._refuse_running(session)

@@ -36,8 +36,8 @@ class RoundReport:
             self.rounds = min(self.rounds, msg["round"] + 1)
 
     def on_sampler_round(self, stage: str, msg: dict) -> None:
-        if msg["event"] == "end":
-            self._row(msg["round"]).sampler[stage] = {"seen": msg["frames"], **msg["info"]}
+        if msg["event"] == "end":  # the first: a restarted sampler may close a round again, empty
+            self._row(msg["round"]).sampler.setdefault(stage, {"seen": msg["frames"], **msg["info"]})
 
     def on_cache_closed(self, msg: dict) -> None:
         self._row(msg["round"]).caches[msg["sampler"]] = msg

@@ -27,6 +27,7 @@ from harvestnet import topology
 from harvestnet.bus import keys
 from harvestnet.bus.codec import MalformedMessage, decode, schema_of
 from harvestnet.bus.schemas import ALL, FRAME, HEARTBEAT, Schema
+from harvestnet.bus.session import raw_keys
 from harvestnet.stages.base import HEARTBEAT_S
 
 STALE_S = 3 * HEARTBEAT_S  # three missed beats
@@ -73,7 +74,12 @@ def bus_from_args(args: argparse.Namespace) -> Bus:
     else:
         z = topo.model.zenoh
         endpoints = z.router.listen if z.router.embedded else z.connect
-    return Bus(pipeline, endpoints, topo, topo.model.zenoh.config if topo else {})
+    return Bus(pipeline, endpoints, topo, tool_config(topo) if topo else {})
+
+
+def tool_config(topo: topology.Topology) -> dict[str, Any]:
+    """The tools connect with zenoh.config alone (no host's own keys), its file paths made absolute."""
+    return {raw.key: raw.value for raw in raw_keys(topo, None)}
 
 
 def client_config(bus: Bus, timeout_s: float) -> zenoh.Config:

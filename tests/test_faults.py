@@ -1,0 +1,352 @@
+"""Faults through the real launcher: kill -9 of every stage in the middle of a round, and a router
+that goes away and comes back. Each run must complete, lose nothing a cache holds, and store every
+item once. The figures (restart times, frames lost) are printed; run with -s to see them."""
+import json
+import os
+import re
+import signal
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter, defaultdict
+
+import pytest
+import zenoh
+
+from conftest import ROOT, free_port, wait_for
+from harvestnet import topology
+from harvestnet.bus import schemas
+from harvestnet.bus.codec import decode
+from harvestnet.storage import layout
+from harvestnet.storage.dataset import content_hash
+from harvestnet.storage.round_cache import read_journal, read_round_cache
+
+FRAMES = 900  # per round: long enough that a kill at a third of it lands well inside the frame phase
+N_CACHE = 40
+SMALL = ["stages.trainer.params.epochs_bootstrap=3",
+         "stages.trainer.params.bootstrap_per_class=40", "stages.trainer.params.test_per_class=20",
+         f"stages.sampler.params.cache_size={N_CACHE}",
+         # ~130 KB a round at 40 KB/s: the upload spans seconds, so a kill can land in the middle of it
+         "stages.uploader.params.max_bytes_per_s=40000", "stages.uploader.params.resend_s=0.5"]
+
+
+class Launcher:
+    """harvestnet-launch in the background; every output line kept with the time it was read."""
+
+    def __init__(self, overrides: list[str]):
+        argv = [sys.executable, "-m", "harvestnet.tools.launch", "topology.yaml"]
+        for o in overrides:
+            argv += ["--set", o]
+        self.proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.lines: list[tuple[float, str]] = []
+        self.reader = threading.Thread(target=self._read, daemon=True)
+        self.reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append((time.monotonic(), line))
+
+    @property
+    def out(self) -> str:
+        return "".join(line for _, line in self.lines)
+
+    def ups(self, stage: str) -> list[tuple[float, int]]:
+        """(when, pid) of each start of the stage, from its 'up (pid N)' log line."""
+        pattern = re.compile(rf"^\S+ {re.escape(stage)}\s+INFO  up \(pid (\d+)\)")
+        return [(t, int(m.group(1))) for t, line in list(self.lines) if (m := pattern.match(line))]
+
+    def pid(self, stage: str) -> int:
+        assert wait_for(lambda: self.ups(stage), timeout=60), f"{stage} never came up:\n{self.out[-3000:]}"
+        return self.ups(stage)[-1][1]
+
+    def kill(self, stage: str, then=None) -> float:
+        """SIGKILL the stage's current process and, once it is dead, call then(); returns how long
+        until the stage was up again (s)."""
+        starts = len(self.ups(stage))
+        pid = self.pid(stage)
+        os.kill(pid, signal.SIGKILL)
+        killed = time.monotonic()
+        assert wait_for(lambda: dead(pid), timeout=10)
+        if then is not None:
+            then()
+        # generous: on a loaded 2-core machine a fresh python + torch takes tens of seconds to start
+        assert wait_for(lambda: len(self.ups(stage)) > starts, timeout=240), \
+            f"{stage} was not restarted:\n{self.out[-3000:]}"
+        return self.ups(stage)[-1][0] - killed
+
+    def wait(self, timeout: float) -> int:
+        try:
+            return self.proc.wait(timeout=timeout)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+            self.reader.join(timeout=10)
+
+
+def dead(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] == "Z"  # the launcher has not reaped it yet
+    except FileNotFoundError:
+        return True
+
+
+class Tap:
+    """Our own client session on the pipeline's router: what the stages publish, as it happens."""
+
+    def __init__(self, endpoint: str, topo: topology.Topology):
+        cfg = zenoh.Config()
+        cfg.insert_json5("mode", '"client"')
+        cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        cfg.insert_json5("scouting/multicast/enabled", "false")
+        assert wait_for(lambda: self._open(cfg), timeout=60), "the launcher's router never came up"
+        self.seq: dict[int, int] = defaultdict(lambda: -1)  # round -> the highest prediction seq seen
+        self.acks: Counter = Counter()  # round -> items the cloud acknowledged
+        self.decisions: list[dict] = []
+        st = topo.stages
+        self.subs = [
+            self.session.declare_subscriber(st["inference"].outputs["predictions"], self._on_prediction),
+            self.session.declare_subscriber(st["annotator"].outputs["acks"], self._on_ack),
+            self.session.declare_subscriber(st["sampler"].outputs["decisions"],
+                                            lambda s: self.decisions.append(decode(s.payload.to_bytes(),
+                                                                                   schemas.DECISION))),
+        ]
+
+    def _open(self, cfg) -> bool:
+        try:
+            self.session = zenoh.open(cfg)
+            return True
+        except zenoh.ZError:
+            return False
+
+    def _on_prediction(self, sample) -> None:
+        msg = decode(sample.payload.to_bytes(), schemas.PREDICTION)
+        self.seq[msg["round"]] = max(self.seq[msg["round"]], msg["seq"])
+
+    def _on_ack(self, sample) -> None:
+        msg = decode(sample.payload.to_bytes(), schemas.ACK)
+        if msg["item_id"]:
+            self.acks[msg["round"]] += 1
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+        self.session.close()
+
+
+def mid_frames(tap: Tap, r: int) -> bool:
+    """Round r's frames are flowing: a third of them predicted."""
+    return tap.seq[r] >= FRAMES // 3
+
+
+def check_the_harvest(storage, rounds: int, tap: Tap, out: str) -> dict[int, set[str]]:
+    """Every round's cache closed, uploaded and labelled; the dataset holds exactly the union of the
+    caches' items, each once; no frame was decided twice; round r ran model v r and θ v r+1."""
+    report = json.loads((storage / "report.json").read_text())
+    assert sorted(int(r) for r in report["rows"]) == list(range(-1, rounds)), out[-3000:]
+    caches = sorted(layout.cache_dir(storage, "local").glob("sampler/round-*.mcap"))
+    assert [c.name for c in caches] == [f"round-{r:05d}.mcap" for r in range(rounds)]
+    cached: dict[int, set[str]] = {}
+    frame_ids = []
+    for r, path in enumerate(caches):
+        items = read_round_cache(path)
+        assert len(items) <= N_CACHE
+        assert report["rows"][str(r)]["caches"]["sampler"]["items"] == len(items)  # as announced
+        assert (path.parent / (path.name + ".uploaded")).exists(), f"round {r} was never fully uploaded"
+        cached[r] = {content_hash(it.image) for it in items}
+        frame_ids += [it.frame_id for it in items]
+    assert len(frame_ids) == len(set(frame_ids)), "a frame is in the caches twice"
+    db = sqlite3.connect(layout.dataset_path(storage))
+    rows = db.execute("SELECT id, round FROM items WHERE round >= 0").fetchall()
+    db.close()
+    harvested = set().union(*cached.values())
+    assert len(rows) == len({i for i, _ in rows}) == len(harvested), "an item is stored twice, or one is missing"
+    assert {i for i, _ in rows} == harvested
+    decided = Counter((d["round"], d["frame_id"]) for d in tap.decisions)
+    assert max(decided.values()) == 1, [k for k, n in decided.items() if n > 1][:5]
+    versions = defaultdict(set)
+    for d in tap.decisions:
+        versions[d["round"]].add((d["model_version"], d["params_version"]))
+    assert {r: versions[r] for r in range(rounds)} == {r: {(r, r + 1)} for r in range(rounds)}
+    return cached
+
+
+def frames_lost(tap: Tap, rounds: int) -> list[int]:
+    """Per round, frames the source sent that the sampler never decided on (lost in a killed stage)."""
+    decided = Counter(d["round"] for d in tap.decisions)
+    return [FRAMES - decided[r] for r in range(rounds)]
+
+
+def not_in_cache(tap: Tap, storage, rounds: int) -> list[int]:
+    """Per round, frames the sampler decided to cache that are not in the round's cache (lost with
+    a killed cache writer, or refused over N_cache after a sampler restart)."""
+    caches = layout.cache_dir(storage, "local") / "sampler"
+    out = []
+    for r in range(rounds):
+        held = {it.frame_id for it in read_round_cache(caches / f"round-{r:05d}.mcap")}
+        out.append(len({d["frame_id"] for d in tap.decisions if d["round"] == r and d["cached"]} - held))
+    return out
+
+
+def figures(name: str, restart_s: dict, run_s: float, lost: list[int], uncached: list[int]) -> None:
+    print(f"\n[{name}] run {run_s:.0f} s; restart (kill -9 to 'up' again): "
+          + ", ".join(f"{s} {t:.1f} s" for s, t in restart_s.items())
+          + f"; per round, frames never decided: {lost}, cached decisions not in the cache: {uncached}")
+
+
+@pytest.mark.integration
+def test_kill_9_of_each_robot_stage_mid_round(tmp_path, router_endpoint):
+    victims = ["source", "inference", "sampler", "cache", "uploader"]  # one per round, in this order
+    rounds = len(victims)
+    overrides = [f"storage.root={tmp_path}", f"zenoh.router.listen=[{router_endpoint}]", f"rounds.count={rounds}",
+                 f"rounds.frames_per_round={FRAMES}", "stages.trainer.params.epochs=2", *SMALL]
+    topo = topology.load(ROOT / "topology.yaml", overrides)
+    started = time.monotonic()
+    run = Launcher(overrides)
+    tap = Tap(router_endpoint, topo)
+    restart_s, journal_before = {}, set()
+    part = layout.cache_dir(tmp_path, "local") / "sampler" / f"round-{victims.index('cache'):05d}.mcap.part"
+
+    def snapshot_journal() -> None:  # what the killed writer had journaled, before its successor writes
+        if part.exists():
+            journal_before.update(it.frame_id for it in read_journal(part)[0])
+
+    try:
+        for r, victim in enumerate(victims):
+            if victim == "uploader":  # mid-upload of the round's cache
+                assert wait_for(lambda: tap.acks[r] >= 5, timeout=300), run.out[-3000:]
+            else:
+                assert wait_for(lambda: mid_frames(tap, r), timeout=300), run.out[-3000:]
+            at_kill = tap.seq[r]
+            restart_s[victim] = run.kill(victim, then=snapshot_journal if victim == "cache" else None)
+            if victim != "uploader":
+                assert at_kill < FRAMES - 1, f"{victim}: round {r}'s frames were over at the kill"
+        code = run.wait(timeout=900)
+    finally:
+        tap.close()
+        if run.proc.poll() is None:
+            run.proc.kill()
+    out = run.out
+    assert code == 0, out[-4000:]
+    for victim in victims:
+        assert f"[launch] stage {victim} exited with -9; restart 1/3 in 1.0 s" in out
+    resumed = re.search(r"source     WARNING restarted: resuming round 0 at frame (\d+)", out)
+    assert resumed and int(resumed.group(1)) >= FRAMES // 3, out[-3000:]  # not round 0's frame 0 again
+    cache_round = victims.index("cache")
+    assert f"round {cache_round}: resumed from a previous run with {len(journal_before)} items" in out \
+        or not journal_before
+    check_the_harvest(tmp_path, rounds, tap, out)
+    final = layout.cache_dir(tmp_path, "local") / "sampler" / f"round-{cache_round:05d}.mcap"
+    assert journal_before <= {it.frame_id for it in read_round_cache(final)}, "the kill lost journaled items"
+    # The source holds while a stage of the frame path is down, so a kill loses what was in flight
+    # to that stage (its inbox), not the two thirds of the round still to come.
+    lost = frames_lost(tap, rounds)
+    assert max(lost) < FRAMES // 3, lost
+    figures("robot kills", restart_s, time.monotonic() - started, lost, not_in_cache(tap, tmp_path, rounds))
+
+
+@pytest.mark.integration
+def test_kill_9_of_each_cloud_stage_mid_round(tmp_path, router_endpoint):
+    victims = ["annotator", "trainer", "tuner"]
+    rounds = len(victims)
+    overrides = [f"storage.root={tmp_path}", f"zenoh.router.listen=[{router_endpoint}]", f"rounds.count={rounds}",
+                 f"rounds.frames_per_round={FRAMES}", "stages.trainer.params.epochs=4", *SMALL]
+    topo = topology.load(ROOT / "topology.yaml", overrides)
+    started = time.monotonic()
+    run = Launcher(overrides)
+    tap = Tap(router_endpoint, topo)
+    restart_s = {}
+    try:
+        # annotator: mid-upload of round 0's cache
+        assert wait_for(lambda: tap.acks[0] >= 5, timeout=300), run.out[-3000:]
+        restart_s["annotator"] = run.kill("annotator")
+        # trainer: while it fine-tunes on round 1's harvest (its first epoch is logged)
+        assert wait_for(lambda: "trainer    INFO  v2 [#####" in run.out, timeout=300), run.out[-3000:]
+        restart_s["trainer"] = run.kill("trainer")
+        # tuner: during round 2's frames
+        assert wait_for(lambda: mid_frames(tap, 2), timeout=300), run.out[-3000:]
+        restart_s["tuner"] = run.kill("tuner")
+        code = run.wait(timeout=900)
+    finally:
+        tap.close()
+        if run.proc.poll() is None:
+            run.proc.kill()
+    out = run.out
+    assert code == 0, out[-4000:]
+    for victim in victims:
+        assert f"[launch] stage {victim} exited with -9; restart 1/3 in 1.0 s" in out
+    assert "trainer    INFO  resumed model v1 (through round 0)" in out  # v2's training was cut short
+    check_the_harvest(tmp_path, rounds, tap, out)
+    lost, uncached = frames_lost(tap, rounds), not_in_cache(tap, tmp_path, rounds)
+    assert lost == uncached == [0] * rounds  # the robot side never noticed
+    figures("cloud kills", restart_s, time.monotonic() - started, lost, uncached)
+
+
+ROUTER = """
+import json, signal, sys, zenoh
+cfg = zenoh.Config()
+cfg.insert_json5("mode", '"router"')
+cfg.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
+cfg.insert_json5("scouting/multicast/enabled", "false")
+cfg.insert_json5("timestamping/enabled", "true")
+session = zenoh.open(cfg)
+print("router up", flush=True)
+signal.sigwait({signal.SIGINT, signal.SIGTERM})
+session.close()
+"""
+
+
+def start_router(endpoint: str) -> subprocess.Popen:
+    """A Zenoh router of its own, as a separate process (the pipeline connects to it)."""
+    proc = subprocess.Popen([sys.executable, "-c", ROUTER, endpoint], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "router up"
+    return proc
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("mode", ["peer", "client"])
+def test_the_router_restarts_mid_round_and_the_loop_goes_on(tmp_path, mode):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    rounds, outage_s = 3, 3.0
+    overrides = [f"storage.root={tmp_path}", "zenoh.router.embedded=false", f"zenoh.connect=[{endpoint}]",
+                 f"zenoh.mode={mode}", f"rounds.count={rounds}", f"rounds.frames_per_round={FRAMES}",
+                 "stages.trainer.params.epochs=2", *SMALL]
+    topo = topology.load(ROOT / "topology.yaml", overrides)
+    router = start_router(endpoint)
+    started = time.monotonic()
+    run = Launcher(overrides)
+    tap = Tap(endpoint, topo)
+    try:
+        assert wait_for(lambda: mid_frames(tap, 1), timeout=300), run.out[-3000:]
+        router.kill()  # kill -9: no goodbye to anyone
+        router.wait()
+        down_at = time.monotonic()
+        time.sleep(outage_s)
+        router = start_router(endpoint)
+        code = run.wait(timeout=900)
+    finally:
+        tap.close()
+        if run.proc.poll() is None:
+            run.proc.kill()
+        router.terminate()
+        router.wait(timeout=10)
+    out = run.out
+    assert code == 0, out[-4000:]
+    assert " exited with " not in out, "a stage died with the router"
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert sorted(int(r) for r in report["rows"]) == list(range(-1, rounds)), out[-3000:]
+    caches = sorted(layout.cache_dir(tmp_path, "local").glob("sampler/round-*.mcap"))
+    harvested = {content_hash(it.image) for c in caches for it in read_round_cache(c)}
+    db = sqlite3.connect(layout.dataset_path(tmp_path))
+    stored = [i for (i,) in db.execute("SELECT id FROM items WHERE round >= 0")]
+    db.close()
+    assert len(caches) == rounds and sorted(stored) == sorted(harvested)
+    if mode == "client":  # every link went through the router: the source noticed, held, and went on
+        assert re.search(r"source     WARNING round 1: holding at frame \d+: .*not on the bus", out), out[-3000:]
+    held = re.search(r"round 1: .* back after ([\d.]+) s", out)
+    seen = int(re.search(r"sampler    INFO  round 1: (\d+) frames seen", out).group(1))
+    print(f"\n[router restart, {mode}] run {time.monotonic() - started:.0f} s; router down {outage_s:.0f} s in round 1;"
+          f" the source held {held.group(1) if held else 0} s; round 1 lost {FRAMES - seen} frames; the run "
+          f"finished {time.monotonic() - down_at:.0f} s after the router went down")
