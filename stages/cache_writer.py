@@ -136,7 +136,7 @@ class CacheWriter(RoundFollower):
                 self.counters["write_failed"] += 1
                 continue
             r = writer.round_index
-            self.seen_rounds.add(r)  # its marker may be a replay: it is this writer's round all the same
+            self.saw(r)  # its marker may be a replay: it is this writer's round all the same
             self.writers[r] = writer
             self.unended[r] = writer.robot
             self.closer.handled[r] = writer.arrived
@@ -167,7 +167,7 @@ class CacheWriter(RoundFollower):
 
     # ---- inputs ---------------------------------------------------------------------------------
     def on_frames(self, msg: dict) -> None:
-        self.seen_rounds.add(msg["round"])
+        self.saw(msg["round"])
         self._later_round(msg["round"], by_frame=True)
         decision = self.waiting.pop(msg["frame_id"], None)
         if decision is not None:
@@ -178,7 +178,7 @@ class CacheWriter(RoundFollower):
             self.frames.popitem(last=False)
 
     def on_decisions(self, msg: dict) -> None:
-        self.seen_rounds.add(msg["round"])
+        self.saw(msg["round"])
         self._later_round(msg["round"], by_frame=False)
         frame = self.frames.pop(msg["frame_id"], None)
         if not msg["cached"]:

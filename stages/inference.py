@@ -100,7 +100,7 @@ class Inference(RoundFollower):
         self._no_model_in_time()
         if self.model is None and self.early.hold(msg):
             return
-        self.seen_rounds.add(msg["round"])
+        self.saw(msg["round"])
         if self.round is not None and msg["round"] != self.round:
             self._flush()
         if msg["round"] != self.round and self.pending is not None:

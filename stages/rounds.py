@@ -4,7 +4,8 @@ latest-wins link — when the marker is in and nothing of r has arrived for `gra
 
 Markers travel as state that keeps the last MARKER_HISTORY of them: a stage restarted mid-round (or
 cut off by a router outage) is handed the end marker it missed when it subscribes again. A marker
-of a round already closed (such a replay) is ignored and counted as `repeated_markers`."""
+of a round already closed (such a replay) is ignored and counted as `repeated_markers`; at a first
+start, so is one of a round before the first one the stage got items of (`markers_from_before_start`)."""
 from __future__ import annotations
 
 import time
@@ -113,7 +114,7 @@ class RoundFollower(Stage):
     def setup(self) -> None:
         self.closer = RoundCloser()
         self._robots: dict[int, str] = {}
-        self.seen_rounds: set[int] = set()  # rounds this start got an item of (subclasses add to it)
+        self.first_round: int | None = None  # of the first item this start got (see saw())
 
     def expected(self, marker: dict) -> int:
         """How many items of the round the upstream marker promises."""
@@ -126,11 +127,18 @@ class RoundFollower(Stage):
     def close_round(self, r: int, robot: str, missing: int) -> None:
         raise NotImplementedError
 
+    def saw(self, r: int) -> None:
+        """Subclasses call it with each item's round."""
+        if self.first_round is None:
+            self.first_round = r
+
     def from_before(self, marker: dict) -> bool:
         """A replayed marker of a round that ended before this stage first started (an attached
-        stage is handed the last two): it promises items and this start saw none of them. A
-        restarted stage takes every marker: its round may have ended while it was down."""
-        if self.restarts or marker["round"] in self.seen_rounds or not self.expected(marker):
+        stage is handed the last two): it promises items, and comes before the first round this
+        start got items of. A restarted stage takes every marker: its round may have ended while
+        it was down."""
+        r = marker["round"]
+        if self.restarts or not self.expected(marker) or (self.first_round is not None and r >= self.first_round):
             return False
         self.counters["markers_from_before_start"] += 1
         return True

@@ -111,7 +111,7 @@ class Sampler(RoundFollower):
         self._no_params_in_time()
         if self.version == 0 and self.pending is None and self.early.hold(msg):
             return
-        self.seen_rounds.add(msg["round"])
+        self.saw(msg["round"])
         if msg["round"] != self.round:
             self._start_round(msg["round"], msg["model_version"])
         choice = self._decide(msg)
