@@ -1,5 +1,6 @@
 """The stage runtime and the launcher, with real processes on a real Zenoh router on loopback."""
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -175,6 +176,8 @@ def test_a_stage_that_cannot_start_says_why_once_and_is_not_restarted(tmp_path, 
                  "--set", f"stages.source.params.source={{kind: folder, root: {tmp_path / 'nowhere'}}}", timeout=120)
     out = run.stdout + run.stderr
     assert run.returncode == 1, out[-3000:]
-    assert f"source     ERROR cannot start: image folder {tmp_path / 'nowhere'} does not exist" in out
-    assert "stage source failed for good (exit 2, 0 restarts)" in out
+    # The trainer reads its D^0 from the same folder, so either stage may be the first to fail.
+    assert re.search(rf"(source|trainer) +ERROR cannot start: image folder {re.escape(str(tmp_path / 'nowhere'))} "
+                     "does not exist", out), out[-3000:]
+    assert re.search(r"stage (source|trainer) failed for good \(exit 2, 0 restarts\)", out), out[-3000:]
     assert "Traceback" not in out
