@@ -29,9 +29,10 @@ def source_params(topo):
     return src.params if src is not None else None
 
 
-def builtin_scenario(topo) -> scenario.ScenarioConfig:
-    """The built-in scenario of the topology's frame source, over the run's rounds."""
-    p = source_params(topo)
+def builtin_scenario(topo, params=None) -> scenario.ScenarioConfig:
+    """The built-in scenario of a frame source with `params` (None: the topology's first; the cloud's
+    D^0 and test set come from its seed), over the run's rounds."""
+    p = source_params(topo) if params is None else params
     cfg = dict(frames_per_round=topo.model.rounds.frames_per_round, rounds=topo.model.rounds.count)
     if p is not None:
         cfg.update(seed=p.seed, drift=p.drift)

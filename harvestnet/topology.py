@@ -17,6 +17,7 @@ import yaml
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from harvestnet import fleet
 from harvestnet.bus import keys
 from harvestnet.bus.session import SECURE_PROTOCOLS, zenoh_reason
 
@@ -36,6 +37,9 @@ class Strict(BaseModel):
 
 class RouterConfig(Strict):
     embedded: bool = True  # the launcher runs a Zenoh router in-process
+    # ... the launcher of this host (`--host`); the others connect to `listen`. None: the only host's,
+    # or the one launcher that runs every host's stages
+    host: str | None = None
     listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     # raw Zenoh keys for the embedded router only, over zenoh.config: its TLS listen certificate,
     # mTLS, access_control (the router is where every client link is checked)
@@ -91,6 +95,7 @@ class StageConfig(Strict):
 
 class TopologyModel(Strict):
     pipeline: str = Field(pattern=NAME)
+    robots: list[str] = Field(default_factory=list)  # a fleet: `{robot}` templates, see harvestnet/fleet.py
     zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
     hosts: dict[str, HostConfig] = Field(default_factory=lambda: {"local": HostConfig()})
     rounds: RoundsConfig = Field(default_factory=RoundsConfig)
@@ -297,11 +302,13 @@ def load(path: str | Path, overrides: tuple[str, ...] | list[str] = (),
         raise TopologyError(file, 1, "", "expected a mapping at the top level")
     for assignment in overrides:
         apply_override(data, assignment, lines)
-    attached = [name for extra in attach for name in attach_stages(data, lines, Path(extra))]
-
     def error(loc: tuple, message: str) -> TopologyError:
         where, line = _where(lines, loc, file)
         return TopologyError(where, line, _dotted(loc), message)
+
+    attached = [name for extra in attach for name in attach_stages(data, lines, Path(extra))]
+    fleet.expand(data, lines, error)
+    attached = fleet.expand_names(attached, data.get("robots"))
 
     try:
         model = TopologyModel.model_validate(data)
@@ -314,6 +321,9 @@ def load(path: str | Path, overrides: tuple[str, ...] | list[str] = (),
     if not model.hosts:
         raise error(("hosts",), "at least one host is needed")
     check_zenoh(model, error)
+    if model.zenoh.router.host is not None and model.zenoh.router.host not in model.hosts:
+        raise error(("zenoh", "router", "host"), f"unknown host {model.zenoh.router.host!r}; hosts: "
+                                                 f"{', '.join(model.hosts)}")
     resolved: dict[str, ResolvedStage] = {}
     outputs_by_stage: dict[str, dict[str, str]] = {}
     kinds = {}

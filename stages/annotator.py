@@ -81,7 +81,8 @@ def class_names(topo) -> tuple[str, ...] | None:
 class Annotator(Stage):
     kind = "annotator"
     Params = Params
-    INPUTS = {"manifests": Port(schemas.MANIFEST, required=True), "items": Port(schemas.ITEM, required=True)}
+    INPUTS = {"manifests": Port(schemas.MANIFEST, required=True, many=True),  # many: every robot's uploader
+              "items": Port(schemas.ITEM, required=True, many=True)}
     OUTPUTS = {"acks": Port(schemas.ACK), "labelled": labelled_port()}
     WEB_TICK_S = 0.1  # web mode: how soon a label given on the page is acknowledged on the bus
 

@@ -74,9 +74,9 @@ def sampler_of(topo, writer):
     return None
 
 
-def cache_names(topo) -> set[str]:
-    """The name each cache writer files its caches under: its sampler's (or its own)."""
-    return {(sampler_of(topo, st) or st).name for st in topo.stages.values() if st.kind == "cache_writer"}
+def cache_names(topo) -> dict[str, str]:
+    """The name each cache writer files its caches under (its sampler's, or its own) -> its robot."""
+    return {(sampler_of(topo, st) or st).name: st.host for st in topo.stages.values() if st.kind == "cache_writer"}
 
 
 class Params(NoParams):

@@ -101,7 +101,7 @@ class FrameSource(Stage):
     def setup(self) -> None:
         self.source = sources.open_source(self.params.source, frames_per_round=self.rounds.frames_per_round,
                                           rounds=self.rounds.count, seed=self.params.seed,
-                                          builtin=builtin_scenario(self.topo), base_dir=self.topo.path.parent)
+                                          builtin=builtin_scenario(self.topo, self.params), base_dir=self.topo.path.parent)
         self.n_rounds = self.rounds.count
         if self.source.rounds() is not None and self.source.rounds() < self.n_rounds:
             self.log.warning("the source holds %d rounds, the topology asks for %d: running %d",
@@ -128,6 +128,9 @@ class FrameSource(Stage):
         # is off the bus (being restarted) rather than send frames nobody takes; live mode never waits.
         self.holds = self.paced and self.params.fps == 0 and self.rounds.mode == "lockstep"
         self.frame_path = self._frame_path()
+        # ... every stage but other robots' (in a fleet, a robot that is down must not stall the rest)
+        robots = {st.host for st in self.topo.stages.values() if st.kind == "frame_source"} - {self.host}
+        self.waits_for = {st.name for st in self.topo.stages.values() if st.host not in robots} - {self.name}
         self.held_since: float | None = None
         self.held_for: list[str] = []  # the stages it waits for
         self.gave_up = False  # ... past the deadline
@@ -232,7 +235,7 @@ class FrameSource(Stage):
         expected = {keys.parse(k)[2] for k in self.spec.inputs.get("ready", [])}
         behind = [s for s in sorted(expected) if self.ready.get(s, -2) < self.round - 1]
         if self.round == 0:  # lockstep: nothing of round 0 may pass a stage that is not up yet
-            behind += sorted(set(self.topo.stages) - self.alive - {self.name})
+            behind += sorted(self.waits_for - self.alive)
         if not behind:
             return True
         if time.monotonic() - self.waiting_since > self.rounds.deadline_s:

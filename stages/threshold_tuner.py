@@ -30,6 +30,8 @@ class Params(NoParams):
     targets: list[int] = Field(default_factory=lambda: [3], min_length=1)
     threshold: float = Field(0.5, ge=0, le=1)  # θ kept when a fit is impossible
     min_per_class: int = Field(3, ge=1)  # fewer validation targets than this: fit on train + val
+    # a θ of their own for these robots: fitted on what they harvested (and D^0); None: the whole fleet's
+    robots: list[str] | None = Field(None, min_length=1)
     threads: int = Field(1, ge=1)
 
 
@@ -106,8 +108,9 @@ class ThresholdTuner(Stage):
 
     def _fit_data(self):
         """The validation split, unless it holds too few targets to draw a boundary through."""
-        images, labels, _ = self.dataset.arrays("val")
+        robots = self.params.robots
+        images, labels, _ = self.dataset.arrays("val", robots=robots)
         if np.isin(labels, self.params.targets).sum() >= self.params.min_per_class:
             return images, labels, "val"
-        images, labels, _ = self.dataset.arrays(["train", "val"])
+        images, labels, _ = self.dataset.arrays(["train", "val"], robots=robots)
         return images, labels, "train+val"

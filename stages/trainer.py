@@ -71,12 +71,12 @@ class Trainer(Stage):
         self.through_round = -1
         self.labelled: dict[int, set[str]] = {}  # round -> caches labelled
         self.first_label_at: dict[int, float] = {}
-        # round -> items labelled (all caches), new to the dataset, targets among them
-        self.harvest: defaultdict[int, Counter] = defaultdict(lambda: Counter(labelled=0, new_items=0,
-                                                                              targets_labelled=0))
-        # A round is complete when the cache of every cache_writer in the topology is labelled;
-        # caches of stages attached later join the dataset but are not waited for.
-        self.expected = cache_names(self.topo)
+        # round -> robot -> items labelled, new to the dataset, targets among them
+        self.harvest: defaultdict[int, defaultdict[str, Counter]] = defaultdict(lambda: defaultdict(Counter))
+        # A round is complete when the cache of every cache_writer in the topology (of every robot)
+        # is labelled; caches of stages attached later join the dataset but are not waited for.
+        self.robot_of = cache_names(self.topo)
+        self.expected = set(self.robot_of)
         self.initial = initial_data(self.topo, self.params)  # here, so a wrong path stops the start
         self.classes = self.initial.classes
         if isinstance(self.params.fine_tune, int):  # fail at the start, not after the bootstrap
@@ -99,8 +99,11 @@ class Trainer(Stage):
         r = self.through_round + 1
         waited = time.monotonic() - self.first_label_at.get(r, time.monotonic())
         if self.labelled.get(r) and waited > self.rounds.deadline_s:
-            self.log.warning("round %d: training with %d of %d caches labelled: deadline %.0f s passed",
-                             r, len(self.labelled[r]), len(self.expected), self.rounds.deadline_s)
+            missing = sorted(self.expected - self.labelled[r])
+            self.log.warning("round %d: %s missed the deadline (%.0f s after the first cache): training with %d "
+                             "of %d caches; theirs join the dataset when they come", r,
+                             ", ".join(f"{self.robot_of[c]} ({c})" for c in missing), self.rounds.deadline_s,
+                             len(self.labelled[r]), len(self.expected))
             self._train_round(r)
 
     def _bootstrap(self) -> None:
@@ -135,7 +138,8 @@ class Trainer(Stage):
         if r <= self.through_round or msg["sampler"] in self.labelled.get(r, ()):
             return  # replayed to a restarted trainer (or after a router outage): counted already
         self.labelled.setdefault(r, set()).add(msg["sampler"])
-        self.harvest[r].update(labelled=msg["items"], new_items=msg["new_items"], targets_labelled=msg["targets"])
+        self.harvest[r][msg["robot"]].update(labelled=msg["items"], new_items=msg["new_items"],
+                                             targets_labelled=msg["targets"])
         self.first_label_at.setdefault(r, time.monotonic())
         if self.model is not None and r == self.through_round + 1 and self.labelled[r] >= self.expected:
             self._train_round(r)
@@ -179,9 +183,13 @@ class Trainer(Stage):
     def _release(self, model, through_round: int) -> None:
         self.model, self.version, self.through_round = model, self.version + 1, through_round
         metrics = perception.evaluate(model, *self.test, target=self.params.targets)
+        by_robot = self.harvest.pop(through_round, {})
         metrics.update(n_train=int(self.dataset.count("train")), train_s=self.fit_report["train_s"],
                        epochs=self.fit_report["epochs_run"],
-                       **self.harvest.pop(through_round, self.harvest.default_factory()))
+                       **{k: sum(c[k] for c in by_robot.values()) for k in ("labelled", "new_items", "targets_labelled")},
+                       robots={robot: dict(c) for robot, c in sorted(by_robot.items())},  # each robot's harvest
+                       caches_missing=sorted(self.expected - self.labelled.get(through_round, set()))
+                       if through_round >= 0 else [])
         data_version = self.dataset.version()
         meta = {"version": self.version, "through_round": through_round, "dataset_version": data_version,
                 "classes": list(self.classes), "metrics": metrics}

@@ -102,12 +102,17 @@ class Dataset:
             return sum(self._insert(**item)[1]
                        for item in _encoded(images, labels, image_format, source="test", split="test"))
 
-    def arrays(self, split: str | Sequence[str]) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    def arrays(self, split: str | Sequence[str], *, robots: Sequence[str] | None = None
+               ) -> tuple[np.ndarray, np.ndarray, list[str]]:
         """Decoded images (N, H, W, 3) uint8, labels int64 and item ids of the splits, in insertion
-        order. No items gives images of shape (0, 0, 0, 3)."""
-        where, splits = _split_filter(split)
+        order; with `robots`, only what those robots harvested (and D0). No items gives images of
+        shape (0, 0, 0, 3)."""
+        where, params = _split_filter(split)
+        if robots is not None:
+            where += f" AND (source != 'harvest' OR robot IN ({','.join('?' * len(robots))}))"
+            params += list(robots)
         rows = self._conn.execute(
-            f"SELECT id, image, image_format, shape, label FROM items WHERE {where} ORDER BY seq", splits).fetchall()
+            f"SELECT id, image, image_format, shape, label FROM items WHERE {where} ORDER BY seq", params).fetchall()
         if not rows:
             return np.zeros((0, 0, 0, 3), np.uint8), np.zeros(0, np.int64), []
         images = np.stack([decode_image(image, fmt, _shape(shape)) for _, image, fmt, shape, _ in rows])

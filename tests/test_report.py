@@ -6,7 +6,8 @@ def finish(report: RoundReport, r: int) -> None:
     report.on_metrics({"model_version": r + 1, "through_round": r, "values": {"accuracy": 0.5, "target_f1": 0.5}})
     report.on_params({"through_round": r, "version": r + 2, "threshold": 0.5})
     if r >= 0:
-        report.on_sampler_round("sampler", {"event": "end", "round": r, "frames": 10, "info": {"cached": 1}})
+        report.on_sampler_round("sampler", {"event": "end", "robot": "local", "round": r, "frames": 10,
+                                            "info": {"cached": 1}})
         report.on_cache_closed({"round": r, "sampler": "sampler", "items": 1, "targets": 1})
 
 
@@ -28,3 +29,21 @@ def test_a_source_that_runs_out_of_rounds_ends_the_run_early():
     assert not report.done
     report.on_source_round({"event": "done", "round": 1})  # the source had two rounds
     assert report.done
+
+
+def test_a_fleet_round_counts_each_robot_once_and_is_done_without_a_robot_the_trainer_left_out():
+    report = RoundReport(rounds=1, samplers=4)
+    finish(report, -1)
+    for robot, sampler in (("robot-1", "sampler-robot-1"), ("robot-1", "extra-robot-1"), ("robot-2", "sampler-robot-2")):
+        report.on_sampler_round(sampler, {"event": "end", "robot": robot, "round": 0, "frames": 10,
+                                          "info": {"cached": 1, "threshold": 0.5, "params_version": 1,
+                                                   "model_version": 0}})
+        report.on_cache_closed({"round": 0, "sampler": sampler, "items": 1, "targets": 1})
+    report.on_params({"through_round": 0, "version": 2, "threshold": 0.5})
+    report.on_metrics({"model_version": 1, "through_round": 0, "values": {"accuracy": 0.5, "target_f1": 0.5}})
+    assert not report.done  # a third robot's sampler has not reported, and the trainer waits for it
+    report.on_metrics({"model_version": 1, "through_round": 0, "values": {
+        "accuracy": 0.5, "target_f1": 0.5, "caches_missing": ["sampler-robot-3"]}})
+    assert report.done
+    assert report.seen(0) == 20  # robot-1's two samplers saw the same 10 frames
+    assert report.format(0).endswith("without sampler-robot-3")

@@ -288,9 +288,6 @@ def main(argv: list[str] | None = None) -> int:
     if not args.skip_robots:
         print(f"\n## (b) robots sharing one cloud: {args.robot_rounds} rounds x {args.robot_frames} frames per robot, "
               f"robots never wait for the cloud; trainer epochs {args.cloud_epochs} per round; {os.cpu_count()} cpus")
-        print("   every robot plays the same frames: a built-in source takes the scenario (seed included) of the "
-              "topology's first frame_source (initial_data.builtin_scenario), so robot i's own `seed` is not used "
-              "and its cached items are duplicates in the dataset")
         results = []
         for n in [int(x) for x in args.robots.split(",")]:
             try:

@@ -182,7 +182,7 @@ class Launcher:
     # ---- running ----
     def run(self) -> int:
         z = self.topo.model.zenoh
-        if z.router.embedded and not self.topo.attached:
+        if z.router.embedded and not self.topo.attached and (self.host is None or z.router.host in (None, self.host)):
             session = open_router(self.topo)
             say(f"[launch] embedded Zenoh router listening on {', '.join(z.router.listen)}")
             self._probe_endpoints()
@@ -312,6 +312,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.host and args.host not in topo.model.hosts:
             raise topology.TopologyError(args.topology, None, "--host",
                                          f"no host {args.host!r}; hosts: {', '.join(topo.model.hosts)}")
+        router = topo.model.zenoh.router
+        if args.host and router.embedded and router.host is None and len(topo.model.hosts) > 1:
+            raise topology.TopologyError(args.topology, None, "zenoh.router.host",
+                                         "with --host, say which host's launcher runs the embedded router "
+                                         "(the others connect to zenoh.router.listen)")
     except topology.TopologyError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -37,7 +37,8 @@ class RoundReport:
 
     def on_sampler_round(self, stage: str, msg: dict) -> None:
         if msg["event"] == "end":  # the first: a restarted sampler may close a round again, empty
-            self._row(msg["round"]).sampler.setdefault(stage, {"seen": msg["frames"], **msg["info"]})
+            self._row(msg["round"]).sampler.setdefault(stage, {"seen": msg["frames"], "robot": msg["robot"],
+                                                               **msg["info"]})
 
     def on_cache_closed(self, msg: dict) -> None:
         self._row(msg["round"]).caches[msg["sampler"]] = msg
@@ -52,7 +53,9 @@ class RoundReport:
         row = self.rows.get(r)
         if row is None or row.metrics is None or row.params is None:
             return False
-        return r < 0 or (len(row.sampler) >= self.samplers and len(row.caches) >= self.samplers)
+        # a cache the trainer went on without (a robot past the round's deadline) is not waited for either
+        missing = len(row.metrics.get("caches_missing", []))
+        return r < 0 or (len(row.sampler) + missing >= self.samplers and len(row.caches) + missing >= self.samplers)
 
     @property
     def done(self) -> bool:
@@ -80,14 +83,22 @@ class RoundReport:
         theta = f"{s['threshold']:.3f} (v{s['params_version']})"
         cached = sum(c["items"] for c in row.caches.values())
         targets = sum(c["targets"] or 0 for c in row.caches.values())
-        return (f"{r:>5} {'v' + str(s['model_version']):>5} {theta:>12} {s['seen']:>6} {cached:>6} {targets:>7} "
-                f"{scores}")
+        missing = f"   without {', '.join(m['caches_missing'])}" if m.get("caches_missing") else ""
+        return (f"{r:>5} {'v' + str(s['model_version']):>5} {theta:>12} {self.seen(r):>6} {cached:>6} {targets:>7} "
+                f"{scores}{missing}")
+
+    def seen(self, r: int) -> int:
+        """Frames the robots saw in round r: each robot's once, however many samplers it runs."""
+        per_robot = {}
+        for s in self.rows[r].sampler.values():
+            per_robot.setdefault(s["robot"], s["seen"])
+        return sum(per_robot.values())
 
     def summary(self) -> dict:
         first, last = self.rows[-1].metrics, self.rows[self.rounds - 1].metrics
         return {
             "rounds": self.rounds,
-            "frames_seen": sum(next(iter(self.rows[r].sampler.values()))["seen"] for r in range(self.rounds)),
+            "frames_seen": sum(self.seen(r) for r in range(self.rounds)),
             "frames_cached": sum(c["items"] for r in range(self.rounds) for c in self.rows[r].caches.values()),
             "targets_cached": sum(c["targets"] or 0 for r in range(self.rounds)
                                   for c in self.rows[r].caches.values()),
