@@ -10,9 +10,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from sklearn.linear_model import LogisticRegression
-from sklearn.metrics import roc_auc_score
-from sklearn.svm import LinearSVC
 
 METHODS = ("logistic", "svm")
 DIRECTIONS = ("above", "below")
@@ -47,6 +44,12 @@ def adapt_threshold(scores: np.ndarray, is_target: np.ndarray, *, method: str = 
         raise ValueError(f"scores and is_target must be 1-D of one length, got {scores.shape} and {is_target.shape}")
     if not np.all(np.isfinite(scores)):
         raise ValueError("scores must be finite")
+    # Imported here, not at module level: every stage process imports this module through
+    # topology validation (the tuner's kind), and only the tuner fits.
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.metrics import roc_auc_score
+    from sklearn.svm import LinearSVC
+
     n_pos, n_neg = int(is_target.sum()), int((~is_target).sum())
     auc = None
     if n_pos and n_neg:

@@ -18,7 +18,6 @@ from typing import Literal
 import msgpack
 import numpy as np
 import torch
-from sklearn.metrics import accuracy_score, balanced_accuracy_score, precision_recall_fscore_support, roc_auc_score
 from torch import nn
 from torch.nn import functional as F
 
@@ -483,6 +482,10 @@ def _validate(model: PerceptionModel, criterion: nn.Module, x: torch.Tensor, y: 
 def evaluate(model: PerceptionModel, images: np.ndarray, labels: np.ndarray, target: int | Sequence[int]) -> dict:
     """Overall accuracy, target-vs-rest scores on the predicted labels, and the ROC AUC of
     conf[target] (how well the sampler's score can separate targets, whatever θ)."""
+    # here, not at the top: only the trainer scores, and scikit-learn costs every other stage
+    # process ~70 MiB and ~1 s of start-up (docs/benchmarks.md, Profile)
+    from sklearn.metrics import accuracy_score, balanced_accuracy_score, precision_recall_fscore_support, roc_auc_score
+
     targets = np.atleast_1d(np.asarray(target))
     labels = np.asarray(labels, dtype=np.int64)
     predicted, conf, _ = predict(model, images)

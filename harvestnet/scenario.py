@@ -77,9 +77,10 @@ def round_stream(cfg: ScenarioConfig, round_index: int) -> Iterator[tuple[np.nda
         start = rng.uniform(0.0, 0.3)
         end = rng.uniform(0.7, 1.0)
         tracks.append((cls, _jitter(rng, cfg, look), np.linspace(start, end, length)))
-    frames, labels = _render(rng, cfg.size, tracks)
-    for frame, label in zip(frames, labels):
-        yield frame, int(label)
+    # Track by track, so the first frames flow at once instead of after the whole round.
+    for frames, cls in _render_tracks(rng, cfg.size, tracks):
+        for frame in frames:
+            yield frame, cls
 
 
 def bootstrap_set(cfg: ScenarioConfig, per_class: int = 120, target_count: int = 12) -> tuple[np.ndarray, np.ndarray]:
@@ -117,7 +118,9 @@ def _still_images(rng: np.random.Generator, cfg: ScenarioConfig, counts: list[in
     classes = np.repeat(np.arange(len(CLASSES)), counts)
     tracks = [(int(c), _jitter(rng, cfg, float(u)), rng.uniform(0.15, 1.0, size=1))
               for c, u in zip(classes, looks)]
-    return _render(rng, cfg.size, tracks)
+    rendered = list(_render_tracks(rng, cfg.size, tracks))  # one frame per track
+    images = [frames for frames, _ in rendered] or [np.empty((0, cfg.size, cfg.size, 3), np.uint8)]
+    return np.concatenate(images), np.array([cls for _, cls in rendered], dtype=np.int64)
 
 
 def _track_plan(rng: np.random.Generator, cfg: ScenarioConfig, share: float) -> list[tuple[int, int]]:
@@ -158,55 +161,68 @@ class _Scene:
         return self.vanish_x + lateral * depth * self.size, y, depth
 
 
-def _render(rng: np.random.Generator, size: int,
-            tracks: list[tuple[int, float, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
-    """Render tracks (class, look, progress per frame): one scene and one object per track."""
-    n = sum(len(p) for _, _, p in tracks)
-    frames = np.empty((n, size, size, 3), dtype=np.uint8)
-    labels = np.empty(n, dtype=np.int64)
-    gain = np.empty((n, 1, 1, 3), dtype=np.float32)
-    ramp = np.empty((n, 1, 1, 1), dtype=np.float32)
-    i = 0
+def _render_tracks(rng: np.random.Generator, size: int,
+                   tracks: list[tuple[int, float, np.ndarray]]) -> Iterator[tuple[np.ndarray, int]]:
+    """Render tracks (class, look, progress per frame): one scene and one object per track. Yields
+    each track's frames (uint8, one per progress value) and its class, as soon as they are drawn.
+
+    The random draws keep the order of the earlier whole-round renderer, so that every
+    (cfg, round) still gives byte-identical frames (published results depend on them): first
+    every track's scene, objects and lighting, then a noise level per frame, then the pixel noise.
+    Only the pixel noise is drawn track by track, and a Generator gives the same numbers in
+    consecutive slices as in one call. The draws are cheap; the drawing and the lighting, which
+    are most of the cost, wait until each track's turn."""
+    planned = []
     for cls, look, progress in tracks:
-        scene, background = _background(rng, size)
+        scene, paint = _background(rng, size)
         draws = _clutter(rng, cls, scene) + _object(rng, cls, look, scene)
         dash_phase = rng.uniform(0, 1)
         # Lighting of the scene: overall brightness, a colour cast and a sideways sun gradient.
-        gain[i:i + len(progress)] = rng.uniform(0.6, 1.25) * rng.uniform(0.92, 1.08, size=3)
-        ramp[i:i + len(progress)] = rng.uniform(-25, 25)
-        for k, p in enumerate(progress):
-            frame = frames[i]
-            frame[:] = background
-            _lane_dashes(frame, scene, dash_phase + 0.35 * k)
-            for draw in draws:
-                draw(frame, p)
-            labels[i] = cls
-            i += 1
-    x = np.linspace(-0.5, 0.5, size, dtype=np.float32).reshape(1, 1, size, 1)
+        gain = (rng.uniform(0.6, 1.25) * rng.uniform(0.92, 1.08, size=3)).astype(np.float32)
+        ramp = np.float32(rng.uniform(-25, 25))
+        planned.append((cls, progress, scene, paint, draws, dash_phase, gain, ramp))
+    n = sum(len(progress) for _, progress, *_ in planned)
     noise_sigma = rng.uniform(3, 9, size=(n, 1, 1, 1)).astype(np.float32)
-    noise = rng.standard_normal(frames.shape, dtype=np.float32) * noise_sigma
-    lit = frames.astype(np.float32) * gain + ramp * x + noise
-    return np.clip(lit, 0, 255).astype(np.uint8), labels
+    x = np.linspace(-0.5, 0.5, size, dtype=np.float32).reshape(1, 1, size, 1)
+    i = 0
+    for cls, progress, scene, paint, draws, dash_phase, gain, ramp in planned:
+        m = len(progress)
+        frames = np.empty((m, size, size, 3), dtype=np.uint8)
+        frames[:] = paint()
+        for k, p in enumerate(progress):
+            _lane_dashes(frames[k], scene, dash_phase + 0.35 * k)
+            for draw in draws:
+                draw(frames[k], p)
+        noise = rng.standard_normal(frames.shape, dtype=np.float32) * noise_sigma[i:i + m]
+        lit = frames.astype(np.float32) * gain + ramp * x + noise
+        yield np.clip(lit, 0, 255).astype(np.uint8), cls
+        i += m
 
 
-def _background(rng: np.random.Generator, size: int) -> tuple[_Scene, np.ndarray]:
-    """Sky above a horizon, verge on both sides, a grey road narrowing to a vanishing point."""
+def _background(rng: np.random.Generator, size: int) -> tuple[_Scene, Callable[[], np.ndarray]]:
+    """Sky above a horizon, verge on both sides, a grey road narrowing to a vanishing point.
+    Returns the scene and a function that paints it: the random draws are made here, the painting
+    can wait until the track is played."""
     scene = _Scene(size, rng.uniform(0.28, 0.44) * size, rng.uniform(0.3, 0.7) * size)
-    rows = np.arange(size, dtype=np.float32)[:, None, None]
     sky = rng.uniform(-25, 25, size=3) + np.array([150, 175, 205])
-    sky_rows = sky + (rows / scene.horizon) * rng.uniform(10, 40)  # lighter toward the horizon
+    sky_gradient = rng.uniform(10, 40)  # lighter toward the horizon
     grass, dirt = np.array([95, 115, 70]), np.array([125, 110, 90])
     verge = rng.uniform(-20, 20, size=3) + (grass if rng.random() < 0.7 else dirt)
-    verge_rows = verge * (0.8 + 0.3 * (rows - scene.horizon) / size)
-    column = np.where(rows < scene.horizon, sky_rows, verge_rows).clip(0, 255).astype(np.uint8)
-    img = np.repeat(column, size, axis=1)
     grey = rng.uniform(75, 120)
     road = (grey, grey, grey + rng.uniform(-5, 10))
     half_bottom = rng.uniform(0.5, 0.9) * size
-    x, y = scene.vanish_x, scene.horizon
-    poly = [(x - 0.5, y), (x + 0.5, y), (x + half_bottom, size), (x - half_bottom, size)]
-    cv2.fillPoly(img, [_pts(poly)], _colour(road), _AA, _SHIFT)
-    return scene, img
+
+    def paint() -> np.ndarray:
+        rows = np.arange(size, dtype=np.float32)[:, None, None]
+        sky_rows = sky + (rows / scene.horizon) * sky_gradient
+        verge_rows = verge * (0.8 + 0.3 * (rows - scene.horizon) / size)
+        column = np.where(rows < scene.horizon, sky_rows, verge_rows).clip(0, 255).astype(np.uint8)
+        img = np.repeat(column, size, axis=1)
+        x, y = scene.vanish_x, scene.horizon
+        poly = [(x - 0.5, y), (x + 0.5, y), (x + half_bottom, size), (x - half_bottom, size)]
+        cv2.fillPoly(img, [_pts(poly)], _colour(road), _AA, _SHIFT)
+        return img
+    return scene, paint
 
 
 def _lane_dashes(img: np.ndarray, scene: _Scene, phase: float) -> None:

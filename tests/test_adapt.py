@@ -1,3 +1,7 @@
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -83,3 +87,15 @@ def test_rejects_bad_arguments():
         adapt_threshold(scores, is_target, direction="sideways")
     with pytest.raises(ValueError):
         adapt_threshold(scores, is_target[:1])
+
+
+def test_loading_the_topology_does_not_import_the_fitting_code():
+    # Every stage process validates the topology, which imports every stage kind, the tuner's
+    # included; only the tuner fits, so the others must not pay for scikit-learn's models.
+    topology = Path(__file__).resolve().parents[1] / "topology.yaml"
+    code = ("import sys; import harvestnet.adapt; assert not [m for m in sys.modules if m.startswith('sklearn')]; "
+            f"from harvestnet import topology; topology.load({str(topology)!r}); "
+            "print(' '.join(m for m in sys.modules if m.startswith('sklearn')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == ""

@@ -1,9 +1,11 @@
+import hashlib
 import time
 
 import cv2
 import numpy as np
 import pytest
 
+from harvestnet import scenario
 from harvestnet.scenario import (CLASSES, TARGET_CLASS, ScenarioConfig, bootstrap_set, round_look, round_stream,
                                  test_set)
 
@@ -134,3 +136,50 @@ def test_config_is_validated():
         ScenarioConfig(track_length=(5, 3))
     with pytest.raises(ValueError):
         next(round_stream(CFG, -1))
+
+
+# sha256 over frames and labels, from the whole-round renderer that came before the track-by-track
+# one. Published results were measured on these frames, so they must not change.
+REFERENCE_ROUNDS = [
+    (ScenarioConfig(), 0, "4c4d9748369283078d5d9cfa4f94731917d2a5f5fa5b4f87037356a9b610d860"),
+    (ScenarioConfig(), 1, "ef30073b0224f21ebe1358a6f9a49c68b9b30174ce31fed401d0afd128185fd7"),  # no targets
+    (ScenarioConfig(frames_per_round=1500), 2, "dbb6bbd68f6dbdb5a48f70dfda6c47e6b8987565f7ee79f55eb12eb98d3fe843"),
+    (ScenarioConfig(seed=7, size=48, frames_per_round=200, track_length=(1, 3)), 3,
+     "6f726a524b0565f98fd6014366b4088e721513b7b9783419a7754786a213d9be"),
+    (ScenarioConfig(seed=2, frames_per_round=97, prevalence=(1.0,)), 0,  # a trimmed last track
+     "077f5c2182e3fb1e7598a07e6363e7f09cfbd24c4b2c5de3d68af2351bcb85f0"),
+]
+
+
+@pytest.mark.parametrize("cfg, r, digest", REFERENCE_ROUNDS)
+def test_round_stream_is_byte_identical_to_the_reference(cfg, r, digest):
+    h = hashlib.sha256()
+    for frame, label in round_stream(cfg, r):
+        assert frame.shape == (cfg.size, cfg.size, 3) and frame.dtype == np.uint8 and type(label) is int
+        h.update(frame.tobytes())
+        h.update(label.to_bytes(1, "little"))
+    assert h.hexdigest() == digest
+
+
+def test_bootstrap_and_test_sets_are_byte_identical_to_the_reference():
+    def digest(images, labels):
+        assert labels.dtype == np.int64
+        return hashlib.sha256(images.tobytes() + labels.tobytes()).hexdigest()
+    assert digest(*bootstrap_set(ScenarioConfig(seed=3), per_class=40, target_count=12)) == \
+        "ea7dc155f94f897c0732db3389fa206f3cca6acd85ce420627ca9967cada3e74"
+    assert digest(*test_set(ScenarioConfig(seed=4), per_class=20)) == \
+        "71eb4ee28efe83125e53eb1bdcd58d6749f7a15ed1c7450c2078b9afe241be9b"
+
+
+def test_round_stream_draws_frames_as_they_are_played(monkeypatch):
+    # The first frame must not wait for the whole round: count the frames drawn so far by their
+    # lane dashes (one call per frame).
+    drawn = []
+    lane_dashes = scenario._lane_dashes
+    monkeypatch.setattr(scenario, "_lane_dashes", lambda *a: (drawn.append(1), lane_dashes(*a)))
+    stream = round_stream(ScenarioConfig(frames_per_round=1500), 0)
+    next(stream)
+    assert 1 <= len(drawn) <= CFG.track_length[1]  # the first track only
+    for _ in range(99):
+        next(stream)
+    assert 100 <= len(drawn) < 100 + CFG.track_length[1]

@@ -355,7 +355,7 @@ def run_lockstep(session, topo_path: Path, models: list[bytes], rounds: int, tim
 
 def render_ms(frames: int) -> float:
     """How long the built-in source takes to render a round before its first frame (in-process, median of 3):
-    scenario.round_stream draws the whole round at its first next()."""
+    round_stream makes the round's random draws up front, then renders track by track."""
     from harvestnet import scenario
     cfg = scenario.ScenarioConfig(frames_per_round=frames, rounds=10)
     times = []
