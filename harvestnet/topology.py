@@ -243,11 +243,25 @@ def check_zenoh(model: TopologyModel, error) -> None:
         raise error(("zenoh", "mode"), "the router's access_control only sees links through the router, and peers "
                                        "link to each other directly: use mode: client")
     router_endpoints = z.router.listen if z.router.embedded else z.connect
+    if len(model.hosts) > 1 and not all(_loopback(e) for e in router_endpoints):
+        # Measured: peers link to each other directly, and the router does not relay between two
+        # peers that cannot, so stages on a loopback-only host would never hear the other hosts.
+        for name, host in model.hosts.items():
+            if not host.listen:
+                raise error(("hosts", name), "in peer mode the stages on other hosts link to this host's directly: "
+                                             "give it listen endpoints they reach (e.g. [tcp/0.0.0.0:0]), or use "
+                                             "zenoh.mode: client")
     for name, host in model.hosts.items():
         if not host.listen and any(e.startswith(SECURE_PROTOCOLS) for e in router_endpoints + host.connect):
             raise error(("hosts", name), "with tls/ endpoints, peers would still link to each other over their "
                                          "default plain tcp/127.0.0.1:0 listener: give this host tls/ listen endpoints "
                                          "(and a listen certificate in its config), or use zenoh.mode: client")
+
+
+def _loopback(endpoint: str) -> bool:
+    """tcp/127.0.0.1:7447, tls/localhost:7447, tcp/[::1]:7447: only this machine can reach it."""
+    address = endpoint.partition("/")[2].rpartition(":")[0].strip("[]")
+    return address in ("localhost", "::1") or address.startswith("127.")
 
 
 def _acl_enabled(*configs: dict[str, Any]) -> bool:

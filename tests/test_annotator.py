@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import ROOT, launch
+from conftest import launch
 from harvestnet import perception, scenario
 from harvestnet.images import decode_image
 from harvestnet.storage import layout

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from conftest import ROOT, SHARED, launch
-from harvestnet import adapt, perception, policies, sources, topology
+from harvestnet import adapt, perception, policies, sources
 from harvestnet.storage import layout
 from harvestnet.storage.round_cache import read_round_cache
 

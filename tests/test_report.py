@@ -47,3 +47,16 @@ def test_a_fleet_round_counts_each_robot_once_and_is_done_without_a_robot_the_tr
     assert report.done
     assert report.seen(0) == 20  # robot-1's two samplers saw the same 10 frames
     assert report.format(0).endswith("without sampler-robot-3")
+
+
+def test_a_round_whose_robot_markers_never_came_completes_a_moment_after_its_model():
+    now = [0.0]
+    report = RoundReport(rounds=1, samplers=1, clock=lambda: now[0])
+    finish(report, -1)
+    report.on_params({"through_round": 0, "version": 2, "threshold": 0.5})
+    report.on_metrics({"model_version": 1, "through_round": 0, "values": {  # the caches reached the cloud ...
+        "accuracy": 0.5, "target_f1": 0.5, "labelled": 20, "targets_labelled": 2}})
+    assert not report.done  # ... so the sampler's markers may still be on their way
+    now[0] = RoundReport.GRACE_S + 0.1
+    assert report.done  # they were lost (a partition): the round is complete all the same
+    assert report.format(0).split()[:6] == ["0", "?", "?", "?", "20", "2"]

@@ -6,10 +6,8 @@ import socket
 import subprocess
 import sys
 import threading
-import time
 
 import numpy as np
-import zenoh
 
 from conftest import ROOT, launch, wait_for
 from harvestnet import topology

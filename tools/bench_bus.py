@@ -475,7 +475,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"   sampler heartbeat counters: {r}")
                 continue
             print(f"{name:22s} {r['p50']:8.3f} {r['p99']:8.3f} {r['max']:8.3f} {r['lost']:5d} {r['achieved_rate']:7.0f}")
-        (s, sr), (e, er) = rows[0], rows[1]
+        (_, sr), (_, er) = rows[0], rows[1]
         print(f"   stage - floor: p50 {sr['p50'] - er['p50']:+.3f} ms, p99 {sr['p99'] - er['p99']:+.3f} ms")
     shutil.rmtree(tmp, ignore_errors=True)
     return 0

@@ -169,8 +169,8 @@ class Launcher:
         """Says at once which endpoints the topology names do not answer, rather than let the sessions
         wait for them in silence: the router to connect to, and the extra links of this run's hosts."""
         z = self.topo.model.zenoh
-        ends = [] if z.router.embedded else [("the Zenoh router at", e, f"waiting up to {CONNECT_WAIT_S:.0f} s for it")
-                                             for e in z.connect]
+        ends = [] if self._runs_router() else [("the Zenoh router at", e, f"waiting up to {CONNECT_WAIT_S:.0f} s for it")
+                                               for e in (z.router.listen if z.router.embedded else z.connect)]
         for h in sorted({s.host for s in self.stages}):
             ends += [(f"host {h}'s link to", e, "its stages reach the others only through the router")
                      for e in self.topo.model.hosts[h].connect]
@@ -179,10 +179,15 @@ class Launcher:
             if why is not None and not why.startswith("not checked"):
                 say(f"[launch] warning: {what} {endpoint} does not answer ({why}): {meaning}")
 
+    def _runs_router(self) -> bool:
+        """This launcher runs the embedded router: it starts the pipeline on its host (or on every host)."""
+        router = self.topo.model.zenoh.router
+        return router.embedded and not self.topo.attached and (self.host is None or router.host in (None, self.host))
+
     # ---- running ----
     def run(self) -> int:
         z = self.topo.model.zenoh
-        if z.router.embedded and not self.topo.attached and (self.host is None or z.router.host in (None, self.host)):
+        if self._runs_router():
             session = open_router(self.topo)
             say(f"[launch] embedded Zenoh router listening on {', '.join(z.router.listen)}")
             self._probe_endpoints()
@@ -216,6 +221,9 @@ class Launcher:
                 say("[launch] interrupted: stopping stages in order")
                 return 130
             with self._lock:
+                lines = self.report.new_lines()  # rows that completed by waiting, not by a message
+                if lines:
+                    say(*(f"[round] {line}" for line in lines))
                 if track and self.report.done:
                     say("[launch] all rounds complete: stopping stages in order")
                     return 0

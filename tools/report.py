@@ -5,6 +5,7 @@ the model trained on D^{i+1} (the data including round i's cache). Row "D0" is t
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 HEADER = (f"{'round':>5} {'model':>5} {'θ (ver)':>12} {'seen':>6} {'cached':>6} {'targets':>7} "
@@ -18,11 +19,17 @@ class Row:
     caches: dict = field(default_factory=dict)  # cache closed, per sampler
     metrics: dict | None = None
     params: dict | None = None
+    metrics_at: float = 0.0  # when the metrics came (the clock's time)
 
 
 class RoundReport:
-    def __init__(self, rounds: int, samplers: int):
-        self.rounds, self.samplers = rounds, samplers
+    # How long a round whose model is out waits for the robot's own markers. Those are stream
+    # messages: sent while a robot was cut off from the cloud, they never reach this launcher,
+    # though the caches they announce do (the trainer's metrics say so).
+    GRACE_S = 3.0
+
+    def __init__(self, rounds: int, samplers: int, clock=time.monotonic):
+        self.rounds, self.samplers, self.clock = rounds, samplers, clock
         self.rows: dict[int, Row] = {}
         self.printed: set[int] = set()
 
@@ -44,7 +51,8 @@ class RoundReport:
         self._row(msg["round"]).caches[msg["sampler"]] = msg
 
     def on_metrics(self, msg: dict) -> None:
-        self._row(msg["through_round"]).metrics = {"model_version": msg["model_version"], **msg["values"]}
+        row = self._row(msg["through_round"])
+        row.metrics, row.metrics_at = {"model_version": msg["model_version"], **msg["values"]}, self.clock()
 
     def on_params(self, msg: dict) -> None:
         self._row(msg["through_round"]).params = msg
@@ -55,7 +63,8 @@ class RoundReport:
             return False
         # a cache the trainer went on without (a robot past the round's deadline) is not waited for either
         missing = len(row.metrics.get("caches_missing", []))
-        return r < 0 or (len(row.sampler) + missing >= self.samplers and len(row.caches) + missing >= self.samplers)
+        seen_all = len(row.sampler) + missing >= self.samplers and len(row.caches) + missing >= self.samplers
+        return r < 0 or seen_all or self.clock() - row.metrics_at > self.GRACE_S
 
     @property
     def done(self) -> bool:
@@ -79,12 +88,16 @@ class RoundReport:
         scores = f"{m['accuracy']:>6.3f} {m['target_f1']:>6.3f}"
         if r < 0:
             return f"{'D0':>5} {'-':>5} {'-':>12} {'-':>6} {'-':>6} {'-':>7} {scores}   bootstrap: f^0 trained on D^0"
-        s = next(iter(row.sampler.values()))
-        theta = f"{s['threshold']:.3f} (v{s['params_version']})"
-        cached = sum(c["items"] for c in row.caches.values())
-        targets = sum(c["targets"] or 0 for c in row.caches.values())
+        s = next(iter(row.sampler.values()), None)  # None: its markers never reached this launcher
+        model = f"v{s['model_version']}" if s else "?"
+        theta = f"{s['threshold']:.3f} (v{s['params_version']})" if s else "?"
+        if row.caches:
+            cached = sum(c["items"] for c in row.caches.values())
+            targets = sum(c["targets"] or 0 for c in row.caches.values())
+        else:  # as labelled in the cloud
+            cached, targets = m.get("labelled", "?"), m.get("targets_labelled", "?")
         missing = f"   without {', '.join(m['caches_missing'])}" if m.get("caches_missing") else ""
-        return (f"{r:>5} {'v' + str(s['model_version']):>5} {theta:>12} {self.seen(r):>6} {cached:>6} {targets:>7} "
+        return (f"{r:>5} {model:>5} {theta:>12} {self.seen(r) if s else '?':>6} {cached:>6} {targets:>7} "
                 f"{scores}{missing}")
 
     def seen(self, r: int) -> int:

@@ -13,9 +13,9 @@ zenoh:
     host: cloud                   # the cloud's launcher runs the router; the robots connect to it
     listen: ["tcp/127.0.0.1:7448"]
 
-hosts:
-  "{robot}": {}
-  cloud: {}
+hosts:                            # in peer mode stages link to each other directly: listen where
+  "{robot}": {listen: ["tcp/0.0.0.0:0"]}   # the other hosts reach them (every address, a free port)
+  cloud: {listen: ["tcp/0.0.0.0:0"]}
 
 rounds:
   count: 4

@@ -1,0 +1,226 @@
+"""A fleet: `robots:` and `{robot}` templates expanded with their lines; robots and cloud as separate
+launchers (`--host`), on this machine and as hosts in network namespaces made by the test."""
+import signal
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import ROOT, free_port, wait_for
+from harvestnet import topology
+from harvestnet.storage import layout
+from harvestnet.storage.dataset import content_hash
+from harvestnet.storage.round_cache import read_round_cache
+from harvestnet.topology import TopologyError
+from netns import Hosts
+
+FLEET = ROOT / "docs" / "examples" / "fleet.yaml"
+TEXT = FLEET.read_text()
+SMALL = ["rounds.count=2", "rounds.frames_per_round=200", "stages.trainer.params.epochs_bootstrap=3",
+         "stages.trainer.params.epochs=2", "stages.trainer.params.bootstrap_per_class=40",
+         "stages.trainer.params.test_per_class=30", "stages.sampler-{robot}.params.cache_size=10"]
+
+
+def write(tmp_path, text: str) -> Path:
+    p = tmp_path / "fleet.yaml"
+    p.write_text(text)
+    return p
+
+
+def line_of(text: str, needle: str) -> int:
+    return next(i for i, line in enumerate(text.splitlines(), 1) if needle in line)
+
+
+# ---- the templates ----------------------------------------------------------------------------
+
+def test_a_fleet_is_written_once_and_expands_per_robot():
+    topo = topology.load(FLEET)
+    assert topo.model.robots == ["robot-1", "robot-2", "robot-3"]
+    assert set(topo.model.hosts) == {"robot-1", "robot-2", "robot-3", "cloud"}
+    inf = topo.stages["inference-robot-2"]
+    assert inf.host == "robot-2"
+    assert inf.inputs["frames"] == ["harvestnet/fleet/robot-2/source-robot-2/frames"]  # its own robot's
+    assert inf.inputs["model"] == ["harvestnet/fleet/cloud/trainer/model"]
+    assert [topo.stages[f"source-robot-{i}"].params.seed for i in (1, 2, 3)] == [0, 1, 2]  # {robot_index}: a number
+    assert topo.stages["annotator"].inputs["items"] == [  # a cloud stage takes every robot's
+        f"harvestnet/fleet/robot-{i}/uploader-robot-{i}/items" for i in (1, 2, 3)]
+    assert topo.stages["source-robot-1"].inputs["ready"] == [
+        "harvestnet/fleet/robot-1/inference-robot-1/ready", "harvestnet/fleet/robot-1/sampler-robot-1/ready"]
+
+
+def test_one_robot_is_refined_by_name_and_overrides_reach_the_copies():
+    topo = topology.load(FLEET, ["robots=[a, b]", "stages.sampler-{robot}.params.cache_size=9",
+                                 "stages.sampler-b.params.cache_size=3"])
+    assert [s for s in topo.stages if s.startswith("sampler")] == ["sampler-a", "sampler-b"]
+    assert topo.stages["sampler-a"].params.cache_size == 9
+    assert topo.stages["sampler-b"].params.cache_size == 3
+    assert topo.stages["sampler-b"].params.policy == "threshold"  # the rest of the template stays
+
+
+def test_a_tuner_per_robot_fits_on_its_robots_harvest(tmp_path):
+    text = TEXT.replace("      params: tuner.params ", "      params: tuner-{robot}.params ") + (
+        "  tuner-{robot}:\n    kind: threshold_tuner\n    host: cloud\n"
+        "    params: {method: logistic, targets: [3], robots: [\"{robot}\"]}\n    inputs: {model: trainer.model}\n")
+    topo = topology.load(write(tmp_path, text))
+    assert topo.stages["tuner-robot-3"].params.robots == ["robot-3"]
+    assert topo.stages["tuner-robot-3"].host == "cloud"
+    assert topo.stages["sampler-robot-3"].inputs["params"] == ["harvestnet/fleet/cloud/tuner-robot-3/params"]
+
+
+@pytest.mark.parametrize("change, needle, message", [
+    (("robots: [robot-1, robot-2, robot-3]", ""), '"{robot}": {listen',
+     "hosts.{robot}: {robot} in a name needs a top-level `robots:` list of robot names"),
+    (("robots: [robot-1, robot-2, robot-3]", "robots: [robot-1, robot 2]"), "robots:",
+     "robots.1: a robot name may hold only letters, digits, '_' and '-'"),
+    (("robots: [robot-1, robot-2, robot-3]", "robots: [a, b, a]"), "robots:", "robots.2: robot 'a' is listed twice"),
+    (("    params: {method: logistic, class_weight: balanced, targets: [3]}",
+      "    params: {method: logistic, class_weight: balanced, targets: [3], robots: [\"{robot}\"]}"),
+     "robots: [\"{robot}\"]", "stages.tuner.params: {robot} is filled in only in a stage whose name holds it"),
+    (("    host: \"{robot}\"\n    inputs:\n      caches", "    host: \"{robot}x\"\n    inputs:\n      caches"),
+     "host: \"{robot}x\"", "stages.uploader-robot-1.host: unknown host 'robot-1x'"),
+])
+def test_fleet_errors_name_the_line_of_the_template(tmp_path, change, needle, message):
+    text = TEXT.replace(*change)
+    assert text != TEXT
+    path = write(tmp_path, text)
+    with pytest.raises(TopologyError) as exc:
+        topology.load(path)
+    assert str(exc.value).startswith(f"{path}:{line_of(text, needle)}: {message}"), str(exc.value)
+
+
+def test_with_host_the_topology_must_say_which_host_runs_the_router(tmp_path):
+    path = write(tmp_path, TEXT.replace("    host: cloud                   # the cloud's launcher", "    # "))
+    run = subprocess.run([sys.executable, "-m", "harvestnet.tools.launch", str(path), "--host", "robot-1"],
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2
+    assert "zenoh.router.host: with --host, say which host's launcher runs the embedded router" in run.stderr
+
+
+# ---- running a fleet --------------------------------------------------------------------------
+
+class Launch:
+    """One host's harvestnet-launch in the background, its output kept line by line."""
+
+    def __init__(self, proc: subprocess.Popen):
+        self.proc, self.lines = proc, []
+        self.reader = threading.Thread(target=lambda: self.lines.extend(proc.stdout), daemon=True)
+        self.reader.start()
+
+    @property
+    def out(self) -> str:
+        return "".join(self.lines)
+
+    def stop(self) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+        try:
+            return self.proc.wait(timeout=120)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+            self.reader.join(timeout=10)
+
+
+def launch_argv(host: str, storage: Path, endpoint: str, robots: list[str], *more: str) -> list[str]:
+    argv = ["-m", "harvestnet.tools.launch", str(FLEET), "--host", host]
+    for o in [f"robots=[{', '.join(robots)}]", f"zenoh.router.listen=[{endpoint}]", f"storage.root={storage}",
+              *SMALL, *more]:
+        argv += ["--set", o]
+    return argv
+
+
+def caches(storage: Path, robot: str) -> list[Path]:
+    return sorted((layout.cache_dir(storage, robot) / f"sampler-{robot}").glob("round-*.mcap"))
+
+
+def uploaded(path: Path) -> bool:
+    return (path.parent / (path.name + ".uploaded")).exists()
+
+
+def harvest_of(storage: Path, robot: str) -> set[str]:
+    """The content hashes of everything in the robot's caches that it holds as fully uploaded."""
+    return {content_hash(item.image) for path in caches(storage, robot) if uploaded(path)
+            for item in read_round_cache(path)}
+
+
+def dataset_items(cloud: Path) -> list[tuple[str, str]]:
+    db = sqlite3.connect(layout.dataset_path(cloud))
+    try:
+        return db.execute("SELECT id, robot FROM items WHERE source = 'harvest'").fetchall()
+    finally:
+        db.close()
+
+
+@pytest.mark.integration
+def test_a_silent_robot_misses_the_deadline_and_a_late_one_gets_the_current_model_at_once(tmp_path):
+    """Cloud and robot-1 as their own launchers; robot-2 stays off until model v1 is out: the round
+    goes on without it at the deadline, then it joins with the current model and θ, and its caches
+    land in the dataset tagged with it (the run is stopped then: its rounds are many, to outlast it)."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    robots = ["robot-1", "robot-2"]
+    more = ["rounds.count=20", "rounds.deadline_s=6"]
+
+    def start(host: str) -> Launch:
+        return Launch(subprocess.Popen([sys.executable, *launch_argv(host, tmp_path / host, endpoint, robots, *more)],
+                                       cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+
+    launches = [start("cloud")]
+    cloud = launches[0]
+    try:
+        assert wait_for(lambda: "embedded Zenoh router listening" in cloud.out, 60), cloud.out
+        launches.append(start("robot-1"))
+        assert wait_for(lambda: "robot-2 (sampler-robot-2) missed the deadline" in cloud.out, 300), cloud.out[-3000:]
+        assert wait_for(lambda: "model v1 (through round 0)" in cloud.out, 120), cloud.out[-3000:]
+        late = start("robot-2")
+        launches.append(late)
+        assert wait_for(lambda: harvest_of(tmp_path / "robot-2", "robot-2"), 300), late.out[-3000:] + cloud.out[-3000:]
+    finally:
+        for launch in reversed(launches):
+            launch.stop()
+    # a late joiner is handed the latest model and θ before its first frame: never f^0 or θ v1
+    received = [line for line in late.out.splitlines() if " received (" in line]
+    assert received and all("model v0 " not in line and "θ v1 " not in line for line in received), received
+    stored = dataset_items(tmp_path / "cloud")
+    assert len(stored) == len({i for i, _ in stored})  # each item once
+    for robot in robots:  # everything a robot holds as uploaded is in the dataset, under its name
+        assert harvest_of(tmp_path / robot, robot) <= {i for i, r in stored if r == robot}
+    assert "Traceback" not in cloud.out + late.out
+
+
+@pytest.mark.integration
+def test_three_hosts_in_network_namespaces_run_full_rounds(tmp_path):
+    """The cloud and two robots, each in a namespace of its own with its own launcher, linked only
+    through the cloud's router at the address the test gave it: every round completes and every
+    cached item reaches the dataset once, tagged with its robot."""
+    robots = ["robot-1", "robot-2"]
+    with Hosts(["cloud", *robots]) as hosts:
+        endpoint = f"tcp/{hosts.addr['cloud']}:7447"
+
+        def start(host: str) -> Launch:
+            return Launch(hosts.python(host, *launch_argv(host, tmp_path / host, endpoint, robots), cwd=ROOT,
+                                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+
+        started = time.monotonic()
+        cloud = start("cloud")
+        assert wait_for(lambda: "embedded Zenoh router listening" in cloud.out, 60), cloud.out
+        fleet = [start(r) for r in robots]
+        try:
+            assert cloud.proc.wait(timeout=400) == 0, cloud.out[-3000:]
+            for robot in robots:  # the last acks may still be on their way
+                assert wait_for(lambda: all(uploaded(p) for p in caches(tmp_path / robot, robot)), 30)
+        finally:
+            for launch in fleet:
+                launch.stop()
+            cloud.stop()
+        print(f"\n[3 hosts in namespaces] 2 rounds x 200 frames per robot in {time.monotonic() - started:.0f} s")
+    assert "all rounds complete" in cloud.out, cloud.out[-3000:]
+    stored = dataset_items(tmp_path / "cloud")
+    assert len(stored) == len({i for i, _ in stored})
+    for robot in robots:
+        assert "[launch] all 5 stages up" in fleet[robots.index(robot)].out
+        assert len(caches(tmp_path / robot, robot)) == 2
+        assert {i for i, r in stored if r == robot} == harvest_of(tmp_path / robot, robot) != set()
