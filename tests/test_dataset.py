@@ -196,3 +196,16 @@ def test_the_first_stage_to_open_it_creates_its_folder(tmp_path):
     ds = Dataset(tmp_path / "cloud" / "new" / "dataset.sqlite")
     assert ds.count() == 0
     ds.close()
+
+
+def test_arrays_of_some_robots_hold_their_harvest_and_d0(dataset):
+    # a θ per robot (threshold_tuner `robots:`) is fitted on that robot's harvest plus D0
+    dataset.bootstrap(images(4, seed=7), np.zeros(4))
+    pics = images(6, seed=8)
+    for i, rgb in enumerate(pics):
+        dataset.add(**{**harvested(rgb, label=1), "robot": f"robot-{i % 3 + 1}"})
+    _, labels, ids = dataset.arrays(["train", "val"], robots=["robot-2"])
+    assert labels.tolist() == [0, 0, 0, 0, 1, 1]
+    assert set(ids) - {content_hash(encode_image(pics[i], "png")) for i in (1, 4)} == set(
+        dataset.arrays(["train", "val"], robots=[])[2])  # robots=[]: D0 alone
+    assert len(dataset.arrays(["train", "val"])[2]) == 10  # None: everyone's
