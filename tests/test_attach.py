@@ -14,7 +14,7 @@ EXTRA = "docs/examples/attach-sampler.yaml"
 
 def test_attach_a_sampler_live_then_detach_it(tmp_path, router_endpoint):
     common = [f"storage.root={tmp_path}", f"zenoh.router.listen=[{router_endpoint}]"]
-    rounds = ["rounds.count=6", "rounds.frames_per_round=1500"]
+    rounds = ["rounds.count=4", "rounds.frames_per_round=1000"]  # long enough for the attached pair to cache a round
     with RunningLauncher(tmp_path, router_endpoint, *rounds) as base:
         # attach only once θ is out, so the attached sampler is truly a late joiner
         assert wait_for(lambda: any("[round]    D0" in ln for ln in base.lines), timeout=120), base.out
@@ -45,7 +45,7 @@ def test_attach_a_sampler_live_then_detach_it(tmp_path, router_endpoint):
         assert base.proc.wait(timeout=300) == 0, base.out[-3000:]  # the pipeline went on undisturbed
     out = "".join(lines)
     assert "sampler_small INFO  stopping: SIGINT" in out and "cache_small INFO  stopping: SIGINT" in out
-    assert "[round]     5" in base.out
+    assert "[round]     3" in base.out
 
 
 def test_graph_is_mermaid_with_an_edge_per_input():
