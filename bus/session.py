@@ -107,7 +107,7 @@ def zenoh_config(topo, host: str | None, *, router: bool = False) -> zenoh.Confi
     else:
         h = topo.model.hosts[host] if host else None
         cfg.insert_json5("mode", json.dumps(z.mode))
-        connect = (z.router.listen if z.router.embedded else z.connect) + (h.connect if h else [])
+        connect = routers_of(topo, host) + (h.connect if h else [])
         listen = h.listen if h and h.listen else (["tcp/127.0.0.1:0"] if z.mode == "peer" else [])
         cfg.insert_json5("listen/endpoints", json.dumps(listen))
     cfg.insert_json5("connect/endpoints", json.dumps(connect))
@@ -119,6 +119,13 @@ def zenoh_config(topo, host: str | None, *, router: bool = False) -> zenoh.Confi
                                        f"the topology file's folder)")
         cfg.insert_json5(raw.key, json.dumps(raw.value))
     return cfg
+
+
+def routers_of(topo, host: str | None) -> list[str]:
+    """The router endpoints a host's sessions connect to: its own (a site's), else the pipeline's."""
+    z = topo.model.zenoh
+    own = topo.model.hosts[host].router if host else []
+    return own or (z.router.listen if z.router.embedded else z.connect)
 
 
 def open_session(topo, host: str | None, *, wait_s: float = 10.0) -> zenoh.Session:
@@ -138,8 +145,7 @@ def open_session(topo, host: str | None, *, wait_s: float = 10.0) -> zenoh.Sessi
         time.sleep(0.05 if session is not None else 0.25)
     if session is not None:
         session.close()
-    z = topo.model.zenoh
-    where = z.router.listen if z.router.embedded else z.connect
+    where = routers_of(topo, host)
     hint = ""
     if any(e.startswith(SECURE_PROTOCOLS) for e in where):
         # A refused TLS handshake reads exactly like a router that is down.

@@ -54,6 +54,9 @@ class ZenohConfig(Strict):
 
 
 class HostConfig(Strict):
+    # the router(s) this host's stages connect to instead of the pipeline's (zenoh.router.listen,
+    # or zenoh.connect): its site's router, itself linked to the cloud's
+    router: list[str] = Field(default_factory=list)
     listen: list[str] = Field(default_factory=list)
     connect: list[str] = Field(default_factory=list)
     # raw Zenoh keys for this host's stages only, over zenoh.config: e.g. its own TLS client

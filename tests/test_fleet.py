@@ -224,3 +224,53 @@ def test_three_hosts_in_network_namespaces_run_full_rounds(tmp_path):
         assert "[launch] all 5 stages up" in fleet[robots.index(robot)].out
         assert len(caches(tmp_path / robot, robot)) == 2
         assert {i for i, r in stored if r == robot} == harvest_of(tmp_path / robot, robot) != set()
+
+
+SITE_ROUTER = """
+import json, sys, time, zenoh
+cfg = zenoh.Config()
+cfg.insert_json5("mode", '"router"')
+cfg.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
+cfg.insert_json5("connect/endpoints", json.dumps([sys.argv[2]]))
+cfg.insert_json5("scouting/multicast/enabled", "false")
+session = zenoh.open(cfg)
+print("router up", flush=True)
+sys.stdin.read()  # until the test closes our stdin
+session.close()
+"""
+
+
+@pytest.mark.integration
+def test_a_robot_behind_its_site_router_reaches_the_cloud_through_it(tmp_path):
+    """Client mode; the robot's host names its site's router (`hosts.<name>.router`), a Zenoh router
+    of its own linked to the cloud's: the robot's launcher waits for that one, not the cloud's, and
+    the rounds complete through it."""
+    cloud_ep, site_ep = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
+    more = ["zenoh.mode=client", f"hosts.{{robot}}.router=[{site_ep}]"]
+
+    def start(host: str) -> Launch:
+        argv = launch_argv(host, tmp_path / host, cloud_ep, ["robot-1"], *more)
+        return Launch(subprocess.Popen([sys.executable, *argv], cwd=ROOT, stdout=subprocess.PIPE,
+                                       stderr=subprocess.STDOUT, text=True))
+
+    launches = [start("cloud")]
+    site = None
+    try:
+        assert wait_for(lambda: "embedded Zenoh router listening" in launches[0].out, 60), launches[0].out
+        launches.append(start("robot-1"))
+        assert wait_for(lambda: f"the Zenoh router at {site_ep} does not answer" in launches[1].out, 30), \
+            launches[1].out  # the site's router is not up yet: the robot names it, not the cloud's
+        site = subprocess.Popen([sys.executable, "-c", SITE_ROUTER, site_ep, cloud_ep], stdin=subprocess.PIPE,
+                                stdout=subprocess.PIPE, text=True)
+        assert site.stdout.readline().strip() == "router up"
+        assert launches[0].proc.wait(timeout=300) == 0, launches[0].out[-3000:] + launches[1].out[-3000:]
+        assert wait_for(lambda: all(uploaded(p) for p in caches(tmp_path / "robot-1", "robot-1")), 30)
+    finally:
+        for launch in reversed(launches):
+            launch.stop()
+        if site is not None:
+            site.stdin.close()
+            site.wait(timeout=30)
+    stored = dataset_items(tmp_path / "cloud")
+    assert len(caches(tmp_path / "robot-1", "robot-1")) == 2
+    assert {i for i, r in stored if r == "robot-1"} == harvest_of(tmp_path / "robot-1", "robot-1") != set()

@@ -34,6 +34,7 @@ def endpoints(topo: topology.Topology) -> list[tuple[str, str]]:
     z = topo.model.zenoh
     out = [("router", e) for e in (z.router.listen if z.router.embedded else z.connect)]
     for name, host in topo.model.hosts.items():
+        out += [(f"host {name}'s router", e) for e in host.router]
         out += [(f"host {name} connects to", e) for e in host.connect]
     return out
 

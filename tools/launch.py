@@ -17,7 +17,7 @@ from pathlib import Path
 from harvestnet import topology
 from harvestnet.bus import keys, schemas
 from harvestnet.bus.codec import MalformedMessage, decode
-from harvestnet.bus.session import BusUnreachable, open_router, open_session, subscribe
+from harvestnet.bus.session import BusUnreachable, open_router, open_session, routers_of, subscribe
 from harvestnet.stages import registry
 from harvestnet.stages.base import EXIT_CANNOT_START
 from harvestnet.storage import layout
@@ -168,10 +168,11 @@ class Launcher:
     def _probe_endpoints(self) -> None:
         """Says at once which endpoints the topology names do not answer, rather than let the sessions
         wait for them in silence: the router to connect to, and the extra links of this run's hosts."""
-        z = self.topo.model.zenoh
-        ends = [] if self._runs_router() else [("the Zenoh router at", e, f"waiting up to {CONNECT_WAIT_S:.0f} s for it")
-                                               for e in (z.router.listen if z.router.embedded else z.connect)]
-        for h in sorted({s.host for s in self.stages}):
+        hosts = sorted({s.host for s in self.stages})
+        routers = {e for h in hosts for e in routers_of(self.topo, h)} - set(
+            self.topo.model.zenoh.router.listen if self._runs_router() else [])
+        ends = [("the Zenoh router at", e, f"waiting up to {CONNECT_WAIT_S:.0f} s for it") for e in sorted(routers)]
+        for h in hosts:
             ends += [(f"host {h}'s link to", e, "its stages reach the others only through the router")
                      for e in self.topo.model.hosts[h].connect]
         for what, endpoint, meaning in ends:
