@@ -319,6 +319,7 @@ def load(path: str | Path, overrides: tuple[str, ...] | list[str] = (),
         raise TopologyError(file, 1, "", "expected a mapping at the top level")
     for assignment in overrides:
         apply_override(data, assignment, lines)
+
     def error(loc: tuple, message: str) -> TopologyError:
         where, line = _where(lines, loc, file)
         return TopologyError(where, line, _dotted(loc), message)
