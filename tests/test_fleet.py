@@ -1,5 +1,6 @@
 """A fleet: `robots:` and `{robot}` templates expanded with their lines; robots and cloud as separate
 launchers (`--host`), on this machine and as hosts in network namespaces made by the test."""
+import re
 import signal
 import sqlite3
 import subprocess
@@ -61,11 +62,16 @@ def test_one_robot_is_refined_by_name_and_overrides_reach_the_copies():
     assert topo.stages["sampler-b"].params.policy == "threshold"  # the rest of the template stays
 
 
-def test_a_tuner_per_robot_fits_on_its_robots_harvest(tmp_path):
+def theta_per_robot(tmp_path) -> Path:
+    """The example with a tuner per robot in place of the fleet's one."""
     text = TEXT.replace("      params: tuner.params ", "      params: tuner-{robot}.params ") + (
         "  tuner-{robot}:\n    kind: threshold_tuner\n    host: cloud\n"
         "    params: {method: logistic, targets: [3], robots: [\"{robot}\"]}\n    inputs: {model: trainer.model}\n")
-    topo = topology.load(write(tmp_path, text))
+    return write(tmp_path, text)
+
+
+def test_a_tuner_per_robot_fits_on_its_robots_harvest(tmp_path):
+    topo = topology.load(theta_per_robot(tmp_path))
     assert topo.stages["tuner-robot-3"].params.robots == ["robot-3"]
     assert topo.stages["tuner-robot-3"].host == "cloud"
     assert topo.stages["sampler-robot-3"].inputs["params"] == ["harvestnet/fleet/cloud/tuner-robot-3/params"]
@@ -125,8 +131,9 @@ class Launch:
             self.reader.join(timeout=10)
 
 
-def launch_argv(host: str, storage: Path, endpoint: str, robots: list[str], *more: str) -> list[str]:
-    argv = ["-m", "harvestnet.tools.launch", str(FLEET), "--host", host]
+def launch_argv(host: str, storage: Path, endpoint: str, robots: list[str], *more: str, path: Path = FLEET
+                ) -> list[str]:
+    argv = ["-m", "harvestnet.tools.launch", str(path), "--host", host]
     for o in [f"robots=[{', '.join(robots)}]", f"zenoh.router.listen=[{endpoint}]", f"storage.root={storage}",
               *SMALL, *more]:
         argv += ["--set", o]
@@ -194,15 +201,16 @@ def test_a_silent_robot_misses_the_deadline_and_a_late_one_gets_the_current_mode
 @pytest.mark.integration
 def test_three_hosts_in_network_namespaces_run_full_rounds(tmp_path):
     """The cloud and two robots, each in a namespace of its own with its own launcher, linked only
-    through the cloud's router at the address the test gave it: every round completes and every
-    cached item reaches the dataset once, tagged with its robot."""
+    through the cloud's router at the address the test gave it: every round completes, every cached
+    item reaches the dataset once, tagged with its robot, and each robot runs the θ of its own tuner."""
     robots = ["robot-1", "robot-2"]
+    path = theta_per_robot(tmp_path)
     with Hosts(["cloud", *robots]) as hosts:
         endpoint = f"tcp/{hosts.addr['cloud']}:7447"
 
         def start(host: str) -> Launch:
-            return Launch(hosts.python(host, *launch_argv(host, tmp_path / host, endpoint, robots), cwd=ROOT,
-                                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+            return Launch(hosts.python(host, *launch_argv(host, tmp_path / host, endpoint, robots, path=path),
+                                       cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
 
         started = time.monotonic()
         cloud = start("cloud")
@@ -221,7 +229,12 @@ def test_three_hosts_in_network_namespaces_run_full_rounds(tmp_path):
     stored = dataset_items(tmp_path / "cloud")
     assert len(stored) == len({i for i, _ in stored})
     for robot in robots:
-        assert "[launch] all 5 stages up" in fleet[robots.index(robot)].out
+        out = fleet[robots.index(robot)].out
+        assert "[launch] all 5 stages up" in out
+        # its sampler ran round 1 on the θ its own tuner fitted on its harvest after round 0
+        fitted = re.search(rf"tuner-{robot} +INFO  θ v2 = ([0-9.]+) for model v1", cloud.out)
+        ran = re.search(rf"sampler-{robot} +INFO  round 1: .*θ v2 = ([0-9.]+)\)", out)
+        assert fitted and ran and f"{float(fitted.group(1)):.3f}" == ran.group(1), (fitted, ran)
         assert len(caches(tmp_path / robot, robot)) == 2
         assert {i for i, r in stored if r == robot} == harvest_of(tmp_path / robot, robot) != set()
 
