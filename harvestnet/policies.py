@@ -191,6 +191,22 @@ class RoundPolicy:
             wanted = s > 0
         return Choice(wanted and self.budget.take(), s)
 
+    def resume(self, seen: int, cached: list[tuple[str, float, str | None]]) -> None:
+        """Go on with a round whose first `seen` frames another process decided (a restarted sampler);
+        `cached` are its cached decisions in order: (frame id, score, the frame it evicted or None)."""
+        self.seen = seen
+        self.rng.random(seen)  # the random and non-adaptive rules draw once a frame: draw on from there
+        for frame_id, score, evicts in cached:
+            if self.rule == "priority":  # offered again in order, the queue and its evictions come out the same
+                self.queue.offer(frame_id, -score if self.lower_is_better else score)
+            elif self.rule == "random":
+                if evicts is None:
+                    self.reservoir.append(frame_id)
+                else:
+                    self.reservoir[self.reservoir.index(evicts)] = frame_id
+            else:
+                self.budget.used += 1
+
     def _reservoir(self, frame_id: str, s: float) -> Choice:
         slot = reservoir_slot(self.seen - 1, self.budget.size, self.rng.random())
         if slot is None:

@@ -20,7 +20,7 @@ from pydantic import BaseModel, ConfigDict
 
 from harvestnet.bus import keys, schemas
 from harvestnet.bus.codec import MalformedMessage, decode, encode
-from harvestnet.bus.session import BusUnreachable, Port, Publisher, open_session, subscribe
+from harvestnet.bus.session import BusMisconfigured, BusUnreachable, Port, Publisher, open_session, subscribe
 
 HEARTBEAT_S = 1.0
 EXIT_CANNOT_START = 2  # bad configuration (a missing file, a wrong path): restarting will not help
@@ -167,7 +167,10 @@ class Stage:
     # ---- runtime ----
     def run(self, parent_pid: int | None = None) -> int:
         started = time.monotonic()
-        self.session = open_session(self.topo, self.host)
+        try:
+            self.session = open_session(self.topo, self.host)
+        except BusMisconfigured as exc:  # e.g. a certificate file that is not there: a restart would fail alike
+            raise CannotStart(str(exc)) from exc
         subscribers = []
         token = None
         try:

@@ -4,10 +4,17 @@
 from the cloud's threshold tuner and, like the model, changes only at a round boundary. Every
 decision records its score, the threshold and the versions it used; a priority-queue or random
 policy's decision names the earlier frame it evicts, so the cache writer drops that one.
+
+Restart: before each decision goes out the sampler notes it in `<storage>/robots/<host>/<stage>.round`
+(see RoundNotes), so a restart within the run goes on with the round's budget, queue or reservoir
+instead of starting them afresh, which would cache past N_cache.
 """
 from __future__ import annotations
 
+import json
+import os
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 from pydantic import Field, model_validator
@@ -17,6 +24,7 @@ from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.stages.base import NoParams
 from harvestnet.stages.rounds import FEEDBACK_WAIT_S, RoundFollower, UntilFeedback, marker_port
+from harvestnet.storage.layout import round_notes_path
 
 
 class Params(NoParams):
@@ -32,6 +40,64 @@ class Params(NoParams):
         if self.score != "distance" and not 0 <= self.threshold <= 1:
             raise ValueError(f"threshold must be in [0, 1] for the {self.score} score, got {self.threshold}")
         return self
+
+
+class RoundNotes:
+    """What the sampler decided so far in its current round, as noted in this run.
+
+    A head rewritten in place after each decision (run id, round, frames decided) and, after it, one
+    JSON line per cached decision (frame id, score, the frame it evicted): enough to rebuild any
+    policy's budget, priority queue or reservoir. Like frame_source's Progress: pwrite, no fsync
+    (a kill -9 keeps what the OS was handed); one write a frame, two for a cached one.
+    """
+
+    HEAD = 128
+
+    def __init__(self, path: Path, run_id: str):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.run_id = run_id
+        self._fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        self.round: int | None = None
+        self._end = self.HEAD  # where the next cached decision's line goes
+
+    def read(self) -> tuple[int, int, list[tuple[str, float, str | None]]] | None:
+        """(round, frames decided, its cached decisions in order) as this run noted them, and the notes
+        go on after them; None when this run noted nothing yet."""
+        data = os.pread(self._fd, os.fstat(self._fd).st_size, 0)
+        head = data[:self.HEAD].decode(errors="replace").split()
+        if len(head) != 3 or head[0] != self.run_id:
+            return None
+        try:
+            r, seen = int(head[1]), int(head[2])
+        except ValueError:
+            return None
+        cached, end = [], self.HEAD
+        for line in data[self.HEAD:].splitlines(keepends=True):
+            try:
+                frame_id, score, evicts = json.loads(line)
+            except ValueError:  # cut short by the kill: that decision never went out
+                break
+            cached.append((frame_id, score, evicts))
+            end += len(line)
+        os.ftruncate(self._fd, end)
+        self.round, self._end = r, end
+        return r, seen, cached
+
+    def start(self, r: int) -> None:
+        os.ftruncate(self._fd, self.HEAD)  # first: a kill before the new head leaves the old round's, with no lines
+        self.round, self._end = r, self.HEAD
+        self.decided(0)
+
+    def decided(self, seen: int, cached: tuple[str, float, str | None] | None = None) -> None:
+        """After the round's `seen`-th decision; `cached`: (frame id, score, evicted) if it cached one."""
+        if cached is not None:
+            line = (json.dumps(cached) + "\n").encode()
+            os.pwrite(self._fd, line, self._end)
+            self._end += len(line)
+        os.pwrite(self._fd, f"{self.run_id} {self.round} {seen}\n".ljust(self.HEAD).encode(), 0)
+
+    def close(self) -> None:
+        os.close(self._fd)
 
 
 class Sampler(RoundFollower):
@@ -52,9 +118,23 @@ class Sampler(RoundFollower):
         self.round: int | None = None
         self.policy: policies.RoundPolicy | None = None
         self.history = policies.RecentScores()
-        self.kept: dict[int, policies.RoundPolicy | None] = {}  # per round, until it closes
         self.decided: Counter = Counter()  # per round: decisions that cached (before evictions)
+        self.evicted: Counter = Counter()  # per round: cached frames those decisions displaced
         self.in_force: dict[int, dict] = {}  # per round: θ, its version, the model version
+        # Started by the launcher (a run id): note each decision, and go on with the round noted by this
+        # run's previous start, if any.
+        self.notes = None
+        self.resumed: tuple[int, int, list] | None = None  # (round, frames decided, cached decisions)
+        if self.run_id is not None:
+            self.notes = RoundNotes(round_notes_path(self.storage, self.host, self.name), self.run_id)
+            self.resumed = self.notes.read()
+        if self.resumed is not None:
+            r, seen, cached = self.resumed
+            self.closer.handled[r] = seen  # the frames the previous start decided: not missing
+            self.decided[r] = len(cached)
+            self.evicted[r] = sum(evicts is not None for _, _, evicts in cached)
+            self.log.warning("restarted: round %d goes on after %d frames decided, %d cached (%d evicted)",
+                             r, seen, self.decided[r], self.evicted[r])
         # a restarted sampler: predictions may come before the replay of the tuner's latest θ
         self.early = UntilFeedback(self, self.restarts > 0 and "params" in self.spec.inputs and self.uses_cloud_params)
 
@@ -103,7 +183,12 @@ class Sampler(RoundFollower):
             self.policy = policies.RoundPolicy(
                 self.params.policy, self.params.score, self.params.targets, self.params.cache_size, self.threshold,
                 np.random.default_rng([self.params.seed, r]), references=self.references, history=self.history)
-        self.kept[r] = self.policy
+        resumed, self.resumed = self.resumed, None
+        if resumed is not None and resumed[0] == r:
+            if self.policy is not None:
+                self.policy.resume(*resumed[1:])
+        elif self.notes is not None:
+            self.notes.start(r)
         self.in_force[r] = {"threshold": self.threshold, "params_version": self.version,
                             "model_version": model_version}
 
@@ -115,6 +200,10 @@ class Sampler(RoundFollower):
         if msg["round"] != self.round:
             self._start_round(msg["round"], msg["model_version"])
         choice = self._decide(msg)
+        if self.notes is not None:
+            # noted before it goes out: a kill in between loses this decision rather than overspend the budget
+            self.notes.decided(self.closer.handled[msg["round"]] + 1,
+                               (msg["frame_id"], choice.score, choice.evicts) if choice.cached else None)
         self.publish("decisions", robot=msg["robot"], sampler=self.name, round=msg["round"], seq=msg["seq"],
                      frame_id=msg["frame_id"], cached=choice.cached, score=choice.score, threshold=self.threshold,
                      params_version=self.version, model_version=msg["model_version"], policy=self.params.policy,
@@ -122,6 +211,7 @@ class Sampler(RoundFollower):
         self.counters["cached" if choice.cached else "skipped"] += 1
         self.counters["evicted"] += choice.evicts is not None
         self.decided[msg["round"]] += choice.cached
+        self.evicted[msg["round"]] += choice.evicts is not None
         self.closer.count(msg["round"])
         self.close_due()
 
@@ -139,16 +229,14 @@ class Sampler(RoundFollower):
 
     def close_round(self, r: int, robot: str, missing: int) -> None:
         used = self.in_force.pop(r, {"threshold": self.threshold, "params_version": self.version, "model_version": -1})
-        policy = self.kept.pop(r, None)
-        kept = policy.kept if policy is not None else 0
         decided = self.decided.pop(r, 0)
+        kept = decided - self.evicted.pop(r, 0)
         # cached: what the round's cache holds; decided: cached decisions, evicted ones included —
         # the writes the cache writer waits for.
         self.publish("rounds", robot=robot, round=r, event="end", frames=self.closer.handled[r],
                      info={"cached": kept, "decided": decided, "lost": missing, **used})
-        since = " since the restart" if self.restarts else ""  # what the stage saw before it is not known
-        self.log.info("round %d: %d frames seen%s, %d cached (%d evicted; θ v%d = %.3f)", r, self.closer.handled[r],
-                      since, kept, decided - kept, used["params_version"], used["threshold"])
+        self.log.info("round %d: %d frames seen, %d cached (%d evicted; θ v%d = %.3f)", r, self.closer.handled[r],
+                      kept, decided - kept, used["params_version"], used["threshold"])
 
     def _no_params_in_time(self) -> None:
         if self.early.expired():
@@ -160,3 +248,7 @@ class Sampler(RoundFollower):
     def tick(self) -> None:
         self._no_params_in_time()
         super().tick()
+
+    def teardown(self) -> None:
+        if self.notes is not None:
+            self.notes.close()

@@ -5,11 +5,20 @@ and fits a decision boundary between target and non-target scores; the boundary 
 published with its version and how well it separates (ROC AUC). Scores are conf[target], or the
 median squared embedding distance to a few target images (then θ is ρ, and the target images'
 embeddings under the new model travel with it: every model has its own embedding space).
+
+Restart: θ v(k+1) answers model v k, and a sampler ignores a version it already holds. A tuner
+restarted within the run is handed model v k again (state replay), but refitting it would put a
+second θ under v(k+1) (the dataset may have grown since, the fallback's previous θ and the
+references are lost), which a sampler that starts later would take. So the tuner notes each θ it
+publishes in `<storage>/cloud/<stage>.params` first, and a restart publishes that one again.
 """
 from __future__ import annotations
 
+import os
+from pathlib import Path
 from typing import Literal
 
+import msgpack
 import numpy as np
 import torch
 from pydantic import Field
@@ -19,7 +28,7 @@ from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.stages.base import NoParams, Stage
 from harvestnet.storage.dataset import Dataset
-from harvestnet.storage.layout import dataset_path
+from harvestnet.storage.layout import dataset_path, params_note_path
 
 
 class Params(NoParams):
@@ -35,6 +44,31 @@ class Params(NoParams):
     threads: int = Field(1, ge=1)
 
 
+class LastAnswer:
+    """The params message this tuner published last in this run, with the reference images it chose.
+    Written once a model, whole and atomically (a kill leaves the previous note or this one)."""
+
+    def __init__(self, path: Path, run_id: str):
+        self.path, self.run_id = path, run_id
+
+    def read(self) -> tuple[dict, list[str]] | None:
+        """(the message's fields, reference item ids), or None if this run noted nothing."""
+        try:
+            note = msgpack.unpackb(self.path.read_bytes(), raw=False)
+        except (OSError, ValueError, msgpack.UnpackException):
+            return None
+        if not isinstance(note, dict) or note.get("run_id") != self.run_id:
+            return None
+        return note["params"], note["reference_ids"]
+
+    def write(self, params: dict, reference_ids: list[str]) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        part = self.path.with_name(self.path.name + ".part")
+        part.write_bytes(msgpack.packb({"run_id": self.run_id, "params": params, "reference_ids": reference_ids},
+                                       use_bin_type=True))
+        os.replace(part, self.path)
+
+
 class ThresholdTuner(Stage):
     kind = "threshold_tuner"
     Params = Params
@@ -47,6 +81,17 @@ class ThresholdTuner(Stage):
         self.threshold = self.params.threshold
         self.model_version = -1
         self.reference_ids: list[str] = []  # distance: the target images the robot compares with
+        self.last_answer = None
+        if self.run_id is not None:
+            self.last_answer = LastAnswer(params_note_path(self.storage, self.name), self.run_id)
+            noted = self.last_answer.read()
+            if noted is not None:  # a restart: the model it answered is replayed to it, and ignored
+                params, self.reference_ids = noted
+                self.model_version, self.threshold = params["model_version"], params["threshold"]
+                self.publish("params", **params)
+                self.log.warning("restarted: published θ v%d = %.4f for model v%d again, as before the restart",
+                                 params["version"], params["threshold"], params["model_version"])
+                self.state = f"θ v{params['version']}={params['threshold']:.3f}"
 
     def teardown(self) -> None:
         self.dataset.close()
@@ -80,10 +125,13 @@ class ThresholdTuner(Stage):
         self.threshold = fit.threshold
         report = {"on": split, "auc": fit.auc, "n_pos": fit.n_pos, "n_neg": fit.n_neg, "coef": fit.coef,
                   "intercept": fit.intercept, "fallback": fit.fallback}
-        self.publish("params", version=self.model_version + 1, through_round=msg["through_round"],
-                     model_version=self.model_version, targets=self.params.targets, threshold=fit.threshold,
-                     method=self.params.method, fit=report, score=self.params.score,
-                     references=None if references is None else [r.tobytes() for r in references])
+        params = dict(version=self.model_version + 1, through_round=msg["through_round"],
+                      model_version=self.model_version, targets=self.params.targets, threshold=fit.threshold,
+                      method=self.params.method, fit=report, score=self.params.score,
+                      references=None if references is None else [r.tobytes() for r in references])
+        if self.last_answer is not None:
+            self.last_answer.write(params, self.reference_ids)  # first: a restart then answers with this θ
+        self.publish("params", **params)
         auc = f"{fit.auc:.3f}" if fit.auc is not None else "n/a"
         self.log.info("θ v%d = %.4f for model v%d (fitted on %s: %d targets, %d others, AUC %s%s)",
                       self.model_version + 1, fit.threshold, self.model_version, split, fit.n_pos, fit.n_neg, auc,

@@ -17,6 +17,11 @@ def models_dir(root: Path) -> Path:
     return root / "cloud" / "models"
 
 
+def params_note_path(root: Path, stage: str) -> Path:
+    """Where a threshold tuner notes the θ it published last, so a restart publishes the same again."""
+    return root / "cloud" / f"{stage}.params"
+
+
 def logs_dir(root: Path) -> Path:
     return root / "logs"
 
@@ -24,3 +29,8 @@ def logs_dir(root: Path) -> Path:
 def progress_path(root: Path, robot: str, stage: str) -> Path:
     """Where a frame source notes the round and frame it is at, so a restart resumes there."""
     return root / "robots" / robot / f"{stage}.progress"
+
+
+def round_notes_path(root: Path, robot: str, stage: str) -> Path:
+    """Where a sampler notes what it decided in the current round, so a restart goes on with its budget."""
+    return root / "robots" / robot / f"{stage}.round"

@@ -1,6 +1,8 @@
-"""Faults through the real launcher: kill -9 of every stage in the middle of a round, and a router
-that goes away and comes back. Each run must complete, lose nothing a cache holds, and store every
-item once. The figures (restart times, frames lost) are printed; run with -s to see them."""
+"""Faults through the real launcher: kill -9 of every stage in the middle of a round (and of each kind
+of sampler, to check it goes on with the round's budget), and a router that goes away and comes back.
+Each run must complete, lose nothing a cache holds, and store every item once. And a tuner killed and
+restarted by itself must answer a model again with the θ it published. The figures (restart times,
+frames lost) are printed; run with -s to see them."""
 import json
 import os
 import re
@@ -12,22 +14,25 @@ import threading
 import time
 from collections import Counter, defaultdict
 
+import numpy as np
 import pytest
+import torch
 import zenoh
 
-from conftest import ROOT, free_port, wait_for
-from harvestnet import topology
-from harvestnet.bus import schemas
-from harvestnet.bus.codec import decode
+from conftest import ROOT, free_port, listen, wait_for
+from harvestnet import perception, topology
+from harvestnet.bus import keys, schemas
+from harvestnet.bus.codec import decode, encode
+from harvestnet.bus.session import Publisher, open_router, open_session, subscribe
 from harvestnet.storage import layout
-from harvestnet.storage.dataset import content_hash
+from harvestnet.storage.dataset import Dataset, content_hash
 from harvestnet.storage.round_cache import read_journal, read_round_cache
 
 FRAMES = 900  # per round: long enough that a kill at a third of it lands well inside the frame phase
 N_CACHE = 40
-SMALL = ["stages.trainer.params.epochs_bootstrap=3",
-         "stages.trainer.params.bootstrap_per_class=40", "stages.trainer.params.test_per_class=20",
-         f"stages.sampler.params.cache_size={N_CACHE}",
+SMALL_TRAINER = ["stages.trainer.params.epochs_bootstrap=3",
+                 "stages.trainer.params.bootstrap_per_class=40", "stages.trainer.params.test_per_class=20"]
+SMALL = [*SMALL_TRAINER, f"stages.sampler.params.cache_size={N_CACHE}",
          # ~130 KB a round at 40 KB/s: the upload spans seconds, so a kill can land in the middle of it
          "stages.uploader.params.max_bytes_per_s=40000", "stages.uploader.params.resend_s=0.5"]
 
@@ -35,8 +40,8 @@ SMALL = ["stages.trainer.params.epochs_bootstrap=3",
 class Launcher:
     """harvestnet-launch in the background; every output line kept with the time it was read."""
 
-    def __init__(self, overrides: list[str]):
-        argv = [sys.executable, "-m", "harvestnet.tools.launch", "topology.yaml"]
+    def __init__(self, overrides: list[str], topology_file="topology.yaml"):
+        argv = [sys.executable, "-m", "harvestnet.tools.launch", str(topology_file)]
         for o in overrides:
             argv += ["--set", o]
         self.proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -181,7 +186,7 @@ def frames_lost(tap: Tap, rounds: int) -> list[int]:
 
 def not_in_cache(tap: Tap, storage, rounds: int) -> list[int]:
     """Per round, frames the sampler decided to cache that are not in the round's cache (lost with
-    a killed cache writer, or refused over N_cache after a sampler restart)."""
+    a killed cache writer; refused over N_cache, which a restarted sampler once caused)."""
     caches = layout.cache_dir(storage, "local") / "sampler"
     out = []
     for r in range(rounds):
@@ -245,6 +250,108 @@ def test_kill_9_of_each_robot_stage_mid_round(tmp_path, router_endpoint):
     lost = frames_lost(tap, rounds)
     assert max(lost) < FRAMES // 3, lost
     figures("robot kills", restart_s, time.monotonic() - started, lost, not_in_cache(tap, tmp_path, rounds))
+
+
+def with_a_priority_sampler(tmp_path, budget: int, queue: int):
+    """The default topology with its sampler caching every frame until its N_cache (`budget`) is spent
+    (θ = 0 on the entropy score: every frame passes, so only the budget says no), and a priority-queue
+    sampler `pq` (the `queue` most uncertain frames) with a cache writer of its own."""
+    text = (ROOT / "topology.yaml").read_text()
+    for old, new in [("ready: [inference.ready, sampler.ready]", "ready: [inference.ready, sampler.ready, pq.ready]"),
+                     ("params: {policy: threshold, targets: [3], cache_size: 40, threshold: 0.5}",
+                      f"params: {{policy: threshold, score: entropy, targets: [3], cache_size: {budget}, threshold: 0}}")]:
+        assert old in text
+        text = text.replace(old, new)
+    text += f"""  pq:
+    kind: sampler
+    params: {{policy: priority, score: entropy, targets: [3], cache_size: {queue}}}
+    inputs: {{predictions: inference.predictions, rounds: inference.rounds, params: tuner.params}}
+  pq_cache:
+    kind: cache_writer
+    inputs: {{frames: source.frames, decisions: pq.decisions, rounds: pq.rounds}}
+"""
+    path = tmp_path / "two-samplers.yaml"
+    path.write_text(text)
+    return path
+
+
+def most_held(decisions: list[dict]) -> int:
+    """The most frames a round's cache was asked to hold at once: cached decisions less evictions, in order."""
+    held = most = 0
+    for d in sorted(decisions, key=lambda d: d["seq"]):
+        held += d["cached"] - (d["evicts"] is not None)
+        most = max(most, held)
+    return most
+
+
+@pytest.mark.integration
+def test_a_sampler_killed_mid_round_goes_on_with_the_rounds_budget(tmp_path, router_endpoint):
+    """kill -9 of the threshold sampler with part of its budget spent (round 0), then of the priority
+    sampler with its queue full (round 1): each restart goes on with the round's N_cache as noted, so
+    the round's cached decisions before and after the kill never ask for more than N_cache frames."""
+    # The threshold sampler's budget spans half the round: the kill, a third into it as the tap sees
+    # it, lands before it is spent although the sampler runs on while the tap catches up.
+    frames, size = 600, {"sampler": 300, "pq": 100}
+    path = with_a_priority_sampler(tmp_path, size["sampler"], size["pq"])
+    overrides = [f"storage.root={tmp_path / 'run'}", f"zenoh.router.listen=[{router_endpoint}]", "rounds.count=2",
+                 f"rounds.frames_per_round={frames}", "stages.trainer.params.epochs=2", *SMALL_TRAINER]
+    topo = topology.load(path, overrides)
+    decisions, stop = [], threading.Event()
+    tap = threading.Thread(target=listen, args=(router_endpoint, keys.pipeline_wildcard(topo.pipeline, "decisions"),
+                                                schemas.DECISION, decisions, stop))
+    started = time.monotonic()
+    run = Launcher(overrides, path)
+    tap.start()
+
+    def of(arm: str, r: int) -> list[dict]:
+        return [d for d in list(decisions) if d["sampler"] == arm and d["round"] == r]
+
+    restart_s = {}
+    try:
+        for arm, r, due in (("sampler", 0, lambda: sum(d["cached"] for d in of("sampler", 0)) >= size["sampler"] // 3),
+                            ("pq", 1, lambda: len(of("pq", 1)) >= frames // 3)):
+            assert wait_for(due, timeout=300), run.out[-3000:]
+            restart_s[arm] = run.kill(arm)
+            assert len(of(arm, r)) < frames - 1, f"{arm}: round {r}'s frames were over at the kill"
+        code = run.wait(timeout=600)
+    finally:
+        stop.set()
+        tap.join()
+        if run.proc.poll() is None:
+            run.proc.kill()
+    out = run.out
+    assert code == 0, out[-4000:]
+    resumed = {m.group(1): tuple(int(g) for g in m.groups()[1:]) for m in re.finditer(
+        r"(sampler|pq) +WARNING restarted: round (\d+) goes on after (\d+) frames decided, (\d+) cached \((\d+) evicted\)",
+        out)}
+    assert set(resumed) == {"sampler", "pq"}, out[-3000:]
+    r0, seen, cached, evicted = resumed["sampler"]
+    assert r0 == 0 and 0 < cached < size["sampler"] and evicted == 0, resumed  # killed with budget to spend
+    r1, seen, cached, evicted = resumed["pq"]
+    assert r1 == 1 and cached - evicted == size["pq"] and evicted > 0, resumed  # ... and with the queue full
+
+    report = json.loads((tmp_path / "run" / "report.json").read_text())
+    caches = layout.cache_dir(tmp_path / "run", "local")
+    overspent, in_flight = {}, {}
+    for arm, writer, r in (("sampler", "cache", 0), ("pq", "pq_cache", 1)):
+        assert f"[launch] stage {arm} exited with -9; restart 1/3 in 1.0 s" in out
+        mine = of(arm, r)
+        assert len({d["frame_id"] for d in mine}) == len(mine), "a frame decided twice"
+        overspent[arm] = most_held(mine) - size[arm]
+        assert overspent[arm] <= 0, f"{arm} asked round {r}'s cache for {overspent[arm]} frames over N_cache"
+        # The marker counts the whole round, the frames decided before the kill included. A decision
+        # noted but still in the killed process's send queue reached no one: the writer counts it missing.
+        info = report["rows"][str(r)]["sampler"][arm]
+        assert info["seen"] + info["lost"] == frames and info["cached"] == size[arm], info
+        items = read_round_cache(caches / arm / f"round-{r:05d}.mcap")
+        missing = re.search(rf"{writer} +WARNING round {r}: (\d+) cached frames never arrived", out)
+        in_flight[arm] = int(missing.group(1)) if missing else 0
+        assert len(items) + in_flight[arm] == size[arm], (len(items), in_flight[arm])
+    assert "over_max_items" not in out, "the cache writer refused frames over N_cache"
+    print(f"\n[sampler kills] run {time.monotonic() - started:.0f} s; restart (kill -9 to 'up' again): "
+          + ", ".join(f"{s} {t:.1f} s" for s, t in restart_s.items())
+          + f"; at the restart (round, frames decided, cached, evicted): {resumed}; frames over N_cache: "
+          f"{overspent}; cached decisions lost in flight at the kill: {in_flight}")
 
 
 @pytest.mark.integration
@@ -350,3 +457,80 @@ def test_the_router_restarts_mid_round_and_the_loop_goes_on(tmp_path, mode):
     print(f"\n[router restart, {mode}] run {time.monotonic() - started:.0f} s; router down {outage_s:.0f} s in round 1;"
           f" the source held {held.group(1) if held else 0} s; round 1 lost {FRAMES - seen} frames; the run "
           f"finished {time.monotonic() - down_at:.0f} s after the router went down")
+
+
+def test_a_restarted_tuner_answers_a_model_again_with_the_theta_it_published(tmp_path, router_endpoint):
+    """θ v(k+1) answers model v k. Samplers ignore a version they already hold, so a tuner restarted
+    after the dataset grew must not refit model v k and put another θ under v(k+1): a sampler that
+    (re)starts later would get that one. Killed and restarted within the run, it publishes the same."""
+    overrides = [f"storage.root={tmp_path}", f"zenoh.router.listen=[{router_endpoint}]",
+                 "stages.tuner.params.min_per_class=1000"]  # fit on train + val: every item counts
+    topo = topology.load(ROOT / "topology.yaml", overrides)
+    torch.manual_seed(0)
+    model = perception.build("small_cnn", 4)
+    with torch.no_grad():
+        model.head.weight.mul_(20)  # confidences spread wider than an untrained model's
+    rng = np.random.default_rng(0)
+    brightness = rng.integers(0, 256, size=(120, 1, 1, 1))
+    images = np.clip(brightness + rng.integers(-10, 11, size=(120, 32, 32, 3)), 0, 255).astype(np.uint8)
+    conf = perception.predict(model, images)[1][:, 3]
+    order = np.argsort(conf)
+    dataset = Dataset(layout.dataset_path(tmp_path))
+    # labelled so that the targets are the frames the model is surest of: a fit with a clear boundary
+    first = order[::2]
+    dataset.bootstrap(images[first], np.where(conf[first] > np.median(conf), 3, 0))
+
+    def start_tuner(run_id: str, *more: str) -> subprocess.Popen:
+        return subprocess.Popen([sys.executable, "-m", "harvestnet.stages", "topology.yaml", "tuner", "--run-id", run_id,
+                                 *sum((["--set", o] for o in overrides), []), *more],
+                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+    router = open_router(topo)
+    session = open_session(topo, "local")
+    got: list[dict] = []
+    subs = [subscribe(session, topo.stages["tuner"].outputs["params"], "state",
+                      lambda k, p: got.append(decode(p, schemas.PARAMS)))]
+    model_pub = Publisher(session, topo.stages["trainer"].outputs["model"], "state")
+    model_pub.put(encode(schemas.MODEL, version=1, through_round=0, arch="small_cnn", dataset_version=1, metrics={},
+                         payload=perception.model_to_bytes(model, "small_cnn", {"num_classes": 4}, {})))
+    tuner = start_tuner("one-run")
+    try:
+        assert wait_for(lambda: got, timeout=120), "no θ for model v1"
+        published = got[0]
+        assert published["version"] == 2 and published["fit"]["fallback"] is None, published
+        # the dataset grows before the next model (a round harvested): more targets, less sure ones
+        rest = order[1::2]
+        dataset.bootstrap(images[rest], np.where(conf[rest] > np.quantile(conf, 0.2), 3, 0))
+        tuner.kill()
+        tuner.wait(timeout=10)
+        tuner = start_tuner("one-run", "--restart", "1")
+        assert wait_for(lambda: len(got) > 1, timeout=120), "the restarted tuner published nothing"
+        time.sleep(1.0)  # anything else it would publish for the replayed model v1
+        late: list[dict] = []  # a sampler starting now asks the tuner's cache
+        subs.append(subscribe(session, topo.stages["tuner"].outputs["params"], "state",
+                              lambda k, p: late.append(decode(p, schemas.PARAMS))))
+        assert wait_for(lambda: late, timeout=10)
+        for msg in got[1:] + late:
+            assert (msg["version"], msg["threshold"]) == (2, published["threshold"]), (published, msg)
+        tuner.kill()
+        out = tuner.communicate(timeout=30)[0]
+        assert f"restarted: published θ v2 = {published['threshold']:.4f} for model v1 again" in out, out[-3000:]
+
+        # A new run (another run id) fits afresh, and on the grown dataset that is another θ: what the
+        # restart above would have published without its note.
+        answered = len(got)
+        tuner = start_tuner("another-run")
+        assert wait_for(lambda: len(got) > answered, timeout=120), "the new run's tuner published nothing"
+        refit = got[-1]
+        assert refit["version"] == 2 and refit["threshold"] != published["threshold"], (published, refit)
+    finally:
+        tuner.kill()
+        tuner.communicate(timeout=30)
+        for s in subs:
+            s.undeclare()
+        model_pub.undeclare()
+        dataset.close()
+        session.close()
+        router.close()
+    print(f"\n[tuner restart] θ v2 = {published['threshold']:.4f} before and after the restart; "
+          f"a refit on the grown dataset: {refit['threshold']:.4f}")

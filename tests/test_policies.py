@@ -166,3 +166,29 @@ def test_recent_scores_keeps_the_last_n():
     for x in [1.0, 2.0, 3.0, 4.0]:
         r.add(x)
     assert sorted(r.values()) == [2.0, 3.0, 4.0]
+
+
+@pytest.mark.parametrize("rule", ["threshold", "priority", "non_adaptive", "random", "oracle"])
+def test_a_resumed_round_decides_as_if_it_had_never_stopped(rule):
+    """A restarted sampler hands RoundPolicy.resume what it noted (frames decided, cached decisions in
+    order); a policy that goes on from there decides the rest of the round as one that never stopped,
+    so the round never caches past N_cache. A fresh policy in its place would."""
+    rng = np.random.default_rng(3)
+    frames = [(f"f{i}", conf_with(float(c)), int(t)) for i, (c, t) in
+              enumerate(zip(rng.uniform(0.3, 0.9, 300), rng.integers(0, 5, 300)))]
+    whole = policy(rule, size=20, seed=5)
+    expected = [whole.decide(f, conf, truth=t) for f, conf, t in frames]
+    stopped_at = 40  # within the budget for some rules, past it for others
+    before = policy(rule, size=20, seed=5)
+    noted = [(f, c.score, c.evicts) for f, conf, t in frames[:stopped_at]
+             if (c := before.decide(f, conf, truth=t)).cached]
+    resumed = policy(rule, size=20, seed=5)
+    resumed.resume(stopped_at, noted)
+    assert [resumed.decide(f, conf, truth=t) for f, conf, t in frames[stopped_at:]] == expected[stopped_at:]
+    assert resumed.kept == whole.kept <= 20
+
+    fresh = policy(rule, size=20, seed=5)
+    after = [fresh.decide(f, conf, truth=t) for f, conf, t in frames[stopped_at:]]
+    live = len(noted) - sum(e is not None for _, _, e in noted) + sum(c.cached for c in after) \
+        - sum(c.evicts is not None for c in after)
+    assert live > 20  # what a restart used to cache: the test above would see it

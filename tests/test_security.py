@@ -221,6 +221,21 @@ def test_the_secure_example_validates_and_says_what_is_wrong(pki, tmp_path):
         open_session(topo, "robot-1")
 
 
+def test_a_stage_whose_certificate_is_missing_says_why_once_and_is_not_restarted(pki, tmp_path):
+    """The stage's own session configuration is wrong (bus/session.py's BusMisconfigured): a restart
+    would fail the same way, so the stage exits with the cannot-start code and the launcher stops."""
+    run = launch(str(pki / "secure.yaml"), "--set", f"zenoh.router.listen=[tls/localhost:{free_port()}]",
+                 "--set", f"storage.root={tmp_path}",
+                 "--set", f"hosts.robot-1.config.{TLS}/connect_certificate=certs/robot-9.pem", timeout=180)
+    out = run.stdout + run.stderr
+    assert run.returncode == 1, out[-3000:]
+    robot_stage = "(source|inference|sampler|cache|uploader)"  # the five on robot-1: any may be the first
+    missing = re.escape(f"hosts.robot-1.config: {TLS}/connect_certificate: no such file {pki / 'certs' / 'robot-9.pem'}")
+    assert re.search(rf"{robot_stage} +ERROR cannot start: {missing}", out), out[-3000:]
+    assert re.search(rf"stage {robot_stage} failed for good \(exit 2, 0 restarts\)", out), out[-3000:]
+    assert "restart 1/" not in out and "Traceback" not in out, out[-3000:]
+
+
 @pytest.mark.integration
 def test_the_secure_example_closes_the_loop(pki, tmp_path):
     """All eight stages, on two hosts, over mTLS with the example's access control: one round."""
