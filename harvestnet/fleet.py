@@ -49,7 +49,7 @@ def expand(data: dict, lines: dict, error: Error) -> None:
         entries = _mapping(data, section)
         out: dict[str, Any] = {}
         for name, body in entries.items():
-            if ROBOT not in name:
+            if ROBOT not in str(name):
                 if section == "stages":
                     _expand_inputs(body, name, robots, error)
                 out[name] = _merge(out[name], body) if name in out else body
