@@ -106,9 +106,10 @@ def zenoh_config(topo, host: str | None, *, router: bool = False) -> zenoh.Confi
         connect = z.connect
     else:
         h = topo.model.hosts[host] if host else None
-        cfg.insert_json5("mode", json.dumps(z.mode))
+        mode = (h.mode if h else None) or z.mode
+        cfg.insert_json5("mode", json.dumps(mode))
         connect = routers_of(topo, host) + (h.connect if h else [])
-        listen = h.listen if h and h.listen else (["tcp/127.0.0.1:0"] if z.mode == "peer" else [])
+        listen = h.listen if h and h.listen else (["tcp/127.0.0.1:0"] if mode == "peer" else [])
         cfg.insert_json5("listen/endpoints", json.dumps(listen))
     cfg.insert_json5("connect/endpoints", json.dumps(connect))
     for raw in raw_keys(topo, host, router=router):

@@ -57,6 +57,7 @@ class HostConfig(Strict):
     # the router(s) this host's stages connect to instead of the pipeline's (zenoh.router.listen,
     # or zenoh.connect): its site's router, itself linked to the cloud's
     router: list[str] = Field(default_factory=list)
+    mode: Literal["peer", "client"] | None = None  # this host's stages' Zenoh mode; None: zenoh.mode
     listen: list[str] = Field(default_factory=list)
     connect: list[str] = Field(default_factory=list)
     # raw Zenoh keys for this host's stages only, over zenoh.config: e.g. its own TLS client
@@ -239,26 +240,37 @@ def check_zenoh(model: TopologyModel, error) -> None:
                 raise error(loc + (key,), f"Zenoh refuses it: {zenoh_reason(exc)}") from None
     if z.router.config and not z.router.embedded:
         raise error(("zenoh", "router", "config"), "only the embedded router takes a config (router.embedded is false)")
-    if z.mode != "peer":
+    peers = {name: host for name, host in model.hosts.items() if (host.mode or z.mode) == "peer"}
+    if not peers:
         return
     if z.router.embedded and _acl_enabled(z.config, z.router.config):
         # Measured: with gossip, peers open links to each other that never pass the router.
         raise error(("zenoh", "mode"), "the router's access_control only sees links through the router, and peers "
                                        "link to each other directly: use mode: client")
     router_endpoints = z.router.listen if z.router.embedded else z.connect
-    if len(model.hosts) > 1 and not all(_loopback(e) for e in router_endpoints):
-        # Measured: peers link to each other directly, and the router does not relay between two
-        # peers that cannot, so stages on a loopback-only host would never hear the other hosts.
-        for name, host in model.hosts.items():
-            if not host.listen:
-                raise error(("hosts", name), "in peer mode the stages on other hosts link to this host's directly: "
-                                             "give it listen endpoints they reach (e.g. [tcp/0.0.0.0:0]), or use "
-                                             "zenoh.mode: client")
-    for name, host in model.hosts.items():
+    for name, host in peers.items():
         if not host.listen and any(e.startswith(SECURE_PROTOCOLS) for e in router_endpoints + host.connect):
             raise error(("hosts", name), "with tls/ endpoints, peers would still link to each other over their "
                                          "default plain tcp/127.0.0.1:0 listener: give this host tls/ listen endpoints "
                                          "(and a listen certificate in its config), or use zenoh.mode: client")
+
+
+def _check_peer_link(model: TopologyModel, consumer: ResolvedStage, producer: ResolvedStage, error) -> None:
+    """Measured (tests/netns.py): peers link to each other directly, and the router does not relay
+    between two peers that cannot, so two peer hosts that exchange messages across machines must
+    each listen where the other reaches it."""
+    z = model.zenoh
+    a, b = model.hosts[consumer.host], model.hosts[producer.host]
+    if consumer.host == producer.host or (a.mode or z.mode) != "peer" or (b.mode or z.mode) != "peer":
+        return
+    if all(_loopback(e) for e in (z.router.listen if z.router.embedded else z.connect)):
+        return  # one machine: every loopback listener is reachable
+    for name, host in ((consumer.host, a), (producer.host, b)):
+        if not host.listen:
+            raise error(("hosts", name), f"{consumer.name} on {consumer.host} takes {producer.name}'s messages on "
+                                         f"{producer.host}, both Zenoh peers, and the router does not relay between "
+                                         "peers: make one host a client (hosts.<name>.mode: client, e.g. the cloud), "
+                                         "or give both listen endpoints the other reaches (e.g. [tcp/0.0.0.0:0])")
 
 
 def _loopback(endpoint: str) -> bool:
@@ -369,6 +381,7 @@ def load(path: str | Path, overrides: tuple[str, ...] | list[str] = (),
             raise error(loc + ("params",) + tuple(first["loc"]), _message(first)) from None
         resolved[name] = ResolvedStage(name, st.kind, host, st, params, {}, outputs_by_stage[name])
 
+    producer = {key: name for name, outs in outputs_by_stage.items() for key in outs.values()}
     for name, st in model.stages.items():
         cls = kinds[name]
         for port, refs in st.inputs.items():
@@ -385,6 +398,10 @@ def load(path: str | Path, overrides: tuple[str, ...] | list[str] = (),
         for port, spec in cls.INPUTS.items():
             if spec.required and port not in st.inputs:
                 raise error(("stages", name, "inputs"), f"{st.kind} needs input {port!r} ({spec.schema.name})")
+        for port, ks in resolved[name].inputs.items():
+            for key in ks:
+                if key in producer:
+                    _check_peer_link(model, resolved[name], resolved[producer[key]], error)
     return Topology(path.resolve(), tuple(overrides), model, resolved,
                     tuple(Path(a).resolve() for a in attach), tuple(attached))
 

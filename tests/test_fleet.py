@@ -78,7 +78,7 @@ def test_a_tuner_per_robot_fits_on_its_robots_harvest(tmp_path):
 
 
 @pytest.mark.parametrize("change, needle, message", [
-    (("robots: [robot-1, robot-2, robot-3]", ""), '"{robot}": {listen',
+    (("robots: [robot-1, robot-2, robot-3]", ""), '"{robot}": {}',
      "hosts.{robot}: {robot} in a name needs a top-level `robots:` list of robot names"),
     (("robots: [robot-1, robot-2, robot-3]", "robots: [robot-1, robot 2]"), "robots:",
      "robots.1: a robot name may hold only letters, digits, '_' and '-'"),
@@ -96,6 +96,18 @@ def test_fleet_errors_name_the_line_of_the_template(tmp_path, change, needle, me
     with pytest.raises(TopologyError) as exc:
         topology.load(path)
     assert str(exc.value).startswith(f"{path}:{line_of(text, needle)}: {message}"), str(exc.value)
+
+
+def test_two_peer_hosts_that_cannot_reach_each_other_are_refused():
+    # the router does not relay between two peers: one of them must be a client, or both listen
+    # where the other reaches them
+    with pytest.raises(TopologyError) as exc:
+        topology.load(FLEET, ["hosts.cloud.mode=peer", "zenoh.router.listen=[tcp/10.1.2.3:7447]"])
+    assert "inference-robot-1 on robot-1 takes trainer's messages on cloud, both Zenoh peers" in str(exc.value)
+    robot_hosts = line_of(TEXT, '"{robot}": {}')
+    assert str(exc.value).startswith(f"{FLEET}:{robot_hosts}: hosts.robot-1: "), str(exc.value)
+    topology.load(FLEET, ["zenoh.router.listen=[tcp/10.1.2.3:7447]"])  # the example: the cloud is a client
+    topology.load(FLEET, ["hosts.cloud.mode=peer"])  # all on one machine (loopback): peers link anyway
 
 
 def test_with_host_the_topology_must_say_which_host_runs_the_router(tmp_path):

@@ -13,9 +13,11 @@ zenoh:
     host: cloud                   # the cloud's launcher runs the router; the robots connect to it
     listen: ["tcp/127.0.0.1:7448"]
 
-hosts:                            # in peer mode stages link to each other directly: listen where
-  "{robot}": {listen: ["tcp/0.0.0.0:0"]}   # the other hosts reach them (every address, a free port)
-  cloud: {listen: ["tcp/0.0.0.0:0"]}
+hosts:
+  "{robot}": {}                   # peers: a robot's stages link to each other on its loopback, so a
+                                  # lost cloud link never cuts them apart; the cloud through the router
+  cloud: {mode: client}           # every cloud stage a client of the router it runs: the router
+                                  # relays between clients and peers (never between two peers)
 
 rounds:
   count: 4
