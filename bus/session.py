@@ -124,9 +124,8 @@ def zenoh_config(topo, host: str | None, *, router: bool = False) -> zenoh.Confi
 
 def routers_of(topo, host: str | None) -> list[str]:
     """The router endpoints a host's sessions connect to: its own (a site's), else the pipeline's."""
-    z = topo.model.zenoh
     own = topo.model.hosts[host].router if host else []
-    return own or (z.router.listen if z.router.embedded else z.connect)
+    return own or topo.model.zenoh.router_endpoints
 
 
 def open_session(topo, host: str | None, *, wait_s: float = 10.0) -> zenoh.Session:

@@ -52,6 +52,11 @@ class ZenohConfig(Strict):
     connect: list[str] = Field(default_factory=list)  # an existing router when router.embedded is false
     config: dict[str, Any] = Field(default_factory=dict)  # raw Zenoh keys for every session and the router
 
+    @property
+    def router_endpoints(self) -> list[str]:
+        """Where sessions find the pipeline's router: the embedded one's listeners, or `connect`."""
+        return self.router.listen if self.router.embedded else self.connect
+
 
 class HostConfig(Strict):
     # the router(s) this host's stages connect to instead of the pipeline's (zenoh.router.listen,
@@ -247,7 +252,7 @@ def check_zenoh(model: TopologyModel, error) -> None:
         # Measured: with gossip, peers open links to each other that never pass the router.
         raise error(("zenoh", "mode"), "the router's access_control only sees links through the router, and peers "
                                        "link to each other directly: use mode: client")
-    router_endpoints = z.router.listen if z.router.embedded else z.connect
+    router_endpoints = z.router_endpoints
     for name, host in peers.items():
         if not host.listen and any(e.startswith(SECURE_PROTOCOLS) for e in router_endpoints + host.connect):
             raise error(("hosts", name), "with tls/ endpoints, peers would still link to each other over their "
@@ -263,7 +268,7 @@ def _check_peer_link(model: TopologyModel, consumer: ResolvedStage, producer: Re
     a, b = model.hosts[consumer.host], model.hosts[producer.host]
     if consumer.host == producer.host or (a.mode or z.mode) != "peer" or (b.mode or z.mode) != "peer":
         return
-    if all(_loopback(e) for e in (z.router.listen if z.router.embedded else z.connect)):
+    if all(_loopback(e) for e in z.router_endpoints):
         return  # one machine: every loopback listener is reachable
     for name, host in ((consumer.host, a), (producer.host, b)):
         if not host.listen:

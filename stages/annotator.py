@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 import secrets
-from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -26,6 +25,7 @@ from harvestnet.stages.inference import LocalModel
 from harvestnet.stages.rounds import labelled_port
 from harvestnet.stages.web_annotation import LabelDesk, Offered, WebServer
 from harvestnet.storage.dataset import Dataset, content_hash
+from harvestnet.storage.files import write_atomic
 from harvestnet.storage.layout import dataset_path
 
 WEB_FIELDS = ("host", "port", "token")
@@ -117,7 +117,7 @@ class Annotator(Stage):
             raise ValueError(f"web annotator: cannot serve on {self.params.host}:{self.params.port}: {exc}") from exc
         self.web.start()
         self.url_file = self.storage / "cloud" / f"{self.name}.url"
-        _write_private(self.url_file, self.web.url + "\n")
+        write_atomic(self.url_file, (self.web.url + "\n").encode(), mode=0o600)  # its token: the owner's only
         self.TICK_S = self.WEB_TICK_S  # the tick acknowledges what the page stored
         if self.params.host not in ("127.0.0.1", "localhost", "::1"):
             self.log.warning("web annotator: serving on %s, beyond this machine, over plain HTTP", self.params.host)
@@ -243,16 +243,3 @@ class Annotator(Stage):
                       sampler, len(labels), targets, size)
         # after `labelled`: a kill in between gets the manifest resent, and the cache announced again
         self._ack({"robot": robot, "sampler": sampler, "round": r}, "", "manifest")
-
-
-def _write_private(path: Path, text: str) -> None:
-    """Writes a file only its owner may read, whole or not at all (a reader never sees half a URL)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    try:
-        os.fchmod(fd, 0o600)  # a leftover file keeps its old mode through O_CREAT
-        os.write(fd, text.encode())
-    finally:
-        os.close(fd)
-    os.replace(tmp, path)

@@ -14,7 +14,6 @@ publishes in `<storage>/cloud/<stage>.params` first, and a restart publishes tha
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Literal
 
@@ -28,6 +27,7 @@ from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.stages.base import NoParams, Stage
 from harvestnet.storage.dataset import Dataset
+from harvestnet.storage.files import write_atomic
 from harvestnet.storage.layout import dataset_path, params_note_path
 
 
@@ -62,11 +62,8 @@ class LastAnswer:
         return note["params"], note["reference_ids"]
 
     def write(self, params: dict, reference_ids: list[str]) -> None:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        part = self.path.with_name(self.path.name + ".part")
-        part.write_bytes(msgpack.packb({"run_id": self.run_id, "params": params, "reference_ids": reference_ids},
-                                       use_bin_type=True))
-        os.replace(part, self.path)
+        write_atomic(self.path, msgpack.packb({"run_id": self.run_id, "params": params,
+                                               "reference_ids": reference_ids}, use_bin_type=True))
 
 
 class ThresholdTuner(Stage):

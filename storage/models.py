@@ -7,11 +7,11 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
-import tempfile
 from datetime import datetime, timezone
 from pathlib import Path
+
+from harvestnet.storage.files import write_atomic
 
 _META_NAME = re.compile(r"v(\d{6,})\.json")
 
@@ -42,8 +42,8 @@ class ModelRegistry:
             return model_path
         record = {**meta, **own, "saved_at": datetime.now(timezone.utc).isoformat()}
         meta_bytes = json.dumps(record, indent=2).encode()  # fails before anything is written
-        self._write_atomic(model_path, bytes(payload))
-        self._write_atomic(meta_path, meta_bytes)
+        write_atomic(model_path, bytes(payload), durable=True)
+        write_atomic(meta_path, meta_bytes, durable=True)
         return model_path
 
     def load(self, version: int) -> tuple[bytes, dict]:
@@ -68,21 +68,3 @@ class ModelRegistry:
     def _paths(self, version: int) -> tuple[Path, Path]:
         stem = self._root / f"v{version:06d}"
         return stem.with_suffix(".model"), stem.with_suffix(".json")
-
-    def _write_atomic(self, path: Path, data: bytes) -> None:
-        # A unique temporary name: two processes saving at once never write into the same file.
-        fd, tmp = tempfile.mkstemp(dir=self._root, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            os.unlink(tmp)
-            raise
-        dir_fd = os.open(self._root, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)

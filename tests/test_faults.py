@@ -90,6 +90,15 @@ class Launcher:
             self.reader.join(timeout=10)
 
 
+def every_victim_restarted_once(run: Launcher, code: int, victims) -> str:
+    """The run ended well and the launcher restarted each killed stage once; its output."""
+    out = run.out
+    assert code == 0, out[-4000:]
+    for victim in victims:
+        assert f"[launch] stage {victim} exited with -9; restart 1/3 in 1.0 s" in out
+    return out
+
+
 def dead(pid: int) -> bool:
     try:
         with open(f"/proc/{pid}/stat") as f:
@@ -233,10 +242,7 @@ def test_kill_9_of_each_robot_stage_mid_round(tmp_path, router_endpoint):
         tap.close()
         if run.proc.poll() is None:
             run.proc.kill()
-    out = run.out
-    assert code == 0, out[-4000:]
-    for victim in victims:
-        assert f"[launch] stage {victim} exited with -9; restart 1/3 in 1.0 s" in out
+    out = every_victim_restarted_once(run, code, victims)
     resumed = re.search(r"source     WARNING restarted: resuming round 0 at frame (\d+)", out)
     assert resumed and int(resumed.group(1)) >= FRAMES // 3, out[-3000:]  # not round 0's frame 0 again
     cache_round = victims.index("cache")
@@ -380,10 +386,7 @@ def test_kill_9_of_each_cloud_stage_mid_round(tmp_path, router_endpoint):
         tap.close()
         if run.proc.poll() is None:
             run.proc.kill()
-    out = run.out
-    assert code == 0, out[-4000:]
-    for victim in victims:
-        assert f"[launch] stage {victim} exited with -9; restart 1/3 in 1.0 s" in out
+    out = every_victim_restarted_once(run, code, victims)
     assert "trainer    INFO  resumed model v1 (through round 0)" in out  # v2's training was cut short
     check_the_harvest(tmp_path, rounds, tap, out)
     lost, uncached = frames_lost(tap, rounds), not_in_cache(tap, tmp_path, rounds)

@@ -18,22 +18,13 @@ from harvestnet.storage.dataset import content_hash
 from harvestnet.storage.round_cache import read_round_cache
 from harvestnet.topology import TopologyError
 from netns import Hosts
+from test_topology import line_of, write
 
 FLEET = ROOT / "docs" / "examples" / "fleet.yaml"
 TEXT = FLEET.read_text()
 SMALL = ["rounds.count=2", "rounds.frames_per_round=200", "stages.trainer.params.epochs_bootstrap=3",
          "stages.trainer.params.epochs=2", "stages.trainer.params.bootstrap_per_class=40",
          "stages.trainer.params.test_per_class=30", "stages.sampler-{robot}.params.cache_size=10"]
-
-
-def write(tmp_path, text: str) -> Path:
-    p = tmp_path / "fleet.yaml"
-    p.write_text(text)
-    return p
-
-
-def line_of(text: str, needle: str) -> int:
-    return next(i for i, line in enumerate(text.splitlines(), 1) if needle in line)
 
 
 # ---- the templates ----------------------------------------------------------------------------

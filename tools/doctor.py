@@ -32,7 +32,7 @@ def probe(endpoint: str, timeout_s: float = 2.0) -> str | None:
 def endpoints(topo: topology.Topology) -> list[tuple[str, str]]:
     """(what, endpoint) for everything the topology says to connect to."""
     z = topo.model.zenoh
-    out = [("router", e) for e in (z.router.listen if z.router.embedded else z.connect)]
+    out = [("router", e) for e in z.router_endpoints]
     for name, host in topo.model.hosts.items():
         out += [(f"host {name}'s router", e) for e in host.router]
         out += [(f"host {name} connects to", e) for e in host.connect]
@@ -53,7 +53,7 @@ def diagnose(topo: topology.Topology, wait_s: float) -> list[str]:
                     else "is the machine it names up, and listening there?")  # a host's own extra link
             problems.append(f"{what} {ep} does not answer ({why}): {hint}")
     z = topo.model.zenoh
-    bus = Bus(topo.pipeline, z.router.listen if z.router.embedded else z.connect, topo, tool_config(topo))
+    bus = Bus(topo.pipeline, z.router_endpoints, topo, tool_config(topo))
     try:
         session = open_client(bus, wait_s)
     except ToolError as exc:

@@ -72,8 +72,7 @@ def bus_from_args(args: argparse.Namespace) -> Bus:
     if args.connect:
         endpoints = args.connect
     else:
-        z = topo.model.zenoh
-        endpoints = z.router.listen if z.router.embedded else z.connect
+        endpoints = topo.model.zenoh.router_endpoints
     return Bus(pipeline, endpoints, topo, tool_config(topo) if topo else {})
 
 
