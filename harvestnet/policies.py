@@ -7,7 +7,10 @@ thin per-round state (budget, queue, reservoir, random generator) the sampler st
 scores:  confidence  conf[target] (several targets: the most confident of them)
          distance    median squared L2 distance from the embedding to the target images' embeddings
          entropy     normalised entropy of the softmax, for weak points nobody has named yet
-rules:   threshold     HarvestNet: score beats θ (distance: below ρ); first N that pass
+rules:   threshold     HarvestNet: score beats θ (distance: below ρ); first N that pass. With `fill`,
+                       the slots no frame has passed for yet hold the round's best-scored frames
+                       below θ, each given up to a later frame that passes: a θ set too strict
+                       still uses the whole cache, on the near misses it was strict about
          priority      HarvestNet priority queue: the round's N best scores; evicts the weakest
          non_adaptive  cache with probability = confidence (distance: by its quantile)
          random        uniform over the round although its length is unknown (reservoir sampling)
@@ -123,7 +126,7 @@ class PriorityCache:
         self._heap: list[tuple[float, int, str]] = []
         self._n = 0  # tie-break: among equal priorities the earlier frame stays
 
-    def offer(self, frame_id: str, priority: float) -> tuple[bool, str | None]:
+    def offer(self, frame_id: str, priority: float | tuple[int, float]) -> tuple[bool, str | None]:
         """(kept, frame_id of the frame it evicted)."""
         self._n += 1
         entry = (priority, -self._n, frame_id)
@@ -150,7 +153,7 @@ class RoundPolicy:
 
     def __init__(self, rule: Rule, score: Score, targets: list[int], cache_size: int, threshold: float,
                  rng: np.random.Generator, references: np.ndarray | None = None,
-                 history: RecentScores | None = None) -> None:
+                 history: RecentScores | None = None, fill: bool = False) -> None:
         if rule not in RULES or score not in SCORES:
             raise ValueError(f"unknown policy {rule!r}/{score!r}; rules {RULES}, scores {SCORES}")
         if score == "distance" and references is None:
@@ -158,6 +161,7 @@ class RoundPolicy:
         self.rule, self.score_kind, self.targets = rule, score, list(targets)
         self.threshold, self.rng, self.references = threshold, rng, references
         self.lower_is_better = score == "distance"
+        self.fill = fill and rule == "threshold"
         self.budget = RoundBudget(cache_size)
         self.queue = PriorityCache(cache_size)
         self.reservoir: list[str] = []
@@ -176,8 +180,8 @@ class RoundPolicy:
                truth: int | None = None) -> Choice:
         s = self.score(conf, embedding) if self.rule != "oracle" else float(is_target(truth, self.targets))
         self.seen += 1
-        if self.rule == "priority":
-            kept, evicted = self.queue.offer(frame_id, -s if self.lower_is_better else s)
+        if self.rule == "priority" or self.fill:
+            kept, evicted = self.queue.offer(frame_id, self._priority(s))
             return Choice(kept, s, evicted)
         if self.rule == "random":
             return self._reservoir(frame_id, s)
@@ -197,8 +201,8 @@ class RoundPolicy:
         self.seen = seen
         self.rng.random(seen)  # the random and non-adaptive rules draw once a frame: draw on from there
         for frame_id, score, evicts in cached:
-            if self.rule == "priority":  # offered again in order, the queue and its evictions come out the same
-                self.queue.offer(frame_id, -score if self.lower_is_better else score)
+            if self.rule == "priority" or self.fill:  # offered again in order, the queue and its evictions come out the same
+                self.queue.offer(frame_id, self._priority(score))
             elif self.rule == "random":
                 if evicts is None:
                     self.reservoir.append(frame_id)
@@ -206,6 +210,15 @@ class RoundPolicy:
                     self.reservoir[self.reservoir.index(evicts)] = frame_id
             else:
                 self.budget.used += 1
+
+    def _priority(self, s: float) -> tuple[int, float]:
+        """The queue's order. Priority rule: the score. Threshold with fill: any frame that passes θ
+        outranks every frame that does not (and, all equal, the earlier stays: first N that pass);
+        below θ the better score ranks higher."""
+        better = -s if self.lower_is_better else s
+        if self.fill and passes(s, self.threshold, self.lower_is_better):
+            return 1, 0.0
+        return 0, better
 
     def _reservoir(self, frame_id: str, s: float) -> Choice:
         slot = reservoir_slot(self.seen - 1, self.budget.size, self.rng.random())
@@ -220,7 +233,7 @@ class RoundPolicy:
     @property
     def kept(self) -> int:
         """Frames in the round's cache now (after evictions)."""
-        if self.rule == "priority":
+        if self.rule == "priority" or self.fill:
             return len(self.queue)
         if self.rule == "random":
             return len(self.reservoir)

@@ -33,6 +33,7 @@ class Params(NoParams):
     targets: list[int] = Field(default_factory=lambda: [3], min_length=1)
     cache_size: int = Field(40, ge=0)  # N_cache: frames cached per round
     threshold: float = 0.5  # θ^0 (ρ^0 for distances) until the tuner publishes one
+    fill: bool = False  # threshold: top the round's cache up with its best frames below θ (policies.py)
     seed: int = 0  # random and non-adaptive draws, per round, so a rerun decides alike
 
     @model_validator(mode="after")
@@ -182,7 +183,8 @@ class Sampler(RoundFollower):
         else:
             self.policy = policies.RoundPolicy(
                 self.params.policy, self.params.score, self.params.targets, self.params.cache_size, self.threshold,
-                np.random.default_rng([self.params.seed, r]), references=self.references, history=self.history)
+                np.random.default_rng([self.params.seed, r]), references=self.references, history=self.history,
+                fill=self.params.fill)
         resumed, self.resumed = self.resumed, None
         if resumed is not None and resumed[0] == r:
             if self.policy is not None:

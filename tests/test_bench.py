@@ -53,7 +53,7 @@ def test_a_folder_s_targets_are_its_folder_names(tmp_path):
     assert bench_spec.target_indices(spec, bench_spec.class_names(spec, base)) == [1]
 
 
-def test_every_arm_s_topology_is_valid_and_differs_only_in_the_sampler_policy(tmp_path):
+def test_every_arm_s_topology_is_valid_and_differs_only_in_the_sampler_s_rule(tmp_path):
     tree(tmp_path / "tree", ("a", "b"))
     (tmp_path / "w.th").write_bytes(b"")
     spec, base = bench_spec.load(write(tmp_path, (
@@ -67,6 +67,7 @@ def test_every_arm_s_topology_is_valid_and_differs_only_in_the_sampler_policy(tm
         path.write_text(json.dumps(topo))  # JSON is YAML
         loaded = topology.load(path)
         assert loaded.stages["sampler"].params.policy == bench_spec.POLICY[arm]
+        assert loaded.stages["sampler"].params.fill == (arm == "harvestnet_fill")
         assert loaded.stages["sampler"].params.cache_size == 7
         source = loaded.stages["source"].params
         assert source.seed == 4 and source.source.root == tmp_path / "tree"
@@ -75,6 +76,7 @@ def test_every_arm_s_topology_is_valid_and_differs_only_in_the_sampler_policy(tm
         topos[arm] = topo
     for topo in topos.values():
         topo["stages"]["sampler"]["params"].pop("policy")
+        topo["stages"]["sampler"]["params"].pop("fill")
         topo.pop("pipeline")
         topo.pop("storage")
     assert all(t == topos["harvestnet"] for t in topos.values())
@@ -96,7 +98,7 @@ def test_aggregate_means_sds_ratios_and_costs(tmp_path):
     hn = agg["arms"]["harvestnet"]
     assert hn["scores"]["target_f1"]["mean"] == pytest.approx([0.5, 0.65, 0.7])
     assert hn["scores"]["target_f1"]["sd"] == pytest.approx([0.0, 0.05, 0.1])
-    assert agg["ratios"]["random"] == pytest.approx(0.7 / 0.5)
+    assert agg["ratios"] == {"harvestnet": {"random": pytest.approx(0.7 / 0.5)}}
     assert hn["cache_fullness"] == pytest.approx(0.8)
     assert hn["target_share_of_cached"] == pytest.approx(28 / 32)
     # everything: every frame seen, its bytes scaled from the tapped share (50 of 100 frames, 500 B)

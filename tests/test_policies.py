@@ -13,8 +13,9 @@ def conf_with(target_conf: float, classes: int = 4, target: int = 3) -> np.ndarr
     return conf
 
 
-def policy(rule, score="confidence", size=3, threshold=0.5, seed=0, references=None):
-    return RoundPolicy(rule, score, [3], size, threshold, np.random.default_rng(seed), references=references)
+def policy(rule, score="confidence", size=3, threshold=0.5, seed=0, references=None, fill=False):
+    return RoundPolicy(rule, score, [3], size, threshold, np.random.default_rng(seed), references=references,
+                       fill=fill)
 
 
 def test_threshold_is_strict_and_lower_is_better_for_distances():
@@ -94,6 +95,33 @@ def test_threshold_rule_caches_the_first_n_that_pass():
     assert p.kept == 2
 
 
+def test_fill_tops_the_cache_up_below_theta_and_gives_those_slots_to_frames_that_pass():
+    p = policy("threshold", size=3, threshold=0.6, fill=True)
+    first = [p.decide(str(i), conf_with(c)) for i, c in enumerate([0.3, 0.5, 0.1, 0.4])]
+    # below θ, the best three so far: 0.3 and 0.5, 0.1 in the last slot until 0.4 takes it
+    assert [c.cached for c in first] == [True, True, True, True] and first[3].evicts == "2"
+    passing = [p.decide(str(i), conf_with(c)) for i, c in [(4, 0.7), (5, 0.9), (6, 0.95), (7, 0.99)]]
+    assert [(c.cached, c.evicts) for c in passing] == [(True, "0"), (True, "3"), (True, "1"), (False, None)]
+    assert p.kept == 3  # the first three that passed, as without fill: nothing that passed is given up
+
+
+def test_fill_with_a_distance_keeps_the_nearest_below_rho():
+    refs = np.zeros((3, 2), np.float32)
+    p = policy("threshold", score="distance", size=1, threshold=0.5, references=refs, fill=True)
+    assert p.decide("far", conf_with(0.5), np.array([3.0, 0], np.float32)).cached
+    nearer = p.decide("nearer", conf_with(0.5), np.array([2.0, 0], np.float32))
+    assert nearer.cached and nearer.evicts == "far"
+    passing = p.decide("near", conf_with(0.5), np.array([0.1, 0], np.float32))
+    assert passing.cached and passing.evicts == "nearer"
+    assert not p.decide("nearer still", conf_with(0.5), np.array([0.05, 0], np.float32)).cached
+
+
+def test_fill_applies_to_the_threshold_rule_only():
+    p = policy("oracle", size=2, fill=True)
+    assert [p.decide(str(i), conf_with(0.9), truth=t).cached for i, t in enumerate([0, 3, 3, 3])] == \
+        [False, True, True, False]
+
+
 def test_distance_threshold_uses_the_references():
     refs = np.array([[1.0, 0.0], [1.1, 0.0], [0.9, 0.1]], dtype=np.float32)
     p = policy("threshold", score="distance", size=5, threshold=0.5, references=refs)
@@ -168,26 +196,27 @@ def test_recent_scores_keeps_the_last_n():
     assert sorted(r.values()) == [2.0, 3.0, 4.0]
 
 
-@pytest.mark.parametrize("rule", ["threshold", "priority", "non_adaptive", "random", "oracle"])
-def test_a_resumed_round_decides_as_if_it_had_never_stopped(rule):
+@pytest.mark.parametrize("rule, fill", [("threshold", False), ("threshold", True), ("priority", False),
+                                        ("non_adaptive", False), ("random", False), ("oracle", False)])
+def test_a_resumed_round_decides_as_if_it_had_never_stopped(rule, fill):
     """A restarted sampler hands RoundPolicy.resume what it noted (frames decided, cached decisions in
     order); a policy that goes on from there decides the rest of the round as one that never stopped,
     so the round never caches past N_cache. A fresh policy in its place would."""
     rng = np.random.default_rng(3)
     frames = [(f"f{i}", conf_with(float(c)), int(t)) for i, (c, t) in
               enumerate(zip(rng.uniform(0.3, 0.9, 300), rng.integers(0, 5, 300)))]
-    whole = policy(rule, size=20, seed=5)
+    whole = policy(rule, size=20, seed=5, fill=fill)
     expected = [whole.decide(f, conf, truth=t) for f, conf, t in frames]
     stopped_at = 40  # within the budget for some rules, past it for others
-    before = policy(rule, size=20, seed=5)
+    before = policy(rule, size=20, seed=5, fill=fill)
     noted = [(f, c.score, c.evicts) for f, conf, t in frames[:stopped_at]
              if (c := before.decide(f, conf, truth=t)).cached]
-    resumed = policy(rule, size=20, seed=5)
+    resumed = policy(rule, size=20, seed=5, fill=fill)
     resumed.resume(stopped_at, noted)
     assert [resumed.decide(f, conf, truth=t) for f, conf, t in frames[stopped_at:]] == expected[stopped_at:]
     assert resumed.kept == whole.kept <= 20
 
-    fresh = policy(rule, size=20, seed=5)
+    fresh = policy(rule, size=20, seed=5, fill=fill)
     after = [fresh.decide(f, conf, truth=t) for f, conf, t in frames[stopped_at:]]
     live = len(noted) - sum(e is not None for _, _, e in noted) + sum(c.cached for c in after) \
         - sum(c.evicts is not None for c in after)

@@ -11,11 +11,12 @@ from pathlib import Path
 
 import numpy as np
 
+from harvestnet.tools.bench_spec import HARVESTNET
+
 SCORES = (("target_f1", "target F1"), ("balanced_accuracy", "balanced accuracy (target vs rest)"),
           ("target_recall", "target recall"), ("accuracy", "accuracy (all classes)"),
           # the ROC AUC of conf[target] on the test set: how well the score separates targets, whatever θ
           ("target_auc", "target AUC"))
-HEADLINE = "harvestnet"
 
 
 def aggregate(spec, runs: dict[int, dict[str, dict]]) -> dict:
@@ -41,9 +42,9 @@ def aggregate(spec, runs: dict[int, dict[str, dict]]) -> dict:
             "costs": _mean_costs(results),
         }
     final = {arm: a["scores"]["target_f1"]["mean"][-1] for arm, a in arms.items()}
-    ratios = {}
-    if HEADLINE in final:
-        ratios = {other: final[HEADLINE] / f if f > 0 else None for other, f in final.items() if other != HEADLINE}
+    # each HarvestNet arm's final target F1 over each other arm's
+    ratios = {hn: {other: final[hn] / f if f > 0 else None for other, f in final.items() if other != hn}
+              for hn in final if hn in HARVESTNET}
     everything = _mean_costs([runs[s][spec.arms[0]] for s in seeds], everything=True)
     return {"seeds": seeds, "arms": arms, "final_target_f1": final, "ratios": ratios, "everything": everything}
 
@@ -91,14 +92,16 @@ def tables(spec, agg: dict) -> str:
                      for a in arms]
             out.append(f"| {label} | " + " | ".join(cells) + " |")
     if agg["ratios"]:
-        out += ["", "## Final round: harvestnet's target F1 over each arm's", "",
-                "| " + " | ".join(f"/ {a}" for a in agg["ratios"]) + " |", "|---" * len(agg["ratios"]) + "|",
-                "| " + " | ".join("-" if v is None else f"{v:.2f}" for v in agg["ratios"].values()) + " |"]
+        out += ["", "## Final round: each HarvestNet arm's target F1 over each arm's", "",
+                "| arm | " + " | ".join(f"/ {a}" for a in arms) + " |", "|---" * (len(arms) + 1) + "|"]
+        for hn, over in agg["ratios"].items():
+            cells = ["" if a == hn else "-" if over[a] is None else f"{over[a]:.2f}" for a in arms]
+            out.append(f"| {hn} | " + " | ".join(cells) + " |")
     out += ["", "## The caches", "", "| arm | cache fullness | true targets among cached | θ per round (seed "
             f"{agg['seeds'][0]}) |", "|---|---|---|---|"]
     for a in arms:
         info = agg["arms"][a]
-        thetas = ", ".join(f"{t:.3g}" for t in info["thresholds"][0]) if a == HEADLINE else "-"
+        thetas = ", ".join(f"{t:.3g}" for t in info["thresholds"][0]) if a in HARVESTNET else "-"
         out.append(f"| {a} | {info['cache_fullness']:.0%} | {info['target_share_of_cached']:.0%} | {thetas} |")
     every = agg["everything"]
     out += ["", "## Cost (the paper's Table I), mean per run", "",
@@ -130,7 +133,7 @@ def plots(out: Path, spec, agg: dict, runs: dict) -> list[Path]:
         for a in spec.arms:
             s = agg["arms"][a]["scores"][key]
             x = np.arange(len(s["mean"]))
-            ax.plot(x, s["mean"], marker="o", label=a, linewidth=2.5 if a == HEADLINE else 1.5)
+            ax.plot(x, s["mean"], marker="o", label=a, linewidth=2.5 if a in HARVESTNET else 1.5)
             ax.fill_between(x, np.subtract(s["mean"], s["sd"]), np.add(s["mean"], s["sd"]), alpha=0.15)
         ax.set_xticks(x, ["f0"] + [str(i) for i in range(len(x) - 1)])
         ax.set_xlabel("round (model trained after it)")
@@ -143,12 +146,13 @@ def plots(out: Path, spec, agg: dict, runs: dict) -> list[Path]:
         fig.savefig(path, dpi=110)
         plt.close(fig)
         written.append(path)
-    if HEADLINE in spec.arms:
-        written.append(_score_distributions(out, spec, runs[agg["seeds"][0]][HEADLINE], plt))
+    adaptive = [a for a in spec.arms if a in HARVESTNET]
+    if adaptive:
+        written.append(_score_distributions(out, spec, adaptive[0], runs[agg["seeds"][0]][adaptive[0]], plt))
     return written
 
 
-def _score_distributions(out: Path, spec, run: dict, plt) -> Path:
+def _score_distributions(out: Path, spec, arm: str, run: dict, plt) -> Path:
     """Fig. 5: per round, the score of target and other frames, with the θ the robot used."""
     rounds = run["rounds"]
     cols = min(3, len(rounds))
@@ -162,7 +166,7 @@ def _score_distributions(out: Path, spec, run: dict, plt) -> Path:
         if (finite & target).any():
             ax.hist(scores[finite & target], bins=bins, alpha=0.6, label="target", density=True)
         ax.axvline(rd["threshold"], color="k", linestyle="--", label=f"θ = {rd['threshold']:.3g}")
-        ax.set_title(f"round {rd['round']}: {int(target.sum())} targets of {len(target)}")
+        ax.set_title(f"{arm}, round {rd['round']}: {int(target.sum())} targets of {len(target)}", fontsize=9)
         ax.set_xlabel(spec.score)
         ax.legend(fontsize=7)
     for ax in list(axes.flat)[len(rounds):]:

@@ -4,6 +4,7 @@ A spec names the data, the target(s), the rounds, the cache and the arms (docs/b
 runs the same pipeline on the same stream, and differs only in its sampler's policy:
 
     harvestnet    θ on the score, re-fitted every round by AdaptThresh (the tuner)
+    harvestnet_fill  the same θ, the cache topped up with the round's best frames below it
     random        a uniform reservoir of N_cache frames per round
     non_adaptive  cache with probability = confidence (a distance score: its quantile)
     priority      keep the N_cache best-scored frames of the round
@@ -20,9 +21,11 @@ from pydantic import Field, model_validator
 
 from harvestnet import scenario, sources, topology
 
-ARMS = ("harvestnet", "random", "non_adaptive", "priority", "oracle")
-POLICY = {"harvestnet": "threshold", "random": "random", "non_adaptive": "non_adaptive",
-          "priority": "priority", "oracle": "oracle"}
+ARMS = ("harvestnet", "harvestnet_fill", "random", "non_adaptive", "priority", "oracle")
+HARVESTNET = ("harvestnet", "harvestnet_fill")  # the arms whose θ the tuner fits: the ones measured against the rest
+POLICY = {"harvestnet": "threshold", "harvestnet_fill": "threshold", "random": "random",
+          "non_adaptive": "non_adaptive", "priority": "priority", "oracle": "oracle"}
+FILL = {"harvestnet_fill"}
 
 
 class InitialDataSpec(topology.Strict):
@@ -115,7 +118,7 @@ def topology_for(spec: BenchSpec, base: Path, targets: list[int], *, seed: int, 
         if value is not None:
             trainer[field] = str(_absolute(Path(value), base))
     sampler = {"policy": POLICY[arm], "score": spec.score, "targets": targets, "cache_size": spec.cache_size,
-               "seed": seed}
+               "seed": seed, "fill": arm in FILL}
     tuner = {"method": "logistic", "class_weight": "balanced", "score": spec.score, **spec.tuner, "targets": targets}
     return {
         "pipeline": f"bench-{spec.name}-s{seed}-{arm}".replace("_", "-"),
