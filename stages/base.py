@@ -14,12 +14,13 @@ import sys
 import threading
 import time
 from collections import Counter, deque
-from typing import Any, ClassVar
+from contextlib import contextmanager
+from typing import Any, ClassVar, Iterator
 
 from pydantic import BaseModel, ConfigDict
 
 from harvestnet.bus import keys, schemas
-from harvestnet.bus.codec import MalformedMessage, decode, encode
+from harvestnet.bus.codec import MalformedMessage, decode_all, encode, encode_batch
 from harvestnet.bus.session import BusMisconfigured, BusUnreachable, Port, Publisher, open_session, subscribe
 
 HEARTBEAT_S = 1.0
@@ -119,6 +120,7 @@ class Stage:
         self._stop_reason: str | None = None
         self._exit_code = 0
         self._publishers: dict[str, Publisher] = {}
+        self._held: list[tuple[str, list[dict]]] | None = None  # inside batched(): (port, messages) in order
         self.inbox = Inbox()
         self.session = None
         # Set by the launcher, the same for every start of this stage in one run: a stage that finds
@@ -143,8 +145,47 @@ class Stage:
         self._next_tick = min(self._next_tick, at)
 
     def publish(self, port: str, **fields: Any) -> None:
-        self._publishers[port].put(encode(self.OUTPUTS[port].schema, **fields))
         self.counters[f"out.{port}"] += 1
+        if self._held is not None and self.output_qos(port) == "stream":
+            if self._held and self._held[-1][0] == port:
+                self._held[-1][1].append(fields)
+            else:
+                self._held.append((port, [fields]))
+            return
+        self._send_held()  # what was held goes first: the order on the bus is the order published
+        self._publishers[port].put(encode(self.OUTPUTS[port].schema, **fields))
+
+    @contextmanager
+    def batched(self) -> Iterator[None]:
+        """Stream messages published inside go out at the end, consecutive ones to a port as one
+        payload (codec.encode_batch): one put per batch instead of one per message. State ports are
+        not held back; the held messages go out before them, so the order stays as published."""
+        if self._held is not None:  # nested: the outer one sends
+            yield
+            return
+        self._held = []
+        try:
+            yield
+        finally:
+            self._send_held()
+            self._held = None
+
+    def _send_held(self) -> None:
+        if not self._held:
+            return
+        held, self._held[:] = list(self._held), []
+        for port, messages in held:
+            self._put_many(port, messages)
+
+    def _put_many(self, port: str, messages: list[dict]) -> None:
+        schema = self.OUTPUTS[port].schema
+        payload = encode(schema, **messages[0]) if len(messages) == 1 else encode_batch(schema, messages)
+        if len(payload) > schema.max_bytes and len(messages) > 1:  # too big for the receivers to read: halve it
+            half = len(messages) // 2
+            self._put_many(port, messages[:half])
+            self._put_many(port, messages[half:])
+            return
+        self._publishers[port].put(payload)
 
     def stop(self, reason: str, exit_code: int = 0) -> None:
         """Ask the loop to finish; safe from any thread and from a signal handler."""
@@ -235,13 +276,22 @@ class Stage:
 
     def _dispatch(self, port: str, key: str, payload: bytes) -> None:
         try:
-            msg = decode(payload, self.INPUTS[port].schema)
+            messages, malformed = decode_all(payload, self.INPUTS[port].schema)
         except MalformedMessage as exc:
+            messages, malformed = [], [exc]
+        for exc in malformed:
             tag = f"malformed.{port}.{exc.kind}"
             self.counters[tag] += 1
             if self.counters[tag] == 1:  # once per kind: a flood must not flood the log too
                 self.log.warning("dropped a malformed message on %s (%s): %s", port, key, exc)
-            return
+        if len(messages) == 1:
+            self._handle(port, key, messages[0])
+        elif messages:
+            with self.batched():  # what a batch of input makes goes out batched too
+                for msg in messages:
+                    self._handle(port, key, msg)
+
+    def _handle(self, port: str, key: str, msg: dict) -> None:
         self.counters[f"in.{port}"] += 1
         try:
             getattr(self, f"on_{port}")(msg)

@@ -123,14 +123,15 @@ class Inference(RoundFollower):
         batch, self.batch = self.batch, []
         images = np.stack([decode_image(m["image"], m["format"], tuple(m["shape"])) for m in batch])
         labels, conf, emb = perception.predict(self.model, images)
-        for m, label, c, e in zip(batch, labels, conf, emb):
-            self.publish("predictions", robot=m["robot"], round=m["round"], seq=m["seq"], frame_id=m["frame_id"],
-                         label=int(label), conf=c.astype(np.float32).tobytes(),
-                         embedding=e.astype(np.float32).tobytes(), model_version=self.version,
-                         truth=m["truth"])
-            self.closer.count(m["round"])
-        self.counters["batches"] += 1
-        self.close_due()
+        conf, emb = conf.astype(np.float32, copy=False), emb.astype(np.float32, copy=False)
+        with self.batched():  # the batch's predictions in one put
+            for m, label, c, e in zip(batch, labels.tolist(), conf, emb):
+                self.publish("predictions", robot=m["robot"], round=m["round"], seq=m["seq"], frame_id=m["frame_id"],
+                             label=label, conf=c.tobytes(), embedding=e.tobytes(), model_version=self.version,
+                             truth=m["truth"])
+                self.closer.count(m["round"])
+            self.counters["batches"] += 1
+            self.close_due()
 
     def _no_model_in_time(self) -> None:
         if self.early.expired():

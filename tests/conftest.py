@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from harvestnet.bus.codec import decode
+from harvestnet.bus.codec import decode_all
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared"
@@ -47,7 +47,7 @@ def listen(endpoint: str, key: str, schema, out: list, stop) -> None:
     if session is None:
         return
     try:
-        sub = session.declare_subscriber(key, lambda s: out.append(decode(s.payload.to_bytes(), schema)))
+        sub = session.declare_subscriber(key, lambda s: out.extend(decode_all(s.payload.to_bytes(), schema)[0]))
         stop.wait()
         sub.undeclare()
     finally:

@@ -17,7 +17,7 @@ import zenoh
 from conftest import ROOT, wait_for
 from harvestnet import topology
 from harvestnet.bus import keys, schemas
-from harvestnet.bus.codec import decode, encode
+from harvestnet.bus.codec import decode, decode_all, encode
 from harvestnet.bus.session import open_router, open_session, subscribe
 from harvestnet.images import encode_image
 from harvestnet.stages import registry
@@ -170,7 +170,7 @@ def test_a_flood_of_garbage_is_counted_and_the_stage_keeps_deciding(tmp_path, ro
     stage = StageUnderTest(tmp_path, router_endpoint, "sampler")
     decisions, times = [], []
     sub = subscribe(stage.session, stage.spec.outputs["decisions"], "stream",
-                    lambda k, p: (decisions.append(decode(p, schemas.DECISION)), times.append(time.monotonic())))
+                    lambda k, p: (decisions.extend(decode_all(p, schemas.DECISION)[0]), times.append(time.monotonic())))
     garbage = [p for kind, p in bad_payloads(schemas.PREDICTION).items() if kind != "oversized"]
     try:
         assert wait_for(lambda: any(b["state"] == "running" for b in stage.beats), timeout=120), stage.out

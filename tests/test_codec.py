@@ -5,7 +5,7 @@ import msgpack
 import pytest
 
 from harvestnet.bus import schemas
-from harvestnet.bus.codec import MAX_PAYLOAD, MalformedMessage, decode, encode, schema_of
+from harvestnet.bus.codec import MAX_PAYLOAD, MalformedMessage, decode, decode_all, encode, encode_batch, schema_of
 
 FIELDS = dict(robot="r", round=2, seq=5, frame_id="r-2-5", label=3, conf=b"\x00" * 16, embedding=b"\x01" * 8,
               model_version=4, truth=None)
@@ -63,3 +63,28 @@ def test_each_schema_has_its_own_size_limit():
         decode(frame, schemas.PREDICTION)  # ... but no prediction is that big
     assert err.value.kind == "oversized" and "for harvestnet.Prediction" in str(err.value)
     assert schemas.PREDICTION.max_bytes < schemas.FRAME.max_bytes <= schemas.MODEL.max_bytes == MAX_PAYLOAD
+
+
+def test_a_batch_round_trips_and_one_bad_message_costs_only_itself():
+    second = {**FIELDS, "seq": 6}
+    good, bad = decode_all(encode_batch(schemas.PREDICTION, [FIELDS, second]), schemas.PREDICTION)
+    assert [m["seq"] for m in good] == [5, 6] and not bad
+    assert all(m["schema"] == "harvestnet.Prediction" and m["v"] == 1 for m in good)
+    assert {k: good[0][k] for k in FIELDS} == FIELDS
+    assert schema_of(encode_batch(schemas.PREDICTION, [FIELDS])) == "harvestnet.Prediction"
+    mixed = msgpack.packb({"schema": "harvestnet.Prediction", "v": 1,
+                           "batch": [FIELDS, {**FIELDS, "label": "three"}, 7, second]}, use_bin_type=True)
+    good, bad = decode_all(mixed, schemas.PREDICTION)
+    assert [m["seq"] for m in good] == [5, 6] and [e.kind for e in bad] == ["wrong-type", "not-a-map"]
+
+
+def test_one_message_is_also_read_by_decode_all_and_a_batch_is_refused_by_decode():
+    assert [m["seq"] for m in decode_all(encode(schemas.PREDICTION, **FIELDS), schemas.PREDICTION)[0]] == [5]
+    with pytest.raises(MalformedMessage) as err:
+        decode(encode_batch(schemas.PREDICTION, [FIELDS, FIELDS]), schemas.PREDICTION)
+    assert err.value.kind == "batch"
+    with pytest.raises(MalformedMessage) as err:
+        decode_all(msgpack.packb({"schema": "harvestnet.Prediction", "v": 1, "batch": 3}), schemas.PREDICTION)
+    assert err.value.kind == "wrong-type"
+    with pytest.raises(ValueError, match="needs label"):
+        encode_batch(schemas.PREDICTION, [{k: v for k, v in FIELDS.items() if k != "label"}])

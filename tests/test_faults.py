@@ -22,7 +22,7 @@ import zenoh
 from conftest import ROOT, free_port, listen, wait_for
 from harvestnet import perception, topology
 from harvestnet.bus import keys, schemas
-from harvestnet.bus.codec import decode, encode
+from harvestnet.bus.codec import decode, decode_all, encode
 from harvestnet.bus.session import Publisher, open_router, open_session, subscribe
 from harvestnet.storage import layout
 from harvestnet.storage.dataset import Dataset, content_hash
@@ -124,8 +124,8 @@ class Tap:
             self.session.declare_subscriber(st["inference"].outputs["predictions"], self._on_prediction),
             self.session.declare_subscriber(st["annotator"].outputs["acks"], self._on_ack),
             self.session.declare_subscriber(st["sampler"].outputs["decisions"],
-                                            lambda s: self.decisions.append(decode(s.payload.to_bytes(),
-                                                                                   schemas.DECISION))),
+                                            lambda s: self.decisions.extend(decode_all(s.payload.to_bytes(),
+                                                                                       schemas.DECISION)[0])),
         ]
 
     def _open(self, cfg) -> bool:
@@ -136,8 +136,8 @@ class Tap:
             return False
 
     def _on_prediction(self, sample) -> None:
-        msg = decode(sample.payload.to_bytes(), schemas.PREDICTION)
-        self.seq[msg["round"]] = max(self.seq[msg["round"]], msg["seq"])
+        for msg in decode_all(sample.payload.to_bytes(), schemas.PREDICTION)[0]:
+            self.seq[msg["round"]] = max(self.seq[msg["round"]], msg["seq"])
 
     def _on_ack(self, sample) -> None:
         msg = decode(sample.payload.to_bytes(), schemas.ACK)

@@ -7,7 +7,7 @@ import torch
 
 from harvestnet import perception, scenario, topology
 from harvestnet.bus import schemas
-from harvestnet.bus.codec import decode, encode
+from harvestnet.bus.codec import decode_all, encode
 from harvestnet.bus.session import open_router, open_session, subscribe
 from harvestnet.images import encode_image
 from test_runtime import ROOT, start_stage, wait_for
@@ -34,7 +34,7 @@ def test_a_local_torchscript_model_runs_without_the_cloud(tmp_path, router_endpo
         inf = topo.stages["inference"]
         predictions = []
         sub = subscribe(session, inf.outputs["predictions"], "stream",
-                        lambda k, p: predictions.append(decode(p, schemas.PREDICTION)))
+                        lambda k, p: predictions.extend(decode_all(p, schemas.PREDICTION)[0]))
         alive = []
         token = session.liveliness().declare_subscriber(f"harvestnet/{topo.pipeline}/local/inference/alive",
                                                         lambda s: alive.append(s), history=True)

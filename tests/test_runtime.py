@@ -7,12 +7,13 @@ import subprocess
 import sys
 import threading
 
+import msgpack
 import numpy as np
 
 from conftest import ROOT, launch, wait_for
 from harvestnet import topology
 from harvestnet.bus import keys, schemas
-from harvestnet.bus.codec import decode, encode
+from harvestnet.bus.codec import decode, decode_all, encode
 from harvestnet.bus.session import open_router, open_session, subscribe
 
 
@@ -24,10 +25,14 @@ def start_stage(topo_overrides, name):
 
 
 
-def prediction(seq: int) -> bytes:
+def prediction_fields(seq: int) -> dict:
     conf = np.array([0.05, 0.05, 0.1, 0.8], dtype=np.float32).tobytes()
-    return encode(schemas.PREDICTION, robot="local", round=0, seq=seq, frame_id=f"f{seq}", label=3, conf=conf,
-                  embedding=b"", model_version=0, truth=None)
+    return dict(robot="local", round=0, seq=seq, frame_id=f"f{seq}", label=3, conf=conf, embedding=b"",
+                model_version=0, truth=None)
+
+
+def prediction(seq: int) -> bytes:
+    return encode(schemas.PREDICTION, **prediction_fields(seq))
 
 
 def test_a_stage_counts_and_drops_malformed_messages_and_keeps_running(tmp_path, router_endpoint):
@@ -37,10 +42,11 @@ def test_a_stage_counts_and_drops_malformed_messages_and_keeps_running(tmp_path,
     session = open_session(topo, "local")
     proc = None
     try:
-        decisions, beats = [], []
+        decisions, payloads, beats = [], [], []
         sampler = topo.stages["sampler"]
         subs = [subscribe(session, sampler.outputs["decisions"], "stream",
-                          lambda k, p: decisions.append(decode(p, schemas.DECISION))),
+                          lambda k, p: (payloads.append(decode_all(p, schemas.DECISION)[0]),
+                                        decisions.extend(payloads[-1]))),
                 subscribe(session, keys.heartbeat_key(topo.pipeline, "local", "sampler"), "state",
                           lambda k, p: beats.append(decode(p, schemas.HEARTBEAT)))]
         proc = start_stage(overrides, "sampler")
@@ -52,17 +58,24 @@ def test_a_stage_counts_and_drops_malformed_messages_and_keeps_running(tmp_path,
                     b"\x82\xa6schema\xb5harvestnet.Predic"):  # cut short
             pub.put(bad)
         pub.put(prediction(1))
-        assert wait_for(lambda: len(decisions) == 2), decisions
-        assert [d["seq"] for d in decisions] == [0, 1] and all(d["cached"] for d in decisions)
-        assert wait_for(lambda: beats[-1]["counters"].get("in.predictions") == 2)
+        # a batch (what the inference sends for one model call) with one bad message in it: the bad
+        # one is counted and dropped, the others are decided, and their decisions go out as one batch
+        no_label = {k: v for k, v in prediction_fields(3).items() if k != "label"}
+        pub.put(msgpack.packb({"schema": schemas.PREDICTION.name, "v": 1,
+                               "batch": [prediction_fields(2), no_label, prediction_fields(4)]}))
+        assert wait_for(lambda: len(decisions) == 4), decisions
+        assert [d["seq"] for d in decisions] == [0, 1, 2, 4] and all(d["cached"] for d in decisions)
+        assert [[d["seq"] for d in p] for p in payloads] == [[0], [1], [2, 4]]
+        assert wait_for(lambda: beats[-1]["counters"].get("in.predictions") == 4)
         counters = beats[-1]["counters"]
         assert counters["malformed.predictions.not-msgpack"] == 2
         assert counters["malformed.predictions.wrong-schema"] == 1
+        assert counters["malformed.predictions.missing-field"] == 1
         # the stop always arrives: SIGTERM -> flush, close, exit 0 well before the deadline
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=sampler.config.stop_timeout_s) == 0
         out = proc.stdout.read()
-        assert out.count("dropped a malformed message") == 2, out  # logged once per kind
+        assert out.count("dropped a malformed message") == 3, out  # logged once per kind
         for s in subs:
             s.undeclare()
     finally:

@@ -15,7 +15,7 @@ import zenoh
 from conftest import ROOT, free_port, launch, wait_for
 from harvestnet import topology
 from harvestnet.bus import schemas
-from harvestnet.bus.codec import decode, encode
+from harvestnet.bus.codec import decode_all, encode
 from harvestnet.bus.session import BusMisconfigured, BusUnreachable, Publisher, open_router, open_session, subscribe
 
 SECURE = ROOT / "docs" / "examples" / "secure.yaml"
@@ -81,7 +81,7 @@ def test_a_stage_talks_over_tls_and_plain_tcp_gets_nothing(pki, tmp_path):
         sampler = topo.stages["sampler"]  # on robot-1: a real stage process, its session from the topology
         decisions = []
         sub = subscribe(cloud, sampler.outputs["decisions"], "stream",
-                        lambda k, p: decisions.append(decode(p, schemas.DECISION)))
+                        lambda k, p: decisions.extend(decode_all(p, schemas.DECISION)[0]))
         proc = subprocess.Popen([sys.executable, "-m", "harvestnet.stages", str(pki / "secure.yaml"), "sampler",
                                  *sum((["--set", o] for o in [f"zenoh.router.listen=[tls/localhost:{port}]",
                                                               f"storage.root={tmp_path}", *TLS_ONLY]), [])],

@@ -17,7 +17,7 @@ from mcap.reader import make_reader
 from conftest import ROOT, free_port
 from harvestnet import topology
 from harvestnet.bus import keys, schemas
-from harvestnet.bus.codec import decode, encode
+from harvestnet.bus.codec import decode, decode_all, encode, encode_batch
 from harvestnet.bus.session import Publisher, open_router, open_session, subscribe
 from harvestnet.images import decode_image, encode_image
 from harvestnet.tools import tap
@@ -100,14 +100,18 @@ class Traffic(threading.Thread):
         self.done = threading.Event()
 
     def run(self) -> None:
-        start, seq = time.monotonic(), 0
+        start, seq, batch = time.monotonic(), 0, []
         while not self.done.wait(max(0.0, start + seq / RATE_HZ - time.monotonic())):
             fid = f"local-r0-{seq:06d}"
             self.frames.put(encode(schemas.FRAME, robot="local", round=0, seq=seq, frame_id=fid, t_ns=time.time_ns(),
                                    image=PNG, format="png", shape=[32, 32, 3], truth=3))
-            self.predictions.put(encode(schemas.PREDICTION, robot="local", round=0, seq=seq, frame_id=fid, label=3,
-                                        conf=CONF.tobytes(), embedding=np.zeros(16, np.float32).tobytes(),
-                                        model_version=0, truth=None))
+            # predictions in batches of two, as the inference sends a model call's: the sampler's decisions
+            # of them come batched too, and every command below shows, counts or records them one by one
+            batch.append(dict(robot="local", round=0, seq=seq, frame_id=fid, label=3, conf=CONF.tobytes(),
+                              embedding=np.zeros(16, np.float32).tobytes(), model_version=0, truth=None))
+            if len(batch) == 2:
+                self.predictions.put(encode_batch(schemas.PREDICTION, batch))
+                batch = []
             if seq % 10 == 0:
                 self.junk.put(JUNK)
             seq += 1
@@ -280,7 +284,7 @@ def test_record_writes_foxglove_readable_mcap_and_replay_reproduces_it(bus, tmp_
         got.setdefault(k.replace("harvestnet/replayed/", "harvestnet/demo/"), []).append(p)
     for key, payloads in got.items():  # the same decoded messages as on the live bus, in order
         schema = schemas.ALL[json.loads(recorded[[t for t, _, _ in recorded].index(key)][2].data)["schema"]]
-        live = [decode(p, schema) for p in originals[key]]
+        live = [m for p in originals[key] for m in decode_all(p, schema)[0]]  # a batch, live, is replayed one by one
         again = [decode(p, schema) for p in payloads]
         start = live.index(again[0])
         assert again == live[start:start + len(again)], key

@@ -29,7 +29,7 @@ import yaml
 
 from harvestnet import topology
 from harvestnet.bus import schemas
-from harvestnet.bus.codec import MalformedMessage, decode
+from harvestnet.bus.codec import MalformedMessage, decode_all
 from harvestnet.bus.session import open_router, subscribe, zenoh_config
 from harvestnet.storage import layout
 from harvestnet.storage.models import ModelRegistry
@@ -222,12 +222,13 @@ class Tap:
     def _decoding(self, schema, handler):
         def on_payload(_key: str, payload: bytes) -> None:
             try:
-                msg = decode(payload, schema)
+                messages, malformed = decode_all(payload, schema)
             except MalformedMessage:
-                self.malformed += 1
-                return
+                messages, malformed = [], [None]
             with self._lock:
-                handler(msg)
+                self.malformed += len(malformed)
+                for msg in messages:
+                    handler(msg)
         return on_payload
 
     def _on_frame(self, m: dict) -> None:

@@ -39,14 +39,13 @@ import threading
 import time
 from pathlib import Path
 
-import msgpack
 import numpy as np
 import torch
 import yaml
 
 from harvestnet import perception, topology
 from harvestnet.bus import keys, schemas
-from harvestnet.bus.codec import decode, encode
+from harvestnet.bus.codec import decode, decode_all, encode
 from harvestnet.bus.session import Publisher, open_router, open_session, subscribe
 from harvestnet.tools.bench_bus import echo_worker, raw_publisher
 from harvestnet.tools.bench_common import (free_port, log_tails, machine_line, percentiles, start_stage,
@@ -137,18 +136,20 @@ class Watch:
 
     def _on_prediction(self, _k, payload):
         now = time.monotonic_ns()
-        m = msgpack.unpackb(payload, raw=False)
+        messages, _ = decode_all(payload, schemas.PREDICTION)
         with self.lock:
-            self.pred_model.setdefault(m["model_version"], now)
+            for m in messages:
+                self.pred_model.setdefault(m["model_version"], now)
 
     def _on_decision(self, _k, payload):
         now = time.monotonic_ns()
-        m = msgpack.unpackb(payload, raw=False)
+        messages, _ = decode_all(payload, schemas.DECISION)
         with self.lock:
-            self.decisions += 1
-            self.dec_params.setdefault(m["params_version"], (now, m["round"]))
-            self.dec_model.setdefault(m["model_version"], now)
-            self.first_dec_round.setdefault(m["round"], now)
+            for m in messages:
+                self.decisions += 1
+                self.dec_params.setdefault(m["params_version"], (now, m["round"]))
+                self.dec_model.setdefault(m["model_version"], now)
+                self.first_dec_round.setdefault(m["round"], now)
 
     def _on_source_round(self, _k, payload):
         now = time.monotonic_ns()

@@ -49,7 +49,7 @@ import yaml
 
 from harvestnet import topology
 from harvestnet.bus import keys, schemas
-from harvestnet.bus.codec import decode
+from harvestnet.bus.codec import decode, decode_all
 from harvestnet.bus.session import open_router, open_session, subscribe
 from harvestnet.tools.bench_common import cpu_s, free_port, machine_line, start_stage, stop_stages, wait_until
 from harvestnet.tools.bench_pipeline import ROBOT as PIPELINE_STAGES
@@ -162,14 +162,16 @@ def run_fleet(robots: int, frames: int, rounds: int, warmup: int, bootstrap_epoc
     beats: dict[str, dict] = {}
 
     def on_decision(robot):
-        def cb(_k, _p):
+        def cb(_k, p):
             now = time.monotonic()
+            messages, _ = decode_all(p, schemas.DECISION)
             with lock:
-                dec[robot] += 1
-                if dec[robot] == warmup:
-                    marks["warm"][robot] = now
-                if dec[robot] == total:
-                    marks["last"][robot] = now
+                for _ in messages:
+                    dec[robot] += 1
+                    if dec[robot] == warmup:
+                        marks["warm"][robot] = now
+                    if dec[robot] == total:
+                        marks["last"][robot] = now
         return cb
 
     def on_closed(_k, p):

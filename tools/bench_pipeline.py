@@ -27,14 +27,13 @@ import threading
 import time
 from pathlib import Path
 
-import msgpack
 import numpy as np
 import torch
 import yaml
 
 from harvestnet import perception, sources, topology
 from harvestnet.bus import keys, schemas
-from harvestnet.bus.codec import decode
+from harvestnet.bus.codec import decode, decode_all
 from harvestnet.bus.session import open_router, open_session, subscribe
 from harvestnet.images import decode_image, encode_image
 from harvestnet.initial_data import builtin_scenario
@@ -98,16 +97,17 @@ def run_pipeline(topo_path: Path, warmup: int, timeout_s: float) -> dict:
         return (time.monotonic(), state["decisions"], {n: cpu_s(p.pid) for n, p in procs.items()}, cpu_s())
 
     def on_decision(_k, payload):
-        msg = msgpack.unpackb(payload, raw=False)
+        messages, _ = decode_all(payload, schemas.DECISION)
         with lock:
-            state["decisions"] += 1
-            n = state["decisions"]
-            rt = state["round_times"].setdefault(msg["round"], [time.monotonic(), 0, 0])
-            rt[1], rt[2] = time.monotonic(), rt[2] + 1
-            if n == warmup:
-                marks["start"] = snapshot()
-            if n == total:
-                marks["end"] = snapshot()
+            for msg in messages:
+                state["decisions"] += 1
+                n = state["decisions"]
+                rt = state["round_times"].setdefault(msg["round"], [time.monotonic(), 0, 0])
+                rt[1], rt[2] = time.monotonic(), rt[2] + 1
+                if n == warmup:
+                    marks["start"] = snapshot()
+                if n == total:
+                    marks["end"] = snapshot()
 
     def on_beat(_k, payload):
         b = decode(payload, schemas.HEARTBEAT)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from harvestnet import topology
 from harvestnet.bus import keys, schemas
-from harvestnet.bus.codec import MalformedMessage, decode
+from harvestnet.bus.codec import MalformedMessage, decode_all
 from harvestnet.bus.session import BusUnreachable, open_router, open_session, routers_of, subscribe
 from harvestnet.stages import registry
 from harvestnet.stages.base import EXIT_CANNOT_START
@@ -129,11 +129,12 @@ class Launcher:
     def _on(self, stage: str, schema, handler):
         def callback(_key: str, payload: bytes) -> None:
             try:
-                msg = decode(payload, schema)
+                messages, _ = decode_all(payload, schema)
             except MalformedMessage:
                 return
             with self._lock:
-                handler(stage, msg)
+                for msg in messages:
+                    handler(stage, msg)
                 lines = self.report.new_lines()
             if lines:
                 say(*(f"[round] {line}" for line in lines))

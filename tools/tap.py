@@ -25,7 +25,7 @@ from mcap.writer import Writer
 
 from harvestnet import topology
 from harvestnet.bus import keys
-from harvestnet.bus.codec import MalformedMessage, decode, schema_of
+from harvestnet.bus.codec import MalformedMessage, decode, decode_all, schema_of
 from harvestnet.bus.schemas import ALL, FRAME, HEARTBEAT, Schema
 from harvestnet.bus.session import raw_keys
 from harvestnet.stages.base import HEARTBEAT_S
@@ -184,12 +184,25 @@ def subscribe(session: zenoh.Session, expr: str, on_sample, *, history: bool):
     return session.declare_subscriber(expr, on_sample)
 
 
-def decode_any(payload: bytes) -> dict[str, Any]:
-    """Any of our messages, checked against its own schema; raises MalformedMessage."""
+def decode_any(payload: bytes) -> tuple[list[dict[str, Any]], int]:
+    """Any of our messages, one or a batch (bus/codec.py), checked against its own schema: (the
+    messages, how many in the batch were malformed). A payload that is not ours raises MalformedMessage."""
     name = schema_of(payload)
     if name is None:
         raise MalformedMessage("unknown", "not a harvestnet message")
-    return decode(payload, ALL[name])
+    messages, malformed = decode_all(payload, ALL[name])
+    return messages, len(malformed)
+
+
+def message_count(payload: bytes) -> int:
+    """Messages in a payload, for rates: a batch counts as its messages. Big payloads (frames,
+    models) are never batched and are not parsed to find out."""
+    if len(payload) > 1 << 16:
+        return 1
+    try:
+        return len(decode_any(payload)[0]) or 1
+    except MalformedMessage:
+        return 1
 
 
 class Stopper:
@@ -225,24 +238,29 @@ def summarise_bytes(field: str, value: bytes, msg: dict[str, Any]) -> str:
     return f"<{len(value)} bytes>"
 
 
-def human_line(item: Received) -> str:
+def human_lines(item: Received) -> list[str]:
+    """One line per message (a batch gives several)."""
     stamp = time.strftime("%H:%M:%S", time.localtime(item.recv_ns / 1e9)) + f".{item.recv_ns // 1_000_000 % 1000:03d}"
     try:
-        msg = decode_any(item.payload)
+        messages, malformed = decode_any(item.payload)
     except MalformedMessage:
-        return f"{stamp} {item.key} <malformed: {len(item.payload)} bytes>"
-    fields = " ".join(f"{k}={summarise_bytes(k, v, msg) if isinstance(v, bytes) else json.dumps(v, ensure_ascii=False)}"
-                      for k, v in msg.items() if k not in ("schema", "v"))
-    return f"{stamp} {item.key} {msg['schema'].removeprefix('harvestnet.')} {fields}"
+        return [f"{stamp} {item.key} <malformed: {len(item.payload)} bytes>"]
+    lines = []
+    for msg in messages:
+        fields = " ".join(f"{k}={summarise_bytes(k, v, msg) if isinstance(v, bytes) else json.dumps(v, ensure_ascii=False)}"
+                          for k, v in msg.items() if k not in ("schema", "v"))
+        lines.append(f"{stamp} {item.key} {msg['schema'].removeprefix('harvestnet.')} {fields}")
+    return lines + [f"{stamp} {item.key} <malformed: {malformed} message(s) of a batch>"] * bool(malformed)
 
 
-def json_line(item: Received) -> str:
-    out: dict[str, Any] = {"key": item.key, "t": item.recv_ns / 1e9}
+def json_lines(item: Received) -> list[str]:
+    at = {"key": item.key, "t": item.recv_ns / 1e9}
     try:
-        out["msg"] = to_json(decode_any(item.payload))
+        messages, malformed = decode_any(item.payload)
     except MalformedMessage as exc:
-        out.update(malformed=len(item.payload), error=exc.kind)
-    return json.dumps(out)
+        return [json.dumps({**at, "malformed": len(item.payload), "error": exc.kind})]
+    return [json.dumps({**at, "msg": to_json(msg)}) for msg in messages] + \
+        [json.dumps({**at, "malformed": malformed, "error": "in-batch"})] * bool(malformed)
 
 
 # ---- the JSON form of a message (echo --json, record, replay) ------------------------------------
@@ -415,15 +433,16 @@ def cmd_echo(session: zenoh.Session, bus: Bus, args: argparse.Namespace, stop: S
     wanted = 1 if args.once else args.count
     mailbox = Mailbox()
     sub = subscribe(session, expr, mailbox.callback(), history=True)
-    show = json_line if args.json else human_line
+    show = json_lines if args.json else human_lines
     deadline = time.monotonic() + args.timeout if args.timeout else None
     n = 0
     try:
         while not stop and (wanted is None or n < wanted) and (deadline is None or time.monotonic() < deadline):
             item = mailbox.get(0.1)
             if item is not None:
-                print(show(item), flush=True)
-                n += 1
+                for line in show(item)[:None if wanted is None else wanted - n]:
+                    print(line, flush=True)
+                    n += 1
     finally:
         sub.undeclare()
     if args.timeout and not stop and n < (wanted or 1):
@@ -448,7 +467,8 @@ def cmd_rates(session: zenoh.Session, bus: Bus, args: argparse.Namespace, stop: 
         while not stop and (args.duration is None or time.monotonic() - started < args.duration):
             item = mailbox.get(0.05)
             if item is not None:
-                window[item.key].append((item.recv_ns, len(item.payload)))
+                count = message_count(item.payload)  # a batch: its messages, arrived together, share its bytes
+                window[item.key] += [(item.recv_ns, len(item.payload) / count)] * count
                 seen += 1
             now = time.monotonic()
             if now - window_start >= args.window:
@@ -566,12 +586,12 @@ def cmd_record(session: zenoh.Session, bus: Bus, args: argparse.Namespace, stop:
             while not stop and (args.duration is None or time.monotonic() - started < args.duration):
                 item = mailbox.get(0.1)
                 if item is not None:
-                    malformed += not _record_one(recorder, item)
+                    malformed += _record_one(recorder, item)
         finally:
             for sub in subs:
                 sub.undeclare()
             while (item := mailbox.get(0)) is not None:  # what arrived before the undeclare
-                malformed += not _record_one(recorder, item)
+                malformed += _record_one(recorder, item)
             recorder.finish()
     total = sum(recorder.counts.values())
     print(f"recorded {total} messages on {len(recorder.counts)} keys in {time.monotonic() - started:.1f} s to {out}"
@@ -581,14 +601,16 @@ def cmd_record(session: zenoh.Session, bus: Bus, args: argparse.Namespace, stop:
     return 0
 
 
-def _record_one(recorder: Recorder, item: Received) -> bool:
+def _record_one(recorder: Recorder, item: Received) -> int:
+    """Record the payload's messages, one MCAP message each; returns how many were malformed."""
     try:
-        msg = decode_any(item.payload)
+        messages, malformed = decode_any(item.payload)
     except MalformedMessage:
-        return False
-    own = msg.get("t_ns") if msg["schema"] == FRAME.name else None
-    recorder.add(item.key, msg, log_ns=item.recv_ns, publish_ns=own or item.stamp_ns or item.recv_ns)
-    return True
+        return 1
+    for msg in messages:
+        own = msg.get("t_ns") if msg["schema"] == FRAME.name else None
+        recorder.add(item.key, msg, log_ns=item.recv_ns, publish_ns=own or item.stamp_ns or item.recv_ns)
+    return malformed
 
 
 # ---- command line ---------------------------------------------------------------------------------
