@@ -9,6 +9,8 @@
    settings and a subscriber that only counts the bytes (payloads of the same size). Messages
    received are counted against messages sent: losses are printed, never hidden. Each case runs
    with Zenoh's shared memory transport (`transport/shared_memory/enabled`) on and off.
+   Predictions also run batched: the bus layer with 32 per payload (codec.encode_batch, decode_all:
+   what the inference sends for one model call), counted as messages.
 2. Latency: prediction in -> decision out through a real sampler stage process
    (`python -m harvestnet.stages TOPOLOGY sampler`), at a modest rate, vs a raw Zenoh echo process
    (republishes what it gets) as the floor.
@@ -39,7 +41,7 @@ import zenoh
 
 from harvestnet import topology
 from harvestnet.bus import keys, schemas
-from harvestnet.bus.codec import decode, encode
+from harvestnet.bus.codec import decode, decode_all, encode, encode_batch
 from harvestnet.bus.session import Publisher, open_router, open_session, subscribe
 from harvestnet.stages.base import Inbox
 
@@ -48,6 +50,7 @@ FRAME_BYTES = 150_000
 EMBEDDING = 8  # float32s: a ~200 B prediction message
 SHM_KEY = "transport/shared_memory/enabled"
 RING = 256  # the inference stage's frames ring
+BATCH = 32  # predictions per payload on the batched side: the inference's batch_max
 
 
 def free_port() -> int:
@@ -73,9 +76,13 @@ CONF = np.array([0.05, 0.05, 0.1, 0.8], dtype=np.float32).tobytes()
 EMB = np.zeros(EMBEDDING, dtype=np.float32).tobytes()
 
 
+def prediction_fields(seq: int) -> dict:
+    return dict(robot="local", round=0, seq=seq, frame_id=f"local-r0-{seq:06d}", label=3, conf=CONF, embedding=EMB,
+                model_version=0, truth=None)
+
+
 def prediction_message(seq: int) -> bytes:
-    return encode(schemas.PREDICTION, robot="local", round=0, seq=seq, frame_id=f"local-r0-{seq:06d}", label=3,
-                  conf=CONF, embedding=EMB, model_version=0, truth=None)
+    return encode(schemas.PREDICTION, **prediction_fields(seq))
 
 
 def message_size(kind: str) -> int:
@@ -108,7 +115,7 @@ def sub_worker(conn, topo_path: str, ovr: list[str]) -> None:
         lock = threading.Lock()
         st = {"count": 0, "bytes": 0, "malformed": 0, "disorder": 0, "first": 0, "last": 0}
         inbox = Inbox()
-        if side == "harvestnet":
+        if side != "raw":
             if qos == "frames":
                 inbox.add_ring("in", RING)
             sub = subscribe(session, key, qos, lambda k, p: inbox.put("in", k, p))
@@ -129,19 +136,21 @@ def sub_worker(conn, topo_path: str, ovr: list[str]) -> None:
             if stopping_at is None and conn.poll():
                 conn.recv()  # the publisher is done: drain, then report
                 stopping_at = time.monotonic()
-            if side == "harvestnet":
+            if side != "raw":
                 item = inbox.get(timeout=0.1)
                 if item is not None:
                     try:
-                        msg = decode(item[2], schema)
+                        messages, bad = decode_all(item[2], schema)
                     except Exception:
                         st["malformed"] += 1
                         continue
                     now = time.monotonic_ns()
-                    st["count"] += 1
+                    st["malformed"] += len(bad)
+                    st["count"] += len(messages)
                     st["bytes"] += len(item[2])
-                    st["disorder"] += msg["seq"] < last_seq
-                    last_seq = msg["seq"]
+                    for msg in messages:
+                        st["disorder"] += msg["seq"] < last_seq
+                        last_seq = msg["seq"]
                     st["last"] = now
                     st["first"] = st["first"] or now
                     continue
@@ -167,7 +176,7 @@ def pub_worker(conn, topo_path: str, ovr: list[str]) -> None:
         if cmd is None:
             break
         side, qos, key, kind, n = cmd
-        if side == "harvestnet":
+        if side != "raw":
             hp = Publisher(session, key, qos)
             zpub = hp._pub
         else:
@@ -179,7 +188,11 @@ def pub_worker(conn, topo_path: str, ovr: list[str]) -> None:
         matched = zpub.matching_status.matching
         time.sleep(0.2)  # let the subscriber's interest settle on every link
         t0 = time.monotonic_ns()
-        if side == "harvestnet":
+        if side == "batched":  # predictions only
+            for first in range(0, n, BATCH):
+                hp.put(encode_batch(schemas.PREDICTION, [prediction_fields(seq)
+                                                          for seq in range(first, min(first + BATCH, n))]))
+        elif side == "harvestnet":
             if kind == "frame":
                 for seq in range(n):
                     hp.put(frame_message(seq, image))
@@ -226,9 +239,10 @@ def throughput(topo_path: str, shm: bool | None, cases, sides, repeats: int, tmp
     try:
         for qos, kind, n in cases:
             size = message_size(kind)
-            results = {side: [] for side in sides}
+            case_sides = [side for side in sides if side != "batched" or kind == "prediction"]
+            results = {side: [] for side in case_sides}
             for _ in range(repeats):
-                for side in sides:  # interleaved, so a change in the machine's load hits both alike
+                for side in case_sides:  # interleaved, so a change in the machine's load hits all alike
                     trial += 1
                     key = f"bench/{os.getpid()}/{trial}"
                     sub_conn.send((side, qos, key, kind))
@@ -243,7 +257,7 @@ def throughput(topo_path: str, shm: bool | None, cases, sides, repeats: int, tmp
                     results[side].append({"n": n, "got": got, "span_s": span / 1e9,
                                           "rate": got["count"] / (span / 1e9) if got["count"] else 0.0,
                                           "matched": sent["matched"]})
-            for side in sides:
+            for side in case_sides:
                 best = max(results[side], key=lambda r: r["rate"])
                 rows.append({"shm": shm, "qos": qos, "kind": kind, "size": size, "side": side,
                              "rate": best["rate"], "mbps": best["rate"] * size / 1e6,
@@ -418,7 +432,7 @@ def main(argv: list[str] | None = None) -> int:
           f"msgpack {'.'.join(map(str, msgpack.version))}; loopback TCP via an embedded router, peer sessions")
     tmp = tempfile.mkdtemp(prefix="bench-bus-")
     shms = {"both": [True, False], "on": [True], "off": [False]}[args.shm]
-    sides = ["harvestnet", "raw"]
+    sides = ["harvestnet", "batched", "raw"]
 
     if not args.skip_throughput:
         cases = [("stream", "frame", args.frames), ("stream", "prediction", args.predictions)]
@@ -433,9 +447,9 @@ def main(argv: list[str] | None = None) -> int:
             rows = throughput(args.topology, shm, cases, sides, args.repeats, tmp)
             for qos, kind, _ in cases:
                 pair = {r["side"]: r for r in rows if r["qos"] == qos and r["kind"] == kind}
-                for side in sides:
+                for side in pair:
                     r = pair[side]
-                    ratio = f"{r['rate'] / pair['raw']['rate']:7.2f}" if side == "harvestnet" and pair["raw"]["rate"] else ""
+                    ratio = f"{r['rate'] / pair['raw']['rate']:7.2f}" if side != "raw" and pair["raw"]["rate"] else ""
                     lost = r["sent"] - r["received"]
                     print(f"{'on' if shm else 'off':4s} {qos:7s} {r['size']:>8,d} B {side:10s} {r['rate']:9,.0f} "
                           f"{r['mbps']:8.1f} {r['received']:>6d}/{r['sent']:<6d} {lost:5d} {ratio}")
