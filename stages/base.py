@@ -2,8 +2,9 @@
 
 A stage subclass declares INPUTS and OUTPUTS (ports), a Params model, and handlers named
 ``on_<input port>(msg)``; it may override setup(), tick() and teardown(). Everything else —
-the Zenoh session, decoding, counting and dropping malformed messages, the liveliness token, the
-heartbeat and the signals — lives here.
+the Zenoh session, decoding (one message or a batch), counting and dropping malformed messages,
+sending what a batch of input makes as batches (`batched`), the liveliness token, the heartbeat
+and the signals — lives here.
 """
 from __future__ import annotations
 
