@@ -99,6 +99,9 @@ def test_aggregate_means_sds_ratios_and_costs(tmp_path):
     assert hn["scores"]["target_f1"]["mean"] == pytest.approx([0.5, 0.65, 0.7])
     assert hn["scores"]["target_f1"]["sd"] == pytest.approx([0.0, 0.05, 0.1])
     assert agg["ratios"] == {"harvestnet": {"random": pytest.approx(0.7 / 0.5)}}
+    # over every round's model (rows 1..): harvestnet (0.6 + 0.8 + 0.7 + 0.6) / 4, random 0.5
+    assert hn["mean_target_f1"] == {"mean": pytest.approx(0.675), "sd": pytest.approx(0.025)}
+    assert agg["ratios_over_rounds"] == {"harvestnet": {"random": pytest.approx(0.675 / 0.5)}}
     assert hn["cache_fullness"] == pytest.approx(0.8)
     assert hn["target_share_of_cached"] == pytest.approx(28 / 32)
     # everything: every frame seen, its bytes scaled from the tapped share (50 of 100 frames, 500 B)
@@ -106,6 +109,7 @@ def test_aggregate_means_sds_ratios_and_costs(tmp_path):
     assert hn["costs"]["labelled"] == 16 and hn["costs"]["train_s"] == 4.0
     text = bench_report.tables(spec, agg)
     assert "| 1 | 0.700 ± 0.100 | 0.500 ± 0.100 |" in text
+    assert "| harvestnet | 0.700 ± 0.100 | 0.675 ± 0.025 |" in text
     assert "| 16 (92.0% less) |" in text
 
 

@@ -34,19 +34,30 @@ def aggregate(spec, runs: dict[int, dict[str, dict]]) -> dict:
                               "per_seed": values.tolist()}
         cached = np.array([[rd["cached"] for rd in r["rounds"]] for r in results], dtype=float)
         targets = np.array([[rd["targets_cached"] for rd in r["rounds"]] for r in results], dtype=float)
+        f1 = np.array(per_score["target_f1"]["per_seed"])[:, 1:]  # the models after each round
         arms[arm] = {
             "scores": per_score,
+            # one round's model swings by up to 0.2 F1 in either direction (GTSRB), so the final
+            # round alone is a noisy read: the mean over every round's model is the steadier one
+            "mean_target_f1": {"mean": float(f1.mean()), "sd": float(f1.mean(1).std())},
             "cache_fullness": float(cached.mean() / spec.cache_size),
             "target_share_of_cached": float(targets.sum() / max(cached.sum(), 1)),
             "thresholds": [[rd["threshold"] for rd in r["rounds"]] for r in results],
             "costs": _mean_costs(results),
         }
     final = {arm: a["scores"]["target_f1"]["mean"][-1] for arm, a in arms.items()}
-    # each HarvestNet arm's final target F1 over each other arm's
-    ratios = {hn: {other: final[hn] / f if f > 0 else None for other, f in final.items() if other != hn}
-              for hn in final if hn in HARVESTNET}
+    over_rounds = {arm: a["mean_target_f1"]["mean"] for arm, a in arms.items()}
+    # each HarvestNet arm's target F1 over each other arm's: at the final round, and over all rounds
+    ratios = _ratios(final)
+    ratios_over_rounds = _ratios(over_rounds)
     everything = _mean_costs([runs[s][spec.arms[0]] for s in seeds], everything=True)
-    return {"seeds": seeds, "arms": arms, "final_target_f1": final, "ratios": ratios, "everything": everything}
+    return {"seeds": seeds, "arms": arms, "final_target_f1": final, "ratios": ratios,
+            "ratios_over_rounds": ratios_over_rounds, "everything": everything}
+
+
+def _ratios(f1: dict[str, float]) -> dict[str, dict[str, float | None]]:
+    return {hn: {other: f1[hn] / f if f > 0 else None for other, f in f1.items() if other != hn}
+            for hn in f1 if hn in HARVESTNET}
 
 
 def _number(value) -> float:
@@ -91,12 +102,18 @@ def tables(spec, agg: dict) -> str:
             cells = [_pm(agg["arms"][a]["scores"][key]["mean"][i], agg["arms"][a]["scores"][key]["sd"][i], n)
                      for a in arms]
             out.append(f"| {label} | " + " | ".join(cells) + " |")
-    if agg["ratios"]:
-        out += ["", "## Final round: each HarvestNet arm's target F1 over each arm's", "",
-                "| arm | " + " | ".join(f"/ {a}" for a in arms) + " |", "|---" * (len(arms) + 1) + "|"]
-        for hn, over in agg["ratios"].items():
-            cells = ["" if a == hn else "-" if over[a] is None else f"{over[a]:.2f}" for a in arms]
-            out.append(f"| {hn} | " + " | ".join(cells) + " |")
+    out += ["", "## Target F1: the final round, and the mean over every round's model", "",
+            "| arm | final round | mean over rounds 0.." + str(rows - 2) + " |", "|---|---|---|"]
+    for a in arms:
+        f1, mean = agg["arms"][a]["scores"]["target_f1"], agg["arms"][a]["mean_target_f1"]
+        out.append(f"| {a} | {_pm(f1['mean'][-1], f1['sd'][-1], n)} | {_pm(mean['mean'], mean['sd'], n)} |")
+    for key, title in (("ratios", "Final round"), ("ratios_over_rounds", "Mean over rounds")):
+        if agg[key]:
+            out += ["", f"## {title}: each HarvestNet arm's target F1 over each arm's", "",
+                    "| arm | " + " | ".join(f"/ {a}" for a in arms) + " |", "|---" * (len(arms) + 1) + "|"]
+            for hn, over in agg[key].items():
+                cells = ["" if a == hn else "-" if over[a] is None else f"{over[a]:.2f}" for a in arms]
+                out.append(f"| {hn} | " + " | ".join(cells) + " |")
     out += ["", "## The caches", "", "| arm | cache fullness | true targets among cached | θ per round (seed "
             f"{agg['seeds'][0]}) |", "|---|---|---|---|"]
     for a in arms:
