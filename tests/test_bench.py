@@ -68,7 +68,7 @@ def test_every_arm_s_topology_is_valid_and_differs_only_in_the_sampler_s_rule(tm
         loaded = topology.load(path)
         assert loaded.stages["sampler"].params.policy == bench_spec.POLICY[arm]
         assert loaded.stages["sampler"].params.fill == (arm == "harvestnet_fill")
-        assert loaded.stages["sampler"].params.cache_size == 7
+        assert loaded.stages["sampler"].params.cache_size == (0 if arm == "no_harvest" else 7)
         source = loaded.stages["source"].params
         assert source.seed == 4 and source.source.root == tmp_path / "tree"
         assert source.source.targets == [1] and source.source.prevalence == [0.1, 0.0]
@@ -77,6 +77,7 @@ def test_every_arm_s_topology_is_valid_and_differs_only_in_the_sampler_s_rule(tm
     for topo in topos.values():
         topo["stages"]["sampler"]["params"].pop("policy")
         topo["stages"]["sampler"]["params"].pop("fill")
+        topo["stages"]["sampler"]["params"].pop("cache_size")
         topo.pop("pipeline")
         topo.pop("storage")
     assert all(t == topos["harvestnet"] for t in topos.values())

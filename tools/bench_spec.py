@@ -8,7 +8,9 @@ runs the same pipeline on the same stream, and differs only in its sampler's pol
     random        a uniform reservoir of N_cache frames per round
     non_adaptive  cache with probability = confidence (a distance score: its quantile)
     priority      keep the N_cache best-scored frames of the round
-    oracle        the first N_cache true targets (needs ground truth: an upper bound)
+    oracle        the first N_cache true targets (needs ground truth: an upper bound on the harvest's purity)
+    no_harvest    caches nothing: each round retrains on D^0 alone, so it shows what retraining gives
+                  without any new data (the share of every other arm's gain that is not the harvest's)
 
 Errors name the spec file, the line and the field, as the topology's do.
 """
@@ -21,10 +23,10 @@ from pydantic import Field, model_validator
 
 from harvestnet import scenario, sources, topology
 
-ARMS = ("harvestnet", "harvestnet_fill", "random", "non_adaptive", "priority", "oracle")
+ARMS = ("harvestnet", "harvestnet_fill", "random", "non_adaptive", "priority", "oracle", "no_harvest")
 HARVESTNET = ("harvestnet", "harvestnet_fill")  # the arms whose θ the tuner fits: the ones measured against the rest
 POLICY = {"harvestnet": "threshold", "harvestnet_fill": "threshold", "random": "random",
-          "non_adaptive": "non_adaptive", "priority": "priority", "oracle": "oracle"}
+          "non_adaptive": "non_adaptive", "priority": "priority", "oracle": "oracle", "no_harvest": "threshold"}
 FILL = {"harvestnet_fill"}
 
 
@@ -117,8 +119,8 @@ def topology_for(spec: BenchSpec, base: Path, targets: list[int], *, seed: int, 
     for field, value in (("bootstrap_dir", spec.d0.folder), ("test_dir", spec.test), ("weights", trainer.get("weights"))):
         if value is not None:
             trainer[field] = str(_absolute(Path(value), base))
-    sampler = {"policy": POLICY[arm], "score": spec.score, "targets": targets, "cache_size": spec.cache_size,
-               "seed": seed, "fill": arm in FILL}
+    sampler = {"policy": POLICY[arm], "score": spec.score, "targets": targets,
+               "cache_size": 0 if arm == "no_harvest" else spec.cache_size, "seed": seed, "fill": arm in FILL}
     tuner = {"method": "logistic", "class_weight": "balanced", "score": spec.score, **spec.tuner, "targets": targets}
     return {
         "pipeline": f"bench-{spec.name}-s{seed}-{arm}".replace("_", "-"),

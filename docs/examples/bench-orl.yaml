@@ -17,7 +17,7 @@ frames_per_round: 100
 prevalence: [0.05]                  # 5 of each round's 100 frames are the target person
 cache_size: 10
 seeds: [0, 1, 2]
-arms: [harvestnet, harvestnet_fill, random, non_adaptive, priority, oracle]
+arms: [harvestnet, harvestnet_fill, random, non_adaptive, priority, oracle, no_harvest]
 d0: {per_class: 4, target_tracks: 2}    # the target's 2 images are the references
 test_per_class: 3
 trainer: {arch: small_cnn, epochs_bootstrap: 30, epochs: 10, patience: 10}
