@@ -182,10 +182,11 @@ def model_alone(topo_path: Path, batch: int, repeats: int, threads: int) -> tupl
     return len(encoded) / best, cpu / len(encoded)
 
 
-def codec_cost(topo_path: Path, repeats: int) -> float:
+def codec_cost(topo_path: Path, repeats: int, batch: int) -> float:
     """CPU s per frame of the inference stage's codec work around the model: decode the Frame message,
-    encode the Prediction (the bytes conversions included), without the bus."""
-    from harvestnet.bus.codec import encode
+    encode the Predictions, `batch` to a payload as the stage sends them (the bytes conversions
+    included), without the bus."""
+    from harvestnet.bus.codec import encode, encode_batch
     topo = topology.load(topo_path)
     spec = topo.stages["source"].params
     src = sources.open_source(spec.source, frames_per_round=min(256, topo.model.rounds.frames_per_round), rounds=1,
@@ -197,11 +198,14 @@ def codec_cost(topo_path: Path, repeats: int) -> float:
     best = float("inf")
     for _ in range(repeats):
         c0 = time.process_time()
-        for p in payloads:
-            m = decode(p, schemas.FRAME)
-            encode(schemas.PREDICTION, robot=m["robot"], round=m["round"], seq=m["seq"], frame_id=m["frame_id"],
-                   label=3, conf=conf.astype(np.float32).tobytes(), embedding=emb.astype(np.float32).tobytes(),
-                   model_version=-1, truth=m["truth"])
+        for first in range(0, len(payloads), batch):
+            fields = []
+            for p in payloads[first:first + batch]:
+                m = decode(p, schemas.FRAME)
+                fields.append(dict(robot=m["robot"], round=m["round"], seq=m["seq"], frame_id=m["frame_id"], label=3,
+                                   conf=conf.astype(np.float32).tobytes(), embedding=emb.astype(np.float32).tobytes(),
+                                   model_version=-1, truth=m["truth"]))
+            encode(schemas.PREDICTION, **fields[0]) if len(fields) == 1 else encode_batch(schemas.PREDICTION, fields)
         best = min(best, time.process_time() - c0)
     return best / len(payloads)
 
@@ -259,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name:34s} {c * 1e3:12.3f} {c / total:10.2f} {c * fps:11.2f}")
     print(f"{'all':34s} {total * 1e3:12.3f} {1.0:10.2f} {total * fps:11.2f}")
     print(f"{'model alone (decode + predict)':34s} {alone_cpu * 1e3:12.3f}")
-    codec = codec_cost(topo_path, args.repeats)
+    codec = codec_cost(topo_path, args.repeats, batch)
     print(f"{'inference codec work alone (no bus)':34s} {codec * 1e3:12.3f}")
     rest = per["inference"] - alone_cpu - codec
     print(f"   inference stage = model {alone_cpu * 1e3:.3f} + codec {codec * 1e3:.3f} + the rest {rest * 1e3:.3f} ms/frame "
