@@ -174,7 +174,7 @@ class Stage:
     def _send_held(self) -> None:
         if not self._held:
             return
-        held, self._held[:] = list(self._held), []
+        held, self._held = self._held, []
         for port, messages in held:
             self._put_many(port, messages)
 

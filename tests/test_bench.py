@@ -66,9 +66,10 @@ def test_every_arm_s_topology_is_valid_and_differs_only_in_the_sampler_s_rule(tm
         path = tmp_path / f"{arm}.yaml"
         path.write_text(json.dumps(topo))  # JSON is YAML
         loaded = topology.load(path)
-        assert loaded.stages["sampler"].params.policy == bench_spec.POLICY[arm]
-        assert loaded.stages["sampler"].params.fill == (arm == "harvestnet_fill")
-        assert loaded.stages["sampler"].params.cache_size == (0 if arm == "no_harvest" else 7)
+        sampler = loaded.stages["sampler"].params
+        assert sampler.policy == bench_spec.SAMPLER[arm].get("policy", "threshold")
+        assert sampler.fill == (arm == "harvestnet_fill")
+        assert sampler.cache_size == (0 if arm == "no_harvest" else 7)
         source = loaded.stages["source"].params
         assert source.seed == 4 and source.source.root == tmp_path / "tree"
         assert source.source.targets == [1] and source.source.prevalence == [0.1, 0.0]

@@ -223,8 +223,8 @@ class Tap:
         def on_payload(_key: str, payload: bytes) -> None:
             try:
                 messages, malformed = decode_all(payload, schema)
-            except MalformedMessage:
-                messages, malformed = [], [None]
+            except MalformedMessage as exc:
+                messages, malformed = [], [exc]
             with self._lock:
                 self.malformed += len(malformed)
                 for msg in messages:

@@ -37,7 +37,7 @@ def aggregate(spec, runs: dict[int, dict[str, dict]]) -> dict:
         f1 = np.array(per_score["target_f1"]["per_seed"])[:, 1:]  # the models after each round
         arms[arm] = {
             "scores": per_score,
-            # one round's model swings by up to 0.2 F1 in either direction (GTSRB), so the final
+            # within one seed a round's model moved by up to 0.17 F1 from the last (GTSRB), so the final
             # round alone is a noisy read: the mean over every round's model is the steadier one
             "mean_target_f1": {"mean": float(f1.mean()), "sd": float(f1.mean(1).std())},
             "cache_fullness": float(cached.mean() / spec.cache_size),

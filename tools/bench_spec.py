@@ -23,11 +23,12 @@ from pydantic import Field, model_validator
 
 from harvestnet import scenario, sources, topology
 
-ARMS = ("harvestnet", "harvestnet_fill", "random", "non_adaptive", "priority", "oracle", "no_harvest")
+# each arm's sampler params over the spec's (policy threshold, N_cache, no fill)
+SAMPLER = {"harvestnet": {}, "harvestnet_fill": {"fill": True}, "random": {"policy": "random"},
+           "non_adaptive": {"policy": "non_adaptive"}, "priority": {"policy": "priority"},
+           "oracle": {"policy": "oracle"}, "no_harvest": {"cache_size": 0}}
+ARMS = tuple(SAMPLER)
 HARVESTNET = ("harvestnet", "harvestnet_fill")  # the arms whose θ the tuner fits: the ones measured against the rest
-POLICY = {"harvestnet": "threshold", "harvestnet_fill": "threshold", "random": "random",
-          "non_adaptive": "non_adaptive", "priority": "priority", "oracle": "oracle", "no_harvest": "threshold"}
-FILL = {"harvestnet_fill"}
 
 
 class InitialDataSpec(topology.Strict):
@@ -119,8 +120,8 @@ def topology_for(spec: BenchSpec, base: Path, targets: list[int], *, seed: int, 
     for field, value in (("bootstrap_dir", spec.d0.folder), ("test_dir", spec.test), ("weights", trainer.get("weights"))):
         if value is not None:
             trainer[field] = str(_absolute(Path(value), base))
-    sampler = {"policy": POLICY[arm], "score": spec.score, "targets": targets,
-               "cache_size": 0 if arm == "no_harvest" else spec.cache_size, "seed": seed, "fill": arm in FILL}
+    sampler = {"policy": "threshold", "score": spec.score, "targets": targets, "cache_size": spec.cache_size,
+               "seed": seed, "fill": False, **SAMPLER[arm]}
     tuner = {"method": "logistic", "class_weight": "balanced", "score": spec.score, **spec.tuner, "targets": targets}
     return {
         "pipeline": f"bench-{spec.name}-s{seed}-{arm}".replace("_", "-"),

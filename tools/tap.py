@@ -468,7 +468,8 @@ def cmd_rates(session: zenoh.Session, bus: Bus, args: argparse.Namespace, stop: 
             item = mailbox.get(0.05)
             if item is not None:
                 count = message_count(item.payload)  # a batch: its messages, arrived together, share its bytes
-                window[item.key] += [(item.recv_ns, len(item.payload) / count)] * count
+                size = len(item.payload) if count == 1 else len(item.payload) / count
+                window[item.key] += [(item.recv_ns, size)] * count
                 seen += 1
             now = time.monotonic()
             if now - window_start >= args.window:
