@@ -21,6 +21,7 @@ class InitialData:
     classes: tuple[str, ...]
     bootstrap: tuple[np.ndarray, np.ndarray]  # images uint8 (N, H, W, 3), labels
     test: tuple[np.ndarray, np.ndarray]
+    bootstrap_tracks: list[str] | None = None  # each D^0 image's track, so train/val split by track
 
 
 def source_params(topo):
@@ -67,7 +68,8 @@ def initial_data(topo, params) -> InitialData:
     targets = {t: params.bootstrap_target_tracks for t in params.targets}
     d0 = sources.select(bootstrap, per_class=params.bootstrap_per_class, tracks_per_class=targets, seed=params.seed)
     held_out = sources.select(test, per_class=params.test_per_class, seed=params.seed)
-    return InitialData(classes, sources.load_arrays(d0, size), sources.load_arrays(held_out, size))
+    return InitialData(classes, sources.load_arrays(d0, size), sources.load_arrays(held_out, size),
+                       bootstrap_tracks=[e.track for e in d0])
 
 
 def _entries(tree, splits, split: str, what: str, field: str) -> list[sources.Entry]:

@@ -109,7 +109,7 @@ class Trainer(Stage):
     def _bootstrap(self) -> None:
         data, self.initial = self.initial, None
         if self.dataset.count() == 0:
-            self.dataset.bootstrap(*data.bootstrap)
+            self.dataset.bootstrap(*data.bootstrap, groups=data.bootstrap_tracks)
         if self.dataset.count("test") == 0:
             self.dataset.add_test_set(*data.test)
         self.test = self.dataset.arrays("test")[:2]

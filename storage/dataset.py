@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import sqlite3
 import time
 from collections.abc import Iterable, Iterator, Sequence
@@ -92,15 +93,21 @@ class Dataset:
                 new += self._insert(**item)[1]
             return new
 
-    def bootstrap(self, images: np.ndarray, labels: np.ndarray, *, image_format: str = "png") -> int:
-        """Adds D0, the initial training data, as round -1; idempotent. Returns how many were new."""
-        return self.add_many(_encoded(images, labels, image_format, source="bootstrap", split=None))
+    def bootstrap(self, images: np.ndarray, labels: np.ndarray, *, groups: Sequence[str] | None = None,
+                  image_format: str = "png") -> int:
+        """Adds D0, the initial training data, as round -1; idempotent. Returns how many were new.
+
+        groups names what each image shows (e.g. its track: 30 frames of one sign). A group lands
+        whole in train or in val, so validation never scores near-copies of training images.
+        Without groups, each image's split comes from its hash."""
+        splits = self._group_splits(labels, groups) if groups is not None else [None] * len(images)
+        return self.add_many(_encoded(images, labels, image_format, source="bootstrap", splits=splits))
 
     def add_test_set(self, images: np.ndarray, labels: np.ndarray, *, image_format: str = "png") -> int:
         """Adds the independent test set (split "test"); idempotent. Returns how many were new."""
         with self._transaction():
             return sum(self._insert(**item)[1]
-                       for item in _encoded(images, labels, image_format, source="test", split="test"))
+                       for item in _encoded(images, labels, image_format, source="test", splits=["test"] * len(images)))
 
     def arrays(self, split: str | Sequence[str], *, robots: Sequence[str] | None = None
                ) -> tuple[np.ndarray, np.ndarray, list[str]]:
@@ -232,6 +239,22 @@ class Dataset:
     def _split_of(self, item_id: str) -> str:
         return "val" if int(item_id[:8], 16) % 1000 < self._val_fraction * 1000 else "train"
 
+    def _group_splits(self, labels: np.ndarray, groups: Sequence[str]) -> list[str]:
+        """Per class, its groups in a hash order; the first val_fraction of them (rounded, and at
+        least one group left to train on) go to val. Per class, so a class with few groups, like
+        D0's 2 target tracks, is not left without training images by chance."""
+        if len(groups) != len(labels):
+            raise ValueError(f"{len(labels)} labels but {len(groups)} groups")
+        by_class: dict[int, set[str]] = {}
+        for label, group in zip(labels, groups):
+            by_class.setdefault(int(label), set()).add(str(group))
+        val = set()
+        for label, members in by_class.items():
+            order = sorted(members, key=lambda g: content_hash(g.encode()))
+            count = min(math.floor(self._val_fraction * len(order) + 0.5), len(order) - 1)
+            val.update((label, g) for g in order[:count])
+        return ["val" if (int(label), str(group)) in val else "train" for label, group in zip(labels, groups)]
+
 
 def _refuse_test(split: str | None) -> None:
     # Only add_test_set fills "test", so harvested or bootstrap data cannot leak into it.
@@ -257,11 +280,11 @@ def _shape(shape_json: str | None) -> tuple[int, int, int] | None:
 
 
 def _encoded(images: np.ndarray, labels: np.ndarray, image_format: str, *, source: str,
-             split: str | None) -> list[dict]:
+             splits: Sequence[str | None]) -> list[dict]:
     """add() keyword arguments for a labelled array set that did not come from a robot."""
     if len(images) != len(labels):
         raise ValueError(f"{len(images)} images but {len(labels)} labels")
     return [dict(image=encode_image(np.asarray(image), image_format), image_format=image_format,
                  label=int(label), round_index=BOOTSTRAP_ROUND, robot=source, annotator=source,
                  shape=image.shape, source=source, split=split)
-            for image, label in zip(images, labels)]
+            for image, label, split in zip(images, labels, splits)]

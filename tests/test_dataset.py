@@ -125,6 +125,24 @@ def test_bootstrap_is_idempotent_and_round_minus_one(dataset):
     assert np.array_equal(xs, x) and ys.tolist() == y.tolist() and len(set(ids)) == 12  # insertion order
 
 
+def test_bootstrap_groups_land_whole_in_train_or_val(dataset):
+    # class 0: 10 tracks of 6 frames, 2 go to val; class 1: 2 tracks, round(0.4) = 0 go to val;
+    # class 2: one track, which must stay trainable even where the fraction would round up
+    labels = np.array([0] * 60 + [1] * 12 + [2] * 6)
+    groups = [f"a{i // 6}" for i in range(60)] + [f"b{i // 6}" for i in range(12)] + ["c"] * 6
+    assert dataset.bootstrap(images(len(labels), seed=9), labels, groups=groups) == len(labels)
+    split_of = {i: s for s in ("train", "val") for i in dataset.arrays(s)[2]}
+    _, _, ids = dataset.arrays(["train", "val"])
+    by_group: dict[str, set[str]] = {}
+    for item_id, group in zip(ids, groups):  # insertion order is the arrays' order
+        by_group.setdefault(group, set()).add(split_of[item_id])
+    assert all(len(s) == 1 for s in by_group.values())
+    assert sum(s == {"val"} for g, s in by_group.items() if g.startswith("a")) == 2
+    assert by_group["b0"] == by_group["b1"] == by_group["c"] == {"train"}
+    with pytest.raises(ValueError, match="groups"):
+        dataset.bootstrap(images(3, seed=10), np.zeros(3), groups=["x"])
+
+
 def test_raw_and_jpeg_images_decode(dataset):
     rgb = images(2, seed=5)
     dataset.add(image=encode_image(rgb[0], "raw"), image_format="raw", shape=rgb[0].shape, label=1,

@@ -56,6 +56,7 @@ def test_folder_source_splits_by_track_and_keeps_the_target_rare(tmp_path):
     assert images.shape[1:] == (8, 8, 3)
     assert (labels == 2).sum() == 5  # one whole track of the target
     assert (labels == 0).sum() == 10  # both bootstrap tracks of c0 (2 of 6 tracks)
+    assert len(data.bootstrap_tracks) == len(labels) and len(set(data.bootstrap_tracks)) == 5
     # no track is in two places: a track's pixel value is unique per class, so compare values
     tracks_of = lambda arr: {int(x) for x in arr[:, 0, 0, 0]}
     assert not tracks_of(data.bootstrap[0]) & tracks_of(data.test[0])
