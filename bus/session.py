@@ -7,6 +7,7 @@
 """
 from __future__ import annotations
 
+import base64
 import json
 import re
 import time
@@ -84,6 +85,32 @@ def _files(key: str, value) -> list[tuple[str, str]]:
     return [(key, value)] if isinstance(value, str) and key.rsplit("/", 1)[-1] in FILE_KEYS else []
 
 
+_PEM_BLOCK = re.compile(r"-----BEGIN ([A-Z0-9 ]+)-----(.*?)-----END \1-----", re.S)
+
+
+def _pem_problem(key: str, path: Path) -> str | None:
+    """What is wrong with a certificate or key file, or None. Zenoh refuses a bad one only at the
+    handshake, which then reads like a router that is down: check here, and name the file."""
+    name = key.rsplit("/", 1)[-1]
+    kind = "CERTIFICATE" if name.endswith("certificate") else "PRIVATE KEY" if name.endswith("private_key") else None
+    if kind is None:
+        return None
+    try:
+        text = path.read_text(encoding="ascii")
+    except (OSError, UnicodeDecodeError) as exc:
+        return f"is not a PEM file ({exc.__class__.__name__})"
+    blocks = _PEM_BLOCK.findall(text)
+    if not any(label.endswith(kind) for label, _ in blocks):
+        found = ", ".join(sorted({label for label, _ in blocks})) or "nothing in PEM form"
+        return f"holds no PEM {kind.lower()} (found {found})"
+    for label, body in blocks:
+        try:
+            base64.b64decode("".join(body.split()), validate=True)
+        except ValueError:
+            return f"has a damaged {label} block (not base64)"
+    return None
+
+
 def zenoh_reason(exc: Exception) -> str:
     """Zenoh's message without the Rust source locations it appends (`... at /root/.cargo/...rs:86.`)."""
     text = str(exc)
@@ -118,6 +145,9 @@ def zenoh_config(topo, host: str | None, *, router: bool = False) -> zenoh.Confi
             if not Path(path).is_file():
                 raise BusMisconfigured(f"{raw.field}: {key}: no such file {path} (relative paths are taken from "
                                        f"the topology file's folder)")
+            problem = _pem_problem(key, Path(path))
+            if problem:
+                raise BusMisconfigured(f"{raw.field}: {key}: {path} {problem}")
         cfg.insert_json5(raw.key, json.dumps(raw.value))
     return cfg
 

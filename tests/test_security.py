@@ -220,6 +220,19 @@ def test_the_secure_example_validates_and_says_what_is_wrong(pki, tmp_path):
     with pytest.raises(BusMisconfigured, match=missing):
         open_session(topo, "robot-1")
 
+    # a file that is there but is not what the key needs is named too: Zenoh itself would only
+    # refuse the handshake, which reads like a router that is down
+    (pki / "certs" / "garbage.pem").write_text("not a certificate\n")
+    (pki / "certs" / "torn.pem").write_text("-----BEGIN CERTIFICATE-----\nMII*not base64*\n-----END CERTIFICATE-----\n")
+    for key, file, problem in [
+            ("connect_certificate", "garbage.pem", "holds no PEM certificate (found nothing in PEM form)"),
+            ("connect_certificate", "robot-1.key", "holds no PEM certificate (found PRIVATE KEY)"),
+            ("connect_private_key", "robot-1.pem", "holds no PEM private key (found CERTIFICATE)"),
+            ("connect_certificate", "torn.pem", "has a damaged CERTIFICATE block (not base64)")]:
+        topo = secure_topology(pki, tmp_path, f"hosts.robot-1.config.{TLS}/{key}=certs/{file}")
+        with pytest.raises(BusMisconfigured, match=re.escape(f"{TLS}/{key}: {pki / 'certs' / file} {problem}")):
+            open_session(topo, "robot-1")
+
 
 def test_a_stage_whose_certificate_is_missing_says_why_once_and_is_not_restarted(pki, tmp_path):
     """The stage's own session configuration is wrong (bus/session.py's BusMisconfigured): a restart
