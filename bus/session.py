@@ -96,9 +96,10 @@ def _pem_problem(key: str, path: Path) -> str | None:
     if kind is None:
         return None
     try:
-        text = path.read_text(encoding="ascii")
-    except (OSError, UnicodeDecodeError) as exc:
-        return f"is not a PEM file ({exc.__class__.__name__})"
+        # replace, not refuse: text around the blocks (openssl's "Bag Attributes") may be UTF-8
+        text = path.read_text(encoding="ascii", errors="replace")
+    except OSError as exc:
+        return f"cannot be read ({exc.strerror})"
     blocks = _PEM_BLOCK.findall(text)
     if not any(label.endswith(kind) for label, _ in blocks):
         found = ", ".join(sorted({label for label, _ in blocks})) or "nothing in PEM form"

@@ -223,9 +223,11 @@ def test_the_secure_example_validates_and_says_what_is_wrong(pki, tmp_path):
     # a file that is there but is not what the key needs is named too: Zenoh itself would only
     # refuse the handshake, which reads like a router that is down
     (pki / "certs" / "garbage.pem").write_text("not a certificate\n")
+    (pki / "certs" / "der.crt").write_bytes(bytes([0x30, 0x82, 0xff, 0xfe, 0x80]))  # binary, as DER is
     (pki / "certs" / "torn.pem").write_text("-----BEGIN CERTIFICATE-----\nMII*not base64*\n-----END CERTIFICATE-----\n")
     for key, file, problem in [
             ("connect_certificate", "garbage.pem", "holds no PEM certificate (found nothing in PEM form)"),
+            ("connect_certificate", "der.crt", "holds no PEM certificate (found nothing in PEM form)"),
             ("connect_certificate", "robot-1.key", "holds no PEM certificate (found PRIVATE KEY)"),
             ("connect_private_key", "robot-1.pem", "holds no PEM private key (found CERTIFICATE)"),
             ("connect_certificate", "torn.pem", "has a damaged CERTIFICATE block (not base64)")]:
