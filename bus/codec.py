@@ -92,10 +92,17 @@ def _check_fields(msg: dict[str, Any], expected: Schema) -> None:
     for field, types in expected.fields.items():
         if field not in msg:
             raise MalformedMessage("missing-field", f"{expected.name}.{field}")
-        value = msg[field]
-        # bool is an int in Python; a bool where a number is expected is still a wrong type
-        if not isinstance(value, types) or (isinstance(value, bool) and bool not in _tuple(types)):
-            raise MalformedMessage("wrong-type", f"{expected.name}.{field} is {type(value).__name__}")
+        _check_type(msg, expected, field, types)
+    for field, types in expected.optional.items():
+        if field in msg:
+            _check_type(msg, expected, field, types)
+
+
+def _check_type(msg: dict[str, Any], expected: Schema, field: str, types: type | tuple[type, ...]) -> None:
+    value = msg[field]
+    # bool is an int in Python; a bool where a number is expected is still a wrong type
+    if not isinstance(value, types) or (isinstance(value, bool) and bool not in _tuple(types)):
+        raise MalformedMessage("wrong-type", f"{expected.name}.{field} is {type(value).__name__}")
 
 
 def schema_of(payload: bytes) -> str | None:

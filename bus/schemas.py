@@ -1,12 +1,13 @@
 """The messages on the bus: a name, a version and typed fields for each.
 
 A message is a msgpack map {"schema": name, "v": version, **fields}. Fields not listed are
-allowed (a newer minor writer may add some) and ignored; listed fields must be present and typed.
+allowed (a newer minor writer may add some) and ignored; listed fields must be present and typed;
+optional ones may be absent (an older writer's message) and are typed when present.
 Each schema has a size limit: a bigger payload is dropped unread (counted `malformed.<port>.oversized`).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 Optional = type(None)
 
@@ -17,10 +18,11 @@ class Schema:
     version: int
     fields: dict[str, type | tuple[type, ...]]
     max_bytes: int = 1 << 20  # larger payloads are refused before they are parsed
+    optional: dict[str, type | tuple[type, ...]] = field(default_factory=dict)
 
 
-def _s(name: str, max_bytes: int = 1 << 20, **fields) -> Schema:
-    return Schema(f"harvestnet.{name}", 1, fields, max_bytes)
+def _s(name: str, max_bytes: int = 1 << 20, optional: dict | None = None, **fields) -> Schema:
+    return Schema(f"harvestnet.{name}", 1, fields, max_bytes, optional or {})
 
 
 MiB = 1 << 20
@@ -31,8 +33,12 @@ IMAGE_MAX, MODEL_MAX, LIST_MAX = 32 * MiB, 64 * MiB, 4 * MiB
 
 NUM = (int, float)
 
-FRAME = _s("Frame", IMAGE_MAX, robot=str, round=int, seq=int, frame_id=str, t_ns=int, image=bytes, format=str,
-           shape=list, truth=(int, Optional))  # truth rides along for the oracle and annotator only
+# track: the stretch of one physical object or clip the frame shows (a GTSRB track, a video's
+# stretch); frames of one track are near-copies, so the dataset keeps them on one side of train/val.
+TRACK = {"track": (str, Optional)}
+FRAME = _s("Frame", IMAGE_MAX, optional=TRACK, robot=str, round=int, seq=int, frame_id=str, t_ns=int,
+           image=bytes, format=str, shape=list,
+           truth=(int, Optional))  # truth rides along for the oracle and annotator only
 ROUND = _s("RoundMarker", robot=str, round=int, event=str, frames=int, info=dict)  # event: start|end|done
 PREDICTION = _s("Prediction", robot=str, round=int, seq=int, frame_id=str, label=int,
                 conf=bytes, embedding=bytes, model_version=int,  # conf, embedding: float32 arrays
@@ -43,7 +49,7 @@ DECISION = _s("Decision", robot=str, sampler=str, round=int, seq=int, frame_id=s
 CACHE_CLOSED = _s("CacheClosed", robot=str, sampler=str, round=int, path=str, items=int, bytes=int,
                   targets=(int, Optional))
 MANIFEST = _s("CacheManifest", LIST_MAX, robot=str, sampler=str, round=int, item_ids=list)
-ITEM = _s("Item", IMAGE_MAX, robot=str, sampler=str, round=int, item_id=str, image=bytes, format=str, shape=list,
+ITEM = _s("Item", IMAGE_MAX, optional=TRACK, robot=str, sampler=str, round=int, item_id=str, image=bytes, format=str, shape=list,
           truth=(int, Optional), prediction=dict)
 ACK = _s("Ack", robot=str, sampler=str, round=int, item_id=str, status=str)
 LABELLED = _s("Labelled", robot=str, sampler=str, round=int, items=int, new_items=int,

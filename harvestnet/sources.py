@@ -54,7 +54,7 @@ class SourceFrame:
     truth: int | None  # class index when the source knows it (replayed labelled data)
     t_ns: int | None  # media time within its clip/recording, when known
     ref: str  # where it came from: a path, or "path#frame_index"
-    track: str | None  # the physical object / clip it belongs to (GTSRB track, a video file)
+    track: str | None  # the physical object / stretch of clip it shows (GTSRB track, VIDEO_TRACK_S of a video)
 
 
 class Source(ABC):
@@ -559,6 +559,17 @@ def _video_rounds(path: Path) -> list[list[Path]]:
     return rounds
 
 
+# A video's frames a few seconds apart are near-copies, minutes apart they are other scenes: each
+# VIDEO_TRACK_S stretch of a clip is one track, so a long recording still splits into many.
+VIDEO_TRACK_S = 10
+
+
+def _video_track(clip: Path, t_ns: int | None) -> str:
+    if t_ns is None:  # a clip with no media time: one track
+        return str(clip)
+    return f"{clip}@{t_ns // (VIDEO_TRACK_S * 1_000_000_000) * VIDEO_TRACK_S}s"
+
+
 class VideoSource(Source):
     """Frames of video files, decoded by OpenCV. `path` a file: its frames, one round, or rounds of
     frames_per_round kept frames (the last may be shorter). `path` a folder: one round per
@@ -626,7 +637,7 @@ class VideoSource(Source):
             self._resume = None
             for index, t_ns, bgr in islice(frames, span.take):
                 image = resize(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), self.size)
-                yield SourceFrame(image, self._truth[span.clip], t_ns, f"{span.clip}#{index}", str(span.clip))
+                yield SourceFrame(image, self._truth[span.clip], t_ns, f"{span.clip}#{index}", _video_track(span.clip, t_ns))
             if span.take is not None:
                 self._resume = (r + 1, frames)
 
@@ -689,6 +700,7 @@ class _Decoded:
     image: np.ndarray
     truth: int | None
     t_ns: int
+    track: str | None = None
 
 
 class McapSource(Source):
@@ -700,7 +712,8 @@ class McapSource(Source):
     topic None: a round cache's items (on either of its image topics), else each file's first
     image topic with a message. Rounds: chunks of frames_per_round images over all files when
     given; else by the Frames' `round` when every image is a harvestnet.Frame (in seq order);
-    else one file per round. t_ns is the recorded stamp."""
+    else one file per round. t_ns is the recorded stamp; the track is
+    the one recorded with the frame (a round cache's /track, a Frame's track), if any."""
 
     def __init__(self, path: str | Path, topic: str | None = None, size: Size | None = None,
                  frames_per_round: int | None = None):
@@ -756,7 +769,7 @@ class McapSource(Source):
                 pending[ordinal] = decoded
                 while next_up in pending:
                     d = pending.pop(next_up)
-                    yield SourceFrame(resize(d.image, self.size), d.truth, d.t_ns, f"{file}#{next_up}", None)
+                    yield SourceFrame(resize(d.image, self.size), d.truth, d.t_ns, f"{file}#{next_up}", d.track)
                     next_up = next(order, None)
 
     # A round cache is read through storage/round_cache.py: it knows which items were committed
@@ -819,7 +832,7 @@ class McapSource(Source):
         if file in self._round_caches:
             for ordinal, item in enumerate(self._cache_items(file)):
                 if ordinal in ordinals:
-                    yield ordinal, _Decoded(_cached_image(item, file), item.truth, item.t_ns)
+                    yield ordinal, _Decoded(_cached_image(item, file), item.truth, item.t_ns, item.track)
             return
         with open(file, "rb") as f:
             for ordinal, (channel, body) in enumerate(self._image_messages(file, make_reader(f))):
@@ -878,7 +891,8 @@ def _decode_frame(body: dict, image: bytes) -> _Decoded:
         raise ValueError(f"{FRAME.name} v{body.get('v')!r}; this build reads v{FRAME.version}")
     fields = {k: v for k, v in body.items() if k not in ("schema", "v", "data", "timestamp")}
     msg = decode(encode(FRAME, **fields, image=image), FRAME)
-    return _Decoded(decode_image(msg["image"], msg["format"], tuple(msg["shape"])), msg["truth"], msg["t_ns"])
+    return _Decoded(decode_image(msg["image"], msg["format"], tuple(msg["shape"])), msg["truth"], msg["t_ns"],
+                    msg.get("track"))
 
 
 # ---- configuration --------------------------------------------------------------------------------

@@ -182,7 +182,8 @@ class Annotator(Stage):
             return
         item_id, inserted = self.dataset.add(
             image=msg["image"], image_format=msg["format"], label=label, round_index=msg["round"],
-            robot=msg["robot"], annotator=self.annotator, shape=tuple(msg["shape"]) or None)
+            robot=msg["robot"], annotator=self.annotator, shape=tuple(msg["shape"]) or None,
+            track=msg.get("track"))
         if item_id != msg["item_id"]:
             self._hash_mismatch(msg, item_id)
             return

@@ -249,6 +249,7 @@ class CacheWriter(RoundFollower):
         item = CachedItem(
             frame_id=frame["frame_id"], seq=frame["seq"], t_ns=frame["t_ns"], image=frame["image"],
             image_format=frame["format"], shape=tuple(frame["shape"]), truth=frame["truth"],
+            track=frame.get("track"),
             prediction={"frame_id": frame["frame_id"], "seq": frame["seq"], "label": decision["label"],
                         "confidences": _floats(decision["conf"]), "model_version": decision["model_version"]},
             decision={"frame_id": frame["frame_id"], "seq": frame["seq"], "cached": True, "score": decision["score"],

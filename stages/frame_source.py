@@ -267,7 +267,7 @@ class FrameSource(Stage):
             self.publish("frames", robot=self.host, round=self.round, seq=self.seq,
                          frame_id=f"{self.host}-r{self.round}-{self.seq:06d}", t_ns=time.time_ns(),
                          image=encode_image(frame.image, self.params.encoding), format=self.params.encoding,
-                         shape=list(frame.image.shape), truth=frame.truth)
+                         shape=list(frame.image.shape), truth=frame.truth, track=frame.track)
             self.seq += 1
             self.sent += 1
             self.counters["frames"] += 1

@@ -136,6 +136,6 @@ class Uploader(Stage):
                 it = up.items[item_id]
                 self.publish("items", robot=self.host, sampler=up.sampler, round=up.round, item_id=item_id,
                              image=it.image, format=it.image_format, shape=list(it.shape or ()), truth=it.truth,
-                             prediction=it.prediction)
+                             track=it.track, prediction=it.prediction)
                 self.counters["bytes_sent"] += len(it.image)
                 self.allowance -= len(it.image)

@@ -123,7 +123,8 @@ class LabelDesk:
             if waiting.stored_label is None:
                 stored_id, inserted = self._dataset.add(
                     image=msg["image"], image_format=msg["format"], label=label, round_index=msg["round"],
-                    robot=msg["robot"], annotator=self._annotator, shape=tuple(msg["shape"]) or None)
+                    robot=msg["robot"], annotator=self._annotator, shape=tuple(msg["shape"]) or None,
+                    track=msg.get("track"))
                 if stored_id != item_id:  # offer() takes only items whose hash the stage checked
                     raise RuntimeError(f"item {item_id} was stored as {stored_id}")
                 stored = Stored(msg, item_id, label, inserted, relabelled=False)

@@ -72,17 +72,19 @@ class Dataset:
 
     def add(self, *, image: bytes, image_format: str, label: int, round_index: int, robot: str,
             annotator: str, shape: Sequence[int] | None = None, source: str = "harvest",
-            split: str | None = None) -> tuple[str, bool]:
+            split: str | None = None, track: str | None = None) -> tuple[str, bool]:
         """Stores one annotated image; returns (item id, whether it was new).
 
         An image already stored (same bytes) is left as it is, label and split included.
-        split None assigns train/val deterministically from the hash; "test" only via add_test_set.
+        split None assigns train/val deterministically from the hash of the image's track (the
+        physical object or stretch of clip it shows, so a track's near-copies land on one side),
+        or of the image when its track is not known; "test" only via add_test_set.
         """
         _refuse_test(split)
         with self._transaction():
             return self._insert(image=image, image_format=image_format, label=label,
                                 round_index=round_index, robot=robot, annotator=annotator,
-                                shape=shape, source=source, split=split)
+                                shape=shape, source=source, split=split, track=track)
 
     def add_many(self, items: Iterable[dict]) -> int:
         """Adds items (dicts of add's keyword arguments) in one transaction; returns how many were new."""
@@ -223,9 +225,10 @@ class Dataset:
 
     def _insert(self, *, image: bytes, image_format: str, label: int, round_index: int, robot: str,
                 annotator: str, shape: Sequence[int] | None = None, source: str = "harvest",
-                split: str | None = None) -> tuple[str, bool]:
+                split: str | None = None, track: str | None = None) -> tuple[str, bool]:
         item_id = content_hash(image)
-        split = self._split_of(item_id) if split is None else split
+        if split is None:
+            split = self._split_of(item_id if track is None else content_hash(track.encode()))
         _check_split(split)
         if image_format not in _EXTENSIONS:
             raise ValueError(f"unknown image format {image_format!r}")

@@ -2,7 +2,7 @@
 
 Each cached item is a run of JSON messages: the image ("/camera/image" as foxglove.CompressedImage,
 or "/camera/image_raw" as foxglove.RawImage), "/prediction", "/ground_truth" (only when the truth is
-known) and "/decision". The decision comes last and is the item's commit marker: after a crash an
+known), "/track" (only when the source named the frame's track) and "/decision". The decision comes last and is the item's commit marker: after a crash an
 item counts only if its decision was written whole.
 
 A round lives in two files:
@@ -85,6 +85,9 @@ _CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
     "/ground_truth": ("harvestnet.GroundTruth", {
         "frame_id": {"type": "string"}, "label": {"type": "integer"},
     }),
+    "/track": ("harvestnet.Track", {
+        "frame_id": {"type": "string"}, "track": {"type": "string"},
+    }),
     "/decision": ("harvestnet.Decision", {
         "frame_id": {"type": "string"}, "seq": {"type": "integer"}, "cached": {"type": "boolean"},
         "score": {"type": "number"}, "threshold": {"type": "number"},
@@ -106,7 +109,7 @@ _DECISION_OWN = ("frame_id", "seq", "cached")
 _MESSAGE_OVERHEAD = 31
 # What the final file adds beyond its records, for the max_bytes bound: per message an index entry
 # (log time + offset); per chunk its record header, a message index per channel and its index entry
-# in the summary (about 260 bytes with all five channels, plus statistics per channel; rounded up).
+# in the summary (about 300 bytes with all six channels, plus statistics per channel; rounded up).
 _INDEX_ENTRY = 16
 _CHUNK_OVERHEAD = 512
 
@@ -122,6 +125,7 @@ class CachedItem:
     truth: int | None
     prediction: dict  # label, confidences, model_version (frame_id and seq come from the item)
     decision: dict  # score, threshold, params_version, policy (frame_id, seq, cached likewise)
+    track: str | None = None  # the physical object / stretch of clip it shows, when the source knows
 
 
 class Added(StrEnum):
@@ -427,7 +431,13 @@ class _Journal:
         except OSError:
             file.close()
             raise
-        return cls(path, file, scan.commit_end, dict(scan.channel_ids), scan.next_schema_id)
+        journal = cls(path, file, scan.commit_end, dict(scan.channel_ids), scan.next_schema_id)
+        try:
+            journal.declare_missing()
+        except OSError:
+            journal.close()
+            raise
+        return journal
 
     def append_eviction(self, frame_id: str, by: str) -> None:
         self._append_note(_EVICTED, _EVICTION, {"frame_id": frame_id, "by": by})
@@ -435,24 +445,39 @@ class _Journal:
     def append_refusal(self, frame_id: str, why: str) -> None:
         self._append_note(_REFUSED, _REFUSAL, {"frame_id": frame_id, "why": why})
 
+    def declare_missing(self) -> None:
+        """Declares the item channels that a journal written by an older version lacks (/track)."""
+        for topic, schema in _CHANNELS.items():
+            if topic not in self.channel_ids:
+                builder = RecordBuilder()
+                channel_id = self._declare(builder, topic, schema)
+                self.append(builder.end())
+                self.channel_ids[topic] = channel_id
+                self._next_schema_id += 1
+
     def _append_note(self, topic: str, schema: tuple[str, dict], fields: dict) -> None:
         """A journal-only record (its channel declared with the first one), a commit of its own."""
         builder = RecordBuilder()
         channel_id = self.channel_ids.get(topic)
         new_channel = channel_id is None
         if new_channel:
-            name, properties = schema
-            channel_id = max(self.channel_ids.values()) + 1
-            Schema(id=self._next_schema_id, name=name, encoding="jsonschema",
-                   data=_json_schema(name, properties)).write(builder)
-            Channel(id=channel_id, topic=topic, message_encoding="json", schema_id=self._next_schema_id,
-                    metadata={}).write(builder)
+            channel_id = self._declare(builder, topic, schema)
         body = json.dumps(fields, separators=(",", ":")).encode()
         Message(channel_id=channel_id, log_time=0, data=body, publish_time=0, sequence=0).write(builder)
         self.append(builder.end())
         if new_channel:
             self.channel_ids[topic] = channel_id
             self._next_schema_id += 1
+
+    def _declare(self, builder: RecordBuilder, topic: str, schema: tuple[str, dict]) -> int:
+        """Writes a new channel's schema and channel records; returns its channel id."""
+        name, properties = schema
+        channel_id = max(self.channel_ids.values()) + 1
+        Schema(id=self._next_schema_id, name=name, encoding="jsonschema",
+               data=_json_schema(name, properties)).write(builder)
+        Channel(id=channel_id, topic=topic, message_encoding="json", schema_id=self._next_schema_id,
+                metadata={}).write(builder)
+        return channel_id
 
     def append(self, data: bytes) -> None:
         if self._broken is not None:
@@ -559,6 +584,8 @@ def _item_messages(item: CachedItem) -> list[tuple[str, bytes]]:
     messages = [image, ("/prediction", _with_own(item.prediction, own))]
     if item.truth is not None:
         messages.append(("/ground_truth", {"frame_id": item.frame_id, "label": item.truth}))
+    if item.track is not None:
+        messages.append(("/track", {"frame_id": item.frame_id, "track": item.track}))
     messages.append(("/decision", _with_own(item.decision, {**own, "cached": True})))
     return [(topic, json.dumps(body, separators=(",", ":")).encode()) for topic, body in messages]
 
@@ -686,7 +713,7 @@ def _item(parts: dict[str, Any]) -> CachedItem:
         image = parts["/camera/image"]
         fmt, shape = image["format"], None
     prediction, decision = parts["/prediction"], parts["/decision"]
-    truth = parts.get("/ground_truth")
+    truth, track = parts.get("/ground_truth"), parts.get("/track")
     return CachedItem(
         frame_id=image["frame_id"],
         seq=decision["seq"],
@@ -697,4 +724,5 @@ def _item(parts: dict[str, Any]) -> CachedItem:
         truth=None if truth is None else truth["label"],
         prediction={k: v for k, v in prediction.items() if k not in _PREDICTION_OWN},
         decision={k: v for k, v in decision.items() if k not in _DECISION_OWN},
+        track=None if track is None else track["track"],
     )

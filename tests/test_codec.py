@@ -55,6 +55,19 @@ def test_extra_fields_from_a_newer_writer_are_ignored():
     assert decode(raw(extra_field=1), schemas.PREDICTION)["label"] == 3
 
 
+FRAME_FIELDS = dict(robot="r", round=0, seq=0, frame_id="f", t_ns=0, image=b"\0" * 12, format="raw",
+                    shape=[2, 2, 3], truth=None)
+
+
+def test_an_optional_field_may_be_absent_but_is_typed_when_present():
+    assert "track" not in decode(encode(schemas.FRAME, **FRAME_FIELDS), schemas.FRAME)  # an older writer's frame
+    assert decode(encode(schemas.FRAME, **FRAME_FIELDS, track="00025/00012"), schemas.FRAME)["track"] == "00025/00012"
+    assert decode(encode(schemas.FRAME, **FRAME_FIELDS, track=None), schemas.FRAME)["track"] is None
+    with pytest.raises(MalformedMessage) as err:
+        decode(encode(schemas.FRAME, **FRAME_FIELDS, track=12), schemas.FRAME)
+    assert (err.value.kind, str(err.value)) == ("wrong-type", "wrong-type: harvestnet.Frame.track is int")
+
+
 def test_each_schema_has_its_own_size_limit():
     frame = encode(schemas.FRAME, robot="r", round=0, seq=0, frame_id="f", t_ns=0, image=b"\0" * (2 << 20),
                    format="raw", shape=[1024, 683, 3], truth=None)

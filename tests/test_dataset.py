@@ -86,6 +86,18 @@ def test_split_is_deterministic_and_near_val_fraction(tmp_path):
     second.close()
 
 
+def test_harvested_frames_of_one_track_land_on_one_side(dataset):
+    # 40 tracks of 5 near-copies each: a track's frames share a split, and the tracks spread over both.
+    rgbs = images(200, seed=2)
+    dataset.add_many(harvested(rgb, 0, track=f"00025/{i // 5:05d}") for i, rgb in enumerate(rgbs))
+    split_of = {item_id: split for split in ("train", "val") for item_id in dataset.arrays(split)[2]}
+    tracks: dict[int, set[str]] = {}
+    for i, rgb in enumerate(rgbs):
+        tracks.setdefault(i // 5, set()).add(split_of[content_hash(encode_image(rgb, "png"))])
+    assert all(len(splits) == 1 for splits in tracks.values())
+    assert 2 <= sum(splits == {"val"} for splits in tracks.values()) <= 16
+
+
 def test_explicit_split_and_test_split_only_via_add_test_set(dataset):
     rgbs = images(3)
     dataset.add(**harvested(rgbs[0], 1, split="val"))

@@ -1,13 +1,16 @@
 """The whole loop, end to end: the default topology through real processes and a real Zenoh router."""
 import json
 import threading
+from collections import Counter
 
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 
 from conftest import ROOT, launch, listen
 from harvestnet import topology
 from harvestnet.bus import schemas
+from harvestnet.images import encode_image
 from harvestnet.storage import layout
 from harvestnet.storage.dataset import Dataset, content_hash
 from harvestnet.storage.models import ModelRegistry
@@ -73,3 +76,48 @@ def test_default_topology_closes_the_loop(tmp_path, router_endpoint):
     # the model after round 0
     f1 = [report["rows"][str(r)]["metrics"]["target_f1"] for r in range(-1, ROUNDS)]
     assert f1[-1] > max(f1[0], f1[1]), out[-3000:]
+
+
+def noisy_tree(root, classes: int = 3, tracks: int = 12, frames: int = 10):
+    """GTSRB-like names (TTTTT_FFFFF.png); every frame its own bytes, a class its own brightness."""
+    rng = np.random.default_rng(0)
+    for c in range(classes):
+        (root / f"c{c}").mkdir(parents=True)
+        for t in range(tracks):
+            for f in range(frames):
+                rgb = np.clip(rng.normal(60 + 70 * c, 20, size=(16, 16, 3)), 0, 255).astype(np.uint8)
+                (root / f"c{c}" / f"{t:05d}_{f:05d}.png").write_bytes(encode_image(rgb, "png"))
+
+
+@pytest.mark.integration
+def test_a_folder_source_s_tracks_ride_to_the_dataset_and_keep_each_track_on_one_side(tmp_path, router_endpoint):
+    noisy_tree(tmp_path / "tree")
+    source = (f"{{kind: folder, root: {tmp_path / 'tree'}, targets: [c2], prevalence: [0.3], split: stream, "
+              "fractions: {bootstrap: 0.25, test: 0.25, stream: 0.5}, size: 16}")
+    overrides = ["rounds.count=2", "rounds.frames_per_round=100", f"storage.root={tmp_path / 'run'}",
+                 f"zenoh.router.listen=[{router_endpoint}]", f"stages.source.params.source={source}",
+                 # random: a cache of most of the round, so each track brings several frames
+                 "stages.sampler.params={policy: random, targets: [2], cache_size: 60, seed: 1}",
+                 "stages.trainer.params={arch: small_cnn, targets: [2], bootstrap_per_class: 20, "
+                 "bootstrap_target_tracks: 1, test_per_class: 20, epochs_bootstrap: 2, epochs: 1}",
+                 "stages.tuner.params.targets=[2]"]
+    run = launch("topology.yaml", *sum((["--set", o] for o in overrides), []), timeout=600)
+    assert run.returncode == 0, (run.stdout + run.stderr)[-4000:]
+
+    track_of = {}
+    for path in sorted(layout.cache_dir(tmp_path / "run", "local").glob("sampler/round-*.mcap")):
+        for it in read_round_cache(path):
+            assert it.track is not None and it.track.startswith(f"c{it.truth}/"), it.track  # the frame's own track
+            track_of[content_hash(it.image)] = it.track
+    ds = Dataset(layout.dataset_path(tmp_path / "run"))
+    split_of = {i: split for split in ("train", "val") for i in ds.arrays(split)[2]
+                if i in track_of}
+    ds.close()
+    assert split_of.keys() == track_of.keys()  # every cached frame was stored
+    splits_of_track = {}
+    for item_id, split in split_of.items():
+        splits_of_track.setdefault(track_of[item_id], set()).add(split)
+    assert sum(n > 1 for n in Counter(track_of.values()).values()) >= 5  # tracks cached several times
+    assert all(len(s) == 1 for s in splits_of_track.values()), splits_of_track
+    assert {"train", "val"} <= set().union(*splits_of_track.values())
+

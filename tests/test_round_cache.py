@@ -28,7 +28,8 @@ FORMATS = ["png", "jpeg", "raw"]
 HERE = str(Path(__file__).parent)
 
 
-def make_item(i: int, fmt: str = "png", truth: int | None = None, side: int = 8) -> CachedItem:
+def make_item(i: int, fmt: str = "png", truth: int | None = None, side: int = 8,
+              track: str | None = None) -> CachedItem:
     rgb = np.random.default_rng(i).integers(0, 256, size=(side, side + 4, 3), dtype=np.uint8)
     return CachedItem(
         frame_id=f"cam0-{i:04d}",
@@ -40,11 +41,19 @@ def make_item(i: int, fmt: str = "png", truth: int | None = None, side: int = 8)
         truth=truth,
         prediction={"label": i % 3, "confidences": [0.5, 0.25, 0.25], "model_version": 2},
         decision={"score": 0.9 + i / 100, "threshold": 0.75, "params_version": 1, "policy": "entropy"},
+        track=track,
     )
 
 
 def sample_items(n: int) -> list[CachedItem]:
-    return [make_item(i, FORMATS[i % 3], truth=i % 3 if i % 2 == 0 else None) for i in range(n)]
+    """Every combination of format, truth and track (known for two items in three)."""
+    return [make_item(i, FORMATS[i % 3], truth=i % 3 if i % 2 == 0 else None,
+                      track=f"sign-{i // 2}" if i % 3 != 1 else None) for i in range(n)]
+
+
+def messages_of(item: CachedItem) -> int:
+    """Image, prediction and decision, plus the ground truth and the track where known."""
+    return 3 + (item.truth is not None) + (item.track is not None)
 
 
 def open_writer(directory: Path, **limits) -> RoundCacheWriter:
@@ -85,6 +94,7 @@ def test_readable_by_standard_mcap_reader_chunked_and_indexed(tmp_path):
             "/camera/image_raw": "foxglove.RawImage",
             "/prediction": "harvestnet.Prediction",
             "/ground_truth": "harvestnet.GroundTruth",
+            "/track": "harvestnet.Track",
             "/decision": "harvestnet.Decision",
         }
         assert {c.message_encoding for c in channels.values()} == {"json"}
@@ -96,9 +106,9 @@ def test_readable_by_standard_mcap_reader_chunked_and_indexed(tmp_path):
         # Chunked and indexed: what Foxglove and `mcap info` use to seek.
         assert summary.chunk_indexes and {ci.compression for ci in summary.chunk_indexes} == {"zstd"}
         with_messages = {channels[t].id for t in ("/camera/image", "/camera/image_raw", "/prediction",
-                                                  "/ground_truth", "/decision")}
+                                                  "/ground_truth", "/track", "/decision")}
         assert set().union(*(ci.message_index_offsets for ci in summary.chunk_indexes)) == with_messages
-        assert summary.statistics.message_count == sum(4 if i.truth is not None else 3 for i in items)
+        assert summary.statistics.message_count == sum(map(messages_of, items))
         # One topic through the index (no decoding), in log-time order.
         decisions = [json.loads(m.data)["frame_id"] for _, _, m in reader.iter_messages(topics=["/decision"])]
         assert decisions == [i.frame_id for i in items]
@@ -122,6 +132,8 @@ def test_readable_by_standard_mcap_reader_chunked_and_indexed(tmp_path):
         {**i.decision, "frame_id": i.frame_id, "seq": i.seq, "cached": True} for i in items]
     assert [m for _, m in by_topic["/ground_truth"]] == [
         {"frame_id": i.frame_id, "label": i.truth} for i in items if i.truth is not None]
+    assert [m for _, m in by_topic["/track"]] == [
+        {"frame_id": i.frame_id, "track": i.track} for i in items if i.track is not None]
 
     # A reader that cannot seek (a pipe) reads the same messages front to back.
     class Pipe(io.RawIOBase):
@@ -436,8 +448,7 @@ def test_recovered_file_is_a_normal_round_cache(tmp_path, crashed):
     final = recover_partial(journal_at(tmp_path, "r", data[:ends[2] + 3]))
     with open(final, "rb") as f:
         reader = make_reader(f, validate_crcs=True)
-        assert reader.get_summary().statistics.message_count == sum(
-            4 if i.truth is not None else 3 for i in sample_items(3))
+        assert reader.get_summary().statistics.message_count == sum(map(messages_of, sample_items(3)))
         assert [m.metadata for m in reader.iter_metadata()] == [
             {"robot": "robot-7", "sampler": "entropy", "round": "3"}]
     # The round is closed now: a new writer for it is refused.
@@ -456,6 +467,19 @@ def test_resume_cuts_the_torn_tail_and_goes_on_appending(tmp_path, crashed):
         assert writer.add(items[3]) is Added.WRITTEN  # re-sent after the crash: not a duplicate
         assert writer.add(make_item(10)) is Added.WRITTEN
         assert read_round_cache(writer.close()) == items[:4] + [make_item(10)]
+
+
+def test_resume_of_a_journal_from_before_tracks_declares_the_track_channel(tmp_path, monkeypatch):
+    # A journal an older version began (no /track channel), resumed by this one mid-round.
+    older = {topic: schema for topic, schema in round_cache._CHANNELS.items() if topic != "/track"}
+    monkeypatch.setattr(round_cache, "_CHANNELS", older)
+    writer = open_writer(tmp_path)
+    writer.add(make_item(0))
+    monkeypatch.undo()
+    resumed = RoundCacheWriter.resume(part_of(tmp_path))
+    assert resumed.add(make_item(1, track="sign-1")) is Added.WRITTEN
+    assert read_journal(part_of(tmp_path))[0] == [make_item(0), make_item(1, track="sign-1")]
+    assert read_round_cache(resumed.close()) == [make_item(0), make_item(1, track="sign-1")]
 
 
 def test_resume_keeps_evictions_and_counts_them_as_arrived(tmp_path, crashed_evicting):

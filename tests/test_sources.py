@@ -12,7 +12,7 @@ import pytest
 from mcap.writer import Writer as McapWriter
 from pydantic import ValidationError
 
-from harvestnet import scenario
+from harvestnet import scenario, sources
 from harvestnet.bus import schemas
 from harvestnet.images import encode_image
 from harvestnet.sources import (
@@ -323,9 +323,15 @@ def test_video_file_is_one_round_with_media_time(clip):
     frames = list(source.round_frames(0))
     assert [level(f) for f in frames] == list(range(30))
     assert [f.t_ns for f in frames] == [pytest.approx(i * 100_000_000, abs=1000) for i in range(30)]
-    assert frames[7].ref == f"{clip}#7" and frames[7].track == str(clip) and frames[7].truth is None
+    assert frames[7].ref == f"{clip}#7" and frames[7].track == f"{clip}@0s" and frames[7].truth is None
     assert frames[0].image.shape == (16, 16, 3)
     assert next(VideoSource(clip, size=(20, 10)).round_frames(0)).image.shape == (10, 20, 3)
+
+
+def test_a_video_s_tracks_are_stretches_of_media_time(clip, monkeypatch):
+    monkeypatch.setattr(sources, "VIDEO_TRACK_S", 1)  # the 3 s clip at 10 fps: three 1 s stretches
+    tracks = [f.track for f in VideoSource(clip).round_frames(0)]
+    assert tracks == [f"{clip}@0s"] * 10 + [f"{clip}@1s"] * 10 + [f"{clip}@2s"] * 10
 
 
 def test_video_file_cut_into_rounds(clip):
@@ -357,7 +363,7 @@ def test_video_folder_of_rounds_and_truth_from_parent(tmp_path):
     source = VideoSource(days)
     assert source.rounds() == 2
     assert [level(f) for f in source.round_frames(0)] == [0, 1, 2, 3, 10, 11, 12]
-    assert [Path(f.track).name for f in source.round_frames(0)] == ["a.avi"] * 4 + ["b.avi"] * 3
+    assert [Path(f.track).name for f in source.round_frames(0)] == ["a.avi@0s"] * 4 + ["b.avi@0s"] * 3
     assert [level(f) for f in source.round_frames(1)] == [20, 21, 22, 23, 24]
     assert [f.t_ns for f in source.round_frames(0)][4] == 0  # media time within its own clip
 
@@ -413,12 +419,13 @@ def test_camera_rounds_run_until_the_device_stops(clip):
 
 # ---- MCAP -----------------------------------------------------------------------------------------
 
-def cached(i: int, fmt: str, truth: int | None) -> tuple[CachedItem, np.ndarray]:
+def cached(i: int, fmt: str, truth: int | None, track: str | None = None) -> tuple[CachedItem, np.ndarray]:
     rgb = np.random.default_rng(i).integers(0, 256, size=(6, 10, 3), dtype=np.uint8)
     item = CachedItem(frame_id=f"cam-{i}", seq=i, t_ns=1_700_000_000_000_000_000 + i, image=encode_image(rgb, fmt),
                       image_format=fmt, shape=rgb.shape if fmt == "raw" else None, truth=truth,
                       prediction={"label": 0, "confidences": [1.0], "model_version": 0},
-                      decision={"score": 0.9, "threshold": 0.5, "params_version": 0, "policy": "confidence"})
+                      decision={"score": 0.9, "threshold": 0.5, "params_version": 0, "policy": "confidence"},
+                      track=track)
     return item, rgb
 
 
@@ -427,7 +434,8 @@ def test_round_caches_replay_one_round_per_file_with_their_truth(tmp_path):
     written = {}
     for r, items in plan.items():
         writer = RoundCacheWriter(tmp_path, robot="r", sampler="s", round_index=r)
-        written[r] = [cached(10 * r + i, fmt, truth) for i, (fmt, truth) in enumerate(items)]
+        written[r] = [cached(10 * r + i, fmt, truth, track=f"t{i}" if i else None)
+                      for i, (fmt, truth) in enumerate(items)]
         for item, _ in written[r]:
             writer.add(item)
         writer.close()
@@ -438,6 +446,7 @@ def test_round_caches_replay_one_round_per_file_with_their_truth(tmp_path):
         frames = list(source.round_frames(r))
         assert [f.truth for f in frames] == [item.truth for item, _ in written[r]]
         assert [f.t_ns for f in frames] == [item.t_ns for item, _ in written[r]]
+        assert [f.track for f in frames] == [item.track for item, _ in written[r]]
         assert all((f.image == rgb).all() for f, (_, rgb) in zip(frames, written[r]))
         assert frames[0].ref == f"{tmp_path / 's' / f'round-0000{r}.mcap'}#0"
     raw_only = McapSource(tmp_path / "s", topic="/camera/image_raw", size=4)
@@ -472,6 +481,7 @@ def test_tap_recording_replays_by_the_frames_round(tmp_path):
     with open(path, "wb") as f:
         recorder = Recorder(f)
         # arrival order: seq 1 before seq 0 (the source sorts a round by seq), a marker in between
+        sent[0][2][0]["track"] = "00025/00012"  # a newer frame source's track rides along; older frames have none
         order = [sent[0][1], sent[0][0], sent[0][2], sent[0][3], sent[1][0], sent[1][1], sent[1][2]]
         for i, (msg, _) in enumerate(order):
             recorder.add(frames_key, msg, log_ns=10 + i, publish_ns=msg["t_ns"])
@@ -484,6 +494,7 @@ def test_tap_recording_replays_by_the_frames_round(tmp_path):
     assert source.rounds() == 2 and source.recorded_rounds == [0, 1]
     first = list(source.round_frames(0))
     assert [f.truth for f in first] == [0, 1, 2, 3]
+    assert [f.track for f in first] == [None, None, "00025/00012", None]
     assert [f.t_ns for f in first] == [m["t_ns"] for m, _ in sent[0]]
     assert all((f.image == rgb).all() for f, (_, rgb) in zip(first, sent[0]))  # png and raw are lossless
     later = list(source.round_frames(1))

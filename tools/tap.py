@@ -328,14 +328,15 @@ _TIME = {"type": "object", "properties": {"sec": {"type": "integer", "minimum": 
 def record_schema(schema: Schema) -> tuple[str, dict[str, Any]]:
     """(MCAP schema name, JSON schema) of a message type as record writes it."""
     props: dict[str, Any] = {"schema": {"const": schema.name}, "v": {"const": schema.version}}
-    for field, types in schema.fields.items():
+    for field, types in (schema.fields | schema.optional).items():
         props[field] = dict(_BASE64) if types is bytes else _json_type(types)
     name = schema.name
     if schema is FRAME:
         props["data"] = props.pop("image")
         props["timestamp"] = _TIME
         name = FOXGLOVE_IMAGE
-    return name, {"title": schema.name, "type": "object", "properties": props, "required": sorted(props)}
+    required = sorted(props.keys() - schema.optional.keys())
+    return name, {"title": schema.name, "type": "object", "properties": props, "required": required}
 
 
 def _json_type(types: type | tuple[type, ...]) -> dict[str, Any]:
