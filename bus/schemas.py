@@ -49,8 +49,8 @@ DECISION = _s("Decision", robot=str, sampler=str, round=int, seq=int, frame_id=s
 CACHE_CLOSED = _s("CacheClosed", robot=str, sampler=str, round=int, path=str, items=int, bytes=int,
                   targets=(int, Optional))
 MANIFEST = _s("CacheManifest", LIST_MAX, robot=str, sampler=str, round=int, item_ids=list)
-ITEM = _s("Item", IMAGE_MAX, optional=TRACK, robot=str, sampler=str, round=int, item_id=str, image=bytes, format=str, shape=list,
-          truth=(int, Optional), prediction=dict)
+ITEM = _s("Item", IMAGE_MAX, optional=TRACK, robot=str, sampler=str, round=int, item_id=str, image=bytes,
+          format=str, shape=list, truth=(int, Optional), prediction=dict)
 ACK = _s("Ack", robot=str, sampler=str, round=int, item_id=str, status=str)
 LABELLED = _s("Labelled", robot=str, sampler=str, round=int, items=int, new_items=int,
               targets=int, dataset_version=int, dataset_size=int)

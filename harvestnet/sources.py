@@ -637,7 +637,8 @@ class VideoSource(Source):
             self._resume = None
             for index, t_ns, bgr in islice(frames, span.take):
                 image = resize(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), self.size)
-                yield SourceFrame(image, self._truth[span.clip], t_ns, f"{span.clip}#{index}", _video_track(span.clip, t_ns))
+                yield SourceFrame(image, self._truth[span.clip], t_ns, f"{span.clip}#{index}",
+                                  _video_track(span.clip, t_ns))
             if span.take is not None:
                 self._resume = (r + 1, frames)
 
@@ -712,8 +713,8 @@ class McapSource(Source):
     topic None: a round cache's items (on either of its image topics), else each file's first
     image topic with a message. Rounds: chunks of frames_per_round images over all files when
     given; else by the Frames' `round` when every image is a harvestnet.Frame (in seq order);
-    else one file per round. t_ns is the recorded stamp; the track is
-    the one recorded with the frame (a round cache's /track, a Frame's track), if any."""
+    else one file per round. t_ns is the recorded stamp, and the track the one recorded with the
+    frame (a round cache's /track, a Frame's track), if any."""
 
     def __init__(self, path: str | Path, topic: str | None = None, size: Size | None = None,
                  frames_per_round: int | None = None):

@@ -2,8 +2,9 @@
 
 Each cached item is a run of JSON messages: the image ("/camera/image" as foxglove.CompressedImage,
 or "/camera/image_raw" as foxglove.RawImage), "/prediction", "/ground_truth" (only when the truth is
-known), "/track" (only when the source named the frame's track) and "/decision". The decision comes last and is the item's commit marker: after a crash an
-item counts only if its decision was written whole.
+known), "/track" (only when the source named the frame's track) and "/decision". The decision
+comes last and is the item's commit marker: after a crash an item counts only if its decision was
+written whole.
 
 A round lives in two files:
 
