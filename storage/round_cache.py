@@ -110,7 +110,7 @@ _DECISION_OWN = ("frame_id", "seq", "cached")
 _MESSAGE_OVERHEAD = 31
 # What the final file adds beyond its records, for the max_bytes bound: per message an index entry
 # (log time + offset); per chunk its record header, a message index per channel and its index entry
-# in the summary (about 300 bytes with all six channels, plus statistics per channel; rounded up).
+# in the summary (about 290 bytes with all six channels, plus statistics per channel; rounded up).
 _INDEX_ENTRY = 16
 _CHUNK_OVERHEAD = 512
 

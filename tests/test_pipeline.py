@@ -3,18 +3,17 @@ import json
 import threading
 from collections import Counter
 
-import numpy as np
 import pytest
 from mcap.reader import make_reader
 
 from conftest import ROOT, launch, listen
 from harvestnet import topology
 from harvestnet.bus import schemas
-from harvestnet.images import encode_image
 from harvestnet.storage import layout
 from harvestnet.storage.dataset import Dataset, content_hash
 from harvestnet.storage.models import ModelRegistry
 from harvestnet.storage.round_cache import read_round_cache
+from test_sources import gtsrb_like
 
 ROUNDS, FRAMES, N_CACHE = 4, 600, 40
 
@@ -78,21 +77,10 @@ def test_default_topology_closes_the_loop(tmp_path, router_endpoint):
     assert f1[-1] > max(f1[0], f1[1]), out[-3000:]
 
 
-def noisy_tree(root, classes: int = 3, tracks: int = 12, frames: int = 10):
-    """GTSRB-like names (TTTTT_FFFFF.png); every frame its own bytes, a class its own brightness."""
-    rng = np.random.default_rng(0)
-    for c in range(classes):
-        (root / f"c{c}").mkdir(parents=True)
-        for t in range(tracks):
-            for f in range(frames):
-                rgb = np.clip(rng.normal(60 + 70 * c, 20, size=(16, 16, 3)), 0, 255).astype(np.uint8)
-                (root / f"c{c}" / f"{t:05d}_{f:05d}.png").write_bytes(encode_image(rgb, "png"))
-
-
 @pytest.mark.integration
 def test_a_folder_source_s_tracks_ride_to_the_dataset_and_keep_each_track_on_one_side(tmp_path, router_endpoint):
-    noisy_tree(tmp_path / "tree")
-    source = (f"{{kind: folder, root: {tmp_path / 'tree'}, targets: [c2], prevalence: [0.3], split: stream, "
+    gtsrb_like(tmp_path / "tree", [12, 12, 12], frames=10)  # every frame its own colour, so its own bytes
+    source = (f"{{kind: folder, root: {tmp_path / 'tree'}, targets: ['00002'], prevalence: [0.3], split: stream, "
               "fractions: {bootstrap: 0.25, test: 0.25, stream: 0.5}, size: 16}")
     overrides = ["rounds.count=2", "rounds.frames_per_round=100", f"storage.root={tmp_path / 'run'}",
                  f"zenoh.router.listen=[{router_endpoint}]", f"stages.source.params.source={source}",
@@ -107,7 +95,7 @@ def test_a_folder_source_s_tracks_ride_to_the_dataset_and_keep_each_track_on_one
     track_of = {}
     for path in sorted(layout.cache_dir(tmp_path / "run", "local").glob("sampler/round-*.mcap")):
         for it in read_round_cache(path):
-            assert it.track is not None and it.track.startswith(f"c{it.truth}/"), it.track  # the frame's own track
+            assert it.track is not None and it.track.startswith(f"{it.truth:05d}/"), it.track  # the frame's own track
             track_of[content_hash(it.image)] = it.track
     ds = Dataset(layout.dataset_path(tmp_path / "run"))
     split_of = {i: split for split in ("train", "val") for i in ds.arrays(split)[2]
