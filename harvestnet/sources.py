@@ -16,6 +16,7 @@ import json
 import math
 import os
 import re
+import time
 from abc import ABC, abstractmethod
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -567,7 +568,11 @@ VIDEO_TRACK_S = 10
 def _video_track(clip: Path, t_ns: int | None) -> str:
     if t_ns is None:  # a clip with no media time: one track
         return str(clip)
-    return f"{clip}@{t_ns // (VIDEO_TRACK_S * 1_000_000_000) * VIDEO_TRACK_S}s"
+    return f"{clip}@{_stretch_start(t_ns / 1e9)}s"
+
+
+def _stretch_start(seconds: float) -> int:
+    return int(seconds // VIDEO_TRACK_S * VIDEO_TRACK_S)
 
 
 class VideoSource(Source):
@@ -646,9 +651,12 @@ class VideoSource(Source):
 class CameraSource(Source):
     """A live camera (cv2.VideoCapture's device index or name; a video file works too). Rounds are
     consecutive stretches of frames_per_round kept frames and never run out; frames are whatever
-    the camera shows when they are read, so there is no truth and no replay."""
+    the camera shows when they are read, so there is no truth and no replay. A frame's track is the
+    VIDEO_TRACK_S stretch of wall-clock time it was grabbed in, as a video's is of media time:
+    frames seconds apart are near-copies, so the dataset keeps them on one side of its split."""
 
-    def __init__(self, device: int | str, frames_per_round: int, size: Size | None = None, every_n: int = 1):
+    def __init__(self, device: int | str, frames_per_round: int, size: Size | None = None, every_n: int = 1,
+                 clock=time.time):
         if frames_per_round < 1:
             raise ValueError(f"frames_per_round must be >= 1, got {frames_per_round}")
         self.subsampler = FrameSubsampler(every_n)
@@ -656,6 +664,7 @@ class CameraSource(Source):
         self._capture = _open_capture(device, f"camera {device!r}")
         self.fps = self.subsampler.kept_rate(self._capture.get(cv2.CAP_PROP_FPS) or None)
         self._index = 0  # frames read from the device so far, across rounds
+        self._clock = clock  # unix seconds: a restarted robot's stretches line up with its earlier ones
 
     def rounds(self) -> None:
         return None
@@ -666,6 +675,7 @@ class CameraSource(Source):
         while kept < self.frames_per_round:
             if not self._capture.grab():
                 raise SourceError(f"camera {self.device!r} stopped delivering frames after {self._index}")
+            grabbed_at = self._clock()
             index, self._index = self._index, self._index + 1
             if not self.subsampler.keep(index, None):
                 continue
@@ -673,7 +683,8 @@ class CameraSource(Source):
             if not ok:
                 raise SourceError(f"camera {self.device!r}: frame {index} could not be decoded")
             image = resize(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), self.size)
-            yield SourceFrame(image, None, None, f"camera:{self.device}#{index}", None)
+            yield SourceFrame(image, None, None, f"camera:{self.device}#{index}",
+                              f"camera:{self.device}@{_stretch_start(grabbed_at)}s")
             kept += 1
 
     def close(self) -> None:

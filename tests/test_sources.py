@@ -417,6 +417,15 @@ def test_camera_rounds_run_until_the_device_stops(clip):
         CameraSource("/no/such/camera", frames_per_round=10)
 
 
+def test_a_camera_s_track_is_the_wall_clock_stretch_a_frame_was_grabbed_in(clip):
+    grabs = iter(1_000_000.0 + 0.5 * i for i in range(100))  # a frame every half second of wall time
+    with CameraSource(str(clip), frames_per_round=30, clock=lambda: next(grabs)) as camera:
+        tracks = [f.track for f in camera.round_frames(0)]
+    start = sources._stretch_start(1_000_000.0)
+    assert tracks == [f"camera:{clip}@{start + sources.VIDEO_TRACK_S * (i // (2 * sources.VIDEO_TRACK_S))}s"
+                      for i in range(30)]
+
+
 # ---- MCAP -----------------------------------------------------------------------------------------
 
 def cached(i: int, fmt: str, truth: int | None, track: str | None = None) -> tuple[CachedItem, np.ndarray]:
