@@ -56,6 +56,22 @@ class _Stopped(Exception):
     pass
 
 
+def training_seed(params: Params, version: int) -> int:
+    """The seed that trains model `version`: each version its own, and the same on a rerun."""
+    return params.seed + version
+
+
+def fit(model, dataset: Dataset, params: Params, *, epochs: int, fine_tune: perception.FineTune, seed: int,
+        progress=None) -> dict:
+    """Train `model` in place on the dataset's train split, stopping early on its val split."""
+    train, val = dataset.arrays("train"), dataset.arrays("val")
+    return perception.train(
+        model, train[0], train[1], epochs=epochs, lr=params.lr, batch_size=params.batch_size,
+        class_weight=None if params.class_weight == "none" else "balanced",
+        val=(val[0], val[1]) if len(val[1]) else None, patience=params.patience, seed=seed,
+        fine_tune=fine_tune, progress=progress)
+
+
 class Trainer(Stage):
     kind = "trainer"
     Params = Params
@@ -154,9 +170,6 @@ class Trainer(Stage):
 
     def _fit(self, model, epochs: int, fine_tune: perception.FineTune) -> bool:
         """Train in place; False when a stop arrived mid-training (the model is then discarded)."""
-        train = self.dataset.arrays("train")
-        val = self.dataset.arrays("val")
-
         def progress(p: dict) -> None:
             done = round(20 * p["epoch"] / epochs)
             self.state = f"training v{self.version + 1} epoch {p['epoch']}/{epochs}"
@@ -170,11 +183,8 @@ class Trainer(Stage):
 
         started = time.monotonic()
         try:
-            self.fit_report = perception.train(
-                model, train[0], train[1], epochs=epochs, lr=self.params.lr, batch_size=self.params.batch_size,
-                class_weight=None if self.params.class_weight == "none" else "balanced",
-                val=(val[0], val[1]) if len(val[1]) else None, patience=self.params.patience,
-                seed=self.params.seed + self.version + 1, fine_tune=fine_tune, progress=progress)
+            self.fit_report = fit(model, self.dataset, self.params, epochs=epochs, fine_tune=fine_tune,
+                                  seed=training_seed(self.params, self.version + 1), progress=progress)
         except _Stopped:
             return False
         self.fit_report["train_s"] = round(time.monotonic() - started, 3)

@@ -9,7 +9,7 @@ import pytest
 from conftest import ROOT
 from harvestnet import topology
 from harvestnet.images import encode_image
-from harvestnet.tools import bench_report, bench_spec
+from harvestnet.tools import bench_report, bench_retrain, bench_spec
 
 
 def tree(root, classes):
@@ -115,6 +115,24 @@ def test_aggregate_means_sds_ratios_and_costs(tmp_path):
     assert "| 16 (92.0% less) |" in text
 
 
+def test_the_retrained_final_round_is_summed_up_per_arm_only_when_every_run_has_it():
+    spec = bench_spec.BenchSpec(arms=["harvestnet", "random"], seeds=[0, 1], rounds=1, retrain_seeds=2)
+    runs = {s: {"harvestnet": fake_run([0.5, 0.8], [10], [8]), "random": fake_run([0.5, 0.4], [10], [1])} for s in (0, 1)}
+    assert bench_report.aggregate(spec, runs)["retrained"] == {}  # none retrained yet
+    for s, arms in runs.items():
+        arms["harvestnet"]["retrained"] = [{"target_f1": 0.9}, {"target_f1": 0.7 + 0.1 * s}]
+        arms["random"]["retrained"] = [{"target_f1": 0.6}, {"target_f1": 0.5}, {"target_f1": 0.0}]  # a third: unused
+    agg = bench_report.aggregate(spec, runs)
+    hn = agg["retrained"]["harvestnet"]
+    assert np.allclose(hn["per_seed"], [[0.8, 0.9, 0.7], [0.8, 0.9, 0.8]])
+    assert hn["mean"] == pytest.approx(4.9 / 6)
+    assert hn["sd_over_seeds"] == pytest.approx(np.std([0.8, 2.5 / 3]))
+    assert hn["sd_within_seed"] == pytest.approx((np.std([0.8, 0.9, 0.7]) + np.std([0.8, 0.9, 0.8])) / 2)
+    assert agg["retrained"]["random"]["mean"] == pytest.approx(0.5)
+    assert agg["ratios_retrained"] == {"harvestnet": {"random": pytest.approx(4.9 / 6 / 0.5)}}
+    assert f"| harvestnet | 0.800 | {4.9 / 6:.3f} |" in bench_report.tables(spec, agg)
+
+
 def test_a_small_bench_runs_every_arm_through_the_pipeline_and_resumes(tmp_path):
     out = tmp_path / "out"
     args = [sys.executable, "-m", "harvestnet.tools.bench", "docs/examples/bench-builtin.yaml", "--seeds", "0",
@@ -136,6 +154,16 @@ def test_a_small_bench_runs_every_arm_through_the_pipeline_and_resumes(tmp_path)
     again = subprocess.run(args, capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert again.returncode == 0, again.stderr
     assert again.stdout.count("kept from an earlier run") == 2
+    # retrainings only add to the kept runs
+    more = subprocess.run(args + ["--set", "retrain_seeds=1"], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert more.returncode == 0, more.stdout[-3000:] + more.stderr[-3000:]
+    assert more.stdout.count("retraining the final model 1 more time(s)") == 2
+    run = json.loads((out / "results.json").read_text())["runs"]["0"]
+    assert [len(run[arm]["retrained"]) for arm in ("harvestnet", "oracle")] == [1, 1]
+    assert "runs and retrainings" in (out / "report.md").read_text()
+    # with the run's own training seed, the retraining is the run's last training again
+    own = bench_retrain.retrain_final(out / "runs" / "seed-0" / "harvestnet" / "topology.yaml", 1, first=-1)
+    assert {k: own[0][k] for k in ("accuracy", "target_f1")} == {k: hn["metrics"][-1][k] for k in ("accuracy", "target_f1")}
 
 
 def test_runs_are_reused_only_under_the_spec_that_made_them(tmp_path):

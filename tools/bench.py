@@ -33,7 +33,7 @@ from harvestnet.bus.codec import MalformedMessage, decode_all
 from harvestnet.bus.session import open_router, subscribe, zenoh_config
 from harvestnet.storage import layout
 from harvestnet.storage.models import ModelRegistry
-from harvestnet.tools import bench_report, bench_spec
+from harvestnet.tools import bench_report, bench_retrain, bench_spec
 
 BOOTSTRAP_POLL_S = 0.5
 PORT_ATTEMPTS = 3
@@ -84,8 +84,23 @@ class Bench:
                         f"of {self.spec.frames_per_round} frames")
                     runs[seed][arm] = self._run_arm(seed, arm, folder, f0)
                     result.write_text(json.dumps(runs[seed][arm]))
+                if self._retrain(seed, arm, folder, runs[seed][arm]):
+                    result.write_text(json.dumps(runs[seed][arm]))
                 done += 1
         return runs
+
+    def _retrain(self, seed: int, arm: str, folder: Path, result: dict) -> bool:
+        """Add the retrainings of the final model the spec asks for and the run lacks; True if any."""
+        have = result.setdefault("retrained", [])
+        missing = self.spec.retrain_seeds - len(have)
+        if missing <= 0:
+            return False
+        say(f"seed {seed} {arm}: retraining the final model {missing} more time(s)")
+        have += bench_retrain.retrain_final(folder / "topology.yaml", missing, first=len(have),
+                                            storage=folder / "storage")
+        f1 = [m["target_f1"] for m in [result["metrics"][-1], *have]]
+        say(f"seed {seed} {arm}: final target F1 {f1[0]:.3f}; retrained {', '.join(f'{x:.3f}' for x in f1[1:])}")
+        return True
 
     # ---- f^0, once per seed ----
     def _bootstrap(self, seed: int) -> Path:
@@ -280,14 +295,14 @@ def collect(storage: Path, tap: Tap, targets: list[int]) -> dict:
 
 def keep_only_runs_of(out: Path, spec: bench_spec.BenchSpec) -> None:
     """Finished runs are reused only under the spec that made them: any change but the seeds and
-    arms asked for would mix two experiments in one table."""
+    arms asked for (and the retrainings, which only add to a run) would mix two experiments in one table."""
     out.mkdir(parents=True, exist_ok=True)
     saved = out / "spec.json"
     mine = json.loads(spec.model_dump_json())
     if saved.exists():
         theirs = json.loads(saved.read_text())
         changed = sorted(k for k in mine.keys() | theirs.keys()
-                         if k not in ("seeds", "arms") and mine.get(k) != theirs.get(k))
+                         if k not in ("seeds", "arms", "retrain_seeds") and mine.get(k) != theirs.get(k))
         if changed:
             raise ValueError(f"{out} holds runs of another spec (it differs in {', '.join(changed)}); "
                              "give another --out, or delete the folder")

@@ -51,8 +51,26 @@ def aggregate(spec, runs: dict[int, dict[str, dict]]) -> dict:
     ratios = _ratios(final)
     ratios_over_rounds = _ratios(over_rounds)
     everything = _mean_costs([runs[s][spec.arms[0]] for s in seeds], everything=True)
+    retrained = _retrained(spec, runs)
     return {"seeds": seeds, "arms": arms, "final_target_f1": final, "ratios": ratios,
-            "ratios_over_rounds": ratios_over_rounds, "everything": everything}
+            "ratios_over_rounds": ratios_over_rounds, "everything": everything, "retrained": retrained,
+            "ratios_retrained": _ratios({a: r["mean"] for a, r in retrained.items()}) if retrained else {}}
+
+
+def _retrained(spec, runs: dict[int, dict[str, dict]]) -> dict:
+    """Per arm, the final-round target F1 of each seed's run and its retrainings (bench_retrain.py):
+    their mean over everything, the sd of the seeds' means, and the sd within a seed (the
+    retraining noise alone, averaged over seeds). {} unless every run has the spec's retrainings."""
+    k = spec.retrain_seeds
+    if k == 0 or any(len(r.get("retrained", [])) < k for arms in runs.values() for r in arms.values()):
+        return {}
+    out = {}
+    for arm in spec.arms:
+        f1 = np.array([[runs[s][arm]["metrics"][-1]["target_f1"]] + [m["target_f1"] for m in runs[s][arm]["retrained"][:k]]
+                       for s in sorted(runs)])
+        out[arm] = {"mean": float(f1.mean()), "sd_over_seeds": float(f1.mean(1).std()),
+                    "sd_within_seed": float(f1.std(1).mean()), "per_seed": f1.tolist()}
+    return out
 
 
 def _ratios(f1: dict[str, float]) -> dict[str, dict[str, float | None]]:
@@ -107,7 +125,18 @@ def tables(spec, agg: dict) -> str:
     for a in arms:
         f1, mean = agg["arms"][a]["scores"]["target_f1"], agg["arms"][a]["mean_target_f1"]
         out.append(f"| {a} | {_pm(f1['mean'][-1], f1['sd'][-1], n)} | {_pm(mean['mean'], mean['sd'], n)} |")
-    for key, title in (("ratios", "Final round"), ("ratios_over_rounds", "Mean over rounds")):
+    if agg["retrained"]:
+        k = spec.retrain_seeds
+        out += ["", f"## Target F1, final round: each run's model and {k} retraining(s) of it", "",
+                f"The last model trained again {k} time(s) from the same previous model on the same data, other "
+                "training seeds (bench_retrain.py). Within a seed: the retraining noise alone.", "",
+                "| arm | the runs | runs and retrainings | sd over seeds | sd within a seed |", "|---|---|---|---|---|"]
+        for a in arms:
+            r, f1 = agg["retrained"][a], agg["arms"][a]["scores"]["target_f1"]
+            out.append(f"| {a} | {f1['mean'][-1]:.3f} | {r['mean']:.3f} | {r['sd_over_seeds']:.3f} | "
+                       f"{r['sd_within_seed']:.3f} |")
+    for key, title in (("ratios", "Final round"), ("ratios_over_rounds", "Mean over rounds"),
+                       ("ratios_retrained", "Final round with its retrainings")):
         if agg[key]:
             out += ["", f"## {title}: each HarvestNet arm's target F1 over each arm's", "",
                     "| arm | " + " | ".join(f"/ {a}" for a in arms) + " |", "|---" * (len(arms) + 1) + "|"]
