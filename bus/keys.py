@@ -10,6 +10,11 @@ def port_key(pipeline: str, host: str, stage: str, port: str) -> str:
     return f"{ROOT}/{pipeline}/{host}/{stage}/{port}"
 
 
+def robot_key(key: str, robot: str) -> str:
+    """The one robot's share of a per-robot port (Port.per_robot): e.g. its acks."""
+    return f"{key}/{robot}"
+
+
 def alive_key(pipeline: str, host: str, stage: str) -> str:
     return port_key(pipeline, host, stage, ALIVE)
 

@@ -31,6 +31,9 @@ class Port:
     many: bool = False  # an input that may list several sources
     ring: int = 64  # frames: how many the reader keeps before dropping the oldest
     history: int = 1  # state: how many of the latest samples a late joiner (a restarted stage) gets
+    # One key per robot, `<key>/<robot>` (keys.robot_key): an output sends each message to its `robot`
+    # field's; an input hears only its own host's. So N uploaders each get their own acks, not N x theirs.
+    per_robot: bool = False
 
 
 class BusUnreachable(RuntimeError):

@@ -407,6 +407,8 @@ def load(path: str | Path, overrides: tuple[str, ...] | list[str] = (),
             for key in ks:
                 if key in producer:
                     _check_peer_link(model, resolved[name], resolved[producer[key]], error)
+            if cls.INPUTS[port].per_robot:  # it hears its own robot's share only (Port.per_robot)
+                resolved[name].inputs[port] = [keys.robot_key(key, resolved[name].host) for key in ks]
     return Topology(path.resolve(), tuple(overrides), model, resolved,
                     tuple(Path(a).resolve() for a in attach), tuple(attached))
 

@@ -83,7 +83,7 @@ class Annotator(Stage):
     Params = Params
     INPUTS = {"manifests": Port(schemas.MANIFEST, required=True, many=True),  # many: every robot's uploader
               "items": Port(schemas.ITEM, required=True, many=True)}
-    OUTPUTS = {"acks": Port(schemas.ACK), "labelled": labelled_port()}
+    OUTPUTS = {"acks": Port(schemas.ACK, per_robot=True), "labelled": labelled_port()}
     WEB_TICK_S = 0.1  # web mode: how soon a label given on the page is acknowledged on the bus
 
     def setup(self) -> None:

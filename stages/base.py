@@ -154,7 +154,16 @@ class Stage:
                 self._held.append((port, [fields]))
             return
         self._send_held()  # what was held goes first: the order on the bus is the order published
-        self._publishers[port].put(encode(self.OUTPUTS[port].schema, **fields))
+        self._publisher(port, fields).put(encode(self.OUTPUTS[port].schema, **fields))
+
+    def _publisher(self, port: str, message: dict) -> Publisher:
+        spec = self.OUTPUTS[port]
+        if not spec.per_robot:
+            return self._publishers[port]
+        key = keys.robot_key(self.spec.outputs[port], message["robot"])
+        if key not in self._publishers:  # a robot's first message: its key is declared now
+            self._publishers[key] = Publisher(self.session, key, spec.qos, history=spec.history)
+        return self._publishers[key]
 
     @contextmanager
     def batched(self) -> Iterator[None]:
@@ -179,6 +188,10 @@ class Stage:
             self._put_many(port, messages)
 
     def _put_many(self, port: str, messages: list[dict]) -> None:
+        if self.OUTPUTS[port].per_robot and len({m["robot"] for m in messages}) > 1:
+            for robot in dict.fromkeys(m["robot"] for m in messages):  # each robot's in their order
+                self._put_many(port, [m for m in messages if m["robot"] == robot])
+            return
         schema = self.OUTPUTS[port].schema
         payload = encode(schema, **messages[0]) if len(messages) == 1 else encode_batch(schema, messages)
         if len(payload) > schema.max_bytes and len(messages) > 1:  # too big for the receivers to read: halve it
@@ -186,7 +199,7 @@ class Stage:
             self._put_many(port, messages[:half])
             self._put_many(port, messages[half:])
             return
-        self._publishers[port].put(payload)
+        self._publisher(port, messages[0]).put(payload)
 
     def stop(self, reason: str, exit_code: int = 0) -> None:
         """Ask the loop to finish; safe from any thread and from a signal handler."""

@@ -50,7 +50,7 @@ class Uploader(Stage):
     Params = Params
     # caches: any cache writers' announcements make it look at once; it also rescans the folder every
     # SCAN_S, so caches of writers it is not wired to (an attached sampler's) go up as well.
-    INPUTS = {"caches": Port(schemas.CACHE_CLOSED, many=True), "acks": Port(schemas.ACK, required=True)}
+    INPUTS = {"caches": Port(schemas.CACHE_CLOSED, many=True), "acks": Port(schemas.ACK, required=True, per_robot=True)}
     OUTPUTS = {"manifests": Port(schemas.MANIFEST), "items": Port(schemas.ITEM)}
     TICK_S = 0.25
     SCAN_S = 1.0

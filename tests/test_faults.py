@@ -122,7 +122,7 @@ class Tap:
         st = topo.stages
         self.subs = [
             self.session.declare_subscriber(st["inference"].outputs["predictions"], self._on_prediction),
-            self.session.declare_subscriber(st["annotator"].outputs["acks"], self._on_ack),
+            self.session.declare_subscriber(keys.robot_key(st["annotator"].outputs["acks"], "*"), self._on_ack),
             self.session.declare_subscriber(st["sampler"].outputs["decisions"],
                                             lambda s: self.decisions.extend(decode_all(s.payload.to_bytes(),
                                                                                        schemas.DECISION)[0])),

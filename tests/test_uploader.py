@@ -7,7 +7,9 @@ import numpy as np
 
 from conftest import wait_for
 from harvestnet import topology
-from harvestnet.bus.session import open_router
+from harvestnet.bus import keys, schemas
+from harvestnet.bus.codec import decode, decode_all, encode
+from harvestnet.bus.session import open_router, open_session, subscribe
 from harvestnet.images import encode_image
 from harvestnet.storage import layout
 from harvestnet.storage.dataset import content_hash
@@ -92,3 +94,48 @@ def test_uploads_survive_a_cloud_outage_and_kill_9_of_both_ends_and_store_each_i
     assert sorted(i for i, _ in rows) == sorted(item_ids)  # every item, each once
     assert {r for _, r in rows} == {0, 1}
     assert all(acked(c) == {"", *(content_hash(it.image) for it in read_round_cache(c))} for c in caches)
+
+
+def test_each_uploader_hears_only_its_own_robot_s_acks(tmp_path, router_endpoint):
+    """A second robot's items reach the same annotator: their acks go to that robot's key, and the
+    real uploader of robot `local` receives its own acks and none of the other's."""
+    cache, _ = write_cache(tmp_path, 10)
+    overrides = [f"storage.root={tmp_path}", f"zenoh.router.listen=[{router_endpoint}]"]
+    topo = topology.load(ROOT / "topology.yaml", overrides)
+    uploader = topo.stages["uploader"]
+    acks_key = topo.stages["annotator"].outputs["acks"]
+    assert uploader.inputs["acks"] == [keys.robot_key(acks_key, "local")]
+    router = open_router(topo)
+    session = open_session(topo, "local")
+    heard: dict[str, int] = {"local": 0, "robot-2": 0}
+    beats = []
+    subs = [subscribe(session, keys.robot_key(acks_key, robot), "stream",
+                      lambda _k, p, robot=robot: heard.__setitem__(robot, heard[robot] + len(decode_all(p, schemas.ACK)[0])))
+            for robot in heard]
+    subs.append(subscribe(session, keys.heartbeat_key(topo.pipeline, "local", "uploader"), "state",
+                          lambda _k, p: beats.append(decode(p, schemas.HEARTBEAT))))
+    procs = [start_stage(overrides, "annotator"), start_stage(overrides, "uploader")]
+    try:
+        assert wait_for(lambda: cache.with_name(cache.name + ".uploaded").exists(), timeout=60)
+        # robot-2's uploader, played by the test on the same keys: a manifest and 5 items
+        images = [encode_image(np.full((32, 32, 3), i, np.uint8), "png") for i in range(5)]
+        ids = [content_hash(png) for png in images]
+        manifests = session.declare_publisher(uploader.outputs["manifests"])
+        items = session.declare_publisher(uploader.outputs["items"])
+        manifests.put(encode(schemas.MANIFEST, robot="robot-2", sampler="sampler", round=0, item_ids=ids))
+        for item_id, png in zip(ids, images):
+            items.put(encode(schemas.ITEM, robot="robot-2", sampler="sampler", round=0, item_id=item_id, image=png,
+                             format="png", shape=[32, 32, 3], truth=1, prediction={}))
+        assert wait_for(lambda: heard["robot-2"] == 6, timeout=30), heard  # 5 items and the manifest
+        time.sleep(2)  # a heartbeat after the last ack
+        assert wait_for(lambda: bool(beats), timeout=10)
+        # the uploader's own 10 items and manifest, at least once each, and never robot-2's
+        assert 11 <= beats[-1]["counters"]["in.acks"] == heard["local"], (beats[-1]["counters"], heard)
+    finally:
+        for p in procs:
+            p.terminate()
+            p.wait(timeout=30)
+        for sub in subs:
+            sub.undeclare()
+        session.close()
+        router.close()

@@ -28,6 +28,7 @@ from harvestnet.bus import keys
 from harvestnet.bus.codec import MalformedMessage, decode, decode_all, schema_of
 from harvestnet.bus.schemas import ALL, FRAME, HEARTBEAT, Schema
 from harvestnet.bus.session import raw_keys
+from harvestnet.stages import registry
 from harvestnet.stages.base import HEARTBEAT_S
 
 STALE_S = 3 * HEARTBEAT_S  # three missed beats
@@ -125,7 +126,9 @@ def _shorthand(stage: str, port: str, bus: Bus) -> str:
     ports = [*st.outputs, keys.HEARTBEAT]  # its liveliness token is no publication: see `list`
     if port not in ports:
         raise ToolError(f"stage {stage!r} ({st.kind}) publishes no {port!r}; it publishes: {', '.join(ports)}")
-    return keys.port_key(bus.pipeline, st.host, stage, port)
+    key = keys.port_key(bus.pipeline, st.host, stage, port)
+    per_robot = port in st.outputs and registry.kind(st.kind).OUTPUTS[port].per_robot
+    return keys.robot_key(key, "*") if per_robot else key  # every robot's share
 
 
 # ---- receiving ------------------------------------------------------------------------------------
