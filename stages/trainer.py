@@ -43,6 +43,9 @@ class Params(NoParams):
     epochs_bootstrap: int = Field(40, ge=1)
     epochs: int = Field(15, ge=1)
     lr: float = Field(1e-3, gt=0)
+    # each round's fine-tune from f^i; None: lr. A gentler step than f^0's: offline on GTSRB, 1e-4 mostly
+    # narrowed a round's spread of target F1 over training seeds (README, "What limits them")
+    round_lr: float | None = Field(None, gt=0)
     batch_size: int = Field(64, ge=1)
     patience: int = Field(5, ge=1)
     # "head": frozen backbone, only the classifier learns; k: the last k backbone blocks and the head
@@ -61,12 +64,16 @@ def training_seed(params: Params, version: int) -> int:
     return params.seed + version
 
 
-def fit(model, dataset: Dataset, params: Params, *, epochs: int, fine_tune: perception.FineTune, seed: int,
-        progress=None) -> dict:
+def round_lr(params: Params) -> float:
+    return params.lr if params.round_lr is None else params.round_lr
+
+
+def fit(model, dataset: Dataset, params: Params, *, epochs: int, lr: float, fine_tune: perception.FineTune,
+        seed: int, progress=None) -> dict:
     """Train `model` in place on the dataset's train split, stopping early on its val split."""
     train, val = dataset.arrays("train"), dataset.arrays("val")
     return perception.train(
-        model, train[0], train[1], epochs=epochs, lr=params.lr, batch_size=params.batch_size,
+        model, train[0], train[1], epochs=epochs, lr=lr, batch_size=params.batch_size,
         class_weight=None if params.class_weight == "none" else "balanced",
         val=(val[0], val[1]) if len(val[1]) else None, patience=params.patience, seed=seed,
         fine_tune=fine_tune, progress=progress)
@@ -144,7 +151,7 @@ class Trainer(Stage):
         model = perception.load_model(self.params.arch, len(self.classes), weights)
         if weights is not None:
             self.log.info("%s: backbone from %s", self.params.arch, weights.name)
-        if self._fit(model, self.params.epochs_bootstrap, fine_tune="all"):
+        if self._fit(model, self.params.epochs_bootstrap, self.params.lr, fine_tune="all"):
             self._release(model, through_round=-1)
 
     def on_labelled(self, msg: dict) -> None:
@@ -162,13 +169,13 @@ class Trainer(Stage):
 
     def _train_round(self, r: int) -> None:
         model = copy.deepcopy(self.model)
-        if not self._fit(model, self.params.epochs, fine_tune=self.params.fine_tune):
+        if not self._fit(model, self.params.epochs, round_lr(self.params), fine_tune=self.params.fine_tune):
             return
         self._release(model, through_round=r)
         if self.labelled.get(r + 1, set()) >= self.expected:
             self._train_round(r + 1)
 
-    def _fit(self, model, epochs: int, fine_tune: perception.FineTune) -> bool:
+    def _fit(self, model, epochs: int, lr: float, fine_tune: perception.FineTune) -> bool:
         """Train in place; False when a stop arrived mid-training (the model is then discarded)."""
         def progress(p: dict) -> None:
             done = round(20 * p["epoch"] / epochs)
@@ -183,11 +190,12 @@ class Trainer(Stage):
 
         started = time.monotonic()
         try:
-            self.fit_report = fit(model, self.dataset, self.params, epochs=epochs, fine_tune=fine_tune,
+            self.fit_report = fit(model, self.dataset, self.params, epochs=epochs, lr=lr, fine_tune=fine_tune,
                                   seed=training_seed(self.params, self.version + 1), progress=progress)
         except _Stopped:
             return False
         self.fit_report["train_s"] = round(time.monotonic() - started, 3)
+        self.fit_report["lr"] = lr
         return True
 
     def _release(self, model, through_round: int) -> None:
@@ -205,9 +213,9 @@ class Trainer(Stage):
                 "classes": list(self.classes), "metrics": metrics}
         payload = perception.model_to_bytes(model, self.params.arch, {"num_classes": len(self.classes)}, meta)
         self.registry.save(self.version, payload, meta)
-        self.log.info("model v%d (through round %d): %d epochs (best %d) on %d items in %.1f s; test accuracy %.3f, "
-                      "target F1 %.3f", self.version, through_round, self.fit_report["epochs_run"],
-                      self.fit_report["best_epoch"], metrics["n_train"], self.fit_report["train_s"],
+        self.log.info("model v%d (through round %d): %d epochs (best %d) at lr %g on %d items in %.1f s; test "
+                      "accuracy %.3f, target F1 %.3f", self.version, through_round, self.fit_report["epochs_run"],
+                      self.fit_report["best_epoch"], self.fit_report["lr"], metrics["n_train"], self.fit_report["train_s"],
                       metrics["accuracy"], metrics["target_f1"])
         self._publish(payload, data_version, metrics)
 

@@ -1,5 +1,6 @@
 """harvestnet-bench: its spec, the topologies it runs, its aggregation, and one small real run."""
 import json
+import re
 import subprocess
 import sys
 
@@ -137,7 +138,8 @@ def test_a_small_bench_runs_every_arm_through_the_pipeline_and_resumes(tmp_path)
     out = tmp_path / "out"
     args = [sys.executable, "-m", "harvestnet.tools.bench", "docs/examples/bench-builtin.yaml", "--seeds", "0",
             "--arms", "harvestnet", "oracle", "--rounds", "2", "--frames-per-round", "300",
-            "--set", "trainer.epochs_bootstrap=4", "--set", "trainer.epochs=2", "--set", "d0.per_class=60",
+            "--set", "trainer.epochs_bootstrap=4", "--set", "trainer.epochs=2", "--set", "trainer.round_lr=0.0005",
+            "--set", "d0.per_class=60",
             "--set", "test_per_class=40", "--out", str(out)]
     done = subprocess.run(args, capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
@@ -151,6 +153,12 @@ def test_a_small_bench_runs_every_arm_through_the_pipeline_and_resumes(tmp_path)
     for name in ("report.md", "target_f1.png", "accuracy.png", "score_distributions.png"):
         assert (out / name).stat().st_size > 0
     assert "## Cost (the paper's Table I)" in (out / "report.md").read_text()
+    # f^0 at lr, every round at round_lr
+    assert re.search(r"model v0 \(through round -1\): \d+ epochs \(best \d+\) at lr 0.001 ",
+                     (out / "runs" / "seed-0" / "f0" / "trainer.log").read_text())
+    rounds = re.findall(r"model v(\d) \(through round \d\): \d+ epochs \(best \d+\) at lr ([0-9.e-]+) ",
+                        (out / "runs" / "seed-0" / "harvestnet" / "storage" / "logs" / "trainer.log").read_text())
+    assert rounds == [("1", "0.0005"), ("2", "0.0005")], rounds
     again = subprocess.run(args, capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert again.returncode == 0, again.stderr
     assert again.stdout.count("kept from an earlier run") == 2

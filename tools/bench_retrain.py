@@ -10,7 +10,7 @@ from pathlib import Path
 import torch
 
 from harvestnet import perception, topology
-from harvestnet.stages.trainer import fit, training_seed
+from harvestnet.stages.trainer import fit, round_lr, training_seed
 from harvestnet.storage.dataset import Dataset
 from harvestnet.storage.layout import dataset_path, models_dir
 from harvestnet.storage.models import ModelRegistry
@@ -36,7 +36,7 @@ def retrain_final(topology_path: Path, times: int, *, first: int = 0, storage: P
         scores = []
         for i in range(times):
             model, _ = perception.model_from_bytes(previous)
-            fit(model, dataset, params, epochs=params.epochs, fine_tune=params.fine_tune,
+            fit(model, dataset, params, epochs=params.epochs, lr=round_lr(params), fine_tune=params.fine_tune,
                 seed=training_seed(params, last + 1 + first + i))
             scores.append(perception.evaluate(model, *test, target=params.targets))
         return scores
