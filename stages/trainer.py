@@ -215,7 +215,8 @@ class Trainer(Stage):
         self.registry.save(self.version, payload, meta)
         self.log.info("model v%d (through round %d): %d epochs (best %d) at lr %g on %d items in %.1f s; test "
                       "accuracy %.3f, target F1 %.3f", self.version, through_round, self.fit_report["epochs_run"],
-                      self.fit_report["best_epoch"], self.fit_report["lr"], metrics["n_train"], self.fit_report["train_s"],
+                      self.fit_report["best_epoch"], self.fit_report["lr"], metrics["n_train"],
+                      self.fit_report["train_s"],
                       metrics["accuracy"], metrics["target_f1"])
         self._publish(payload, data_version, metrics)
 

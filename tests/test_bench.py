@@ -118,7 +118,8 @@ def test_aggregate_means_sds_ratios_and_costs(tmp_path):
 
 def test_the_retrained_final_round_is_summed_up_per_arm_only_when_every_run_has_it():
     spec = bench_spec.BenchSpec(arms=["harvestnet", "random"], seeds=[0, 1], rounds=1, retrain_seeds=2)
-    runs = {s: {"harvestnet": fake_run([0.5, 0.8], [10], [8]), "random": fake_run([0.5, 0.4], [10], [1])} for s in (0, 1)}
+    runs = {s: {"harvestnet": fake_run([0.5, 0.8], [10], [8]), "random": fake_run([0.5, 0.4], [10], [1])}
+            for s in (0, 1)}
     assert bench_report.aggregate(spec, runs)["retrained"] == {}  # none retrained yet
     for s, arms in runs.items():
         arms["harvestnet"]["retrained"] = [{"target_f1": 0.9}, {"target_f1": 0.7 + 0.1 * s}]
@@ -171,7 +172,8 @@ def test_a_small_bench_runs_every_arm_through_the_pipeline_and_resumes(tmp_path)
     assert "runs and retrainings" in (out / "report.md").read_text()
     # with the run's own training seed, the retraining is the run's last training again
     own = bench_retrain.retrain_final(out / "runs" / "seed-0" / "harvestnet" / "topology.yaml", 1, first=-1)
-    assert {k: own[0][k] for k in ("accuracy", "target_f1")} == {k: hn["metrics"][-1][k] for k in ("accuracy", "target_f1")}
+    scores = ("accuracy", "target_f1")
+    assert {k: own[0][k] for k in scores} == {k: hn["metrics"][-1][k] for k in scores}
 
 
 def test_runs_are_reused_only_under_the_spec_that_made_them(tmp_path):

@@ -109,9 +109,13 @@ def test_each_uploader_hears_only_its_own_robot_s_acks(tmp_path, router_endpoint
     session = open_session(topo, "local")
     heard: dict[str, int] = {"local": 0, "robot-2": 0}
     beats = []
-    subs = [subscribe(session, keys.robot_key(acks_key, robot), "stream",
-                      lambda _k, p, robot=robot: heard.__setitem__(robot, heard[robot] + len(decode_all(p, schemas.ACK)[0])))
-            for robot in heard]
+
+    def count(robot):
+        def on_payload(_key, payload):
+            heard[robot] += len(decode_all(payload, schemas.ACK)[0])
+        return on_payload
+
+    subs = [subscribe(session, keys.robot_key(acks_key, robot), "stream", count(robot)) for robot in heard]
     subs.append(subscribe(session, keys.heartbeat_key(topo.pipeline, "local", "uploader"), "state",
                           lambda _k, p: beats.append(decode(p, schemas.HEARTBEAT))))
     procs = [start_stage(overrides, "annotator"), start_stage(overrides, "uploader")]

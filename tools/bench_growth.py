@@ -18,8 +18,8 @@
     construct in the topology yet (issue 9): the script writes each robot's stages out, and the
     annotator's two inputs are raw key expressions with wildcards
     (harvestnet/<pipeline>/*/*/manifests, .../items), which the topology accepts; every uploader
-    hears only its own robot's acks (the annotator sends them on a key per robot); the trainer waits for every cache
-    writer's cache of a round. Robots never wait for the cloud (rounds.mode lockstep, but no source
+    hears only its own robot's acks (the annotator sends each on its robot's key); the trainer
+    waits for every cache writer's cache of a round. Robots never wait for the cloud (rounds.mode lockstep, but no source
     has a `ready` input: the sources only wait for every stage to be up before round 0, so all
     robots start together; otherwise as live mode). The cloud bootstraps first (a short bootstrap:
     `--bootstrap-epochs`, not measured), the robots start once model v0 and θ v1 are out. Per

@@ -66,8 +66,8 @@ def _retrained(spec, runs: dict[int, dict[str, dict]]) -> dict:
         return {}
     out = {}
     for arm in spec.arms:
-        f1 = np.array([[runs[s][arm]["metrics"][-1]["target_f1"]] + [m["target_f1"] for m in runs[s][arm]["retrained"][:k]]
-                       for s in sorted(runs)])
+        f1 = np.array([[runs[s][arm]["metrics"][-1]["target_f1"]]
+                       + [m["target_f1"] for m in runs[s][arm]["retrained"][:k]] for s in sorted(runs)])
         out[arm] = {"mean": float(f1.mean()), "sd_over_seeds": float(f1.mean(1).std()),
                     "sd_within_seed": float(f1.std(1).mean()), "per_seed": f1.tolist()}
     return out
