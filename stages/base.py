@@ -120,7 +120,8 @@ class Stage:
         self.state = "starting"
         self._stop_reason: str | None = None
         self._exit_code = 0
-        self._publishers: dict[str, Publisher] = {}
+        self._publishers: dict[str, Publisher] = {}  # by port
+        self._robot_publishers: dict[str, Publisher] = {}  # a per-robot port's, by key
         self._held: list[tuple[str, list[dict]]] | None = None  # inside batched(): (port, messages) in order
         self.inbox = Inbox()
         self.session = None
@@ -161,9 +162,9 @@ class Stage:
         if not spec.per_robot:
             return self._publishers[port]
         key = keys.robot_key(self.spec.outputs[port], message["robot"])
-        if key not in self._publishers:  # a robot's first message: its key is declared now
-            self._publishers[key] = Publisher(self.session, key, spec.qos, history=spec.history)
-        return self._publishers[key]
+        if key not in self._robot_publishers:  # a robot's first message: its key is declared now
+            self._robot_publishers[key] = Publisher(self.session, key, spec.qos, history=spec.history)
+        return self._robot_publishers[key]
 
     @contextmanager
     def batched(self) -> Iterator[None]:

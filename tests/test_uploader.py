@@ -131,10 +131,10 @@ def test_each_uploader_hears_only_its_own_robot_s_acks(tmp_path, router_endpoint
             items.put(encode(schemas.ITEM, robot="robot-2", sampler="sampler", round=0, item_id=item_id, image=png,
                              format="png", shape=[32, 32, 3], truth=1, prediction={}))
         assert wait_for(lambda: heard["robot-2"] == 6, timeout=30), heard  # 5 items and the manifest
-        time.sleep(2)  # a heartbeat after the last ack
-        assert wait_for(lambda: bool(beats), timeout=10)
-        # the uploader's own 10 items and manifest, at least once each, and never robot-2's
-        assert 11 <= beats[-1]["counters"]["in.acks"] == heard["local"], (beats[-1]["counters"], heard)
+        # a heartbeat after the last ack: the uploader took its own acks and never robot-2's
+        assert wait_for(lambda: beats and beats[-1]["counters"].get("in.acks") == heard["local"], timeout=10), \
+            (beats[-1]["counters"] if beats else None, heard)
+        assert heard["local"] >= 11  # its 10 items and the manifest, at least once each
     finally:
         for p in procs:
             p.terminate()

@@ -91,13 +91,13 @@ class Bench:
 
     def _retrain(self, seed: int, arm: str, folder: Path, result: dict) -> bool:
         """Add the retrainings of the final model the spec asks for and the run lacks; True if any."""
-        have = result.setdefault("retrained", [])
+        have = result.get("retrained", [])
         missing = self.spec.retrain_seeds - len(have)
         if missing <= 0:
             return False
         say(f"seed {seed} {arm}: retraining the final model {missing} more time(s)")
-        have += bench_retrain.retrain_final(folder / "topology.yaml", missing, first=len(have),
-                                            storage=folder / "storage")
+        have = result["retrained"] = have + bench_retrain.retrain_final(
+            folder / "topology.yaml", missing, first=len(have), storage=folder / "storage")
         f1 = [m["target_f1"] for m in [result["metrics"][-1], *have]]
         say(f"seed {seed} {arm}: final target F1 {f1[0]:.3f}; retrained {', '.join(f'{x:.3f}' for x in f1[1:])}")
         return True

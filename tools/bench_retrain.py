@@ -16,14 +16,13 @@ from harvestnet.storage.layout import dataset_path, models_dir
 from harvestnet.storage.models import ModelRegistry
 
 
-def retrain_final(topology_path: Path, times: int, *, first: int = 0, storage: Path | None = None,
-                  trainer: str = "trainer") -> list[dict]:
+def retrain_final(topology_path: Path, times: int, *, first: int = 0, storage: Path | None = None) -> list[dict]:
     """The test scores of `times` retrainings of the run's last model, the i-th with the seed of the
     (first + i + 1)-th version after it: never one the run trained with, the same on every call.
     storage: the run's, where it is no longer where its topology says (a bench folder moved)."""
     topo = topology.load(topology_path)
     storage = storage or topo.storage_root
-    params = topo.stages[trainer].params
+    params = topo.stages["trainer"].params  # a bench topology's
     torch.set_num_threads(params.threads)
     registry = ModelRegistry(models_dir(storage))
     last = registry.versions()[-1]
