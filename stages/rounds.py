@@ -5,7 +5,9 @@ latest-wins link — when the marker is in and nothing of r has arrived for `gra
 Markers travel as state that keeps the last MARKER_HISTORY of them: a stage restarted mid-round (or
 cut off by a router outage) is handed the end marker it missed when it subscribes again. A marker
 of a round already closed (such a replay) is ignored and counted as `repeated_markers`; at a first
-start, so is one of a round before the first one the stage got items of (`markers_from_before_start`)."""
+start, so is one of a round before the first one the stage got items of (`markers_from_before_start`).
+Markers and items travel on different keys, so a live marker may also come before its round's first
+item: one that comes before any item is held until the first item says which it is."""
 from __future__ import annotations
 
 import time
@@ -115,6 +117,7 @@ class RoundFollower(Stage):
         self.closer = RoundCloser()
         self._robots: dict[int, str] = {}
         self.first_round: int | None = None  # of the first item this start got (see saw())
+        self._held_markers: list[dict] = []  # end markers that came before any item (see from_before())
 
     def expected(self, marker: dict) -> int:
         """How many items of the round the upstream marker promises."""
@@ -136,9 +139,15 @@ class RoundFollower(Stage):
         """A replayed marker of a round that ended before this stage first started (an attached
         stage is handed the last two): it promises items, and comes before the first round this
         start got items of. A restarted stage takes every marker: its round may have ended while
-        it was down."""
+        it was down. One that comes before any item is held (True) and handled again at the
+        first tick after an item came."""
         r = marker["round"]
-        if self.restarts or not self.expected(marker) or (self.first_round is not None and r >= self.first_round):
+        if self.restarts or not self.expected(marker):
+            return False
+        if self.first_round is None:
+            self._held_markers.append(marker)
+            return True
+        if r >= self.first_round:
             return False
         self.counters["markers_from_before_start"] += 1
         return True
@@ -153,6 +162,10 @@ class RoundFollower(Stage):
         self.close_due()
 
     def tick(self) -> None:
+        if self._held_markers and self.first_round is not None:
+            held, self._held_markers = self._held_markers, []
+            for marker in held:
+                self.on_rounds(marker)
         self.close_due()
 
     def close_due(self) -> None:

@@ -139,7 +139,8 @@ class Bench:
                                 info={"cached": cached, "decided": decided, "lost": 0}))
 
     def closed_round(self, r: int, timeout: float = 15.0) -> dict:
-        assert wait_for(lambda: any(c["round"] == r for c in self.closed), timeout), (self.closed, self.out)
+        assert wait_for(lambda: any(c["round"] == r for c in self.closed), timeout), \
+            (self.closed, self.counters(), self.out)
         return next(c for c in self.closed if c["round"] == r)
 
     def journal(self, r: int) -> tuple[list[str], set[str]]:
@@ -251,6 +252,20 @@ def test_a_round_whose_end_marker_was_lost_closes_when_the_next_round_or_done_co
     assert bench.cached_ids(1) == [frame_id(1, 0)]
     bench.wait_counter("rounds_ended_without_marker", 1)  # this run's count: round 1
     assert "frames_missing" not in bench.counters()
+    bench.stop()
+
+
+def test_an_end_marker_that_overtakes_its_rounds_first_item_still_closes_the_round(bench):
+    # Markers and items travel on different keys (and, while a peer link comes up, on different
+    # routes): a fresh writer's first message may be the marker of the round it is about to get.
+    bench.start()
+    bench.end(0, frames=3, cached=3, decided=3)
+    bench.wait_counter("in.rounds", 1)
+    for seq in range(3):
+        bench.item(0, seq)
+
+    assert bench.closed_round(0, timeout=5)["items"] == 3
+    assert "markers_from_before_start" not in bench.counters()
     bench.stop()
 
 
