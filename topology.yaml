@@ -27,7 +27,7 @@ stages:
     params: {source: {kind: builtin}, seed: 0, encoding: png}
     inputs:
       ready: [inference.ready, sampler.ready]   # lockstep: who must hold the new feedback
-      progress: inference.predictions           # pace: at most `window` frames in flight
+      progress: sampler.decisions               # pace: at most `window` frames in flight to the sampler
   inference:
     kind: inference
     inputs: {frames: source.frames, rounds: source.rounds, model: trainer.model}

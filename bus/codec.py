@@ -81,10 +81,11 @@ def _envelope(payload: bytes, expected: Schema) -> dict[str, Any]:
     if not isinstance(msg, dict):
         raise MalformedMessage("not-a-map", type(msg).__name__)
     name = msg.get("schema")
-    if name != expected.name:
-        raise MalformedMessage("wrong-schema", f"got {name!r}, expected {expected.name}")
-    if msg.get("v") != expected.version:
-        raise MalformedMessage("wrong-version", f"{name} v{msg.get('v')!r}, this build reads v{expected.version}")
+    if name not in expected.accepted:
+        raise MalformedMessage("wrong-schema", f"got {name!r}, expected {' or '.join(expected.accepted)}")
+    version = expected.version if name == expected.name else ALL[name].version  # a view reads each at its own
+    if msg.get("v") != version:
+        raise MalformedMessage("wrong-version", f"{name} v{msg.get('v')!r}, this build reads v{version}")
     return msg
 
 

@@ -19,6 +19,13 @@ class Schema:
     fields: dict[str, type | tuple[type, ...]]
     max_bytes: int = 1 << 20  # larger payloads are refused before they are parsed
     optional: dict[str, type | tuple[type, ...]] = field(default_factory=dict)
+    # A reader's view (never published): the messages of these schemas, read by the fields above.
+    reads: tuple[str, ...] = ()
+
+    @property
+    def accepted(self) -> tuple[str, ...]:
+        """The schema names a port of this schema takes."""
+        return self.reads or (self.name,)
 
 
 def _s(name: str, max_bytes: int = 1 << 20, optional: dict | None = None, **fields) -> Schema:
@@ -64,6 +71,9 @@ PARAMS = _s("Params", LIST_MAX, version=int, through_round=int, model_version=in
 READY = _s("Ready", stage=str, through_round=int, version=int)  # a robot stage holds feedback for this round
 HEARTBEAT = _s("Heartbeat", stage=str, kind=str, host=str, pid=int, seq=int, uptime_s=NUM, state=str,
                counters=dict)
+# What a paced source counts: a frame its consumer has taken (its prediction or its decision).
+PROGRESS = Schema("harvestnet.Progress", 1, dict(robot=str, round=int, seq=int, frame_id=str),
+                  reads=(PREDICTION.name, DECISION.name))
 
 ALL = {s.name: s for s in (FRAME, ROUND, PREDICTION, DECISION, CACHE_CLOSED, MANIFEST, ITEM, ACK, LABELLED,
                            MODEL, METRICS, PARAMS, READY, HEARTBEAT)}

@@ -8,7 +8,7 @@
       source-{robot}:                                      # source-robot-1, source-robot-2
         host: "{robot}"
         params: {seed: "{robot_index}"}                    # 0, 1: each robot its own stream
-        inputs: {progress: inference-{robot}.predictions}  # the same robot's inference
+        inputs: {progress: sampler-{robot}.decisions}      # the same robot's sampler
       annotator:
         host: cloud
         inputs: {items: uploader-{robot}.items}            # every robot's uploader: a list

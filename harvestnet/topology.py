@@ -402,7 +402,7 @@ def load(path: str | Path, overrides: tuple[str, ...] | list[str] = (),
             ]
         for port, spec in cls.INPUTS.items():
             if spec.required and port not in st.inputs:
-                raise error(("stages", name, "inputs"), f"{st.kind} needs input {port!r} ({spec.schema.name})")
+                raise error(("stages", name, "inputs"), f"{st.kind} needs input {port!r} ({' or '.join(spec.schema.accepted)})")
         for port, ks in resolved[name].inputs.items():
             for key in ks:
                 if key in producer:
@@ -426,8 +426,8 @@ def _resolve_ref(ref, spec, model, kinds, outputs_by_stage, fail) -> str:
     if out is None:
         raise fail(f"stage {stage!r} ({model.stages[stage].kind}) publishes no {port!r}; it publishes: "
                    f"{', '.join(kinds[stage].OUTPUTS)}")
-    if out.schema != spec.schema:
-        raise fail(f"{ref} carries {out.schema.name}, this input expects {spec.schema.name}")
+    if out.schema.name not in spec.schema.accepted:
+        raise fail(f"{ref} carries {out.schema.name}, this input expects {' or '.join(spec.schema.accepted)}")
     return outputs_by_stage[stage][port]
 
 

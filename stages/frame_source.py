@@ -42,7 +42,9 @@ class Params(NoParams):
     # 0: as fast as the pipeline takes (paced by `progress`); "native": the source's own rate
     # (a video's fps); a number: that many frames per second.
     fps: float | Literal["native"] = 0.0
-    window: int = Field(32, ge=1)  # frames in flight when paced by `progress`
+    # Frames in flight when paced by `progress`: what a killed stage may lose. Measured on the
+    # default topology (docs/benchmarks.md): 64 runs a round in 0.67 s, 32 in 1.05 s, 128 no faster.
+    window: int = Field(64, ge=1)
 
     @field_validator("fps")
     @classmethod
@@ -85,7 +87,7 @@ class FrameSource(Stage):
     Params = Params
     INPUTS = {
         "ready": Port(schemas.READY, qos="state", many=True),
-        "progress": Port(schemas.PREDICTION),  # the consumer's output: frames it has taken
+        "progress": Port(schemas.PROGRESS),  # the last consumer's predictions or decisions: frames it has taken
     }
     OUTPUTS = {"frames": Port(schemas.FRAME, qos="frames"), "rounds": marker_port()}
     TICK_S = 0.01
@@ -115,8 +117,12 @@ class FrameSource(Stage):
         self.round = 0
         self.frames = None  # iterator over the current round's frames
         self.seq = 0
+        # Frames go out in order and each consumer keeps it, so what is in flight is what was sent
+        # after the last frame the consumer took: `taken` is that frame's index + 1 (robust to lost
+        # and repeated progress, unlike a count).
         self.sent = self.taken = 0
-        self.last_taken_at = time.monotonic()
+        self.round_base: dict[int, int] = {}  # round -> the index its seq 0 has (or would have had)
+        self.full_since: float | None = None  # when the window last filled up
         self.waiting_since = time.monotonic()
         self.paced = "progress" in self.spec.inputs
         self.next_frame_at = 0.0
@@ -134,7 +140,6 @@ class FrameSource(Stage):
         self.held_since: float | None = None
         self.held_for: list[str] = []  # the stages it waits for
         self.gave_up = False  # ... past the deadline
-        self.resumed_at = (-1, -1)  # (round, seq): progress for frames before it is a previous start's
         self.progress = None
         if self.run_id is not None:
             self.progress = Progress(progress_path(self.storage, self.host, self.name), self.run_id)
@@ -151,7 +156,7 @@ class FrameSource(Stage):
                 frames = islice(frames, max(0, self.rounds.frames_per_round - next_seq))
             else:  # replayed: the same frames again, so skip the ones already sent
                 frames = islice(frames, next_seq, None)
-            self.frames, self.seq, self.resumed_at = frames, next_seq, (r, next_seq)
+            self.frames, self.seq = frames, next_seq
             self.state = f"round {r}"
             self.log.warning("restarted: resuming round %d at frame %d", r, next_seq)
         elif r < self.n_rounds:
@@ -183,7 +188,7 @@ class FrameSource(Stage):
                               ", ".join(self.held_for), now - self.held_since, self.seq)
                 self.held_since = None
                 self.taken = self.sent  # frames in flight reached their stage or died with it
-                self.last_taken_at = now
+                self.full_since = None
             return True
         if self.held_since is None:
             self.held_since, self.held_for, self.gave_up = now, missing, False
@@ -220,10 +225,11 @@ class FrameSource(Stage):
         self._pump()
 
     def on_progress(self, msg: dict) -> None:
-        if (msg["round"], msg["seq"]) < self.resumed_at:
-            return  # a frame this stage sent before its restart: not in this window
-        self.taken += 1
-        self.last_taken_at = time.monotonic()
+        base = self.round_base.get(msg["round"])
+        if base is None or msg["robot"] != self.host:
+            return  # a round this start sent nothing of, or another robot's frame
+        # A frame this stage sent before a restart has an index below 0: not in this window.
+        self.taken = max(self.taken, base + msg["seq"] + 1)
         self._pump()
 
     def tick(self) -> None:
@@ -264,6 +270,7 @@ class FrameSource(Stage):
                 break
             # noted before it goes: a kill in between loses this frame rather than sending it twice
             self._note("sending", self.round, self.seq + 1)
+            self.round_base.setdefault(self.round, self.sent - self.seq)
             self.publish("frames", robot=self.host, round=self.round, seq=self.seq,
                          frame_id=f"{self.host}-r{self.round}-{self.seq:06d}", t_ns=time.time_ns(),
                          image=encode_image(frame.image, self.params.encoding), format=self.params.encoding,
@@ -290,11 +297,15 @@ class FrameSource(Stage):
         if self.interval and now < self.next_frame_at:
             return False
         if self.paced and self.sent - self.taken >= self.params.window:
-            if now - self.last_taken_at < self.STALL_S:
+            if self.full_since is None:
+                self.full_since = now
+            if now - self.full_since < self.STALL_S:
                 return False
             self.counters["stalls"] += 1  # frames were lost downstream; don't wait for them forever
+            self.log.warning("round %d: the window has been full for %.0f s; taking its %d frames as lost",
+                             self.round, self.STALL_S, self.sent - self.taken)
             self.taken = self.sent
-            self.last_taken_at = now
+        self.full_since = None
         if self.interval:  # the slot is spent only when a frame may go
             self.next_frame_at = max(now, self.next_frame_at) + self.interval
         return True

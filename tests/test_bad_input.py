@@ -75,6 +75,11 @@ def bad_payloads(schema) -> dict[str, bytes]:
     }
 
 
+def wire(port) -> schemas.Schema:
+    """What the port's messages are on the bus: its schema, or the first of those a view reads."""
+    return schemas.ALL[port.schema.accepted[0]]
+
+
 class StageUnderTest:
     """One stage process of the default topology, its log collected, its heartbeats watched."""
 
@@ -141,16 +146,16 @@ def test_every_input_counts_drops_and_logs_bad_messages_once_per_kind_and_goes_o
             if port not in stage.spec.inputs:
                 continue
             for _ in range(2):  # twice: counted twice, logged once
-                for payload in bad_payloads(spec.schema).values():
+                for payload in bad_payloads(wire(spec)).values():
                     stage.put(port, payload)
-            stage.put(port, encode(spec.schema, **GOOD[spec.schema.name]))
+            stage.put(port, encode(wire(spec), **GOOD[wire(spec).name]))
         wired = [p for p in ports if p in stage.spec.inputs]
         assert wired == list(ports), f"the default topology leaves {set(ports) - set(wired)} of {kind} unwired"
         assert wait_for(lambda: all(stage.counters().get(f"in.{p}") == 1 for p in ports), timeout=120), \
             (stage.counters(), stage.out[-3000:])
         counters = stage.counters()
         for port, spec in ports.items():
-            for bad_kind in bad_payloads(spec.schema):
+            for bad_kind in bad_payloads(wire(spec)):
                 assert counters.get(f"malformed.{port}.{bad_kind}") == 2, (port, bad_kind, counters)
             assert not counters.get(f"handler_failed.{port}"), stage.out[-3000:]
         assert stage.proc.poll() is None, "the stage died"
@@ -159,7 +164,7 @@ def test_every_input_counts_drops_and_logs_bad_messages_once_per_kind_and_goes_o
     assert code == 0, stage.out[-3000:]
     for port, spec in ports.items():
         logged = [line for line in stage.lines if f"dropped a malformed message on {port} (" in line]
-        assert len(logged) == len(bad_payloads(spec.schema)), logged  # once per kind, not per message
+        assert len(logged) == len(bad_payloads(wire(spec))), logged  # once per kind, not per message
     assert "Traceback" not in stage.out
 
 

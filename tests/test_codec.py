@@ -18,6 +18,20 @@ def test_round_trip_keeps_every_field():
     assert schema_of(encode(schemas.PREDICTION, **FIELDS)) == "harvestnet.Prediction"
 
 
+def test_a_view_reads_each_schema_it_names_by_their_shared_fields_and_no_other():
+    decision = dict(FIELDS, sampler="s", cached=True, score=0.9, threshold=0.5, params_version=1, policy="threshold",
+                    evicts=None)
+    for schema, fields in ((schemas.PREDICTION, FIELDS), (schemas.DECISION, decision)):
+        msg = decode(encode(schema, **fields), schemas.PROGRESS)
+        assert (msg["schema"], msg["round"], msg["seq"]) == (schema.name, 2, 5)
+    with pytest.raises(MalformedMessage, match="expected harvestnet.Prediction or harvestnet.Decision"):
+        decode(encode(schemas.READY, stage="s", through_round=0, version=1), schemas.PROGRESS)
+    without_seq = msgpack.packb({"schema": schemas.DECISION.name, "v": 1, **{k: v for k, v in decision.items()
+                                                                             if k != "seq"}})
+    with pytest.raises(MalformedMessage, match="missing-field: harvestnet.Progress.seq"):
+        decode(without_seq, schemas.PROGRESS)
+
+
 def test_encode_refuses_missing_fields():
     with pytest.raises(ValueError, match="needs label"):
         encode(schemas.PREDICTION, **{k: v for k, v in FIELDS.items() if k != "label"})

@@ -251,10 +251,10 @@ def test_kill_9_of_each_robot_stage_mid_round(tmp_path, router_endpoint):
     check_the_harvest(tmp_path, rounds, tap, out)
     final = layout.cache_dir(tmp_path, "local") / "sampler" / f"round-{cache_round:05d}.mcap"
     assert journal_before <= {it.frame_id for it in read_round_cache(final)}, "the kill lost journaled items"
-    # The source holds while a stage of the frame path is down, so a kill loses what was in flight
-    # to that stage (its inbox), not the two thirds of the round still to come.
+    # The source holds while a stage of the frame path is down, and is paced by the sampler's
+    # decisions: a kill loses at most the window in flight, not the two thirds of the round to come.
     lost = frames_lost(tap, rounds)
-    assert max(lost) < FRAMES // 3, lost
+    assert max(lost) <= topo.stages["source"].params.window, lost
     figures("robot kills", restart_s, time.monotonic() - started, lost, not_in_cache(tap, tmp_path, rounds))
 
 

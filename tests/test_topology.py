@@ -57,6 +57,9 @@ def test_set_overrides_are_typed_and_validated(tmp_path):
      "no stage named 'nobody'"),
     ("model: trainer.model}", "model: trainer.metrics}", "model: trainer.metrics", "stages.inference.inputs.model",
      "carries harvestnet.Metrics"),
+    ("progress: sampler.decisions", "progress: sampler.rounds", "progress: sampler.rounds",
+     "stages.source.inputs.progress", "carries harvestnet.RoundMarker, this input expects harvestnet.Prediction or "
+                                      "harvestnet.Decision"),
     ("threshold: 0.5}", "threshold: 0.5, colour: red}", "colour: red", "stages.sampler.params.colour",
      "Extra inputs are not permitted"),
     ("  trainer:\n    kind: trainer\n", "  trainer:\n    kind: trainer\n    host: mars\n", "host: mars",

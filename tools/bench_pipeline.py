@@ -4,8 +4,8 @@
 
 Pipeline: source -> inference -> sampler -> cache writer, each a real `python -m harvestnet.stages`
 process, on a robot-only topology (written to a temporary folder: rounds.mode live, the source
-paced by the inference's predictions, a local small_cnn state dict as the inference's model, no
-cloud inputs), against an embedded router this process opens on loopback. Frames/s is counted
+paced by `--progress`, the sampler's decisions or the inference's predictions; a local small_cnn
+state dict as the inference's model, no cloud inputs), against an embedded router this process opens on loopback. Frames/s is counted
 from the sampler's decisions, after a warm-up. Model alone: the same model and frames (PNG-decoded
 the same way, in batches of the size the pipeline's inference ran, same torch thread count) in a
 loop in this process.
@@ -44,7 +44,8 @@ ROBOT = ["cache", "sampler", "inference", "source"]  # start order: consumers fi
 
 
 def write_topology(folder: Path, port: int, frames: int, rounds: int, threads: int, batch_max: int,
-                   window: int, shm: bool | None, batch_wait_ms: float = 0.0) -> Path:
+                   window: int, shm: bool | None, batch_wait_ms: float = 0.0,
+                   progress: str = "sampler.decisions") -> Path:
     weights = folder / "small_cnn.pt"
     torch.manual_seed(0)
     torch.save(perception.build("small_cnn", 4).state_dict(), weights)
@@ -60,7 +61,7 @@ def write_topology(folder: Path, port: int, frames: int, rounds: int, threads: i
         "stages": {
             "source": {"kind": "frame_source",
                        "params": {"source": {"kind": "builtin"}, "seed": 0, "encoding": "png", "window": window},
-                       "inputs": {"progress": "inference.predictions"}},
+                       "inputs": {"progress": progress}},
             "inference": {"kind": "inference",
                           "params": {"model": {"weights": str(weights), "num_classes": 4, "arch": "small_cnn"},
                                      "batch_max": batch_max, "batch_wait_ms": batch_wait_ms,
@@ -218,18 +219,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="torch threads, the inference stage's and the loop's")
     ap.add_argument("--batch-max", type=int, default=32, help="the inference stage's batch_max")
     ap.add_argument("--batch-wait-ms", type=float, default=0.0, help="the inference stage's batch_wait_ms")
-    ap.add_argument("--window", type=int, default=32, help="the source's frames in flight")
+    ap.add_argument("--window", type=int, default=64, help="the source's frames in flight")
+    ap.add_argument("--progress", choices=["sampler.decisions", "inference.predictions"], default="sampler.decisions",
+                    help="the output the source is paced by (the window bounds the frames in flight up to it)")
     ap.add_argument("--repeats", type=int, default=3, help="model-alone runs (best of); the pipeline runs once")
     ap.add_argument("--shm", choices=["default", "on", "off"], default="default")
     ap.add_argument("--timeout", type=float, default=90.0)
     args = ap.parse_args(argv)
     print(f"# {machine_line()}, {args.threads} thread(s), small_cnn, 32x32 PNG frames; "
-          f"inference batch_max {args.batch_max}, batch_wait_ms {args.batch_wait_ms:g}; source window {args.window}; "
+          f"inference batch_max {args.batch_max}, batch_wait_ms {args.batch_wait_ms:g}; source window {args.window} up to {args.progress}; "
           f"shm {args.shm}")
     folder = Path(tempfile.mkdtemp(prefix="bench-pipeline-"))
     shm = {"default": None, "on": True, "off": False}[args.shm]
     topo_path = write_topology(folder, free_port(), args.frames, args.rounds, args.threads, args.batch_max,
-                               args.window, shm, args.batch_wait_ms)
+                               args.window, shm, args.batch_wait_ms, args.progress)
 
     res = run_pipeline(topo_path, args.warmup, args.timeout)
     load_after = os.getloadavg()

@@ -36,7 +36,7 @@ stages:
     params: {source: {kind: builtin}, seed: "{robot_index}", encoding: png}   # its own stream
     inputs:
       ready: ["inference-{robot}.ready", "sampler-{robot}.ready"]   # quoted: YAML's [..] and {..} need it
-      progress: inference-{robot}.predictions
+      progress: sampler-{robot}.decisions
   inference-{robot}:
     kind: inference
     host: "{robot}"

@@ -32,7 +32,7 @@ stages:
         fractions: {bootstrap: 0.3, test: 0.2, stream: 0.5}
     inputs:
       ready: [inference.ready, sampler.ready]
-      progress: inference.predictions
+      progress: sampler.decisions
   inference:
     kind: inference
     inputs: {frames: source.frames, rounds: source.rounds, model: trainer.model}

@@ -74,7 +74,7 @@ stages:
     kind: frame_source
     host: robot-1
     params: {source: {kind: builtin}, seed: 0, encoding: png}
-    inputs: {ready: [inference.ready, sampler.ready], progress: inference.predictions}
+    inputs: {ready: [inference.ready, sampler.ready], progress: sampler.decisions}
   inference:
     kind: inference
     host: robot-1

@@ -1,0 +1,142 @@
+"""The frame_source stage's pacing, as a real process on a real Zenoh router on loopback.
+
+The test plays the consumer the source is paced by (its `progress`) and the stage whose feedback
+starts each lockstep round (its `ready`), on raw keys, and counts the frames the source sends.
+"""
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from conftest import ROOT, wait_for
+from harvestnet import topology
+from harvestnet.bus import keys, schemas
+from harvestnet.bus.codec import decode, encode
+from harvestnet.bus.session import Publisher, open_router, open_session, subscribe
+
+pytestmark = pytest.mark.integration
+
+WINDOW, FRAMES = 8, 16
+READY = "harvestnet/fstest/local/tester/ready"  # a stage of no topology: the test
+TOPOLOGY = """
+pipeline: fstest
+zenoh:
+  mode: peer
+  router: {{embedded: true, listen: ["{endpoint}"]}}
+hosts: {{local: {{}}}}
+storage: {{root: "{root}"}}
+rounds: {{count: 2, frames_per_round: {frames}, mode: lockstep, deadline_s: 60}}
+stages:
+  source:
+    kind: frame_source
+    params: {{source: {{kind: builtin}}, window: {window}}}
+    inputs: {{progress: test/progress, ready: [{ready}]}}
+"""
+
+
+class Consumer:
+    """The router, the frames and markers the source sends, and the test's progress and ready."""
+
+    def __init__(self, tmp_path, endpoint: str):
+        path = tmp_path / "topology.yaml"
+        path.write_text(TOPOLOGY.format(endpoint=endpoint, root=tmp_path / "run", frames=FRAMES, window=WINDOW,
+                                        ready=READY))
+        self.path = path
+        self.topo = topology.load(path)
+        self.router = open_router(self.topo)
+        self.session = open_session(self.topo, "local")
+        source = self.topo.stages["source"]
+        self.frames: list[tuple[int, int]] = []
+        self.ends: list[int] = []
+        self.subs = [
+            subscribe(self.session, source.outputs["frames"], "stream",
+                      lambda k, p: self.frames.append(_round_seq(decode(p, schemas.FRAME)))),
+            subscribe(self.session, source.outputs["rounds"], "state", self._on_marker, history=2),
+        ]
+        # On the bus as a stage: the source holds while a stage it is fed back by is off it.
+        self.token = self.session.liveliness().declare_token(keys.alive_key("fstest", "local", "tester"))
+        self.progress = Publisher(self.session, "test/progress", "stream")
+        self.ready = Publisher(self.session, READY, "state")
+        self.proc: subprocess.Popen | None = None
+        self.lines: list[str] = []
+
+    def _on_marker(self, _key, payload) -> None:
+        marker = decode(payload, schemas.ROUND)
+        if marker["event"] == "end":
+            self.ends.append(marker["round"])
+
+    def feedback(self, through_round: int) -> None:
+        self.ready.put(encode(schemas.READY, stage="tester", through_round=through_round, version=through_round + 1))
+
+    def start(self) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-m", "harvestnet.stages", str(self.path), "source"], cwd=ROOT,
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        threading.Thread(target=self.lines.extend, args=(self.proc.stdout,), daemon=True).start()
+
+    def took(self, r: int, seq: int) -> None:
+        """The consumer's prediction of frame (r, seq): it has taken every frame up to it."""
+        self.progress.put(encode(schemas.PREDICTION, robot="local", round=r, seq=seq, frame_id=f"local-r{r}-{seq:06d}",
+                                 label=0, conf=b"", embedding=b"", model_version=r, truth=None))
+
+    def of_round(self, r: int) -> int:
+        return sum(1 for q, _ in self.frames if q == r)
+
+    def wait_frames(self, r: int, n: int) -> None:
+        assert wait_for(lambda: self.of_round(r) >= n, timeout=30), (self.frames, self.out)
+        time.sleep(0.5)  # and no more come: the window is full
+        assert self.of_round(r) == n, (self.frames, self.out)
+
+    @property
+    def out(self) -> str:
+        return "".join(self.lines)
+
+    def close(self) -> None:
+        if self.proc and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=10)
+        for sub in self.subs:
+            sub.undeclare()
+        self.token.undeclare()
+        self.session.close()
+        self.router.close()
+
+
+def _round_seq(frame: dict) -> tuple[int, int]:
+    return frame["round"], frame["seq"]
+
+
+@pytest.fixture
+def consumer(tmp_path, router_endpoint):
+    c = Consumer(tmp_path, router_endpoint)
+    try:
+        yield c
+    finally:
+        c.close()
+
+
+def test_the_window_bounds_the_frames_in_flight_and_a_pause_between_rounds_is_no_stall(consumer):
+    consumer.feedback(-1)  # holds f^0: round 0 may start
+    consumer.start()
+    consumer.wait_frames(0, WINDOW)
+    consumer.took(0, 3)  # a consumer's last frame counts, not how many messages it sent: 4 more may go
+    consumer.wait_frames(0, WINDOW + 4)
+    consumer.took(0, 3)  # a repeat frees nothing
+    consumer.wait_frames(0, WINDOW + 4)
+    consumer.took(0, FRAMES - 1)  # the rest of the round
+    assert wait_for(lambda: 0 in consumer.ends, timeout=10), consumer.out
+    assert consumer.of_round(0) == FRAMES
+
+    # Round 1 starts only on the feedback, long after round 0's last progress: its first window
+    # fills and the source waits for the consumer (a stall clock counting from the last progress
+    # took this for lost frames and sent a second window).
+    time.sleep(2.5)
+    consumer.feedback(0)
+    consumer.wait_frames(1, WINDOW)
+    assert "window has been full" not in consumer.out
+    # A consumer that takes nothing for 2 s with the window full has lost frames: the source goes on
+    # (twice: the round's last window too waits to be taken before its end marker).
+    assert wait_for(lambda: 1 in consumer.ends, timeout=10), (consumer.frames, consumer.out)
+    assert consumer.out.count("window has been full for 2 s; taking its 8 frames as lost") == 2, consumer.out
+    assert consumer.frames == [(r, s) for r in range(2) for s in range(FRAMES)]
