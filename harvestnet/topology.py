@@ -402,7 +402,8 @@ def load(path: str | Path, overrides: tuple[str, ...] | list[str] = (),
             ]
         for port, spec in cls.INPUTS.items():
             if spec.required and port not in st.inputs:
-                raise error(("stages", name, "inputs"), f"{st.kind} needs input {port!r} ({' or '.join(spec.schema.accepted)})")
+                raise error(("stages", name, "inputs"),
+                            f"{st.kind} needs input {port!r} ({' or '.join(spec.schema.accepted)})")
         for port, ks in resolved[name].inputs.items():
             for key in ks:
                 if key in producer:
