@@ -157,6 +157,7 @@ class FrameSource(Stage):
             else:  # replayed: the same frames again, so skip the ones already sent
                 frames = islice(frames, next_seq, None)
             self.frames, self.seq = frames, next_seq
+            self.round_base[r] = self.sent - next_seq
             self.state = f"round {r}"
             self.log.warning("restarted: resuming round %d at frame %d", r, next_seq)
         elif r < self.n_rounds:
@@ -258,6 +259,7 @@ class FrameSource(Stage):
                 return
             self.frames = self.source.round_frames(self.round)
             self.seq = 0
+            self.round_base[self.round] = self.sent
             self._note("sending", self.round, 0)
             self.state = f"round {self.round}"
             self.publish("rounds", robot=self.host, round=self.round, event="start", frames=0, info={})
@@ -270,7 +272,6 @@ class FrameSource(Stage):
                 break
             # noted before it goes: a kill in between loses this frame rather than sending it twice
             self._note("sending", self.round, self.seq + 1)
-            self.round_base.setdefault(self.round, self.sent - self.seq)
             self.publish("frames", robot=self.host, round=self.round, seq=self.seq,
                          frame_id=f"{self.host}-r{self.round}-{self.seq:06d}", t_ns=time.time_ns(),
                          image=encode_image(frame.image, self.params.encoding), format=self.params.encoding,

@@ -5,10 +5,10 @@
 Pipeline: source -> inference -> sampler -> cache writer, each a real `python -m harvestnet.stages`
 process, on a robot-only topology (written to a temporary folder: rounds.mode live, the source
 paced by `--progress`, the sampler's decisions or the inference's predictions; a local small_cnn
-state dict as the inference's model, no cloud inputs), against an embedded router this process opens on loopback. Frames/s is counted
-from the sampler's decisions, after a warm-up. Model alone: the same model and frames (PNG-decoded
-the same way, in batches of the size the pipeline's inference ran, same torch thread count) in a
-loop in this process.
+state dict as the inference's model, no cloud inputs), against an embedded router this process
+opens on loopback. Frames/s is counted from the sampler's decisions, after a warm-up. Model
+alone: the same model and frames (PNG-decoded the same way, in batches of the size the
+pipeline's inference ran, same torch thread count) in a loop in this process.
 
 Where the rest goes: each stage's CPU time per frame (utime+stime from /proc/<pid>/stat over the
 measured span), the router's (this process), and the inference's heartbeat counters.
@@ -227,8 +227,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timeout", type=float, default=90.0)
     args = ap.parse_args(argv)
     print(f"# {machine_line()}, {args.threads} thread(s), small_cnn, 32x32 PNG frames; "
-          f"inference batch_max {args.batch_max}, batch_wait_ms {args.batch_wait_ms:g}; source window {args.window} up to {args.progress}; "
-          f"shm {args.shm}")
+          f"inference batch_max {args.batch_max}, batch_wait_ms {args.batch_wait_ms:g}; "
+          f"source window {args.window} up to {args.progress}; shm {args.shm}")
     folder = Path(tempfile.mkdtemp(prefix="bench-pipeline-"))
     shm = {"default": None, "on": True, "off": False}[args.shm]
     topo_path = write_topology(folder, free_port(), args.frames, args.rounds, args.threads, args.batch_max,
