@@ -5,6 +5,7 @@ A payload holds one message, {"schema", "v", **fields}, or a batch of messages o
 (the inference's predictions of one model call), so the per-put cost is paid once per batch.
 `decode_all` reads either; `decode` reads one message only.
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -37,18 +38,24 @@ def encode_batch(schema: Schema, messages: list[dict[str, Any]]) -> bytes:
         missing = schema.fields.keys() - fields.keys()
         if missing:
             raise ValueError(f"{schema.name} needs {', '.join(sorted(missing))}")
-    return msgpack.packb({"schema": schema.name, "v": schema.version, "batch": messages}, use_bin_type=True)
+    return msgpack.packb(
+        {"schema": schema.name, "v": schema.version, "batch": messages}, use_bin_type=True
+    )
 
 
 def decode(payload: bytes, expected: Schema) -> dict[str, Any]:
     msg = _envelope(payload, expected)
     if "batch" in msg:
-        raise MalformedMessage("batch", f"a batch of {expected.name} where one message was expected")
+        raise MalformedMessage(
+            "batch", f"a batch of {expected.name} where one message was expected"
+        )
     _check_fields(msg, expected)
     return msg
 
 
-def decode_all(payload: bytes, expected: Schema) -> tuple[list[dict[str, Any]], list[MalformedMessage]]:
+def decode_all(
+    payload: bytes, expected: Schema
+) -> tuple[list[dict[str, Any]], list[MalformedMessage]]:
     """(the messages, what was wrong with those that are not): a payload of one message or a batch.
     A bad envelope raises; within a batch each message is checked on its own, so one bad message
     costs only itself."""
@@ -57,12 +64,16 @@ def decode_all(payload: bytes, expected: Schema) -> tuple[list[dict[str, Any]], 
         _check_fields(msg, expected)
         return [msg], []
     if not isinstance(msg["batch"], list):
-        raise MalformedMessage("wrong-type", f"{expected.name}.batch is {type(msg['batch']).__name__}")
+        raise MalformedMessage(
+            "wrong-type", f"{expected.name}.batch is {type(msg['batch']).__name__}"
+        )
     good, bad = [], []
     for fields in msg["batch"]:
         try:
             if not isinstance(fields, dict):
-                raise MalformedMessage("not-a-map", f"a {type(fields).__name__} in a batch of {expected.name}")
+                raise MalformedMessage(
+                    "not-a-map", f"a {type(fields).__name__} in a batch of {expected.name}"
+                )
             one = {"schema": msg["schema"], "v": msg["v"], **fields}
             _check_fields(one, expected)
             good.append(one)
@@ -72,8 +83,12 @@ def decode_all(payload: bytes, expected: Schema) -> tuple[list[dict[str, Any]], 
 
 
 def _envelope(payload: bytes, expected: Schema) -> dict[str, Any]:
-    if len(payload) > expected.max_bytes:  # checked first: parsing a huge payload is the cost to avoid
-        raise MalformedMessage("oversized", f"{len(payload)} bytes > {expected.max_bytes} for {expected.name}")
+    if (
+        len(payload) > expected.max_bytes
+    ):  # checked first: parsing a huge payload is the cost to avoid
+        raise MalformedMessage(
+            "oversized", f"{len(payload)} bytes > {expected.max_bytes} for {expected.name}"
+        )
     try:
         msg = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated types on garbage
@@ -82,10 +97,16 @@ def _envelope(payload: bytes, expected: Schema) -> dict[str, Any]:
         raise MalformedMessage("not-a-map", type(msg).__name__)
     name = msg.get("schema")
     if name not in expected.accepted:
-        raise MalformedMessage("wrong-schema", f"got {name!r}, expected {' or '.join(expected.accepted)}")
-    version = expected.version if name == expected.name else ALL[name].version  # a view reads each at its own
+        raise MalformedMessage(
+            "wrong-schema", f"got {name!r}, expected {' or '.join(expected.accepted)}"
+        )
+    version = (
+        expected.version if name == expected.name else ALL[name].version
+    )  # a view reads each at its own
     if msg.get("v") != version:
-        raise MalformedMessage("wrong-version", f"{name} v{msg.get('v')!r}, this build reads v{version}")
+        raise MalformedMessage(
+            "wrong-version", f"{name} v{msg.get('v')!r}, this build reads v{version}"
+        )
     return msg
 
 
@@ -99,7 +120,9 @@ def _check_fields(msg: dict[str, Any], expected: Schema) -> None:
             _check_type(msg, expected, field, types)
 
 
-def _check_type(msg: dict[str, Any], expected: Schema, field: str, types: type | tuple[type, ...]) -> None:
+def _check_type(
+    msg: dict[str, Any], expected: Schema, field: str, types: type | tuple[type, ...]
+) -> None:
     value = msg[field]
     # bool is an int in Python; a bool where a number is expected is still a wrong type
     if not isinstance(value, types) or (isinstance(value, bool) and bool not in _tuple(types)):

@@ -1,4 +1,5 @@
 """Zenoh key expressions, all derived from the topology: harvestnet/<pipeline>/<host>/<stage>/<port>."""
+
 from __future__ import annotations
 
 ROOT = "harvestnet"

@@ -5,6 +5,7 @@ allowed (a newer minor writer may add some) and ignored; listed fields must be p
 optional ones may be absent (an older writer's message) and are typed when present.
 Each schema has a size limit: a bigger payload is dropped unread (counted `malformed.<port>.oversized`).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -43,37 +44,153 @@ NUM = (int, float)
 # track: the stretch of one physical object or clip the frame shows (a GTSRB track, a video's
 # stretch); frames of one track are near-copies, so the dataset keeps them on one side of train/val.
 TRACK = {"track": (str, Optional)}
-FRAME = _s("Frame", IMAGE_MAX, optional=TRACK, robot=str, round=int, seq=int, frame_id=str, t_ns=int,
-           image=bytes, format=str, shape=list,
-           truth=(int, Optional))  # truth rides along for the oracle and annotator only
-ROUND = _s("RoundMarker", robot=str, round=int, event=str, frames=int, info=dict)  # event: start|end|done
-PREDICTION = _s("Prediction", robot=str, round=int, seq=int, frame_id=str, label=int,
-                conf=bytes, embedding=bytes, model_version=int,  # conf, embedding: float32 arrays
-                truth=(int, Optional))  # the frame's truth, passed on for the oracle sampler only
-DECISION = _s("Decision", robot=str, sampler=str, round=int, seq=int, frame_id=str, cached=bool, score=NUM,
-              threshold=NUM, params_version=int, model_version=int, policy=str, label=int, conf=bytes,
-              evicts=(str, Optional))  # evicts: a frame cached earlier this round that this one displaces
-CACHE_CLOSED = _s("CacheClosed", robot=str, sampler=str, round=int, path=str, items=int, bytes=int,
-                  targets=(int, Optional))
+FRAME = _s(
+    "Frame",
+    IMAGE_MAX,
+    optional=TRACK,
+    robot=str,
+    round=int,
+    seq=int,
+    frame_id=str,
+    t_ns=int,
+    image=bytes,
+    format=str,
+    shape=list,
+    truth=(int, Optional),
+)  # truth rides along for the oracle and annotator only
+ROUND = _s(
+    "RoundMarker", robot=str, round=int, event=str, frames=int, info=dict
+)  # event: start|end|done
+PREDICTION = _s(
+    "Prediction",
+    robot=str,
+    round=int,
+    seq=int,
+    frame_id=str,
+    label=int,
+    conf=bytes,
+    embedding=bytes,
+    model_version=int,  # conf, embedding: float32 arrays
+    truth=(int, Optional),
+)  # the frame's truth, passed on for the oracle sampler only
+DECISION = _s(
+    "Decision",
+    robot=str,
+    sampler=str,
+    round=int,
+    seq=int,
+    frame_id=str,
+    cached=bool,
+    score=NUM,
+    threshold=NUM,
+    params_version=int,
+    model_version=int,
+    policy=str,
+    label=int,
+    conf=bytes,
+    evicts=(str, Optional),
+)  # evicts: a frame cached earlier this round that this one displaces
+CACHE_CLOSED = _s(
+    "CacheClosed",
+    robot=str,
+    sampler=str,
+    round=int,
+    path=str,
+    items=int,
+    bytes=int,
+    targets=(int, Optional),
+)
 MANIFEST = _s("CacheManifest", LIST_MAX, robot=str, sampler=str, round=int, item_ids=list)
-ITEM = _s("Item", IMAGE_MAX, optional=TRACK, robot=str, sampler=str, round=int, item_id=str, image=bytes,
-          format=str, shape=list, truth=(int, Optional), prediction=dict)
+ITEM = _s(
+    "Item",
+    IMAGE_MAX,
+    optional=TRACK,
+    robot=str,
+    sampler=str,
+    round=int,
+    item_id=str,
+    image=bytes,
+    format=str,
+    shape=list,
+    truth=(int, Optional),
+    prediction=dict,
+)
 ACK = _s("Ack", robot=str, sampler=str, round=int, item_id=str, status=str)
-LABELLED = _s("Labelled", robot=str, sampler=str, round=int, items=int, new_items=int,
-              targets=int, dataset_version=int, dataset_size=int)
-MODEL = _s("Model", MODEL_MAX, version=int, through_round=int, arch=str, payload=bytes, dataset_version=int,
-           metrics=dict)
+LABELLED = _s(
+    "Labelled",
+    robot=str,
+    sampler=str,
+    round=int,
+    items=int,
+    new_items=int,
+    targets=int,
+    dataset_version=int,
+    dataset_size=int,
+)
+MODEL = _s(
+    "Model",
+    MODEL_MAX,
+    version=int,
+    through_round=int,
+    arch=str,
+    payload=bytes,
+    dataset_version=int,
+    metrics=dict,
+)
 METRICS = _s("Metrics", model_version=int, through_round=int, dataset_version=int, values=dict)
 # score: "confidence" (θ on conf[target]) or "distance" (ρ on the median squared L2 distance from a
 # frame's embedding to the references: the target images' embeddings under model_version).
-PARAMS = _s("Params", LIST_MAX, version=int, through_round=int, model_version=int, targets=list, threshold=NUM,
-            method=str, fit=dict, score=str, references=(list, Optional))
-READY = _s("Ready", stage=str, through_round=int, version=int)  # a robot stage holds feedback for this round
-HEARTBEAT = _s("Heartbeat", stage=str, kind=str, host=str, pid=int, seq=int, uptime_s=NUM, state=str,
-               counters=dict)
+PARAMS = _s(
+    "Params",
+    LIST_MAX,
+    version=int,
+    through_round=int,
+    model_version=int,
+    targets=list,
+    threshold=NUM,
+    method=str,
+    fit=dict,
+    score=str,
+    references=(list, Optional),
+)
+READY = _s(
+    "Ready", stage=str, through_round=int, version=int
+)  # a robot stage holds feedback for this round
+HEARTBEAT = _s(
+    "Heartbeat",
+    stage=str,
+    kind=str,
+    host=str,
+    pid=int,
+    seq=int,
+    uptime_s=NUM,
+    state=str,
+    counters=dict,
+)
 # What a paced source counts: a frame its consumer has taken (its prediction or its decision).
-PROGRESS = Schema("harvestnet.Progress", 1, dict(robot=str, round=int, seq=int, frame_id=str),
-                  reads=(PREDICTION.name, DECISION.name))
+PROGRESS = Schema(
+    "harvestnet.Progress",
+    1,
+    dict(robot=str, round=int, seq=int, frame_id=str),
+    reads=(PREDICTION.name, DECISION.name),
+)
 
-ALL = {s.name: s for s in (FRAME, ROUND, PREDICTION, DECISION, CACHE_CLOSED, MANIFEST, ITEM, ACK, LABELLED,
-                           MODEL, METRICS, PARAMS, READY, HEARTBEAT)}
+ALL = {
+    s.name: s
+    for s in (
+        FRAME,
+        ROUND,
+        PREDICTION,
+        DECISION,
+        CACHE_CLOSED,
+        MANIFEST,
+        ITEM,
+        ACK,
+        LABELLED,
+        MODEL,
+        METRICS,
+        PARAMS,
+        READY,
+        HEARTBEAT,
+    )
+}

@@ -5,15 +5,17 @@
 - state:  reliable, versioned, and delivered to late joiners: the publisher caches its last
           sample and a subscriber started later queries it at once (Zenoh's advanced pub/sub).
 """
+
 from __future__ import annotations
 
 import base64
 import json
 import re
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Literal
+from typing import Literal
 
 import zenoh
 import zenoh.ext as zx
@@ -46,15 +48,27 @@ class BusMisconfigured(BusUnreachable):
 
 # Raw config keys whose value is a file; a relative path is taken from the topology file's folder,
 # like every other path in the topology.
-FILE_KEYS = frozenset({"root_ca_certificate", "listen_private_key", "listen_certificate", "connect_private_key",
-                       "connect_certificate", "dictionary_file", "public_key_file", "private_key_file",
-                       "known_keys_file"})
+FILE_KEYS = frozenset(
+    {
+        "root_ca_certificate",
+        "listen_private_key",
+        "listen_certificate",
+        "connect_private_key",
+        "connect_certificate",
+        "dictionary_file",
+        "public_key_file",
+        "private_key_file",
+        "known_keys_file",
+    }
+)
 SECURE_PROTOCOLS = ("tls/", "quic/")
 
 
 @dataclass(frozen=True)
 class RawKey:
-    field: str  # where the topology set it: zenoh.config, zenoh.router.config or hosts.<name>.config
+    field: (
+        str  # where the topology set it: zenoh.config, zenoh.router.config or hosts.<name>.config
+    )
     key: str  # a Zenoh config path, e.g. transport/link/tls/root_ca_certificate
     value: object  # file paths made absolute
 
@@ -69,12 +83,17 @@ def raw_keys(topo, host: str | None, *, router: bool = False) -> list[RawKey]:
     elif host:
         sections.append((f"hosts.{host}.config", topo.model.hosts[host].config))
     base = topo.path.parent
-    return [RawKey(field, key, _absolute_files(key, value, base)) for field, items in sections
-            for key, value in items.items()]
+    return [
+        RawKey(field, key, _absolute_files(key, value, base))
+        for field, items in sections
+        for key, value in items.items()
+    ]
 
 
 def _absolute_files(key: str, value, base: Path):
-    if isinstance(value, dict):  # a key may also carry a whole sub-tree, e.g. transport/link/tls: {...}
+    if isinstance(
+        value, dict
+    ):  # a key may also carry a whole sub-tree, e.g. transport/link/tls: {...}
         return {k: _absolute_files(f"{key}/{k}", v, base) for k, v in value.items()}
     if isinstance(value, str) and key.rstrip("/").rsplit("/", 1)[-1] in FILE_KEYS:
         path = Path(value).expanduser()
@@ -95,7 +114,13 @@ def _pem_problem(key: str, path: Path) -> str | None:
     """What is wrong with a certificate or key file, or None. Zenoh refuses a bad one only at the
     handshake, which then reads like a router that is down: check here, and name the file."""
     name = key.rsplit("/", 1)[-1]
-    kind = "CERTIFICATE" if name.endswith("certificate") else "PRIVATE KEY" if name.endswith("private_key") else None
+    kind = (
+        "CERTIFICATE"
+        if name.endswith("certificate")
+        else "PRIVATE KEY"
+        if name.endswith("private_key")
+        else None
+    )
     if kind is None:
         return None
     try:
@@ -147,8 +172,10 @@ def zenoh_config(topo, host: str | None, *, router: bool = False) -> zenoh.Confi
         # Zenoh would only say "Unable to connect" for a missing certificate: say which one.
         for key, path in _files(raw.key, raw.value):
             if not Path(path).is_file():
-                raise BusMisconfigured(f"{raw.field}: {key}: no such file {path} (relative paths are taken from "
-                                       f"the topology file's folder)")
+                raise BusMisconfigured(
+                    f"{raw.field}: {key}: no such file {path} (relative paths are taken from "
+                    f"the topology file's folder)"
+                )
             problem = _pem_problem(key, Path(path))
             if problem:
                 raise BusMisconfigured(f"{raw.field}: {key}: {path} {problem}")
@@ -183,10 +210,14 @@ def open_session(topo, host: str | None, *, wait_s: float = 10.0) -> zenoh.Sessi
     hint = ""
     if any(e.startswith(SECURE_PROTOCOLS) for e in where):
         # A refused TLS handshake reads exactly like a router that is down.
-        hint = (" (over TLS this is also what a refused handshake looks like: is the router's certificate signed "
-                "by root_ca_certificate and made out to the endpoint's name; with mTLS, has this host a certificate "
-                "of that CA?)")
-    raise BusUnreachable(f"no Zenoh router answered at {', '.join(where)} within {wait_s:.0f} s{hint}")
+        hint = (
+            " (over TLS this is also what a refused handshake looks like: is the router's certificate signed "
+            "by root_ca_certificate and made out to the endpoint's name; with mTLS, has this host a certificate "
+            "of that CA?)"
+        )
+    raise BusUnreachable(
+        f"no Zenoh router answered at {', '.join(where)} within {wait_s:.0f} s{hint}"
+    )
 
 
 def open_router(topo) -> zenoh.Session:
@@ -194,10 +225,18 @@ def open_router(topo) -> zenoh.Session:
     try:
         return zenoh.open(zenoh_config(topo, None, router=True))
     except zenoh.ZError as exc:
-        reason = "the port is taken (another pipeline running?)" if "in use" in str(exc) else zenoh_reason(exc)
-        raise BusUnreachable(f"cannot start the embedded Zenoh router on {endpoints}: {reason}") from None
+        reason = (
+            "the port is taken (another pipeline running?)"
+            if "in use" in str(exc)
+            else zenoh_reason(exc)
+        )
+        raise BusUnreachable(
+            f"cannot start the embedded Zenoh router on {endpoints}: {reason}"
+        ) from None
     except BusMisconfigured as exc:
-        raise BusMisconfigured(f"cannot start the embedded Zenoh router on {endpoints}: {exc}") from None
+        raise BusMisconfigured(
+            f"cannot start the embedded Zenoh router on {endpoints}: {exc}"
+        ) from None
 
 
 class Publisher:
@@ -205,14 +244,23 @@ class Publisher:
         self.key = key
         if qos == "state":
             self._pub = zx.declare_advanced_publisher(
-                session, key, cache=zx.CacheConfig(max_samples=history), publisher_detection=True,
-                congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+                session,
+                key,
+                cache=zx.CacheConfig(max_samples=history),
+                publisher_detection=True,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
         elif qos == "frames":
             self._pub = session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA)
+                key, congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA
+            )
         else:
             self._pub = session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+                key,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
 
     def put(self, payload: bytes) -> None:
         self._pub.put(payload)
@@ -221,13 +269,23 @@ class Publisher:
         self._pub.undeclare()
 
 
-def subscribe(session: zenoh.Session, key: str, qos: QoS, on_payload: Callable[[str, bytes], None],
-              history: int = 1):
+def subscribe(
+    session: zenoh.Session,
+    key: str,
+    qos: QoS,
+    on_payload: Callable[[str, bytes], None],
+    history: int = 1,
+):
     """The callback runs on a Zenoh thread: it must only hand the bytes over (see stages.base.Inbox)."""
+
     def callback(sample: zenoh.Sample) -> None:
         on_payload(str(sample.key_expr), sample.payload.to_bytes())
 
     if qos == "state":
         return zx.declare_advanced_subscriber(
-            session, key, callback, history=zx.HistoryConfig(detect_late_publishers=True, max_samples=history))
+            session,
+            key,
+            callback,
+            history=zx.HistoryConfig(detect_late_publishers=True, max_samples=history),
+        )
     return session.declare_subscriber(key, callback)

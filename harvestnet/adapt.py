@@ -5,6 +5,7 @@ of target images from those of the rest; the threshold is the score where its de
 is zero. Scores are softmax confidences of the target class (cache when above the threshold) or
 embedding distances to the target images (cache when below).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -27,9 +28,15 @@ class ThresholdFit:
     fallback: str | None  # why `previous` was kept, or None when the fit set the threshold
 
 
-def adapt_threshold(scores: np.ndarray, is_target: np.ndarray, *, method: str = "logistic",
-                    class_weight: str | None = "balanced", direction: str = "above",
-                    previous: float = 0.5) -> ThresholdFit:
+def adapt_threshold(
+    scores: np.ndarray,
+    is_target: np.ndarray,
+    *,
+    method: str = "logistic",
+    class_weight: str | None = "balanced",
+    direction: str = "above",
+    previous: float = 0.5,
+) -> ThresholdFit:
     """Fit the threshold between target and non-target scores. class_weight="balanced" matters:
     targets are rare, and an unweighted fit pushes the boundary up into the targets' scores."""
     if method not in METHODS:
@@ -41,7 +48,9 @@ def adapt_threshold(scores: np.ndarray, is_target: np.ndarray, *, method: str = 
     scores = np.asarray(scores, dtype=np.float64)
     is_target = np.asarray(is_target, dtype=bool)
     if scores.ndim != 1 or scores.shape != is_target.shape:
-        raise ValueError(f"scores and is_target must be 1-D of one length, got {scores.shape} and {is_target.shape}")
+        raise ValueError(
+            f"scores and is_target must be 1-D of one length, got {scores.shape} and {is_target.shape}"
+        )
     if not np.all(np.isfinite(scores)):
         raise ValueError("scores must be finite")
     # Imported here, not at module level: every stage process imports this module through
@@ -55,7 +64,9 @@ def adapt_threshold(scores: np.ndarray, is_target: np.ndarray, *, method: str = 
     if n_pos and n_neg:
         auc = float(roc_auc_score(is_target, scores if direction == "above" else -scores))
 
-    def keep(reason: str, coef: float | None = None, intercept: float | None = None) -> ThresholdFit:
+    def keep(
+        reason: str, coef: float | None = None, intercept: float | None = None
+    ) -> ThresholdFit:
         return ThresholdFit(float(previous), method, auc, n_pos, n_neg, coef, intercept, reason)
 
     if n_pos < 2 or n_neg < 2:

@@ -18,10 +18,12 @@ replaced in every string in it. In a stage without `{robot}` in its name, an inp
 lists every robot's. An entry written out under an expanded name (`source-robot-2: {params: ...}`,
 or `--set stages.source-robot-2.params.seed=7`) refines that robot's copy, key by key.
 """
+
 from __future__ import annotations
 
 import re
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 ROBOT, INDEX = "{robot}", "{robot_index}"
 NAME = re.compile(r"^[A-Za-z0-9_-]+$")
@@ -36,7 +38,10 @@ def expand(data: dict, lines: dict, error: Error) -> None:
         for section in ("hosts", "stages"):
             for name in _mapping(data, section):
                 if ROBOT in str(name):
-                    raise error((section, name), f"{ROBOT} in a name needs a top-level `robots:` list of robot names")
+                    raise error(
+                        (section, name),
+                        f"{ROBOT} in a name needs a top-level `robots:` list of robot names",
+                    )
         return
     if not isinstance(robots, list) or not robots:
         raise error(("robots",), "should be a non-empty list of robot names")
@@ -57,7 +62,10 @@ def expand(data: dict, lines: dict, error: Error) -> None:
             for i, robot in enumerate(robots):
                 copy = name.replace(ROBOT, robot)
                 if copy in entries and list(entries).index(copy) < list(entries).index(name):
-                    raise error((section, copy), f"refines {name}'s copy for {robot}, so it must come after {name}")
+                    raise error(
+                        (section, copy),
+                        f"refines {name}'s copy for {robot}, so it must come after {name}",
+                    )
                 out[copy] = _fill(body, robot, i)
                 _copy_lines(lines, (section, name), (section, copy))
         if entries:
@@ -94,16 +102,22 @@ def _expand_inputs(body: Any, name: str, robots: list[str], error: Error) -> Non
     if not isinstance(body, dict):
         return
     inputs = body.get("inputs")
-    for port, refs in (inputs.items() if isinstance(inputs, dict) else ()):
+    for port, refs in inputs.items() if isinstance(inputs, dict) else ():
         ref_list = refs if isinstance(refs, list) else [refs]
         if not any(ROBOT in str(r) for r in ref_list):
             continue
-        inputs[port] = [str(r).replace(ROBOT, robot) for r in ref_list for robot in robots] if all(
-            isinstance(r, str) for r in ref_list) else refs
+        inputs[port] = (
+            [str(r).replace(ROBOT, robot) for r in ref_list for robot in robots]
+            if all(isinstance(r, str) for r in ref_list)
+            else refs
+        )
     for field, value in body.items():
         if field != "inputs" and ROBOT in repr(value):
-            raise error(("stages", name, field), f"{ROBOT} is filled in only in a stage whose name holds it "
-                                                 f"(e.g. {name}-{ROBOT}) and in inputs")
+            raise error(
+                ("stages", name, field),
+                f"{ROBOT} is filled in only in a stage whose name holds it "
+                f"(e.g. {name}-{ROBOT}) and in inputs",
+            )
 
 
 def _merge(base: Any, extra: Any) -> Any:
@@ -115,5 +129,5 @@ def _merge(base: Any, extra: Any) -> Any:
 
 def _copy_lines(lines: dict, src: tuple, dst: tuple) -> None:
     for path, where in list(lines.items()):
-        if path[:len(src)] == src:
-            lines.setdefault(dst + path[len(src):], where)
+        if path[: len(src)] == src:
+            lines.setdefault(dst + path[len(src) :], where)

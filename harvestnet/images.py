@@ -2,6 +2,7 @@
 
 Arrays are always RGB (H, W, 3) uint8 in memory; OpenCV's BGR order is confined to this module.
 """
+
 from __future__ import annotations
 
 import cv2
@@ -12,7 +13,9 @@ FORMATS = ("png", "jpeg", "raw")
 
 def encode_image(rgb: np.ndarray, fmt: str = "png", jpeg_quality: int = 90) -> bytes:
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
-        raise ValueError(f"expected an RGB uint8 array of shape (H, W, 3), got {rgb.dtype} {rgb.shape}")
+        raise ValueError(
+            f"expected an RGB uint8 array of shape (H, W, 3), got {rgb.dtype} {rgb.shape}"
+        )
     if fmt == "raw":
         return np.ascontiguousarray(rgb).tobytes()
     ext = {"png": ".png", "jpeg": ".jpg"}.get(fmt)
@@ -31,7 +34,9 @@ def decode_image(data: bytes, fmt: str, shape: tuple[int, int, int] | None = Non
             raise ValueError("a raw image needs its shape")
         arr = np.frombuffer(data, dtype=np.uint8)
         if arr.size != int(np.prod(shape)):
-            raise ValueError(f"raw image has {arr.size} bytes, shape {tuple(shape)} needs {int(np.prod(shape))}")
+            raise ValueError(
+                f"raw image has {arr.size} bytes, shape {tuple(shape)} needs {int(np.prod(shape))}"
+            )
         return arr.reshape(shape)
     if fmt not in FORMATS:
         raise ValueError(f"unknown image format {fmt!r}; expected one of {FORMATS}")

@@ -6,6 +6,7 @@
   `test_dir`); those also override the source's splits.
 D^0 holds every class but only a few target examples (the paper's premise: targets are rare).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -48,28 +49,45 @@ def initial_data(topo, params) -> InitialData:
     src = source_params(topo)
     spec = src.source if src is not None else sources.BuiltinSpec()
     base = topo.path.parent
-    if isinstance(spec, sources.BuiltinSpec) and params.bootstrap_dir is None and params.test_dir is None:
+    if (
+        isinstance(spec, sources.BuiltinSpec)
+        and params.bootstrap_dir is None
+        and params.test_dir is None
+    ):
         cfg = builtin_scenario(topo)
-        return InitialData(scenario.CLASSES,
-                           scenario.bootstrap_set(cfg, per_class=params.bootstrap_per_class,
-                                                  target_count=params.bootstrap_targets),
-                           scenario.test_set(cfg, per_class=params.test_per_class))
+        return InitialData(
+            scenario.CLASSES,
+            scenario.bootstrap_set(
+                cfg, per_class=params.bootstrap_per_class, target_count=params.bootstrap_targets
+            ),
+            scenario.test_set(cfg, per_class=params.test_per_class),
+        )
     size = getattr(spec, "size", None) or 32
     splits = _source_splits(spec, base)
     bootstrap_tree, test_tree = _tree(params.bootstrap_dir, base), _tree(params.test_dir, base)
-    trees = [t for t in (bootstrap_tree, test_tree) if t is not None] + ([splits[0]] if splits else [])
+    trees = [t for t in (bootstrap_tree, test_tree) if t is not None] + (
+        [splits[0]] if splits else []
+    )
     classes = trees[0].classes
     for tree in trees[1:]:
         if tree.classes != classes:
-            raise ValueError(f"{tree.root} has classes {tree.classes[:5]}..., {trees[0].root} has {classes[:5]}...: "
-                             "D^0, the test set and the stream must share one class list")
+            raise ValueError(
+                f"{tree.root} has classes {tree.classes[:5]}..., {trees[0].root} has {classes[:5]}...: "
+                "D^0, the test set and the stream must share one class list"
+            )
     bootstrap = _entries(bootstrap_tree, splits, "bootstrap", "D^0", "bootstrap_dir")
     test = _entries(test_tree, splits, "test", "an independent test set", "test_dir")
     targets = {t: params.bootstrap_target_tracks for t in params.targets}
-    d0 = sources.select(bootstrap, per_class=params.bootstrap_per_class, tracks_per_class=targets, seed=params.seed)
+    d0 = sources.select(
+        bootstrap, per_class=params.bootstrap_per_class, tracks_per_class=targets, seed=params.seed
+    )
     held_out = sources.select(test, per_class=params.test_per_class, seed=params.seed)
-    return InitialData(classes, sources.load_arrays(d0, size), sources.load_arrays(held_out, size),
-                       bootstrap_tracks=[e.track for e in d0])
+    return InitialData(
+        classes,
+        sources.load_arrays(d0, size),
+        sources.load_arrays(held_out, size),
+        bootstrap_tracks=[e.track for e in d0],
+    )
 
 
 def _entries(tree, splits, split: str, what: str, field: str) -> list[sources.Entry]:
@@ -78,8 +96,10 @@ def _entries(tree, splits, split: str, what: str, field: str) -> list[sources.En
         return tree.entries
     if splits and split in splits[1]:
         return splits[1][split]
-    raise ValueError(f"the trainer needs {what}: give it {field} (a class-per-folder tree), or split the folder "
-                     f"source with a {split!r} fraction")
+    raise ValueError(
+        f"the trainer needs {what}: give it {field} (a class-per-folder tree), or split the folder "
+        f"source with a {split!r} fraction"
+    )
 
 
 def _tree(path: Path | None, base: Path) -> sources.ImageTree | None:
@@ -92,5 +112,7 @@ def _source_splits(spec, base: Path):
     """(tree, {split: entries}) of a folder source, or None."""
     if not isinstance(spec, sources.FolderSpec):
         return None
-    tree = sources.ImageTree(spec.root if spec.root.is_absolute() else base / spec.root, spec.track_pattern)
+    tree = sources.ImageTree(
+        spec.root if spec.root.is_absolute() else base / spec.root, spec.track_pattern
+    )
     return tree, tree.split(spec.fractions, spec.split_seed) if spec.fractions else {}

@@ -6,6 +6,7 @@ weights), a state dict file for one of them, or a local TorchScript file. Also t
 learning, Insight 1: fine-tune everything, only the head, or the last k blocks), evaluation, and a
 serialisation that is safe to load from the bus: a msgpack map of raw tensors, never pickle, never code.
 """
+
 from __future__ import annotations
 
 import copy
@@ -43,13 +44,23 @@ class PerceptionModel(nn.Module):
     (N, D); head maps it to logits (N, num_classes); forward(x) = head(embed(x)).
     """
 
-    def __init__(self, backbone: nn.Module, head: nn.Module, num_classes: int,
-                 mean: Sequence[float], std: Sequence[float]) -> None:
+    def __init__(
+        self,
+        backbone: nn.Module,
+        head: nn.Module,
+        num_classes: int,
+        mean: Sequence[float],
+        std: Sequence[float],
+    ) -> None:
         super().__init__()
         self.backbone, self.head, self.num_classes = backbone, head, num_classes
         # Not persistent: the architecture fixes them, so state dicts and payloads carry weights only.
-        self.register_buffer("mean", torch.tensor(mean, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(std, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer(
+            "mean", torch.tensor(mean, dtype=torch.float32).view(1, 3, 1, 1), persistent=False
+        )
+        self.register_buffer(
+            "std", torch.tensor(std, dtype=torch.float32).view(1, 3, 1, 1), persistent=False
+        )
 
     def embed(self, x: torch.Tensor) -> torch.Tensor:
         return self.backbone((x - self.mean) / self.std)
@@ -59,7 +70,9 @@ class PerceptionModel(nn.Module):
 
     def blocks(self) -> list[nn.Module]:
         """The backbone's parameterised blocks, input to output: fine_tune=k trains the last k."""
-        raise ValueError(f"{type(self).__name__} defines no block order: fine_tune must be 'all' or 'head'")
+        raise ValueError(
+            f"{type(self).__name__} defines no block order: fine_tune must be 'all' or 'head'"
+        )
 
 
 class SmallCNN(PerceptionModel):
@@ -71,7 +84,11 @@ class SmallCNN(PerceptionModel):
     def __init__(self, num_classes: int, embedding_dim: int = 64, width: int = 16) -> None:
         def block(c_in: int, c_out: int, pool: bool) -> list[nn.Module]:
             conv = nn.Conv2d(c_in, c_out, 3, padding=1, bias=False)  # BatchNorm supplies the bias
-            layers: list[nn.Module] = [conv, nn.BatchNorm2d(c_out, momentum=_BN_MOMENTUM), nn.ReLU()]
+            layers: list[nn.Module] = [
+                conv,
+                nn.BatchNorm2d(c_out, momentum=_BN_MOMENTUM),
+                nn.ReLU(),
+            ]
             return layers + [nn.MaxPool2d(2)] if pool else layers
 
         # One flat Sequential, so state dict names (backbone.<i>.*) stay those of models already saved.
@@ -85,7 +102,9 @@ class SmallCNN(PerceptionModel):
             nn.Linear(4 * width, embedding_dim),
             nn.ReLU(),
         )
-        super().__init__(backbone, nn.Linear(embedding_dim, num_classes), num_classes, self.MEAN, self.STD)
+        super().__init__(
+            backbone, nn.Linear(embedding_dim, num_classes), num_classes, self.MEAN, self.STD
+        )
 
     def blocks(self) -> list[nn.Module]:
         """Each conv with its BatchNorm, then the embedding layer: 5 blocks."""
@@ -117,7 +136,9 @@ class _BasicBlock(nn.Module):
         self.bn1 = nn.BatchNorm2d(c_out, momentum=_BN_MOMENTUM)
         self.conv2 = nn.Conv2d(c_out, c_out, 3, padding=1, bias=False)
         self.bn2 = nn.BatchNorm2d(c_out, momentum=_BN_MOMENTUM)
-        self.shortcut = _OptionAShortcut(c_out - c_in) if stride != 1 or c_in != c_out else nn.Identity()
+        self.shortcut = (
+            _OptionAShortcut(c_out - c_in) if stride != 1 or c_in != c_out else nn.Identity()
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         out = F.relu(self.bn1(self.conv1(x)))
@@ -134,8 +155,13 @@ class _ResNet20Backbone(nn.Module):
         self.bn1 = nn.BatchNorm2d(16, momentum=_BN_MOMENTUM)
         stages, c_in = [], 16
         for c_out, stride in ((16, 1), (32, 2), (64, 2)):
-            stages.append(nn.Sequential(_BasicBlock(c_in, c_out, stride), _BasicBlock(c_out, c_out, 1),
-                                        _BasicBlock(c_out, c_out, 1)))
+            stages.append(
+                nn.Sequential(
+                    _BasicBlock(c_in, c_out, stride),
+                    _BasicBlock(c_out, c_out, 1),
+                    _BasicBlock(c_out, c_out, 1),
+                )
+            )
             c_in = c_out
         self.layer1, self.layer2, self.layer3 = stages
 
@@ -154,7 +180,9 @@ class ResNet20(PerceptionModel):
     HEAD_ALIASES = ("linear.",)  # the head's name in those checkpoints
 
     def __init__(self, num_classes: int) -> None:
-        super().__init__(_ResNet20Backbone(), nn.Linear(64, num_classes), num_classes, self.MEAN, self.STD)
+        super().__init__(
+            _ResNet20Backbone(), nn.Linear(64, num_classes), num_classes, self.MEAN, self.STD
+        )
         for module in self.modules():  # the initialisation of the reference implementation
             if isinstance(module, (nn.Conv2d, nn.Linear)):
                 nn.init.kaiming_normal_(module.weight)
@@ -199,9 +227,14 @@ class TorchScriptModel(PerceptionModel):
         super().__init__(backbone, head, num_classes, mean=(0.0, 0.0, 0.0), std=(1.0, 1.0, 1.0))
 
 
-def load_model(arch: str, num_classes: int, weights: str | os.PathLike | None = None,
-               format: Literal["state_dict", "torchscript"] = "state_dict", *,
-               head: Literal["auto", "fresh", "load"] = "auto") -> PerceptionModel:
+def load_model(
+    arch: str,
+    num_classes: int,
+    weights: str | os.PathLike | None = None,
+    format: Literal["state_dict", "torchscript"] = "state_dict",
+    *,
+    head: Literal["auto", "fresh", "load"] = "auto",
+) -> PerceptionModel:
     """A model named in the topology: a local file, never a payload from the bus.
 
     format "state_dict": architecture arch, with weights (if any) from a torch.save'd state dict,
@@ -230,12 +263,17 @@ def load_model(arch: str, num_classes: int, weights: str | os.PathLike | None = 
 
 def _load_state_dict_file(model: PerceptionModel, path: str | os.PathLike, head: str) -> None:
     try:
-        raw = torch.load(path, map_location="cpu", weights_only=True)  # weights_only: tensors, never code
+        raw = torch.load(
+            path, map_location="cpu", weights_only=True
+        )  # weights_only: tensors, never code
     except (pickle.UnpicklingError, RuntimeError, EOFError) as exc:
         raise ValueError(f"{path}: not a weights-only torch file: {exc}") from None
     state = raw["state_dict"] if isinstance(raw, dict) and "state_dict" in raw else raw
-    if not isinstance(state, dict) or not state or not all(
-            isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()):
+    if (
+        not isinstance(state, dict)
+        or not state
+        or not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items())
+    ):
         raise ValueError(f"{path}: not a state dict (a map of names to tensors)")
     state = {_own_name(name, type(model)): value for name, value in state.items()}
     own = model.state_dict()
@@ -243,8 +281,10 @@ def _load_state_dict_file(model: PerceptionModel, path: str | os.PathLike, head:
     file_head = {k for k in state if k.startswith("head.")}
     head_fits = file_head == own_head and all(state[k].shape == own[k].shape for k in own_head)
     if head == "load" and not head_fits:
-        raise ValueError(f"{path}: its head {_shapes(state, file_head)} does not fit the model's "
-                         f"{_shapes(own, own_head)} ({model.num_classes} classes)")
+        raise ValueError(
+            f"{path}: its head {_shapes(state, file_head)} does not fit the model's "
+            f"{_shapes(own, own_head)} ({model.num_classes} classes)"
+        )
     if head == "fresh" or (head == "auto" and not head_fits):
         state = {k: v for k, v in state.items() if k not in file_head}
         own = {k: v for k, v in own.items() if k not in own_head}
@@ -252,12 +292,19 @@ def _load_state_dict_file(model: PerceptionModel, path: str | os.PathLike, head:
     # num_batches_tracked; it only counts batches, unused at a fixed momentum, so it may stay 0.
     missing = sorted(k for k in set(own) - set(state) if not k.endswith("num_batches_tracked"))
     unexpected = sorted(set(state) - set(own))
-    misshapen = sorted(f"{k} {tuple(state[k].shape)} (needs {tuple(own[k].shape)})"
-                       for k in set(own) & set(state) if state[k].shape != own[k].shape)
+    misshapen = sorted(
+        f"{k} {tuple(state[k].shape)} (needs {tuple(own[k].shape)})"
+        for k in set(own) & set(state)
+        if state[k].shape != own[k].shape
+    )
     if missing or unexpected or misshapen:
-        raise ValueError(f"{path} does not fit architecture {type(model).__name__}: missing {_listed(missing)}, "
-                         f"unexpected {_listed(unexpected)}, wrong shape {_listed(misshapen)}")
-    model.load_state_dict(state, strict=False)  # strict=False only for num_batches_tracked, checked above
+        raise ValueError(
+            f"{path} does not fit architecture {type(model).__name__}: missing {_listed(missing)}, "
+            f"unexpected {_listed(unexpected)}, wrong shape {_listed(misshapen)}"
+        )
+    model.load_state_dict(
+        state, strict=False
+    )  # strict=False only for num_batches_tracked, checked above
 
 
 def _own_name(name: str, arch: type[PerceptionModel]) -> str:
@@ -282,21 +329,26 @@ def _listed(names: list[str], most: int = 12) -> str:
 def to_tensor(images: np.ndarray) -> torch.Tensor:
     """uint8 (N, H, W, 3) RGB -> float32 (N, 3, H, W) in [0, 1]; each model normalises it its own way."""
     if images.dtype != np.uint8 or images.ndim != 4 or images.shape[3] != 3:
-        raise ValueError(f"expected uint8 images of shape (N, H, W, 3), got {images.dtype} {images.shape}")
+        raise ValueError(
+            f"expected uint8 images of shape (N, H, W, 3), got {images.dtype} {images.shape}"
+        )
     return torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float().div_(255.0)
 
 
 @torch.no_grad()
-def predict(model: PerceptionModel, images: np.ndarray,
-            batch_size: int = 256) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def predict(
+    model: PerceptionModel, images: np.ndarray, batch_size: int = 256
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Labels (N,) int64, softmax confidences (N, C) float32 and embeddings (N, D) float32."""
     model.eval()
     confidences, embeddings = [], []
     for start in range(0, len(images), batch_size):
-        emb = model.embed(to_tensor(images[start:start + batch_size]))
+        emb = model.embed(to_tensor(images[start : start + batch_size]))
         logits = model.head(emb)
         if logits.shape[1] != model.num_classes:  # a TorchScript file may not have said the truth
-            raise ValueError(f"the model gives {logits.shape[1]} outputs, it was declared with {model.num_classes}")
+            raise ValueError(
+                f"the model gives {logits.shape[1]} outputs, it was declared with {model.num_classes}"
+            )
         confidences.append(torch.softmax(logits, dim=1).numpy())
         embeddings.append(emb.numpy())
     if not confidences:
@@ -309,8 +361,10 @@ def model_to_bytes(model: PerceptionModel, arch: str, config: dict, meta: dict) 
     """config holds the build() arguments, num_classes included. Only registered architectures go
     on the bus: a TorchScript model is code and stays a local file."""
     if arch not in ARCHITECTURES or not isinstance(model, ARCHITECTURES[arch]):
-        raise ValueError(f"a {type(model).__name__} cannot travel as architecture {arch!r}; "
-                         f"registered: {sorted(ARCHITECTURES)}")
+        raise ValueError(
+            f"a {type(model).__name__} cannot travel as architecture {arch!r}; "
+            f"registered: {sorted(ARCHITECTURES)}"
+        )
     tensors = {}
     for name, value in model.state_dict().items():
         array = value.detach().cpu().contiguous().numpy()
@@ -318,8 +372,14 @@ def model_to_bytes(model: PerceptionModel, arch: str, config: dict, meta: dict) 
         if dtype not in _DTYPES:
             raise ValueError(f"tensor {name!r} has dtype {dtype}, which the format does not carry")
         tensors[name] = {"dtype": dtype, "shape": list(array.shape), "data": array.tobytes()}
-    payload = {"format": MODEL_FORMAT, "format_version": MODEL_FORMAT_VERSION, "arch": arch,
-               "config": dict(config), "tensors": tensors, "meta": meta}
+    payload = {
+        "format": MODEL_FORMAT,
+        "format_version": MODEL_FORMAT_VERSION,
+        "arch": arch,
+        "config": dict(config),
+        "tensors": tensors,
+        "meta": meta,
+    }
     return msgpack.packb(payload, use_bin_type=True)
 
 
@@ -332,13 +392,19 @@ def model_from_bytes(data: bytes) -> tuple[PerceptionModel, dict]:
     if not isinstance(payload, dict) or payload.get("format") != MODEL_FORMAT:
         raise ValueError(f"model payload is not a {MODEL_FORMAT!r} map")
     if payload.get("format_version") != MODEL_FORMAT_VERSION:
-        raise ValueError(f"model format_version {payload.get('format_version')!r} is not {MODEL_FORMAT_VERSION}")
+        raise ValueError(
+            f"model format_version {payload.get('format_version')!r} is not {MODEL_FORMAT_VERSION}"
+        )
     arch, config, tensors, meta = (payload.get(k) for k in ("arch", "config", "tensors", "meta"))
     if not isinstance(arch, str) or arch not in ARCHITECTURES:
         raise ValueError(f"unknown architecture {arch!r}; known: {sorted(ARCHITECTURES)}")
     if not isinstance(config, dict) or not all(
-            isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= _MAX_CONFIG_INT for v in config.values()):
-        raise ValueError(f"model config must map names to integers in [1, {_MAX_CONFIG_INT}], got {config!r}")
+        isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= _MAX_CONFIG_INT
+        for v in config.values()
+    ):
+        raise ValueError(
+            f"model config must map names to integers in [1, {_MAX_CONFIG_INT}], got {config!r}"
+        )
     if not isinstance(tensors, dict) or not isinstance(meta, dict):
         raise ValueError("model payload needs a 'tensors' map and a 'meta' map")
     try:
@@ -348,21 +414,31 @@ def model_from_bytes(data: bytes) -> tuple[PerceptionModel, dict]:
     expected = model.state_dict()
     missing, extra = sorted(set(expected) - set(tensors)), sorted(set(tensors) - set(expected))
     if missing or extra:
-        raise ValueError(f"tensor names do not match {arch!r}: missing {missing}, unexpected {extra}")
+        raise ValueError(
+            f"tensor names do not match {arch!r}: missing {missing}, unexpected {extra}"
+        )
     state = {name: _tensor(name, tensors[name], tuple(ref.shape)) for name, ref in expected.items()}
     model.load_state_dict(state)
     return model.eval(), meta
 
 
 def _tensor(name: str, spec: object, shape: tuple[int, ...]) -> torch.Tensor:
-    if not isinstance(spec, dict) or spec.get("dtype") not in _DTYPES or not isinstance(spec.get("data"), bytes):
+    if (
+        not isinstance(spec, dict)
+        or spec.get("dtype") not in _DTYPES
+        or not isinstance(spec.get("data"), bytes)
+    ):
         raise ValueError(f"tensor {name!r} needs a dtype in {sorted(_DTYPES)} and binary data")
     if spec.get("shape") != list(shape):
-        raise ValueError(f"tensor {name!r} has shape {spec.get('shape')!r}, the architecture needs {list(shape)}")
+        raise ValueError(
+            f"tensor {name!r} has shape {spec.get('shape')!r}, the architecture needs {list(shape)}"
+        )
     dtype = np.dtype(_DTYPES[spec["dtype"]])
     if len(spec["data"]) != int(np.prod(shape)) * dtype.itemsize:
-        raise ValueError(f"tensor {name!r} has {len(spec['data'])} bytes, {spec['dtype']} {list(shape)} needs "
-                         f"{int(np.prod(shape)) * dtype.itemsize}")
+        raise ValueError(
+            f"tensor {name!r} has {len(spec['data'])} bytes, {spec['dtype']} {list(shape)} needs "
+            f"{int(np.prod(shape)) * dtype.itemsize}"
+        )
     return torch.from_numpy(np.frombuffer(spec["data"], dtype=dtype).reshape(shape).copy())
 
 
@@ -375,32 +451,58 @@ def balanced_weights(labels: np.ndarray, num_classes: int) -> np.ndarray:
     return weights
 
 
-def train(model: PerceptionModel, images: np.ndarray, labels: np.ndarray, *, epochs: int = 8, lr: float = 1e-3,
-          batch_size: int = 64, class_weight: str | None = "balanced", val: tuple[np.ndarray, np.ndarray] | None = None,
-          patience: int = 3, seed: int = 0, fine_tune: FineTune = "all", augment: bool = True,
-          progress: Callable[[dict], None] | None = None) -> dict:
+def train(
+    model: PerceptionModel,
+    images: np.ndarray,
+    labels: np.ndarray,
+    *,
+    epochs: int = 8,
+    lr: float = 1e-3,
+    batch_size: int = 64,
+    class_weight: str | None = "balanced",
+    val: tuple[np.ndarray, np.ndarray] | None = None,
+    patience: int = 3,
+    seed: int = 0,
+    fine_tune: FineTune = "all",
+    augment: bool = True,
+    progress: Callable[[dict], None] | None = None,
+) -> dict:
     """Fit with Adam and (class-weighted) cross-entropy. With val, stop early on the validation
     loss and keep the best epoch's weights. fine_tune: "all" trains everything, "head" only the
     head, an int k the last k of model.blocks() and the head; what is not trained stays as it was,
     BatchNorm running statistics included."""
     if len(images) != len(labels) or len(images) == 0:
-        raise ValueError(f"need as many labels as images, and at least one: {len(images)} images, {len(labels)} labels")
+        raise ValueError(
+            f"need as many labels as images, and at least one: {len(images)} images, {len(labels)} labels"
+        )
     if class_weight not in ("balanced", None):
         raise ValueError(f"class_weight must be 'balanced' or None, got {class_weight!r}")
     started = time.perf_counter()
-    rng = np.random.default_rng(seed)  # all of training's randomness, so the global torch RNG stays untouched
+    rng = np.random.default_rng(
+        seed
+    )  # all of training's randomness, so the global torch RNG stays untouched
     labels = np.asarray(labels, dtype=np.int64)
     x, y = to_tensor(images), torch.from_numpy(labels)
-    weights = balanced_weights(labels, model.num_classes) if class_weight == "balanced" else np.ones(model.num_classes)
+    weights = (
+        balanced_weights(labels, model.num_classes)
+        if class_weight == "balanced"
+        else np.ones(model.num_classes)
+    )
     criterion = nn.CrossEntropyLoss(weight=torch.from_numpy(weights).float())
     trained_modules = _trained_modules(model, fine_tune)
     trained = list({id(p): p for m in trained_modules for p in m.parameters()}.values())
     if not trained:
-        raise ValueError(f"fine_tune={fine_tune!r} leaves no parameters to train in {type(model).__name__}")
+        raise ValueError(
+            f"fine_tune={fine_tune!r} leaves no parameters to train in {type(model).__name__}"
+        )
     trained_ids = {id(p) for p in trained}
     frozen = [p for p in model.parameters() if id(p) not in trained_ids]
     optimizer = torch.optim.Adam(trained, lr=lr)
-    val_xy = (to_tensor(val[0]), torch.from_numpy(np.asarray(val[1], dtype=np.int64))) if val is not None else None
+    val_xy = (
+        (to_tensor(val[0]), torch.from_numpy(np.asarray(val[1], dtype=np.int64)))
+        if val is not None
+        else None
+    )
 
     best_loss, best_epoch, best_state, stale, epoch = float("inf"), 0, None, 0, 0
     was_trainable = [p.requires_grad for p in frozen]
@@ -421,7 +523,12 @@ def train(model: PerceptionModel, images: np.ndarray, labels: np.ndarray, *, epo
                 loss.backward()
                 optimizer.step()
                 total += loss.item() * len(batch)
-            report = {"epoch": epoch, "train_loss": total / len(x), "val_loss": None, "val_acc": None}
+            report = {
+                "epoch": epoch,
+                "train_loss": total / len(x),
+                "val_loss": None,
+                "val_acc": None,
+            }
             if val_xy is not None:
                 report["val_loss"], report["val_acc"] = _validate(model, criterion, *val_xy)
                 if report["val_loss"] < best_loss:
@@ -439,9 +546,13 @@ def train(model: PerceptionModel, images: np.ndarray, labels: np.ndarray, *, epo
     if best_state is not None:
         model.load_state_dict(best_state)
     model.eval()
-    return {"epochs_run": epoch, "best_epoch": best_epoch if val_xy is not None else epoch,
-            "best_val_loss": best_loss if val_xy is not None else None,
-            "train_s": time.perf_counter() - started, "n_train": len(x)}
+    return {
+        "epochs_run": epoch,
+        "best_epoch": best_epoch if val_xy is not None else epoch,
+        "best_val_loss": best_loss if val_xy is not None else None,
+        "train_s": time.perf_counter() - started,
+        "n_train": len(x),
+    }
 
 
 def _trained_modules(model: PerceptionModel, fine_tune: FineTune) -> list[nn.Module]:
@@ -452,7 +563,9 @@ def _trained_modules(model: PerceptionModel, fine_tune: FineTune) -> list[nn.Mod
     if isinstance(fine_tune, int) and not isinstance(fine_tune, bool):
         blocks = model.blocks()
         if not 1 <= fine_tune <= len(blocks):
-            raise ValueError(f"fine_tune={fine_tune}: {type(model).__name__} has {len(blocks)} blocks")
+            raise ValueError(
+                f"fine_tune={fine_tune}: {type(model).__name__} has {len(blocks)} blocks"
+            )
         return [*blocks[-fine_tune:], model.head]
     raise ValueError(f"fine_tune must be 'all', 'head' or a number of blocks, got {fine_tune!r}")
 
@@ -473,26 +586,46 @@ def _augment(x: torch.Tensor, rng: np.random.Generator, max_shift: int = 2) -> t
 
 
 @torch.no_grad()
-def _validate(model: PerceptionModel, criterion: nn.Module, x: torch.Tensor, y: torch.Tensor) -> tuple[float, float]:
+def _validate(
+    model: PerceptionModel, criterion: nn.Module, x: torch.Tensor, y: torch.Tensor
+) -> tuple[float, float]:
     model.eval()
-    logits = torch.cat([model(x[i:i + 256]) for i in range(0, len(x), 256)])
+    logits = torch.cat([model(x[i : i + 256]) for i in range(0, len(x), 256)])
     return criterion(logits, y).item(), (logits.argmax(1) == y).float().mean().item()
 
 
-def evaluate(model: PerceptionModel, images: np.ndarray, labels: np.ndarray, target: int | Sequence[int]) -> dict:
+def evaluate(
+    model: PerceptionModel, images: np.ndarray, labels: np.ndarray, target: int | Sequence[int]
+) -> dict:
     """Overall accuracy, target-vs-rest scores on the predicted labels, and the ROC AUC of
     conf[target] (how well the sampler's score can separate targets, whatever θ)."""
     # here, not at the top: only the trainer scores, and scikit-learn costs every other stage
     # process ~70 MiB and ~1 s of start-up (docs/benchmarks.md, Profile)
-    from sklearn.metrics import accuracy_score, balanced_accuracy_score, precision_recall_fscore_support, roc_auc_score
+    from sklearn.metrics import (
+        accuracy_score,
+        balanced_accuracy_score,
+        precision_recall_fscore_support,
+        roc_auc_score,
+    )
 
     targets = np.atleast_1d(np.asarray(target))
     labels = np.asarray(labels, dtype=np.int64)
     predicted, conf, _ = predict(model, images)
     truth, hit = np.isin(labels, targets), np.isin(predicted, targets)
-    precision, recall, f1, _ = precision_recall_fscore_support(truth, hit, average="binary", zero_division=0)
-    auc = float(roc_auc_score(truth, conf[:, targets].max(axis=1))) if 0 < truth.sum() < len(truth) else None
-    return {"accuracy": float(accuracy_score(labels, predicted)),
-            "balanced_accuracy": float(balanced_accuracy_score(truth, hit)),
-            "target_precision": float(precision), "target_recall": float(recall), "target_f1": float(f1),
-            "target_auc": auc, "n": len(labels)}
+    precision, recall, f1, _ = precision_recall_fscore_support(
+        truth, hit, average="binary", zero_division=0
+    )
+    auc = (
+        float(roc_auc_score(truth, conf[:, targets].max(axis=1)))
+        if 0 < truth.sum() < len(truth)
+        else None
+    )
+    return {
+        "accuracy": float(accuracy_score(labels, predicted)),
+        "balanced_accuracy": float(balanced_accuracy_score(truth, hit)),
+        "target_precision": float(precision),
+        "target_recall": float(recall),
+        "target_f1": float(f1),
+        "target_auc": auc,
+        "n": len(labels),
+    }

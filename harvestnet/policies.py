@@ -16,6 +16,7 @@ rules:   threshold     HarvestNet: score beats θ (distance: below ρ); first N 
          random        uniform over the round although its length is unknown (reservoir sampling)
          oracle        the true label is a target (the upper bound; needs ground truth)
 """
+
 from __future__ import annotations
 
 import heapq
@@ -32,6 +33,7 @@ SCORES: tuple[str, ...] = Score.__args__
 
 # ---- scores ----
 
+
 def target_score(conf: np.ndarray, targets: list[int] | tuple[int, ...]) -> float:
     """conf[target]; with several target classes, the most confident of them."""
     return float(conf[targets[0]]) if len(targets) == 1 else float(conf[list(targets)].max())
@@ -40,14 +42,20 @@ def target_score(conf: np.ndarray, targets: list[int] | tuple[int, ...]) -> floa
 def median_sq_distance(embedding: np.ndarray, references: np.ndarray) -> float:
     """Median over the K target images of ||emb - ref_k||² (references: (K, D))."""
     diff = references - embedding
-    sq = np.sort(np.einsum("kd,kd->k", diff, diff))  # np.median costs ~15 µs of overhead on a handful
+    sq = np.sort(
+        np.einsum("kd,kd->k", diff, diff)
+    )  # np.median costs ~15 µs of overhead on a handful
     k = len(sq)
     return float(sq[k // 2]) if k % 2 else float(sq[k // 2 - 1] + sq[k // 2]) / 2
 
 
 def median_sq_distances(embeddings: np.ndarray, references: np.ndarray) -> np.ndarray:
     """median_sq_distance for a batch (N, D) at once: what the tuner fits ρ on."""
-    sq = (embeddings ** 2).sum(1, keepdims=True) - 2 * embeddings @ references.T + (references ** 2).sum(1)
+    sq = (
+        (embeddings**2).sum(1, keepdims=True)
+        - 2 * embeddings @ references.T
+        + (references**2).sum(1)
+    )
     return np.median(np.maximum(sq, 0.0), axis=1)
 
 
@@ -62,6 +70,7 @@ def is_target(truth: int | None, targets: list[int] | tuple[int, ...]) -> bool:
 
 
 # ---- rules ----
+
 
 def passes(score: float, threshold: float, lower_is_better: bool) -> bool:
     """HarvestNet: cache iff conf[target] > θ_conf (eq. 2), or the distance is below ρ."""
@@ -88,7 +97,7 @@ class RecentScores:
         self._n += 1
 
     def values(self) -> np.ndarray:
-        return self._ring[:min(self._n, len(self._ring))]
+        return self._ring[: min(self._n, len(self._ring))]
 
 
 def reservoir_slot(seen: int, size: int, u: float) -> int | None:
@@ -151,9 +160,18 @@ class Choice:
 class RoundPolicy:
     """One sampler's rule and score for one round; make a new one at every round boundary."""
 
-    def __init__(self, rule: Rule, score: Score, targets: list[int], cache_size: int, threshold: float,
-                 rng: np.random.Generator, references: np.ndarray | None = None,
-                 history: RecentScores | None = None, fill: bool = False) -> None:
+    def __init__(
+        self,
+        rule: Rule,
+        score: Score,
+        targets: list[int],
+        cache_size: int,
+        threshold: float,
+        rng: np.random.Generator,
+        references: np.ndarray | None = None,
+        history: RecentScores | None = None,
+        fill: bool = False,
+    ) -> None:
         if rule not in RULES or score not in SCORES:
             raise ValueError(f"unknown policy {rule!r}/{score!r}; rules {RULES}, scores {SCORES}")
         if score == "distance" and references is None:
@@ -176,9 +194,18 @@ class RoundPolicy:
             return normalised_entropy(conf)
         return median_sq_distance(embedding, self.references)
 
-    def decide(self, frame_id: str, conf: np.ndarray, embedding: np.ndarray | None = None,
-               truth: int | None = None) -> Choice:
-        s = self.score(conf, embedding) if self.rule != "oracle" else float(is_target(truth, self.targets))
+    def decide(
+        self,
+        frame_id: str,
+        conf: np.ndarray,
+        embedding: np.ndarray | None = None,
+        truth: int | None = None,
+    ) -> Choice:
+        s = (
+            self.score(conf, embedding)
+            if self.rule != "oracle"
+            else float(is_target(truth, self.targets))
+        )
         self.seen += 1
         if self.rule == "priority" or self.fill:
             kept, evicted = self.queue.offer(frame_id, self._priority(s))
@@ -188,7 +215,9 @@ class RoundPolicy:
         if self.rule == "threshold":
             wanted = passes(s, self.threshold, self.lower_is_better)
         elif self.rule == "non_adaptive":
-            wanted = self.rng.random() < cache_probability(s, self.lower_is_better, self.history.values())
+            wanted = self.rng.random() < cache_probability(
+                s, self.lower_is_better, self.history.values()
+            )
             if self.lower_is_better:
                 self.history.add(s)
         else:  # oracle
@@ -199,9 +228,13 @@ class RoundPolicy:
         """Go on with a round whose first `seen` frames another process decided (a restarted sampler);
         `cached` are its cached decisions in order: (frame id, score, the frame it evicted or None)."""
         self.seen = seen
-        self.rng.random(seen)  # the random and non-adaptive rules draw once a frame: draw on from there
+        self.rng.random(
+            seen
+        )  # the random and non-adaptive rules draw once a frame: draw on from there
         for frame_id, score, evicts in cached:
-            if self.rule == "priority" or self.fill:  # offered again in order, the queue and its evictions come out the same
+            if (
+                self.rule == "priority" or self.fill
+            ):  # offered again in order, the queue and its evictions come out the same
                 self.queue.offer(frame_id, self._priority(score))
             elif self.rule == "random":
                 if evicts is None:

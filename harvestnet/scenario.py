@@ -6,6 +6,7 @@ construction sites keep changing; the other classes keep theirs. Orange cars, hi
 orange litter make false positives possible. Nothing is read from disk: everything follows from
 the config's seed.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
@@ -49,14 +50,18 @@ class ScenarioConfig:
         if self.frames_per_round < 0:
             raise ValueError(f"frames_per_round must be >= 0, got {self.frames_per_round}")
         if not self.prevalence or not all(0.0 <= p <= 1.0 for p in self.prevalence):
-            raise ValueError(f"prevalence needs at least one share in [0, 1], got {self.prevalence}")
+            raise ValueError(
+                f"prevalence needs at least one share in [0, 1], got {self.prevalence}"
+            )
         if self.drift < 0:
             raise ValueError(f"drift must be >= 0, got {self.drift}")
         if self.rounds < 1:
             raise ValueError(f"rounds must be >= 1, got {self.rounds}")
         lo, hi = self.track_length
         if not 1 <= lo <= hi:
-            raise ValueError(f"track_length must be (min, max) with 1 <= min <= max, got {self.track_length}")
+            raise ValueError(
+                f"track_length must be (min, max) with 1 <= min <= max, got {self.track_length}"
+            )
 
 
 def round_look(cfg: ScenarioConfig, round_index: int) -> float:
@@ -83,7 +88,9 @@ def round_stream(cfg: ScenarioConfig, round_index: int) -> Iterator[tuple[np.nda
             yield frame, cls
 
 
-def bootstrap_set(cfg: ScenarioConfig, per_class: int = 120, target_count: int = 12) -> tuple[np.ndarray, np.ndarray]:
+def bootstrap_set(
+    cfg: ScenarioConfig, per_class: int = 120, target_count: int = 12
+) -> tuple[np.ndarray, np.ndarray]:
     """The cloud's initial dataset D0: plenty of common scenes, a few targets in round 0's look."""
     rng = _rng(cfg, _BOOTSTRAP_STREAM)
     counts = [target_count if c == TARGET_CLASS else per_class for c in range(len(CLASSES))]
@@ -113,17 +120,22 @@ def _jitter(rng: np.random.Generator, cfg: ScenarioConfig, look: float) -> float
     return max(0.0, look + rng.normal(0.0, 0.5 * cfg.drift))
 
 
-def _still_images(rng: np.random.Generator, cfg: ScenarioConfig, counts: list[int],
-                  looks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _still_images(
+    rng: np.random.Generator, cfg: ScenarioConfig, counts: list[int], looks: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     classes = np.repeat(np.arange(len(CLASSES)), counts)
-    tracks = [(int(c), _jitter(rng, cfg, float(u)), rng.uniform(0.15, 1.0, size=1))
-              for c, u in zip(classes, looks)]
+    tracks = [
+        (int(c), _jitter(rng, cfg, float(u)), rng.uniform(0.15, 1.0, size=1))
+        for c, u in zip(classes, looks)
+    ]
     rendered = list(_render_tracks(rng, cfg.size, tracks))  # one frame per track
     images = [frames for frames, _ in rendered] or [np.empty((0, cfg.size, cfg.size, 3), np.uint8)]
     return np.concatenate(images), np.array([cls for _, cls in rendered], dtype=np.int64)
 
 
-def _track_plan(rng: np.random.Generator, cfg: ScenarioConfig, share: float) -> list[tuple[int, int]]:
+def _track_plan(
+    rng: np.random.Generator, cfg: ScenarioConfig, share: float
+) -> list[tuple[int, int]]:
     """(class, length) of each track, in temporal order, covering exactly frames_per_round."""
     n = cfg.frames_per_round
     lo, hi = cfg.track_length
@@ -161,8 +173,9 @@ class _Scene:
         return self.vanish_x + lateral * depth * self.size, y, depth
 
 
-def _render_tracks(rng: np.random.Generator, size: int,
-                   tracks: list[tuple[int, float, np.ndarray]]) -> Iterator[tuple[np.ndarray, int]]:
+def _render_tracks(
+    rng: np.random.Generator, size: int, tracks: list[tuple[int, float, np.ndarray]]
+) -> Iterator[tuple[np.ndarray, int]]:
     """Render tracks (class, look, progress per frame): one scene and one object per track. Yields
     each track's frames (uint8, one per progress value) and its class, as soon as they are drawn.
 
@@ -193,7 +206,7 @@ def _render_tracks(rng: np.random.Generator, size: int,
             _lane_dashes(frames[k], scene, dash_phase + 0.35 * k)
             for draw in draws:
                 draw(frames[k], p)
-        noise = rng.standard_normal(frames.shape, dtype=np.float32) * noise_sigma[i:i + m]
+        noise = rng.standard_normal(frames.shape, dtype=np.float32) * noise_sigma[i : i + m]
         lit = frames.astype(np.float32) * gain + ramp * x + noise
         yield np.clip(lit, 0, 255).astype(np.uint8), cls
         i += m
@@ -222,6 +235,7 @@ def _background(rng: np.random.Generator, size: int) -> tuple[_Scene, Callable[[
         poly = [(x - 0.5, y), (x + 0.5, y), (x + half_bottom, size), (x - half_bottom, size)]
         cv2.fillPoly(img, [_pts(poly)], _colour(road), _AA, _SHIFT)
         return img
+
     return scene, paint
 
 
@@ -232,7 +246,9 @@ def _lane_dashes(img: np.ndarray, scene: _Scene, phase: float) -> None:
         t1 = min(1.0, t0 + 0.12 * (0.3 + t0))
         y0 = scene.horizon + t0 * (scene.size - scene.horizon)
         y1 = scene.horizon + t1 * (scene.size - scene.horizon)
-        cv2.line(img, _pt(scene.vanish_x, y0), _pt(scene.vanish_x, y1), (215, 215, 205), 1, _AA, _SHIFT)
+        cv2.line(
+            img, _pt(scene.vanish_x, y0), _pt(scene.vanish_x, y1), (215, 215, 205), 1, _AA, _SHIFT
+        )
 
 
 def _object(rng: np.random.Generator, cls: int, look: float, scene: _Scene) -> list[Draw]:
@@ -248,8 +264,17 @@ def _object(rng: np.random.Generator, cls: int, look: float, scene: _Scene) -> l
     return [_road_work(rng, look, scene, lateral, reach, scale)]
 
 
-def _vehicle(rng: np.random.Generator, scene: _Scene, lateral: float, reach: float, scale: float) -> Draw:
-    palette = [(200, 200, 205), (60, 60, 65), (30, 30, 35), (40, 70, 150), (160, 30, 30), (140, 140, 150)]
+def _vehicle(
+    rng: np.random.Generator, scene: _Scene, lateral: float, reach: float, scale: float
+) -> Draw:
+    palette = [
+        (200, 200, 205),
+        (60, 60, 65),
+        (30, 30, 35),
+        (40, 70, 150),
+        (160, 30, 30),
+        (140, 140, 150),
+    ]
     if rng.random() < 0.2:  # taxis and orange vans are the false positives to expect
         base = (230, rng.uniform(110, 190), 30)
     else:
@@ -263,15 +288,22 @@ def _vehicle(rng: np.random.Generator, scene: _Scene, lateral: float, reach: flo
         w = h * aspect
         _rect(img, x - w / 2, y - 0.65 * h, x + w / 2, y - 0.1 * h, body)
         _rect(img, x - 0.35 * w, y - h, x + 0.35 * w, y - 0.6 * h, body)
-        _rect(img, x - 0.3 * w, y - 0.92 * h, x + 0.3 * w, y - 0.66 * h, (35, 45, 60))  # rear window
+        _rect(
+            img, x - 0.3 * w, y - 0.92 * h, x + 0.3 * w, y - 0.66 * h, (35, 45, 60)
+        )  # rear window
         for side in (-1, 1):
             wheel, light = x + side * 0.42 * w, x + side * 0.44 * w
             _rect(img, wheel - 0.1 * w, y - 0.15 * h, wheel + 0.1 * w, y, (20, 20, 20))
-            _rect(img, light - 0.05 * w, y - 0.55 * h, light + 0.05 * w, y - 0.45 * h, (200, 20, 20))
+            _rect(
+                img, light - 0.05 * w, y - 0.55 * h, light + 0.05 * w, y - 0.45 * h, (200, 20, 20)
+            )
+
     return draw
 
 
-def _pedestrian(rng: np.random.Generator, scene: _Scene, lateral: float, reach: float, scale: float) -> Draw:
+def _pedestrian(
+    rng: np.random.Generator, scene: _Scene, lateral: float, reach: float, scale: float
+) -> Draw:
     hi_vis = rng.random() < 0.3  # a road worker: an orange-to-yellow vest with reflective bands
     if hi_vis:
         shirt = _colour((240, rng.uniform(100, 210), 20))
@@ -290,12 +322,16 @@ def _pedestrian(rng: np.random.Generator, scene: _Scene, lateral: float, reach: 
         _rect(img, x - w / 2, y - 0.82 * h, x + w / 2, y - 0.42 * h, shirt)
         if hi_vis:
             _rect(img, x - w / 2, y - 0.66 * h, x + w / 2, y - 0.58 * h, (235, 235, 235))
-        cv2.circle(img, _pt(x, y - 0.9 * h), max(1, round(0.1 * h * (1 << _SHIFT))), skin, -1, _AA, _SHIFT)
+        cv2.circle(
+            img, _pt(x, y - 0.9 * h), max(1, round(0.1 * h * (1 << _SHIFT))), skin, -1, _AA, _SHIFT
+        )
+
     return draw
 
 
-def _road_work(rng: np.random.Generator, look: float, scene: _Scene, lateral: float, reach: float,
-               scale: float) -> Draw:
+def _road_work(
+    rng: np.random.Generator, look: float, scene: _Scene, lateral: float, reach: float, scale: float
+) -> Draw:
     """The target. look 0: a plain orange cone. As look grows it turns yellow, white stripes
     appear, its top widens into a barricade board and it grows a little."""
     u = look
@@ -317,14 +353,20 @@ def _road_work(rng: np.random.Generator, look: float, scene: _Scene, lateral: fl
             return x - w, x + w
 
         (top_left, top_right) = edges(1.0)
-        cv2.fillPoly(img, [_pts([(x - half, y), (x + half, y), (top_right, y - h), (top_left, y - h)])],
-                     body, _AA, _SHIFT)
+        cv2.fillPoly(
+            img,
+            [_pts([(x - half, y), (x + half, y), (top_right, y - h), (top_left, y - h)])],
+            body,
+            _AA,
+            _SHIFT,
+        )
         if stripe_alpha > 0:
             for f0 in (0.25, 0.6):
                 f1 = f0 + 0.17
                 (l0, r0), (l1, r1) = edges(f0), edges(f1)
                 band = [(l0, y - f0 * h), (r0, y - f0 * h), (r1, y - f1 * h), (l1, y - f1 * h)]
                 cv2.fillPoly(img, [_pts(band)], stripe, _AA, _SHIFT)
+
     return draw
 
 
@@ -341,6 +383,7 @@ def _clutter(rng: np.random.Generator, cls: int, scene: _Scene) -> list[Draw]:
             x, y, depth = scene.place(pole_lateral, pole_reach, p)
             half, height = 0.02 * scene.size * depth, 0.9 * scene.size * depth
             _rect(img, x - half, y - height, x + half, y, shade)
+
         extras.append(pole)
     if cls == 0 and rng.random() < 0.35:
         litter_lateral = rng.uniform(-0.6, 0.6)
@@ -353,6 +396,7 @@ def _clutter(rng: np.random.Generator, cls: int, scene: _Scene) -> list[Draw]:
             r = 0.12 * scene.size * depth
             axes = (max(1, int(r * (1 << _SHIFT))), max(1, int(r * flat * (1 << _SHIFT))))
             cv2.ellipse(img, _pt(x, y - r * flat), axes, 0, 0, 360, warm, -1, _AA, _SHIFT)
+
         extras.append(litter)
     return extras
 
@@ -362,7 +406,9 @@ def _colour(rgb) -> tuple[float, float, float]:
     return float(r), float(g), float(b)
 
 
-def _rect(img: np.ndarray, x0: float, y0: float, x1: float, y1: float, colour: tuple[float, float, float]) -> None:
+def _rect(
+    img: np.ndarray, x0: float, y0: float, x1: float, y1: float, colour: tuple[float, float, float]
+) -> None:
     cv2.fillPoly(img, [_pts([(x0, y0), (x1, y0), (x1, y1), (x0, y1)])], colour, _AA, _SHIFT)
 
 

@@ -8,6 +8,7 @@ one into a `Source`. `ImageTree`, `select` and `load_arrays` also serve the trai
 D^0 and test sets from the same tree the source replays, split by track so no physical object is
 both trained on and streamed.
 """
+
 from __future__ import annotations
 
 import base64
@@ -22,7 +23,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from itertools import islice
 from pathlib import Path
-from typing import Annotated, Any, Literal, Union
+from typing import Annotated, Any, Literal
 
 import cv2
 import numpy as np
@@ -42,7 +43,7 @@ VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".m
 # GTSRB names a file TTTTT_FFFFF.ppm: track T (one physical sign), frame F (the car approaching it).
 GTSRB_TRACK_PATTERN = r"(?P<track>\d+)_(?P<frame>\d+)\.[^.]+"
 
-Size = Union[int, tuple[int, int]]  # an int: a square; a pair: (width, height)
+Size = int | tuple[int, int]  # an int: a square; a pair: (width, height)
 
 
 class SourceError(ValueError):
@@ -55,7 +56,9 @@ class SourceFrame:
     truth: int | None  # class index when the source knows it (replayed labelled data)
     t_ns: int | None  # media time within its clip/recording, when known
     ref: str  # where it came from: a path, or "path#frame_index"
-    track: str | None  # the physical object / stretch of clip it shows (GTSRB track, VIDEO_TRACK_S of a video)
+    track: (
+        str | None
+    )  # the physical object / stretch of clip it shows (GTSRB track, VIDEO_TRACK_S of a video)
 
 
 class Source(ABC):
@@ -70,7 +73,7 @@ class Source(ABC):
     def round_frames(self, r: int) -> Iterator[SourceFrame]:
         """Round r's frames in order; the same every time for the same configuration and seed."""
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 (most sources hold nothing open)
         """Releases what the source holds open (a camera)."""
 
     def __enter__(self) -> Source:
@@ -86,6 +89,7 @@ class Source(ABC):
 
 
 # ---- shared helpers -------------------------------------------------------------------------------
+
 
 def size_wh(size: Size) -> tuple[int, int]:
     width, height = (size, size) if isinstance(size, int) else size
@@ -104,12 +108,16 @@ def resize(image: np.ndarray, size: Size | None) -> np.ndarray:
     if (w, h) == (width, height):
         return image
     shrinking = width <= w and height <= h
-    return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR)
+    return cv2.resize(
+        image, (width, height), interpolation=cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR
+    )
 
 
 def read_rgb(path: Path) -> np.ndarray:
     """An image file as RGB uint8; grey images (ORL's PGM) get their one channel replicated."""
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)  # IMREAD_COLOR replicates grey into three channels
+    bgr = cv2.imread(
+        str(path), cv2.IMREAD_COLOR
+    )  # IMREAD_COLOR replicates grey into three channels
     if bgr is None:
         raise SourceError(f"cannot read image {path}")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
@@ -138,7 +146,10 @@ class FrameSubsampler:
             return index % self.every_n == 0
         if t_ns is None:
             raise SourceError("every_s needs media time, and this stream has none")
-        if self._last_kept_ns is None or t_ns - self._last_kept_ns >= self.every_s * 1e9 - _TIME_SLACK_NS:
+        if (
+            self._last_kept_ns is None
+            or t_ns - self._last_kept_ns >= self.every_s * 1e9 - _TIME_SLACK_NS
+        ):
             self._last_kept_ns = t_ns
             return True
         return False
@@ -164,6 +175,7 @@ def _shown(names: Sequence[str], most: int = 12) -> str:
 
 # ---- the built-in scenario ------------------------------------------------------------------------
 
+
 class BuiltinSource(Source):
     """The procedurally rendered scenario of harvestnet/scenario.py."""
 
@@ -178,10 +190,13 @@ class BuiltinSource(Source):
     def round_frames(self, r: int) -> Iterator[SourceFrame]:
         self._check_round(r)
         for i, (image, label) in enumerate(scenario.round_stream(self.cfg, r)):
-            yield SourceFrame(image, label, None, f"builtin/seed-{self.cfg.seed}/round-{r}#{i}", None)
+            yield SourceFrame(
+                image, label, None, f"builtin/seed-{self.cfg.seed}/round-{r}#{i}", None
+            )
 
 
 # ---- class-per-folder image trees -----------------------------------------------------------------
+
 
 @dataclass(frozen=True, order=True)
 class Entry:
@@ -206,10 +221,14 @@ class ImageTree:
         with os.scandir(self.root) as it:
             children = sorted((e for e in it if not e.name.startswith(".")), key=lambda e: e.name)
         class_dirs = [e.name for e in children if e.is_dir()]
-        loose = [e.name for e in children if e.is_file() and e.name.lower().endswith(IMAGE_EXTENSIONS)]
+        loose = [
+            e.name for e in children if e.is_file() and e.name.lower().endswith(IMAGE_EXTENSIONS)
+        ]
         if loose:
-            raise SourceError(f"{self.root} holds images outside class folders ({_shown(loose, 3)}); "
-                              "expected one sub-folder per class")
+            raise SourceError(
+                f"{self.root} holds images outside class folders ({_shown(loose, 3)}); "
+                "expected one sub-folder per class"
+            )
         if not class_dirs:
             raise SourceError(f"{self.root} has no class sub-folders")
         self.classes: tuple[str, ...] = tuple(class_dirs)
@@ -217,7 +236,9 @@ class ImageTree:
         for label, name in enumerate(self.classes):
             found = self._index_class(label, self.root / name)
             if not found:
-                raise SourceError(f"class folder {self.root / name} holds no images ({' '.join(IMAGE_EXTENSIONS)})")
+                raise SourceError(
+                    f"class folder {self.root / name} holds no images ({' '.join(IMAGE_EXTENSIONS)})"
+                )
             entries += found
         self.entries: list[Entry] = sorted(entries)
 
@@ -234,8 +255,11 @@ class ImageTree:
                 frame = match.groupdict().get("frame") if match else None
                 order = int(frame) if frame and frame.isdigit() else 0
                 tracks.setdefault(track, []).append((order, name, Path(dirpath) / name))
-        return [Entry(label, track, i, path)
-                for track, files in tracks.items() for i, (_, _, path) in enumerate(sorted(files))]
+        return [
+            Entry(label, track, i, path)
+            for track, files in tracks.items()
+            for i, (_, _, path) in enumerate(sorted(files))
+        ]
 
     def tracks(self) -> dict[str, list[Entry]]:
         return group_tracks(self.entries)
@@ -244,10 +268,14 @@ class ImageTree:
         """A class given by folder name ("00025") or index (25)."""
         if isinstance(cls, int):
             if not 0 <= cls < len(self.classes):
-                raise SourceError(f"{self.root} has {len(self.classes)} classes; no class index {cls}")
+                raise SourceError(
+                    f"{self.root} has {len(self.classes)} classes; no class index {cls}"
+                )
             return cls
         if cls not in self.classes:
-            raise SourceError(f"{self.root} has no class folder {cls!r}; classes: {_shown(self.classes)}")
+            raise SourceError(
+                f"{self.root} has no class folder {cls!r}; classes: {_shown(self.classes)}"
+            )
         return self.classes.index(cls)
 
     def split(self, fractions: Mapping[str, float], seed: int = 0) -> dict[str, list[Entry]]:
@@ -265,7 +293,7 @@ class ImageTree:
             order = sorted(tracks, key=lambda t: _hash_key(seed, t))
             start = 0
             for name, count in zip(names, _apportion(len(order), [fractions[n] for n in names])):
-                for track in order[start:start + count]:
+                for track in order[start : start + count]:
                     out[name] += tracks[track]
                 start += count
         return {name: sorted(entries) for name, entries in out.items()}
@@ -287,7 +315,9 @@ def _check_fractions(fractions: Mapping[str, float]) -> None:
     if any(not 0 <= f <= 1 for f in fractions.values()):
         raise ValueError(f"split fractions must lie in [0, 1], got {dict(fractions)}")
     if abs(sum(fractions.values()) - 1) > 1e-6:
-        raise ValueError(f"split fractions must add up to 1, got {dict(fractions)} (sum {sum(fractions.values()):g})")
+        raise ValueError(
+            f"split fractions must add up to 1, got {dict(fractions)} (sum {sum(fractions.values()):g})"
+        )
 
 
 def _apportion(n: int, fractions: list[float]) -> list[int]:
@@ -295,7 +325,7 @@ def _apportion(n: int, fractions: list[float]) -> list[int]:
     exact = [f * n for f in fractions]
     counts = [math.floor(x) for x in exact]
     by_remainder = sorted(range(len(exact)), key=lambda i: (-(exact[i] - counts[i]), i))
-    for i in by_remainder[:n - sum(counts)]:
+    for i in by_remainder[: n - sum(counts)]:
         counts[i] += 1
     return counts
 
@@ -308,8 +338,12 @@ def group_tracks(entries: Sequence[Entry]) -> dict[str, list[Entry]]:
     return {track: sorted(frames) for track, frames in tracks.items()}
 
 
-def select(entries: Sequence[Entry], per_class: int | None = None,
-           tracks_per_class: Mapping[int, int] | None = None, seed: int = 0) -> list[Entry]:
+def select(
+    entries: Sequence[Entry],
+    per_class: int | None = None,
+    tracks_per_class: Mapping[int, int] | None = None,
+    seed: int = 0,
+) -> list[Entry]:
     """Whole tracks drawn per class in a seeded order: `tracks_per_class[c]` tracks of class c
     (e.g. {25: 2}: the target from only two signs), then at most `per_class` images of each class
     (the last track drawn is cut to fit). Classes absent from tracks_per_class keep all their tracks."""
@@ -335,7 +369,7 @@ def select(entries: Sequence[Entry], per_class: int | None = None,
             if per_class is not None and len(taken) >= per_class:
                 break
             frames = tracks[track]
-            taken += frames if per_class is None else frames[:per_class - len(taken)]
+            taken += frames if per_class is None else frames[: per_class - len(taken)]
         chosen += taken
     return sorted(chosen)
 
@@ -362,7 +396,9 @@ class TrackCut:
 class RoundPlan:
     tracks: tuple[TrackCut, ...]  # in play order
     target_frames: int
-    refilled: tuple[str, ...]  # track pools ("target", "other" or "all") that ran dry and were refilled
+    refilled: tuple[
+        str, ...
+    ]  # track pools ("target", "other" or "all") that ran dry and were refilled
 
 
 class _TrackDeck:
@@ -383,7 +419,9 @@ class _TrackDeck:
             shuffled = [self.tracks[i] for i in self.rng.permutation(len(self.tracks))]
             # A refill within a round deals the round's own tracks last, so a track plays twice in
             # one round only when the pool is smaller than the round.
-            self._left = [t for t in shuffled if t in in_round] + [t for t in shuffled if t not in in_round]
+            self._left = [t for t in shuffled if t in in_round] + [
+                t for t in shuffled if t not in in_round
+            ]
             self._dealt_once = True
         return self._left.pop()
 
@@ -398,9 +436,17 @@ class ImageFolderSource(Source):
     rounds while a pool lasts, then the pool is refilled: `plans[r].refilled` and `refills` say
     when. The whole schedule is fixed at construction from the seed."""
 
-    def __init__(self, tree_or_entries: ImageTree | Sequence[Entry], frames_per_round: int, rounds: int,
-                 targets: Sequence[int] = (), prevalence: Sequence[float] | None = None, seed: int = 0,
-                 size: Size | None = 32, classes: Sequence[str] | None = None):
+    def __init__(
+        self,
+        tree_or_entries: ImageTree | Sequence[Entry],
+        frames_per_round: int,
+        rounds: int,
+        targets: Sequence[int] = (),
+        prevalence: Sequence[float] | None = None,
+        seed: int = 0,
+        size: Size | None = 32,
+        classes: Sequence[str] | None = None,
+    ):
         if isinstance(tree_or_entries, ImageTree):
             entries, classes = tree_or_entries.entries, tree_or_entries.classes
         else:
@@ -408,7 +454,9 @@ class ImageFolderSource(Source):
         if not entries:
             raise SourceError("no images to replay: the entries are empty")
         if frames_per_round < 1 or rounds < 1:
-            raise ValueError(f"frames_per_round and rounds must be >= 1, got {frames_per_round} and {rounds}")
+            raise ValueError(
+                f"frames_per_round and rounds must be >= 1, got {frames_per_round} and {rounds}"
+            )
         if prevalence is not None:
             if not prevalence or not all(0 <= p <= 1 for p in prevalence):
                 raise ValueError(f"prevalence needs at least one share in [0, 1], got {prevalence}")
@@ -418,7 +466,9 @@ class ImageFolderSource(Source):
         if self.classes is not None:
             bad = [t for t in targets if not 0 <= t < len(self.classes)]
             if bad:
-                raise SourceError(f"target indices {bad} are not classes (there are {len(self.classes)})")
+                raise SourceError(
+                    f"target indices {bad} are not classes (there are {len(self.classes)})"
+                )
         self.frames_per_round, self.targets = frames_per_round, tuple(targets)
         self.prevalence = tuple(prevalence) if prevalence is not None else None
         self.size = size
@@ -440,9 +490,14 @@ class ImageFolderSource(Source):
     def round_frames(self, r: int) -> Iterator[SourceFrame]:
         self._check_round(r)
         for cut in self.plans[r].tracks:
-            for entry in self._tracks[cut.track][:cut.frames]:
-                yield SourceFrame(resize(read_rgb(entry.path), self.size), entry.label, None, str(entry.path),
-                                  entry.track)
+            for entry in self._tracks[cut.track][: cut.frames]:
+                yield SourceFrame(
+                    resize(read_rgb(entry.path), self.size),
+                    entry.label,
+                    None,
+                    str(entry.path),
+                    entry.track,
+                )
 
     def _label(self, track: str) -> int:
         return self._tracks[track][0].label
@@ -453,8 +508,12 @@ class ImageFolderSource(Source):
             decks = {"all": _TrackDeck("all", tracks, rng)}
         else:
             target = [t for t in tracks if self._label(t) in self.targets]
-            decks = {"target": _TrackDeck(f"target (classes {list(self.targets)})", target, rng),
-                     "other": _TrackDeck("non-target", [t for t in tracks if self._label(t) not in self.targets], rng)}
+            decks = {
+                "target": _TrackDeck(f"target (classes {list(self.targets)})", target, rng),
+                "other": _TrackDeck(
+                    "non-target", [t for t in tracks if self._label(t) not in self.targets], rng
+                ),
+            }
         plans = []
         for r in range(rounds):
             before = {name: deck.refills for name, deck in decks.items()}
@@ -463,12 +522,19 @@ class ImageFolderSource(Source):
                 cuts = self._fill(decks["all"], n, r)
             else:
                 goal = math.floor(self.prevalence[r % len(self.prevalence)] * n + 0.5)
-                cuts = self._fill(decks["target"], goal, r) + self._fill(decks["other"], n - goal, r)
+                cuts = self._fill(decks["target"], goal, r) + self._fill(
+                    decks["other"], n - goal, r
+                )
             cuts = [cuts[i] for i in rng.permutation(len(cuts))]
-            plans.append(RoundPlan(
-                tracks=tuple(cuts),
-                target_frames=sum(c.frames for c in cuts if c.label in self.targets),
-                refilled=tuple(name for name, deck in decks.items() if deck.refills > before[name])))
+            plans.append(
+                RoundPlan(
+                    tracks=tuple(cuts),
+                    target_frames=sum(c.frames for c in cuts if c.label in self.targets),
+                    refilled=tuple(
+                        name for name, deck in decks.items() if deck.refills > before[name]
+                    ),
+                )
+            )
         return tuple(plans)
 
     def _fill(self, deck: _TrackDeck, frames: int, r: int) -> list[TrackCut]:
@@ -486,6 +552,7 @@ class ImageFolderSource(Source):
 
 # ---- video files and cameras ----------------------------------------------------------------------
 
+
 def _open_capture(what: str | int, describe: str) -> cv2.VideoCapture:
     capture = cv2.VideoCapture(what)
     if not capture.isOpened():
@@ -494,7 +561,9 @@ def _open_capture(what: str | int, describe: str) -> cv2.VideoCapture:
     return capture
 
 
-def _media_time_ns(capture: cv2.VideoCapture, index: int, fps: float | None, last_ns: int | None) -> int | None:
+def _media_time_ns(
+    capture: cv2.VideoCapture, index: int, fps: float | None, last_ns: int | None
+) -> int | None:
     """The grabbed frame's media time: the container's timestamp, or index / fps where the backend
     reports none that advances (some return 0 throughout)."""
     t_ns = round(capture.get(cv2.CAP_PROP_POS_MSEC) * 1e6)
@@ -503,11 +572,14 @@ def _media_time_ns(capture: cv2.VideoCapture, index: int, fps: float | None, las
     return round(index * 1e9 / fps) if fps else None
 
 
-def _clip_frames(path: Path, subsampler: FrameSubsampler, *, skip: int = 0,
-                 pixels: bool = True) -> Iterator[tuple[int, int | None, np.ndarray | None]]:
+def _clip_frames(
+    path: Path, subsampler: FrameSubsampler, *, skip: int = 0, pixels: bool = True
+) -> Iterator[tuple[int, int | None, np.ndarray | None]]:
     """(frame index, media time, BGR image) of a clip's kept frames after the first `skip` kept
     ones. Skipped and dropped frames are only grabbed, not converted; pixels=False grabs all."""
-    capture = _open_capture(str(path), f"video {path} (not a video, or a codec this OpenCV build lacks)")
+    capture = _open_capture(
+        str(path), f"video {path} (not a video, or a codec this OpenCV build lacks)"
+    )
     fps = capture.get(cv2.CAP_PROP_FPS) or None
     try:
         index, kept, last_ns = 0, 0, None
@@ -545,17 +617,23 @@ def _video_rounds(path: Path) -> list[list[Path]]:
     folders = [p for p in children if p.is_dir()]
     clips = [p for p in children if p.is_file() and p.suffix.lower() in VIDEO_EXTENSIONS]
     if folders and clips:
-        raise SourceError(f"{path} holds both clips and sub-folders; expected one or the other "
-                          "(sub-folders: one per round; clips: one per round)")
+        raise SourceError(
+            f"{path} holds both clips and sub-folders; expected one or the other "
+            "(sub-folders: one per round; clips: one per round)"
+        )
     if clips:
         return [[clip] for clip in clips]
     if not folders:
         raise SourceError(f"{path} holds no video files ({' '.join(VIDEO_EXTENSIONS)})")
     rounds = []
     for folder in folders:
-        found = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in VIDEO_EXTENSIONS)
+        found = sorted(
+            p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in VIDEO_EXTENSIONS
+        )
         if not found:
-            raise SourceError(f"round folder {folder} holds no video files ({' '.join(VIDEO_EXTENSIONS)})")
+            raise SourceError(
+                f"round folder {folder} holds no video files ({' '.join(VIDEO_EXTENSIONS)})"
+            )
         rounds.append(found)
     return rounds
 
@@ -584,9 +662,16 @@ class VideoSource(Source):
     frames in media time (the container's rate over the subsampling); t_ns is each frame's media
     time within its clip."""
 
-    def __init__(self, path: str | Path, frames_per_round: int | None = None, every_n: int = 1,
-                 every_s: float | None = None, size: Size | None = None, classes: Sequence[str] | None = None,
-                 truth_from: Literal["none", "parent"] = "none"):
+    def __init__(
+        self,
+        path: str | Path,
+        frames_per_round: int | None = None,
+        every_n: int = 1,
+        every_s: float | None = None,
+        size: Size | None = None,
+        classes: Sequence[str] | None = None,
+        truth_from: Literal["none", "parent"] = "none",
+    ):
         self.path = Path(path)
         self.every_n, self.every_s, self.size = every_n, every_s, size
         subsampler = FrameSubsampler(every_n, every_s)  # checks the settings now
@@ -602,31 +687,50 @@ class VideoSource(Source):
             if frames_per_round is None:
                 self._rounds = [[_ClipSpan(self.path, 0, None)]]
             else:
-                kept = sum(1 for _ in _clip_frames(self.path, FrameSubsampler(every_n, every_s), pixels=False))
-                self._rounds = [[_ClipSpan(self.path, start, frames_per_round)]
-                                for start in range(0, kept, frames_per_round)]
+                kept = sum(
+                    1
+                    for _ in _clip_frames(
+                        self.path, FrameSubsampler(every_n, every_s), pixels=False
+                    )
+                )
+                self._rounds = [
+                    [_ClipSpan(self.path, start, frames_per_round)]
+                    for start in range(0, kept, frames_per_round)
+                ]
         else:
             if frames_per_round is not None:
-                raise ValueError(f"frames_per_round cuts a single file into rounds; the rounds of folder "
-                                 f"{self.path} are its sub-folders or clips")
-            self._rounds = [[_ClipSpan(clip, 0, None) for clip in clips] for clips in _video_rounds(self.path)]
+                raise ValueError(
+                    f"frames_per_round cuts a single file into rounds; the rounds of folder "
+                    f"{self.path} are its sub-folders or clips"
+                )
+            self._rounds = [
+                [_ClipSpan(clip, 0, None) for clip in clips] for clips in _video_rounds(self.path)
+            ]
         clips = [span.clip for spans in self._rounds for span in spans]
         self._truth = {clip: self._parent_truth(clip) for clip in clips}
         rates = []
         for clip in dict.fromkeys(clips):  # fail now, naming the file, rather than rounds later
-            capture = _open_capture(str(clip), f"video {clip} (not a video, or a codec this OpenCV build lacks)")
+            capture = _open_capture(
+                str(clip), f"video {clip} (not a video, or a codec this OpenCV build lacks)"
+            )
             rates.append(capture.get(cv2.CAP_PROP_FPS) or None)
             capture.release()
-        self.native_fps = rates[0]  # the first clip's: a folder of one camera's clips shares one rate
+        self.native_fps = rates[
+            0
+        ]  # the first clip's: a folder of one camera's clips shares one rate
         self.fps = subsampler.kept_rate(self.native_fps)
-        self._resume: tuple[int, Iterator] | None = None  # a chunked file's reader, where round r+1 starts
+        self._resume: tuple[int, Iterator] | None = (
+            None  # a chunked file's reader, where round r+1 starts
+        )
 
     def _parent_truth(self, clip: Path) -> int | None:
         if self.truth_from != "parent":
             return None
         if clip.parent.name not in self.classes:
-            raise SourceError(f"video {clip}: its folder {clip.parent.name!r} is none of the classes "
-                              f"{list(self.classes)}")
+            raise SourceError(
+                f"video {clip}: its folder {clip.parent.name!r} is none of the classes "
+                f"{list(self.classes)}"
+            )
         return self.classes.index(clip.parent.name)
 
     def rounds(self) -> int:
@@ -636,14 +740,23 @@ class VideoSource(Source):
         self._check_round(r)
         for span in self._rounds[r]:
             if self._resume is not None and self._resume[0] == r:
-                frames = self._resume[1]  # continue where round r-1 stopped instead of grabbing again
+                frames = self._resume[
+                    1
+                ]  # continue where round r-1 stopped instead of grabbing again
             else:
-                frames = _clip_frames(span.clip, FrameSubsampler(self.every_n, self.every_s), skip=span.skip)
+                frames = _clip_frames(
+                    span.clip, FrameSubsampler(self.every_n, self.every_s), skip=span.skip
+                )
             self._resume = None
             for index, t_ns, bgr in islice(frames, span.take):
                 image = resize(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), self.size)
-                yield SourceFrame(image, self._truth[span.clip], t_ns, f"{span.clip}#{index}",
-                                  _video_track(span.clip, t_ns))
+                yield SourceFrame(
+                    image,
+                    self._truth[span.clip],
+                    t_ns,
+                    f"{span.clip}#{index}",
+                    _video_track(span.clip, t_ns),
+                )
             if span.take is not None:
                 self._resume = (r + 1, frames)
 
@@ -655,8 +768,14 @@ class CameraSource(Source):
     VIDEO_TRACK_S stretch of wall-clock time it was grabbed in, as a video's is of media time:
     frames seconds apart are near-copies, so the dataset keeps them on one side of its split."""
 
-    def __init__(self, device: int | str, frames_per_round: int, size: Size | None = None, every_n: int = 1,
-                 clock=time.time):
+    def __init__(
+        self,
+        device: int | str,
+        frames_per_round: int,
+        size: Size | None = None,
+        every_n: int = 1,
+        clock=time.time,
+    ):
         if frames_per_round < 1:
             raise ValueError(f"frames_per_round must be >= 1, got {frames_per_round}")
         self.subsampler = FrameSubsampler(every_n)
@@ -664,7 +783,9 @@ class CameraSource(Source):
         self._capture = _open_capture(device, f"camera {device!r}")
         self.fps = self.subsampler.kept_rate(self._capture.get(cv2.CAP_PROP_FPS) or None)
         self._index = 0  # frames read from the device so far, across rounds
-        self._clock = clock  # unix seconds: a restarted robot's stretches line up with its earlier ones
+        self._clock = (
+            clock  # unix seconds: a restarted robot's stretches line up with its earlier ones
+        )
 
     def rounds(self) -> None:
         return None
@@ -674,7 +795,9 @@ class CameraSource(Source):
         kept = 0
         while kept < self.frames_per_round:
             if not self._capture.grab():
-                raise SourceError(f"camera {self.device!r} stopped delivering frames after {self._index}")
+                raise SourceError(
+                    f"camera {self.device!r} stopped delivering frames after {self._index}"
+                )
             grabbed_at = self._clock()
             index, self._index = self._index, self._index + 1
             if not self.subsampler.keep(index, None):
@@ -683,8 +806,13 @@ class CameraSource(Source):
             if not ok:
                 raise SourceError(f"camera {self.device!r}: frame {index} could not be decoded")
             image = resize(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), self.size)
-            yield SourceFrame(image, None, None, f"camera:{self.device}#{index}",
-                              f"camera:{self.device}@{_stretch_start(grabbed_at)}s")
+            yield SourceFrame(
+                image,
+                None,
+                None,
+                f"camera:{self.device}#{index}",
+                f"camera:{self.device}@{_stretch_start(grabbed_at)}s",
+            )
             kept += 1
 
     def close(self) -> None:
@@ -701,6 +829,7 @@ _ROUND_CACHE_TOPICS = {"/camera/image": ("png", "jpeg"), "/camera/image_raw": ("
 @dataclass(frozen=True)
 class _Recorded:
     """One image of a recording, located but not decoded."""
+
     file: Path
     ordinal: int  # position among the images this source reads from its file
     round: int | None  # a harvestnet.Frame's round
@@ -727,8 +856,13 @@ class McapSource(Source):
     else one file per round. t_ns is the recorded stamp, and the track the one recorded with the
     frame (a round cache's /track, a Frame's track), if any."""
 
-    def __init__(self, path: str | Path, topic: str | None = None, size: Size | None = None,
-                 frames_per_round: int | None = None):
+    def __init__(
+        self,
+        path: str | Path,
+        topic: str | None = None,
+        size: Size | None = None,
+        frames_per_round: int | None = None,
+    ):
         self.path, self.topic, self.size = Path(path), topic, size
         if frames_per_round is not None and frames_per_round < 1:
             raise ValueError(f"frames_per_round must be >= 1, got {frames_per_round}")
@@ -742,7 +876,9 @@ class McapSource(Source):
             raise SourceError(f"no MCAP file or folder at {self.path}")
         self._round_caches: set[Path] = set()
         self._file_topic: dict[Path, str | None] = {}  # each other file's image topic, once found
-        self.recorded_rounds: list[int] | None = None  # the Frames' own round numbers, when rounds follow them
+        self.recorded_rounds: list[int] | None = (
+            None  # the Frames' own round numbers, when rounds follow them
+        )
         images: list[_Recorded] = []
         on_topic = f" on topic {topic}" if topic else ""
         for file in files:
@@ -754,7 +890,9 @@ class McapSource(Source):
         if not images:
             raise SourceError(f"{self.path} holds no images{on_topic}")
         if frames_per_round is not None:
-            self._rounds = [images[i:i + frames_per_round] for i in range(0, len(images), frames_per_round)]
+            self._rounds = [
+                images[i : i + frames_per_round] for i in range(0, len(images), frames_per_round)
+            ]
         elif all(im.round is not None for im in images):
             by_round: dict[int, list[_Recorded]] = {}
             for im in images:
@@ -781,7 +919,9 @@ class McapSource(Source):
                 pending[ordinal] = decoded
                 while next_up in pending:
                     d = pending.pop(next_up)
-                    yield SourceFrame(resize(d.image, self.size), d.truth, d.t_ns, f"{file}#{next_up}", d.track)
+                    yield SourceFrame(
+                        resize(d.image, self.size), d.truth, d.t_ns, f"{file}#{next_up}", d.track
+                    )
                     next_up = next(order, None)
 
     # A round cache is read through storage/round_cache.py: it knows which items were committed
@@ -795,8 +935,10 @@ class McapSource(Source):
         if self.topic is None:
             return items
         if self.topic not in _ROUND_CACHE_TOPICS:
-            raise SourceError(f"round cache {file} has no image topic {self.topic}; "
-                              f"it has {', '.join(_ROUND_CACHE_TOPICS)}")
+            raise SourceError(
+                f"round cache {file} has no image topic {self.topic}; "
+                f"it has {', '.join(_ROUND_CACHE_TOPICS)}"
+            )
         return [item for item in items if item.image_format in _ROUND_CACHE_TOPICS[self.topic]]
 
     def _index(self, file: Path) -> list[_Recorded]:
@@ -806,12 +948,20 @@ class McapSource(Source):
                 is_cache = any(m.name == ROUND_CACHE_METADATA for m in reader.iter_metadata())
                 if is_cache:
                     self._round_caches.add(file)
-                    return [_Recorded(file, i, None, None) for i in range(len(self._cache_items(file)))]
+                    return [
+                        _Recorded(file, i, None, None) for i in range(len(self._cache_items(file)))
+                    ]
                 found = []
-                for channel, body in self._image_messages(file, reader):
+                for _channel, body in self._image_messages(file, reader):
                     is_frame = body.get("schema") == FRAME.name
-                    found.append(_Recorded(file, len(found), body.get("round") if is_frame else None,
-                                           body.get("seq") if is_frame else None))
+                    found.append(
+                        _Recorded(
+                            file,
+                            len(found),
+                            body.get("round") if is_frame else None,
+                            body.get("seq") if is_frame else None,
+                        )
+                    )
                 return found
         except (McapError, OSError) as exc:
             raise SourceError(f"cannot read MCAP file {file}: {exc}") from None
@@ -829,7 +979,9 @@ class McapSource(Source):
             if channel.message_encoding != "json":
                 if topic is None:
                     continue  # the first image topic this source can read
-                raise SourceError(f"{file}: topic {topic} is {channel.message_encoding}-encoded; only JSON is read")
+                raise SourceError(
+                    f"{file}: topic {topic} is {channel.message_encoding}-encoded; only JSON is read"
+                )
             topic = channel.topic
             try:
                 body = json.loads(message.data)
@@ -837,14 +989,19 @@ class McapSource(Source):
                 raise SourceError(f"{file}: a message on {topic} is not JSON: {exc}") from None
             yield channel, body
         if topic is not None and self.topic is not None and self.topic not in seen:
-            raise SourceError(f"{file} has no image topic {self.topic}; image topics: {sorted(seen) or 'none'}")
+            raise SourceError(
+                f"{file} has no image topic {self.topic}; image topics: {sorted(seen) or 'none'}"
+            )
         self._file_topic[file] = topic
 
     def _decode(self, file: Path, ordinals: set[int]) -> Iterator[tuple[int, _Decoded]]:
         if file in self._round_caches:
             for ordinal, item in enumerate(self._cache_items(file)):
                 if ordinal in ordinals:
-                    yield ordinal, _Decoded(_cached_image(item, file), item.truth, item.t_ns, item.track)
+                    yield (
+                        ordinal,
+                        _Decoded(_cached_image(item, file), item.truth, item.t_ns, item.track),
+                    )
             return
         with open(file, "rb") as f:
             for ordinal, (channel, body) in enumerate(self._image_messages(file, make_reader(f))):
@@ -852,14 +1009,18 @@ class McapSource(Source):
                     try:
                         yield ordinal, _decode_recorded(body, channel)
                     except (MalformedMessage, ValueError, KeyError, TypeError) as exc:
-                        raise SourceError(f"{file}: image {ordinal} on {channel.topic} is unreadable: {exc}") from None
+                        raise SourceError(
+                            f"{file}: image {ordinal} on {channel.topic} is unreadable: {exc}"
+                        ) from None
 
 
 def _cached_image(item: CachedItem, file: Path) -> np.ndarray:
     try:
         return decode_image(item.image, item.image_format, item.shape)
     except ValueError as exc:
-        raise SourceError(f"round cache {file}: item {item.frame_id} is unreadable: {exc}") from None
+        raise SourceError(
+            f"round cache {file}: item {item.frame_id} is unreadable: {exc}"
+        ) from None
 
 
 def _stamp_ns(body: dict) -> int:
@@ -873,7 +1034,9 @@ def _decode_recorded(body: dict, channel) -> _Decoded:
         return _decode_frame(body, data)
     if "encoding" in body:  # foxglove.RawImage
         return _Decoded(_raw_rgb(body, data), None, _stamp_ns(body))
-    bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)  # foxglove.CompressedImage
+    bgr = cv2.imdecode(
+        np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR
+    )  # foxglove.CompressedImage
     if bgr is None:
         raise ValueError(f"bytes are not a decodable {body.get('format')!r} image")
     return _Decoded(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), None, _stamp_ns(body))
@@ -887,8 +1050,14 @@ def _raw_rgb(body: dict, data: bytes) -> np.ndarray:
     channels = _RAW_CHANNELS[encoding]
     rows = np.frombuffer(data, dtype=np.uint8)
     if rows.size < step * height or step < width * channels:
-        raise ValueError(f"{rows.size} bytes do not hold {height} rows of step {step} ({width}x{height} {encoding})")
-    pixels = rows[:step * height].reshape(height, step)[:, :width * channels].reshape(height, width, channels)
+        raise ValueError(
+            f"{rows.size} bytes do not hold {height} rows of step {step} ({width}x{height} {encoding})"
+        )
+    pixels = (
+        rows[: step * height]
+        .reshape(height, step)[:, : width * channels]
+        .reshape(height, width, channels)
+    )
     if encoding == "bgr8":
         return cv2.cvtColor(pixels, cv2.COLOR_BGR2RGB)
     if encoding == "mono8":
@@ -903,14 +1072,18 @@ def _decode_frame(body: dict, image: bytes) -> _Decoded:
         raise ValueError(f"{FRAME.name} v{body.get('v')!r}; this build reads v{FRAME.version}")
     fields = {k: v for k, v in body.items() if k not in ("schema", "v", "data", "timestamp")}
     msg = decode(encode(FRAME, **fields, image=image), FRAME)
-    return _Decoded(decode_image(msg["image"], msg["format"], tuple(msg["shape"])), msg["truth"], msg["t_ns"],
-                    msg.get("track"))
+    return _Decoded(
+        decode_image(msg["image"], msg["format"], tuple(msg["shape"])),
+        msg["truth"],
+        msg["t_ns"],
+        msg.get("track"),
+    )
 
 
 # ---- configuration --------------------------------------------------------------------------------
 
 PositiveInt = Annotated[int, Field(ge=1)]
-SizeSpec = Union[PositiveInt, tuple[PositiveInt, PositiveInt]]
+SizeSpec = PositiveInt | tuple[PositiveInt, PositiveInt]
 Share = Annotated[float, Field(ge=0, le=1)]
 
 
@@ -920,6 +1093,7 @@ class _Spec(BaseModel):
 
 class BuiltinSpec(_Spec):
     """The procedural scenario; its settings (seed, prevalence, drift) are the stage's own."""
+
     kind: Literal["builtin"] = "builtin"
 
 
@@ -927,21 +1101,33 @@ class FolderSpec(_Spec):
     kind: Literal["folder"]
     root: Path  # the class-per-folder tree; relative paths are taken from base_dir
     split: str | None = None  # which split to replay (e.g. "stream"); None: the whole tree
-    fractions: dict[str, Share] | None = None  # the split, e.g. {bootstrap: .2, test: .2, stream: .6}
-    split_seed: int = 0  # the split's own seed, so the trainer's split agrees whatever the run's seed
-    targets: list[Union[str, int]] = Field(default_factory=list)  # class folder names ("00025") or indices
-    prevalence: list[Share] | None = None  # target share per round, cycled; None: the tree's own share
+    fractions: dict[str, Share] | None = (
+        None  # the split, e.g. {bootstrap: .2, test: .2, stream: .6}
+    )
+    split_seed: int = (
+        0  # the split's own seed, so the trainer's split agrees whatever the run's seed
+    )
+    targets: list[str | int] = Field(
+        default_factory=list
+    )  # class folder names ("00025") or indices
+    prevalence: list[Share] | None = (
+        None  # target share per round, cycled; None: the tree's own share
+    )
     size: SizeSpec | None = 32  # None: as stored
     track_pattern: str = GTSRB_TRACK_PATTERN
 
     @model_validator(mode="after")
     def _consistent(self) -> FolderSpec:
         if (self.split is None) != (self.fractions is None):
-            raise ValueError("split and fractions go together: name the split to replay and the fractions")
+            raise ValueError(
+                "split and fractions go together: name the split to replay and the fractions"
+            )
         if self.fractions is not None:
             _check_fractions(self.fractions)
             if self.split not in self.fractions:
-                raise ValueError(f"split {self.split!r} is not among the fractions {list(self.fractions)}")
+                raise ValueError(
+                    f"split {self.split!r} is not among the fractions {list(self.fractions)}"
+                )
         if self.prevalence is not None and (not self.prevalence or not self.targets):
             raise ValueError("prevalence needs at least one share and the target classes")
         _compile_track_pattern(self.track_pattern)
@@ -951,7 +1137,9 @@ class FolderSpec(_Spec):
 class VideoSpec(_Spec):
     kind: Literal["video"]
     path: Path  # a file, a folder of clips (one per round) or of sub-folders (one per round)
-    frames_per_round: PositiveInt | None = None  # a single file only: cut it into rounds of this many
+    frames_per_round: PositiveInt | None = (
+        None  # a single file only: cut it into rounds of this many
+    )
     every_n: PositiveInt = 1
     every_s: Annotated[float, Field(gt=0)] | None = None
     size: SizeSpec | None = 32
@@ -969,7 +1157,7 @@ class VideoSpec(_Spec):
 
 class CameraSpec(_Spec):
     kind: Literal["camera"]
-    device: Union[int, str] = 0  # an OpenCV device index, or a device path / stream URL
+    device: int | str = 0  # an OpenCV device index, or a device path / stream URL
     size: SizeSpec | None = 32
     every_n: PositiveInt = 1
 
@@ -982,7 +1170,9 @@ class McapSpec(_Spec):
     frames_per_round: PositiveInt | None = None  # None: by the Frames' round, or one file per round
 
 
-SourceSpec = Annotated[Union[BuiltinSpec, FolderSpec, VideoSpec, CameraSpec, McapSpec], Field(discriminator="kind")]
+SourceSpec = Annotated[
+    BuiltinSpec | FolderSpec | VideoSpec | CameraSpec | McapSpec, Field(discriminator="kind")
+]
 _SPEC = TypeAdapter(SourceSpec)
 
 
@@ -991,8 +1181,15 @@ def parse_source_spec(data: Any) -> SourceSpec:
     return _SPEC.validate_python(data)
 
 
-def open_source(spec: SourceSpec | Mapping[str, Any], *, frames_per_round: int, rounds: int, seed: int,
-                builtin: scenario.ScenarioConfig | None = None, base_dir: str | Path = ".") -> Source:
+def open_source(
+    spec: SourceSpec | Mapping[str, Any],
+    *,
+    frames_per_round: int,
+    rounds: int,
+    seed: int,
+    builtin: scenario.ScenarioConfig | None = None,
+    base_dir: str | Path = ".",
+) -> Source:
     """The Source a spec describes. frames_per_round and rounds are the run's (the topology's);
     a folder replay follows them, a camera takes frames_per_round, and video and MCAP sources
     have the rounds their files hold. Relative paths are taken from base_dir."""
@@ -1010,14 +1207,31 @@ def open_source(spec: SourceSpec | Mapping[str, Any], *, frames_per_round: int, 
         return BuiltinSource(builtin)
     if isinstance(spec, FolderSpec):
         tree = ImageTree(at(spec.root), spec.track_pattern)
-        entries = tree.split(spec.fractions, spec.split_seed)[spec.split] if spec.split else tree.entries
+        entries = (
+            tree.split(spec.fractions, spec.split_seed)[spec.split] if spec.split else tree.entries
+        )
         if not entries:
             raise SourceError(f"split {spec.split!r} of {tree.root} holds no images")
-        return ImageFolderSource(entries, frames_per_round, rounds, [tree.class_index(t) for t in spec.targets],
-                                 spec.prevalence, seed, spec.size, classes=tree.classes)
+        return ImageFolderSource(
+            entries,
+            frames_per_round,
+            rounds,
+            [tree.class_index(t) for t in spec.targets],
+            spec.prevalence,
+            seed,
+            spec.size,
+            classes=tree.classes,
+        )
     if isinstance(spec, VideoSpec):
-        return VideoSource(at(spec.path), spec.frames_per_round, spec.every_n, spec.every_s, spec.size,
-                           spec.classes, spec.truth_from)
+        return VideoSource(
+            at(spec.path),
+            spec.frames_per_round,
+            spec.every_n,
+            spec.every_s,
+            spec.size,
+            spec.classes,
+            spec.truth_from,
+        )
     if isinstance(spec, CameraSpec):
         return CameraSource(spec.device, frames_per_round, spec.size, spec.every_n)
     if isinstance(spec, McapSpec):

@@ -3,6 +3,7 @@
 Every error names the file, the line and the dotted field, e.g.
 ``topology.yaml:31: stages.sampler.params.cache_size: Input should be a valid integer``.
 """
+
 from __future__ import annotations
 
 import difflib
@@ -49,8 +50,12 @@ class RouterConfig(Strict):
 class ZenohConfig(Strict):
     mode: Literal["peer", "client"] = "peer"
     router: RouterConfig = Field(default_factory=RouterConfig)
-    connect: list[str] = Field(default_factory=list)  # an existing router when router.embedded is false
-    config: dict[str, Any] = Field(default_factory=dict)  # raw Zenoh keys for every session and the router
+    connect: list[str] = Field(
+        default_factory=list
+    )  # an existing router when router.embedded is false
+    config: dict[str, Any] = Field(
+        default_factory=dict
+    )  # raw Zenoh keys for every session and the router
 
     @property
     def router_endpoints(self) -> list[str]:
@@ -62,7 +67,9 @@ class HostConfig(Strict):
     # the router(s) this host's stages connect to instead of the pipeline's (zenoh.router.listen,
     # or zenoh.connect): its site's router, itself linked to the cloud's
     router: list[str] = Field(default_factory=list)
-    mode: Literal["peer", "client"] | None = None  # this host's stages' Zenoh mode; None: zenoh.mode
+    mode: Literal["peer", "client"] | None = (
+        None  # this host's stages' Zenoh mode; None: zenoh.mode
+    )
     listen: list[str] = Field(default_factory=list)
     connect: list[str] = Field(default_factory=list)
     # raw Zenoh keys for this host's stages only, over zenoh.config: e.g. its own TLS client
@@ -104,7 +111,9 @@ class StageConfig(Strict):
 
 class TopologyModel(Strict):
     pipeline: str = Field(pattern=NAME)
-    robots: list[str] = Field(default_factory=list)  # a fleet: `{robot}` templates, see harvestnet/fleet.py
+    robots: list[str] = Field(
+        default_factory=list
+    )  # a fleet: `{robot}` templates, see harvestnet/fleet.py
     zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
     hosts: dict[str, HostConfig] = Field(default_factory=lambda: {"local": HostConfig()})
     rounds: RoundsConfig = Field(default_factory=RoundsConfig)
@@ -168,7 +177,9 @@ def _compose(text: str, file: str) -> tuple[Any, Lines]:
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         problem = getattr(exc, "problem", None) or str(exc)
-        raise TopologyError(file, mark.line + 1 if mark else None, "", f"not valid YAML: {problem}") from None
+        raise TopologyError(
+            file, mark.line + 1 if mark else None, "", f"not valid YAML: {problem}"
+        ) from None
     lines: Lines = {}
 
     def build(node: yaml.Node, path: tuple) -> Any:
@@ -177,12 +188,18 @@ def _compose(text: str, file: str) -> tuple[Any, Lines]:
             out = {}
             for k, v in node.value:
                 if not isinstance(k, yaml.ScalarNode):
-                    raise TopologyError(file, k.start_mark.line + 1, _dotted(path), "keys must be plain names")
+                    raise TopologyError(
+                        file, k.start_mark.line + 1, _dotted(path), "keys must be plain names"
+                    )
                 key = k.value
                 if key in out:  # YAML itself would silently keep the last one
                     why = "; each stage needs a name of its own" if path == ("stages",) else ""
-                    raise TopologyError(file, k.start_mark.line + 1, _dotted(path + (key,)),
-                                        f"duplicate key {key!r}: already given at line {lines[path + (key,)][1]}{why}")
+                    raise TopologyError(
+                        file,
+                        k.start_mark.line + 1,
+                        _dotted(path + (key,)),
+                        f"duplicate key {key!r}: already given at line {lines[path + (key,)][1]}{why}",
+                    )
                 out[key] = build(v, path + (key,))
                 lines[path + (key,)] = (file, k.start_mark.line + 1)
             return out
@@ -232,11 +249,16 @@ def check_zenoh(model: TopologyModel, error) -> None:
     sections = [(("zenoh", "config"), z.config), (("zenoh", "router", "config"), z.router.config)]
     sections += [(("hosts", name, "config"), host.config) for name, host in model.hosts.items()]
     for loc, items in sections:
-        cfg = zenoh.Config()  # in order, as the sessions will: a later key may refine an earlier one
+        cfg = (
+            zenoh.Config()
+        )  # in order, as the sessions will: a later key may refine an earlier one
         for key, value in items.items():
             if key.strip("/") in OWNED_ZENOH_KEYS:
-                raise error(loc + (key,), "set by the topology's own fields (zenoh.mode, zenoh.router.listen, "
-                                          "zenoh.connect, hosts.<name>.listen/connect), not as a raw key")
+                raise error(
+                    loc + (key,),
+                    "set by the topology's own fields (zenoh.mode, zenoh.router.listen, "
+                    "zenoh.connect, hosts.<name>.listen/connect), not as a raw key",
+                )
             try:
                 cfg.insert_json5(key, json.dumps(value))
             except (TypeError, ValueError) as exc:
@@ -244,38 +266,58 @@ def check_zenoh(model: TopologyModel, error) -> None:
             except zenoh.ZError as exc:
                 raise error(loc + (key,), f"Zenoh refuses it: {zenoh_reason(exc)}") from None
     if z.router.config and not z.router.embedded:
-        raise error(("zenoh", "router", "config"), "only the embedded router takes a config (router.embedded is false)")
+        raise error(
+            ("zenoh", "router", "config"),
+            "only the embedded router takes a config (router.embedded is false)",
+        )
     peers = {name: host for name, host in model.hosts.items() if (host.mode or z.mode) == "peer"}
     if not peers:
         return
     if z.router.embedded and _acl_enabled(z.config, z.router.config):
         # Measured: with gossip, peers open links to each other that never pass the router.
-        raise error(("zenoh", "mode"), "the router's access_control only sees links through the router, and peers "
-                                       "link to each other directly: use mode: client")
+        raise error(
+            ("zenoh", "mode"),
+            "the router's access_control only sees links through the router, and peers "
+            "link to each other directly: use mode: client",
+        )
     router_endpoints = z.router_endpoints
     for name, host in peers.items():
-        if not host.listen and any(e.startswith(SECURE_PROTOCOLS) for e in router_endpoints + host.connect):
-            raise error(("hosts", name), "with tls/ endpoints, peers would still link to each other over their "
-                                         "default plain tcp/127.0.0.1:0 listener: give this host tls/ listen endpoints "
-                                         "(and a listen certificate in its config), or use zenoh.mode: client")
+        if not host.listen and any(
+            e.startswith(SECURE_PROTOCOLS) for e in router_endpoints + host.connect
+        ):
+            raise error(
+                ("hosts", name),
+                "with tls/ endpoints, peers would still link to each other over their "
+                "default plain tcp/127.0.0.1:0 listener: give this host tls/ listen endpoints "
+                "(and a listen certificate in its config), or use zenoh.mode: client",
+            )
 
 
-def _check_peer_link(model: TopologyModel, consumer: ResolvedStage, producer: ResolvedStage, error) -> None:
+def _check_peer_link(
+    model: TopologyModel, consumer: ResolvedStage, producer: ResolvedStage, error
+) -> None:
     """Measured (tests/netns.py): peers link to each other directly, and the router does not relay
     between two peers that cannot, so two peer hosts that exchange messages across machines must
     each listen where the other reaches it."""
     z = model.zenoh
     a, b = model.hosts[consumer.host], model.hosts[producer.host]
-    if consumer.host == producer.host or (a.mode or z.mode) != "peer" or (b.mode or z.mode) != "peer":
+    if (
+        consumer.host == producer.host
+        or (a.mode or z.mode) != "peer"
+        or (b.mode or z.mode) != "peer"
+    ):
         return
     if all(_loopback(e) for e in z.router_endpoints):
         return  # one machine: every loopback listener is reachable
     for name, host in ((consumer.host, a), (producer.host, b)):
         if not host.listen:
-            raise error(("hosts", name), f"{consumer.name} on {consumer.host} takes {producer.name}'s messages on "
-                                         f"{producer.host}, both Zenoh peers, and the router does not relay between "
-                                         "peers: make one host a client (hosts.<name>.mode: client, e.g. the cloud), "
-                                         "or give both listen endpoints the other reaches (e.g. [tcp/0.0.0.0:0])")
+            raise error(
+                ("hosts", name),
+                f"{consumer.name} on {consumer.host} takes {producer.name}'s messages on "
+                f"{producer.host}, both Zenoh peers, and the router does not relay between "
+                "peers: make one host a client (hosts.<name>.mode: client, e.g. the cloud), "
+                "or give both listen endpoints the other reaches (e.g. [tcp/0.0.0.0:0])",
+            )
 
 
 def _loopback(endpoint: str) -> bool:
@@ -294,22 +336,33 @@ def _acl_enabled(*configs: dict[str, Any]) -> bool:
 
 # ---- validation -------------------------------------------------------------------------------
 
+
 def attach_stages(data: dict, lines: Lines, extra: Path) -> list[str]:
     """Merge an attach file (a mapping with only `stages:`) into the topology; new names only."""
     more, more_lines = _read(extra)
-    if not isinstance(more, dict) or set(more) != {"stages"} or not isinstance(more["stages"], dict):
-        raise TopologyError(str(extra), 1, "", "an attach file holds one mapping: stages: {name: stage, ...}")
+    if (
+        not isinstance(more, dict)
+        or set(more) != {"stages"}
+        or not isinstance(more["stages"], dict)
+    ):
+        raise TopologyError(
+            str(extra), 1, "", "an attach file holds one mapping: stages: {name: stage, ...}"
+        )
     stages = data.setdefault("stages", {})
     for name in more["stages"]:
         if name in stages:
             file, line = more_lines[("stages", name)]
-            raise TopologyError(file, line, f"stages.{name}", "a stage of that name is already in the pipeline")
+            raise TopologyError(
+                file, line, f"stages.{name}", "a stage of that name is already in the pipeline"
+            )
     stages.update(more["stages"])
     lines.update({p: w for p, w in more_lines.items() if len(p) > 1})
     return list(more["stages"])
 
 
-def read_model(path: str | Path, model: type[BaseModel], overrides: tuple[str, ...] | list[str] = ()) -> BaseModel:
+def read_model(
+    path: str | Path, model: type[BaseModel], overrides: tuple[str, ...] | list[str] = ()
+) -> BaseModel:
     """Read a YAML file (this one's format, or another of ours, e.g. a bench spec), apply ``--set``
     overrides and validate it as `model`; errors name the file, the line and the field."""
     path = Path(path)
@@ -326,8 +379,11 @@ def read_model(path: str | Path, model: type[BaseModel], overrides: tuple[str, .
         raise TopologyError(where, line, _dotted(tuple(first["loc"])), _message(first)) from None
 
 
-def load(path: str | Path, overrides: tuple[str, ...] | list[str] = (),
-         attach: tuple[str | Path, ...] | list[str | Path] = ()) -> Topology:
+def load(
+    path: str | Path,
+    overrides: tuple[str, ...] | list[str] = (),
+    attach: tuple[str | Path, ...] | list[str | Path] = (),
+) -> Topology:
     """Read, override (``--set``), attach extra stages, validate and resolve keys."""
     path = Path(path)
     file = str(path)
@@ -357,8 +413,10 @@ def load(path: str | Path, overrides: tuple[str, ...] | list[str] = (),
         raise error(("hosts",), "at least one host is needed")
     check_zenoh(model, error)
     if model.zenoh.router.host is not None and model.zenoh.router.host not in model.hosts:
-        raise error(("zenoh", "router", "host"), f"unknown host {model.zenoh.router.host!r}; hosts: "
-                                                 f"{', '.join(model.hosts)}")
+        raise error(
+            ("zenoh", "router", "host"),
+            f"unknown host {model.zenoh.router.host!r}; hosts: {', '.join(model.hosts)}",
+        )
     resolved: dict[str, ResolvedStage] = {}
     outputs_by_stage: dict[str, dict[str, str]] = {}
     kinds = {}
@@ -369,8 +427,11 @@ def load(path: str | Path, overrides: tuple[str, ...] | list[str] = (),
         try:
             kinds[name] = registry.kind(st.kind)
         except KeyError:
-            raise error(loc + ("kind",), f"unknown stage kind {st.kind!r}{_did_you_mean(st.kind, registry.KINDS)}; "
-                                         f"known: {', '.join(registry.KINDS)}") from None
+            raise error(
+                loc + ("kind",),
+                f"unknown stage kind {st.kind!r}{_did_you_mean(st.kind, registry.KINDS)}; "
+                f"known: {', '.join(registry.KINDS)}",
+            ) from None
         host = st.host
         if host is None:
             if len(model.hosts) != 1:
@@ -378,7 +439,9 @@ def load(path: str | Path, overrides: tuple[str, ...] | list[str] = (),
             host = next(iter(model.hosts))
         elif host not in model.hosts:
             raise error(loc + ("host",), f"unknown host {host!r}; hosts: {', '.join(model.hosts)}")
-        outputs_by_stage[name] = {p: keys.port_key(model.pipeline, host, name, p) for p in kinds[name].OUTPUTS}
+        outputs_by_stage[name] = {
+            p: keys.port_key(model.pipeline, host, name, p) for p in kinds[name].OUTPUTS
+        }
         try:
             params = kinds[name].Params.model_validate(st.params)
         except ValidationError as exc:
@@ -392,26 +455,40 @@ def load(path: str | Path, overrides: tuple[str, ...] | list[str] = (),
         for port, refs in st.inputs.items():
             loc = ("stages", name, "inputs", port)
             if port not in cls.INPUTS:
-                raise error(loc, f"{st.kind} has no input {port!r}; inputs: {', '.join(cls.INPUTS) or 'none'}")
+                raise error(
+                    loc,
+                    f"{st.kind} has no input {port!r}; inputs: {', '.join(cls.INPUTS) or 'none'}",
+                )
             spec = cls.INPUTS[port]
             ref_list = refs if isinstance(refs, list) else [refs]
             if len(ref_list) > 1 and not spec.many:
                 raise error(loc, "this input takes one source")
             resolved[name].inputs[port] = [
-                _resolve_ref(ref, spec, model, kinds, outputs_by_stage, lambda m: error(loc, m)) for ref in ref_list
+                _resolve_ref(ref, spec, model, kinds, outputs_by_stage, lambda m: error(loc, m))
+                for ref in ref_list
             ]
         for port, spec in cls.INPUTS.items():
             if spec.required and port not in st.inputs:
-                raise error(("stages", name, "inputs"),
-                            f"{st.kind} needs input {port!r} ({' or '.join(spec.schema.accepted)})")
+                raise error(
+                    ("stages", name, "inputs"),
+                    f"{st.kind} needs input {port!r} ({' or '.join(spec.schema.accepted)})",
+                )
         for port, ks in resolved[name].inputs.items():
             for key in ks:
                 if key in producer:
                     _check_peer_link(model, resolved[name], resolved[producer[key]], error)
             if cls.INPUTS[port].per_robot:  # it hears its own robot's share only (Port.per_robot)
-                resolved[name].inputs[port] = [keys.robot_key(key, resolved[name].host) for key in ks]
-    return Topology(path.resolve(), tuple(overrides), model, resolved,
-                    tuple(Path(a).resolve() for a in attach), tuple(attached))
+                resolved[name].inputs[port] = [
+                    keys.robot_key(key, resolved[name].host) for key in ks
+                ]
+    return Topology(
+        path.resolve(),
+        tuple(overrides),
+        model,
+        resolved,
+        tuple(Path(a).resolve() for a in attach),
+        tuple(attached),
+    )
 
 
 def _resolve_ref(ref, spec, model, kinds, outputs_by_stage, fail) -> str:
@@ -422,13 +499,19 @@ def _resolve_ref(ref, spec, model, kinds, outputs_by_stage, fail) -> str:
     if not sep:
         raise fail(f"{ref!r} should be 'stage.port' or a key expression")
     if stage not in model.stages:
-        raise fail(f"no stage named {stage!r}{_did_you_mean(stage, model.stages)}; stages: {', '.join(model.stages)}")
+        raise fail(
+            f"no stage named {stage!r}{_did_you_mean(stage, model.stages)}; stages: {', '.join(model.stages)}"
+        )
     out = kinds[stage].OUTPUTS.get(port)
     if out is None:
-        raise fail(f"stage {stage!r} ({model.stages[stage].kind}) publishes no {port!r}; it publishes: "
-                   f"{', '.join(kinds[stage].OUTPUTS)}")
+        raise fail(
+            f"stage {stage!r} ({model.stages[stage].kind}) publishes no {port!r}; it publishes: "
+            f"{', '.join(kinds[stage].OUTPUTS)}"
+        )
     if out.schema.name not in spec.schema.accepted:
-        raise fail(f"{ref} carries {out.schema.name}, this input expects {' or '.join(spec.schema.accepted)}")
+        raise fail(
+            f"{ref} carries {out.schema.name}, this input expects {' or '.join(spec.schema.accepted)}"
+        )
     return outputs_by_stage[stage][port]
 
 
@@ -441,14 +524,20 @@ def _raw_key(ref, spec, model, kinds, outputs_by_stage, fail) -> str:
     except zenoh.ZError as exc:
         raise fail(f"{ref!r} is not a Zenoh key expression: {zenoh_reason(exc)}") from None
     parts = ref.split("/")
-    if len(parts) != 5 or parts[:2] != [keys.ROOT, model.pipeline] or parts[3] not in outputs_by_stage \
-            or any("*" in p or "$" in p for p in parts):
+    if (
+        len(parts) != 5
+        or parts[:2] != [keys.ROOT, model.pipeline]
+        or parts[3] not in outputs_by_stage
+        or any("*" in p or "$" in p for p in parts)
+    ):
         return ref
     stage = parts[3]
     port = next((p for p, key in outputs_by_stage[stage].items() if key == ref), None)
     if port is None:
-        raise fail(f"no stage publishes {ref}: stage {stage!r} ({model.stages[stage].kind}) publishes "
-                   f"{', '.join(outputs_by_stage[stage].values())}")
+        raise fail(
+            f"no stage publishes {ref}: stage {stage!r} ({model.stages[stage].kind}) publishes "
+            f"{', '.join(outputs_by_stage[stage].values())}"
+        )
     return _resolve_ref(f"{stage}.{port}", spec, model, kinds, outputs_by_stage, fail)
 
 
@@ -467,17 +556,32 @@ def _message(error: dict) -> str:
 def _yaml_type(value: Any) -> str:
     if isinstance(value, str):
         return f"the string {value!r}"
-    return {bool: "a boolean", int: "a number", float: "a number", list: "a list", type(None): "nothing (null)"}.get(
-        type(value), type(value).__name__)
+    return {
+        bool: "a boolean",
+        int: "a number",
+        float: "a number",
+        list: "a list",
+        type(None): "nothing (null)",
+    }.get(type(value), type(value).__name__)
 
 
 def describe(topo: Topology, host: str | None = None) -> str:
     """What ``--check`` prints: every stage with its host, kind and keys."""
-    out = [f"pipeline {topo.pipeline!r} from {topo.path}", f"rounds: {topo.model.rounds.count} x "
-           f"{topo.model.rounds.frames_per_round} frames, {topo.model.rounds.mode}", f"storage: {topo.storage_root}"]
+    out = [
+        f"pipeline {topo.pipeline!r} from {topo.path}",
+        f"rounds: {topo.model.rounds.count} x "
+        f"{topo.model.rounds.frames_per_round} frames, {topo.model.rounds.mode}",
+        f"storage: {topo.storage_root}",
+    ]
     z = topo.model.zenoh
-    out.append(f"zenoh: mode {z.mode}, " + (f"embedded router on {', '.join(z.router.listen)}" if z.router.embedded
-                                             else f"connect {', '.join(z.connect)}"))
+    out.append(
+        f"zenoh: mode {z.mode}, "
+        + (
+            f"embedded router on {', '.join(z.router.listen)}"
+            if z.router.embedded
+            else f"connect {', '.join(z.connect)}"
+        )
+    )
     for st in topo.stages_on(host):
         out.append(f"- {st.name} ({st.kind}) on {st.host}, restart {st.config.restart.policy}")
         for port, ks in st.inputs.items():
@@ -489,7 +593,9 @@ def describe(topo: Topology, host: str | None = None) -> str:
 
 def mermaid(topo: Topology, host: str | None = None) -> str:
     """The stage graph as a Mermaid flowchart: a box per stage, grouped by host, an edge per input."""
-    producer = {key: (st.name, port) for st in topo.stages.values() for port, key in st.outputs.items()}
+    producer = {
+        key: (st.name, port) for st in topo.stages.values() for port, key in st.outputs.items()
+    }
     shown = {st.name for st in topo.stages_on(host)}
     out = ["flowchart LR"]
     for i, h in enumerate(topo.model.hosts):

@@ -6,6 +6,7 @@ label it on a page served on localhost (stages/web_annotation.py), each label st
 Every item is acknowledged once it is in the dataset (a resent item is stored once: items are
 keyed by content); when all items of a cache's manifest are in, the round's cache is `labelled`.
 """
+
 from __future__ import annotations
 
 import os
@@ -29,23 +30,31 @@ from harvestnet.storage.files import write_atomic
 from harvestnet.storage.layout import dataset_path
 
 WEB_FIELDS = ("host", "port", "token")
-TOKEN_CHARS = set("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789._~-")  # URL-safe as they are
+TOKEN_CHARS = set(
+    "ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789._~-"
+)  # URL-safe as they are
 
 
 class Params(NoParams):
     mode: Literal["ground_truth", "teacher", "web"] = "ground_truth"
-    teacher: LocalModel | None = None  # teacher mode: the checkpoint whose predictions are the labels
+    teacher: LocalModel | None = (
+        None  # teacher mode: the checkpoint whose predictions are the labels
+    )
     threads: int = Field(1, ge=1)
     # web mode: where the page is served (this machine only, unless told otherwise) ...
     host: str = "127.0.0.1"
     port: int = Field(0, ge=0, le=65535)  # 0: a free port; the URL file says which
-    token: str | None = None  # ... and the secret every request carries; None: a new random one per start
+    token: str | None = (
+        None  # ... and the secret every request carries; None: a new random one per start
+    )
 
     @field_validator("token")
     @classmethod
     def _usable_token(cls, token: str | None) -> str | None:
         if token is not None and (len(token) < 16 or not set(token) <= TOKEN_CHARS):
-            raise ValueError("a token is at least 16 characters, each a letter, a digit or one of . _ ~ -")
+            raise ValueError(
+                "a token is at least 16 characters, each a letter, a digit or one of . _ ~ -"
+            )
         return token
 
     @model_validator(mode="after")
@@ -72,7 +81,11 @@ def class_names(topo) -> tuple[str, ...] | None:
     for tree in filter(None, trees):
         root = tree if tree.is_absolute() else topo.path.parent / tree
         try:  # ImageTree's rule, without indexing every image: the sorted visible sub-folders
-            return tuple(sorted(e.name for e in os.scandir(root) if e.is_dir() and not e.name.startswith(".")))
+            return tuple(
+                sorted(
+                    e.name for e in os.scandir(root) if e.is_dir() and not e.name.startswith(".")
+                )
+            )
         except OSError:
             return None  # the trainer reports the missing tree; the page falls back to numbers
     return None
@@ -81,14 +94,20 @@ def class_names(topo) -> tuple[str, ...] | None:
 class Annotator(Stage):
     kind = "annotator"
     Params = Params
-    INPUTS = {"manifests": Port(schemas.MANIFEST, required=True, many=True),  # many: every robot's uploader
-              "items": Port(schemas.ITEM, required=True, many=True)}
+    INPUTS = {
+        "manifests": Port(
+            schemas.MANIFEST, required=True, many=True
+        ),  # many: every robot's uploader
+        "items": Port(schemas.ITEM, required=True, many=True),
+    }
     OUTPUTS = {"acks": Port(schemas.ACK, per_robot=True), "labelled": labelled_port()}
     WEB_TICK_S = 0.1  # web mode: how soon a label given on the page is acknowledged on the bus
 
     def setup(self) -> None:
         self.dataset = Dataset(dataset_path(self.storage))
-        self.manifests: dict[tuple, list[str]] = {}  # (robot, sampler, round) -> the cache's item ids
+        self.manifests: dict[
+            tuple, list[str]
+        ] = {}  # (robot, sampler, round) -> the cache's item ids
         self.missing: dict[tuple, set[str]] = {}  # ... and those not yet in the dataset
         self.new_items: dict[tuple, int] = {}
         self.done: set[tuple] = set()
@@ -108,25 +127,42 @@ class Annotator(Stage):
         """Starts the page's server; its URL, token included, goes to a file only this user can read."""
         self.annotator = "web"
         # a connection of its own, used only under the desk's lock from the server's threads
-        self.desk = LabelDesk(Dataset(dataset_path(self.storage), any_thread=True), class_names(self.topo),
-                              annotator=self.annotator)
+        self.desk = LabelDesk(
+            Dataset(dataset_path(self.storage), any_thread=True),
+            class_names(self.topo),
+            annotator=self.annotator,
+        )
         token = self.params.token or secrets.token_urlsafe(24)
         try:
-            self.web = WebServer(self.desk, host=self.params.host, port=self.params.port, token=token, log=self.log)
+            self.web = WebServer(
+                self.desk, host=self.params.host, port=self.params.port, token=token, log=self.log
+            )
         except OSError as exc:  # a taken port, an address this machine does not have
-            raise ValueError(f"web annotator: cannot serve on {self.params.host}:{self.params.port}: {exc}") from exc
+            raise ValueError(
+                f"web annotator: cannot serve on {self.params.host}:{self.params.port}: {exc}"
+            ) from exc
         self.web.start()
         self.url_file = self.storage / "cloud" / f"{self.name}.url"
-        write_atomic(self.url_file, (self.web.url + "\n").encode(), mode=0o600)  # its token: the owner's only
+        write_atomic(
+            self.url_file, (self.web.url + "\n").encode(), mode=0o600
+        )  # its token: the owner's only
         self.TICK_S = self.WEB_TICK_S  # the tick acknowledges what the page stored
         if self.params.host not in ("127.0.0.1", "localhost", "::1"):
-            self.log.warning("web annotator: serving on %s, beyond this machine, over plain HTTP", self.params.host)
+            self.log.warning(
+                "web annotator: serving on %s, beyond this machine, over plain HTTP",
+                self.params.host,
+            )
         # the token stays out of the log (log files are not private); the URL file has it
-        self.log.info("web annotator: open the URL in %s (%s, with its token)", self.url_file,
-                      self.web.url.split("?")[0])
+        self.log.info(
+            "web annotator: open the URL in %s (%s, with its token)",
+            self.url_file,
+            self.web.url.split("?")[0],
+        )
 
     def _targets(self) -> set[int]:
-        return {t for st in self.topo.stages.values() if st.kind == "sampler" for t in st.params.targets}
+        return {
+            t for st in self.topo.stages.values() if st.kind == "sampler" for t in st.params.targets
+        }
 
     def teardown(self) -> None:
         if self.web is not None:
@@ -140,7 +176,9 @@ class Annotator(Stage):
         if self.desk is None:
             return
         for stored in self.desk.take_stored():
-            if stored.relabelled:  # acknowledged already; the dataset's version grew for the trainer
+            if (
+                stored.relabelled
+            ):  # acknowledged already; the dataset's version grew for the trainer
                 self.counters["relabelled"] += 1
                 self.log.info("item %s relabelled %d", stored.item_id, stored.label)
             else:
@@ -173,17 +211,27 @@ class Annotator(Stage):
             return
         try:
             label = self._label(msg)
-        except ValueError as exc:  # an image the teacher cannot decode: not acknowledged, kept robot-side
+        except (
+            ValueError
+        ) as exc:  # an image the teacher cannot decode: not acknowledged, kept robot-side
             self.counters["undecodable"] += 1
             self.log.warning("item %s: %s", msg["item_id"], exc)
             return
         if label is None:
-            self.counters["unlabellable"] += 1  # no ground truth: not acknowledged, so it is kept robot-side
+            self.counters["unlabellable"] += (
+                1  # no ground truth: not acknowledged, so it is kept robot-side
+            )
             return
         item_id, inserted = self.dataset.add(
-            image=msg["image"], image_format=msg["format"], label=label, round_index=msg["round"],
-            robot=msg["robot"], annotator=self.annotator, shape=tuple(msg["shape"]) or None,
-            track=msg.get("track"))
+            image=msg["image"],
+            image_format=msg["format"],
+            label=label,
+            round_index=msg["round"],
+            robot=msg["robot"],
+            annotator=self.annotator,
+            shape=tuple(msg["shape"]) or None,
+            track=msg.get("track"),
+        )
         if item_id != msg["item_id"]:
             self._hash_mismatch(msg, item_id)
             return
@@ -191,7 +239,9 @@ class Annotator(Stage):
 
     def _offer(self, msg: dict) -> None:
         """Web mode: the item waits for a person, unless the dataset has it already."""
-        if self.desk.is_waiting(msg["item_id"]):  # the uploader resends until the person has labelled it
+        if self.desk.is_waiting(
+            msg["item_id"]
+        ):  # the uploader resends until the person has labelled it
             return
         item_id = content_hash(msg["image"])
         if item_id != msg["item_id"]:
@@ -214,7 +264,11 @@ class Annotator(Stage):
 
     def _hash_mismatch(self, msg: dict, item_id: str) -> None:
         self.counters["hash_mismatch"] += 1
-        self.log.warning("item %s arrived as %s (corrupted in transit?); not acknowledged", msg["item_id"], item_id)
+        self.log.warning(
+            "item %s arrived as %s (corrupted in transit?); not acknowledged",
+            msg["item_id"],
+            item_id,
+        )
 
     def _stored(self, msg: dict, item_id: str, inserted: bool) -> None:
         self.counters["stored" if inserted else "duplicates"] += 1
@@ -226,8 +280,14 @@ class Annotator(Stage):
             self._maybe_done(cache)
 
     def _ack(self, msg: dict, item_id: str, status: str) -> None:
-        self.publish("acks", robot=msg["robot"], sampler=msg["sampler"], round=msg["round"], item_id=item_id,
-                     status=status)
+        self.publish(
+            "acks",
+            robot=msg["robot"],
+            sampler=msg["sampler"],
+            round=msg["round"],
+            item_id=item_id,
+            status=status,
+        )
 
     def _maybe_done(self, cache: tuple) -> None:
         if cache in self.done or self.missing[cache]:
@@ -237,10 +297,25 @@ class Annotator(Stage):
         labels = self.dataset.labels(self.manifests[cache])
         targets = sum(label in self.targets for label in labels.values())
         size = self.dataset.count()
-        self.publish("labelled", robot=robot, sampler=sampler, round=r, items=len(labels),
-                     new_items=self.new_items[cache], targets=targets, dataset_version=self.dataset.version(),
-                     dataset_size=size)
-        self.log.info("round %d from %s/%s labelled: %d items (%d targets); dataset now %d items", r, robot,
-                      sampler, len(labels), targets, size)
+        self.publish(
+            "labelled",
+            robot=robot,
+            sampler=sampler,
+            round=r,
+            items=len(labels),
+            new_items=self.new_items[cache],
+            targets=targets,
+            dataset_version=self.dataset.version(),
+            dataset_size=size,
+        )
+        self.log.info(
+            "round %d from %s/%s labelled: %d items (%d targets); dataset now %d items",
+            r,
+            robot,
+            sampler,
+            len(labels),
+            targets,
+            size,
+        )
         # after `labelled`: a kill in between gets the manifest resent, and the cache announced again
         self._ack({"robot": robot, "sampler": sampler, "round": r}, "", "manifest")

@@ -6,6 +6,7 @@ the Zenoh session, decoding (one message or a batch), counting and dropping malf
 sending what a batch of input makes as batches (`batched`), the liveliness token, the heartbeat
 and the signals — lives here.
 """
+
 from __future__ import annotations
 
 import logging
@@ -15,14 +16,22 @@ import sys
 import threading
 import time
 from collections import Counter, deque
+from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Any, ClassVar, Iterator
+from typing import Any, ClassVar
 
 from pydantic import BaseModel, ConfigDict
 
 from harvestnet.bus import keys, schemas
 from harvestnet.bus.codec import MalformedMessage, decode_all, encode, encode_batch
-from harvestnet.bus.session import BusMisconfigured, BusUnreachable, Port, Publisher, open_session, subscribe
+from harvestnet.bus.session import (
+    BusMisconfigured,
+    BusUnreachable,
+    Port,
+    Publisher,
+    open_session,
+    subscribe,
+)
 
 HEARTBEAT_S = 1.0
 EXIT_CANNOT_START = 2  # bad configuration (a missing file, a wrong path): restarting will not help
@@ -48,7 +57,9 @@ class Inbox:
         self._fifo: deque = deque()
         self._rings: dict[str, deque] = {}
         self.dropped: Counter = Counter()
-        self.oversized: Counter = Counter()  # per port: payloads over the schema's limit, never queued
+        self.oversized: Counter = (
+            Counter()
+        )  # per port: payloads over the schema's limit, never queued
         self._woken = False
 
     def add_ring(self, port: str, size: int) -> None:
@@ -122,7 +133,9 @@ class Stage:
         self._exit_code = 0
         self._publishers: dict[str, Publisher] = {}  # by port
         self._robot_publishers: dict[str, Publisher] = {}  # a per-robot port's, by key
-        self._held: list[tuple[str, list[dict]]] | None = None  # inside batched(): (port, messages) in order
+        self._held: list[tuple[str, list[dict]]] | None = (
+            None  # inside batched(): (port, messages) in order
+        )
         self.inbox = Inbox()
         self.session = None
         # Set by the launcher, the same for every start of this stage in one run: a stage that finds
@@ -163,7 +176,9 @@ class Stage:
             return self._publishers[port]
         key = keys.robot_key(self.spec.outputs[port], message["robot"])
         if key not in self._robot_publishers:  # a robot's first message: its key is declared now
-            self._robot_publishers[key] = Publisher(self.session, key, spec.qos, history=spec.history)
+            self._robot_publishers[key] = Publisher(
+                self.session, key, spec.qos, history=spec.history
+            )
         return self._robot_publishers[key]
 
     @contextmanager
@@ -194,8 +209,12 @@ class Stage:
                 self._put_many(port, [m for m in messages if m["robot"] == robot])
             return
         schema = self.OUTPUTS[port].schema
-        payload = encode(schema, **messages[0]) if len(messages) == 1 else encode_batch(schema, messages)
-        if len(payload) > schema.max_bytes and len(messages) > 1:  # too big for the receivers to read: halve it
+        payload = (
+            encode(schema, **messages[0]) if len(messages) == 1 else encode_batch(schema, messages)
+        )
+        if (
+            len(payload) > schema.max_bytes and len(messages) > 1
+        ):  # too big for the receivers to read: halve it
             half = len(messages) // 2
             self._put_many(port, messages[:half])
             self._put_many(port, messages[half:])
@@ -225,15 +244,20 @@ class Stage:
         started = time.monotonic()
         try:
             self.session = open_session(self.topo, self.host)
-        except BusMisconfigured as exc:  # e.g. a certificate file that is not there: a restart would fail alike
+        except (
+            BusMisconfigured
+        ) as exc:  # e.g. a certificate file that is not there: a restart would fail alike
             raise CannotStart(str(exc)) from exc
         subscribers = []
         token = None
         try:
             for port, key in self.spec.outputs.items():
-                self._publishers[port] = Publisher(self.session, key, self.output_qos(port),
-                                                   history=self.OUTPUTS[port].history)
-            hb = Publisher(self.session, keys.heartbeat_key(self.topo.pipeline, self.host, self.name), "state")
+                self._publishers[port] = Publisher(
+                    self.session, key, self.output_qos(port), history=self.OUTPUTS[port].history
+                )
+            hb = Publisher(
+                self.session, keys.heartbeat_key(self.topo.pipeline, self.host, self.name), "state"
+            )
             try:
                 self.setup()
             except (ValueError, FileNotFoundError, NotADirectoryError, PermissionError) as exc:
@@ -245,13 +269,23 @@ class Stage:
                 if spec.qos == "frames":
                     self.inbox.add_ring(port, spec.ring)
                 for key in key_list:
-                    subscribers.append(subscribe(self.session, key, spec.qos,
-                                                 lambda k, p, port=port: self._receive(port, k, p),
-                                                 history=spec.history))
-            token = self.session.liveliness().declare_token(keys.alive_key(self.topo.pipeline, self.host, self.name))
+                    subscribers.append(
+                        subscribe(
+                            self.session,
+                            key,
+                            spec.qos,
+                            lambda k, p, port=port: self._receive(port, k, p),
+                            history=spec.history,
+                        )
+                    )
+            token = self.session.liveliness().declare_token(
+                keys.alive_key(self.topo.pipeline, self.host, self.name)
+            )
             self.state = "running"
             self.log.info("up (pid %d) on host %s", os.getpid(), self.host)
-            beating = threading.Thread(target=self._heartbeat, args=(hb, started, parent_pid), daemon=True)
+            beating = threading.Thread(
+                target=self._heartbeat, args=(hb, started, parent_pid), daemon=True
+            )
             beating.start()
             self._next_tick = 0.0
             while not self.stopping:
@@ -284,8 +318,14 @@ class Stage:
         schema = self.INPUTS[port].schema
         if len(payload) > schema.max_bytes:
             if self.inbox.refuse(port) == 1:
-                self.log.warning("dropped a malformed message on %s (%s): oversized: %d bytes > %d for %s",
-                                 port, key, len(payload), schema.max_bytes, schema.name)
+                self.log.warning(
+                    "dropped a malformed message on %s (%s): oversized: %d bytes > %d for %s",
+                    port,
+                    key,
+                    len(payload),
+                    schema.max_bytes,
+                    schema.name,
+                )
             return
         self.inbox.put(port, key, payload)
 
@@ -310,11 +350,15 @@ class Stage:
         self.counters[f"in.{port}"] += 1
         try:
             getattr(self, f"on_{port}")(msg)
-        except Exception:  # a message its handler cannot take (an undecodable image, say) must not end the stage
+        except (
+            Exception
+        ):  # a message its handler cannot take (an undecodable image, say) must not end the stage
             tag = f"handler_failed.{port}"
             self.counters[tag] += 1
             if self.counters[tag] == 1:
-                self.log.exception("handling a message on %s (%s) failed; dropped it and went on", port, key)
+                self.log.exception(
+                    "handling a message on %s (%s) failed; dropped it and went on", port, key
+                )
 
     def _heartbeat(self, hb: Publisher, started: float, parent_pid: int | None) -> None:
         """On its own thread, so a long handler (training) still beats; loop_lag_s shows it is busy."""
@@ -331,8 +375,19 @@ class Stage:
         counters.update({f"dropped.{p}": n for p, n in dropped.items()})
         counters.update({f"malformed.{p}.oversized": n for p, n in oversized.items()})
         counters["loop_lag_ms"] = int(1000 * (now - self._loop_at)) if self._loop_at else 0
-        hb.put(encode(schemas.HEARTBEAT, stage=self.name, kind=self.kind, host=self.host, pid=os.getpid(),
-                      seq=self._beat_seq, uptime_s=round(now - started, 3), state=self.state, counters=counters))
+        hb.put(
+            encode(
+                schemas.HEARTBEAT,
+                stage=self.name,
+                kind=self.kind,
+                host=self.host,
+                pid=os.getpid(),
+                seq=self._beat_seq,
+                uptime_s=round(now - started, 3),
+                state=self.state,
+                counters=counters,
+            )
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -348,11 +403,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--attach", action="append", default=[], metavar="FILE")
     ap.add_argument("--parent-pid", type=int, default=None)
-    ap.add_argument("--run-id", default=None, help="the launcher's run: a restart within it resumes")
-    ap.add_argument("--restart", type=int, default=0, help="how often the launcher restarted this stage")
+    ap.add_argument(
+        "--run-id", default=None, help="the launcher's run: a restart within it resumes"
+    )
+    ap.add_argument(
+        "--restart", type=int, default=0, help="how often the launcher restarted this stage"
+    )
     args = ap.parse_args(argv)
-    logging.basicConfig(level=os.environ.get("HARVESTNET_LOG", "INFO"), stream=sys.stderr,
-                        format="%(asctime)s.%(msecs)03d %(name)-10s %(levelname)-5s %(message)s", datefmt="%H:%M:%S")
+    logging.basicConfig(
+        level=os.environ.get("HARVESTNET_LOG", "INFO"),
+        stream=sys.stderr,
+        format="%(asctime)s.%(msecs)03d %(name)-10s %(levelname)-5s %(message)s",
+        datefmt="%H:%M:%S",
+    )
     try:
         topo = topology.load(args.topology, args.set, args.attach)
     except topology.TopologyError as exc:
@@ -369,8 +432,15 @@ def main(argv: list[str] | None = None) -> int:
     def on_signal(signum, _frame):
         stage.stop(signal.Signals(signum).name)
         # The stop always arrives: past the deadline the process ends whatever the loop is doing.
-        t = threading.Timer(deadline, lambda: (logging.getLogger(stage.name).error(
-            "did not stop within %.0f s; exiting hard", deadline), os._exit(3)))
+        t = threading.Timer(
+            deadline,
+            lambda: (
+                logging.getLogger(stage.name).error(
+                    "did not stop within %.0f s; exiting hard", deadline
+                ),
+                os._exit(3),
+            ),
+        )
         t.daemon = True
         t.start()
 

@@ -34,6 +34,7 @@ missing when the marker says how many there were. A decision that came before th
 that had not is lost with the process (decisions are not journaled). A round whose final file exists
 is never rewritten.
 """
+
 from __future__ import annotations
 
 import re
@@ -62,7 +63,9 @@ from harvestnet.storage.round_cache import (
 
 ROUND_NUMBER = re.compile(r"round-(\d+)\.mcap$")
 FRAME_BUFFER = 2048  # frames kept while their decision is on its way
-RETRY_CLOSE_S = 5.0  # a round whose file could not be finished (disk full) is tried again this often
+RETRY_CLOSE_S = (
+    5.0  # a round whose file could not be finished (disk full) is tried again this often
+)
 
 
 def sampler_of(topo, writer):
@@ -76,7 +79,11 @@ def sampler_of(topo, writer):
 
 def cache_names(topo) -> dict[str, str]:
     """The name each cache writer files its caches under (its sampler's, or its own) -> its robot."""
-    return {(sampler_of(topo, st) or st).name: st.host for st in topo.stages.values() if st.kind == "cache_writer"}
+    return {
+        (sampler_of(topo, st) or st).name: st.host
+        for st in topo.stages.values()
+        if st.kind == "cache_writer"
+    }
 
 
 class Params(NoParams):
@@ -105,10 +112,16 @@ class CacheWriter(RoundFollower):
         self.frames: OrderedDict[str, dict] = OrderedDict()
         self.waiting: dict[str, dict] = {}  # cached decisions whose frame has not arrived yet
         self.writers: dict[int, RoundCacheWriter] = {}
-        self.promised: dict[int, int] = {}  # the marker's info.cached, to check the closed cache against
-        self.unended: dict[int, str] = {}  # resumed rounds whose end marker may have been lost: robot
+        self.promised: dict[
+            int, int
+        ] = {}  # the marker's info.cached, to check the closed cache against
+        self.unended: dict[
+            int, str
+        ] = {}  # resumed rounds whose end marker may have been lost: robot
         self.later_frame_at: dict[int, float] = {}  # ... and when a later round's frame last showed
-        self.unfinished: dict[int, tuple[str, RoundCacheWriter, float]] = {}  # closing failed: retry at
+        self.unfinished: dict[
+            int, tuple[str, RoundCacheWriter, float]
+        ] = {}  # closing failed: retry at
         self.told: set[tuple[int, str]] = set()  # (round, what): warnings given once per round
         if threading.current_thread() is threading.main_thread():
             # A file size limit then fails the write (EFBIG, handled like a full disk) instead of
@@ -119,20 +132,28 @@ class CacheWriter(RoundFollower):
     # ---- restart --------------------------------------------------------------------------------
     def _resume(self) -> None:
         """Reopen the rounds a previous run left open (killed, or stopped mid-round)."""
-        for part in sorted(self.storage.glob(f"robots/*/caches/{self.sampler_name}/round-*.mcap{PART_SUFFIX}")):
+        for part in sorted(
+            self.storage.glob(f"robots/*/caches/{self.sampler_name}/round-*.mcap{PART_SUFFIX}")
+        ):
             final = part.with_name(part.name.removesuffix(PART_SUFFIX))
             if final.exists():  # killed between finishing the round's file and removing its journal
                 part.unlink()
-                self.log.warning("%s: removed a leftover journal; %s is complete", part.name, final.name)
+                self.log.warning(
+                    "%s: removed a leftover journal; %s is complete", part.name, final.name
+                )
                 continue
             try:
-                writer = RoundCacheWriter.resume(part, max_items=self.max_items, max_bytes=self.params.max_bytes)
+                writer = RoundCacheWriter.resume(
+                    part, max_items=self.max_items, max_bytes=self.params.max_bytes
+                )
             except ValueError as exc:
                 self.log.warning("%s holds no items (%s); removing it", part.name, exc)
                 part.unlink()
                 continue
             except OSError as exc:
-                self.log.error("%s: cannot reopen it (%s); its round is left as it is", part.name, exc)
+                self.log.error(
+                    "%s: cannot reopen it (%s); its round is left as it is", part.name, exc
+                )
                 self.counters["write_failed"] += 1
                 continue
             r = writer.round_index
@@ -141,8 +162,12 @@ class CacheWriter(RoundFollower):
             self.unended[r] = writer.robot
             self.closer.handled[r] = writer.arrived
             self.counters["rounds_resumed"] += 1
-            self.log.warning("round %d: resumed from a previous run with %d items (%d evicted); continuing it",
-                             r, writer.count, writer.evicted_count)
+            self.log.warning(
+                "round %d: resumed from a previous run with %d items (%d evicted); continuing it",
+                r,
+                writer.count,
+                writer.evicted_count,
+            )
         # Rounds closed before: the sampler's replayed markers for them change nothing.
         for final in self.storage.glob(f"robots/*/caches/{self.sampler_name}/round-*.mcap"):
             self.closer.closed.add(int(ROUND_NUMBER.search(final.name).group(1)))
@@ -159,8 +184,12 @@ class CacheWriter(RoundFollower):
         robot = self.unended.pop(r)
         self.later_frame_at.pop(r, None)
         self.counters["rounds_ended_without_marker"] += 1
-        self.log.warning("round %d: its end marker was lost while this writer was down; closing it as %s "
-                         "(frames cached while it was down are missing)", r, why)
+        self.log.warning(
+            "round %d: its end marker was lost while this writer was down; closing it as %s "
+            "(frames cached while it was down are missing)",
+            r,
+            why,
+        )
         self._robots[r] = robot
         self.closer.expect(r, self.closer.handled[r])
         self.close_due()
@@ -219,8 +248,14 @@ class CacheWriter(RoundFollower):
         directory = cache_dir(self.storage, robot)
         if r in self.unfinished or round_cache_path(directory, self.sampler_name, r).exists():
             return None
-        self.writers[r] = RoundCacheWriter(directory, robot=robot, sampler=self.sampler_name, round_index=r,
-                                           max_items=self.max_items, max_bytes=self.params.max_bytes)
+        self.writers[r] = RoundCacheWriter(
+            directory,
+            robot=robot,
+            sampler=self.sampler_name,
+            round_index=r,
+            max_items=self.max_items,
+            max_bytes=self.params.max_bytes,
+        )
         return self.writers[r]
 
     def _evict(self, decision: dict) -> None:
@@ -247,14 +282,31 @@ class CacheWriter(RoundFollower):
     def _write(self, frame: dict, decision: dict) -> None:
         r = frame["round"]
         item = CachedItem(
-            frame_id=frame["frame_id"], seq=frame["seq"], t_ns=frame["t_ns"], image=frame["image"],
-            image_format=frame["format"], shape=tuple(frame["shape"]), truth=frame["truth"],
+            frame_id=frame["frame_id"],
+            seq=frame["seq"],
+            t_ns=frame["t_ns"],
+            image=frame["image"],
+            image_format=frame["format"],
+            shape=tuple(frame["shape"]),
+            truth=frame["truth"],
             track=frame.get("track"),
-            prediction={"frame_id": frame["frame_id"], "seq": frame["seq"], "label": decision["label"],
-                        "confidences": _floats(decision["conf"]), "model_version": decision["model_version"]},
-            decision={"frame_id": frame["frame_id"], "seq": frame["seq"], "cached": True, "score": decision["score"],
-                      "threshold": decision["threshold"], "params_version": decision["params_version"],
-                      "policy": decision["policy"]})
+            prediction={
+                "frame_id": frame["frame_id"],
+                "seq": frame["seq"],
+                "label": decision["label"],
+                "confidences": _floats(decision["conf"]),
+                "model_version": decision["model_version"],
+            },
+            decision={
+                "frame_id": frame["frame_id"],
+                "seq": frame["seq"],
+                "cached": True,
+                "score": decision["score"],
+                "threshold": decision["threshold"],
+                "params_version": decision["params_version"],
+                "policy": decision["policy"],
+            },
+        )
         writer = None
         try:
             writer = self._writer(frame["robot"], r)
@@ -270,7 +322,9 @@ class CacheWriter(RoundFollower):
             return
         except ValueError as exc:  # a duplicate, or an image that cannot be stored as it says
             self.counters["unwritable"] += 1
-            self._once(r, "unwritable", "round %d: frame %s not cached: %s", r, frame["frame_id"], exc)
+            self._once(
+                r, "unwritable", "round %d: frame %s not cached: %s", r, frame["frame_id"], exc
+            )
             self._progress(r, writer.arrived - arrived)
             return
         if added is Added.WRITTEN:
@@ -280,22 +334,42 @@ class CacheWriter(RoundFollower):
         else:
             self.counters[added.value] += 1
             limit = self.max_items if added is Added.OVER_MAX_ITEMS else self.params.max_bytes
-            self._once(r, added.value, "round %d: the cache is full (%s = %s); cached frames beyond it are "
-                       "dropped and counted as %s", r, added.value.removeprefix("over_"), limit, added.value)
+            self._once(
+                r,
+                added.value,
+                "round %d: the cache is full (%s = %s); cached frames beyond it are "
+                "dropped and counted as %s",
+                r,
+                added.value.removeprefix("over_"),
+                limit,
+                added.value,
+            )
         self._progress(r, writer.arrived - arrived)
 
     def _progress(self, r: int, arrived: int) -> None:
         for _ in range(arrived):
             self.closer.count(r)
         if arrived and r in self.later_frame_at:
-            self.later_frame_at[r] = time.monotonic()  # still busy: the later round's frame ran ahead
+            self.later_frame_at[r] = (
+                time.monotonic()
+            )  # still busy: the later round's frame ran ahead
         self.close_due()
 
     def _write_failed(self, r: int, robot: str, exc: OSError) -> None:
         self.counters["write_failed"] += 1
-        journal = journal_path(round_cache_path(cache_dir(self.storage, robot), self.sampler_name, r))
-        self._once(r, "write_failed", "round %d: cannot write to %s (%s); the frames written so far are kept, "
-                   "frames that cannot be written are dropped (counted as write_failed)", r, journal, exc, error=True)
+        journal = journal_path(
+            round_cache_path(cache_dir(self.storage, robot), self.sampler_name, r)
+        )
+        self._once(
+            r,
+            "write_failed",
+            "round %d: cannot write to %s (%s); the frames written so far are kept, "
+            "frames that cannot be written are dropped (counted as write_failed)",
+            r,
+            journal,
+            exc,
+            error=True,
+        )
 
     def _once(self, r: int, what: str, message: str, *args, error: bool = False) -> None:
         if (r, what) not in self.told:
@@ -305,17 +379,25 @@ class CacheWriter(RoundFollower):
     # ---- closing --------------------------------------------------------------------------------
     def close_round(self, r: int, robot: str, missing: int) -> None:
         if missing:
-            self.log.warning("round %d: %d cached frames never arrived; closing without them", r, missing)
+            self.log.warning(
+                "round %d: %d cached frames never arrived; closing without them", r, missing
+            )
             self.counters["frames_missing"] += missing
         self.waiting = {k: d for k, d in self.waiting.items() if d["round"] != r}
         try:
-            writer = self._writer(robot, r)  # a round that cached nothing still gets its (empty) file
+            writer = self._writer(
+                robot, r
+            )  # a round that cached nothing still gets its (empty) file
         except OSError as exc:
             self.counters["close_failed"] += 1
-            self.log.error("round %d: cannot create its cache file (%s); the round is not announced", r, exc)
+            self.log.error(
+                "round %d: cannot create its cache file (%s); the round is not announced", r, exc
+            )
             return
         if writer is None:
-            self.log.warning("round %d: its cache was closed by an earlier run; not announcing it again", r)
+            self.log.warning(
+                "round %d: its cache was closed by an earlier run; not announcing it again", r
+            )
             return
         del self.writers[r]
         self._finish(r, robot, writer)
@@ -326,23 +408,51 @@ class CacheWriter(RoundFollower):
             path = writer.close()
         except OSError as exc:
             self.counters["close_failed"] += 1
-            self._once(r, "close_failed", "round %d: cannot finish its cache file (%s); its journal is kept and "
-                       "finishing is retried every %.0f s", r, exc, RETRY_CLOSE_S, error=True)
+            self._once(
+                r,
+                "close_failed",
+                "round %d: cannot finish its cache file (%s); its journal is kept and "
+                "finishing is retried every %.0f s",
+                r,
+                exc,
+                RETRY_CLOSE_S,
+                error=True,
+            )
             self.unfinished[r] = (robot, writer, time.monotonic() + RETRY_CLOSE_S)
             return
         self.unfinished.pop(r, None)
         self.told = {(q, what) for q, what in self.told if q != r}
         promised = self.promised.pop(r, None)
         if promised is not None and promised != writer.count:
-            self.log.warning("round %d: the sampler cached %d frames, the cache holds %d (see the counters)",
-                             r, promised, writer.count)
+            self.log.warning(
+                "round %d: the sampler cached %d frames, the cache holds %d (see the counters)",
+                r,
+                promised,
+                writer.count,
+            )
         targets = sum(truth in self.targets for truth in writer.truths)
         size = Path(path).stat().st_size
-        self.publish("closed", robot=robot, sampler=self.sampler_name, round=r, path=str(path),
-                     items=writer.count, bytes=size, targets=targets)
-        self.log.info("round %d: cache closed, %d frames (%d true targets, %d evicted) in %s, %d bytes; "
-                      "compacted in %.0f ms", r, writer.count, targets, writer.evicted_count, path, size,
-                      1000 * (time.monotonic() - started))
+        self.publish(
+            "closed",
+            robot=robot,
+            sampler=self.sampler_name,
+            round=r,
+            path=str(path),
+            items=writer.count,
+            bytes=size,
+            targets=targets,
+        )
+        self.log.info(
+            "round %d: cache closed, %d frames (%d true targets, %d evicted) in %s, %d bytes; "
+            "compacted in %.0f ms",
+            r,
+            writer.count,
+            targets,
+            writer.evicted_count,
+            path,
+            size,
+            1000 * (time.monotonic() - started),
+        )
 
     def tick(self) -> None:
         now = time.monotonic()
@@ -357,7 +467,9 @@ class CacheWriter(RoundFollower):
     def teardown(self) -> None:
         # Every item is in its journal already; an open round is resumed by the next run.
         for r in list(self.writers) + list(self.unfinished):
-            self.log.warning("round %d: stopped with its cache still open; the next start resumes its journal", r)
+            self.log.warning(
+                "round %d: stopped with its cache still open; the next start resumes its journal", r
+            )
 
 
 def _floats(conf: bytes) -> list[float]:

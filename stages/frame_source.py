@@ -13,6 +13,7 @@ frame id goes out twice; a frame noted but not yet sent is lost and the follower
 A paced replay in lockstep also holds while a stage its frames pass through is off the bus (being
 restarted), so only the frames in flight to it are lost.
 """
+
 from __future__ import annotations
 
 import os
@@ -24,10 +25,10 @@ from typing import Literal
 from pydantic import Field, field_validator
 
 from harvestnet import sources
-from harvestnet.initial_data import builtin_scenario
 from harvestnet.bus import keys, schemas
 from harvestnet.bus.session import Port
 from harvestnet.images import encode_image
+from harvestnet.initial_data import builtin_scenario
 from harvestnet.stages.base import NoParams, Stage
 from harvestnet.stages.rounds import marker_port
 from harvestnet.storage.layout import progress_path
@@ -36,7 +37,9 @@ from harvestnet.storage.layout import progress_path
 class Params(NoParams):
     source: sources.SourceSpec = sources.BuiltinSpec()
     seed: int = 0
-    prevalence: list[float] | None = None  # built-in scenario: target share per round (None: its schedule)
+    prevalence: list[float] | None = (
+        None  # built-in scenario: target share per round (None: its schedule)
+    )
     drift: float = Field(0.2, ge=0)  # built-in scenario: how far the target's look moves per round
     encoding: Literal["png", "jpeg", "raw"] = "png"
     # 0: as fast as the pipeline takes (paced by `progress`); "native": the source's own rate
@@ -76,7 +79,11 @@ class Progress:
             return None
 
     def note(self, phase: str, round_index: int, next_seq: int) -> None:
-        os.pwrite(self._fd, f"{self.run_id} {phase} {round_index} {next_seq}\n".ljust(self.SIZE).encode(), 0)
+        os.pwrite(
+            self._fd,
+            f"{self.run_id} {phase} {round_index} {next_seq}\n".ljust(self.SIZE).encode(),
+            0,
+        )
 
     def close(self) -> None:
         os.close(self._fd)
@@ -87,7 +94,9 @@ class FrameSource(Stage):
     Params = Params
     INPUTS = {
         "ready": Port(schemas.READY, qos="state", many=True),
-        "progress": Port(schemas.PROGRESS),  # the last consumer's predictions or decisions: frames it has taken
+        "progress": Port(
+            schemas.PROGRESS
+        ),  # the last consumer's predictions or decisions: frames it has taken
     }
     OUTPUTS = {"frames": Port(schemas.FRAME, qos="frames"), "rounds": marker_port()}
     TICK_S = 0.01
@@ -101,17 +110,28 @@ class FrameSource(Stage):
         return super().output_qos(port)
 
     def setup(self) -> None:
-        self.source = sources.open_source(self.params.source, frames_per_round=self.rounds.frames_per_round,
-                                          rounds=self.rounds.count, seed=self.params.seed,
-                                          builtin=builtin_scenario(self.topo, self.params), base_dir=self.topo.path.parent)
+        self.source = sources.open_source(
+            self.params.source,
+            frames_per_round=self.rounds.frames_per_round,
+            rounds=self.rounds.count,
+            seed=self.params.seed,
+            builtin=builtin_scenario(self.topo, self.params),
+            base_dir=self.topo.path.parent,
+        )
         self.n_rounds = self.rounds.count
         if self.source.rounds() is not None and self.source.rounds() < self.n_rounds:
-            self.log.warning("the source holds %d rounds, the topology asks for %d: running %d",
-                             self.source.rounds(), self.n_rounds, self.source.rounds())
+            self.log.warning(
+                "the source holds %d rounds, the topology asks for %d: running %d",
+                self.source.rounds(),
+                self.n_rounds,
+                self.source.rounds(),
+            )
             self.n_rounds = self.source.rounds()
         fps = self.source.fps if self.params.fps == "native" else self.params.fps
         if fps is None:
-            raise ValueError(f"fps: native, but the {self.params.source.kind} source has no rate of its own")
+            raise ValueError(
+                f"fps: native, but the {self.params.source.kind} source has no rate of its own"
+            )
         self.interval = 1.0 / fps if fps else 0.0
         self.ready: dict[str, int] = {}  # stage -> the last round whose feedback it holds
         self.round = 0
@@ -129,14 +149,19 @@ class FrameSource(Stage):
         self.done = False
         self.alive: set[str] = set()  # stages whose liveliness token is on the bus
         self._tokens = self.session.liveliness().declare_subscriber(
-            keys.pipeline_wildcard(self.topo.pipeline, keys.ALIVE), self._on_token, history=True)
+            keys.pipeline_wildcard(self.topo.pipeline, keys.ALIVE), self._on_token, history=True
+        )
         # A paced replay in lockstep loses nothing, so it also holds while a stage its frames go through
         # is off the bus (being restarted) rather than send frames nobody takes; live mode never waits.
         self.holds = self.paced and self.params.fps == 0 and self.rounds.mode == "lockstep"
         self.frame_path = self._frame_path()
         # ... every stage but other robots' (in a fleet, a robot that is down must not stall the rest)
-        robots = {st.host for st in self.topo.stages.values() if st.kind == "frame_source"} - {self.host}
-        self.waits_for = {st.name for st in self.topo.stages.values() if st.host not in robots} - {self.name}
+        robots = {st.host for st in self.topo.stages.values() if st.kind == "frame_source"} - {
+            self.host
+        }
+        self.waits_for = {st.name for st in self.topo.stages.values() if st.host not in robots} - {
+            self.name
+        }
         self.held_since: float | None = None
         self.held_for: list[str] = []  # the stages it waits for
         self.gave_up = False  # ... past the deadline
@@ -152,7 +177,9 @@ class FrameSource(Stage):
         self.round = r
         if phase == "sending":
             frames = self.source.round_frames(r)
-            if self.source.rounds() is None:  # live: nothing to replay; the round gets what it still lacks
+            if (
+                self.source.rounds() is None
+            ):  # live: nothing to replay; the round gets what it still lacks
                 frames = islice(frames, max(0, self.rounds.frames_per_round - next_seq))
             else:  # replayed: the same frames again, so skip the ones already sent
                 frames = islice(frames, next_seq, None)
@@ -162,8 +189,12 @@ class FrameSource(Stage):
             self.log.warning("restarted: resuming round %d at frame %d", r, next_seq)
         elif r < self.n_rounds:
             self.log.warning("restarted: round %d is next", r)
-        if r >= self.n_rounds:  # its done marker may not have gone out: again (followers ignore a repeat)
-            self.publish("rounds", robot=self.host, round=self.n_rounds - 1, event="done", frames=0, info={})
+        if (
+            r >= self.n_rounds
+        ):  # its done marker may not have gone out: again (followers ignore a repeat)
+            self.publish(
+                "rounds", robot=self.host, round=self.n_rounds - 1, event="done", frames=0, info={}
+            )
             self.state = "done"
             self.done = True
             self.log.warning("restarted: all %d rounds were sent already", self.n_rounds)
@@ -171,7 +202,11 @@ class FrameSource(Stage):
     def _frame_path(self) -> set[str]:
         """The stages that take this source's frames, and those it is paced and fed back by."""
         frames = self.spec.outputs["frames"]
-        path = {st.name for st in self.topo.stages.values() if any(frames in ks for ks in st.inputs.values())}
+        path = {
+            st.name
+            for st in self.topo.stages.values()
+            if any(frames in ks for ks in st.inputs.values())
+        }
         for port in ("ready", "progress"):
             for key in self.spec.inputs.get(port, []):
                 try:
@@ -185,8 +220,13 @@ class FrameSource(Stage):
         missing = sorted(self.frame_path - self.alive)
         if not missing:
             if self.held_since is not None:
-                self.log.info("round %d: %s back after %.1f s; going on at frame %d", self.round,
-                              ", ".join(self.held_for), now - self.held_since, self.seq)
+                self.log.info(
+                    "round %d: %s back after %.1f s; going on at frame %d",
+                    self.round,
+                    ", ".join(self.held_for),
+                    now - self.held_since,
+                    self.seq,
+                )
                 self.held_since = None
                 self.taken = self.sent  # frames in flight reached their stage or died with it
                 self.full_since = None
@@ -194,13 +234,21 @@ class FrameSource(Stage):
         if self.held_since is None:
             self.held_since, self.held_for, self.gave_up = now, missing, False
             self.counters["holds"] += 1
-            self.log.warning("round %d: holding at frame %d: %s not on the bus", self.round, self.seq,
-                             ", ".join(missing))
+            self.log.warning(
+                "round %d: holding at frame %d: %s not on the bus",
+                self.round,
+                self.seq,
+                ", ".join(missing),
+            )
         if now - self.held_since <= self.rounds.deadline_s:
             return False
         if not self.gave_up:
-            self.log.warning("round %d: going on without %s: deadline %.0f s passed", self.round,
-                             ", ".join(missing), self.rounds.deadline_s)
+            self.log.warning(
+                "round %d: going on without %s: deadline %.0f s passed",
+                self.round,
+                ", ".join(missing),
+                self.rounds.deadline_s,
+            )
             self.gave_up = True
         return True
 
@@ -246,8 +294,12 @@ class FrameSource(Stage):
         if not behind:
             return True
         if time.monotonic() - self.waiting_since > self.rounds.deadline_s:
-            self.log.warning("round %d starts without feedback from %s: deadline %.0f s passed",
-                             self.round, ", ".join(behind), self.rounds.deadline_s)
+            self.log.warning(
+                "round %d starts without feedback from %s: deadline %.0f s passed",
+                self.round,
+                ", ".join(behind),
+                self.rounds.deadline_s,
+            )
             return True
         return False
 
@@ -262,7 +314,9 @@ class FrameSource(Stage):
             self.round_base[self.round] = self.sent
             self._note("sending", self.round, 0)
             self.state = f"round {self.round}"
-            self.publish("rounds", robot=self.host, round=self.round, event="start", frames=0, info={})
+            self.publish(
+                "rounds", robot=self.host, round=self.round, event="start", frames=0, info={}
+            )
             self.log.info("round %d: start", self.round)
         while True:
             if not self._may_send():
@@ -272,14 +326,25 @@ class FrameSource(Stage):
                 break
             # noted before it goes: a kill in between loses this frame rather than sending it twice
             self._note("sending", self.round, self.seq + 1)
-            self.publish("frames", robot=self.host, round=self.round, seq=self.seq,
-                         frame_id=f"{self.host}-r{self.round}-{self.seq:06d}", t_ns=time.time_ns(),
-                         image=encode_image(frame.image, self.params.encoding), format=self.params.encoding,
-                         shape=list(frame.image.shape), truth=frame.truth, track=frame.track)
+            self.publish(
+                "frames",
+                robot=self.host,
+                round=self.round,
+                seq=self.seq,
+                frame_id=f"{self.host}-r{self.round}-{self.seq:06d}",
+                t_ns=time.time_ns(),
+                image=encode_image(frame.image, self.params.encoding),
+                format=self.params.encoding,
+                shape=list(frame.image.shape),
+                truth=frame.truth,
+                track=frame.track,
+            )
             self.seq += 1
             self.sent += 1
             self.counters["frames"] += 1
-        self.publish("rounds", robot=self.host, round=self.round, event="end", frames=self.seq, info={})
+        self.publish(
+            "rounds", robot=self.host, round=self.round, event="end", frames=self.seq, info={}
+        )
         self.log.info("round %d: end after %d frames", self.round, self.seq)
         self.frames = None
         self.round += 1
@@ -287,7 +352,9 @@ class FrameSource(Stage):
         self._note("waiting", self.round, 0)
         self.waiting_since = time.monotonic()
         if self.round == self.n_rounds:
-            self.publish("rounds", robot=self.host, round=self.round - 1, event="done", frames=0, info={})
+            self.publish(
+                "rounds", robot=self.host, round=self.round - 1, event="done", frames=0, info={}
+            )
             self.state = "done"
             self.done = True
 
@@ -303,8 +370,12 @@ class FrameSource(Stage):
             if now - self.full_since < self.STALL_S:
                 return False
             self.counters["stalls"] += 1  # frames were lost downstream; don't wait for them forever
-            self.log.warning("round %d: the window has been full for %.0f s; taking its %d frames as lost",
-                             self.round, self.STALL_S, self.sent - self.taken)
+            self.log.warning(
+                "round %d: the window has been full for %.0f s; taking its %d frames as lost",
+                self.round,
+                self.STALL_S,
+                self.sent - self.taken,
+            )
             self.taken = self.sent
         self.full_since = None
         if self.interval:  # the slot is spent only when a frame may go

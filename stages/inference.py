@@ -5,6 +5,7 @@ for more frames before it runs (throughput for a bounded latency), never longer.
 from the bus is decoded without executing code and swapped in at the round boundary: the first
 frame of a later round switches to it.
 """
+
 from __future__ import annotations
 
 import time
@@ -26,6 +27,7 @@ from harvestnet.stages.rounds import FEEDBACK_WAIT_S, RoundFollower, UntilFeedba
 class LocalModel(NoParams):
     """A model file on the robot: runs until the cloud's first model arrives (or for good, when no
     `model` input is wired). TorchScript carries code, so it is taken from a local file only."""
+
     arch: str = "small_cnn"  # the architecture of a state dict; only a name for TorchScript
     weights: Path  # relative to the topology file
     format: Literal["state_dict", "torchscript"] = "state_dict"
@@ -38,7 +40,9 @@ class Params(NoParams):
     # Measured (docs/benchmarks.md): 0 ms runs batch 1 behind a paced source; 2 ms doubles the robot
     # pipeline's frames/s (743 -> 1,489 on 2 cores) for at most 2 ms more latency. 0: never wait.
     batch_wait_ms: float = Field(2.0, ge=0)
-    threads: int = Field(1, ge=1)  # torch intra-op threads; the robot shares its CPU with other stages
+    threads: int = Field(
+        1, ge=1
+    )  # torch intra-op threads; the robot shares its CPU with other stages
 
 
 class Inference(RoundFollower):
@@ -49,8 +53,11 @@ class Inference(RoundFollower):
         "rounds": marker_port(required=True),
         "model": Port(schemas.MODEL, qos="state"),
     }
-    OUTPUTS = {"predictions": Port(schemas.PREDICTION), "rounds": marker_port(),
-               "ready": Port(schemas.READY, qos="state")}
+    OUTPUTS = {
+        "predictions": Port(schemas.PREDICTION),
+        "rounds": marker_port(),
+        "ready": Port(schemas.READY, qos="state"),
+    }
     TICK_S = 0.05
 
     def setup(self) -> None:
@@ -64,15 +71,30 @@ class Inference(RoundFollower):
         self.batch_due = 0.0  # when the batch being gathered must run
         local = self.params.model
         # a restarted inference: frames may come before the replay of the cloud's latest model
-        self.early = UntilFeedback(self, self.restarts > 0 and local is None and "model" in self.spec.inputs,
-                                   most=self.INPUTS["frames"].ring)
+        self.early = UntilFeedback(
+            self,
+            self.restarts > 0 and local is None and "model" in self.spec.inputs,
+            most=self.INPUTS["frames"].ring,
+        )
         if local is None and "model" not in self.spec.inputs:
-            raise ValueError(f"stage {self.name}: no model: wire the `model` input or give params.model")
+            raise ValueError(
+                f"stage {self.name}: no model: wire the `model` input or give params.model"
+            )
         if local is not None:
-            path = local.weights if local.weights.is_absolute() else self.topo.path.parent / local.weights
-            self.model = perception.load_model(local.arch, local.num_classes, path, local.format, head="load")
-            self.state = f"local model {path.name}"  # version -1: any model from the cloud replaces it
-            self.log.info("running the local model %s (%s) until the cloud sends one", path, local.format)
+            path = (
+                local.weights
+                if local.weights.is_absolute()
+                else self.topo.path.parent / local.weights
+            )
+            self.model = perception.load_model(
+                local.arch, local.num_classes, path, local.format, head="load"
+            )
+            self.state = (
+                f"local model {path.name}"  # version -1: any model from the cloud replaces it
+            )
+            self.log.info(
+                "running the local model %s (%s) until the cloud sends one", path, local.format
+            )
 
     def on_model(self, msg: dict) -> None:
         if msg["version"] <= max(self.version, self.pending[0] if self.pending else -1):
@@ -84,10 +106,14 @@ class Inference(RoundFollower):
             self.log.error("rejected model v%d: %s", msg["version"], exc)
             return
         self.pending = (msg["version"], msg["through_round"], model)
-        self.log.info("model v%d received (trained through round %d)", msg["version"], msg["through_round"])
+        self.log.info(
+            "model v%d received (trained through round %d)", msg["version"], msg["through_round"]
+        )
         if self.round is None or self.model is None:
             self._swap()
-        self.publish("ready", stage=self.name, through_round=msg["through_round"], version=msg["version"])
+        self.publish(
+            "ready", stage=self.name, through_round=msg["through_round"], version=msg["version"]
+        )
         for frame in self.early.release():
             self.on_frames(frame)
 
@@ -114,7 +140,8 @@ class Inference(RoundFollower):
             self.tick_by(self.batch_due)
         self.batch.append(msg)
         if len(self.batch) >= self.params.batch_max or (
-                self.inbox.pending() == 0 and time.monotonic() >= self.batch_due):
+            self.inbox.pending() == 0 and time.monotonic() >= self.batch_due
+        ):
             self._flush()
 
     def _flush(self) -> None:
@@ -126,17 +153,29 @@ class Inference(RoundFollower):
         conf, emb = conf.astype(np.float32, copy=False), emb.astype(np.float32, copy=False)
         with self.batched():  # the batch's predictions in one put
             for m, label, c, e in zip(batch, labels.tolist(), conf, emb):
-                self.publish("predictions", robot=m["robot"], round=m["round"], seq=m["seq"], frame_id=m["frame_id"],
-                             label=label, conf=c.tobytes(), embedding=e.tobytes(), model_version=self.version,
-                             truth=m["truth"])
+                self.publish(
+                    "predictions",
+                    robot=m["robot"],
+                    round=m["round"],
+                    seq=m["seq"],
+                    frame_id=m["frame_id"],
+                    label=label,
+                    conf=c.tobytes(),
+                    embedding=e.tobytes(),
+                    model_version=self.version,
+                    truth=m["truth"],
+                )
                 self.closer.count(m["round"])
             self.counters["batches"] += 1
             self.close_due()
 
     def _no_model_in_time(self) -> None:
         if self.early.expired():
-            self.log.warning("no model from the cloud within %.0f s of the start: the frames that came first "
-                             "are not predicted", FEEDBACK_WAIT_S)
+            self.log.warning(
+                "no model from the cloud within %.0f s of the start: the frames that came first "
+                "are not predicted",
+                FEEDBACK_WAIT_S,
+            )
             for frame in self.early.release():
                 self.on_frames(frame)
 
@@ -150,10 +189,22 @@ class Inference(RoundFollower):
         return bool(self.batch)
 
     def close_round(self, r: int, robot: str, missing: int) -> None:
-        if missing and self.restarts:  # frames handled before the restart count as missing to this start
-            self.log.info("round %d: closed; %d of its frames not seen since the restart (handled before it, or "
-                          "lost with the stage)", r, missing)
+        if (
+            missing and self.restarts
+        ):  # frames handled before the restart count as missing to this start
+            self.log.info(
+                "round %d: closed; %d of its frames not seen since the restart (handled before it, or "
+                "lost with the stage)",
+                r,
+                missing,
+            )
         elif missing:
             self.log.warning("round %d: %d frames never arrived (latest-wins link)", r, missing)
-        self.publish("rounds", robot=robot, round=r, event="end", frames=self.closer.handled[r],
-                     info={"model_version": self.version, "lost": missing})
+        self.publish(
+            "rounds",
+            robot=robot,
+            round=r,
+            event="end",
+            frames=self.closer.handled[r],
+            info={"model_version": self.version, "lost": missing},
+        )

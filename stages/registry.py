@@ -1,4 +1,5 @@
 """Stage kinds by name. A kind is imported only when a topology uses it."""
+
 from __future__ import annotations
 
 import importlib

@@ -8,6 +8,7 @@ of a round already closed (such a replay) is ignored and counted as `repeated_ma
 start, so is one of a round before the first one the stage got items of (`markers_from_before_start`).
 Markers and items travel on different keys, so a live marker may also come before its round's first
 item: one that comes before any item is held until the first item says which it is."""
+
 from __future__ import annotations
 
 import time
@@ -117,7 +118,9 @@ class RoundFollower(Stage):
         self.closer = RoundCloser()
         self._robots: dict[int, str] = {}
         self.first_round: int | None = None  # of the first item this start got (see saw())
-        self._held_markers: list[dict] = []  # end markers that came before any item (see from_before())
+        self._held_markers: list[
+            dict
+        ] = []  # end markers that came before any item (see from_before())
 
     def expected(self, marker: dict) -> int:
         """How many items of the round the upstream marker promises."""

@@ -9,6 +9,7 @@ Restart: before each decision goes out the sampler notes it in `<storage>/robots
 (see RoundNotes), so a restart within the run goes on with the round's budget, queue or reservoir
 instead of starting them afresh, which would cache past N_cache.
 """
+
 from __future__ import annotations
 
 import json
@@ -33,13 +34,17 @@ class Params(NoParams):
     targets: list[int] = Field(default_factory=lambda: [3], min_length=1)
     cache_size: int = Field(40, ge=0)  # N_cache: frames cached per round
     threshold: float = 0.5  # θ^0 (ρ^0 for distances) until the tuner publishes one
-    fill: bool = False  # threshold: top the round's cache up with its best frames below θ (policies.py)
+    fill: bool = (
+        False  # threshold: top the round's cache up with its best frames below θ (policies.py)
+    )
     seed: int = 0  # random and non-adaptive draws, per round, so a rerun decides alike
 
     @model_validator(mode="after")
     def _confidence_in_unit_interval(self):
         if self.score != "distance" and not 0 <= self.threshold <= 1:
-            raise ValueError(f"threshold must be in [0, 1] for the {self.score} score, got {self.threshold}")
+            raise ValueError(
+                f"threshold must be in [0, 1] for the {self.score} score, got {self.threshold}"
+            )
         return self
 
 
@@ -65,7 +70,7 @@ class RoundNotes:
         """(round, frames decided, its cached decisions in order) as this run noted them, and the notes
         go on after them; None when this run noted nothing yet."""
         data = os.pread(self._fd, os.fstat(self._fd).st_size, 0)
-        head = data[:self.HEAD].decode(errors="replace").split()
+        head = data[: self.HEAD].decode(errors="replace").split()
         if len(head) != 3 or head[0] != self.run_id:
             return None
         try:
@@ -73,7 +78,7 @@ class RoundNotes:
         except ValueError:
             return None
         cached, end = [], self.HEAD
-        for line in data[self.HEAD:].splitlines(keepends=True):
+        for line in data[self.HEAD :].splitlines(keepends=True):
             try:
                 frame_id, score, evicts = json.loads(line)
             except ValueError:  # cut short by the kill: that decision never went out
@@ -85,7 +90,9 @@ class RoundNotes:
         return r, seen, cached
 
     def start(self, r: int) -> None:
-        os.ftruncate(self._fd, self.HEAD)  # first: a kill before the new head leaves the old round's, with no lines
+        os.ftruncate(
+            self._fd, self.HEAD
+        )  # first: a kill before the new head leaves the old round's, with no lines
         self.round, self._end = r, self.HEAD
         self.decided(0)
 
@@ -109,8 +116,11 @@ class Sampler(RoundFollower):
         "rounds": marker_port(required=True),
         "params": Port(schemas.PARAMS, qos="state"),
     }
-    OUTPUTS = {"decisions": Port(schemas.DECISION), "rounds": marker_port(),
-               "ready": Port(schemas.READY, qos="state")}
+    OUTPUTS = {
+        "decisions": Port(schemas.DECISION),
+        "rounds": marker_port(),
+        "ready": Port(schemas.READY, qos="state"),
+    }
 
     def setup(self) -> None:
         super().setup()
@@ -125,19 +135,30 @@ class Sampler(RoundFollower):
         # Started by the launcher (a run id): note each decision, and go on with the round noted by this
         # run's previous start, if any.
         self.notes = None
-        self.resumed: tuple[int, int, list] | None = None  # (round, frames decided, cached decisions)
+        self.resumed: tuple[int, int, list] | None = (
+            None  # (round, frames decided, cached decisions)
+        )
         if self.run_id is not None:
-            self.notes = RoundNotes(round_notes_path(self.storage, self.host, self.name), self.run_id)
+            self.notes = RoundNotes(
+                round_notes_path(self.storage, self.host, self.name), self.run_id
+            )
             self.resumed = self.notes.read()
         if self.resumed is not None:
             r, seen, cached = self.resumed
             self.closer.handled[r] = seen  # the frames the previous start decided: not missing
             self.decided[r] = len(cached)
             self.evicted[r] = sum(evicts is not None for _, _, evicts in cached)
-            self.log.warning("restarted: round %d goes on after %d frames decided, %d cached (%d evicted)",
-                             r, seen, self.decided[r], self.evicted[r])
+            self.log.warning(
+                "restarted: round %d goes on after %d frames decided, %d cached (%d evicted)",
+                r,
+                seen,
+                self.decided[r],
+                self.evicted[r],
+            )
         # a restarted sampler: predictions may come before the replay of the tuner's latest θ
-        self.early = UntilFeedback(self, self.restarts > 0 and "params" in self.spec.inputs and self.uses_cloud_params)
+        self.early = UntilFeedback(
+            self, self.restarts > 0 and "params" in self.spec.inputs and self.uses_cloud_params
+        )
 
     @property
     def uses_cloud_params(self) -> bool:
@@ -147,10 +168,18 @@ class Sampler(RoundFollower):
         return p.score == "distance" or (p.policy == "threshold" and p.score == "confidence")
 
     def on_params(self, msg: dict) -> None:
-        if sorted(msg["targets"]) != sorted(self.params.targets) or msg["score"] != self.params.score:
+        if (
+            sorted(msg["targets"]) != sorted(self.params.targets)
+            or msg["score"] != self.params.score
+        ):
             self.counters["params_for_other_samplers"] += 1
             if not self.uses_cloud_params:  # still tell the source this round's feedback is in
-                self.publish("ready", stage=self.name, through_round=msg["through_round"], version=msg["version"])
+                self.publish(
+                    "ready",
+                    stage=self.name,
+                    through_round=msg["through_round"],
+                    version=msg["version"],
+                )
             return
         if self.params.score == "distance" and not msg["references"]:
             self.counters["params_without_references"] += 1
@@ -158,11 +187,17 @@ class Sampler(RoundFollower):
         if msg["version"] <= max(self.version, self.pending["version"] if self.pending else 0):
             return
         self.pending = msg
-        self.log.info("θ v%d = %.4f received (fitted through round %d)", msg["version"], msg["threshold"],
-                      msg["through_round"])
+        self.log.info(
+            "θ v%d = %.4f received (fitted through round %d)",
+            msg["version"],
+            msg["threshold"],
+            msg["through_round"],
+        )
         if self.round is None:
             self._apply()
-        self.publish("ready", stage=self.name, through_round=msg["through_round"], version=msg["version"])
+        self.publish(
+            "ready", stage=self.name, through_round=msg["through_round"], version=msg["version"]
+        )
         for prediction in self.early.release():
             self.on_predictions(prediction)
 
@@ -170,7 +205,9 @@ class Sampler(RoundFollower):
         msg, self.pending = self.pending, None
         self.threshold, self.version = float(msg["threshold"]), msg["version"]
         if msg["references"]:
-            self.references = np.stack([np.frombuffer(r, dtype=np.float32) for r in msg["references"]])
+            self.references = np.stack(
+                [np.frombuffer(r, dtype=np.float32) for r in msg["references"]]
+            )
         self.state = f"θ v{self.version}={self.threshold:.3f}"
 
     def _start_round(self, r: int, model_version: int) -> None:
@@ -178,21 +215,33 @@ class Sampler(RoundFollower):
             self._apply()  # the round boundary
         self.round = r
         if self.params.score == "distance" and self.references is None:
-            self.log.warning("round %d: no reference embeddings from the tuner yet; caching nothing", r)
+            self.log.warning(
+                "round %d: no reference embeddings from the tuner yet; caching nothing", r
+            )
             self.policy = None
         else:
             self.policy = policies.RoundPolicy(
-                self.params.policy, self.params.score, self.params.targets, self.params.cache_size, self.threshold,
-                np.random.default_rng([self.params.seed, r]), references=self.references, history=self.history,
-                fill=self.params.fill)
+                self.params.policy,
+                self.params.score,
+                self.params.targets,
+                self.params.cache_size,
+                self.threshold,
+                np.random.default_rng([self.params.seed, r]),
+                references=self.references,
+                history=self.history,
+                fill=self.params.fill,
+            )
         resumed, self.resumed = self.resumed, None
         if resumed is not None and resumed[0] == r:
             if self.policy is not None:
                 self.policy.resume(*resumed[1:])
         elif self.notes is not None:
             self.notes.start(r)
-        self.in_force[r] = {"threshold": self.threshold, "params_version": self.version,
-                            "model_version": model_version}
+        self.in_force[r] = {
+            "threshold": self.threshold,
+            "params_version": self.version,
+            "model_version": model_version,
+        }
 
     def on_predictions(self, msg: dict) -> None:
         self._no_params_in_time()
@@ -204,12 +253,27 @@ class Sampler(RoundFollower):
         choice = self._decide(msg)
         if self.notes is not None:
             # noted before it goes out: a kill in between loses this decision rather than overspend the budget
-            self.notes.decided(self.closer.handled[msg["round"]] + 1,
-                               (msg["frame_id"], choice.score, choice.evicts) if choice.cached else None)
-        self.publish("decisions", robot=msg["robot"], sampler=self.name, round=msg["round"], seq=msg["seq"],
-                     frame_id=msg["frame_id"], cached=choice.cached, score=choice.score, threshold=self.threshold,
-                     params_version=self.version, model_version=msg["model_version"], policy=self.params.policy,
-                     label=msg["label"], conf=msg["conf"], evicts=choice.evicts)
+            self.notes.decided(
+                self.closer.handled[msg["round"]] + 1,
+                (msg["frame_id"], choice.score, choice.evicts) if choice.cached else None,
+            )
+        self.publish(
+            "decisions",
+            robot=msg["robot"],
+            sampler=self.name,
+            round=msg["round"],
+            seq=msg["seq"],
+            frame_id=msg["frame_id"],
+            cached=choice.cached,
+            score=choice.score,
+            threshold=self.threshold,
+            params_version=self.version,
+            model_version=msg["model_version"],
+            policy=self.params.policy,
+            label=msg["label"],
+            conf=msg["conf"],
+            evicts=choice.evicts,
+        )
         self.counters["cached" if choice.cached else "skipped"] += 1
         self.counters["evicted"] += choice.evicts is not None
         self.decided[msg["round"]] += choice.cached
@@ -223,27 +287,47 @@ class Sampler(RoundFollower):
         if self.params.score == "distance":
             embedding = np.frombuffer(msg["embedding"], dtype=np.float32)
             if self.policy is not None and embedding.shape[0] != self.references.shape[1]:
-                self.counters["embedding_size_mismatch"] += 1  # a model the references were not made with
+                self.counters["embedding_size_mismatch"] += (
+                    1  # a model the references were not made with
+                )
                 return policies.Choice(False, float("nan"))
         if self.policy is None:
             return policies.Choice(False, float("nan"))
         return self.policy.decide(msg["frame_id"], conf, embedding, msg["truth"])
 
     def close_round(self, r: int, robot: str, missing: int) -> None:
-        used = self.in_force.pop(r, {"threshold": self.threshold, "params_version": self.version, "model_version": -1})
+        used = self.in_force.pop(
+            r, {"threshold": self.threshold, "params_version": self.version, "model_version": -1}
+        )
         decided = self.decided.pop(r, 0)
         kept = decided - self.evicted.pop(r, 0)
         # cached: what the round's cache holds; decided: cached decisions, evicted ones included —
         # the writes the cache writer waits for.
-        self.publish("rounds", robot=robot, round=r, event="end", frames=self.closer.handled[r],
-                     info={"cached": kept, "decided": decided, "lost": missing, **used})
-        self.log.info("round %d: %d frames seen, %d cached (%d evicted; θ v%d = %.3f)", r, self.closer.handled[r],
-                      kept, decided - kept, used["params_version"], used["threshold"])
+        self.publish(
+            "rounds",
+            robot=robot,
+            round=r,
+            event="end",
+            frames=self.closer.handled[r],
+            info={"cached": kept, "decided": decided, "lost": missing, **used},
+        )
+        self.log.info(
+            "round %d: %d frames seen, %d cached (%d evicted; θ v%d = %.3f)",
+            r,
+            self.closer.handled[r],
+            kept,
+            decided - kept,
+            used["params_version"],
+            used["threshold"],
+        )
 
     def _no_params_in_time(self) -> None:
         if self.early.expired():
-            self.log.warning("no θ from the tuner within %.0f s of the start: deciding with the topology's θ = %.3f",
-                             FEEDBACK_WAIT_S, self.threshold)
+            self.log.warning(
+                "no θ from the tuner within %.0f s of the start: deciding with the topology's θ = %.3f",
+                FEEDBACK_WAIT_S,
+                self.threshold,
+            )
             for prediction in self.early.release():
                 self.on_predictions(prediction)
 

@@ -12,6 +12,7 @@ second θ under v(k+1) (the dataset may have grown since, the fallback's previou
 references are lost), which a sampler that starts later would take. So the tuner notes each θ it
 publishes in `<storage>/cloud/<stage>.params` first, and a restart publishes that one again.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -35,7 +36,9 @@ class Params(NoParams):
     method: Literal["logistic", "svm"] = "logistic"
     score: Literal["confidence", "distance"] = "confidence"
     references: int = Field(5, ge=1)  # distance: how many target images the robot compares with
-    class_weight: Literal["balanced", "none"] = "balanced"  # unbalanced fits put θ too high on rare targets
+    class_weight: Literal["balanced", "none"] = (
+        "balanced"  # unbalanced fits put θ too high on rare targets
+    )
     targets: list[int] = Field(default_factory=lambda: [3], min_length=1)
     threshold: float = Field(0.5, ge=0, le=1)  # θ kept when a fit is impossible
     min_per_class: int = Field(3, ge=1)  # fewer validation targets than this: fit on train + val
@@ -62,8 +65,13 @@ class LastAnswer:
         return note["params"], note["reference_ids"]
 
     def write(self, params: dict, reference_ids: list[str]) -> None:
-        write_atomic(self.path, msgpack.packb({"run_id": self.run_id, "params": params,
-                                               "reference_ids": reference_ids}, use_bin_type=True))
+        write_atomic(
+            self.path,
+            msgpack.packb(
+                {"run_id": self.run_id, "params": params, "reference_ids": reference_ids},
+                use_bin_type=True,
+            ),
+        )
 
 
 class ThresholdTuner(Stage):
@@ -86,8 +94,12 @@ class ThresholdTuner(Stage):
                 params, self.reference_ids = noted
                 self.model_version, self.threshold = params["model_version"], params["threshold"]
                 self.publish("params", **params)
-                self.log.warning("restarted: published θ v%d = %.4f for model v%d again, as before the restart",
-                                 params["version"], params["threshold"], params["model_version"])
+                self.log.warning(
+                    "restarted: published θ v%d = %.4f for model v%d again, as before the restart",
+                    params["version"],
+                    params["threshold"],
+                    params["model_version"],
+                )
                 self.state = f"θ v{params['version']}={params['threshold']:.3f}"
 
     def teardown(self) -> None:
@@ -109,30 +121,61 @@ class ThresholdTuner(Stage):
         if self.params.score == "distance":
             references = self._references(model)
             if references is None:
-                self.log.warning("model v%d: no target images in the dataset to take references from", msg["version"])
+                self.log.warning(
+                    "model v%d: no target images in the dataset to take references from",
+                    msg["version"],
+                )
                 return
             scores = policies.median_sq_distances(embeddings, references)
         else:
             scores = conf[:, self.params.targets].max(axis=1)
         is_target = np.isin(labels, self.params.targets)
-        fit = adapt.adapt_threshold(scores, is_target, method=self.params.method,
-                                    class_weight=None if self.params.class_weight == "none" else "balanced",
-                                    direction="below" if references is not None else "above",
-                                    previous=self.threshold)
+        fit = adapt.adapt_threshold(
+            scores,
+            is_target,
+            method=self.params.method,
+            class_weight=None if self.params.class_weight == "none" else "balanced",
+            direction="below" if references is not None else "above",
+            previous=self.threshold,
+        )
         self.threshold = fit.threshold
-        report = {"on": split, "auc": fit.auc, "n_pos": fit.n_pos, "n_neg": fit.n_neg, "coef": fit.coef,
-                  "intercept": fit.intercept, "fallback": fit.fallback}
-        params = dict(version=self.model_version + 1, through_round=msg["through_round"],
-                      model_version=self.model_version, targets=self.params.targets, threshold=fit.threshold,
-                      method=self.params.method, fit=report, score=self.params.score,
-                      references=None if references is None else [r.tobytes() for r in references])
+        report = {
+            "on": split,
+            "auc": fit.auc,
+            "n_pos": fit.n_pos,
+            "n_neg": fit.n_neg,
+            "coef": fit.coef,
+            "intercept": fit.intercept,
+            "fallback": fit.fallback,
+        }
+        params = dict(
+            version=self.model_version + 1,
+            through_round=msg["through_round"],
+            model_version=self.model_version,
+            targets=self.params.targets,
+            threshold=fit.threshold,
+            method=self.params.method,
+            fit=report,
+            score=self.params.score,
+            references=None if references is None else [r.tobytes() for r in references],
+        )
         if self.last_answer is not None:
-            self.last_answer.write(params, self.reference_ids)  # first: a restart then answers with this θ
+            self.last_answer.write(
+                params, self.reference_ids
+            )  # first: a restart then answers with this θ
         self.publish("params", **params)
         auc = f"{fit.auc:.3f}" if fit.auc is not None else "n/a"
-        self.log.info("θ v%d = %.4f for model v%d (fitted on %s: %d targets, %d others, AUC %s%s)",
-                      self.model_version + 1, fit.threshold, self.model_version, split, fit.n_pos, fit.n_neg, auc,
-                      f"; kept the previous θ: {fit.fallback}" if fit.fallback else "")
+        self.log.info(
+            "θ v%d = %.4f for model v%d (fitted on %s: %d targets, %d others, AUC %s%s)",
+            self.model_version + 1,
+            fit.threshold,
+            self.model_version,
+            split,
+            fit.n_pos,
+            fit.n_neg,
+            auc,
+            f"; kept the previous θ: {fit.fallback}" if fit.fallback else "",
+        )
         self.state = f"θ v{self.model_version + 1}={fit.threshold:.3f}"
 
     def _references(self, model) -> np.ndarray | None:
@@ -148,7 +191,9 @@ class ThresholdTuner(Stage):
                 self.reference_ids.append(item_id)
         if not self.reference_ids:
             return None
-        _, _, embeddings = perception.predict(model, images[[targets[i] for i in self.reference_ids]])
+        _, _, embeddings = perception.predict(
+            model, images[[targets[i] for i in self.reference_ids]]
+        )
         return embeddings.astype(np.float32)
 
     def _fit_data(self):

@@ -2,12 +2,13 @@
 every round (line 14): transfer learning from the current model, early stopping on D_val, scored on
 an independent test set that is never trained on. Publishes model v(i+1) and its metrics.
 """
+
 from __future__ import annotations
 
 import copy
 import logging
-from collections import Counter, defaultdict
 import time
+from collections import Counter, defaultdict
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -15,9 +16,9 @@ import torch
 from pydantic import Field
 
 from harvestnet import perception, scenario
-from harvestnet.initial_data import initial_data
 from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
+from harvestnet.initial_data import initial_data
 from harvestnet.stages.base import NoParams, Stage
 from harvestnet.stages.cache_writer import cache_names
 from harvestnet.stages.rounds import labelled_port
@@ -33,9 +34,13 @@ class Params(NoParams):
     weights: Path | None = None
     targets: list[int] = Field(default_factory=lambda: [scenario.TARGET_CLASS], min_length=1)
     bootstrap_per_class: int = Field(120, ge=1)  # D^0: plenty of every other class ...
-    bootstrap_targets: int = Field(12, ge=0)  # ... and only a few targets (built-in scenario: images)
+    bootstrap_targets: int = Field(
+        12, ge=0
+    )  # ... and only a few targets (built-in scenario: images)
     bootstrap_target_tracks: int = Field(2, ge=0)  # ... (image trees: whole tracks)
-    bootstrap_dir: Path | None = None  # D^0 from this class-per-folder tree (see harvestnet/initial_data.py)
+    bootstrap_dir: Path | None = (
+        None  # D^0 from this class-per-folder tree (see harvestnet/initial_data.py)
+    )
     test_dir: Path | None = None  # the independent test set from this tree
     test_per_class: int = Field(100, ge=1)
     # Measured on the built-in scenario (5 seeds, 4 rounds): shorter runs leave the small CNN
@@ -68,15 +73,33 @@ def round_lr(params: Params) -> float:
     return params.lr if params.round_lr is None else params.round_lr
 
 
-def fit(model, dataset: Dataset, params: Params, *, epochs: int, lr: float, fine_tune: perception.FineTune,
-        seed: int, progress=None) -> dict:
+def fit(
+    model,
+    dataset: Dataset,
+    params: Params,
+    *,
+    epochs: int,
+    lr: float,
+    fine_tune: perception.FineTune,
+    seed: int,
+    progress=None,
+) -> dict:
     """Train `model` in place on the dataset's train split, stopping early on its val split."""
     train, val = dataset.arrays("train"), dataset.arrays("val")
     return perception.train(
-        model, train[0], train[1], epochs=epochs, lr=lr, batch_size=params.batch_size,
+        model,
+        train[0],
+        train[1],
+        epochs=epochs,
+        lr=lr,
+        batch_size=params.batch_size,
         class_weight=None if params.class_weight == "none" else "balanced",
-        val=(val[0], val[1]) if len(val[1]) else None, patience=params.patience, seed=seed,
-        fine_tune=fine_tune, progress=progress)
+        val=(val[0], val[1]) if len(val[1]) else None,
+        patience=params.patience,
+        seed=seed,
+        fine_tune=fine_tune,
+        progress=progress,
+    )
 
 
 class Trainer(Stage):
@@ -95,7 +118,9 @@ class Trainer(Stage):
         self.labelled: dict[int, set[str]] = {}  # round -> caches labelled
         self.first_label_at: dict[int, float] = {}
         # round -> robot -> items labelled, new to the dataset, targets among them
-        self.harvest: defaultdict[int, defaultdict[str, Counter]] = defaultdict(lambda: defaultdict(Counter))
+        self.harvest: defaultdict[int, defaultdict[str, Counter]] = defaultdict(
+            lambda: defaultdict(Counter)
+        )
         # A round is complete when the cache of every cache_writer in the topology (of every robot)
         # is labelled; caches of stages attached later join the dataset but are not waited for.
         self.robot_of = cache_names(self.topo)
@@ -105,11 +130,15 @@ class Trainer(Stage):
         if isinstance(self.params.fine_tune, int):  # fail at the start, not after the bootstrap
             blocks = len(perception.build(self.params.arch, len(self.classes)).blocks())
             if self.params.fine_tune > blocks:
-                raise ValueError(f"fine_tune: {self.params.arch} has {blocks} backbone blocks, "
-                                 f"cannot fine-tune the last {self.params.fine_tune}")
+                raise ValueError(
+                    f"fine_tune: {self.params.arch} has {blocks} backbone blocks, "
+                    f"cannot fine-tune the last {self.params.fine_tune}"
+                )
         self.weights = self.params.weights
         if self.weights is not None:
-            self.weights = self.weights if self.weights.is_absolute() else self.topo.path.parent / self.weights
+            self.weights = (
+                self.weights if self.weights.is_absolute() else self.topo.path.parent / self.weights
+            )
             if not self.weights.is_file():
                 raise ValueError(f"weights: {self.weights} does not exist")
 
@@ -123,10 +152,15 @@ class Trainer(Stage):
         waited = time.monotonic() - self.first_label_at.get(r, time.monotonic())
         if self.labelled.get(r) and waited > self.rounds.deadline_s:
             missing = sorted(self.expected - self.labelled[r])
-            self.log.warning("round %d: %s missed the deadline (%.0f s after the first cache): training with %d "
-                             "of %d caches; theirs join the dataset when they come", r,
-                             ", ".join(f"{self.robot_of[c]} ({c})" for c in missing), self.rounds.deadline_s,
-                             len(self.labelled[r]), len(self.expected))
+            self.log.warning(
+                "round %d: %s missed the deadline (%.0f s after the first cache): training with %d "
+                "of %d caches; theirs join the dataset when they come",
+                r,
+                ", ".join(f"{self.robot_of[c]} ({c})" for c in missing),
+                self.rounds.deadline_s,
+                len(self.labelled[r]),
+                len(self.expected),
+            )
             self._train_round(r)
 
     def _bootstrap(self) -> None:
@@ -141,8 +175,12 @@ class Trainer(Stage):
             self.version, payload, meta = latest
             self.model, _ = perception.model_from_bytes(payload)
             self.through_round = meta["through_round"]
-            self.log.info("resumed model v%d (through round %d) from %s", self.version, self.through_round,
-                          self.registry.root)
+            self.log.info(
+                "resumed model v%d (through round %d) from %s",
+                self.version,
+                self.through_round,
+                self.registry.root,
+            )
             self._publish(payload, meta["dataset_version"], meta["metrics"])
             return
         self.log.info("pre-training f^0 on D^0: %d items", self.dataset.count(["train", "val"]))
@@ -161,15 +199,22 @@ class Trainer(Stage):
         if r <= self.through_round or msg["sampler"] in self.labelled.get(r, ()):
             return  # replayed to a restarted trainer (or after a router outage): counted already
         self.labelled.setdefault(r, set()).add(msg["sampler"])
-        self.harvest[r][msg["robot"]].update(labelled=msg["items"], new_items=msg["new_items"],
-                                             targets_labelled=msg["targets"])
+        self.harvest[r][msg["robot"]].update(
+            labelled=msg["items"], new_items=msg["new_items"], targets_labelled=msg["targets"]
+        )
         self.first_label_at.setdefault(r, time.monotonic())
-        if self.model is not None and r == self.through_round + 1 and self.labelled[r] >= self.expected:
+        if (
+            self.model is not None
+            and r == self.through_round + 1
+            and self.labelled[r] >= self.expected
+        ):
             self._train_round(r)
 
     def _train_round(self, r: int) -> None:
         model = copy.deepcopy(self.model)
-        if not self._fit(model, self.params.epochs, round_lr(self.params), fine_tune=self.params.fine_tune):
+        if not self._fit(
+            model, self.params.epochs, round_lr(self.params), fine_tune=self.params.fine_tune
+        ):
             return
         self._release(model, through_round=r)
         if self.labelled.get(r + 1, set()) >= self.expected:
@@ -177,21 +222,39 @@ class Trainer(Stage):
 
     def _fit(self, model, epochs: int, lr: float, fine_tune: perception.FineTune) -> bool:
         """Train in place; False when a stop arrived mid-training (the model is then discarded)."""
+
         def progress(p: dict) -> None:
             done = round(20 * p["epoch"] / epochs)
             self.state = f"training v{self.version + 1} epoch {p['epoch']}/{epochs}"
             # the bar at every quarter in the log (the console shows it), every epoch at DEBUG
             level = logging.INFO if p["epoch"] % max(1, epochs // 4) == 0 else logging.DEBUG
-            self.log.log(level, "v%d [%s%s] epoch %d/%d: train loss %.4f, val loss %.4f, val acc %.3f", self.version + 1,
-                          "#" * done, "." * (20 - done), p["epoch"], epochs, p["train_loss"],
-                          p["val_loss"] or float("nan"), p["val_acc"] or float("nan"))
+            self.log.log(
+                level,
+                "v%d [%s%s] epoch %d/%d: train loss %.4f, val loss %.4f, val acc %.3f",
+                self.version + 1,
+                "#" * done,
+                "." * (20 - done),
+                p["epoch"],
+                epochs,
+                p["train_loss"],
+                p["val_loss"] or float("nan"),
+                p["val_acc"] or float("nan"),
+            )
             if self.stopping:
                 raise _Stopped
 
         started = time.monotonic()
         try:
-            self.fit_report = fit(model, self.dataset, self.params, epochs=epochs, lr=lr, fine_tune=fine_tune,
-                                  seed=training_seed(self.params, self.version + 1), progress=progress)
+            self.fit_report = fit(
+                model,
+                self.dataset,
+                self.params,
+                epochs=epochs,
+                lr=lr,
+                fine_tune=fine_tune,
+                seed=training_seed(self.params, self.version + 1),
+                progress=progress,
+            )
         except _Stopped:
             return False
         self.fit_report["train_s"] = round(time.monotonic() - started, 3)
@@ -202,27 +265,63 @@ class Trainer(Stage):
         self.model, self.version, self.through_round = model, self.version + 1, through_round
         metrics = perception.evaluate(model, *self.test, target=self.params.targets)
         by_robot = self.harvest.pop(through_round, {})
-        metrics.update(n_train=int(self.dataset.count("train")), train_s=self.fit_report["train_s"],
-                       epochs=self.fit_report["epochs_run"],
-                       **{k: sum(c[k] for c in by_robot.values()) for k in ("labelled", "new_items", "targets_labelled")},
-                       robots={robot: dict(c) for robot, c in sorted(by_robot.items())},  # each robot's harvest
-                       caches_missing=sorted(self.expected - self.labelled.get(through_round, set()))
-                       if through_round >= 0 else [])
+        metrics.update(
+            n_train=int(self.dataset.count("train")),
+            train_s=self.fit_report["train_s"],
+            epochs=self.fit_report["epochs_run"],
+            **{
+                k: sum(c[k] for c in by_robot.values())
+                for k in ("labelled", "new_items", "targets_labelled")
+            },
+            robots={
+                robot: dict(c) for robot, c in sorted(by_robot.items())
+            },  # each robot's harvest
+            caches_missing=sorted(self.expected - self.labelled.get(through_round, set()))
+            if through_round >= 0
+            else [],
+        )
         data_version = self.dataset.version()
-        meta = {"version": self.version, "through_round": through_round, "dataset_version": data_version,
-                "classes": list(self.classes), "metrics": metrics}
-        payload = perception.model_to_bytes(model, self.params.arch, {"num_classes": len(self.classes)}, meta)
+        meta = {
+            "version": self.version,
+            "through_round": through_round,
+            "dataset_version": data_version,
+            "classes": list(self.classes),
+            "metrics": metrics,
+        }
+        payload = perception.model_to_bytes(
+            model, self.params.arch, {"num_classes": len(self.classes)}, meta
+        )
         self.registry.save(self.version, payload, meta)
-        self.log.info("model v%d (through round %d): %d epochs (best %d) at lr %g on %d items in %.1f s; test "
-                      "accuracy %.3f, target F1 %.3f", self.version, through_round, self.fit_report["epochs_run"],
-                      self.fit_report["best_epoch"], self.fit_report["lr"], metrics["n_train"],
-                      self.fit_report["train_s"],
-                      metrics["accuracy"], metrics["target_f1"])
+        self.log.info(
+            "model v%d (through round %d): %d epochs (best %d) at lr %g on %d items in %.1f s; test "
+            "accuracy %.3f, target F1 %.3f",
+            self.version,
+            through_round,
+            self.fit_report["epochs_run"],
+            self.fit_report["best_epoch"],
+            self.fit_report["lr"],
+            metrics["n_train"],
+            self.fit_report["train_s"],
+            metrics["accuracy"],
+            metrics["target_f1"],
+        )
         self._publish(payload, data_version, metrics)
 
     def _publish(self, payload: bytes, data_version: int, metrics: dict) -> None:
-        self.publish("model", version=self.version, through_round=self.through_round, arch=self.params.arch,
-                     payload=payload, dataset_version=data_version, metrics=metrics)
-        self.publish("metrics", model_version=self.version, through_round=self.through_round,
-                     dataset_version=data_version, values=metrics)
+        self.publish(
+            "model",
+            version=self.version,
+            through_round=self.through_round,
+            arch=self.params.arch,
+            payload=payload,
+            dataset_version=data_version,
+            metrics=metrics,
+        )
+        self.publish(
+            "metrics",
+            model_version=self.version,
+            through_round=self.through_round,
+            dataset_version=data_version,
+            values=metrics,
+        )
         self.state = f"model v{self.version}"

@@ -5,6 +5,7 @@ pending, so nothing is lost across restarts. Each item is resent until the cloud
 (acknowledged ids are appended to ``<cache>.acks`` so a restart resumes where it stopped); the
 cache is marked uploaded only when the manifest and every item are acknowledged.
 """
+
 from __future__ import annotations
 
 import os
@@ -28,7 +29,9 @@ MANIFEST = ""  # the item id an ack of the manifest carries
 
 class Params(NoParams):
     resend_s: float = Field(2.0, gt=0)  # resend what is unacknowledged after this long
-    max_bytes_per_s: float | None = Field(None, gt=0)  # the uplink's share for uploads; None: no limit
+    max_bytes_per_s: float | None = Field(
+        None, gt=0
+    )  # the uplink's share for uploads; None: no limit
 
 
 @dataclass
@@ -50,7 +53,10 @@ class Uploader(Stage):
     Params = Params
     # caches: any cache writers' announcements make it look at once; it also rescans the folder every
     # SCAN_S, so caches of writers it is not wired to (an attached sampler's) go up as well.
-    INPUTS = {"caches": Port(schemas.CACHE_CLOSED, many=True), "acks": Port(schemas.ACK, required=True, per_robot=True)}
+    INPUTS = {
+        "caches": Port(schemas.CACHE_CLOSED, many=True),
+        "acks": Port(schemas.ACK, required=True, per_robot=True),
+    }
     OUTPUTS = {"manifests": Port(schemas.MANIFEST), "items": Port(schemas.ITEM)}
     TICK_S = 0.25
     SCAN_S = 1.0
@@ -73,11 +79,21 @@ class Uploader(Stage):
             items = {content_hash(it.image): it for it in read_round_cache(path)}
             acks = path.with_name(path.name + ".acks")
             # one id per line; the manifest's ack is the empty line
-            acked = set(acks.read_text().splitlines()) & (set(items) | {MANIFEST}) if acks.exists() else set()
-            self.uploads[path] = Upload(path, path.parent.name, int(ROUND_FILE.search(path.name).group(1)),
-                                        items, acked)
-            self.log.info("round %d: queued %s (%d items, %d already acknowledged)",
-                          self.uploads[path].round, path.name, len(items), len(acked))
+            acked = (
+                set(acks.read_text().splitlines()) & (set(items) | {MANIFEST})
+                if acks.exists()
+                else set()
+            )
+            self.uploads[path] = Upload(
+                path, path.parent.name, int(ROUND_FILE.search(path.name).group(1)), items, acked
+            )
+            self.log.info(
+                "round %d: queued %s (%d items, %d already acknowledged)",
+                self.uploads[path].round,
+                path.name,
+                len(items),
+                len(acked),
+            )
 
     def on_caches(self, msg: dict) -> None:
         self._scan()
@@ -85,7 +101,11 @@ class Uploader(Stage):
 
     def on_acks(self, msg: dict) -> None:
         for up in self.uploads.values():
-            if up.sampler == msg["sampler"] and up.round == msg["round"] and msg["robot"] == self.host:
+            if (
+                up.sampler == msg["sampler"]
+                and up.round == msg["round"]
+                and msg["robot"] == self.host
+            ):
                 if msg["item_id"] in up.pending:
                     up.acked.add(msg["item_id"])
                     with open(up.path.with_name(up.path.name + ".acks"), "a") as f:
@@ -103,15 +123,18 @@ class Uploader(Stage):
             os.fsync(f.fileno())
         del self.uploads[up.path]
         self.counters["caches_uploaded"] += 1
-        self.log.info("round %d: %s uploaded, %d items acknowledged", up.round, up.path.name, len(up.items))
+        self.log.info(
+            "round %d: %s uploaded, %d items acknowledged", up.round, up.path.name, len(up.items)
+        )
 
     def tick(self) -> None:
         if time.monotonic() - self.scanned_at > self.SCAN_S:
             self._scan()
         self._send()
         self.counters["items_pending"] = sum(len(u.pending) for u in self.uploads.values())
-        self.counters["bytes_pending"] = sum(len(u.items[i].image) for u in self.uploads.values()
-                                             for i in u.pending if i != MANIFEST)
+        self.counters["bytes_pending"] = sum(
+            len(u.items[i].image) for u in self.uploads.values() for i in u.pending if i != MANIFEST
+        )
 
     def _send(self) -> None:
         now = time.monotonic()
@@ -130,12 +153,27 @@ class Uploader(Stage):
                     self.counters["resent"] += 1
                 up.sent_at[item_id] = now
                 if item_id == MANIFEST:
-                    self.publish("manifests", robot=self.host, sampler=up.sampler, round=up.round,
-                                 item_ids=sorted(up.items))
+                    self.publish(
+                        "manifests",
+                        robot=self.host,
+                        sampler=up.sampler,
+                        round=up.round,
+                        item_ids=sorted(up.items),
+                    )
                     continue
                 it = up.items[item_id]
-                self.publish("items", robot=self.host, sampler=up.sampler, round=up.round, item_id=item_id,
-                             image=it.image, format=it.image_format, shape=list(it.shape or ()), truth=it.truth,
-                             track=it.track, prediction=it.prediction)
+                self.publish(
+                    "items",
+                    robot=self.host,
+                    sampler=up.sampler,
+                    round=up.round,
+                    item_id=item_id,
+                    image=it.image,
+                    format=it.image_format,
+                    shape=list(it.shape or ()),
+                    truth=it.truth,
+                    track=it.track,
+                    prediction=it.prediction,
+                )
                 self.counters["bytes_sent"] += len(it.image)
                 self.allowance -= len(it.image)

@@ -15,6 +15,7 @@ parameter `token` or the header `X-Harvestnet-Token`; anything else gets 403.
 Waiting items live in memory only: an item is acknowledged once labelled, so after a restart the
 uploader sends the unlabelled ones again.
 """
+
 from __future__ import annotations
 
 import hmac
@@ -49,6 +50,7 @@ class Offered(Enum):
 @dataclass(frozen=True)
 class Stored:
     """A label the desk wrote to the dataset, for the stage to acknowledge."""
+
     msg: dict  # the Item message
     item_id: str
     label: int
@@ -69,14 +71,22 @@ class LabelDesk:
     is checked, stored and recorded as one step.
     """
 
-    def __init__(self, dataset: Dataset, class_names: Sequence[str] | None = None, *, annotator: str = "web",
-                 undo_depth: int = UNDO_DEPTH):
+    def __init__(
+        self,
+        dataset: Dataset,
+        class_names: Sequence[str] | None = None,
+        *,
+        annotator: str = "web",
+        undo_depth: int = UNDO_DEPTH,
+    ):
         self._dataset = dataset
         self._class_names = tuple(class_names) if class_names else None
         self._annotator = annotator
         self._lock = threading.Lock()
         self._waiting: OrderedDict[str, _Waiting] = OrderedDict()  # item id -> item, head first
-        self._history: deque[tuple[dict, int]] = deque(maxlen=undo_depth)  # (msg, label), newest last
+        self._history: deque[tuple[dict, int]] = deque(
+            maxlen=undo_depth
+        )  # (msg, label), newest last
         self._stored: list[Stored] = []
         self._labelled = 0
 
@@ -100,10 +110,14 @@ class LabelDesk:
         with self._lock:
             head = next(iter(self._waiting.values()), None)
             classes = self._classes(head.msg) if head is not None else (self._class_names or ())
-            view = {"item": None if head is None else _item_view(head, classes),
-                    "classes": [{"label": i, "name": name, "key": SHORTCUTS[i] if i < len(SHORTCUTS) else None}
-                                for i, name in enumerate(classes)],
-                    "can_undo": bool(self._history)}
+            view = {
+                "item": None if head is None else _item_view(head, classes),
+                "classes": [
+                    {"label": i, "name": name, "key": SHORTCUTS[i] if i < len(SHORTCUTS) else None}
+                    for i, name in enumerate(classes)
+                ],
+                "can_undo": bool(self._history),
+            }
             view["progress"] = self._progress()
             return view
 
@@ -112,19 +126,35 @@ class LabelDesk:
         with self._lock:
             waiting = self._waiting.get(item_id) if isinstance(item_id, str) else None
             if waiting is None:
-                raise LookupError(f"item {item_id!r} is not waiting for a label (labelled already, or unknown)")
+                raise LookupError(
+                    f"item {item_id!r} is not waiting for a label (labelled already, or unknown)"
+                )
             classes = self._classes(waiting.msg)
             if not classes:
-                raise ValueError("no classes are known for this item: the topology names none and the robot "
-                                 "sent no confidences to count them")
-            if isinstance(label, bool) or not isinstance(label, int) or not 0 <= label < len(classes):
-                raise ValueError(f"label must be a class index from 0 to {len(classes) - 1}, got {label!r}")
+                raise ValueError(
+                    "no classes are known for this item: the topology names none and the robot "
+                    "sent no confidences to count them"
+                )
+            if (
+                isinstance(label, bool)
+                or not isinstance(label, int)
+                or not 0 <= label < len(classes)
+            ):
+                raise ValueError(
+                    f"label must be a class index from 0 to {len(classes) - 1}, got {label!r}"
+                )
             msg = waiting.msg
             if waiting.stored_label is None:
                 stored_id, inserted = self._dataset.add(
-                    image=msg["image"], image_format=msg["format"], label=label, round_index=msg["round"],
-                    robot=msg["robot"], annotator=self._annotator, shape=tuple(msg["shape"]) or None,
-                    track=msg.get("track"))
+                    image=msg["image"],
+                    image_format=msg["format"],
+                    label=label,
+                    round_index=msg["round"],
+                    robot=msg["robot"],
+                    annotator=self._annotator,
+                    shape=tuple(msg["shape"]) or None,
+                    track=msg.get("track"),
+                )
                 if stored_id != item_id:  # offer() takes only items whose hash the stage checked
                     raise RuntimeError(f"item {item_id} was stored as {stored_id}")
                 stored = Stored(msg, item_id, label, inserted, relabelled=False)
@@ -157,7 +187,9 @@ class LabelDesk:
                 raise LookupError(f"item {item_id!r} is not waiting for a label")
             msg = waiting.msg
         if msg["format"] == "raw":  # browsers cannot show raw RGB
-            return encode_image(decode_image(msg["image"], "raw", tuple(msg["shape"])), "png"), "image/png"
+            return encode_image(
+                decode_image(msg["image"], "raw", tuple(msg["shape"])), "png"
+            ), "image/png"
         return msg["image"], _CONTENT_TYPES[msg["format"]]
 
     def take_stored(self) -> list[Stored]:
@@ -182,13 +214,21 @@ class LabelDesk:
         if self._class_names is not None:
             return self._class_names
         confidences = (msg.get("prediction") or {}).get("confidences")
-        return tuple(str(i) for i in range(len(confidences))) if isinstance(confidences, list) else ()
+        return (
+            tuple(str(i) for i in range(len(confidences))) if isinstance(confidences, list) else ()
+        )
 
 
 def _item_view(waiting: _Waiting, classes: Sequence[str]) -> dict:
     msg = waiting.msg
-    return {"id": msg["item_id"], "robot": msg["robot"], "sampler": msg["sampler"], "round": msg["round"],
-            "prediction": _prediction(msg.get("prediction"), classes), "stored_label": waiting.stored_label}
+    return {
+        "id": msg["item_id"],
+        "robot": msg["robot"],
+        "sampler": msg["sampler"],
+        "round": msg["round"],
+        "prediction": _prediction(msg.get("prediction"), classes),
+        "stored_label": waiting.stored_label,
+    }
 
 
 def _prediction(prediction: object, classes: Sequence[str]) -> dict | None:
@@ -199,11 +239,19 @@ def _prediction(prediction: object, classes: Sequence[str]) -> dict | None:
     if isinstance(label, bool) or not isinstance(label, int) or not 0 <= label < len(classes):
         return None
     confidence = None
-    if isinstance(confidences, list) and label < len(confidences) and isinstance(confidences[label], (int, float)):
+    if (
+        isinstance(confidences, list)
+        and label < len(confidences)
+        and isinstance(confidences[label], (int, float))
+    ):
         confidence = float(confidences[label])
     version = prediction.get("model_version")
-    return {"label": label, "name": classes[label], "confidence": confidence,
-            "model_version": version if isinstance(version, int) else None}
+    return {
+        "label": label,
+        "name": classes[label],
+        "confidence": confidence,
+        "model_version": version if isinstance(version, int) else None,
+    }
 
 
 class _ApiError(Exception):
@@ -242,11 +290,15 @@ class _Handler(BaseHTTPRequestHandler):
         given = self.headers.get(TOKEN_HEADER) or next(iter(parse_qs(query).get("token", [])), "")
         # compare_digest: the time taken does not tell how much of a guess was right
         if not given or not hmac.compare_digest(given.encode(), self.token):
-            raise _ApiError(403, "missing or wrong token: open the URL the annotator wrote to its .url file")
+            raise _ApiError(
+                403, "missing or wrong token: open the URL the annotator wrote to its .url file"
+            )
 
     def _get(self, path: str) -> None:
         if path == "/":
-            self._send(200, PAGE, "text/html; charset=utf-8", {"Content-Security-Policy": _PAGE_CSP})
+            self._send(
+                200, PAGE, "text/html; charset=utf-8", {"Content-Security-Policy": _PAGE_CSP}
+            )
         elif path == "/api/next":
             self._json(200, self.desk.next())
         elif path.startswith("/api/image/"):
@@ -267,8 +319,15 @@ class _Handler(BaseHTTPRequestHandler):
                 raise _ApiError(404, str(exc)) from None
             except ValueError as exc:
                 raise _ApiError(400, str(exc)) from None
-            self._json(200, {"item_id": stored.item_id, "label": stored.label, "relabelled": stored.relabelled,
-                             "progress": self.desk.progress()})
+            self._json(
+                200,
+                {
+                    "item_id": stored.item_id,
+                    "label": stored.label,
+                    "relabelled": stored.relabelled,
+                    "progress": self.desk.progress(),
+                },
+            )
         elif path == "/api/undo":
             try:
                 item_id = self.desk.undo()
@@ -297,11 +356,19 @@ class _Handler(BaseHTTPRequestHandler):
     def _json(self, status: int, payload: dict) -> None:
         self._send(status, json.dumps(payload).encode(), "application/json")
 
-    def _send(self, status: int, data: bytes, content_type: str, headers: dict | None = None) -> None:
+    def _send(
+        self, status: int, data: bytes, content_type: str, headers: dict | None = None
+    ) -> None:
         self.send_response(status)
-        for name, value in {"Content-Type": content_type, "Content-Length": str(len(data)),
-                            "Cache-Control": "no-store", "X-Content-Type-Options": "nosniff",
-                            "Referrer-Policy": "no-referrer", "X-Frame-Options": "DENY", **(headers or {})}.items():
+        for name, value in {
+            "Content-Type": content_type,
+            "Content-Length": str(len(data)),
+            "Cache-Control": "no-store",
+            "X-Content-Type-Options": "nosniff",
+            "Referrer-Policy": "no-referrer",
+            "X-Frame-Options": "DENY",
+            **(headers or {}),
+        }.items():
             self.send_header(name, value)
         self.end_headers()
         self.wfile.write(data)
@@ -322,8 +389,12 @@ class WebServer:
         handler = type("Handler", (_Handler,), {"desk": desk, "token": token.encode(), "log": log})
         self._httpd = (_Server6 if ":" in host else ThreadingHTTPServer)((host, port), handler)
         self._token = token
-        self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.2},
-                                        name="web-annotator", daemon=True)
+        self._thread = threading.Thread(
+            target=self._httpd.serve_forever,
+            kwargs={"poll_interval": 0.2},
+            name="web-annotator",
+            daemon=True,
+        )
 
     @property
     def port(self) -> int:
@@ -332,7 +403,10 @@ class WebServer:
     @property
     def url(self) -> str:
         host = self._httpd.server_address[0]
-        if host in ("0.0.0.0", "::"):  # bound to every interface: this machine reaches it on loopback
+        if host in (
+            "0.0.0.0",
+            "::",
+        ):  # bound to every interface: this machine reaches it on loopback
             host = "127.0.0.1" if host == "0.0.0.0" else "::1"
         if ":" in host:
             host = f"[{host}]"
@@ -348,8 +422,10 @@ class WebServer:
         self._httpd.server_close()
 
 
-_PAGE_CSP = ("default-src 'none'; img-src 'self'; style-src 'unsafe-inline'; script-src 'unsafe-inline'; "
-             "connect-src 'self'; base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
+_PAGE_CSP = (
+    "default-src 'none'; img-src 'self'; style-src 'unsafe-inline'; script-src 'unsafe-inline'; "
+    "connect-src 'self'; base-uri 'none'; form-action 'none'; frame-ancestors 'none'"
+)
 
 PAGE = b"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>HarvestNet annotator</title>
@@ -389,7 +465,8 @@ const $ = (id) => document.getElementById(id);
 let current = null, busy = false, keys = {}, classesShown = "";
 
 async function api(method, path, body) {
-  const response = await fetch(path, {method, headers: {"X-Harvestnet-Token": token, "Content-Type": "application/json"},
+  const headers = {"X-Harvestnet-Token": token, "Content-Type": "application/json"};
+  const response = await fetch(path, {method, headers,
                                       body: body === undefined ? undefined : JSON.stringify(body)});
   const data = await response.json();
   if (!response.ok) throw new Error(data.error || ("HTTP " + response.status));
@@ -406,7 +483,9 @@ function showClasses(classes, predicted) {
     for (const c of classes) {
       const button = document.createElement("button");
       button.dataset.label = c.label;
-      if (c.key) { const k = document.createElement("kbd"); k.textContent = c.key; button.append(k); keys[c.key] = c.label; }
+      if (c.key) {
+        const k = document.createElement("kbd"); k.textContent = c.key; button.append(k); keys[c.key] = c.label;
+      }
       button.append(c.name);
       button.addEventListener("click", () => label(c.label));
       box.append(button);
@@ -423,7 +502,8 @@ function show(view) {
   $("progress").textContent = p.labelled + " labelled / " + p.waiting + " waiting";
   $("undo").disabled = !view.can_undo;
   const item = view.item;
-  const changed = (item && item.id) !== (current && current.id) || (item && current && item.stored_label !== current.stored_label);
+  const changed = (item && item.id) !== (current && current.id)
+    || (item && current && item.stored_label !== current.stored_label);
   current = item;
   if (changed) {
     $("image").hidden = !item; $("empty").hidden = !!item;
@@ -442,7 +522,8 @@ function show(view) {
     if (item && pred && pred.model_version !== null) meta += " \\u00b7 model v" + pred.model_version;
     if (item && item.stored_label !== null) {
       const before = view.classes[item.stored_label];
-      meta += " \\u00b7 undone: you had labelled it " + (before ? before.name : item.stored_label) + "; your next label replaces that";
+      meta += " \\u00b7 undone: you had labelled it " + (before ? before.name : item.stored_label)
+        + "; your next label replaces that";
     }
     $("meta").textContent = meta;
   }

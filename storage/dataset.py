@@ -1,4 +1,5 @@
 """The cloud dataset: annotated images in one SQLite file, keyed by the hash of their encoded bytes."""
+
 from __future__ import annotations
 
 import hashlib
@@ -70,9 +71,20 @@ class Dataset:
         self._conn.execute("PRAGMA synchronous = FULL")
         self._conn.executescript(_SCHEMA)  # idempotent statements: safe for concurrent openers
 
-    def add(self, *, image: bytes, image_format: str, label: int, round_index: int, robot: str,
-            annotator: str, shape: Sequence[int] | None = None, source: str = "harvest",
-            split: str | None = None, track: str | None = None) -> tuple[str, bool]:
+    def add(
+        self,
+        *,
+        image: bytes,
+        image_format: str,
+        label: int,
+        round_index: int,
+        robot: str,
+        annotator: str,
+        shape: Sequence[int] | None = None,
+        source: str = "harvest",
+        split: str | None = None,
+        track: str | None = None,
+    ) -> tuple[str, bool]:
         """Stores one annotated image; returns (item id, whether it was new).
 
         An image already stored (same bytes) is left as it is, label and split included.
@@ -82,9 +94,18 @@ class Dataset:
         """
         _refuse_test(split)
         with self._transaction():
-            return self._insert(image=image, image_format=image_format, label=label,
-                                round_index=round_index, robot=robot, annotator=annotator,
-                                shape=shape, source=source, split=split, track=track)
+            return self._insert(
+                image=image,
+                image_format=image_format,
+                label=label,
+                round_index=round_index,
+                robot=robot,
+                annotator=annotator,
+                shape=shape,
+                source=source,
+                split=split,
+                track=track,
+            )
 
     def add_many(self, items: Iterable[dict]) -> int:
         """Adds items (dicts of add's keyword arguments) in one transaction; returns how many were new."""
@@ -95,24 +116,39 @@ class Dataset:
                 new += self._insert(**item)[1]
             return new
 
-    def bootstrap(self, images: np.ndarray, labels: np.ndarray, *, groups: Sequence[str] | None = None,
-                  image_format: str = "png") -> int:
+    def bootstrap(
+        self,
+        images: np.ndarray,
+        labels: np.ndarray,
+        *,
+        groups: Sequence[str] | None = None,
+        image_format: str = "png",
+    ) -> int:
         """Adds D0, the initial training data, as round -1; idempotent. Returns how many were new.
 
         groups names what each image shows (e.g. its track: 30 frames of one sign). A group lands
         whole in train or in val, so validation never scores near-copies of training images.
         Without groups, each image's split comes from its hash."""
         splits = self._group_splits(labels, groups) if groups is not None else [None] * len(images)
-        return self.add_many(_encoded(images, labels, image_format, source="bootstrap", splits=splits))
+        return self.add_many(
+            _encoded(images, labels, image_format, source="bootstrap", splits=splits)
+        )
 
-    def add_test_set(self, images: np.ndarray, labels: np.ndarray, *, image_format: str = "png") -> int:
+    def add_test_set(
+        self, images: np.ndarray, labels: np.ndarray, *, image_format: str = "png"
+    ) -> int:
         """Adds the independent test set (split "test"); idempotent. Returns how many were new."""
         with self._transaction():
-            return sum(self._insert(**item)[1]
-                       for item in _encoded(images, labels, image_format, source="test", splits=["test"] * len(images)))
+            return sum(
+                self._insert(**item)[1]
+                for item in _encoded(
+                    images, labels, image_format, source="test", splits=["test"] * len(images)
+                )
+            )
 
-    def arrays(self, split: str | Sequence[str], *, robots: Sequence[str] | None = None
-               ) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    def arrays(
+        self, split: str | Sequence[str], *, robots: Sequence[str] | None = None
+    ) -> tuple[np.ndarray, np.ndarray, list[str]]:
         """Decoded images (N, H, W, 3) uint8, labels int64 and item ids of the splits, in insertion
         order; with `robots`, only what those robots harvested (and D0). No items gives images of
         shape (0, 0, 0, 3)."""
@@ -121,15 +157,24 @@ class Dataset:
             where += f" AND (source != 'harvest' OR robot IN ({','.join('?' * len(robots))}))"
             params += list(robots)
         rows = self._conn.execute(
-            f"SELECT id, image, image_format, shape, label FROM items WHERE {where} ORDER BY seq", params).fetchall()
+            f"SELECT id, image, image_format, shape, label FROM items WHERE {where} ORDER BY seq",
+            params,
+        ).fetchall()
         if not rows:
             return np.zeros((0, 0, 0, 3), np.uint8), np.zeros(0, np.int64), []
-        images = np.stack([decode_image(image, fmt, _shape(shape)) for _, image, fmt, shape, _ in rows])
+        images = np.stack(
+            [decode_image(image, fmt, _shape(shape)) for _, image, fmt, shape, _ in rows]
+        )
         labels = np.array([row[4] for row in rows], dtype=np.int64)
         return images, labels, [row[0] for row in rows]
 
-    def count(self, split: str | Sequence[str] | None = None, *, round_index: int | None = None,
-              source: str | None = None) -> int:
+    def count(
+        self,
+        split: str | Sequence[str] | None = None,
+        *,
+        round_index: int | None = None,
+        source: str | None = None,
+    ) -> int:
         where, params = ["1"], []
         if split is not None:
             clause, splits = _split_filter(split)
@@ -139,10 +184,15 @@ class Dataset:
             if value is not None:
                 where.append(f"{column} = ?")
                 params.append(value)
-        return self._conn.execute(f"SELECT COUNT(*) FROM items WHERE {' AND '.join(where)}", params).fetchone()[0]
+        return self._conn.execute(
+            f"SELECT COUNT(*) FROM items WHERE {' AND '.join(where)}", params
+        ).fetchone()[0]
 
     def contains(self, item_id: str) -> bool:
-        return self._conn.execute("SELECT 1 FROM items WHERE id = ?", (item_id,)).fetchone() is not None
+        return (
+            self._conn.execute("SELECT 1 FROM items WHERE id = ?", (item_id,)).fetchone()
+            is not None
+        )
 
     def labels(self, item_ids: Iterable[str]) -> dict[str, int]:
         """Label of each of the given items that is stored; absent ones are left out."""
@@ -163,7 +213,9 @@ class Dataset:
         The item then counts as added last (insertion order, added_at).
         """
         with self._transaction():
-            row = self._conn.execute("SELECT label, split FROM items WHERE id = ?", (item_id,)).fetchone()
+            row = self._conn.execute(
+                "SELECT label, split FROM items WHERE id = ?", (item_id,)
+            ).fetchone()
             if row is None:
                 raise KeyError(f"no item {item_id} in the dataset")
             if row[1] == "test":
@@ -172,7 +224,9 @@ class Dataset:
                 return False
             self._conn.execute(
                 "UPDATE items SET seq = (SELECT MAX(seq) FROM items) + 1, label = ?, annotator = ?, added_at = ?"
-                " WHERE id = ?", (int(label), annotator, time.time(), item_id))
+                " WHERE id = ?",
+                (int(label), annotator, time.time(), item_id),
+            )
             return True
 
     def version(self) -> int:
@@ -184,23 +238,36 @@ class Dataset:
         """Per round, in round order: {"round", "items", "labels": {label: count}}; the test set is left out."""
         rows = self._conn.execute(
             "SELECT round, label, COUNT(*) FROM items WHERE split != 'test'"
-            " GROUP BY round, label ORDER BY round, label").fetchall()
+            " GROUP BY round, label ORDER BY round, label"
+        ).fetchall()
         summary: dict[int, dict] = {}
         for round_index, label, n in rows:
-            entry = summary.setdefault(round_index, {"round": round_index, "items": 0, "labels": {}})
+            entry = summary.setdefault(
+                round_index, {"round": round_index, "items": 0, "labels": {}}
+            )
             entry["items"] += n
             entry["labels"][label] = n
         return list(summary.values())
 
-    def export(self, directory: Path, class_names: Sequence[str] | None = None,
-               splits: Sequence[str] = SPLITS) -> int:
+    def export(
+        self,
+        directory: Path,
+        class_names: Sequence[str] | None = None,
+        splits: Sequence[str] = SPLITS,
+    ) -> int:
         """Writes <directory>/<split>/<class>/<item id>.png|jpg for the items of `splits`, class
         named by class_names[label] or the label number; returns how many files were written."""
         where, params = _split_filter(splits)
         written = 0
         for item_id, image, fmt, shape, label, split in self._conn.execute(
-                f"SELECT id, image, image_format, shape, label, split FROM items WHERE {where} ORDER BY seq", params):
-            folder = Path(directory) / split / (class_names[label] if class_names is not None else str(label))
+            f"SELECT id, image, image_format, shape, label, split FROM items WHERE {where} ORDER BY seq",
+            params,
+        ):
+            folder = (
+                Path(directory)
+                / split
+                / (class_names[label] if class_names is not None else str(label))
+            )
             folder.mkdir(parents=True, exist_ok=True)
             if fmt == "raw":
                 image = encode_image(decode_image(image, fmt, _shape(shape)), "png")
@@ -223,9 +290,20 @@ class Dataset:
             raise
         self._conn.execute("COMMIT")
 
-    def _insert(self, *, image: bytes, image_format: str, label: int, round_index: int, robot: str,
-                annotator: str, shape: Sequence[int] | None = None, source: str = "harvest",
-                split: str | None = None, track: str | None = None) -> tuple[str, bool]:
+    def _insert(
+        self,
+        *,
+        image: bytes,
+        image_format: str,
+        label: int,
+        round_index: int,
+        robot: str,
+        annotator: str,
+        shape: Sequence[int] | None = None,
+        source: str = "harvest",
+        split: str | None = None,
+        track: str | None = None,
+    ) -> tuple[str, bool]:
         item_id = content_hash(image)
         if split is None:
             split = self._split_of(item_id if track is None else content_hash(track.encode()))
@@ -234,9 +312,22 @@ class Dataset:
             raise ValueError(f"unknown image format {image_format!r}")
         if image_format == "raw" and shape is None:
             raise ValueError("a raw image needs its shape")
-        cursor = self._conn.execute(_INSERT, (
-            item_id, bytes(image), image_format, None if shape is None else json.dumps([int(s) for s in shape]),
-            int(label), split, int(round_index), robot, annotator, source, time.time()))
+        cursor = self._conn.execute(
+            _INSERT,
+            (
+                item_id,
+                bytes(image),
+                image_format,
+                None if shape is None else json.dumps([int(s) for s in shape]),
+                int(label),
+                split,
+                int(round_index),
+                robot,
+                annotator,
+                source,
+                time.time(),
+            ),
+        )
         return item_id, cursor.rowcount == 1
 
     def _split_of(self, item_id: str) -> str:
@@ -256,7 +347,10 @@ class Dataset:
             order = sorted(members, key=lambda g: content_hash(g.encode()))
             count = min(math.floor(self._val_fraction * len(order) + 0.5), len(order) - 1)
             val.update((label, g) for g in order[:count])
-        return ["val" if (int(label), str(group)) in val else "train" for label, group in zip(labels, groups)]
+        return [
+            "val" if (int(label), str(group)) in val else "train"
+            for label, group in zip(labels, groups)
+        ]
 
 
 def _refuse_test(split: str | None) -> None:
@@ -282,12 +376,28 @@ def _shape(shape_json: str | None) -> tuple[int, int, int] | None:
     return None if shape_json is None else tuple(json.loads(shape_json))
 
 
-def _encoded(images: np.ndarray, labels: np.ndarray, image_format: str, *, source: str,
-             splits: Sequence[str | None]) -> list[dict]:
+def _encoded(
+    images: np.ndarray,
+    labels: np.ndarray,
+    image_format: str,
+    *,
+    source: str,
+    splits: Sequence[str | None],
+) -> list[dict]:
     """add() keyword arguments for a labelled array set that did not come from a robot."""
     if len(images) != len(labels):
         raise ValueError(f"{len(images)} images but {len(labels)} labels")
-    return [dict(image=encode_image(np.asarray(image), image_format), image_format=image_format,
-                 label=int(label), round_index=BOOTSTRAP_ROUND, robot=source, annotator=source,
-                 shape=image.shape, source=source, split=split)
-            for image, label, split in zip(images, labels, splits)]
+    return [
+        dict(
+            image=encode_image(np.asarray(image), image_format),
+            image_format=image_format,
+            label=int(label),
+            round_index=BOOTSTRAP_ROUND,
+            robot=source,
+            annotator=source,
+            shape=image.shape,
+            source=source,
+            split=split,
+        )
+        for image, label, split in zip(images, labels, splits)
+    ]

@@ -1,4 +1,5 @@
 """Whole-file writes: a reader, or a stage restarted after a kill, sees the old file or the new one."""
+
 from __future__ import annotations
 
 import contextlib

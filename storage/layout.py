@@ -1,4 +1,5 @@
 """Where things live under the topology's storage root."""
+
 from __future__ import annotations
 
 from pathlib import Path

@@ -3,12 +3,13 @@
 The .json is written last and marks the version as saved: a crash between the two files leaves
 a .model without meta, which is not listed and may be overwritten by the next save.
 """
+
 from __future__ import annotations
 
 import hashlib
 import json
 import re
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 from harvestnet.storage.files import write_atomic
@@ -40,7 +41,7 @@ class ModelRegistry:
             if json.loads(meta_path.read_text())["sha256"] != digest:
                 raise ValueError(f"model version {version} is already saved with other bytes")
             return model_path
-        record = {**meta, **own, "saved_at": datetime.now(timezone.utc).isoformat()}
+        record = {**meta, **own, "saved_at": datetime.now(UTC).isoformat()}
         meta_bytes = json.dumps(record, indent=2).encode()  # fails before anything is written
         write_atomic(model_path, bytes(payload), durable=True)
         write_atomic(meta_path, meta_bytes, durable=True)
@@ -63,7 +64,9 @@ class ModelRegistry:
 
     def versions(self) -> list[int]:
         """Saved versions, ascending."""
-        return sorted(int(m.group(1)) for p in self._root.iterdir() if (m := _META_NAME.fullmatch(p.name)))
+        return sorted(
+            int(m.group(1)) for p in self._root.iterdir() if (m := _META_NAME.fullmatch(p.name))
+        )
 
     def _paths(self, version: int) -> tuple[Path, Path]:
         stem = self._root / f"v{version:06d}"

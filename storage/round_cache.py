@@ -30,6 +30,7 @@ An item over either is refused: none of it is written, only a note that it was r
 fails (disk full, file size limit, I/O error) cuts the journal back to where it was and raises
 OSError: the journal stays a run of whole items, and later writes may succeed.
 """
+
 from __future__ import annotations
 
 import base64
@@ -69,31 +70,63 @@ _BASE64 = {"type": "string", "contentEncoding": "base64"}
 
 # topic -> (schema name, JSON schema); Foxglove's JSON form of its image schemas, bytes as base64.
 _CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
-    "/camera/image": ("foxglove.CompressedImage", {
-        "timestamp": _TIME, "frame_id": {"type": "string"}, "data": _BASE64,
-        "format": {"type": "string"},
-    }),
-    "/camera/image_raw": ("foxglove.RawImage", {
-        "timestamp": _TIME, "frame_id": {"type": "string"},
-        "width": {"type": "integer", "minimum": 0}, "height": {"type": "integer", "minimum": 0},
-        "encoding": {"type": "string"}, "step": {"type": "integer", "minimum": 0}, "data": _BASE64,
-    }),
-    "/prediction": ("harvestnet.Prediction", {
-        "frame_id": {"type": "string"}, "seq": {"type": "integer"}, "label": {"type": "integer"},
-        "confidences": {"type": "array", "items": {"type": "number"}},
-        "model_version": {"type": "integer"},
-    }),
-    "/ground_truth": ("harvestnet.GroundTruth", {
-        "frame_id": {"type": "string"}, "label": {"type": "integer"},
-    }),
-    "/track": ("harvestnet.Track", {
-        "frame_id": {"type": "string"}, "track": {"type": "string"},
-    }),
-    "/decision": ("harvestnet.Decision", {
-        "frame_id": {"type": "string"}, "seq": {"type": "integer"}, "cached": {"type": "boolean"},
-        "score": {"type": "number"}, "threshold": {"type": "number"},
-        "params_version": {"type": "integer"}, "policy": {"type": "string"},
-    }),
+    "/camera/image": (
+        "foxglove.CompressedImage",
+        {
+            "timestamp": _TIME,
+            "frame_id": {"type": "string"},
+            "data": _BASE64,
+            "format": {"type": "string"},
+        },
+    ),
+    "/camera/image_raw": (
+        "foxglove.RawImage",
+        {
+            "timestamp": _TIME,
+            "frame_id": {"type": "string"},
+            "width": {"type": "integer", "minimum": 0},
+            "height": {"type": "integer", "minimum": 0},
+            "encoding": {"type": "string"},
+            "step": {"type": "integer", "minimum": 0},
+            "data": _BASE64,
+        },
+    ),
+    "/prediction": (
+        "harvestnet.Prediction",
+        {
+            "frame_id": {"type": "string"},
+            "seq": {"type": "integer"},
+            "label": {"type": "integer"},
+            "confidences": {"type": "array", "items": {"type": "number"}},
+            "model_version": {"type": "integer"},
+        },
+    ),
+    "/ground_truth": (
+        "harvestnet.GroundTruth",
+        {
+            "frame_id": {"type": "string"},
+            "label": {"type": "integer"},
+        },
+    ),
+    "/track": (
+        "harvestnet.Track",
+        {
+            "frame_id": {"type": "string"},
+            "track": {"type": "string"},
+        },
+    ),
+    "/decision": (
+        "harvestnet.Decision",
+        {
+            "frame_id": {"type": "string"},
+            "seq": {"type": "integer"},
+            "cached": {"type": "boolean"},
+            "score": {"type": "number"},
+            "threshold": {"type": "number"},
+            "params_version": {"type": "integer"},
+            "policy": {"type": "string"},
+        },
+    ),
 }
 # Journal only: registered with the round's first eviction (refusal), never copied into the final file.
 _EVICTED = "/evicted"
@@ -126,11 +159,14 @@ class CachedItem:
     truth: int | None
     prediction: dict  # label, confidences, model_version (frame_id and seq come from the item)
     decision: dict  # score, threshold, params_version, policy (frame_id, seq, cached likewise)
-    track: str | None = None  # the physical object / stretch of clip it shows, when the source knows
+    track: str | None = (
+        None  # the physical object / stretch of clip it shows, when the source knows
+    )
 
 
 class Added(StrEnum):
     """What add() did with an item."""
+
     WRITTEN = "written"
     ALREADY_EVICTED = "already_evicted"  # its eviction came before its frame: it is not needed
     OVER_MAX_ITEMS = "over_max_items"
@@ -148,6 +184,7 @@ def journal_path(final: Path) -> Path:
 @dataclass(frozen=True)
 class _Live:
     """What the writer keeps of a written, not evicted item: enough for the budgets and the report."""
+
     seq: int
     size: int  # bytes of its message records
     messages: int
@@ -160,8 +197,16 @@ class RoundCacheWriter:
     Not thread-safe; one writer per round file (a second one for the same round is refused).
     """
 
-    def __init__(self, directory: Path, *, robot: str, sampler: str, round_index: int,
-                 max_items: int | None = None, max_bytes: int | None = None):
+    def __init__(
+        self,
+        directory: Path,
+        *,
+        robot: str,
+        sampler: str,
+        round_index: int,
+        max_items: int | None = None,
+        max_bytes: int | None = None,
+    ):
         final = round_cache_path(directory, sampler, round_index)
         if final.exists():
             raise FileExistsError(f"round cache {final} is already closed")
@@ -173,8 +218,9 @@ class RoundCacheWriter:
         self._setup(final, journal, meta, _JournalScan(meta=meta), max_items, max_bytes)
 
     @classmethod
-    def resume(cls, part: Path, *, max_items: int | None = None,
-               max_bytes: int | None = None) -> RoundCacheWriter:
+    def resume(
+        cls, part: Path, *, max_items: int | None = None, max_bytes: int | None = None
+    ) -> RoundCacheWriter:
         """Reopens a crashed writer's journal: its complete items and evictions stand, and the cut
         tail (a half-written item, or garbage after a power loss) is removed before appending.
 
@@ -184,25 +230,41 @@ class RoundCacheWriter:
         part = Path(part)
         final = _final_path(part)
         if final.exists():
-            raise FileExistsError(f"round cache {final} is already closed; {part.name} is left over")
+            raise FileExistsError(
+                f"round cache {final} is already closed; {part.name} is left over"
+            )
         _compacting_path(final).unlink(missing_ok=True)  # a compaction the crash cut short
         scan = _scan_journal(part)
         writer = cls.__new__(cls)
         writer._setup(final, _Journal.reopen(part, scan), scan.meta, scan, max_items, max_bytes)
         return writer
 
-    def _setup(self, final: Path, journal: _Journal, meta: dict[str, str], scan: _JournalScan,
-               max_items: int | None, max_bytes: int | None) -> None:
+    def _setup(
+        self,
+        final: Path,
+        journal: _Journal,
+        meta: dict[str, str],
+        scan: _JournalScan,
+        max_items: int | None,
+        max_bytes: int | None,
+    ) -> None:
         self._final = final
         self._journal = journal
         self._meta = meta
         self._max_items = max_items
         self._max_bytes = max_bytes
         self._written = {found.item.frame_id for found in scan.items}  # live or evicted since
-        self._evicted: dict[str, str] = dict(scan.evicted)  # frame id -> the frame that displaced it
-        self._refused: set[str] = set(scan.refused)  # arrived but not written: over budget or a failed write
-        self._live = {f.item.frame_id: _Live(f.item.seq, f.size, len(f.messages), f.item.truth)
-                      for f in scan.items if f.item.frame_id not in self._evicted}
+        self._evicted: dict[str, str] = dict(
+            scan.evicted
+        )  # frame id -> the frame that displaced it
+        self._refused: set[str] = set(
+            scan.refused
+        )  # arrived but not written: over budget or a failed write
+        self._live = {
+            f.item.frame_id: _Live(f.item.seq, f.size, len(f.messages), f.item.truth)
+            for f in scan.items
+            if f.item.frame_id not in self._evicted
+        }
         self._empty_final = _empty_final_size(meta)
         self._closed = False
 
@@ -308,11 +370,15 @@ class RoundCacheWriter:
         on_disk = {found.item.frame_id: found for found in _scan_journal(self._journal.path).items}
         # The journal holds every live item unless the disk lost what it had acknowledged; then
         # the cache holds what can still be read, and says so by its count.
-        survivors = sorted((on_disk[fid] for fid in self._live if fid in on_disk),
-                           key=lambda f: (f.item.seq, f.item.frame_id))
+        survivors = sorted(
+            (on_disk[fid] for fid in self._live if fid in on_disk),
+            key=lambda f: (f.item.seq, f.item.frame_id),
+        )
         self._live = {fid: live for fid, live in self._live.items() if fid in on_disk}
         _compact(self._final, self._meta, survivors)
-        self._closed = True  # the round's file is on disk, synced: the journal is only a leftover now
+        self._closed = (
+            True  # the round's file is on disk, synced: the journal is only a leftover now
+        )
         self._journal.close()
         try:
             self._journal.path.unlink(missing_ok=True)
@@ -342,7 +408,9 @@ def read_round_cache(path: Path) -> list[CachedItem]:
         try:
             scan = _scan(f, tolerate_truncation=False)
         except ZstdError as exc:
-            raise ValueError(f"{path}: a chunk does not decompress ({exc}); the file is corrupt") from None
+            raise ValueError(
+                f"{path}: a chunk does not decompress ({exc}); the file is corrupt"
+            ) from None
     return [found.item for found in scan.items if found.item.frame_id not in scan.evicted]
 
 
@@ -384,6 +452,7 @@ def _fsync_dir(directory: Path) -> None:
 
 # ---- the journal ------------------------------------------------------------------------------
 
+
 class _Journal:
     """An open round's .part file: MCAP records appended whole, each write going straight to the OS.
 
@@ -392,7 +461,14 @@ class _Journal:
     plus one cut record.
     """
 
-    def __init__(self, path: Path, file: io.FileIO, end: int, channel_ids: dict[str, int], next_schema_id: int):
+    def __init__(
+        self,
+        path: Path,
+        file: io.FileIO,
+        end: int,
+        channel_ids: dict[str, int],
+        next_schema_id: int,
+    ):
         self.path = path
         self.channel_ids = channel_ids
         self.end = end  # everything before this offset is whole records
@@ -406,8 +482,12 @@ class _Journal:
         Header(profile="", library="harvestnet").write(builder)
         channel_ids = {}
         for schema_id, (topic, (name, properties)) in enumerate(_CHANNELS.items(), start=1):
-            Schema(id=schema_id, name=name, encoding="jsonschema", data=_json_schema(name, properties)).write(builder)
-            Channel(id=schema_id, topic=topic, message_encoding="json", schema_id=schema_id, metadata={}).write(builder)
+            Schema(
+                id=schema_id, name=name, encoding="jsonschema", data=_json_schema(name, properties)
+            ).write(builder)
+            Channel(
+                id=schema_id, topic=topic, message_encoding="json", schema_id=schema_id, metadata={}
+            ).write(builder)
             channel_ids[topic] = schema_id
         # Written up front so even a crashed round's prefix says whose round it is.
         Metadata(name=METADATA_NAME, metadata=meta).write(builder)
@@ -464,7 +544,9 @@ class _Journal:
         if new_channel:
             channel_id = self._declare(builder, topic, schema)
         body = json.dumps(fields, separators=(",", ":")).encode()
-        Message(channel_id=channel_id, log_time=0, data=body, publish_time=0, sequence=0).write(builder)
+        Message(channel_id=channel_id, log_time=0, data=body, publish_time=0, sequence=0).write(
+            builder
+        )
         self.append(builder.end())
         if new_channel:
             self.channel_ids[topic] = channel_id
@@ -474,20 +556,34 @@ class _Journal:
         """Writes a new channel's schema and channel records; returns its channel id."""
         name, properties = schema
         channel_id = max(self.channel_ids.values()) + 1
-        Schema(id=self._next_schema_id, name=name, encoding="jsonschema",
-               data=_json_schema(name, properties)).write(builder)
-        Channel(id=channel_id, topic=topic, message_encoding="json", schema_id=self._next_schema_id,
-                metadata={}).write(builder)
+        Schema(
+            id=self._next_schema_id,
+            name=name,
+            encoding="jsonschema",
+            data=_json_schema(name, properties),
+        ).write(builder)
+        Channel(
+            id=channel_id,
+            topic=topic,
+            message_encoding="json",
+            schema_id=self._next_schema_id,
+            metadata={},
+        ).write(builder)
         return channel_id
 
     def append(self, data: bytes) -> None:
         if self._broken is not None:
-            raise OSError(errno.EIO, f"{self.path.name} takes no more writes: it could not be cut back "
-                                     f"after a failed write ({self._broken})")
+            raise OSError(
+                errno.EIO,
+                f"{self.path.name} takes no more writes: it could not be cut back "
+                f"after a failed write ({self._broken})",
+            )
         view = memoryview(data)
         try:
             while view:
-                written = self._file.write(view)  # a short write (file size limit) is followed by an error
+                written = self._file.write(
+                    view
+                )  # a short write (file size limit) is followed by an error
                 if not written:
                     raise OSError(errno.EIO, f"write to {self.path.name} made no progress")
                 view = view[written:]
@@ -513,18 +609,30 @@ def _json_schema(name: str, properties: dict[str, Any]) -> bytes:
     return json.dumps({"title": name, "type": "object", "properties": properties}).encode()
 
 
-def _message_records(channel_ids: dict[str, int], t_ns: int, messages: list[tuple[str, bytes]]) -> bytes:
+def _message_records(
+    channel_ids: dict[str, int], t_ns: int, messages: list[tuple[str, bytes]]
+) -> bytes:
     builder = RecordBuilder()
     for topic, data in messages:
-        Message(channel_id=channel_ids[topic], log_time=t_ns, data=data, publish_time=t_ns, sequence=0).write(builder)
+        Message(
+            channel_id=channel_ids[topic], log_time=t_ns, data=data, publish_time=t_ns, sequence=0
+        ).write(builder)
     return builder.end()
 
 
 # ---- the final file ---------------------------------------------------------------------------
 
-def _start_final(file: IO[bytes], meta: dict[str, str], *, chunked: bool = True) -> tuple[Writer, dict[str, int]]:
-    writer = Writer(file, chunk_size=CHUNK_SIZE, compression=COMPRESSION if chunked else CompressionType.NONE,
-                    use_chunking=chunked, enable_data_crcs=True)
+
+def _start_final(
+    file: IO[bytes], meta: dict[str, str], *, chunked: bool = True
+) -> tuple[Writer, dict[str, int]]:
+    writer = Writer(
+        file,
+        chunk_size=CHUNK_SIZE,
+        compression=COMPRESSION if chunked else CompressionType.NONE,
+        use_chunking=chunked,
+        enable_data_crcs=True,
+    )
     writer.start(profile="", library="harvestnet")
     channel_ids = {}
     for topic, (name, properties) in _CHANNELS.items():
@@ -542,8 +650,12 @@ def _compact(final: Path, meta: dict[str, str], items: list[_Found]) -> None:
             writer, channel_ids = _start_final(f, meta)
             for found in items:
                 for topic, message in found.messages:  # copied as they are: no re-encoding
-                    writer.add_message(channel_ids[topic], log_time=message.log_time, data=message.data,
-                                       publish_time=message.publish_time)
+                    writer.add_message(
+                        channel_ids[topic],
+                        log_time=message.log_time,
+                        data=message.data,
+                        publish_time=message.publish_time,
+                    )
             writer.finish()
             f.flush()
             os.fsync(f.fileno())
@@ -564,6 +676,7 @@ def _empty_final_size(meta: dict[str, str]) -> int:
 
 # ---- items ------------------------------------------------------------------------------------
 
+
 def _item_messages(item: CachedItem) -> list[tuple[str, bytes]]:
     """(topic, JSON bytes) in write order; the decision last, as the item's commit marker."""
     stamp = {"sec": item.t_ns // 1_000_000_000, "nsec": item.t_ns % 1_000_000_000}
@@ -573,12 +686,31 @@ def _item_messages(item: CachedItem) -> list[tuple[str, bytes]]:
             raise ValueError(f"a raw image needs an (H, W, 3) shape, got {item.shape}")
         height, width, _ = item.shape
         if len(item.image) != height * width * 3:
-            raise ValueError(f"raw image has {len(item.image)} bytes, shape {item.shape} needs {height * width * 3}")
-        image = ("/camera/image_raw", {"timestamp": stamp, "frame_id": item.frame_id, "width": width,
-                                       "height": height, "encoding": "rgb8", "step": width * 3, "data": data})
+            raise ValueError(
+                f"raw image has {len(item.image)} bytes, shape {item.shape} needs {height * width * 3}"
+            )
+        image = (
+            "/camera/image_raw",
+            {
+                "timestamp": stamp,
+                "frame_id": item.frame_id,
+                "width": width,
+                "height": height,
+                "encoding": "rgb8",
+                "step": width * 3,
+                "data": data,
+            },
+        )
     elif item.image_format in COMPRESSED_FORMATS:
-        image = ("/camera/image", {"timestamp": stamp, "frame_id": item.frame_id, "data": data,
-                                   "format": item.image_format})
+        image = (
+            "/camera/image",
+            {
+                "timestamp": stamp,
+                "frame_id": item.frame_id,
+                "data": data,
+                "format": item.image_format,
+            },
+        )
     else:
         raise ValueError(f"unknown image format {item.image_format!r}")
     own = {"frame_id": item.frame_id, "seq": item.seq}
@@ -600,9 +732,11 @@ def _with_own(fields: dict, own: dict) -> dict:
 
 # ---- reading ----------------------------------------------------------------------------------
 
+
 @dataclass
 class _Found:
     """An item as read from a file: decoded, and its message records to copy as they are."""
+
     item: CachedItem
     messages: list[tuple[str, Message]]
 
@@ -660,7 +794,9 @@ def _scan(file: IO[bytes], *, tolerate_truncation: bool) -> _JournalScan:
     # A cut or garbage length cannot be larger than the file: without this limit a garbage length
     # up to 4 GiB would be allocated before the read fails.
     size_limit = os.fstat(file.fileno()).st_size
-    reader = StreamReader(_ExactReads(file), validate_crcs=not tolerate_truncation, record_size_limit=size_limit)
+    reader = StreamReader(
+        _ExactReads(file), validate_crcs=not tolerate_truncation, record_size_limit=size_limit
+    )
 
     def commit() -> None:
         scan.commit_end = file.tell()

@@ -1,8 +1,8 @@
 import json
 import socket
 import subprocess
-import time
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -27,8 +27,13 @@ def router_endpoint() -> str:
 
 def launch(*args: str, timeout: float) -> subprocess.CompletedProcess:
     """Run harvestnet-launch as a user would, in its own process."""
-    return subprocess.run([sys.executable, "-m", "harvestnet.tools.launch", *args], capture_output=True, text=True,
-                          timeout=timeout, cwd=ROOT)
+    return subprocess.run(
+        [sys.executable, "-m", "harvestnet.tools.launch", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=ROOT,
+    )
 
 
 def listen(endpoint: str, key: str, schema, out: list, stop) -> None:
@@ -47,7 +52,9 @@ def listen(endpoint: str, key: str, schema, out: list, stop) -> None:
     if session is None:
         return
     try:
-        sub = session.declare_subscriber(key, lambda s: out.extend(decode_all(s.payload.to_bytes(), schema)[0]))
+        sub = session.declare_subscriber(
+            key, lambda s: out.extend(decode_all(s.payload.to_bytes(), schema)[0])
+        )
         stop.wait()
         sub.undeclare()
     finally:

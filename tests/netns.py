@@ -1,6 +1,7 @@
 """Hosts for a test: one network namespace per host (ip netns), each with its own loopback, all
 joined by veth pairs to a bridge in the first host's namespace, on a private /24 the test picks.
 Nothing leaves the namespaces; a test skips where they cannot be made (not root, no `ip`)."""
+
 from __future__ import annotations
 
 import os
@@ -73,9 +74,11 @@ class Hosts:
                 proc.kill()
                 proc.wait(timeout=30)
         for ns in self.ns.values():
-            subprocess.run(["ip", "netns", "del", ns], capture_output=True)  # takes its veth ends along
+            subprocess.run(
+                ["ip", "netns", "del", ns], capture_output=True
+            )  # takes its veth ends along
 
-    def __enter__(self) -> "Hosts":
+    def __enter__(self) -> Hosts:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -1,4 +1,5 @@
 """Attaching stages to a running pipeline, and the stage graph."""
+
 import re
 import signal
 import subprocess
@@ -14,37 +15,66 @@ EXTRA = "docs/examples/attach-sampler.yaml"
 
 def test_attach_a_sampler_live_then_detach_it(tmp_path, router_endpoint):
     common = [f"storage.root={tmp_path}", f"zenoh.router.listen=[{router_endpoint}]"]
-    rounds = ["rounds.count=4", "rounds.frames_per_round=1000"]  # long enough for the attached pair to cache a round
+    rounds = [
+        "rounds.count=4",
+        "rounds.frames_per_round=1000",
+    ]  # long enough for the attached pair to cache a round
     with RunningLauncher(tmp_path, router_endpoint, *rounds) as base:
         # attach only once θ is out, so the attached sampler is truly a late joiner
-        assert wait_for(lambda: any("[round]    D0" in ln for ln in base.lines), timeout=120), base.out
+        assert wait_for(lambda: any("[round]    D0" in ln for ln in base.lines), timeout=120), (
+            base.out
+        )
         argv = [sys.executable, "-m", "harvestnet.tools.launch", "topology.yaml", "--attach", EXTRA]
         for o in common + rounds:
             argv += ["--set", o]
-        extra = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        extra = subprocess.Popen(
+            argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
         lines: list[str] = []
         reader = threading.Thread(target=lambda: lines.extend(extra.stdout), daemon=True)
         reader.start()
         try:
-            assert wait_for(lambda: any("all 2 stages up" in ln for ln in lines), timeout=90), "".join(lines)
+            assert wait_for(lambda: any("all 2 stages up" in ln for ln in lines), timeout=90), (
+                "".join(lines)
+            )
             # the late joiner gets the current θ at once, without waiting for the next fit
-            assert wait_for(lambda: any("sampler_small" in ln and "θ v" in ln and "received" in ln for ln in lines),
-                            timeout=20), "".join(lines)
-            again = launch("topology.yaml", "--attach", EXTRA, *sum((["--set", o] for o in common), []), timeout=60)
+            assert wait_for(
+                lambda: any(
+                    "sampler_small" in ln and "θ v" in ln and "received" in ln for ln in lines
+                ),
+                timeout=20,
+            ), "".join(lines)
+            again = launch(
+                "topology.yaml",
+                "--attach",
+                EXTRA,
+                *sum((["--set", o] for o in common), []),
+                timeout=60,
+            )
             assert again.returncode == 1
-            assert re.search(r"stage '(sampler_small|cache_small)' is already running in pipeline 'demo': "
-                             r"attach refused", again.stderr), again.stderr
+            assert re.search(
+                r"stage '(sampler_small|cache_small)' is already running in pipeline 'demo': "
+                r"attach refused",
+                again.stderr,
+            ), again.stderr
             small = tmp_path / "robots" / "local" / "caches" / "sampler_small"
-            assert wait_for(lambda: any(small.glob("round-*.mcap.uploaded")), timeout=120), "".join(lines)
+            assert wait_for(lambda: any(small.glob("round-*.mcap.uploaded")), timeout=120), "".join(
+                lines
+            )
             extra.send_signal(signal.SIGINT)
             assert extra.wait(timeout=60) == 130
         finally:
             if extra.poll() is None:
                 extra.kill()
             reader.join(timeout=5)
-        assert base.proc.wait(timeout=300) == 0, base.out[-3000:]  # the pipeline went on undisturbed
+        assert base.proc.wait(timeout=300) == 0, base.out[
+            -3000:
+        ]  # the pipeline went on undisturbed
     out = "".join(lines)
-    assert "sampler_small INFO  stopping: SIGINT" in out and "cache_small INFO  stopping: SIGINT" in out
+    assert (
+        "sampler_small INFO  stopping: SIGINT" in out
+        and "cache_small INFO  stopping: SIGINT" in out
+    )
     assert "[round]     3" in base.out
 
 
@@ -63,18 +93,40 @@ def test_doctor_says_what_is_missing(tmp_path, router_endpoint):
 
     from harvestnet.tools import doctor
 
-    down = subprocess.run([sys.executable, "-m", "harvestnet.tools.doctor", "--set",
-                           f"zenoh.router.listen=[{router_endpoint}]", "--wait", "1"],
-                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    down = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "harvestnet.tools.doctor",
+            "--set",
+            f"zenoh.router.listen=[{router_endpoint}]",
+            "--wait",
+            "1",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert down.returncode == 1
     assert f"FAIL  router {router_endpoint} does not answer" in down.stdout
     with RunningLauncher(tmp_path, router_endpoint) as run:
         pids = run.pids()
         os.kill(pids["uploader"], signal.SIGSTOP)  # hung: its token stays, its heartbeat stops
         time.sleep(4)
-        up = subprocess.run([sys.executable, "-m", "harvestnet.tools.doctor", "--set",
-                             f"zenoh.router.listen=[{router_endpoint}]"], cwd=ROOT, capture_output=True, text=True,
-                            timeout=60)
+        up = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "harvestnet.tools.doctor",
+                "--set",
+                f"zenoh.router.listen=[{router_endpoint}]",
+            ],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         os.kill(pids["uploader"], signal.SIGCONT)
         run.proc.send_signal(signal.SIGINT)
         run.proc.wait(timeout=120)

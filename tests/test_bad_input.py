@@ -2,6 +2,7 @@
 bytes, another schema, another version, a missing or mistyped field, a payload over the schema's
 size limit, and a flood. Each is counted as malformed.<port>.<kind>, dropped, logged once per kind,
 and the stage goes on handling good messages."""
+
 import os
 import signal
 import subprocess
@@ -13,8 +14,8 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-
 from conftest import ROOT, wait_for
+
 from harvestnet import topology
 from harvestnet.bus import keys, schemas
 from harvestnet.bus.codec import decode, decode_all, encode
@@ -23,34 +24,101 @@ from harvestnet.images import encode_image
 from harvestnet.stages import registry
 
 # Cheap cloud stages: the trainer pre-trains f^0 before it reads its inbox.
-CHEAP = ["stages.trainer.params.epochs_bootstrap=1", "stages.trainer.params.bootstrap_per_class=10",
-         "stages.trainer.params.test_per_class=5"]
+CHEAP = [
+    "stages.trainer.params.epochs_bootstrap=1",
+    "stages.trainer.params.bootstrap_per_class=10",
+    "stages.trainer.params.test_per_class=5",
+]
 PNG = encode_image(np.zeros((32, 32, 3), dtype=np.uint8), "png")
 CONF = np.array([0.05, 0.05, 0.1, 0.8], dtype=np.float32).tobytes()
 
 # A valid message of each schema an input takes: what a stage must still handle after the bad ones.
 GOOD = {
-    schemas.FRAME.name: dict(robot="local", round=0, seq=0, frame_id="local-r0-000000", t_ns=0, image=PNG,
-                        format="png", shape=[32, 32, 3], truth=1),
+    schemas.FRAME.name: dict(
+        robot="local",
+        round=0,
+        seq=0,
+        frame_id="local-r0-000000",
+        t_ns=0,
+        image=PNG,
+        format="png",
+        shape=[32, 32, 3],
+        truth=1,
+    ),
     schemas.ROUND.name: dict(robot="local", round=0, event="start", frames=0, info={}),
-    schemas.PREDICTION.name: dict(robot="local", round=0, seq=0, frame_id="local-r0-000000", label=3, conf=CONF,
-                             embedding=b"", model_version=0, truth=None),
-    schemas.DECISION.name: dict(robot="local", sampler="sampler", round=0, seq=0, frame_id="local-r0-000000",
-                           cached=False, score=0.1, threshold=0.5, params_version=1, model_version=0,
-                           policy="threshold", label=0, conf=CONF, evicts=None),
-    schemas.CACHE_CLOSED.name: dict(robot="local", sampler="sampler", round=0, path="/nowhere", items=0, bytes=0,
-                               targets=None),
+    schemas.PREDICTION.name: dict(
+        robot="local",
+        round=0,
+        seq=0,
+        frame_id="local-r0-000000",
+        label=3,
+        conf=CONF,
+        embedding=b"",
+        model_version=0,
+        truth=None,
+    ),
+    schemas.DECISION.name: dict(
+        robot="local",
+        sampler="sampler",
+        round=0,
+        seq=0,
+        frame_id="local-r0-000000",
+        cached=False,
+        score=0.1,
+        threshold=0.5,
+        params_version=1,
+        model_version=0,
+        policy="threshold",
+        label=0,
+        conf=CONF,
+        evicts=None,
+    ),
+    schemas.CACHE_CLOSED.name: dict(
+        robot="local", sampler="sampler", round=0, path="/nowhere", items=0, bytes=0, targets=None
+    ),
     schemas.MANIFEST.name: dict(robot="local", sampler="elsewhere", round=0, item_ids=[]),
-    schemas.ITEM.name: dict(robot="local", sampler="elsewhere", round=0, item_id="x", image=PNG, format="png",
-                       shape=[32, 32, 3], truth=1, prediction={}),
+    schemas.ITEM.name: dict(
+        robot="local",
+        sampler="elsewhere",
+        round=0,
+        item_id="x",
+        image=PNG,
+        format="png",
+        shape=[32, 32, 3],
+        truth=1,
+        prediction={},
+    ),
     schemas.ACK.name: dict(robot="local", sampler="sampler", round=0, item_id="x", status="stored"),
-    schemas.LABELLED.name: dict(robot="local", sampler="elsewhere", round=0, items=0, new_items=0, targets=0,
-                           dataset_version=0, dataset_size=0),
+    schemas.LABELLED.name: dict(
+        robot="local",
+        sampler="elsewhere",
+        round=0,
+        items=0,
+        new_items=0,
+        targets=0,
+        dataset_version=0,
+        dataset_size=0,
+    ),
     # a payload no architecture loads: the handler rejects it on its own terms (counted as such)
-    schemas.MODEL.name: dict(version=0, through_round=-1, arch="small_cnn", payload=b"not a model", dataset_version=0,
-                        metrics={}),
-    schemas.PARAMS.name: dict(version=1, through_round=-1, model_version=0, targets=[3], threshold=0.5,
-                              method="logistic", fit={}, score="confidence", references=None),
+    schemas.MODEL.name: dict(
+        version=0,
+        through_round=-1,
+        arch="small_cnn",
+        payload=b"not a model",
+        dataset_version=0,
+        metrics={},
+    ),
+    schemas.PARAMS.name: dict(
+        version=1,
+        through_round=-1,
+        model_version=0,
+        targets=[3],
+        threshold=0.5,
+        method="logistic",
+        fit={},
+        score="confidence",
+        references=None,
+    ),
     schemas.READY.name: dict(stage="nobody", through_round=-1, version=0),
 }
 
@@ -65,7 +133,8 @@ def bad_payloads(schema) -> dict[str, bytes]:
     first_field = next(iter(schema.fields))
     other = schemas.READY if schema is not schemas.READY else schemas.ACK
     return {
-        "not-msgpack": os.urandom(200) + b"\xc1",  # 0xc1 is never valid msgpack: random bytes that stay bad
+        "not-msgpack": os.urandom(200)
+        + b"\xc1",  # 0xc1 is never valid msgpack: random bytes that stay bad
         "not-a-map": msgpack.packb([1, 2, 3]),
         "wrong-schema": encode(other, **GOOD[other.name]),
         "wrong-version": packed(schema, v=schema.version + 1),
@@ -90,14 +159,22 @@ class StageUnderTest:
         self.router = open_router(self.topo)
         self.session = open_session(self.topo, "local")
         self.beats = []
-        self.beat_sub = subscribe(self.session, keys.heartbeat_key(self.topo.pipeline, "local", name), "state",
-                                  lambda k, p: self.beats.append(decode(p, schemas.HEARTBEAT)))
+        self.beat_sub = subscribe(
+            self.session,
+            keys.heartbeat_key(self.topo.pipeline, "local", name),
+            "state",
+            lambda k, p: self.beats.append(decode(p, schemas.HEARTBEAT)),
+        )
         argv = [sys.executable, "-m", "harvestnet.stages", "topology.yaml", name]
         for o in self.overrides:
             argv += ["--set", o]
-        self.proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.proc = subprocess.Popen(
+            argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
         self.lines: list[str] = []
-        self.reader = threading.Thread(target=lambda: self.lines.extend(self.proc.stdout), daemon=True)
+        self.reader = threading.Thread(
+            target=lambda: self.lines.extend(self.proc.stdout), daemon=True
+        )
         self.reader.start()
         self.publishers = {}
 
@@ -106,9 +183,14 @@ class StageUnderTest:
 
     def put(self, port: str, payload: bytes) -> None:
         key = self.spec.inputs[port][0]
-        if key not in self.publishers:  # reliable and blocking: nothing we send may be lost on the way
+        if (
+            key not in self.publishers
+        ):  # reliable and blocking: nothing we send may be lost on the way
             self.publishers[key] = self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+                key,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
         self.publishers[key].put(payload)
 
     def close(self) -> int:
@@ -136,12 +218,16 @@ STAGE_OF_KIND = {st.kind: name for name, st in topology.load(ROOT / "topology.ya
 
 
 @pytest.mark.parametrize("kind", list(registry.KINDS))
-def test_every_input_counts_drops_and_logs_bad_messages_once_per_kind_and_goes_on(tmp_path, router_endpoint, kind):
+def test_every_input_counts_drops_and_logs_bad_messages_once_per_kind_and_goes_on(
+    tmp_path, router_endpoint, kind
+):
     stage = StageUnderTest(tmp_path, router_endpoint, STAGE_OF_KIND[kind])
     ports = registry.kind(kind).INPUTS
     try:
-        assert wait_for(lambda: stage.counters() and any(b["state"] != "starting" for b in stage.beats),
-                        timeout=120), stage.out
+        assert wait_for(
+            lambda: stage.counters() and any(b["state"] != "starting" for b in stage.beats),
+            timeout=120,
+        ), stage.out
         for port, spec in ports.items():
             if port not in stage.spec.inputs:
                 continue
@@ -150,9 +236,12 @@ def test_every_input_counts_drops_and_logs_bad_messages_once_per_kind_and_goes_o
                     stage.put(port, payload)
             stage.put(port, encode(wire(spec), **GOOD[wire(spec).name]))
         wired = [p for p in ports if p in stage.spec.inputs]
-        assert wired == list(ports), f"the default topology leaves {set(ports) - set(wired)} of {kind} unwired"
-        assert wait_for(lambda: all(stage.counters().get(f"in.{p}") == 1 for p in ports), timeout=120), \
-            (stage.counters(), stage.out[-3000:])
+        assert wired == list(ports), (
+            f"the default topology leaves {set(ports) - set(wired)} of {kind} unwired"
+        )
+        assert wait_for(
+            lambda: all(stage.counters().get(f"in.{p}") == 1 for p in ports), timeout=120
+        ), (stage.counters(), stage.out[-3000:])
         counters = stage.counters()
         for port, spec in ports.items():
             for bad_kind in bad_payloads(wire(spec)):
@@ -163,27 +252,48 @@ def test_every_input_counts_drops_and_logs_bad_messages_once_per_kind_and_goes_o
         code = stage.close()
     assert code == 0, stage.out[-3000:]
     for port, spec in ports.items():
-        logged = [line for line in stage.lines if f"dropped a malformed message on {port} (" in line]
-        assert len(logged) == len(bad_payloads(wire(spec))), logged  # once per kind, not per message
+        logged = [
+            line for line in stage.lines if f"dropped a malformed message on {port} (" in line
+        ]
+        assert len(logged) == len(bad_payloads(wire(spec))), (
+            logged
+        )  # once per kind, not per message
     assert "Traceback" not in stage.out
 
 
-FLOOD, GOOD_EVERY = 20_000, 100  # garbage messages; a good prediction after every GOOD_EVERY of them
+FLOOD, GOOD_EVERY = (
+    20_000,
+    100,
+)  # garbage messages; a good prediction after every GOOD_EVERY of them
 
 
 def test_a_flood_of_garbage_is_counted_and_the_stage_keeps_deciding(tmp_path, router_endpoint):
     stage = StageUnderTest(tmp_path, router_endpoint, "sampler")
     decisions, times = [], []
-    sub = subscribe(stage.session, stage.spec.outputs["decisions"], "stream",
-                    lambda k, p: (decisions.extend(decode_all(p, schemas.DECISION)[0]), times.append(time.monotonic())))
+    sub = subscribe(
+        stage.session,
+        stage.spec.outputs["decisions"],
+        "stream",
+        lambda k, p: (
+            decisions.extend(decode_all(p, schemas.DECISION)[0]),
+            times.append(time.monotonic()),
+        ),
+    )
     garbage = [p for kind, p in bad_payloads(schemas.PREDICTION).items() if kind != "oversized"]
     try:
-        assert wait_for(lambda: any(b["state"] == "running" for b in stage.beats), timeout=120), stage.out
+        assert wait_for(lambda: any(b["state"] == "running" for b in stage.beats), timeout=120), (
+            stage.out
+        )
         # the same good predictions alone first: the pace to keep
         started = time.monotonic()
         for i in range(FLOOD // GOOD_EVERY):
-            stage.put("predictions", encode(schemas.PREDICTION, **{**GOOD[schemas.PREDICTION.name], "seq": i,
-                                                                    "frame_id": f"alone-{i}"}))
+            stage.put(
+                "predictions",
+                encode(
+                    schemas.PREDICTION,
+                    **{**GOOD[schemas.PREDICTION.name], "seq": i, "frame_id": f"alone-{i}"},
+                ),
+            )
         assert wait_for(lambda: len(decisions) == FLOOD // GOOD_EVERY, timeout=60)
         alone_s = times[-1] - started
         started = time.monotonic()
@@ -191,21 +301,41 @@ def test_a_flood_of_garbage_is_counted_and_the_stage_keeps_deciding(tmp_path, ro
             stage.put("predictions", garbage[i % len(garbage)])
             if i % GOOD_EVERY == GOOD_EVERY - 1:
                 seq = FLOOD // GOOD_EVERY + i // GOOD_EVERY
-                stage.put("predictions", encode(schemas.PREDICTION, **{**GOOD[schemas.PREDICTION.name], "seq": seq,
-                                                                        "frame_id": f"flood-{seq}"}))
+                stage.put(
+                    "predictions",
+                    encode(
+                        schemas.PREDICTION,
+                        **{**GOOD[schemas.PREDICTION.name], "seq": seq, "frame_id": f"flood-{seq}"},
+                    ),
+                )
         sent_s = time.monotonic() - started
-        assert wait_for(lambda: len(decisions) == 2 * FLOOD // GOOD_EVERY, timeout=120), len(decisions)
+        assert wait_for(lambda: len(decisions) == 2 * FLOOD // GOOD_EVERY, timeout=120), len(
+            decisions
+        )
         flood_s = times[-1] - started
-        assert [d["seq"] for d in decisions] == list(range(2 * FLOOD // GOOD_EVERY))  # all, in order
-        assert wait_for(lambda: sum(n for k, n in stage.counters().items()
-                                    if k.startswith("malformed.predictions.")) == FLOOD, timeout=30), stage.counters()
+        assert [d["seq"] for d in decisions] == list(
+            range(2 * FLOOD // GOOD_EVERY)
+        )  # all, in order
+        assert wait_for(
+            lambda: (
+                sum(
+                    n for k, n in stage.counters().items() if k.startswith("malformed.predictions.")
+                )
+                == FLOOD
+            ),
+            timeout=30,
+        ), stage.counters()
         lag_ms = max(b["counters"].get("loop_lag_ms", 0) for b in stage.beats)
     finally:
         sub.undeclare()
         stage.close()
-    assert sum("dropped a malformed message on predictions" in line for line in stage.lines) == len(garbage)
+    assert sum("dropped a malformed message on predictions" in line for line in stage.lines) == len(
+        garbage
+    )
     rate = (FLOOD + FLOOD // GOOD_EVERY) / flood_s
-    print(f"\n[flood] {FLOOD} garbage + {FLOOD // GOOD_EVERY} good predictions: published in {sent_s:.2f} s, all "
-          f"handled in {flood_s:.2f} s ({rate:,.0f} messages/s); the good ones alone: {alone_s:.2f} s; "
-          f"max loop lag {lag_ms} ms")
+    print(
+        f"\n[flood] {FLOOD} garbage + {FLOOD // GOOD_EVERY} good predictions: published in {sent_s:.2f} s, all "
+        f"handled in {flood_s:.2f} s ({rate:,.0f} messages/s); the good ones alone: {alone_s:.2f} s; "
+        f"max loop lag {lag_ms} ms"
+    )
     assert rate > 1000, "the stage could not keep up with the flood"

@@ -1,4 +1,5 @@
 """harvestnet-bench: its spec, the topologies it runs, its aggregation, and one small real run."""
+
 import json
 import re
 import subprocess
@@ -6,8 +7,8 @@ import sys
 
 import numpy as np
 import pytest
-
 from conftest import ROOT
+
 from harvestnet import topology
 from harvestnet.images import encode_image
 from harvestnet.tools import bench_report, bench_retrain, bench_spec
@@ -16,7 +17,9 @@ from harvestnet.tools import bench_report, bench_retrain, bench_spec
 def tree(root, classes):
     for name in classes:
         (root / name).mkdir(parents=True)
-        (root / name / "00000_00000.png").write_bytes(encode_image(np.zeros((4, 4, 3), np.uint8), "png"))
+        (root / name / "00000_00000.png").write_bytes(
+            encode_image(np.zeros((4, 4, 3), np.uint8), "png")
+        )
 
 
 def write(tmp_path, text: str):
@@ -43,13 +46,17 @@ def test_targets_by_name_become_the_data_s_class_indices(tmp_path):
     classes = bench_spec.class_names(spec, base)
     assert bench_spec.target_indices(spec, classes) == [3]
     spec, base = bench_spec.load(write(tmp_path, "targets: [road_werk]\n"))
-    with pytest.raises(ValueError, match=r"no class 'road_werk' in the data \(classes: road, vehicle"):
+    with pytest.raises(
+        ValueError, match=r"no class 'road_werk' in the data \(classes: road, vehicle"
+    ):
         bench_spec.target_indices(spec, bench_spec.class_names(spec, base))
 
 
 def test_a_folder_s_targets_are_its_folder_names(tmp_path):
     tree(tmp_path / "tree", ("cats", "dogs"))
-    spec, base = bench_spec.load(write(tmp_path, "data: {kind: folder, root: tree}\ntargets: [dogs]\n"))
+    spec, base = bench_spec.load(
+        write(tmp_path, "data: {kind: folder, root: tree}\ntargets: [dogs]\n")
+    )
     assert bench_spec.class_names(spec, base) == ("cats", "dogs")
     assert bench_spec.target_indices(spec, bench_spec.class_names(spec, base)) == [1]
 
@@ -57,13 +64,20 @@ def test_a_folder_s_targets_are_its_folder_names(tmp_path):
 def test_every_arm_s_topology_is_valid_and_differs_only_in_the_sampler_s_rule(tmp_path):
     tree(tmp_path / "tree", ("a", "b"))
     (tmp_path / "w.th").write_bytes(b"")
-    spec, base = bench_spec.load(write(tmp_path, (
-        "data: {kind: folder, root: tree, split: stream, fractions: {bootstrap: .3, test: .2, stream: .5}}\n"
-        "targets: [b]\nprevalence: [0.1, 0.0]\ncache_size: 7\ntrainer: {arch: resnet20, weights: w.th}\n")))
+    spec, base = bench_spec.load(
+        write(
+            tmp_path,
+            (
+                "data: {kind: folder, root: tree, split: stream, fractions: {bootstrap: .3, test: .2, stream: .5}}\n"
+                "targets: [b]\nprevalence: [0.1, 0.0]\ncache_size: 7\ntrainer: {arch: resnet20, weights: w.th}\n"
+            ),
+        )
+    )
     topos = {}
     for arm in bench_spec.ARMS:
-        topo = bench_spec.topology_for(spec, base, [1], seed=4, arm=arm, storage=tmp_path / arm,
-                                       endpoint="tcp/127.0.0.1:7999")
+        topo = bench_spec.topology_for(
+            spec, base, [1], seed=4, arm=arm, storage=tmp_path / arm, endpoint="tcp/127.0.0.1:7999"
+        )
         path = tmp_path / f"{arm}.yaml"
         path.write_text(json.dumps(topo))  # JSON is YAML
         loaded = topology.load(path)
@@ -86,17 +100,40 @@ def test_every_arm_s_topology_is_valid_and_differs_only_in_the_sampler_s_rule(tm
 
 
 def fake_run(f1s, cached, targets):
-    metrics = [{"target_f1": f, "balanced_accuracy": f, "target_recall": f, "accuracy": f, "train_s": 2.0}
-               for f in f1s]
-    rounds = [{"seen": 100, "cached": c, "targets_cached": t, "stored_bytes": 10 * c, "labelled": c,
-               "frames_tapped": 50, "frame_bytes": 500, "threshold": 0.5} for c, t in zip(cached, targets)]
+    metrics = [
+        {"target_f1": f, "balanced_accuracy": f, "target_recall": f, "accuracy": f, "train_s": 2.0}
+        for f in f1s
+    ]
+    rounds = [
+        {
+            "seen": 100,
+            "cached": c,
+            "targets_cached": t,
+            "stored_bytes": 10 * c,
+            "labelled": c,
+            "frames_tapped": 50,
+            "frame_bytes": 500,
+            "threshold": 0.5,
+        }
+        for c, t in zip(cached, targets)
+    ]
     return {"metrics": metrics, "rounds": rounds}
 
 
 def test_aggregate_means_sds_ratios_and_costs(tmp_path):
-    spec = bench_spec.BenchSpec(arms=["harvestnet", "random"], seeds=[0, 1], rounds=2, cache_size=10)
-    runs = {0: {"harvestnet": fake_run([0.5, 0.6, 0.8], [10, 6], [8, 6]), "random": fake_run([0.5, 0.5, 0.4], [10, 10], [1, 1])},
-            1: {"harvestnet": fake_run([0.5, 0.7, 0.6], [10, 6], [8, 6]), "random": fake_run([0.5, 0.5, 0.6], [10, 10], [1, 1])}}
+    spec = bench_spec.BenchSpec(
+        arms=["harvestnet", "random"], seeds=[0, 1], rounds=2, cache_size=10
+    )
+    runs = {
+        0: {
+            "harvestnet": fake_run([0.5, 0.6, 0.8], [10, 6], [8, 6]),
+            "random": fake_run([0.5, 0.5, 0.4], [10, 10], [1, 1]),
+        },
+        1: {
+            "harvestnet": fake_run([0.5, 0.7, 0.6], [10, 6], [8, 6]),
+            "random": fake_run([0.5, 0.5, 0.6], [10, 10], [1, 1]),
+        },
+    }
     agg = bench_report.aggregate(spec, runs)
     hn = agg["arms"]["harvestnet"]
     assert hn["scores"]["target_f1"]["mean"] == pytest.approx([0.5, 0.65, 0.7])
@@ -108,7 +145,9 @@ def test_aggregate_means_sds_ratios_and_costs(tmp_path):
     assert hn["cache_fullness"] == pytest.approx(0.8)
     assert hn["target_share_of_cached"] == pytest.approx(28 / 32)
     # everything: every frame seen, its bytes scaled from the tapped share (50 of 100 frames, 500 B)
-    assert agg["everything"]["labelled"] == 200 and agg["everything"]["stored_bytes"] == pytest.approx(2000)
+    assert agg["everything"]["labelled"] == 200 and agg["everything"][
+        "stored_bytes"
+    ] == pytest.approx(2000)
     assert hn["costs"]["labelled"] == 16 and hn["costs"]["train_s"] == 4.0
     text = bench_report.tables(spec, agg)
     assert "| 1 | 0.700 ± 0.100 | 0.500 ± 0.100 |" in text
@@ -117,19 +156,32 @@ def test_aggregate_means_sds_ratios_and_costs(tmp_path):
 
 
 def test_the_retrained_final_round_is_summed_up_per_arm_only_when_every_run_has_it():
-    spec = bench_spec.BenchSpec(arms=["harvestnet", "random"], seeds=[0, 1], rounds=1, retrain_seeds=2)
-    runs = {s: {"harvestnet": fake_run([0.5, 0.8], [10], [8]), "random": fake_run([0.5, 0.4], [10], [1])}
-            for s in (0, 1)}
+    spec = bench_spec.BenchSpec(
+        arms=["harvestnet", "random"], seeds=[0, 1], rounds=1, retrain_seeds=2
+    )
+    runs = {
+        s: {
+            "harvestnet": fake_run([0.5, 0.8], [10], [8]),
+            "random": fake_run([0.5, 0.4], [10], [1]),
+        }
+        for s in (0, 1)
+    }
     assert bench_report.aggregate(spec, runs)["retrained"] == {}  # none retrained yet
     for s, arms in runs.items():
         arms["harvestnet"]["retrained"] = [{"target_f1": 0.9}, {"target_f1": 0.7 + 0.1 * s}]
-        arms["random"]["retrained"] = [{"target_f1": 0.6}, {"target_f1": 0.5}, {"target_f1": 0.0}]  # a third: unused
+        arms["random"]["retrained"] = [
+            {"target_f1": 0.6},
+            {"target_f1": 0.5},
+            {"target_f1": 0.0},
+        ]  # a third: unused
     agg = bench_report.aggregate(spec, runs)
     hn = agg["retrained"]["harvestnet"]
     assert np.allclose(hn["per_seed"], [[0.8, 0.9, 0.7], [0.8, 0.9, 0.8]])
     assert hn["mean"] == pytest.approx(4.9 / 6)
     assert hn["sd_over_seeds"] == pytest.approx(np.std([0.8, 2.5 / 3]))
-    assert hn["sd_within_seed"] == pytest.approx((np.std([0.8, 0.9, 0.7]) + np.std([0.8, 0.9, 0.8])) / 2)
+    assert hn["sd_within_seed"] == pytest.approx(
+        (np.std([0.8, 0.9, 0.7]) + np.std([0.8, 0.9, 0.8])) / 2
+    )
     assert agg["retrained"]["random"]["mean"] == pytest.approx(0.5)
     assert agg["ratios_retrained"] == {"harvestnet": {"random": pytest.approx(4.9 / 6 / 0.5)}}
     assert f"| harvestnet | 0.800 | {4.9 / 6:.3f} |" in bench_report.tables(spec, agg)
@@ -137,11 +189,33 @@ def test_the_retrained_final_round_is_summed_up_per_arm_only_when_every_run_has_
 
 def test_a_small_bench_runs_every_arm_through_the_pipeline_and_resumes(tmp_path):
     out = tmp_path / "out"
-    args = [sys.executable, "-m", "harvestnet.tools.bench", "docs/examples/bench-builtin.yaml", "--seeds", "0",
-            "--arms", "harvestnet", "oracle", "--rounds", "2", "--frames-per-round", "300",
-            "--set", "trainer.epochs_bootstrap=4", "--set", "trainer.epochs=2", "--set", "trainer.round_lr=0.0005",
-            "--set", "d0.per_class=60",
-            "--set", "test_per_class=40", "--out", str(out)]
+    args = [
+        sys.executable,
+        "-m",
+        "harvestnet.tools.bench",
+        "docs/examples/bench-builtin.yaml",
+        "--seeds",
+        "0",
+        "--arms",
+        "harvestnet",
+        "oracle",
+        "--rounds",
+        "2",
+        "--frames-per-round",
+        "300",
+        "--set",
+        "trainer.epochs_bootstrap=4",
+        "--set",
+        "trainer.epochs=2",
+        "--set",
+        "trainer.round_lr=0.0005",
+        "--set",
+        "d0.per_class=60",
+        "--set",
+        "test_per_class=40",
+        "--out",
+        str(out),
+    ]
     done = subprocess.run(args, capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     results = json.loads((out / "results.json").read_text())
@@ -149,29 +223,39 @@ def test_a_small_bench_runs_every_arm_through_the_pipeline_and_resumes(tmp_path)
     hn, oracle = run["harvestnet"], run["oracle"]
     assert hn["metrics"][0] == oracle["metrics"][0]  # one f^0 for both arms
     assert [r["seen"] for r in hn["rounds"]] == [r["seen"] for r in oracle["rounds"]] == [300, 300]
-    assert all(r["targets_cached"] == r["cached"] for r in oracle["rounds"])  # the oracle caches targets only
+    assert all(
+        r["targets_cached"] == r["cached"] for r in oracle["rounds"]
+    )  # the oracle caches targets only
     assert len(hn["metrics"]) == 3 and results["target_indices"] == [3]
     for name in ("report.md", "target_f1.png", "accuracy.png", "score_distributions.png"):
         assert (out / name).stat().st_size > 0
     assert "## Cost (the paper's Table I)" in (out / "report.md").read_text()
     # f^0 at lr, every round at round_lr
-    assert re.search(r"model v0 \(through round -1\): \d+ epochs \(best \d+\) at lr 0.001 ",
-                     (out / "runs" / "seed-0" / "f0" / "trainer.log").read_text())
-    rounds = re.findall(r"model v(\d) \(through round \d\): \d+ epochs \(best \d+\) at lr ([0-9.e-]+) ",
-                        (out / "runs" / "seed-0" / "harvestnet" / "storage" / "logs" / "trainer.log").read_text())
+    assert re.search(
+        r"model v0 \(through round -1\): \d+ epochs \(best \d+\) at lr 0.001 ",
+        (out / "runs" / "seed-0" / "f0" / "trainer.log").read_text(),
+    )
+    rounds = re.findall(
+        r"model v(\d) \(through round \d\): \d+ epochs \(best \d+\) at lr ([0-9.e-]+) ",
+        (out / "runs" / "seed-0" / "harvestnet" / "storage" / "logs" / "trainer.log").read_text(),
+    )
     assert rounds == [("1", "0.0005"), ("2", "0.0005")], rounds
     again = subprocess.run(args, capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert again.returncode == 0, again.stderr
     assert again.stdout.count("kept from an earlier run") == 2
     # retrainings only add to the kept runs
-    more = subprocess.run(args + ["--set", "retrain_seeds=1"], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    more = subprocess.run(
+        args + ["--set", "retrain_seeds=1"], capture_output=True, text=True, timeout=300, cwd=ROOT
+    )
     assert more.returncode == 0, more.stdout[-3000:] + more.stderr[-3000:]
     assert more.stdout.count("retraining the final model 1 more time(s)") == 2
     run = json.loads((out / "results.json").read_text())["runs"]["0"]
     assert [len(run[arm]["retrained"]) for arm in ("harvestnet", "oracle")] == [1, 1]
     assert "runs and retrainings" in (out / "report.md").read_text()
     # with the run's own training seed, the retraining is the run's last training again
-    own = bench_retrain.retrain_final(out / "runs" / "seed-0" / "harvestnet" / "topology.yaml", 1, first=-1)
+    own = bench_retrain.retrain_final(
+        out / "runs" / "seed-0" / "harvestnet" / "topology.yaml", 1, first=-1
+    )
     scores = ("accuracy", "target_f1")
     assert {k: own[0][k] for k in scores} == {k: hn["metrics"][-1][k] for k in scores}
 
@@ -180,6 +264,10 @@ def test_runs_are_reused_only_under_the_spec_that_made_them(tmp_path):
     from harvestnet.tools.bench import keep_only_runs_of
 
     keep_only_runs_of(tmp_path, bench_spec.BenchSpec(seeds=[0], cache_size=10))
-    keep_only_runs_of(tmp_path, bench_spec.BenchSpec(seeds=[0, 1], arms=["oracle"], cache_size=10))  # more seeds: fine
-    with pytest.raises(ValueError, match="holds runs of another spec .it differs in cache_size, rounds."):
+    keep_only_runs_of(
+        tmp_path, bench_spec.BenchSpec(seeds=[0, 1], arms=["oracle"], cache_size=10)
+    )  # more seeds: fine
+    with pytest.raises(
+        ValueError, match="holds runs of another spec .it differs in cache_size, rounds."
+    ):
         keep_only_runs_of(tmp_path, bench_spec.BenchSpec(seeds=[0], cache_size=20, rounds=2))

@@ -4,6 +4,7 @@ The test plays the frame source and the sampler: it publishes frames, decisions 
 the keys the writer subscribes to (the sampler is declared in the topology, so the writer files its
 caches under the sampler's name and takes its N_cache, but it is never started).
 """
+
 import os
 import resource
 import signal
@@ -14,16 +15,21 @@ import time
 
 import numpy as np
 import pytest
+from conftest import ROOT, wait_for
 from mcap.reader import make_reader
 
-from conftest import ROOT, wait_for
 from harvestnet import topology
 from harvestnet.bus import keys, schemas
 from harvestnet.bus.codec import decode, encode
 from harvestnet.bus.session import Publisher, open_router, open_session, subscribe
 from harvestnet.images import encode_image
 from harvestnet.storage.layout import cache_dir
-from harvestnet.storage.round_cache import journal_path, read_journal, read_round_cache, round_cache_path
+from harvestnet.storage.round_cache import (
+    journal_path,
+    read_journal,
+    read_round_cache,
+    round_cache_path,
+)
 
 pytestmark = pytest.mark.integration
 
@@ -57,8 +63,11 @@ class Bench:
 
     def __init__(self, tmp_path, endpoint: str):
         path = tmp_path / "topology.yaml"
-        path.write_text(TOPOLOGY.format(endpoint=endpoint, root=tmp_path / "run", cache_size=CACHE_SIZE,
-                                        frames=FRAMES_KEY))
+        path.write_text(
+            TOPOLOGY.format(
+                endpoint=endpoint, root=tmp_path / "run", cache_size=CACHE_SIZE, frames=FRAMES_KEY
+            )
+        )
         self.path = path
         self.topo = topology.load(path)
         self.router = open_router(self.topo)
@@ -70,14 +79,29 @@ class Bench:
         self.beats: list[dict] = []
         self.closed: list[dict] = []
         self.subs = [
-            subscribe(self.session, keys.heartbeat_key("cwtest", "local", "cache"), "state",
-                      lambda k, p: self.beats.append(decode(p, schemas.HEARTBEAT))),
-            subscribe(self.session, cache.outputs["closed"], "stream",
-                      lambda k, p: self.closed.append(decode(p, schemas.CACHE_CLOSED))),
+            subscribe(
+                self.session,
+                keys.heartbeat_key("cwtest", "local", "cache"),
+                "state",
+                lambda k, p: self.beats.append(decode(p, schemas.HEARTBEAT)),
+            ),
+            subscribe(
+                self.session,
+                cache.outputs["closed"],
+                "stream",
+                lambda k, p: self.closed.append(decode(p, schemas.CACHE_CLOSED)),
+            ),
         ]
-        self.tokens: list[str] = []  # the writer's liveliness token: PUT when it is up, DELETE when gone
-        self.subs.append(self.session.liveliness().declare_subscriber(
-            keys.alive_key("cwtest", "local", "cache"), lambda s: self.tokens.append(str(s.kind)), history=True))
+        self.tokens: list[
+            str
+        ] = []  # the writer's liveliness token: PUT when it is up, DELETE when gone
+        self.subs.append(
+            self.session.liveliness().declare_subscriber(
+                keys.alive_key("cwtest", "local", "cache"),
+                lambda s: self.tokens.append(str(s.kind)),
+                history=True,
+            )
+        )
         self.caches = cache_dir(self.topo.storage_root, "local")
         self.proc: subprocess.Popen | None = None
         self.lines: list[str] = []
@@ -86,9 +110,14 @@ class Bench:
         def limit() -> None:  # a full disk without root: writes past the limit fail (EFBIG)
             resource.setrlimit(resource.RLIMIT_FSIZE, (file_size_limit, resource.RLIM_INFINITY))
 
-        self.proc = subprocess.Popen([sys.executable, "-m", "harvestnet.stages", str(self.path), "cache"], cwd=ROOT,
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                     preexec_fn=limit if file_size_limit else None)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "harvestnet.stages", str(self.path), "cache"],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            preexec_fn=limit if file_size_limit else None,
+        )
         threading.Thread(target=self.lines.extend, args=(self.proc.stdout,), daemon=True).start()
         # The token is declared after the subscribers: once it is up, what the test publishes is heard.
         assert wait_for(lambda: self.tokens and self.tokens[-1].endswith("PUT")), self.out
@@ -96,7 +125,9 @@ class Bench:
     def kill(self) -> None:
         os.kill(self.proc.pid, signal.SIGKILL)
         assert self.proc.wait(timeout=10) == -signal.SIGKILL
-        assert wait_for(lambda: self.tokens[-1].endswith("DELETE")), "the router did not see the writer go"
+        assert wait_for(lambda: self.tokens[-1].endswith("DELETE")), (
+            "the router did not see the writer go"
+        )
 
     def stop(self) -> None:
         self.proc.send_signal(signal.SIGTERM)
@@ -111,7 +142,11 @@ class Bench:
         return None if beat is None else beat["counters"]
 
     def wait_counter(self, name: str, value: int) -> None:
-        assert wait_for(lambda: (self.counters() or {}).get(name) == value), (name, self.counters(), self.out)
+        assert wait_for(lambda: (self.counters() or {}).get(name) == value), (
+            name,
+            self.counters(),
+            self.out,
+        )
 
     @property
     def out(self) -> str:
@@ -119,28 +154,67 @@ class Bench:
 
     # ---- playing the source and the sampler ----
     def frame(self, r: int, seq: int, side: int = 8) -> None:
-        rgb = np.random.default_rng(1000 * r + seq).integers(0, 256, (side, side, 3), dtype=np.uint8)
-        self.frames.put(encode(schemas.FRAME, robot="local", round=r, seq=seq, frame_id=frame_id(r, seq),
-                               t_ns=1_700_000_000_000_000_000 + seq, image=encode_image(rgb, "png"), format="png",
-                               shape=[side, side, 3], truth=seq % 4))
+        rgb = np.random.default_rng(1000 * r + seq).integers(
+            0, 256, (side, side, 3), dtype=np.uint8
+        )
+        self.frames.put(
+            encode(
+                schemas.FRAME,
+                robot="local",
+                round=r,
+                seq=seq,
+                frame_id=frame_id(r, seq),
+                t_ns=1_700_000_000_000_000_000 + seq,
+                image=encode_image(rgb, "png"),
+                format="png",
+                shape=[side, side, 3],
+                truth=seq % 4,
+            )
+        )
 
     def decide(self, r: int, seq: int, cached: bool = True, evicts: int | None = None) -> None:
-        self.decisions.put(encode(schemas.DECISION, robot="local", sampler="sampler", round=r, seq=seq,
-                                  frame_id=frame_id(r, seq), cached=cached, score=0.5 + seq / 100, threshold=0.5,
-                                  params_version=1, model_version=0, policy="priority", label=3, conf=CONF,
-                                  evicts=None if evicts is None else frame_id(r, evicts)))
+        self.decisions.put(
+            encode(
+                schemas.DECISION,
+                robot="local",
+                sampler="sampler",
+                round=r,
+                seq=seq,
+                frame_id=frame_id(r, seq),
+                cached=cached,
+                score=0.5 + seq / 100,
+                threshold=0.5,
+                params_version=1,
+                model_version=0,
+                policy="priority",
+                label=3,
+                conf=CONF,
+                evicts=None if evicts is None else frame_id(r, evicts),
+            )
+        )
 
     def item(self, r: int, seq: int, evicts: int | None = None) -> None:
         self.decide(r, seq, evicts=evicts)
         self.frame(r, seq)
 
     def end(self, r: int, frames: int, cached: int, decided: int) -> None:
-        self.markers.put(encode(schemas.ROUND, robot="local", round=r, event="end", frames=frames,
-                                info={"cached": cached, "decided": decided, "lost": 0}))
+        self.markers.put(
+            encode(
+                schemas.ROUND,
+                robot="local",
+                round=r,
+                event="end",
+                frames=frames,
+                info={"cached": cached, "decided": decided, "lost": 0},
+            )
+        )
 
     def closed_round(self, r: int, timeout: float = 15.0) -> dict:
-        assert wait_for(lambda: any(c["round"] == r for c in self.closed), timeout), \
-            (self.closed, self.counters(), self.out)
+        assert wait_for(lambda: any(c["round"] == r for c in self.closed), timeout), (
+            self.closed,
+            self.counters(),
+            self.out,
+        )
         return next(c for c in self.closed if c["round"] == r)
 
     def journal(self, r: int) -> tuple[list[str], set[str]]:
@@ -152,10 +226,15 @@ class Bench:
         return [item.frame_id for item in items], evicted
 
     def wait_journal(self, r: int, written: int, evicted: int = 0) -> None:
-        assert wait_for(lambda: tuple(map(len, self.journal(r))) == (written, evicted)), (self.journal(r), self.out)
+        assert wait_for(lambda: tuple(map(len, self.journal(r))) == (written, evicted)), (
+            self.journal(r),
+            self.out,
+        )
 
     def cached_ids(self, r: int) -> list[str]:
-        return [item.frame_id for item in read_round_cache(round_cache_path(self.caches, "sampler", r))]
+        return [
+            item.frame_id for item in read_round_cache(round_cache_path(self.caches, "sampler", r))
+        ]
 
     def close(self) -> None:
         if self.proc and self.proc.poll() is None:
@@ -199,7 +278,9 @@ def test_priority_queue_evictions_in_either_order_leave_the_evicted_frames_out(b
         summary = make_reader(f).get_summary()
     assert summary.chunk_indexes and "/evicted" not in {c.topic for c in summary.channels.values()}
     bench.wait_counter("in.frames", 6)
-    assert bench.counters()["cached"] == 4  # 0, 1, 3 and 5: frame 4 came after its eviction and was dropped
+    assert (
+        bench.counters()["cached"] == 4
+    )  # 0, 1, 3 and 5: frame 4 came after its eviction and was dropped
     assert "frames_missing" not in bench.counters()
     bench.stop()
 
@@ -247,7 +328,9 @@ def test_a_round_whose_end_marker_was_lost_closes_when_the_next_round_or_done_co
     bench.kill()
     bench.end(1, frames=1, cached=1, decided=1)
     bench.start()
-    bench.markers.put(encode(schemas.ROUND, robot="local", round=1, event="done", frames=0, info={}))
+    bench.markers.put(
+        encode(schemas.ROUND, robot="local", round=1, event="done", frames=0, info={})
+    )
     assert bench.closed_round(1, timeout=3)["items"] == 1
     assert bench.cached_ids(1) == [frame_id(1, 0)]
     bench.wait_counter("rounds_ended_without_marker", 1)  # this run's count: round 1
@@ -276,11 +359,16 @@ def test_a_full_disk_drops_the_frames_it_cannot_write_and_the_writer_keeps_going
         bench.frame(0, seq, side=64)
     bench.end(0, frames=CACHE_SIZE, cached=CACHE_SIZE, decided=CACHE_SIZE)
 
-    closed = bench.closed_round(0)  # at once: a frame that could not be written has arrived all the same
+    closed = bench.closed_round(
+        0
+    )  # at once: a frame that could not be written has arrived all the same
     bench.wait_counter("in.frames", CACHE_SIZE)
     counters = bench.counters()
     assert counters["cached"] >= 1 and counters["write_failed"] >= 1, counters
-    assert counters["cached"] + counters["write_failed"] == CACHE_SIZE and "frames_missing" not in counters
+    assert (
+        counters["cached"] + counters["write_failed"] == CACHE_SIZE
+        and "frames_missing" not in counters
+    )
     assert closed["items"] == counters["cached"] == len(bench.cached_ids(0))
     assert bench.out.count("cannot write to ") == 1, bench.out  # once per round, not per frame
     bench.stop()  # still running, and stops cleanly

@@ -1,14 +1,32 @@
 """The msgpack codec: round trips, and malformed payloads are rejected with a kind to count them by."""
+
 import os
 
 import msgpack
 import pytest
 
 from harvestnet.bus import schemas
-from harvestnet.bus.codec import MAX_PAYLOAD, MalformedMessage, decode, decode_all, encode, encode_batch, schema_of
+from harvestnet.bus.codec import (
+    MAX_PAYLOAD,
+    MalformedMessage,
+    decode,
+    decode_all,
+    encode,
+    encode_batch,
+    schema_of,
+)
 
-FIELDS = dict(robot="r", round=2, seq=5, frame_id="r-2-5", label=3, conf=b"\x00" * 16, embedding=b"\x01" * 8,
-              model_version=4, truth=None)
+FIELDS = dict(
+    robot="r",
+    round=2,
+    seq=5,
+    frame_id="r-2-5",
+    label=3,
+    conf=b"\x00" * 16,
+    embedding=b"\x01" * 8,
+    model_version=4,
+    truth=None,
+)
 
 
 def test_round_trip_keeps_every_field():
@@ -19,15 +37,30 @@ def test_round_trip_keeps_every_field():
 
 
 def test_a_view_reads_each_schema_it_names_by_their_shared_fields_and_no_other():
-    decision = dict(FIELDS, sampler="s", cached=True, score=0.9, threshold=0.5, params_version=1, policy="threshold",
-                    evicts=None)
+    decision = dict(
+        FIELDS,
+        sampler="s",
+        cached=True,
+        score=0.9,
+        threshold=0.5,
+        params_version=1,
+        policy="threshold",
+        evicts=None,
+    )
     for schema, fields in ((schemas.PREDICTION, FIELDS), (schemas.DECISION, decision)):
         msg = decode(encode(schema, **fields), schemas.PROGRESS)
         assert (msg["schema"], msg["round"], msg["seq"]) == (schema.name, 2, 5)
-    with pytest.raises(MalformedMessage, match="expected harvestnet.Prediction or harvestnet.Decision"):
+    with pytest.raises(
+        MalformedMessage, match="expected harvestnet.Prediction or harvestnet.Decision"
+    ):
         decode(encode(schemas.READY, stage="s", through_round=0, version=1), schemas.PROGRESS)
-    without_seq = msgpack.packb({"schema": schemas.DECISION.name, "v": 1, **{k: v for k, v in decision.items()
-                                                                             if k != "seq"}})
+    without_seq = msgpack.packb(
+        {
+            "schema": schemas.DECISION.name,
+            "v": 1,
+            **{k: v for k, v in decision.items() if k != "seq"},
+        }
+    )
     with pytest.raises(MalformedMessage, match="missing-field: harvestnet.Progress.seq"):
         decode(without_seq, schemas.PROGRESS)
 
@@ -42,17 +75,20 @@ def raw(**overrides):
     return msgpack.packb({k: v for k, v in body.items() if v is not ...}, use_bin_type=True)
 
 
-@pytest.mark.parametrize("payload,kind", [
-    (os.urandom(64) + b"\xc1", "not-msgpack"),
-    (b"", "not-msgpack"),
-    (msgpack.packb([1, 2, 3]), "not-a-map"),
-    (raw(schema="harvestnet.Frame"), "wrong-schema"),
-    (raw(v=2), "wrong-version"),
-    (raw(label=...), "missing-field"),
-    (raw(label="three"), "wrong-type"),
-    (raw(label=True), "wrong-type"),
-    (raw(conf=[0.1, 0.9]), "wrong-type"),
-])
+@pytest.mark.parametrize(
+    "payload,kind",
+    [
+        (os.urandom(64) + b"\xc1", "not-msgpack"),
+        (b"", "not-msgpack"),
+        (msgpack.packb([1, 2, 3]), "not-a-map"),
+        (raw(schema="harvestnet.Frame"), "wrong-schema"),
+        (raw(v=2), "wrong-version"),
+        (raw(label=...), "missing-field"),
+        (raw(label="three"), "wrong-type"),
+        (raw(label=True), "wrong-type"),
+        (raw(conf=[0.1, 0.9]), "wrong-type"),
+    ],
+)
 def test_malformed_payloads_are_rejected_by_kind(payload, kind):
     with pytest.raises(MalformedMessage) as err:
         decode(payload, schemas.PREDICTION)
@@ -69,27 +105,59 @@ def test_extra_fields_from_a_newer_writer_are_ignored():
     assert decode(raw(extra_field=1), schemas.PREDICTION)["label"] == 3
 
 
-FRAME_FIELDS = dict(robot="r", round=0, seq=0, frame_id="f", t_ns=0, image=b"\0" * 12, format="raw",
-                    shape=[2, 2, 3], truth=None)
+FRAME_FIELDS = dict(
+    robot="r",
+    round=0,
+    seq=0,
+    frame_id="f",
+    t_ns=0,
+    image=b"\0" * 12,
+    format="raw",
+    shape=[2, 2, 3],
+    truth=None,
+)
 
 
 def test_an_optional_field_may_be_absent_but_is_typed_when_present():
-    assert "track" not in decode(encode(schemas.FRAME, **FRAME_FIELDS), schemas.FRAME)  # an older writer's frame
-    assert decode(encode(schemas.FRAME, **FRAME_FIELDS, track="00025/00012"), schemas.FRAME)["track"] == "00025/00012"
+    assert "track" not in decode(
+        encode(schemas.FRAME, **FRAME_FIELDS), schemas.FRAME
+    )  # an older writer's frame
+    assert (
+        decode(encode(schemas.FRAME, **FRAME_FIELDS, track="00025/00012"), schemas.FRAME)["track"]
+        == "00025/00012"
+    )
     assert decode(encode(schemas.FRAME, **FRAME_FIELDS, track=None), schemas.FRAME)["track"] is None
     with pytest.raises(MalformedMessage) as err:
         decode(encode(schemas.FRAME, **FRAME_FIELDS, track=12), schemas.FRAME)
-    assert (err.value.kind, str(err.value)) == ("wrong-type", "wrong-type: harvestnet.Frame.track is int")
+    assert (err.value.kind, str(err.value)) == (
+        "wrong-type",
+        "wrong-type: harvestnet.Frame.track is int",
+    )
 
 
 def test_each_schema_has_its_own_size_limit():
-    frame = encode(schemas.FRAME, robot="r", round=0, seq=0, frame_id="f", t_ns=0, image=b"\0" * (2 << 20),
-                   format="raw", shape=[1024, 683, 3], truth=None)
+    frame = encode(
+        schemas.FRAME,
+        robot="r",
+        round=0,
+        seq=0,
+        frame_id="f",
+        t_ns=0,
+        image=b"\0" * (2 << 20),
+        format="raw",
+        shape=[1024, 683, 3],
+        truth=None,
+    )
     assert decode(frame, schemas.FRAME)["seq"] == 0  # 2 MiB: a big image is a frame's business
     with pytest.raises(MalformedMessage) as err:
         decode(frame, schemas.PREDICTION)  # ... but no prediction is that big
     assert err.value.kind == "oversized" and "for harvestnet.Prediction" in str(err.value)
-    assert schemas.PREDICTION.max_bytes < schemas.FRAME.max_bytes <= schemas.MODEL.max_bytes == MAX_PAYLOAD
+    assert (
+        schemas.PREDICTION.max_bytes
+        < schemas.FRAME.max_bytes
+        <= schemas.MODEL.max_bytes
+        == MAX_PAYLOAD
+    )
 
 
 def test_a_batch_round_trips_and_one_bad_message_costs_only_itself():
@@ -99,19 +167,33 @@ def test_a_batch_round_trips_and_one_bad_message_costs_only_itself():
     assert all(m["schema"] == "harvestnet.Prediction" and m["v"] == 1 for m in good)
     assert {k: good[0][k] for k in FIELDS} == FIELDS
     assert schema_of(encode_batch(schemas.PREDICTION, [FIELDS])) == "harvestnet.Prediction"
-    mixed = msgpack.packb({"schema": "harvestnet.Prediction", "v": 1,
-                           "batch": [FIELDS, {**FIELDS, "label": "three"}, 7, second]}, use_bin_type=True)
+    mixed = msgpack.packb(
+        {
+            "schema": "harvestnet.Prediction",
+            "v": 1,
+            "batch": [FIELDS, {**FIELDS, "label": "three"}, 7, second],
+        },
+        use_bin_type=True,
+    )
     good, bad = decode_all(mixed, schemas.PREDICTION)
-    assert [m["seq"] for m in good] == [5, 6] and [e.kind for e in bad] == ["wrong-type", "not-a-map"]
+    assert [m["seq"] for m in good] == [5, 6] and [e.kind for e in bad] == [
+        "wrong-type",
+        "not-a-map",
+    ]
 
 
 def test_one_message_is_also_read_by_decode_all_and_a_batch_is_refused_by_decode():
-    assert [m["seq"] for m in decode_all(encode(schemas.PREDICTION, **FIELDS), schemas.PREDICTION)[0]] == [5]
+    assert [
+        m["seq"] for m in decode_all(encode(schemas.PREDICTION, **FIELDS), schemas.PREDICTION)[0]
+    ] == [5]
     with pytest.raises(MalformedMessage) as err:
         decode(encode_batch(schemas.PREDICTION, [FIELDS, FIELDS]), schemas.PREDICTION)
     assert err.value.kind == "batch"
     with pytest.raises(MalformedMessage) as err:
-        decode_all(msgpack.packb({"schema": "harvestnet.Prediction", "v": 1, "batch": 3}), schemas.PREDICTION)
+        decode_all(
+            msgpack.packb({"schema": "harvestnet.Prediction", "v": 1, "batch": 3}),
+            schemas.PREDICTION,
+        )
     assert err.value.kind == "wrong-type"
     with pytest.raises(ValueError, match="needs label"):
         encode_batch(schemas.PREDICTION, [{k: v for k, v in FIELDS.items() if k != "label"}])

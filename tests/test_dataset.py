@@ -12,8 +12,15 @@ def images(n: int, seed: int = 0) -> np.ndarray:
 
 
 def harvested(rgb: np.ndarray, label: int, round_index: int = 0, **extra) -> dict:
-    return dict(image=encode_image(rgb, "png"), image_format="png", label=label,
-                round_index=round_index, robot="robot-1", annotator="oracle", **extra)
+    return dict(
+        image=encode_image(rgb, "png"),
+        image_format="png",
+        label=label,
+        round_index=round_index,
+        robot="robot-1",
+        annotator="oracle",
+        **extra,
+    )
 
 
 @pytest.fixture
@@ -90,7 +97,9 @@ def test_harvested_frames_of_one_track_land_on_one_side(dataset):
     # 40 tracks of 5 near-copies each: a track's frames share a split, and the tracks spread over both.
     rgbs = images(200, seed=2)
     dataset.add_many(harvested(rgb, 0, track=f"00025/{i // 5:05d}") for i, rgb in enumerate(rgbs))
-    split_of = {item_id: split for split in ("train", "val") for item_id in dataset.arrays(split)[2]}
+    split_of = {
+        item_id: split for split in ("train", "val") for item_id in dataset.arrays(split)[2]
+    }
     tracks: dict[int, set[str]] = {}
     for i, rgb in enumerate(rgbs):
         tracks.setdefault(i // 5, set()).add(split_of[content_hash(encode_image(rgb, "png"))])
@@ -122,7 +131,11 @@ def test_test_set_never_in_train_or_val(dataset):
     _, _, train_val_ids = dataset.arrays(("train", "val"))
     x, y, test_ids = dataset.arrays("test")
     assert len(train_val_ids) == 10 and not set(train_val_ids) & set(test_ids)
-    assert np.array_equal(x, test_images) and y.dtype == np.int64 and y.tolist() == test_labels.tolist()
+    assert (
+        np.array_equal(x, test_images)
+        and y.dtype == np.int64
+        and y.tolist() == test_labels.tolist()
+    )
     assert dataset.count("test") == 20
     assert [r["round"] for r in dataset.rounds_summary()] == [-1]
     assert dataset.rounds_summary()[0]["items"] == 10
@@ -134,7 +147,9 @@ def test_bootstrap_is_idempotent_and_round_minus_one(dataset):
     assert dataset.bootstrap(x, y) == 0
     assert dataset.count(round_index=-1, source="bootstrap") == 12
     xs, ys, ids = dataset.arrays(["train", "val"])
-    assert np.array_equal(xs, x) and ys.tolist() == y.tolist() and len(set(ids)) == 12  # insertion order
+    assert (
+        np.array_equal(xs, x) and ys.tolist() == y.tolist() and len(set(ids)) == 12
+    )  # insertion order
 
 
 def test_bootstrap_groups_land_whole_in_train_or_val(dataset):
@@ -157,14 +172,31 @@ def test_bootstrap_groups_land_whole_in_train_or_val(dataset):
 
 def test_raw_and_jpeg_images_decode(dataset):
     rgb = images(2, seed=5)
-    dataset.add(image=encode_image(rgb[0], "raw"), image_format="raw", shape=rgb[0].shape, label=1,
-                round_index=2, robot="r", annotator="a", split="train")
-    dataset.add(image=encode_image(rgb[1], "jpeg"), image_format="jpeg", label=0,
-                round_index=2, robot="r", annotator="a", split="train")
+    dataset.add(
+        image=encode_image(rgb[0], "raw"),
+        image_format="raw",
+        shape=rgb[0].shape,
+        label=1,
+        round_index=2,
+        robot="r",
+        annotator="a",
+        split="train",
+    )
+    dataset.add(
+        image=encode_image(rgb[1], "jpeg"),
+        image_format="jpeg",
+        label=0,
+        round_index=2,
+        robot="r",
+        annotator="a",
+        split="train",
+    )
     x, y, _ = dataset.arrays("train")
     assert np.array_equal(x[0], rgb[0]) and x.shape == (2, 6, 5, 3) and y.tolist() == [1, 0]
     with pytest.raises(ValueError):
-        dataset.add(image=b"123", image_format="raw", label=0, round_index=2, robot="r", annotator="a")
+        dataset.add(
+            image=b"123", image_format="raw", label=0, round_index=2, robot="r", annotator="a"
+        )
 
 
 def test_empty_split_arrays(dataset):
@@ -195,8 +227,13 @@ def test_two_connections_see_each_others_commits(tmp_path):
 def test_rounds_summary(dataset):
     rgbs = images(6, seed=7)
     dataset.bootstrap(rgbs[:2], np.array([0, 1]))
-    dataset.add_many([harvested(rgbs[2], 1, round_index=0), harvested(rgbs[3], 1, round_index=0),
-                      harvested(rgbs[4], 2, round_index=1)])
+    dataset.add_many(
+        [
+            harvested(rgbs[2], 1, round_index=0),
+            harvested(rgbs[3], 1, round_index=0),
+            harvested(rgbs[4], 2, round_index=1),
+        ]
+    )
     assert dataset.rounds_summary() == [
         {"round": -1, "items": 2, "labels": {0: 1, 1: 1}},
         {"round": 0, "items": 2, "labels": {1: 2}},
@@ -208,8 +245,16 @@ def test_export_tree(dataset, tmp_path):
     rgbs = images(4, seed=8)
     dataset.add(**harvested(rgbs[0], 0, split="train"))
     dataset.add(**harvested(rgbs[1], 1, split="val"))
-    dataset.add(image=encode_image(rgbs[2], "raw"), image_format="raw", shape=(6, 5, 3), label=1,
-                round_index=0, robot="r", annotator="a", split="train")
+    dataset.add(
+        image=encode_image(rgbs[2], "raw"),
+        image_format="raw",
+        shape=(6, 5, 3),
+        label=1,
+        round_index=0,
+        robot="r",
+        annotator="a",
+        split="train",
+    )
     dataset.add_test_set(rgbs[3:], np.array([2]), image_format="jpeg")
     out = tmp_path / "export"
     assert dataset.export(out, class_names=["cat", "dog", "cow"]) == 4
@@ -237,5 +282,6 @@ def test_arrays_of_some_robots_hold_their_harvest_and_d0(dataset):
     _, labels, ids = dataset.arrays(["train", "val"], robots=["robot-2"])
     assert labels.tolist() == [0, 0, 0, 0, 1, 1]
     assert set(ids) - {content_hash(encode_image(pics[i], "png")) for i in (1, 4)} == set(
-        dataset.arrays(["train", "val"], robots=[])[2])  # robots=[]: D0 alone
+        dataset.arrays(["train", "val"], robots=[])[2]
+    )  # robots=[]: D0 alone
     assert len(dataset.arrays(["train", "val"])[2]) == 10  # None: everyone's

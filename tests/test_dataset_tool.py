@@ -1,20 +1,25 @@
 """harvestnet-dataset as a user runs it: a real process on a real SQLite dataset and model registry."""
+
 import subprocess
 import sys
 
 import numpy as np
+from conftest import ROOT
 
 from harvestnet.images import decode_image, encode_image
 from harvestnet.storage import layout
 from harvestnet.storage.dataset import Dataset
 from harvestnet.storage.models import ModelRegistry
 
-from conftest import ROOT
-
 
 def tool(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "harvestnet.tools.dataset", *args], capture_output=True,
-                          text=True, timeout=60, cwd=ROOT)
+    return subprocess.run(
+        [sys.executable, "-m", "harvestnet.tools.dataset", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+    )
 
 
 def make_run(root, classes=("road", "vehicle", "road_work")):
@@ -22,10 +27,22 @@ def make_run(root, classes=("road", "vehicle", "road_work")):
     rgbs = rng.integers(0, 256, size=(5, 8, 8, 3), dtype=np.uint8)
     ds = Dataset(layout.dataset_path(root))
     ds.bootstrap(rgbs[:2], np.array([0, 1]))
-    ds.add(image=encode_image(rgbs[2], "png"), image_format="png", label=2, round_index=0, robot="r1",
-           annotator="ground_truth")
-    ds.add(image=encode_image(rgbs[3], "jpeg"), image_format="jpeg", label=2, round_index=1, robot="r1",
-           annotator="ground_truth")
+    ds.add(
+        image=encode_image(rgbs[2], "png"),
+        image_format="png",
+        label=2,
+        round_index=0,
+        robot="r1",
+        annotator="ground_truth",
+    )
+    ds.add(
+        image=encode_image(rgbs[3], "jpeg"),
+        image_format="jpeg",
+        label=2,
+        round_index=1,
+        robot="r1",
+        annotator="ground_truth",
+    )
     ds.add_test_set(rgbs[4:], np.array([1]))
     ds.close()
     if classes:
@@ -40,8 +57,15 @@ def test_export_names_classes_as_the_trainer_did(tmp_path):
     assert done.returncode == 0, done.stderr
     assert "wrote 5 images" in done.stdout
     files = {p.relative_to(out).parent.as_posix() for p in out.rglob("*.*")}
-    assert files <= {"train/road", "train/vehicle", "train/road_work", "val/road", "val/vehicle",
-                     "val/road_work", "test/vehicle"}
+    assert files <= {
+        "train/road",
+        "train/vehicle",
+        "train/road_work",
+        "val/road",
+        "val/vehicle",
+        "val/road_work",
+        "test/vehicle",
+    }
     assert "test/vehicle" in files
     test_file = next((out / "test" / "vehicle").iterdir())
     assert np.array_equal(decode_image(test_file.read_bytes(), "png"), rgbs[4])
@@ -50,7 +74,9 @@ def test_export_names_classes_as_the_trainer_did(tmp_path):
 def test_export_one_split_by_number_and_refuses_a_full_folder(tmp_path):
     make_run(tmp_path / "run")
     out = tmp_path / "tree"
-    done = tool("export", str(out), "--storage", str(tmp_path / "run"), "--split", "test", "--numbers")
+    done = tool(
+        "export", str(out), "--storage", str(tmp_path / "run"), "--split", "test", "--numbers"
+    )
     assert done.returncode == 0, done.stderr
     assert [p.relative_to(out).parent.as_posix() for p in out.rglob("*.*")] == ["test/1"]
     again = tool("export", str(out), "--storage", str(tmp_path / "run"))

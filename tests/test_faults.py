@@ -3,6 +3,7 @@ of sampler, to check it goes on with the round's budget), and a router that goes
 Each run must complete, lose nothing a cache holds, and store every item once. And a tuner killed and
 restarted by itself must answer a model again with the θ it published. The figures (restart times,
 frames lost) are printed; run with -s to see them."""
+
 import json
 import os
 import re
@@ -18,8 +19,8 @@ import numpy as np
 import pytest
 import torch
 import zenoh
-
 from conftest import ROOT, free_port, listen, wait_for
+
 from harvestnet import perception, topology
 from harvestnet.bus import keys, schemas
 from harvestnet.bus.codec import decode, decode_all, encode
@@ -28,13 +29,22 @@ from harvestnet.storage import layout
 from harvestnet.storage.dataset import Dataset, content_hash
 from harvestnet.storage.round_cache import read_journal, read_round_cache
 
-FRAMES = 900  # per round: long enough that a kill at a third of it lands well inside the frame phase
+FRAMES = (
+    900  # per round: long enough that a kill at a third of it lands well inside the frame phase
+)
 N_CACHE = 40
-SMALL_TRAINER = ["stages.trainer.params.epochs_bootstrap=3",
-                 "stages.trainer.params.bootstrap_per_class=40", "stages.trainer.params.test_per_class=20"]
-SMALL = [*SMALL_TRAINER, f"stages.sampler.params.cache_size={N_CACHE}",
-         # ~130 KB a round at 40 KB/s: the upload spans seconds, so a kill can land in the middle of it
-         "stages.uploader.params.max_bytes_per_s=40000", "stages.uploader.params.resend_s=0.5"]
+SMALL_TRAINER = [
+    "stages.trainer.params.epochs_bootstrap=3",
+    "stages.trainer.params.bootstrap_per_class=40",
+    "stages.trainer.params.test_per_class=20",
+]
+SMALL = [
+    *SMALL_TRAINER,
+    f"stages.sampler.params.cache_size={N_CACHE}",
+    # ~130 KB a round at 40 KB/s: the upload spans seconds, so a kill can land in the middle of it
+    "stages.uploader.params.max_bytes_per_s=40000",
+    "stages.uploader.params.resend_s=0.5",
+]
 
 
 class Launcher:
@@ -44,7 +54,9 @@ class Launcher:
         argv = [sys.executable, "-m", "harvestnet.tools.launch", str(topology_file)]
         for o in overrides:
             argv += ["--set", o]
-        self.proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.proc = subprocess.Popen(
+            argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
         self.lines: list[tuple[float, str]] = []
         self.reader = threading.Thread(target=self._read, daemon=True)
         self.reader.start()
@@ -63,7 +75,9 @@ class Launcher:
         return [(t, int(m.group(1))) for t, line in list(self.lines) if (m := pattern.match(line))]
 
     def pid(self, stage: str) -> int:
-        assert wait_for(lambda: self.ups(stage), timeout=60), f"{stage} never came up:\n{self.out[-3000:]}"
+        assert wait_for(lambda: self.ups(stage), timeout=60), (
+            f"{stage} never came up:\n{self.out[-3000:]}"
+        )
         return self.ups(stage)[-1][1]
 
     def kill(self, stage: str, then=None) -> float:
@@ -77,8 +91,9 @@ class Launcher:
         if then is not None:
             then()
         # generous: on a loaded 2-core machine a fresh python + torch takes tens of seconds to start
-        assert wait_for(lambda: len(self.ups(stage)) > starts, timeout=240), \
+        assert wait_for(lambda: len(self.ups(stage)) > starts, timeout=240), (
             f"{stage} was not restarted:\n{self.out[-3000:]}"
+        )
         return self.ups(stage)[-1][0] - killed
 
     def wait(self, timeout: float) -> int:
@@ -116,16 +131,25 @@ class Tap:
         cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
         cfg.insert_json5("scouting/multicast/enabled", "false")
         assert wait_for(lambda: self._open(cfg), timeout=60), "the launcher's router never came up"
-        self.seq: dict[int, int] = defaultdict(lambda: -1)  # round -> the highest prediction seq seen
+        self.seq: dict[int, int] = defaultdict(
+            lambda: -1
+        )  # round -> the highest prediction seq seen
         self.acks: Counter = Counter()  # round -> items the cloud acknowledged
         self.decisions: list[dict] = []
         st = topo.stages
         self.subs = [
-            self.session.declare_subscriber(st["inference"].outputs["predictions"], self._on_prediction),
-            self.session.declare_subscriber(keys.robot_key(st["annotator"].outputs["acks"], "*"), self._on_ack),
-            self.session.declare_subscriber(st["sampler"].outputs["decisions"],
-                                            lambda s: self.decisions.extend(decode_all(s.payload.to_bytes(),
-                                                                                       schemas.DECISION)[0])),
+            self.session.declare_subscriber(
+                st["inference"].outputs["predictions"], self._on_prediction
+            ),
+            self.session.declare_subscriber(
+                keys.robot_key(st["annotator"].outputs["acks"], "*"), self._on_ack
+            ),
+            self.session.declare_subscriber(
+                st["sampler"].outputs["decisions"],
+                lambda s: self.decisions.extend(
+                    decode_all(s.payload.to_bytes(), schemas.DECISION)[0]
+                ),
+            ),
         ]
 
     def _open(self, cfg) -> bool:
@@ -168,7 +192,9 @@ def check_the_harvest(storage, rounds: int, tap: Tap, out: str) -> dict[int, set
         items = read_round_cache(path)
         assert len(items) <= N_CACHE
         assert report["rows"][str(r)]["caches"]["sampler"]["items"] == len(items)  # as announced
-        assert (path.parent / (path.name + ".uploaded")).exists(), f"round {r} was never fully uploaded"
+        assert (path.parent / (path.name + ".uploaded")).exists(), (
+            f"round {r} was never fully uploaded"
+        )
         cached[r] = {content_hash(it.image) for it in items}
         frame_ids += [it.frame_id for it in items]
     assert len(frame_ids) == len(set(frame_ids)), "a frame is in the caches twice"
@@ -176,7 +202,9 @@ def check_the_harvest(storage, rounds: int, tap: Tap, out: str) -> dict[int, set
     rows = db.execute("SELECT id, round FROM items WHERE round >= 0").fetchall()
     db.close()
     harvested = set().union(*cached.values())
-    assert len(rows) == len({i for i, _ in rows}) == len(harvested), "an item is stored twice, or one is missing"
+    assert len(rows) == len({i for i, _ in rows}) == len(harvested), (
+        "an item is stored twice, or one is missing"
+    )
     assert {i for i, _ in rows} == harvested
     decided = Counter((d["round"], d["frame_id"]) for d in tap.decisions)
     assert max(decided.values()) == 1, [k for k, n in decided.items() if n > 1][:5]
@@ -200,30 +228,52 @@ def not_in_cache(tap: Tap, storage, rounds: int) -> list[int]:
     out = []
     for r in range(rounds):
         held = {it.frame_id for it in read_round_cache(caches / f"round-{r:05d}.mcap")}
-        out.append(len({d["frame_id"] for d in tap.decisions if d["round"] == r and d["cached"]} - held))
+        out.append(
+            len({d["frame_id"] for d in tap.decisions if d["round"] == r and d["cached"]} - held)
+        )
     return out
 
 
 def figures(name: str, restart_s: dict, run_s: float, lost: list[int], uncached: list[int]) -> None:
-    print(f"\n[{name}] run {run_s:.0f} s; restart (kill -9 to 'up' again): "
-          + ", ".join(f"{s} {t:.1f} s" for s, t in restart_s.items())
-          + f"; per round, frames never decided: {lost}, cached decisions not in the cache: {uncached}")
+    print(
+        f"\n[{name}] run {run_s:.0f} s; restart (kill -9 to 'up' again): "
+        + ", ".join(f"{s} {t:.1f} s" for s, t in restart_s.items())
+        + f"; per round, frames never decided: {lost}, cached decisions not in the cache: {uncached}"
+    )
 
 
 @pytest.mark.integration
 def test_kill_9_of_each_robot_stage_mid_round(tmp_path, router_endpoint):
-    victims = ["source", "inference", "sampler", "cache", "uploader"]  # one per round, in this order
+    victims = [
+        "source",
+        "inference",
+        "sampler",
+        "cache",
+        "uploader",
+    ]  # one per round, in this order
     rounds = len(victims)
-    overrides = [f"storage.root={tmp_path}", f"zenoh.router.listen=[{router_endpoint}]", f"rounds.count={rounds}",
-                 f"rounds.frames_per_round={FRAMES}", "stages.trainer.params.epochs=2", *SMALL]
+    overrides = [
+        f"storage.root={tmp_path}",
+        f"zenoh.router.listen=[{router_endpoint}]",
+        f"rounds.count={rounds}",
+        f"rounds.frames_per_round={FRAMES}",
+        "stages.trainer.params.epochs=2",
+        *SMALL,
+    ]
     topo = topology.load(ROOT / "topology.yaml", overrides)
     started = time.monotonic()
     run = Launcher(overrides)
     tap = Tap(router_endpoint, topo)
     restart_s, journal_before = {}, set()
-    part = layout.cache_dir(tmp_path, "local") / "sampler" / f"round-{victims.index('cache'):05d}.mcap.part"
+    part = (
+        layout.cache_dir(tmp_path, "local")
+        / "sampler"
+        / f"round-{victims.index('cache'):05d}.mcap.part"
+    )
 
-    def snapshot_journal() -> None:  # what the killed writer had journaled, before its successor writes
+    def snapshot_journal() -> (
+        None
+    ):  # what the killed writer had journaled, before its successor writes
         if part.exists():
             journal_before.update(it.frame_id for it in read_journal(part)[0])
 
@@ -234,7 +284,9 @@ def test_kill_9_of_each_robot_stage_mid_round(tmp_path, router_endpoint):
             else:
                 assert wait_for(lambda: mid_frames(tap, r), timeout=300), run.out[-3000:]
             at_kill = tap.seq[r]
-            restart_s[victim] = run.kill(victim, then=snapshot_journal if victim == "cache" else None)
+            restart_s[victim] = run.kill(
+                victim, then=snapshot_journal if victim == "cache" else None
+            )
             if victim != "uploader":
                 assert at_kill < FRAMES - 1, f"{victim}: round {r}'s frames were over at the kill"
         code = run.wait(timeout=900)
@@ -244,18 +296,30 @@ def test_kill_9_of_each_robot_stage_mid_round(tmp_path, router_endpoint):
             run.proc.kill()
     out = every_victim_restarted_once(run, code, victims)
     resumed = re.search(r"source     WARNING restarted: resuming round 0 at frame (\d+)", out)
-    assert resumed and int(resumed.group(1)) >= FRAMES // 3, out[-3000:]  # not round 0's frame 0 again
+    assert resumed and int(resumed.group(1)) >= FRAMES // 3, out[
+        -3000:
+    ]  # not round 0's frame 0 again
     cache_round = victims.index("cache")
-    assert f"round {cache_round}: resumed from a previous run with {len(journal_before)} items" in out \
+    assert (
+        f"round {cache_round}: resumed from a previous run with {len(journal_before)} items" in out
         or not journal_before
+    )
     check_the_harvest(tmp_path, rounds, tap, out)
     final = layout.cache_dir(tmp_path, "local") / "sampler" / f"round-{cache_round:05d}.mcap"
-    assert journal_before <= {it.frame_id for it in read_round_cache(final)}, "the kill lost journaled items"
+    assert journal_before <= {it.frame_id for it in read_round_cache(final)}, (
+        "the kill lost journaled items"
+    )
     # The source holds while a stage of the frame path is down, and is paced by the sampler's
     # decisions: a kill loses at most the window in flight, not the two thirds of the round to come.
     lost = frames_lost(tap, rounds)
     assert max(lost) <= topo.stages["source"].params.window, lost
-    figures("robot kills", restart_s, time.monotonic() - started, lost, not_in_cache(tap, tmp_path, rounds))
+    figures(
+        "robot kills",
+        restart_s,
+        time.monotonic() - started,
+        lost,
+        not_in_cache(tap, tmp_path, rounds),
+    )
 
 
 def with_a_priority_sampler(tmp_path, budget: int, queue: int):
@@ -263,9 +327,16 @@ def with_a_priority_sampler(tmp_path, budget: int, queue: int):
     (θ = 0 on the entropy score: every frame passes, so only the budget says no), and a priority-queue
     sampler `pq` (the `queue` most uncertain frames) with a cache writer of its own."""
     text = (ROOT / "topology.yaml").read_text()
-    for old, new in [("ready: [inference.ready, sampler.ready]", "ready: [inference.ready, sampler.ready, pq.ready]"),
-                     ("params: {policy: threshold, targets: [3], cache_size: 40, threshold: 0.5}",
-                      f"params: {{policy: threshold, score: entropy, targets: [3], cache_size: {budget}, threshold: 0}}")]:
+    for old, new in [
+        (
+            "ready: [inference.ready, sampler.ready]",
+            "ready: [inference.ready, sampler.ready, pq.ready]",
+        ),
+        (
+            "params: {policy: threshold, targets: [3], cache_size: 40, threshold: 0.5}",
+            f"params: {{policy: threshold, score: entropy, targets: [3], cache_size: {budget}, threshold: 0}}",
+        ),
+    ]:
         assert old in text
         text = text.replace(old, new)
     text += f"""  pq:
@@ -299,12 +370,26 @@ def test_a_sampler_killed_mid_round_goes_on_with_the_rounds_budget(tmp_path, rou
     # it, lands before it is spent although the sampler runs on while the tap catches up.
     frames, size = 600, {"sampler": 300, "pq": 100}
     path = with_a_priority_sampler(tmp_path, size["sampler"], size["pq"])
-    overrides = [f"storage.root={tmp_path / 'run'}", f"zenoh.router.listen=[{router_endpoint}]", "rounds.count=2",
-                 f"rounds.frames_per_round={frames}", "stages.trainer.params.epochs=2", *SMALL_TRAINER]
+    overrides = [
+        f"storage.root={tmp_path / 'run'}",
+        f"zenoh.router.listen=[{router_endpoint}]",
+        "rounds.count=2",
+        f"rounds.frames_per_round={frames}",
+        "stages.trainer.params.epochs=2",
+        *SMALL_TRAINER,
+    ]
     topo = topology.load(path, overrides)
     decisions, stop = [], threading.Event()
-    tap = threading.Thread(target=listen, args=(router_endpoint, keys.pipeline_wildcard(topo.pipeline, "decisions"),
-                                                schemas.DECISION, decisions, stop))
+    tap = threading.Thread(
+        target=listen,
+        args=(
+            router_endpoint,
+            keys.pipeline_wildcard(topo.pipeline, "decisions"),
+            schemas.DECISION,
+            decisions,
+            stop,
+        ),
+    )
     started = time.monotonic()
     run = Launcher(overrides, path)
     tap.start()
@@ -314,8 +399,14 @@ def test_a_sampler_killed_mid_round_goes_on_with_the_rounds_budget(tmp_path, rou
 
     restart_s = {}
     try:
-        for arm, r, due in (("sampler", 0, lambda: sum(d["cached"] for d in of("sampler", 0)) >= size["sampler"] // 3),
-                            ("pq", 1, lambda: len(of("pq", 1)) >= frames // 3)):
+        for arm, r, due in (
+            (
+                "sampler",
+                0,
+                lambda: sum(d["cached"] for d in of("sampler", 0)) >= size["sampler"] // 3,
+            ),
+            ("pq", 1, lambda: len(of("pq", 1)) >= frames // 3),
+        ):
             assert wait_for(due, timeout=300), run.out[-3000:]
             restart_s[arm] = run.kill(arm)
             assert len(of(arm, r)) < frames - 1, f"{arm}: round {r}'s frames were over at the kill"
@@ -327,14 +418,23 @@ def test_a_sampler_killed_mid_round_goes_on_with_the_rounds_budget(tmp_path, rou
             run.proc.kill()
     out = run.out
     assert code == 0, out[-4000:]
-    resumed = {m.group(1): tuple(int(g) for g in m.groups()[1:]) for m in re.finditer(
-        r"(sampler|pq) +WARNING restarted: round (\d+) goes on after (\d+) frames decided, (\d+) cached \((\d+) evicted\)",
-        out)}
+    resumed = {
+        m.group(1): tuple(int(g) for g in m.groups()[1:])
+        for m in re.finditer(
+            r"(sampler|pq) +WARNING restarted: round (\d+) goes on after (\d+) frames decided, "
+            r"(\d+) cached \((\d+) evicted\)",
+            out,
+        )
+    }
     assert set(resumed) == {"sampler", "pq"}, out[-3000:]
     r0, seen, cached, evicted = resumed["sampler"]
-    assert r0 == 0 and 0 < cached < size["sampler"] and evicted == 0, resumed  # killed with budget to spend
+    assert r0 == 0 and 0 < cached < size["sampler"] and evicted == 0, (
+        resumed
+    )  # killed with budget to spend
     r1, seen, cached, evicted = resumed["pq"]
-    assert r1 == 1 and cached - evicted == size["pq"] and evicted > 0, resumed  # ... and with the queue full
+    assert r1 == 1 and cached - evicted == size["pq"] and evicted > 0, (
+        resumed
+    )  # ... and with the queue full
 
     report = json.loads((tmp_path / "run" / "report.json").read_text())
     caches = layout.cache_dir(tmp_path / "run", "local")
@@ -344,7 +444,9 @@ def test_a_sampler_killed_mid_round_goes_on_with_the_rounds_budget(tmp_path, rou
         mine = of(arm, r)
         assert len({d["frame_id"] for d in mine}) == len(mine), "a frame decided twice"
         overspent[arm] = most_held(mine) - size[arm]
-        assert overspent[arm] <= 0, f"{arm} asked round {r}'s cache for {overspent[arm]} frames over N_cache"
+        assert overspent[arm] <= 0, (
+            f"{arm} asked round {r}'s cache for {overspent[arm]} frames over N_cache"
+        )
         # The marker counts the whole round, the frames decided before the kill included. A decision
         # noted but still in the killed process's send queue reached no one: the writer counts it missing.
         info = report["rows"][str(r)]["sampler"][arm]
@@ -354,18 +456,26 @@ def test_a_sampler_killed_mid_round_goes_on_with_the_rounds_budget(tmp_path, rou
         in_flight[arm] = int(missing.group(1)) if missing else 0
         assert len(items) + in_flight[arm] == size[arm], (len(items), in_flight[arm])
     assert "over_max_items" not in out, "the cache writer refused frames over N_cache"
-    print(f"\n[sampler kills] run {time.monotonic() - started:.0f} s; restart (kill -9 to 'up' again): "
-          + ", ".join(f"{s} {t:.1f} s" for s, t in restart_s.items())
-          + f"; at the restart (round, frames decided, cached, evicted): {resumed}; frames over N_cache: "
-          f"{overspent}; cached decisions lost in flight at the kill: {in_flight}")
+    print(
+        f"\n[sampler kills] run {time.monotonic() - started:.0f} s; restart (kill -9 to 'up' again): "
+        + ", ".join(f"{s} {t:.1f} s" for s, t in restart_s.items())
+        + f"; at the restart (round, frames decided, cached, evicted): {resumed}; frames over N_cache: "
+        f"{overspent}; cached decisions lost in flight at the kill: {in_flight}"
+    )
 
 
 @pytest.mark.integration
 def test_kill_9_of_each_cloud_stage_mid_round(tmp_path, router_endpoint):
     victims = ["annotator", "trainer", "tuner"]
     rounds = len(victims)
-    overrides = [f"storage.root={tmp_path}", f"zenoh.router.listen=[{router_endpoint}]", f"rounds.count={rounds}",
-                 f"rounds.frames_per_round={FRAMES}", "stages.trainer.params.epochs=4", *SMALL]
+    overrides = [
+        f"storage.root={tmp_path}",
+        f"zenoh.router.listen=[{router_endpoint}]",
+        f"rounds.count={rounds}",
+        f"rounds.frames_per_round={FRAMES}",
+        "stages.trainer.params.epochs=4",
+        *SMALL,
+    ]
     topo = topology.load(ROOT / "topology.yaml", overrides)
     started = time.monotonic()
     run = Launcher(overrides)
@@ -376,7 +486,9 @@ def test_kill_9_of_each_cloud_stage_mid_round(tmp_path, router_endpoint):
         assert wait_for(lambda: tap.acks[0] >= 5, timeout=300), run.out[-3000:]
         restart_s["annotator"] = run.kill("annotator")
         # trainer: while it fine-tunes on round 1's harvest (its first epoch is logged)
-        assert wait_for(lambda: "trainer    INFO  v2 [#####" in run.out, timeout=300), run.out[-3000:]
+        assert wait_for(lambda: "trainer    INFO  v2 [#####" in run.out, timeout=300), run.out[
+            -3000:
+        ]
         restart_s["trainer"] = run.kill("trainer")
         # tuner: during round 2's frames
         assert wait_for(lambda: mid_frames(tap, 2), timeout=300), run.out[-3000:]
@@ -387,7 +499,9 @@ def test_kill_9_of_each_cloud_stage_mid_round(tmp_path, router_endpoint):
         if run.proc.poll() is None:
             run.proc.kill()
     out = every_victim_restarted_once(run, code, victims)
-    assert "trainer    INFO  resumed model v1 (through round 0)" in out  # v2's training was cut short
+    assert (
+        "trainer    INFO  resumed model v1 (through round 0)" in out
+    )  # v2's training was cut short
     check_the_harvest(tmp_path, rounds, tap, out)
     lost, uncached = frames_lost(tap, rounds), not_in_cache(tap, tmp_path, rounds)
     assert lost == uncached == [0] * rounds  # the robot side never noticed
@@ -410,7 +524,9 @@ session.close()
 
 def start_router(endpoint: str) -> subprocess.Popen:
     """A Zenoh router of its own, as a separate process (the pipeline connects to it)."""
-    proc = subprocess.Popen([sys.executable, "-c", ROUTER, endpoint], stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", ROUTER, endpoint], stdout=subprocess.PIPE, text=True
+    )
     assert proc.stdout.readline().strip() == "router up"
     return proc
 
@@ -420,9 +536,16 @@ def start_router(endpoint: str) -> subprocess.Popen:
 def test_the_router_restarts_mid_round_and_the_loop_goes_on(tmp_path, mode):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     rounds, outage_s = 3, 3.0
-    overrides = [f"storage.root={tmp_path}", "zenoh.router.embedded=false", f"zenoh.connect=[{endpoint}]",
-                 f"zenoh.mode={mode}", f"rounds.count={rounds}", f"rounds.frames_per_round={FRAMES}",
-                 "stages.trainer.params.epochs=2", *SMALL]
+    overrides = [
+        f"storage.root={tmp_path}",
+        "zenoh.router.embedded=false",
+        f"zenoh.connect=[{endpoint}]",
+        f"zenoh.mode={mode}",
+        f"rounds.count={rounds}",
+        f"rounds.frames_per_round={FRAMES}",
+        "stages.trainer.params.epochs=2",
+        *SMALL,
+    ]
     topo = topology.load(ROOT / "topology.yaml", overrides)
     router = start_router(endpoint)
     started = time.monotonic()
@@ -453,21 +576,32 @@ def test_the_router_restarts_mid_round_and_the_loop_goes_on(tmp_path, mode):
     stored = [i for (i,) in db.execute("SELECT id FROM items WHERE round >= 0")]
     db.close()
     assert len(caches) == rounds and sorted(stored) == sorted(harvested)
-    if mode == "client":  # every link went through the router: the source noticed, held, and went on
-        assert re.search(r"source     WARNING round 1: holding at frame \d+: .*not on the bus", out), out[-3000:]
+    if (
+        mode == "client"
+    ):  # every link went through the router: the source noticed, held, and went on
+        assert re.search(
+            r"source     WARNING round 1: holding at frame \d+: .*not on the bus", out
+        ), out[-3000:]
     held = re.search(r"round 1: .* back after ([\d.]+) s", out)
     seen = int(re.search(r"sampler    INFO  round 1: (\d+) frames seen", out).group(1))
-    print(f"\n[router restart, {mode}] run {time.monotonic() - started:.0f} s; router down {outage_s:.0f} s in round 1;"
-          f" the source held {held.group(1) if held else 0} s; round 1 lost {FRAMES - seen} frames; the run "
-          f"finished {time.monotonic() - down_at:.0f} s after the router went down")
+    print(
+        f"\n[router restart, {mode}] run {time.monotonic() - started:.0f} s; router down {outage_s:.0f} s in round 1;"
+        f" the source held {held.group(1) if held else 0} s; round 1 lost {FRAMES - seen} frames; the run "
+        f"finished {time.monotonic() - down_at:.0f} s after the router went down"
+    )
 
 
-def test_a_restarted_tuner_answers_a_model_again_with_the_theta_it_published(tmp_path, router_endpoint):
+def test_a_restarted_tuner_answers_a_model_again_with_the_theta_it_published(
+    tmp_path, router_endpoint
+):
     """θ v(k+1) answers model v k. Samplers ignore a version they already hold, so a tuner restarted
     after the dataset grew must not refit model v k and put another θ under v(k+1): a sampler that
     (re)starts later would get that one. Killed and restarted within the run, it publishes the same."""
-    overrides = [f"storage.root={tmp_path}", f"zenoh.router.listen=[{router_endpoint}]",
-                 "stages.tuner.params.min_per_class=1000"]  # fit on train + val: every item counts
+    overrides = [
+        f"storage.root={tmp_path}",
+        f"zenoh.router.listen=[{router_endpoint}]",
+        "stages.tuner.params.min_per_class=1000",
+    ]  # fit on train + val: every item counts
     topo = topology.load(ROOT / "topology.yaml", overrides)
     torch.manual_seed(0)
     model = perception.build("small_cnn", 4)
@@ -475,7 +609,9 @@ def test_a_restarted_tuner_answers_a_model_again_with_the_theta_it_published(tmp
         model.head.weight.mul_(20)  # confidences spread wider than an untrained model's
     rng = np.random.default_rng(0)
     brightness = rng.integers(0, 256, size=(120, 1, 1, 1))
-    images = np.clip(brightness + rng.integers(-10, 11, size=(120, 32, 32, 3)), 0, 255).astype(np.uint8)
+    images = np.clip(brightness + rng.integers(-10, 11, size=(120, 32, 32, 3)), 0, 255).astype(
+        np.uint8
+    )
     conf = perception.predict(model, images)[1][:, 3]
     order = np.argsort(conf)
     dataset = Dataset(layout.dataset_path(tmp_path))
@@ -484,18 +620,47 @@ def test_a_restarted_tuner_answers_a_model_again_with_the_theta_it_published(tmp
     dataset.bootstrap(images[first], np.where(conf[first] > np.median(conf), 3, 0))
 
     def start_tuner(run_id: str, *more: str) -> subprocess.Popen:
-        return subprocess.Popen([sys.executable, "-m", "harvestnet.stages", "topology.yaml", "tuner", "--run-id", run_id,
-                                 *sum((["--set", o] for o in overrides), []), *more],
-                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        return subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "harvestnet.stages",
+                "topology.yaml",
+                "tuner",
+                "--run-id",
+                run_id,
+                *sum((["--set", o] for o in overrides), []),
+                *more,
+            ],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
 
     router = open_router(topo)
     session = open_session(topo, "local")
     got: list[dict] = []
-    subs = [subscribe(session, topo.stages["tuner"].outputs["params"], "state",
-                      lambda k, p: got.append(decode(p, schemas.PARAMS)))]
+    subs = [
+        subscribe(
+            session,
+            topo.stages["tuner"].outputs["params"],
+            "state",
+            lambda k, p: got.append(decode(p, schemas.PARAMS)),
+        )
+    ]
     model_pub = Publisher(session, topo.stages["trainer"].outputs["model"], "state")
-    model_pub.put(encode(schemas.MODEL, version=1, through_round=0, arch="small_cnn", dataset_version=1, metrics={},
-                         payload=perception.model_to_bytes(model, "small_cnn", {"num_classes": 4}, {})))
+    model_pub.put(
+        encode(
+            schemas.MODEL,
+            version=1,
+            through_round=0,
+            arch="small_cnn",
+            dataset_version=1,
+            metrics={},
+            payload=perception.model_to_bytes(model, "small_cnn", {"num_classes": 4}, {}),
+        )
+    )
     tuner = start_tuner("one-run")
     try:
         assert wait_for(lambda: got, timeout=120), "no θ for model v1"
@@ -510,22 +675,38 @@ def test_a_restarted_tuner_answers_a_model_again_with_the_theta_it_published(tmp
         assert wait_for(lambda: len(got) > 1, timeout=120), "the restarted tuner published nothing"
         time.sleep(1.0)  # anything else it would publish for the replayed model v1
         late: list[dict] = []  # a sampler starting now asks the tuner's cache
-        subs.append(subscribe(session, topo.stages["tuner"].outputs["params"], "state",
-                              lambda k, p: late.append(decode(p, schemas.PARAMS))))
+        subs.append(
+            subscribe(
+                session,
+                topo.stages["tuner"].outputs["params"],
+                "state",
+                lambda k, p: late.append(decode(p, schemas.PARAMS)),
+            )
+        )
         assert wait_for(lambda: late, timeout=10)
         for msg in got[1:] + late:
-            assert (msg["version"], msg["threshold"]) == (2, published["threshold"]), (published, msg)
+            assert (msg["version"], msg["threshold"]) == (2, published["threshold"]), (
+                published,
+                msg,
+            )
         tuner.kill()
         out = tuner.communicate(timeout=30)[0]
-        assert f"restarted: published θ v2 = {published['threshold']:.4f} for model v1 again" in out, out[-3000:]
+        assert (
+            f"restarted: published θ v2 = {published['threshold']:.4f} for model v1 again" in out
+        ), out[-3000:]
 
         # A new run (another run id) fits afresh, and on the grown dataset that is another θ: what the
         # restart above would have published without its note.
         answered = len(got)
         tuner = start_tuner("another-run")
-        assert wait_for(lambda: len(got) > answered, timeout=120), "the new run's tuner published nothing"
+        assert wait_for(lambda: len(got) > answered, timeout=120), (
+            "the new run's tuner published nothing"
+        )
         refit = got[-1]
-        assert refit["version"] == 2 and refit["threshold"] != published["threshold"], (published, refit)
+        assert refit["version"] == 2 and refit["threshold"] != published["threshold"], (
+            published,
+            refit,
+        )
     finally:
         tuner.kill()
         tuner.communicate(timeout=30)
@@ -535,5 +716,7 @@ def test_a_restarted_tuner_answers_a_model_again_with_the_theta_it_published(tmp
         dataset.close()
         session.close()
         router.close()
-    print(f"\n[tuner restart] θ v2 = {published['threshold']:.4f} before and after the restart; "
-          f"a refit on the grown dataset: {refit['threshold']:.4f}")
+    print(
+        f"\n[tuner restart] θ v2 = {published['threshold']:.4f} before and after the restart; "
+        f"a refit on the grown dataset: {refit['threshold']:.4f}"
+    )

@@ -1,5 +1,6 @@
 """A fleet: `robots:` and `{robot}` templates expanded with their lines; robots and cloud as separate
 launchers (`--host`), on this machine and as hosts in network namespaces made by the test."""
+
 import re
 import signal
 import sqlite3
@@ -10,24 +11,31 @@ import time
 from pathlib import Path
 
 import pytest
-
 from conftest import ROOT, free_port, wait_for
+from netns import Hosts
+from test_topology import line_of, write
+
 from harvestnet import topology
 from harvestnet.storage import layout
 from harvestnet.storage.dataset import content_hash
 from harvestnet.storage.round_cache import read_round_cache
 from harvestnet.topology import TopologyError
-from netns import Hosts
-from test_topology import line_of, write
 
 FLEET = ROOT / "docs" / "examples" / "fleet.yaml"
 TEXT = FLEET.read_text()
-SMALL = ["rounds.count=2", "rounds.frames_per_round=200", "stages.trainer.params.epochs_bootstrap=3",
-         "stages.trainer.params.epochs=2", "stages.trainer.params.bootstrap_per_class=40",
-         "stages.trainer.params.test_per_class=30", "stages.sampler-{robot}.params.cache_size=10"]
+SMALL = [
+    "rounds.count=2",
+    "rounds.frames_per_round=200",
+    "stages.trainer.params.epochs_bootstrap=3",
+    "stages.trainer.params.epochs=2",
+    "stages.trainer.params.bootstrap_per_class=40",
+    "stages.trainer.params.test_per_class=30",
+    "stages.sampler-{robot}.params.cache_size=10",
+]
 
 
 # ---- the templates ----------------------------------------------------------------------------
+
 
 def test_a_fleet_is_written_once_and_expands_per_robot():
     topo = topology.load(FLEET)
@@ -35,18 +43,33 @@ def test_a_fleet_is_written_once_and_expands_per_robot():
     assert set(topo.model.hosts) == {"robot-1", "robot-2", "robot-3", "cloud"}
     inf = topo.stages["inference-robot-2"]
     assert inf.host == "robot-2"
-    assert inf.inputs["frames"] == ["harvestnet/fleet/robot-2/source-robot-2/frames"]  # its own robot's
+    assert inf.inputs["frames"] == [
+        "harvestnet/fleet/robot-2/source-robot-2/frames"
+    ]  # its own robot's
     assert inf.inputs["model"] == ["harvestnet/fleet/cloud/trainer/model"]
-    assert [topo.stages[f"source-robot-{i}"].params.seed for i in (1, 2, 3)] == [0, 1, 2]  # {robot_index}: a number
+    assert [topo.stages[f"source-robot-{i}"].params.seed for i in (1, 2, 3)] == [
+        0,
+        1,
+        2,
+    ]  # {robot_index}: a number
     assert topo.stages["annotator"].inputs["items"] == [  # a cloud stage takes every robot's
-        f"harvestnet/fleet/robot-{i}/uploader-robot-{i}/items" for i in (1, 2, 3)]
+        f"harvestnet/fleet/robot-{i}/uploader-robot-{i}/items" for i in (1, 2, 3)
+    ]
     assert topo.stages["source-robot-1"].inputs["ready"] == [
-        "harvestnet/fleet/robot-1/inference-robot-1/ready", "harvestnet/fleet/robot-1/sampler-robot-1/ready"]
+        "harvestnet/fleet/robot-1/inference-robot-1/ready",
+        "harvestnet/fleet/robot-1/sampler-robot-1/ready",
+    ]
 
 
 def test_one_robot_is_refined_by_name_and_overrides_reach_the_copies():
-    topo = topology.load(FLEET, ["robots=[a, b]", "stages.sampler-{robot}.params.cache_size=9",
-                                 "stages.sampler-b.params.cache_size=3"])
+    topo = topology.load(
+        FLEET,
+        [
+            "robots=[a, b]",
+            "stages.sampler-{robot}.params.cache_size=9",
+            "stages.sampler-b.params.cache_size=3",
+        ],
+    )
     assert [s for s in topo.stages if s.startswith("sampler")] == ["sampler-a", "sampler-b"]
     assert topo.stages["sampler-a"].params.cache_size == 9
     assert topo.stages["sampler-b"].params.cache_size == 3
@@ -57,7 +80,8 @@ def theta_per_robot(tmp_path) -> Path:
     """The example with a tuner per robot in place of the fleet's one."""
     text = TEXT.replace("      params: tuner.params ", "      params: tuner-{robot}.params ") + (
         "  tuner-{robot}:\n    kind: threshold_tuner\n    host: cloud\n"
-        "    params: {method: logistic, targets: [3], robots: [\"{robot}\"]}\n    inputs: {model: trainer.model}\n")
+        '    params: {method: logistic, targets: [3], robots: ["{robot}"]}\n    inputs: {model: trainer.model}\n'
+    )
     return write(tmp_path, text)
 
 
@@ -65,21 +89,47 @@ def test_a_tuner_per_robot_fits_on_its_robots_harvest(tmp_path):
     topo = topology.load(theta_per_robot(tmp_path))
     assert topo.stages["tuner-robot-3"].params.robots == ["robot-3"]
     assert topo.stages["tuner-robot-3"].host == "cloud"
-    assert topo.stages["sampler-robot-3"].inputs["params"] == ["harvestnet/fleet/cloud/tuner-robot-3/params"]
+    assert topo.stages["sampler-robot-3"].inputs["params"] == [
+        "harvestnet/fleet/cloud/tuner-robot-3/params"
+    ]
 
 
-@pytest.mark.parametrize("change, needle, message", [
-    (("robots: [robot-1, robot-2, robot-3]", ""), '"{robot}": {}',
-     "hosts.{robot}: {robot} in a name needs a top-level `robots:` list of robot names"),
-    (("robots: [robot-1, robot-2, robot-3]", "robots: [robot-1, robot 2]"), "robots:",
-     "robots.1: a robot name may hold only letters, digits, '_' and '-'"),
-    (("robots: [robot-1, robot-2, robot-3]", "robots: [a, b, a]"), "robots:", "robots.2: robot 'a' is listed twice"),
-    (("    params: {method: logistic, class_weight: balanced, targets: [3]}",
-      "    params: {method: logistic, class_weight: balanced, targets: [3], robots: [\"{robot}\"]}"),
-     "robots: [\"{robot}\"]", "stages.tuner.params: {robot} is filled in only in a stage whose name holds it"),
-    (("    host: \"{robot}\"\n    inputs:\n      caches", "    host: \"{robot}x\"\n    inputs:\n      caches"),
-     "host: \"{robot}x\"", "stages.uploader-robot-1.host: unknown host 'robot-1x'"),
-])
+@pytest.mark.parametrize(
+    "change, needle, message",
+    [
+        (
+            ("robots: [robot-1, robot-2, robot-3]", ""),
+            '"{robot}": {}',
+            "hosts.{robot}: {robot} in a name needs a top-level `robots:` list of robot names",
+        ),
+        (
+            ("robots: [robot-1, robot-2, robot-3]", "robots: [robot-1, robot 2]"),
+            "robots:",
+            "robots.1: a robot name may hold only letters, digits, '_' and '-'",
+        ),
+        (
+            ("robots: [robot-1, robot-2, robot-3]", "robots: [a, b, a]"),
+            "robots:",
+            "robots.2: robot 'a' is listed twice",
+        ),
+        (
+            (
+                "    params: {method: logistic, class_weight: balanced, targets: [3]}",
+                '    params: {method: logistic, class_weight: balanced, targets: [3], robots: ["{robot}"]}',
+            ),
+            'robots: ["{robot}"]',
+            "stages.tuner.params: {robot} is filled in only in a stage whose name holds it",
+        ),
+        (
+            (
+                '    host: "{robot}"\n    inputs:\n      caches',
+                '    host: "{robot}x"\n    inputs:\n      caches',
+            ),
+            'host: "{robot}x"',
+            "stages.uploader-robot-1.host: unknown host 'robot-1x'",
+        ),
+    ],
+)
 def test_fleet_errors_name_the_line_of_the_template(tmp_path, change, needle, message):
     text = TEXT.replace(*change)
     assert text != TEXT
@@ -94,22 +144,39 @@ def test_two_peer_hosts_that_cannot_reach_each_other_are_refused():
     # where the other reaches them
     with pytest.raises(TopologyError) as exc:
         topology.load(FLEET, ["hosts.cloud.mode=peer", "zenoh.router.listen=[tcp/10.1.2.3:7447]"])
-    assert "inference-robot-1 on robot-1 takes trainer's messages on cloud, both Zenoh peers" in str(exc.value)
+    assert (
+        "inference-robot-1 on robot-1 takes trainer's messages on cloud, both Zenoh peers"
+        in str(exc.value)
+    )
     robot_hosts = line_of(TEXT, '"{robot}": {}')
     assert str(exc.value).startswith(f"{FLEET}:{robot_hosts}: hosts.robot-1: "), str(exc.value)
-    topology.load(FLEET, ["zenoh.router.listen=[tcp/10.1.2.3:7447]"])  # the example: the cloud is a client
-    topology.load(FLEET, ["hosts.cloud.mode=peer"])  # all on one machine (loopback): peers link anyway
+    topology.load(
+        FLEET, ["zenoh.router.listen=[tcp/10.1.2.3:7447]"]
+    )  # the example: the cloud is a client
+    topology.load(
+        FLEET, ["hosts.cloud.mode=peer"]
+    )  # all on one machine (loopback): peers link anyway
 
 
 def test_with_host_the_topology_must_say_which_host_runs_the_router(tmp_path):
-    path = write(tmp_path, TEXT.replace("    host: cloud                   # the cloud's launcher", "    # "))
-    run = subprocess.run([sys.executable, "-m", "harvestnet.tools.launch", str(path), "--host", "robot-1"],
-                         capture_output=True, text=True, timeout=60)
+    path = write(
+        tmp_path, TEXT.replace("    host: cloud                   # the cloud's launcher", "    # ")
+    )
+    run = subprocess.run(
+        [sys.executable, "-m", "harvestnet.tools.launch", str(path), "--host", "robot-1"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert run.returncode == 2
-    assert "zenoh.router.host: with --host, say which host's launcher runs the embedded router" in run.stderr
+    assert (
+        "zenoh.router.host: with --host, say which host's launcher runs the embedded router"
+        in run.stderr
+    )
 
 
 # ---- running a fleet --------------------------------------------------------------------------
+
 
 class Launch:
     """One host's harvestnet-launch in the background, its output kept line by line."""
@@ -134,11 +201,17 @@ class Launch:
             self.reader.join(timeout=10)
 
 
-def launch_argv(host: str, storage: Path, endpoint: str, robots: list[str], *more: str, path: Path = FLEET
-                ) -> list[str]:
+def launch_argv(
+    host: str, storage: Path, endpoint: str, robots: list[str], *more: str, path: Path = FLEET
+) -> list[str]:
     argv = ["-m", "harvestnet.tools.launch", str(path), "--host", host]
-    for o in [f"robots=[{', '.join(robots)}]", f"zenoh.router.listen=[{endpoint}]", f"storage.root={storage}",
-              *SMALL, *more]:
+    for o in [
+        f"robots=[{', '.join(robots)}]",
+        f"zenoh.router.listen=[{endpoint}]",
+        f"storage.root={storage}",
+        *SMALL,
+        *more,
+    ]:
         argv += ["--set", o]
     return argv
 
@@ -153,8 +226,12 @@ def uploaded(path: Path) -> bool:
 
 def harvest_of(storage: Path, robot: str) -> set[str]:
     """The content hashes of everything in the robot's caches that it holds as fully uploaded."""
-    return {content_hash(item.image) for path in caches(storage, robot) if uploaded(path)
-            for item in read_round_cache(path)}
+    return {
+        content_hash(item.image)
+        for path in caches(storage, robot)
+        if uploaded(path)
+        for item in read_round_cache(path)
+    }
 
 
 def dataset_items(cloud: Path) -> list[tuple[str, str]]:
@@ -175,25 +252,38 @@ def test_a_silent_robot_misses_the_deadline_and_a_late_one_gets_the_current_mode
     more = ["rounds.count=20", "rounds.deadline_s=6"]
 
     def start(host: str) -> Launch:
-        return Launch(subprocess.Popen([sys.executable, *launch_argv(host, tmp_path / host, endpoint, robots, *more)],
-                                       cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+        return Launch(
+            subprocess.Popen(
+                [sys.executable, *launch_argv(host, tmp_path / host, endpoint, robots, *more)],
+                cwd=ROOT,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                text=True,
+            )
+        )
 
     launches = [start("cloud")]
     cloud = launches[0]
     try:
         assert wait_for(lambda: "embedded Zenoh router listening" in cloud.out, 60), cloud.out
         launches.append(start("robot-1"))
-        assert wait_for(lambda: "robot-2 (sampler-robot-2) missed the deadline" in cloud.out, 300), cloud.out[-3000:]
+        assert wait_for(
+            lambda: "robot-2 (sampler-robot-2) missed the deadline" in cloud.out, 300
+        ), cloud.out[-3000:]
         assert wait_for(lambda: "model v1 (through round 0)" in cloud.out, 120), cloud.out[-3000:]
         late = start("robot-2")
         launches.append(late)
-        assert wait_for(lambda: harvest_of(tmp_path / "robot-2", "robot-2"), 300), late.out[-3000:] + cloud.out[-3000:]
+        assert wait_for(lambda: harvest_of(tmp_path / "robot-2", "robot-2"), 300), (
+            late.out[-3000:] + cloud.out[-3000:]
+        )
     finally:
         for launch in reversed(launches):
             launch.stop()
     # a late joiner is handed the latest model and θ before its first frame: never f^0 or θ v1
     received = [line for line in late.out.splitlines() if " received (" in line]
-    assert received and all("model v0 " not in line and "θ v1 " not in line for line in received), received
+    assert received and all("model v0 " not in line and "θ v1 " not in line for line in received), (
+        received
+    )
     stored = dataset_items(tmp_path / "cloud")
     assert len(stored) == len({i for i, _ in stored})  # each item once
     for robot in robots:  # everything a robot holds as uploaded is in the dataset, under its name
@@ -212,8 +302,16 @@ def test_three_hosts_in_network_namespaces_run_full_rounds(tmp_path):
         endpoint = f"tcp/{hosts.addr['cloud']}:7447"
 
         def start(host: str) -> Launch:
-            return Launch(hosts.python(host, *launch_argv(host, tmp_path / host, endpoint, robots, path=path),
-                                       cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+            return Launch(
+                hosts.python(
+                    host,
+                    *launch_argv(host, tmp_path / host, endpoint, robots, path=path),
+                    cwd=ROOT,
+                    stdout=subprocess.PIPE,
+                    stderr=subprocess.STDOUT,
+                    text=True,
+                )
+            )
 
         started = time.monotonic()
         cloud = start("cloud")
@@ -222,12 +320,16 @@ def test_three_hosts_in_network_namespaces_run_full_rounds(tmp_path):
         try:
             assert cloud.proc.wait(timeout=400) == 0, cloud.out[-3000:]
             for robot in robots:  # the last acks may still be on their way
-                assert wait_for(lambda: all(uploaded(p) for p in caches(tmp_path / robot, robot)), 30)
+                assert wait_for(
+                    lambda: all(uploaded(p) for p in caches(tmp_path / robot, robot)), 30
+                )
         finally:
             for launch in fleet:
                 launch.stop()
             cloud.stop()
-        print(f"\n[3 hosts in namespaces] 2 rounds x 200 frames per robot in {time.monotonic() - started:.0f} s")
+        print(
+            f"\n[3 hosts in namespaces] 2 rounds x 200 frames per robot in {time.monotonic() - started:.0f} s"
+        )
     assert "all rounds complete" in cloud.out, cloud.out[-3000:]
     stored = dataset_items(tmp_path / "cloud")
     assert len(stored) == len({i for i, _ in stored})
@@ -266,21 +368,39 @@ def test_a_robot_behind_its_site_router_reaches_the_cloud_through_it(tmp_path):
 
     def start(host: str) -> Launch:
         argv = launch_argv(host, tmp_path / host, cloud_ep, ["robot-1"], *more)
-        return Launch(subprocess.Popen([sys.executable, *argv], cwd=ROOT, stdout=subprocess.PIPE,
-                                       stderr=subprocess.STDOUT, text=True))
+        return Launch(
+            subprocess.Popen(
+                [sys.executable, *argv],
+                cwd=ROOT,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                text=True,
+            )
+        )
 
     launches = [start("cloud")]
     site = None
     try:
-        assert wait_for(lambda: "embedded Zenoh router listening" in launches[0].out, 60), launches[0].out
+        assert wait_for(lambda: "embedded Zenoh router listening" in launches[0].out, 60), launches[
+            0
+        ].out
         launches.append(start("robot-1"))
-        assert wait_for(lambda: f"the Zenoh router at {site_ep} does not answer" in launches[1].out, 30), \
-            launches[1].out  # the site's router is not up yet: the robot names it, not the cloud's
-        site = subprocess.Popen([sys.executable, "-c", SITE_ROUTER, site_ep, cloud_ep], stdin=subprocess.PIPE,
-                                stdout=subprocess.PIPE, text=True)
+        assert wait_for(
+            lambda: f"the Zenoh router at {site_ep} does not answer" in launches[1].out, 30
+        ), launches[1].out  # the site's router is not up yet: the robot names it, not the cloud's
+        site = subprocess.Popen(
+            [sys.executable, "-c", SITE_ROUTER, site_ep, cloud_ep],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
         assert site.stdout.readline().strip() == "router up"
-        assert launches[0].proc.wait(timeout=300) == 0, launches[0].out[-3000:] + launches[1].out[-3000:]
-        assert wait_for(lambda: all(uploaded(p) for p in caches(tmp_path / "robot-1", "robot-1")), 30)
+        assert launches[0].proc.wait(timeout=300) == 0, (
+            launches[0].out[-3000:] + launches[1].out[-3000:]
+        )
+        assert wait_for(
+            lambda: all(uploaded(p) for p in caches(tmp_path / "robot-1", "robot-1")), 30
+        )
     finally:
         for launch in reversed(launches):
             launch.stop()
@@ -289,4 +409,8 @@ def test_a_robot_behind_its_site_router_reaches_the_cloud_through_it(tmp_path):
             site.wait(timeout=30)
     stored = dataset_items(tmp_path / "cloud")
     assert len(caches(tmp_path / "robot-1", "robot-1")) == 2
-    assert {i for i, r in stored if r == "robot-1"} == harvest_of(tmp_path / "robot-1", "robot-1") != set()
+    assert (
+        {i for i, r in stored if r == "robot-1"}
+        == harvest_of(tmp_path / "robot-1", "robot-1")
+        != set()
+    )

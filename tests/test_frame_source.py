@@ -3,14 +3,15 @@
 The test plays the consumer the source is paced by (its `progress`) and the stage whose feedback
 starts each lockstep round (its `ready`), on raw keys, and counts the frames the source sends.
 """
+
 import subprocess
 import sys
 import threading
 import time
 
 import pytest
-
 from conftest import ROOT, wait_for
+
 from harvestnet import topology
 from harvestnet.bus import keys, schemas
 from harvestnet.bus.codec import decode, encode
@@ -41,8 +42,11 @@ class Consumer:
 
     def __init__(self, tmp_path, endpoint: str):
         path = tmp_path / "topology.yaml"
-        path.write_text(TOPOLOGY.format(endpoint=endpoint, root=tmp_path / "run", frames=FRAMES, window=WINDOW,
-                                        ready=READY))
+        path.write_text(
+            TOPOLOGY.format(
+                endpoint=endpoint, root=tmp_path / "run", frames=FRAMES, window=WINDOW, ready=READY
+            )
+        )
         self.path = path
         self.topo = topology.load(path)
         self.router = open_router(self.topo)
@@ -51,12 +55,18 @@ class Consumer:
         self.frames: list[tuple[int, int]] = []
         self.ends: list[int] = []
         self.subs = [
-            subscribe(self.session, source.outputs["frames"], "stream",
-                      lambda k, p: self.frames.append(_round_seq(decode(p, schemas.FRAME)))),
+            subscribe(
+                self.session,
+                source.outputs["frames"],
+                "stream",
+                lambda k, p: self.frames.append(_round_seq(decode(p, schemas.FRAME))),
+            ),
             subscribe(self.session, source.outputs["rounds"], "state", self._on_marker, history=2),
         ]
         # On the bus as a stage: the source holds while a stage it is fed back by is off it.
-        self.token = self.session.liveliness().declare_token(keys.alive_key("fstest", "local", "tester"))
+        self.token = self.session.liveliness().declare_token(
+            keys.alive_key("fstest", "local", "tester")
+        )
         self.progress = Publisher(self.session, "test/progress", "stream")
         self.ready = Publisher(self.session, READY, "state")
         self.proc: subprocess.Popen | None = None
@@ -68,17 +78,41 @@ class Consumer:
             self.ends.append(marker["round"])
 
     def feedback(self, through_round: int) -> None:
-        self.ready.put(encode(schemas.READY, stage="tester", through_round=through_round, version=through_round + 1))
+        self.ready.put(
+            encode(
+                schemas.READY,
+                stage="tester",
+                through_round=through_round,
+                version=through_round + 1,
+            )
+        )
 
     def start(self) -> None:
-        self.proc = subprocess.Popen([sys.executable, "-m", "harvestnet.stages", str(self.path), "source"], cwd=ROOT,
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "harvestnet.stages", str(self.path), "source"],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         threading.Thread(target=self.lines.extend, args=(self.proc.stdout,), daemon=True).start()
 
     def took(self, r: int, seq: int) -> None:
         """The consumer's prediction of frame (r, seq): it has taken every frame up to it."""
-        self.progress.put(encode(schemas.PREDICTION, robot="local", round=r, seq=seq, frame_id=f"local-r{r}-{seq:06d}",
-                                 label=0, conf=b"", embedding=b"", model_version=r, truth=None))
+        self.progress.put(
+            encode(
+                schemas.PREDICTION,
+                robot="local",
+                round=r,
+                seq=seq,
+                frame_id=f"local-r{r}-{seq:06d}",
+                label=0,
+                conf=b"",
+                embedding=b"",
+                model_version=r,
+                truth=None,
+            )
+        )
 
     def of_round(self, r: int) -> int:
         return sum(1 for q, _ in self.frames if q == r)
@@ -120,7 +154,9 @@ def test_the_window_bounds_the_frames_in_flight_and_a_pause_between_rounds_is_no
     consumer.feedback(-1)  # holds f^0: round 0 may start
     consumer.start()
     consumer.wait_frames(0, WINDOW)
-    consumer.took(0, 3)  # a consumer's last frame counts, not how many messages it sent: 4 more may go
+    consumer.took(
+        0, 3
+    )  # a consumer's last frame counts, not how many messages it sent: 4 more may go
     consumer.wait_frames(0, WINDOW + 4)
     consumer.took(0, 3)  # a repeat frees nothing
     consumer.wait_frames(0, WINDOW + 4)
@@ -138,5 +174,7 @@ def test_the_window_bounds_the_frames_in_flight_and_a_pause_between_rounds_is_no
     # A consumer that takes nothing for 2 s with the window full has lost frames: the source goes on
     # (twice: the round's last window too waits to be taken before its end marker).
     assert wait_for(lambda: 1 in consumer.ends, timeout=10), (consumer.frames, consumer.out)
-    assert consumer.out.count("window has been full for 2 s; taking its 8 frames as lost") == 2, consumer.out
+    assert consumer.out.count("window has been full for 2 s; taking its 8 frames as lost") == 2, (
+        consumer.out
+    )
     assert consumer.frames == [(r, s) for r in range(2) for s in range(FRAMES)]

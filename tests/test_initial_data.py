@@ -1,4 +1,5 @@
 """D^0 and the test set: from the scenario, from a folder source's splits, or from trees the trainer names."""
+
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -13,8 +14,16 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def trainer_params(**kw):
-    p = dict(bootstrap_per_class=20, bootstrap_targets=4, bootstrap_target_tracks=1, test_per_class=10, targets=[2],
-             bootstrap_dir=None, test_dir=None, seed=0)
+    p = dict(
+        bootstrap_per_class=20,
+        bootstrap_targets=4,
+        bootstrap_target_tracks=1,
+        test_per_class=10,
+        targets=[2],
+        bootstrap_dir=None,
+        test_dir=None,
+        seed=0,
+    )
     p.update(kw)
     return SimpleNamespace(**p)
 
@@ -30,8 +39,14 @@ def write_tree(root: Path, classes=3, tracks=6, frames=5) -> Path:
 
 
 def folder_topology(tmp_path, source: str) -> topology.Topology:
-    text = (ROOT / "topology.yaml").read_text().replace(
-        "params: {source: {kind: builtin}, seed: 0, encoding: png}", f"params: {{source: {source}, seed: 0}}")
+    text = (
+        (ROOT / "topology.yaml")
+        .read_text()
+        .replace(
+            "params: {source: {kind: builtin}, seed: 0, encoding: png}",
+            f"params: {{source: {source}, seed: 0}}",
+        )
+    )
     path = tmp_path / "topo.yaml"
     path.write_text(text)
     return topology.load(path)
@@ -48,8 +63,11 @@ def test_builtin_scenario_gives_every_class_and_few_targets(tmp_path):
 
 def test_folder_source_splits_by_track_and_keeps_the_target_rare(tmp_path):
     write_tree(tmp_path / "tree")
-    topo = folder_topology(tmp_path, "{kind: folder, root: tree, targets: [c2], split: stream, "
-                                     "fractions: {bootstrap: 0.34, test: 0.33, stream: 0.33}, size: 8}")
+    topo = folder_topology(
+        tmp_path,
+        "{kind: folder, root: tree, targets: [c2], split: stream, "
+        "fractions: {bootstrap: 0.34, test: 0.33, stream: 0.33}, size: 8}",
+    )
     data = initial_data(topo, trainer_params())
     assert data.classes == ("c0", "c1", "c2")
     images, labels = data.bootstrap
@@ -57,11 +75,19 @@ def test_folder_source_splits_by_track_and_keeps_the_target_rare(tmp_path):
     assert (labels == 2).sum() == 5  # one whole track of the target
     assert (labels == 0).sum() == 10  # both bootstrap tracks of c0 (2 of 6 tracks)
     assert len(data.bootstrap_tracks) == len(labels) and len(set(data.bootstrap_tracks)) == 5
+
     # no track is in two places: a track's pixel value is unique per class, so compare values
-    tracks_of = lambda arr: {int(x) for x in arr[:, 0, 0, 0]}
+    def tracks_of(arr):
+        return {int(x) for x in arr[:, 0, 0, 0]}
+
     assert not tracks_of(data.bootstrap[0]) & tracks_of(data.test[0])
-    stream = sources.open_source(topo.stages["source"].params.source, frames_per_round=20, rounds=1, seed=0,
-                                 base_dir=tmp_path)
+    stream = sources.open_source(
+        topo.stages["source"].params.source,
+        frames_per_round=20,
+        rounds=1,
+        seed=0,
+        base_dir=tmp_path,
+    )
     played = {int(f.image[0, 0, 0]) for f in stream.round_frames(0)}
     assert not played & (tracks_of(data.bootstrap[0]) | tracks_of(data.test[0]))
 

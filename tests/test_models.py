@@ -18,7 +18,12 @@ def test_save_load_latest(tmp_path):
     payload, meta = registry.load(3)
     assert payload == b"weights-3"
     assert meta["dataset_version"] == 120 and meta["accuracy"] == 0.81
-    assert meta["version"] == 3 and meta["size"] == 9 and len(meta["sha256"]) == 64 and meta["saved_at"]
+    assert (
+        meta["version"] == 3
+        and meta["size"] == 9
+        and len(meta["sha256"]) == 64
+        and meta["saved_at"]
+    )
     assert json.loads((tmp_path / "models" / "v000003.json").read_text()) == meta
 
     version, payload, meta = registry.latest()
@@ -32,7 +37,8 @@ def test_no_temporary_files_left(tmp_path):
     for version in range(3):
         registry.save(version, bytes([version]) * 1000, {})
     assert sorted(p.name for p in tmp_path.iterdir()) == [
-        f"v{v:06d}.{ext}" for v in range(3) for ext in ("json", "model")]
+        f"v{v:06d}.{ext}" for v in range(3) for ext in ("json", "model")
+    ]
 
 
 def test_unserialisable_meta_writes_nothing(tmp_path):

@@ -1,11 +1,11 @@
 """A partition between robot and cloud: two hosts in network namespaces made by the test, the link
 cut for 30 s in the middle of an upload, then healed. The robot keeps sampling meanwhile, and every
 cached item reaches the dataset exactly once."""
+
 import subprocess
 import time
 
 import pytest
-
 from conftest import ROOT, wait_for
 from netns import Hosts
 from test_fleet import Launch, caches, dataset_items, harvest_of, launch_argv, uploaded
@@ -24,24 +24,43 @@ def test_a_30_s_partition_mid_upload_loses_nothing_and_the_robot_keeps_sampling(
     robot = "robot-1"
     # live rounds at 25 frames/s: the robot never waits for the cloud, and a round takes 12 s;
     # 20 items at 4 KB/s: an upload takes seconds, so the cut lands in the middle of one
-    more = [f"rounds.count={ROUNDS}", "rounds.frames_per_round=300", "rounds.mode=live", "rounds.deadline_s=300",
-            "stages.source-{robot}.params.fps=25", "stages.sampler-{robot}.params.cache_size=20",
-            "stages.uploader-{robot}.params.max_bytes_per_s=4000", "stages.uploader-{robot}.params.resend_s=1"]
+    more = [
+        f"rounds.count={ROUNDS}",
+        "rounds.frames_per_round=300",
+        "rounds.mode=live",
+        "rounds.deadline_s=300",
+        "stages.source-{robot}.params.fps=25",
+        "stages.sampler-{robot}.params.cache_size=20",
+        "stages.uploader-{robot}.params.max_bytes_per_s=4000",
+        "stages.uploader-{robot}.params.resend_s=1",
+    ]
     with Hosts(["cloud", robot]) as hosts:
         endpoint = f"tcp/{hosts.addr['cloud']}:7447"
 
         def start(host: str) -> Launch:
             argv = launch_argv(host, tmp_path / host, endpoint, [robot], *more)
-            return Launch(hosts.python(host, *argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                       text=True))
+            return Launch(
+                hosts.python(
+                    host,
+                    *argv,
+                    cwd=ROOT,
+                    stdout=subprocess.PIPE,
+                    stderr=subprocess.STDOUT,
+                    text=True,
+                )
+            )
 
         cloud = start("cloud")
         assert wait_for(lambda: "embedded Zenoh router listening" in cloud.out, 60), cloud.out
         edge = start(robot)
         storage = tmp_path / robot
         try:
+
             def mid_upload():  # a cache the cloud has acknowledged part of
-                return next((p for p in caches(storage, robot) if 0 < acked(p) < 20 and not uploaded(p)), None)
+                return next(
+                    (p for p in caches(storage, robot) if 0 < acked(p) < 20 and not uploaded(p)),
+                    None,
+                )
 
             assert wait_for(mid_upload, 300), edge.out[-3000:] + cloud.out[-3000:]
             hosts.cut(robot)
@@ -49,17 +68,26 @@ def test_a_30_s_partition_mid_upload_loses_nothing_and_the_robot_keeps_sampling(
             cache = mid_upload()
             acked_at_cut, before = acked(cache), {p.name for p in caches(storage, robot)}
             closed_during = set()
-            while time.monotonic() - cut_at < CUT_S:  # the robot goes on: rounds close while it is cut off
+            while (
+                time.monotonic() - cut_at < CUT_S
+            ):  # the robot goes on: rounds close while it is cut off
                 closed_during |= {p.name for p in caches(storage, robot)} - before
                 time.sleep(0.5)
-            assert acked(cache) == acked_at_cut and not uploaded(cache)  # nothing got through the cut
+            assert acked(cache) == acked_at_cut and not uploaded(
+                cache
+            )  # nothing got through the cut
             hosts.heal(robot)
             healed_at = time.monotonic()
             assert wait_for(lambda: acked(cache) > acked_at_cut, 120), edge.out[-3000:]
             resumed_after = time.monotonic() - healed_at  # Zenoh relinks, the uploader resends
             assert cloud.proc.wait(timeout=400) == 0, cloud.out[-3000:]
-            assert wait_for(lambda: len(caches(storage, robot)) == ROUNDS
-                            and all(uploaded(p) for p in caches(storage, robot)), 60), edge.out[-3000:]
+            assert wait_for(
+                lambda: (
+                    len(caches(storage, robot)) == ROUNDS
+                    and all(uploaded(p) for p in caches(storage, robot))
+                ),
+                60,
+            ), edge.out[-3000:]
             done_after = time.monotonic() - healed_at
         finally:
             edge.stop()
@@ -69,6 +97,8 @@ def test_a_30_s_partition_mid_upload_loses_nothing_and_the_robot_keeps_sampling(
     assert len(stored) == len({i for i, _ in stored}), "an item is stored twice"
     assert {i for i, r in stored if r == robot} == harvest_of(storage, robot)
     assert "all rounds complete" in cloud.out
-    print(f"\n[partition] cut {CUT_S} s with {acked_at_cut}/20 of {cache.name} acknowledged; "
-          f"{len(closed_during)} round(s) closed on the robot meanwhile; acks again {resumed_after:.1f} s after the "
-          f"heal; every cache uploaded and the run done {done_after:.0f} s after it; {len(stored)} items, each once")
+    print(
+        f"\n[partition] cut {CUT_S} s with {acked_at_cut}/20 of {cache.name} acknowledged; "
+        f"{len(closed_during)} round(s) closed on the robot meanwhile; acks again {resumed_after:.1f} s after the "
+        f"heal; every cache uploaded and the run done {done_after:.0f} s after it; {len(stored)} items, each once"
+    )

@@ -10,9 +10,22 @@ import numpy as np
 import pytest
 import torch
 
-from harvestnet.perception import (ARCHITECTURES, PerceptionModel, ResNet20, SmallCNN, TorchScriptModel,
-                                   balanced_weights, build, evaluate, load_model, model_from_bytes, model_to_bytes,
-                                   predict, to_tensor, train)
+from harvestnet.perception import (
+    ARCHITECTURES,
+    PerceptionModel,
+    ResNet20,
+    SmallCNN,
+    TorchScriptModel,
+    balanced_weights,
+    build,
+    evaluate,
+    load_model,
+    model_from_bytes,
+    model_to_bytes,
+    predict,
+    to_tensor,
+    train,
+)
 from harvestnet.scenario import CLASSES, TARGET_CLASS, ScenarioConfig, bootstrap_set, test_set
 
 CONFIG = {"num_classes": len(CLASSES), "embedding_dim": 32, "width": 8}
@@ -104,7 +117,9 @@ def test_pickle_payload_is_rejected_without_running_it(tmp_path):
         def __reduce__(self):
             return os.system, (f"touch {marker}",)
 
-    assert pickle.loads(pickle.dumps(Exploit())) == 0 and marker.exists()  # the payload works when unpickled
+    assert (
+        pickle.loads(pickle.dumps(Exploit())) == 0 and marker.exists()
+    )  # the payload works when unpickled
     marker.unlink()
     for protocol in range(pickle.HIGHEST_PROTOCOL + 1):
         with pytest.raises(ValueError):
@@ -115,8 +130,18 @@ def test_pickle_payload_is_rejected_without_running_it(tmp_path):
         model_from_bytes(saved.getvalue())
     # The same bytes smuggled into a tensor's data are only ever read as numbers.
     with pytest.raises(ValueError):
-        model_from_bytes(msgpack.packb({"format": "harvestnet.model", "format_version": 1, "arch": "small_cnn",
-                                        "config": CONFIG, "tensors": {"x": pickle.dumps(Exploit())}, "meta": {}}))
+        model_from_bytes(
+            msgpack.packb(
+                {
+                    "format": "harvestnet.model",
+                    "format_version": 1,
+                    "arch": "small_cnn",
+                    "config": CONFIG,
+                    "tensors": {"x": pickle.dumps(Exploit())},
+                    "meta": {},
+                }
+            )
+        )
     assert not os.path.exists(marker)
 
 
@@ -129,30 +154,40 @@ def _mutated(model: torch.nn.Module, change) -> bytes:
 def _shrink(payload: dict) -> None:
     spec = payload["tensors"]["head.weight"]
     spec["shape"] = [spec["shape"][0], spec["shape"][1] // 2]
-    spec["data"] = spec["data"][:len(spec["data"]) // 2]
+    spec["data"] = spec["data"][: len(spec["data"]) // 2]
 
 
-@pytest.mark.parametrize("change, message", [
-    (lambda p: p.update(format="other.model"), "harvestnet.model"),
-    (lambda p: p.update(format_version=99), "format_version"),
-    (lambda p: p.update(arch="vgg"), "unknown architecture"),
-    (lambda p: p.update(arch=["small_cnn"]), "unknown architecture"),
-    (lambda p: p["config"].update(width=10**9), "config"),
-    (lambda p: p["config"].update(depth=3), "config"),
-    (lambda p: p["tensors"].update(extra={"dtype": "float32", "shape": [1], "data": b"\0" * 4}), "unexpected"),
-    (lambda p: p["tensors"].pop("head.bias"), "missing"),
-    (_shrink, "shape"),
-    (lambda p: p["tensors"]["head.bias"].update(data=b"\0" * 3), "bytes"),
-    (lambda p: p["tensors"]["head.bias"].update(dtype="object"), "dtype"),
-    (lambda p: p.update(meta=[1]), "meta"),
-])
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda p: p.update(format="other.model"), "harvestnet.model"),
+        (lambda p: p.update(format_version=99), "format_version"),
+        (lambda p: p.update(arch="vgg"), "unknown architecture"),
+        (lambda p: p.update(arch=["small_cnn"]), "unknown architecture"),
+        (lambda p: p["config"].update(width=10**9), "config"),
+        (lambda p: p["config"].update(depth=3), "config"),
+        (
+            lambda p: p["tensors"].update(
+                extra={"dtype": "float32", "shape": [1], "data": b"\0" * 4}
+            ),
+            "unexpected",
+        ),
+        (lambda p: p["tensors"].pop("head.bias"), "missing"),
+        (_shrink, "shape"),
+        (lambda p: p["tensors"]["head.bias"].update(data=b"\0" * 3), "bytes"),
+        (lambda p: p["tensors"]["head.bias"].update(dtype="object"), "dtype"),
+        (lambda p: p.update(meta=[1]), "meta"),
+    ],
+)
 def test_malformed_payloads_are_rejected(trained, change, message):
     with pytest.raises(ValueError, match=message):
         model_from_bytes(_mutated(trained, change))
 
 
 def test_training_on_d0_learns_the_classes():
-    cfg = ScenarioConfig(seed=5, drift=0.0)  # test targets in D0's look: this checks learning, not drift
+    cfg = ScenarioConfig(
+        seed=5, drift=0.0
+    )  # test targets in D0's look: this checks learning, not drift
     images, labels = bootstrap_set(cfg, per_class=60, target_count=30)
     test_images, test_labels = test_set(cfg, per_class=40)
     torch.manual_seed(0)
@@ -165,11 +200,26 @@ def test_training_on_d0_learns_the_classes():
     assert after["accuracy"] > 0.5 and after["accuracy"] > before["accuracy"] + 0.2
     assert after["target_f1"] > 0.5
     assert after["n"] == len(test_labels) and 0 <= after["balanced_accuracy"] <= 1
-    assert after["target_auc"] > max(0.8, before["target_auc"])  # conf[target] separates targets once trained
-    assert evaluate(model, test_images[test_labels != TARGET_CLASS], test_labels[test_labels != TARGET_CLASS],
-                    TARGET_CLASS)["target_auc"] is None  # no targets: no AUC
-    assert [r["epoch"] for r in reports] == [1, 2, 3, 4, 5, 6] and reports[-1]["train_loss"] < reports[0]["train_loss"]
-    assert result["epochs_run"] == 6 and result["n_train"] == len(labels) and result["best_val_loss"] is None
+    assert after["target_auc"] > max(
+        0.8, before["target_auc"]
+    )  # conf[target] separates targets once trained
+    assert (
+        evaluate(
+            model,
+            test_images[test_labels != TARGET_CLASS],
+            test_labels[test_labels != TARGET_CLASS],
+            TARGET_CLASS,
+        )["target_auc"]
+        is None
+    )  # no targets: no AUC
+    assert [r["epoch"] for r in reports] == [1, 2, 3, 4, 5, 6] and reports[-1][
+        "train_loss"
+    ] < reports[0]["train_loss"]
+    assert (
+        result["epochs_run"] == 6
+        and result["n_train"] == len(labels)
+        and result["best_val_loss"] is None
+    )
 
 
 def test_balanced_weights():
@@ -192,15 +242,30 @@ def test_early_stopping_restores_the_best_epoch(d0):
     reports = []
     model = _model()
     # A high learning rate makes the validation loss bounce, so patience has something to do.
-    result = train(model, images[fit], labels[fit], epochs=12, lr=0.03, class_weight=None,
-                   val=(images[held], labels[held]), patience=2, progress=reports.append)
+    result = train(
+        model,
+        images[fit],
+        labels[fit],
+        epochs=12,
+        lr=0.03,
+        class_weight=None,
+        val=(images[held], labels[held]),
+        patience=2,
+        progress=reports.append,
+    )
     losses = [r["val_loss"] for r in reports]
-    assert result["epochs_run"] == len(reports) and result["best_epoch"] == 1 + int(np.argmin(losses))
+    assert result["epochs_run"] == len(reports) and result["best_epoch"] == 1 + int(
+        np.argmin(losses)
+    )
     assert result["best_val_loss"] == pytest.approx(min(losses))
-    assert result["epochs_run"] == result["best_epoch"] + 2 < 12  # stopped after `patience` worse epochs
+    assert (
+        result["epochs_run"] == result["best_epoch"] + 2 < 12
+    )  # stopped after `patience` worse epochs
     with torch.no_grad():
         model.eval()
-        loss = torch.nn.functional.cross_entropy(model(to_tensor(images[held])), torch.from_numpy(labels[held]))
+        loss = torch.nn.functional.cross_entropy(
+            model(to_tensor(images[held])), torch.from_numpy(labels[held])
+        )
     assert loss.item() == pytest.approx(min(losses), rel=1e-4)  # the best weights, not the last
 
 
@@ -230,6 +295,7 @@ def test_evaluate_matches_its_definition(trained):
 
 # --- ResNet-20 -------------------------------------------------------------------------------------
 
+
 def _resnet(num_classes: int = 4, seed: int = 0) -> ResNet20:
     torch.manual_seed(seed)
     return build("resnet20", num_classes=num_classes)
@@ -240,7 +306,9 @@ def test_resnet20_shapes_and_interface():
     assert isinstance(model, PerceptionModel) and model.num_classes == 4
     assert model.head.in_features == 64 and model.head.out_features == 4
     backbone = sum(p.numel() for p in model.backbone.parameters())
-    assert backbone == 269_072  # He et al.'s 0.27 M, less the CIFAR head: no parameters in the shortcuts
+    assert (
+        backbone == 269_072
+    )  # He et al.'s 0.27 M, less the CIFAR head: no parameters in the shortcuts
     assert not any("shortcut" in name for name in model.state_dict())
     x = torch.rand(2, 3, 32, 32)
     assert model.embed(x).shape == (2, 64) and model(x).shape == (2, 4)
@@ -255,32 +323,54 @@ def test_resnet20_shapes_and_interface():
 @pytest.mark.parametrize("size", [8, 7])
 def test_option_a_shortcut_subsamples_and_zero_pads_both_sides(size):
     model = _resnet()
-    shortcuts = {name: block.shortcut for name, block in model.backbone.named_modules() if hasattr(block, "shortcut")}
-    assert [n for n, s in shortcuts.items() if not isinstance(s, torch.nn.Identity)] == ["layer2.0", "layer3.0"]
+    shortcuts = {
+        name: block.shortcut
+        for name, block in model.backbone.named_modules()
+        if hasattr(block, "shortcut")
+    }
+    assert [n for n, s in shortcuts.items() if not isinstance(s, torch.nn.Identity)] == [
+        "layer2.0",
+        "layer3.0",
+    ]
     x = torch.rand(2, 16, size, size)
     out = shortcuts["layer2.0"](x)
     block = model.backbone.layer2[0]
-    assert out.shape == block.conv1(x).shape == (2, 32, 4, 4)  # odd sizes too: it must add to the conv path
+    assert (
+        out.shape == block.conv1(x).shape == (2, 32, 4, 4)
+    )  # odd sizes too: it must add to the conv path
     assert torch.equal(out[:, 8:24], x[:, :, ::2, ::2])  # 16 channels in the middle ...
     assert not out[:, :8].any() and not out[:, 24:].any()  # ... and 8 zero channels on each side
 
 
 def test_normalisation_belongs_to_the_model_and_survives_bytes():
     model = _resnet()
-    with torch.no_grad():  # non-default BatchNorm statistics, so the round trip has something to carry
+    with (
+        torch.no_grad()
+    ):  # non-default BatchNorm statistics, so the round trip has something to carry
         for module in model.modules():
             if isinstance(module, torch.nn.BatchNorm2d):
                 module.running_mean.uniform_(-0.5, 0.5)
                 module.running_var.uniform_(0.5, 2.0)
     model.eval()
     x = torch.rand(3, 3, 32, 32)
-    mean, std = torch.tensor(ResNet20.MEAN).view(1, 3, 1, 1), torch.tensor(ResNet20.STD).view(1, 3, 1, 1)
+    mean, std = (
+        torch.tensor(ResNet20.MEAN).view(1, 3, 1, 1),
+        torch.tensor(ResNet20.STD).view(1, 3, 1, 1),
+    )
     assert torch.equal(model.embed(x), model.backbone((x - mean) / std))
-    assert ResNet20.MEAN != SmallCNN.MEAN and torch.equal(_model().mean.flatten(), torch.tensor(SmallCNN.MEAN))
-    assert "mean" not in model.state_dict() and "std" not in model.state_dict()  # payloads carry weights only
+    assert ResNet20.MEAN != SmallCNN.MEAN and torch.equal(
+        _model().mean.flatten(), torch.tensor(SmallCNN.MEAN)
+    )
+    assert (
+        "mean" not in model.state_dict() and "std" not in model.state_dict()
+    )  # payloads carry weights only
 
     loaded, _ = model_from_bytes(model_to_bytes(model, "resnet20", {"num_classes": 4}, {}))
-    assert isinstance(loaded, ResNet20) and torch.equal(loaded.mean, model.mean) and torch.equal(loaded.std, model.std)
+    assert (
+        isinstance(loaded, ResNet20)
+        and torch.equal(loaded.mean, model.mean)
+        and torch.equal(loaded.std, model.std)
+    )
     assert loaded.state_dict()["backbone.bn1.num_batches_tracked"].dtype == torch.int64
     for name, value in model.state_dict().items():
         assert torch.equal(value, loaded.state_dict()[name]), name
@@ -293,11 +383,16 @@ def test_normalisation_belongs_to_the_model_and_survives_bytes():
 
 # --- models by path --------------------------------------------------------------------------------
 
+
 def _as_cifar_checkpoint(model: ResNet20) -> dict:
     """model's weights named as pytorch_resnet_cifar10 names them (DataParallel prefix, `linear` head)."""
     renamed = {}
     for name, value in model.state_dict().items():
-        name = name.replace("head.", "linear.", 1) if name.startswith("head.") else name.removeprefix("backbone.")
+        name = (
+            name.replace("head.", "linear.", 1)
+            if name.startswith("head.")
+            else name.removeprefix("backbone.")
+        )
         renamed["module." + name] = value.clone()
     return {"best_prec1": 91.0, "state_dict": renamed}
 
@@ -330,11 +425,16 @@ def test_state_dict_file_that_does_not_fit_names_the_keys(tmp_path):
     del state["module.layer2.1.conv1.weight"]
     state["module.fc.weight"] = torch.zeros(10, 64)
     torch.save(checkpoint, tmp_path / "doctored.th")
-    with pytest.raises(ValueError, match=r"missing \['backbone.layer2.1.conv1.weight'\], "
-                                         r"unexpected \['backbone.fc.weight'\]"):
+    with pytest.raises(
+        ValueError,
+        match=r"missing \['backbone.layer2.1.conv1.weight'\], "
+        r"unexpected \['backbone.fc.weight'\]",
+    ):
         load_model("resnet20", 4, tmp_path / "doctored.th")
     torch.save({"module.conv1.weight": torch.zeros(16, 3, 5, 5)}, tmp_path / "misshapen.th")
-    with pytest.raises(ValueError, match=r"backbone.conv1.weight \(16, 3, 5, 5\) \(needs \(16, 3, 3, 3\)\)"):
+    with pytest.raises(
+        ValueError, match=r"backbone.conv1.weight \(16, 3, 5, 5\) \(needs \(16, 3, 3, 3\)\)"
+    ):
         load_model("resnet20", 4, tmp_path / "misshapen.th")
     torch.save([1, 2, 3], tmp_path / "list.th")
     with pytest.raises(ValueError, match="not a state dict"):
@@ -375,9 +475,15 @@ def _bn_statistics_error(model: PerceptionModel, images: np.ndarray) -> np.ndarr
 
     def measure(module, inputs, _):
         mean = inputs[0].mean(dim=(0, 2, 3))
-        errors.append(((mean - module.running_mean).abs().mean() / module.running_var.sqrt().mean()).item())
+        errors.append(
+            ((mean - module.running_mean).abs().mean() / module.running_var.sqrt().mean()).item()
+        )
 
-    hooks = [m.register_forward_hook(measure) for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    hooks = [
+        m.register_forward_hook(measure)
+        for m in model.modules()
+        if isinstance(m, torch.nn.BatchNorm2d)
+    ]
     with torch.no_grad():
         model.eval()(to_tensor(images))
     for hook in hooks:
@@ -409,7 +515,10 @@ def test_pretrained_weights_see_activations_like_in_training(gtsrb):
 
 # --- TorchScript -----------------------------------------------------------------------------------
 
-@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # torch 2.13 deprecates TorchScript for torch.export
+
+@pytest.mark.filterwarnings(
+    "ignore::DeprecationWarning"
+)  # torch 2.13 deprecates TorchScript for torch.export
 def test_torchscript_file_behind_the_same_interface(trained, d0, tmp_path):
     images = d0[0][:40]
     labels, conf, emb = predict(trained, images)
@@ -419,7 +528,9 @@ def test_torchscript_file_behind_the_same_interface(trained, d0, tmp_path):
     s_labels, s_conf, s_emb = predict(scripted, images)
     assert np.array_equal(s_labels, labels)
     np.testing.assert_allclose(s_conf, conf, atol=1e-6)
-    np.testing.assert_allclose(s_emb, emb, atol=1e-5)  # its own embed(): 32-d, normalisation included
+    np.testing.assert_allclose(
+        s_emb, emb, atol=1e-5
+    )  # its own embed(): 32-d, normalisation included
 
     # A traced file keeps only forward(): the logits then serve as the embedding.
     torch.jit.trace(trained, to_tensor(images[:2])).save(str(tmp_path / "traced.pt"))
@@ -443,8 +554,11 @@ def test_torchscript_file_behind_the_same_interface(trained, d0, tmp_path):
 
 # --- fine-tuning choices ---------------------------------------------------------------------------
 
+
 def _changed(before: dict, model: torch.nn.Module) -> set[str]:
-    return {name for name, value in model.state_dict().items() if not torch.equal(value, before[name])}
+    return {
+        name for name, value in model.state_dict().items() if not torch.equal(value, before[name])
+    }
 
 
 def test_fine_tune_last_k_blocks_trains_only_those_and_the_head(d0):
@@ -455,7 +569,11 @@ def test_fine_tune_last_k_blocks_trains_only_those_and_the_head(d0):
     trained = ("backbone.layer3.1.", "backbone.layer3.2.", "head.")
     assert changed and all(name.startswith(trained) for name in changed)
     # Every weight, bias and running statistic of the trained blocks moved; nothing else did.
-    expected = {name for name in before if name.startswith(trained) and not name.endswith("num_batches_tracked")}
+    expected = {
+        name
+        for name in before
+        if name.startswith(trained) and not name.endswith("num_batches_tracked")
+    }
     assert expected <= changed
     assert all(p.requires_grad for p in model.parameters())
 
@@ -502,7 +620,10 @@ def gtsrb() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         tracks = rng.permutation(sorted({int(p.name[:5]) for p in folder.glob("*.ppm")}))
         fit, held = tracks[:10], tracks[10:16]
         assert not set(fit) & set(held)
-        fit_images, held_images = _gtsrb_tracks(gtsrb_class, fit, 6), _gtsrb_tracks(gtsrb_class, held, 3)
+        fit_images, held_images = (
+            _gtsrb_tracks(gtsrb_class, fit, 6),
+            _gtsrb_tracks(gtsrb_class, held, 3),
+        )
         train_x += fit_images
         test_x += held_images
         train_y += [label] * len(fit_images)
@@ -533,7 +654,9 @@ def test_pretrained_resnet20_transfers_to_gtsrb(gtsrb, two_threads):
     # The same budget for both: 15 epochs of the head alone (a linear probe), 5 epochs of everything.
     head = {pretrained: accuracy(pretrained, "head", 15, 1e-2) for pretrained in (True, False)}
     full = {pretrained: accuracy(pretrained, "all", 5, 1e-3) for pretrained in (True, False)}
-    print(f"GTSRB, 5 classes, split by track: head {head}, all {full}; {time.perf_counter() - started:.1f} s")
+    print(
+        f"GTSRB, 5 classes, split by track: head {head}, all {full}; {time.perf_counter() - started:.1f} s"
+    )
     # Seen at seeds 0-5 (chance 0.2): head 0.57-0.63 pretrained, 0.11-0.24 random;
     # all 0.84-0.96 pretrained, 0.37-0.46 random.
     assert head[True] > 0.45 and head[True] > head[False] + 0.2

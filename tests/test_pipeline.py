@@ -1,31 +1,45 @@
 """The whole loop, end to end: the default topology through real processes and a real Zenoh router."""
+
 import json
 import threading
 from collections import Counter
 
 import pytest
-from mcap.reader import make_reader
-
 from conftest import ROOT, launch, listen
+from mcap.reader import make_reader
+from test_sources import gtsrb_like
+
 from harvestnet import topology
 from harvestnet.bus import schemas
 from harvestnet.storage import layout
 from harvestnet.storage.dataset import Dataset, content_hash
 from harvestnet.storage.models import ModelRegistry
 from harvestnet.storage.round_cache import read_round_cache
-from test_sources import gtsrb_like
 
 ROUNDS, FRAMES, N_CACHE = 4, 600, 40
 
 
 @pytest.mark.integration
 def test_default_topology_closes_the_loop(tmp_path, router_endpoint):
-    overrides = [f"rounds.count={ROUNDS}", f"rounds.frames_per_round={FRAMES}", f"storage.root={tmp_path}",
-                 f"zenoh.router.listen=[{router_endpoint}]", f"stages.sampler.params.cache_size={N_CACHE}"]
+    overrides = [
+        f"rounds.count={ROUNDS}",
+        f"rounds.frames_per_round={FRAMES}",
+        f"storage.root={tmp_path}",
+        f"zenoh.router.listen=[{router_endpoint}]",
+        f"stages.sampler.params.cache_size={N_CACHE}",
+    ]
     topo = topology.load(ROOT / "topology.yaml", overrides)
     decisions, stop = [], threading.Event()
-    listener = threading.Thread(target=listen, args=(router_endpoint, topo.stages["sampler"].outputs["decisions"],
-                                                     schemas.DECISION, decisions, stop))
+    listener = threading.Thread(
+        target=listen,
+        args=(
+            router_endpoint,
+            topo.stages["sampler"].outputs["decisions"],
+            schemas.DECISION,
+            decisions,
+            stop,
+        ),
+    )
     listener.start()
     try:
         run = launch("topology.yaml", *sum((["--set", o] for o in overrides), []), timeout=600)
@@ -37,7 +51,9 @@ def test_default_topology_closes_the_loop(tmp_path, router_endpoint):
     assert "[launch] all 8 stages up" in out
 
     report = json.loads((tmp_path / "report.json").read_text())
-    assert sorted(int(r) for r in report["rows"]) == list(range(-1, ROUNDS)), "every round completed"
+    assert sorted(int(r) for r in report["rows"]) == list(range(-1, ROUNDS)), (
+        "every round completed"
+    )
 
     # every cache file is valid MCAP with at most N_cache frames, and its round's frames were seen
     caches = sorted(layout.cache_dir(tmp_path, "local").glob("sampler/round-*.mcap"))
@@ -45,7 +61,9 @@ def test_default_topology_closes_the_loop(tmp_path, router_endpoint):
     cached_ids = {}
     for r, path in enumerate(caches):
         with open(path, "rb") as f:
-            images = [m for _, ch, m in make_reader(f).iter_messages() if ch.topic == "/camera/image"]
+            images = [
+                m for _, ch, m in make_reader(f).iter_messages() if ch.topic == "/camera/image"
+            ]
         items = read_round_cache(path)
         assert len(images) == len(items) <= N_CACHE
         assert report["rows"][str(r)]["caches"]["sampler"]["items"] == len(items)
@@ -56,7 +74,9 @@ def test_default_topology_closes_the_loop(tmp_path, router_endpoint):
     # the dataset grew by exactly what was cached (items are keyed by content)
     ds = Dataset(layout.dataset_path(tmp_path))
     for r in range(ROUNDS):
-        assert ds.count(round_index=r) == len(cached_ids[r] - set().union(*(cached_ids[q] for q in range(r))))
+        assert ds.count(round_index=r) == len(
+            cached_ids[r] - set().union(*(cached_ids[q] for q in range(r)))
+        )
     assert all(ds.contains(i) for ids in cached_ids.values() for i in ids)
     ds.close()
 
@@ -78,34 +98,49 @@ def test_default_topology_closes_the_loop(tmp_path, router_endpoint):
 
 
 @pytest.mark.integration
-def test_a_folder_source_s_tracks_ride_to_the_dataset_and_keep_each_track_on_one_side(tmp_path, router_endpoint):
-    gtsrb_like(tmp_path / "tree", [12, 12, 12], frames=10)  # every frame its own colour, so its own bytes
-    source = (f"{{kind: folder, root: {tmp_path / 'tree'}, targets: ['00002'], prevalence: [0.3], split: stream, "
-              "fractions: {bootstrap: 0.25, test: 0.25, stream: 0.5}, size: 16}")
-    overrides = ["rounds.count=2", "rounds.frames_per_round=100", f"storage.root={tmp_path / 'run'}",
-                 f"zenoh.router.listen=[{router_endpoint}]", f"stages.source.params.source={source}",
-                 # random: a cache of most of the round, so each track brings several frames
-                 "stages.sampler.params={policy: random, targets: [2], cache_size: 60, seed: 1}",
-                 "stages.trainer.params={arch: small_cnn, targets: [2], bootstrap_per_class: 20, "
-                 "bootstrap_target_tracks: 1, test_per_class: 20, epochs_bootstrap: 2, epochs: 1}",
-                 "stages.tuner.params.targets=[2]"]
+def test_a_folder_source_s_tracks_ride_to_the_dataset_and_keep_each_track_on_one_side(
+    tmp_path, router_endpoint
+):
+    gtsrb_like(
+        tmp_path / "tree", [12, 12, 12], frames=10
+    )  # every frame its own colour, so its own bytes
+    source = (
+        f"{{kind: folder, root: {tmp_path / 'tree'}, targets: ['00002'], prevalence: [0.3], split: stream, "
+        "fractions: {bootstrap: 0.25, test: 0.25, stream: 0.5}, size: 16}"
+    )
+    overrides = [
+        "rounds.count=2",
+        "rounds.frames_per_round=100",
+        f"storage.root={tmp_path / 'run'}",
+        f"zenoh.router.listen=[{router_endpoint}]",
+        f"stages.source.params.source={source}",
+        # random: a cache of most of the round, so each track brings several frames
+        "stages.sampler.params={policy: random, targets: [2], cache_size: 60, seed: 1}",
+        "stages.trainer.params={arch: small_cnn, targets: [2], bootstrap_per_class: 20, "
+        "bootstrap_target_tracks: 1, test_per_class: 20, epochs_bootstrap: 2, epochs: 1}",
+        "stages.tuner.params.targets=[2]",
+    ]
     run = launch("topology.yaml", *sum((["--set", o] for o in overrides), []), timeout=600)
     assert run.returncode == 0, (run.stdout + run.stderr)[-4000:]
 
     track_of = {}
     for path in sorted(layout.cache_dir(tmp_path / "run", "local").glob("sampler/round-*.mcap")):
         for it in read_round_cache(path):
-            assert it.track is not None and it.track.startswith(f"{it.truth:05d}/"), it.track  # the frame's own track
+            assert it.track is not None and it.track.startswith(f"{it.truth:05d}/"), (
+                it.track
+            )  # the frame's own track
             track_of[content_hash(it.image)] = it.track
     ds = Dataset(layout.dataset_path(tmp_path / "run"))
-    split_of = {i: split for split in ("train", "val") for i in ds.arrays(split)[2]
-                if i in track_of}
+    split_of = {
+        i: split for split in ("train", "val") for i in ds.arrays(split)[2] if i in track_of
+    }
     ds.close()
     assert split_of.keys() == track_of.keys()  # every cached frame was stored
     splits_of_track = {}
     for item_id, split in split_of.items():
         splits_of_track.setdefault(track_of[item_id], set()).add(split)
-    assert sum(n > 1 for n in Counter(track_of.values()).values()) >= 5  # tracks cached several times
+    assert (
+        sum(n > 1 for n in Counter(track_of.values()).values()) >= 5
+    )  # tracks cached several times
     assert all(len(s) == 1 for s in splits_of_track.values()), splits_of_track
     assert {"train", "val"} <= set().union(*splits_of_track.values())
-

@@ -3,8 +3,18 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from harvestnet.policies import (PriorityCache, RoundBudget, RoundPolicy, cache_probability, median_sq_distance,
-                                 median_sq_distances, normalised_entropy, passes, reservoir_slot, target_score)
+from harvestnet.policies import (
+    PriorityCache,
+    RoundBudget,
+    RoundPolicy,
+    cache_probability,
+    median_sq_distance,
+    median_sq_distances,
+    normalised_entropy,
+    passes,
+    reservoir_slot,
+    target_score,
+)
 
 
 def conf_with(target_conf: float, classes: int = 4, target: int = 3) -> np.ndarray:
@@ -14,8 +24,16 @@ def conf_with(target_conf: float, classes: int = 4, target: int = 3) -> np.ndarr
 
 
 def policy(rule, score="confidence", size=3, threshold=0.5, seed=0, references=None, fill=False):
-    return RoundPolicy(rule, score, [3], size, threshold, np.random.default_rng(seed), references=references,
-                       fill=fill)
+    return RoundPolicy(
+        rule,
+        score,
+        [3],
+        size,
+        threshold,
+        np.random.default_rng(seed),
+        references=references,
+        fill=fill,
+    )
 
 
 def test_threshold_is_strict_and_lower_is_better_for_distances():
@@ -100,9 +118,18 @@ def test_fill_tops_the_cache_up_below_theta_and_gives_those_slots_to_frames_that
     first = [p.decide(str(i), conf_with(c)) for i, c in enumerate([0.3, 0.5, 0.1, 0.4])]
     # below θ, the best three so far: 0.3 and 0.5, 0.1 in the last slot until 0.4 takes it
     assert [c.cached for c in first] == [True, True, True, True] and first[3].evicts == "2"
-    passing = [p.decide(str(i), conf_with(c)) for i, c in [(4, 0.7), (5, 0.9), (6, 0.95), (7, 0.99)]]
-    assert [(c.cached, c.evicts) for c in passing] == [(True, "0"), (True, "3"), (True, "1"), (False, None)]
-    assert p.kept == 3  # the first three that passed, as without fill: nothing that passed is given up
+    passing = [
+        p.decide(str(i), conf_with(c)) for i, c in [(4, 0.7), (5, 0.9), (6, 0.95), (7, 0.99)]
+    ]
+    assert [(c.cached, c.evicts) for c in passing] == [
+        (True, "0"),
+        (True, "3"),
+        (True, "1"),
+        (False, None),
+    ]
+    assert (
+        p.kept == 3
+    )  # the first three that passed, as without fill: nothing that passed is given up
 
 
 def test_fill_with_a_distance_keeps_the_nearest_below_rho():
@@ -118,8 +145,9 @@ def test_fill_with_a_distance_keeps_the_nearest_below_rho():
 
 def test_fill_applies_to_the_threshold_rule_only():
     p = policy("oracle", size=2, fill=True)
-    assert [p.decide(str(i), conf_with(0.9), truth=t).cached for i, t in enumerate([0, 3, 3, 3])] == \
-        [False, True, True, False]
+    assert [
+        p.decide(str(i), conf_with(0.9), truth=t).cached for i, t in enumerate([0, 3, 3, 3])
+    ] == [False, True, True, False]
 
 
 def test_distance_threshold_uses_the_references():
@@ -165,7 +193,9 @@ def test_non_adaptive_distance_uses_the_quantile_of_recent_distances():
 
 def test_oracle_caches_true_targets_only():
     p = policy("oracle", size=2)
-    got = [p.decide(str(i), conf_with(0.0), truth=t).cached for i, t in enumerate([3, 0, None, 3, 3])]
+    got = [
+        p.decide(str(i), conf_with(0.0), truth=t).cached for i, t in enumerate([3, 0, None, 3, 3])
+    ]
     assert got == [True, False, False, True, False]
 
 
@@ -178,8 +208,11 @@ def test_entropy_threshold_takes_uncertain_frames():
 def test_several_targets():
     p = RoundPolicy("threshold", "confidence", [1, 3], 5, 0.5, np.random.default_rng(0))
     assert p.decide("a", np.array([0.1, 0.8, 0.05, 0.05], np.float32)).cached
-    assert RoundPolicy("oracle", "confidence", [1, 3], 5, 0.5, np.random.default_rng(0)).decide(
-        "b", conf_with(0.0), truth=1).cached
+    assert (
+        RoundPolicy("oracle", "confidence", [1, 3], 5, 0.5, np.random.default_rng(0))
+        .decide("b", conf_with(0.0), truth=1)
+        .cached
+    )
 
 
 def test_unknown_rule_is_refused():
@@ -189,6 +222,7 @@ def test_unknown_rule_is_refused():
 
 def test_recent_scores_keeps_the_last_n():
     from harvestnet.policies import RecentScores
+
     r = RecentScores(3)
     assert len(r.values()) == 0
     for x in [1.0, 2.0, 3.0, 4.0]:
@@ -196,28 +230,48 @@ def test_recent_scores_keeps_the_last_n():
     assert sorted(r.values()) == [2.0, 3.0, 4.0]
 
 
-@pytest.mark.parametrize("rule, fill", [("threshold", False), ("threshold", True), ("priority", False),
-                                        ("non_adaptive", False), ("random", False), ("oracle", False)])
+@pytest.mark.parametrize(
+    "rule, fill",
+    [
+        ("threshold", False),
+        ("threshold", True),
+        ("priority", False),
+        ("non_adaptive", False),
+        ("random", False),
+        ("oracle", False),
+    ],
+)
 def test_a_resumed_round_decides_as_if_it_had_never_stopped(rule, fill):
     """A restarted sampler hands RoundPolicy.resume what it noted (frames decided, cached decisions in
     order); a policy that goes on from there decides the rest of the round as one that never stopped,
     so the round never caches past N_cache. A fresh policy in its place would."""
     rng = np.random.default_rng(3)
-    frames = [(f"f{i}", conf_with(float(c)), int(t)) for i, (c, t) in
-              enumerate(zip(rng.uniform(0.3, 0.9, 300), rng.integers(0, 5, 300)))]
+    frames = [
+        (f"f{i}", conf_with(float(c)), int(t))
+        for i, (c, t) in enumerate(zip(rng.uniform(0.3, 0.9, 300), rng.integers(0, 5, 300)))
+    ]
     whole = policy(rule, size=20, seed=5, fill=fill)
     expected = [whole.decide(f, conf, truth=t) for f, conf, t in frames]
     stopped_at = 40  # within the budget for some rules, past it for others
     before = policy(rule, size=20, seed=5, fill=fill)
-    noted = [(f, c.score, c.evicts) for f, conf, t in frames[:stopped_at]
-             if (c := before.decide(f, conf, truth=t)).cached]
+    noted = [
+        (f, c.score, c.evicts)
+        for f, conf, t in frames[:stopped_at]
+        if (c := before.decide(f, conf, truth=t)).cached
+    ]
     resumed = policy(rule, size=20, seed=5, fill=fill)
     resumed.resume(stopped_at, noted)
-    assert [resumed.decide(f, conf, truth=t) for f, conf, t in frames[stopped_at:]] == expected[stopped_at:]
+    assert [resumed.decide(f, conf, truth=t) for f, conf, t in frames[stopped_at:]] == expected[
+        stopped_at:
+    ]
     assert resumed.kept == whole.kept <= 20
 
     fresh = policy(rule, size=20, seed=5, fill=fill)
     after = [fresh.decide(f, conf, truth=t) for f, conf, t in frames[stopped_at:]]
-    live = len(noted) - sum(e is not None for _, _, e in noted) + sum(c.cached for c in after) \
+    live = (
+        len(noted)
+        - sum(e is not None for _, _, e in noted)
+        + sum(c.cached for c in after)
         - sum(c.evicts is not None for c in after)
+    )
     assert live > 20  # what a restart used to cache: the test above would see it

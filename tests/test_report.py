@@ -1,13 +1,18 @@
 """The launcher's round report: when is a run complete."""
+
 from harvestnet.tools.report import RoundReport
 
 
 def finish(report: RoundReport, r: int) -> None:
-    report.on_metrics({"model_version": r + 1, "through_round": r, "values": {"accuracy": 0.5, "target_f1": 0.5}})
+    report.on_metrics(
+        {"model_version": r + 1, "through_round": r, "values": {"accuracy": 0.5, "target_f1": 0.5}}
+    )
     report.on_params({"through_round": r, "version": r + 2, "threshold": 0.5})
     if r >= 0:
-        report.on_sampler_round("sampler", {"event": "end", "robot": "local", "round": r, "frames": 10,
-                                            "info": {"cached": 1}})
+        report.on_sampler_round(
+            "sampler",
+            {"event": "end", "robot": "local", "round": r, "frames": 10, "info": {"cached": 1}},
+        )
         report.on_cache_closed({"round": r, "sampler": "sampler", "items": 1, "targets": 1})
 
 
@@ -34,16 +39,34 @@ def test_a_source_that_runs_out_of_rounds_ends_the_run_early():
 def test_a_fleet_round_counts_each_robot_once_and_is_done_without_a_robot_the_trainer_left_out():
     report = RoundReport(rounds=1, samplers=4)
     finish(report, -1)
-    for robot, sampler in (("robot-1", "sampler-robot-1"), ("robot-1", "extra-robot-1"), ("robot-2", "sampler-robot-2")):
-        report.on_sampler_round(sampler, {"event": "end", "robot": robot, "round": 0, "frames": 10,
-                                          "info": {"cached": 1, "threshold": 0.5, "params_version": 1,
-                                                   "model_version": 0}})
+    for robot, sampler in (
+        ("robot-1", "sampler-robot-1"),
+        ("robot-1", "extra-robot-1"),
+        ("robot-2", "sampler-robot-2"),
+    ):
+        report.on_sampler_round(
+            sampler,
+            {
+                "event": "end",
+                "robot": robot,
+                "round": 0,
+                "frames": 10,
+                "info": {"cached": 1, "threshold": 0.5, "params_version": 1, "model_version": 0},
+            },
+        )
         report.on_cache_closed({"round": 0, "sampler": sampler, "items": 1, "targets": 1})
     report.on_params({"through_round": 0, "version": 2, "threshold": 0.5})
-    report.on_metrics({"model_version": 1, "through_round": 0, "values": {"accuracy": 0.5, "target_f1": 0.5}})
+    report.on_metrics(
+        {"model_version": 1, "through_round": 0, "values": {"accuracy": 0.5, "target_f1": 0.5}}
+    )
     assert not report.done  # a third robot's sampler has not reported, and the trainer waits for it
-    report.on_metrics({"model_version": 1, "through_round": 0, "values": {
-        "accuracy": 0.5, "target_f1": 0.5, "caches_missing": ["sampler-robot-3"]}})
+    report.on_metrics(
+        {
+            "model_version": 1,
+            "through_round": 0,
+            "values": {"accuracy": 0.5, "target_f1": 0.5, "caches_missing": ["sampler-robot-3"]},
+        }
+    )
     assert report.done
     assert report.seen(0) == 20  # robot-1's two samplers saw the same 10 frames
     assert report.format(0).endswith("without sampler-robot-3")
@@ -54,8 +77,18 @@ def test_a_round_whose_robot_markers_never_came_completes_a_moment_after_its_mod
     report = RoundReport(rounds=1, samplers=1, clock=lambda: now[0])
     finish(report, -1)
     report.on_params({"through_round": 0, "version": 2, "threshold": 0.5})
-    report.on_metrics({"model_version": 1, "through_round": 0, "values": {  # the caches reached the cloud ...
-        "accuracy": 0.5, "target_f1": 0.5, "labelled": 20, "targets_labelled": 2}})
+    report.on_metrics(
+        {
+            "model_version": 1,
+            "through_round": 0,
+            "values": {  # the caches reached the cloud ...
+                "accuracy": 0.5,
+                "target_f1": 0.5,
+                "labelled": 20,
+                "targets_labelled": 2,
+            },
+        }
+    )
     assert not report.done  # ... so the sampler's markers may still be on their way
     now[0] = RoundReport.GRACE_S + 0.1
     assert report.done  # they were lost (a partition): the round is complete all the same

@@ -28,8 +28,9 @@ FORMATS = ["png", "jpeg", "raw"]
 HERE = str(Path(__file__).parent)
 
 
-def make_item(i: int, fmt: str = "png", truth: int | None = None, side: int = 8,
-              track: str | None = None) -> CachedItem:
+def make_item(
+    i: int, fmt: str = "png", truth: int | None = None, side: int = 8, track: str | None = None
+) -> CachedItem:
     rgb = np.random.default_rng(i).integers(0, 256, size=(side, side + 4, 3), dtype=np.uint8)
     return CachedItem(
         frame_id=f"cam0-{i:04d}",
@@ -40,15 +41,27 @@ def make_item(i: int, fmt: str = "png", truth: int | None = None, side: int = 8,
         shape=(side, side + 4, 3) if fmt == "raw" else None,
         truth=truth,
         prediction={"label": i % 3, "confidences": [0.5, 0.25, 0.25], "model_version": 2},
-        decision={"score": 0.9 + i / 100, "threshold": 0.75, "params_version": 1, "policy": "entropy"},
+        decision={
+            "score": 0.9 + i / 100,
+            "threshold": 0.75,
+            "params_version": 1,
+            "policy": "entropy",
+        },
         track=track,
     )
 
 
 def sample_items(n: int) -> list[CachedItem]:
     """Every combination of format, truth and track (known for two items in three)."""
-    return [make_item(i, FORMATS[i % 3], truth=i % 3 if i % 2 == 0 else None,
-                      track=f"sign-{i // 2}" if i % 3 != 1 else None) for i in range(n)]
+    return [
+        make_item(
+            i,
+            FORMATS[i % 3],
+            truth=i % 3 if i % 2 == 0 else None,
+            track=f"sign-{i // 2}" if i % 3 != 1 else None,
+        )
+        for i in range(n)
+    ]
 
 
 def messages_of(item: CachedItem) -> int:
@@ -70,7 +83,11 @@ def test_roundtrip(tmp_path):
     assert all(writer.add(item) is Added.WRITTEN for item in items)
     assert writer.count == 6
     path = writer.close()
-    assert path == round_cache_path(tmp_path, "entropy", 3) == tmp_path / "entropy" / "round-00003.mcap"
+    assert (
+        path
+        == round_cache_path(tmp_path, "entropy", 3)
+        == tmp_path / "entropy" / "round-00003.mcap"
+    )
     assert list(path.parent.iterdir()) == [path]  # the journal is gone, no temporary left
     assert read_round_cache(path) == items
 
@@ -102,38 +119,71 @@ def test_readable_by_standard_mcap_reader_chunked_and_indexed(tmp_path):
         image_schema = json.loads(schemas["foxglove.CompressedImage"].data)
         assert image_schema["properties"]["data"]["contentEncoding"] == "base64"
         assert [(m.name, m.metadata) for m in reader.iter_metadata()] == [
-            ("harvestnet.round", {"robot": "robot-7", "sampler": "entropy", "round": "3"})]
+            ("harvestnet.round", {"robot": "robot-7", "sampler": "entropy", "round": "3"})
+        ]
         # Chunked and indexed: what Foxglove and `mcap info` use to seek.
-        assert summary.chunk_indexes and {ci.compression for ci in summary.chunk_indexes} == {"zstd"}
-        with_messages = {channels[t].id for t in ("/camera/image", "/camera/image_raw", "/prediction",
-                                                  "/ground_truth", "/track", "/decision")}
-        assert set().union(*(ci.message_index_offsets for ci in summary.chunk_indexes)) == with_messages
+        assert summary.chunk_indexes and {ci.compression for ci in summary.chunk_indexes} == {
+            "zstd"
+        }
+        with_messages = {
+            channels[t].id
+            for t in (
+                "/camera/image",
+                "/camera/image_raw",
+                "/prediction",
+                "/ground_truth",
+                "/track",
+                "/decision",
+            )
+        }
+        assert (
+            set().union(*(ci.message_index_offsets for ci in summary.chunk_indexes))
+            == with_messages
+        )
         assert summary.statistics.message_count == sum(map(messages_of, items))
         # One topic through the index (no decoding), in log-time order.
-        decisions = [json.loads(m.data)["frame_id"] for _, _, m in reader.iter_messages(topics=["/decision"])]
+        decisions = [
+            json.loads(m.data)["frame_id"] for _, _, m in reader.iter_messages(topics=["/decision"])
+        ]
         assert decisions == [i.frame_id for i in items]
 
         by_topic: dict[str, list[tuple[int, dict]]] = {}
         for _, channel, message in reader.iter_messages(log_time_order=False):
-            by_topic.setdefault(channel.topic, []).append((message.log_time, json.loads(message.data)))
+            by_topic.setdefault(channel.topic, []).append(
+                (message.log_time, json.loads(message.data))
+            )
 
     compressed = [i for i in items if i.image_format != "raw"]
     raw = [i for i in items if i.image_format == "raw"]
-    assert [(t, m["frame_id"], m["format"], base64.b64decode(m["data"])) for t, m in by_topic["/camera/image"]] == [
-        (i.t_ns, i.frame_id, i.image_format, i.image) for i in compressed]
+    assert [
+        (t, m["frame_id"], m["format"], base64.b64decode(m["data"]))
+        for t, m in by_topic["/camera/image"]
+    ] == [(i.t_ns, i.frame_id, i.image_format, i.image) for i in compressed]
     first = by_topic["/camera/image"][0][1]["timestamp"]
     assert first["sec"] * 1_000_000_000 + first["nsec"] == compressed[0].t_ns
-    assert [(m["frame_id"], m["width"], m["height"], m["encoding"], m["step"], base64.b64decode(m["data"]))
-            for _, m in by_topic["/camera/image_raw"]] == [
-        (i.frame_id, 12, 8, "rgb8", 36, i.image) for i in raw]
+    assert [
+        (
+            m["frame_id"],
+            m["width"],
+            m["height"],
+            m["encoding"],
+            m["step"],
+            base64.b64decode(m["data"]),
+        )
+        for _, m in by_topic["/camera/image_raw"]
+    ] == [(i.frame_id, 12, 8, "rgb8", 36, i.image) for i in raw]
     assert [m for _, m in by_topic["/prediction"]] == [
-        {**i.prediction, "frame_id": i.frame_id, "seq": i.seq} for i in items]
+        {**i.prediction, "frame_id": i.frame_id, "seq": i.seq} for i in items
+    ]
     assert [m for _, m in by_topic["/decision"]] == [
-        {**i.decision, "frame_id": i.frame_id, "seq": i.seq, "cached": True} for i in items]
+        {**i.decision, "frame_id": i.frame_id, "seq": i.seq, "cached": True} for i in items
+    ]
     assert [m for _, m in by_topic["/ground_truth"]] == [
-        {"frame_id": i.frame_id, "label": i.truth} for i in items if i.truth is not None]
+        {"frame_id": i.frame_id, "label": i.truth} for i in items if i.truth is not None
+    ]
     assert [m for _, m in by_topic["/track"]] == [
-        {"frame_id": i.frame_id, "track": i.track} for i in items if i.track is not None]
+        {"frame_id": i.frame_id, "track": i.track} for i in items if i.track is not None
+    ]
 
     # A reader that cannot seek (a pipe) reads the same messages front to back.
     class Pipe(io.RawIOBase):
@@ -152,6 +202,7 @@ def test_readable_by_standard_mcap_reader_chunked_and_indexed(tmp_path):
 
 
 # ---- evictions and compaction -----------------------------------------------------------------
+
 
 def test_eviction_of_a_written_frame_leaves_it_out_of_the_closed_cache(tmp_path):
     items = [make_item(i) for i in range(4)]
@@ -192,28 +243,51 @@ def test_compaction_writes_survivors_in_seq_order(tmp_path):
         writer.add(make_item(7))  # closed
 
 
-def test_close_syncs_the_final_file_before_renaming_it_and_removes_the_journal_last(tmp_path, monkeypatch):
+def test_close_syncs_the_final_file_before_renaming_it_and_removes_the_journal_last(
+    tmp_path, monkeypatch
+):
     events = []
     real_fsync, real_replace, real_unlink = os.fsync, os.replace, os.unlink
-    monkeypatch.setattr(os, "fsync", lambda fd: (events.append(("fsync", os.readlink(f"/proc/self/fd/{fd}"))),
-                                                 real_fsync(fd))[1])
-    monkeypatch.setattr(os, "replace", lambda a, b: (events.append(("replace", str(a), str(b))), real_replace(a, b))[1])
-    monkeypatch.setattr(os, "unlink", lambda p, **kw: (events.append(("unlink", str(p))), real_unlink(p, **kw))[1])
+    monkeypatch.setattr(
+        os,
+        "fsync",
+        lambda fd: (events.append(("fsync", os.readlink(f"/proc/self/fd/{fd}"))), real_fsync(fd))[
+            1
+        ],
+    )
+    monkeypatch.setattr(
+        os,
+        "replace",
+        lambda a, b: (events.append(("replace", str(a), str(b))), real_replace(a, b))[1],
+    )
+    monkeypatch.setattr(
+        os, "unlink", lambda p, **kw: (events.append(("unlink", str(p))), real_unlink(p, **kw))[1]
+    )
     writer = open_writer(tmp_path)
     writer.add(make_item(0))
     events.clear()
     final = writer.close()
     folder, part, tmp = str(final.parent), str(part_of(tmp_path)), str(final) + ".compacting"
-    assert events == [("fsync", tmp), ("replace", tmp, str(final)), ("fsync", folder), ("unlink", part),
-                      ("fsync", folder)]
+    assert events == [
+        ("fsync", tmp),
+        ("replace", tmp, str(final)),
+        ("fsync", folder),
+        ("unlink", part),
+        ("fsync", folder),
+    ]
 
 
 # ---- budgets ----------------------------------------------------------------------------------
 
+
 def test_max_items_counts_live_items(tmp_path):
     items = [make_item(i) for i in range(5)]
     writer = open_writer(tmp_path, max_items=2)
-    assert [writer.add(item) for item in items[:3]] == [Added.WRITTEN, Added.WRITTEN, Added.OVER_MAX_ITEMS]
+    assert [writer.add(item) for item in items[:3]] == [
+        Added.WRITTEN,
+        Added.WRITTEN,
+        Added.OVER_MAX_ITEMS,
+    ]
     assert writer.arrived == 3  # the refused frame arrived: it is not awaited any more
     writer.evict(items[0].frame_id, by=items[3].frame_id)
     assert writer.add(items[3]) is Added.WRITTEN  # the eviction made room
@@ -225,7 +299,11 @@ def test_max_items_counts_live_items(tmp_path):
 def test_a_refused_item_still_counts_as_arrived_after_a_crash(tmp_path):
     items = [make_item(i) for i in range(4)]
     writer = open_writer(tmp_path, max_items=2)
-    assert [writer.add(item) for item in items[:3]] == [Added.WRITTEN, Added.WRITTEN, Added.OVER_MAX_ITEMS]
+    assert [writer.add(item) for item in items[:3]] == [
+        Added.WRITTEN,
+        Added.WRITTEN,
+        Added.OVER_MAX_ITEMS,
+    ]
     # the writer is abandoned (a kill -9): the journal alone must say the third frame was dealt with
     again = RoundCacheWriter.resume(part_of(tmp_path), max_items=2)
     assert (again.count, again.arrived) == (2, 3)
@@ -233,7 +311,9 @@ def test_a_refused_item_still_counts_as_arrived_after_a_crash(tmp_path):
         again.add(items[2])
     assert again.add(items[3]) is Added.OVER_MAX_ITEMS
     assert RoundCacheWriter.resume(part_of(tmp_path), max_items=2).arrived == 4
-    assert read_round_cache(again.close()) == items[:2]  # the refusal notes stay out of the final file
+    assert (
+        read_round_cache(again.close()) == items[:2]
+    )  # the refusal notes stay out of the final file
 
 
 def test_max_bytes_bounds_the_final_file_and_nothing_is_written_when_refused(tmp_path):
@@ -263,7 +343,9 @@ def test_max_bytes_bounds_the_final_file_and_nothing_is_written_when_refused(tmp
 def test_final_size_bound_holds_across_chunks(tmp_path, monkeypatch, compression):
     # Small chunks, so the per-chunk overhead counts; uncompressed, so nothing hides an underestimate.
     monkeypatch.setattr(round_cache, "CHUNK_SIZE", 2048)
-    monkeypatch.setattr(round_cache, "COMPRESSION", getattr(round_cache.CompressionType, compression))
+    monkeypatch.setattr(
+        round_cache, "COMPRESSION", getattr(round_cache.CompressionType, compression)
+    )
     writer = open_writer(tmp_path)
     for item in sample_items(30):
         writer.add(item)
@@ -275,6 +357,7 @@ def test_final_size_bound_holds_across_chunks(tmp_path, monkeypatch, compression
 
 
 # ---- duplicates, bad items, corruption --------------------------------------------------------
+
 
 def test_refuses_duplicate_frame_and_a_second_writer_for_the_round(tmp_path):
     writer = open_writer(tmp_path)
@@ -361,8 +444,12 @@ os._exit(1)
 
 def crash(tmp_path_factory, script: str):
     directory = tmp_path_factory.mktemp("robot")
-    child = subprocess.run([sys.executable, "-c", script, str(directory), HERE],
-                           capture_output=True, text=True, timeout=60)
+    child = subprocess.run(
+        [sys.executable, "-c", script, str(directory), HERE],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert child.returncode == 1, child.stderr
     return part_of(directory).read_bytes(), json.loads(child.stdout)
 
@@ -431,7 +518,7 @@ def test_recover_partial_applies_evictions_written_before_the_cut(tmp_path, cras
 def test_recover_partial_ignores_a_zeroed_tail(tmp_path, crashed):
     # After a power loss the unsynced tail of a file can read back as zeros.
     data, _, ends = crashed
-    assert recover_from(tmp_path, "zeros", data[:ends[1] + 7] + bytes(4096)) == sample_items(2)
+    assert recover_from(tmp_path, "zeros", data[: ends[1] + 7] + bytes(4096)) == sample_items(2)
 
 
 def test_recover_partial_of_a_file_cut_before_its_metadata(tmp_path, crashed):
@@ -445,12 +532,15 @@ def test_recover_partial_of_a_file_cut_before_its_metadata(tmp_path, crashed):
 
 def test_recovered_file_is_a_normal_round_cache(tmp_path, crashed):
     data, _, ends = crashed
-    final = recover_partial(journal_at(tmp_path, "r", data[:ends[2] + 3]))
+    final = recover_partial(journal_at(tmp_path, "r", data[: ends[2] + 3]))
     with open(final, "rb") as f:
         reader = make_reader(f, validate_crcs=True)
-        assert reader.get_summary().statistics.message_count == sum(map(messages_of, sample_items(3)))
+        assert reader.get_summary().statistics.message_count == sum(
+            map(messages_of, sample_items(3))
+        )
         assert [m.metadata for m in reader.iter_metadata()] == [
-            {"robot": "robot-7", "sampler": "entropy", "round": "3"}]
+            {"robot": "robot-7", "sampler": "entropy", "round": "3"}
+        ]
     # The round is closed now: a new writer for it is refused.
     with pytest.raises(FileExistsError):
         open_writer(tmp_path / "r")
@@ -489,7 +579,9 @@ def test_resume_keeps_evictions_and_counts_them_as_arrived(tmp_path, crashed_evi
     # Written 0, 1, 2, 3; 1 evicted; 5 evicted before its frame: 5 cached frames dealt with.
     assert (writer.count, writer.evicted_count, writer.arrived) == (3, 2, 5)
     assert writer.add(make_item(5)) is Added.ALREADY_EVICTED
-    assert writer.evict(make_item(0).frame_id, by=make_item(4).frame_id) is True  # a frame of the prefix
+    assert (
+        writer.evict(make_item(0).frame_id, by=make_item(4).frame_id) is True
+    )  # a frame of the prefix
     writer.add(make_item(4))
     # A second crash (the writer simply abandoned) and a second resumption keep every count.
     again = RoundCacheWriter.resume(journal_at(tmp_path, "b", part_of(tmp_path / "a").read_bytes()))
@@ -499,7 +591,7 @@ def test_resume_keeps_evictions_and_counts_them_as_arrived(tmp_path, crashed_evi
 
 def test_resume_refuses_a_round_already_closed_and_clears_a_cut_compaction(tmp_path, crashed):
     data, _, ends = crashed
-    part = journal_at(tmp_path, "r", data[:ends[1]])
+    part = journal_at(tmp_path, "r", data[: ends[1]])
     compacting = part.with_name("round-00003.mcap.compacting")
     compacting.write_bytes(data[:100])  # a compaction the crash cut short
     writer = RoundCacheWriter.resume(part)
@@ -559,20 +651,30 @@ print(json.dumps(out), flush=True)
 
 
 def test_a_failing_disk_loses_nothing_already_cached(tmp_path):
-    child = subprocess.run([sys.executable, "-c", _LIMITED_WRITER, str(tmp_path), HERE],
-                           capture_output=True, text=True, timeout=60)
+    child = subprocess.run(
+        [sys.executable, "-c", _LIMITED_WRITER, str(tmp_path), HERE],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert child.returncode == 0, child.stderr
     out = json.loads(child.stdout)
     assert out["big"] == "EFBIG" and out["size_after_big"] == 0  # its partial record was cut off
     assert out["small"] == "written"  # a later add that fits succeeds
     assert out["next"] == "EFBIG"
     assert out["evict"] == "True"  # a small eviction record still fits
-    assert (out["count"], out["arrived"]) == (2, 5)  # the two failed frames arrived, and are not awaited
+    assert (out["count"], out["arrived"]) == (
+        2,
+        5,
+    )  # the two failed frames arrived, and are not awaited
     assert out["close"] == "EFBIG" and out["journal_unchanged"]
     assert out["left"] == ["round-00003.mcap.part"]  # no partial final file, no temporary
     assert out["other_round"] == "EFBIG" and out["other_left"] == []
     assert out["close_again"] == "round-00003.mcap"
-    assert read_round_cache(round_cache_path(tmp_path, "entropy", 3)) == [make_item(1), make_item(2)]
+    assert read_round_cache(round_cache_path(tmp_path, "entropy", 3)) == [
+        make_item(1),
+        make_item(2),
+    ]
 
 
 def test_a_journal_that_cannot_be_cut_back_takes_no_more_writes(tmp_path, monkeypatch):
@@ -596,7 +698,9 @@ def test_a_journal_that_cannot_be_cut_back_takes_no_more_writes(tmp_path, monkey
 
     real_file = journal._file
     journal._file = FullDisk(real_file)
-    monkeypatch.setattr(os, "ftruncate", lambda fd, n: (_ for _ in ()).throw(OSError(errno.EIO, "I/O error")))
+    monkeypatch.setattr(
+        os, "ftruncate", lambda fd, n: (_ for _ in ()).throw(OSError(errno.EIO, "I/O error"))
+    )
     with pytest.raises(OSError) as first:
         writer.add(make_item(1))
     assert first.value.errno == errno.ENOSPC

@@ -1,11 +1,12 @@
 """Several sampler stages, each with its own policy, budget and cache, on one prediction stream:
 real processes through the launcher, checked against every decision they published."""
+
 import json
 import threading
 
 import pytest
-
 from conftest import ROOT, launch, listen
+
 from harvestnet import topology
 from harvestnet.bus import keys, schemas
 from harvestnet.storage import layout
@@ -17,8 +18,10 @@ ARMS = {"pq": "priority", "rand": "random", "oracle": "oracle", "near": "thresho
 
 def topology_with_arms(tmp_path):
     text = (ROOT / "topology.yaml").read_text()
-    text = text.replace("ready: [inference.ready, sampler.ready]",
-                        "ready: [inference.ready, sampler.ready, " + ", ".join(f"{a}.ready" for a in ARMS) + "]")
+    text = text.replace(
+        "ready: [inference.ready, sampler.ready]",
+        "ready: [inference.ready, sampler.ready, " + ", ".join(f"{a}.ready" for a in ARMS) + "]",
+    )
     for arm, rule in ARMS.items():
         # near: the embedding-distance threshold ρ, fitted and sent (with the references) by a tuner of its own
         score, tuner = ("distance", "tuner_near") if arm == "near" else ("confidence", "tuner")
@@ -43,14 +46,27 @@ def topology_with_arms(tmp_path):
 @pytest.mark.integration
 def test_each_policy_fills_its_own_cache_as_it_should(tmp_path, router_endpoint):
     path = topology_with_arms(tmp_path)
-    overrides = [f"rounds.count={ROUNDS}", f"rounds.frames_per_round={FRAMES}", f"storage.root={tmp_path / 'run'}",
-                 f"zenoh.router.listen=[{router_endpoint}]", "stages.trainer.params.epochs_bootstrap=5",
-                 "stages.trainer.params.epochs=2",
-                 "stages.source.params.prevalence=[0.05,0.1]"]  # targets in every round, for the oracle
+    overrides = [
+        f"rounds.count={ROUNDS}",
+        f"rounds.frames_per_round={FRAMES}",
+        f"storage.root={tmp_path / 'run'}",
+        f"zenoh.router.listen=[{router_endpoint}]",
+        "stages.trainer.params.epochs_bootstrap=5",
+        "stages.trainer.params.epochs=2",
+        "stages.source.params.prevalence=[0.05,0.1]",
+    ]  # targets in every round, for the oracle
     topo = topology.load(path, overrides)
     decisions, stop = [], threading.Event()
-    listener = threading.Thread(target=listen, args=(router_endpoint, keys.pipeline_wildcard(topo.pipeline, "decisions"),
-                                                     schemas.DECISION, decisions, stop))
+    listener = threading.Thread(
+        target=listen,
+        args=(
+            router_endpoint,
+            keys.pipeline_wildcard(topo.pipeline, "decisions"),
+            schemas.DECISION,
+            decisions,
+            stop,
+        ),
+    )
     listener.start()
     try:
         run = launch(str(path), *sum((["--set", o] for o in overrides), []), timeout=600)
@@ -62,14 +78,19 @@ def test_each_policy_fills_its_own_cache_as_it_should(tmp_path, router_endpoint)
 
     caches = layout.cache_dir(tmp_path / "run", "local")
     for r in range(ROUNDS):
-        seen = {arm: [d for d in decisions if d["sampler"] == arm and d["round"] == r] for arm in ARMS}
+        seen = {
+            arm: [d for d in decisions if d["sampler"] == arm and d["round"] == r] for arm in ARMS
+        }
         assert all(len(v) == FRAMES for v in seen.values()), {a: len(v) for a, v in seen.items()}
         items = {arm: read_round_cache(caches / arm / f"round-{r:05d}.mcap") for arm in ARMS}
 
         # priority queue: exactly the round's N highest target confidences
         best = sorted(seen["pq"], key=lambda d: (-d["score"], d["seq"]))[:N]
         assert sorted(it.seq for it in items["pq"]) == sorted(d["seq"] for d in best)
-        assert sum(d["evicts"] is not None for d in seen["pq"]) == sum(d["cached"] for d in seen["pq"]) - N
+        assert (
+            sum(d["evicts"] is not None for d in seen["pq"])
+            == sum(d["cached"] for d in seen["pq"]) - N
+        )
 
         # random: a full cache drawn from the whole round, not its first N frames
         assert len(items["rand"]) == N
@@ -78,7 +99,9 @@ def test_each_policy_fills_its_own_cache_as_it_should(tmp_path, router_endpoint)
         # oracle: true targets only, first come
         assert 0 < len(items["oracle"]) <= N
         assert all(it.truth == 3 for it in items["oracle"])
-        first_targets = [d["seq"] for d in sorted(seen["oracle"], key=lambda d: d["seq"]) if d["cached"]]
+        first_targets = [
+            d["seq"] for d in sorted(seen["oracle"], key=lambda d: d["seq"]) if d["cached"]
+        ]
         assert sorted(it.seq for it in items["oracle"]) == first_targets
 
         # distance threshold: every frame got a distance; it cached exactly those below ρ (within N)
@@ -86,7 +109,9 @@ def test_each_policy_fills_its_own_cache_as_it_should(tmp_path, router_endpoint)
         assert all(d["score"] >= 0 for d in near)
         passing = [d["seq"] for d in near if d["score"] < d["threshold"]][:N]
         assert sorted(it.seq for it in items["near"]) == passing
-        assert {d["params_version"] for d in near} == {r + 1}  # ρ and references fitted after round r-1
+        assert {d["params_version"] for d in near} == {
+            r + 1
+        }  # ρ and references fitted after round r-1
 
     # every cache was uploaded and labelled before its round's model was trained
     report = json.loads((tmp_path / "run" / "report.json").read_text())

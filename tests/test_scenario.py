@@ -6,8 +6,15 @@ import numpy as np
 import pytest
 
 from harvestnet import scenario
-from harvestnet.scenario import (CLASSES, TARGET_CLASS, ScenarioConfig, bootstrap_set, round_look, round_stream,
-                                 test_set)
+from harvestnet.scenario import (
+    CLASSES,
+    TARGET_CLASS,
+    ScenarioConfig,
+    bootstrap_set,
+    round_look,
+    round_stream,
+    test_set,
+)
 
 CFG = ScenarioConfig()
 
@@ -25,12 +32,16 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
 
 def _warm_pixels(frames: np.ndarray) -> np.ndarray:
     """Saturated orange-to-yellow pixels: in target frames, the target's own."""
-    hsv = cv2.cvtColor(frames.reshape(-1, frames.shape[2], 3), cv2.COLOR_RGB2HSV).reshape(frames.shape)
+    hsv = cv2.cvtColor(frames.reshape(-1, frames.shape[2], 3), cv2.COLOR_RGB2HSV).reshape(
+        frames.shape
+    )
     return (hsv[..., 0] >= 5) & (hsv[..., 0] <= 40) & (hsv[..., 1] > 170) & (hsv[..., 2] > 100)
 
 
 def _warm_hue(frames: np.ndarray) -> float:
-    hsv = cv2.cvtColor(frames.reshape(-1, frames.shape[2], 3), cv2.COLOR_RGB2HSV).reshape(frames.shape)
+    hsv = cv2.cvtColor(frames.reshape(-1, frames.shape[2], 3), cv2.COLOR_RGB2HSV).reshape(
+        frames.shape
+    )
     return float(hsv[..., 0][_warm_pixels(frames)].mean())
 
 
@@ -70,7 +81,11 @@ def test_objects_come_in_contiguous_growing_tracks():
         runs = _runs(labels == TARGET_CLASS)
         assert runs
         for start, end in runs:
-            assert end - start >= 4, (r, start, end)  # a target never flickers in for a frame or two
+            assert end - start >= 4, (
+                r,
+                start,
+                end,
+            )  # a target never flickers in for a frame or two
             if end - start <= 5:  # a single track, not two adjacent ones
                 warm = _warm_pixels(frames[start:end]).sum(axis=(1, 2))
                 singles += 1
@@ -86,13 +101,20 @@ def test_drift_changes_the_target_look_between_rounds():
     for r in (0, 2, 5):
         frames, labels = _round(CFG, r)
         hues.append(_warm_hue(frames[labels == TARGET_CLASS]))
-    assert hues[0] + 2 < hues[1] < hues[2] - 2 and hues[2] - hues[0] > 8, hues  # orange, then toward yellow
+    assert hues[0] + 2 < hues[1] < hues[2] - 2 and hues[2] - hues[0] > 8, (
+        hues
+    )  # orange, then toward yellow
     frozen = ScenarioConfig(drift=0.0)
     assert round_look(frozen, 5) == 0
     late, labels = _round(frozen, 5)
     early, early_labels = _round(frozen, 0)
     # Without drift only the objects' own colour jitter remains.
-    assert abs(_warm_hue(late[labels == TARGET_CLASS]) - _warm_hue(early[early_labels == TARGET_CLASS])) < 5
+    assert (
+        abs(
+            _warm_hue(late[labels == TARGET_CLASS]) - _warm_hue(early[early_labels == TARGET_CLASS])
+        )
+        < 5
+    )
 
 
 def test_bootstrap_set_is_rare_in_targets_and_in_the_first_look():
@@ -111,7 +133,9 @@ def test_test_set_is_balanced_covers_all_looks_and_is_independent():
     assert images.shape == (240, 32, 32, 3) and images.dtype == np.uint8
     assert np.bincount(labels).tolist() == [60] * 4
     targets = images[labels == TARGET_CLASS]
-    hues = np.array([_warm_hue(t[None]) for t in targets if _warm_pixels(t[None]).any()])  # skip tiny, dim ones
+    hues = np.array(
+        [_warm_hue(t[None]) for t in targets if _warm_pixels(t[None]).any()]
+    )  # skip tiny, dim ones
     d0_images, d0_labels = bootstrap_set(CFG)
     assert hues.mean() > _warm_hue(d0_images[d0_labels == TARGET_CLASS]) + 4  # more than D0's look
     first, last = _round(CFG, 0), _round(CFG, 5)
@@ -119,7 +143,9 @@ def test_test_set_is_balanced_covers_all_looks_and_is_independent():
     last_hue = _warm_hue(last[0][last[1] == TARGET_CLASS])
     assert np.mean(hues < first_hue + 2) > 0.1  # the first look is there...
     assert 0.2 < np.mean(hues > (first_hue + last_hue) / 2) < 0.7  # ...and so are the late ones
-    seen = {f.tobytes() for f in bootstrap_set(CFG)[0]} | {f.tobytes() for r in range(3) for f in _round(CFG, r)[0]}
+    seen = {f.tobytes() for f in bootstrap_set(CFG)[0]} | {
+        f.tobytes() for r in range(3) for f in _round(CFG, r)[0]
+    }
     assert not any(f.tobytes() in seen for f in images)
 
 
@@ -142,12 +168,26 @@ def test_config_is_validated():
 # one. Published results were measured on these frames, so they must not change.
 REFERENCE_ROUNDS = [
     (ScenarioConfig(), 0, "4c4d9748369283078d5d9cfa4f94731917d2a5f5fa5b4f87037356a9b610d860"),
-    (ScenarioConfig(), 1, "ef30073b0224f21ebe1358a6f9a49c68b9b30174ce31fed401d0afd128185fd7"),  # no targets
-    (ScenarioConfig(frames_per_round=1500), 2, "dbb6bbd68f6dbdb5a48f70dfda6c47e6b8987565f7ee79f55eb12eb98d3fe843"),
-    (ScenarioConfig(seed=7, size=48, frames_per_round=200, track_length=(1, 3)), 3,
-     "6f726a524b0565f98fd6014366b4088e721513b7b9783419a7754786a213d9be"),
-    (ScenarioConfig(seed=2, frames_per_round=97, prevalence=(1.0,)), 0,  # a trimmed last track
-     "077f5c2182e3fb1e7598a07e6363e7f09cfbd24c4b2c5de3d68af2351bcb85f0"),
+    (
+        ScenarioConfig(),
+        1,
+        "ef30073b0224f21ebe1358a6f9a49c68b9b30174ce31fed401d0afd128185fd7",
+    ),  # no targets
+    (
+        ScenarioConfig(frames_per_round=1500),
+        2,
+        "dbb6bbd68f6dbdb5a48f70dfda6c47e6b8987565f7ee79f55eb12eb98d3fe843",
+    ),
+    (
+        ScenarioConfig(seed=7, size=48, frames_per_round=200, track_length=(1, 3)),
+        3,
+        "6f726a524b0565f98fd6014366b4088e721513b7b9783419a7754786a213d9be",
+    ),
+    (
+        ScenarioConfig(seed=2, frames_per_round=97, prevalence=(1.0,)),
+        0,  # a trimmed last track
+        "077f5c2182e3fb1e7598a07e6363e7f09cfbd24c4b2c5de3d68af2351bcb85f0",
+    ),
 ]
 
 
@@ -155,7 +195,11 @@ REFERENCE_ROUNDS = [
 def test_round_stream_is_byte_identical_to_the_reference(cfg, r, digest):
     h = hashlib.sha256()
     for frame, label in round_stream(cfg, r):
-        assert frame.shape == (cfg.size, cfg.size, 3) and frame.dtype == np.uint8 and type(label) is int
+        assert (
+            frame.shape == (cfg.size, cfg.size, 3)
+            and frame.dtype == np.uint8
+            and type(label) is int
+        )
         h.update(frame.tobytes())
         h.update(label.to_bytes(1, "little"))
     assert h.hexdigest() == digest
@@ -165,10 +209,15 @@ def test_bootstrap_and_test_sets_are_byte_identical_to_the_reference():
     def digest(images, labels):
         assert labels.dtype == np.int64
         return hashlib.sha256(images.tobytes() + labels.tobytes()).hexdigest()
-    assert digest(*bootstrap_set(ScenarioConfig(seed=3), per_class=40, target_count=12)) == \
-        "ea7dc155f94f897c0732db3389fa206f3cca6acd85ce420627ca9967cada3e74"
-    assert digest(*test_set(ScenarioConfig(seed=4), per_class=20)) == \
-        "71eb4ee28efe83125e53eb1bdcd58d6749f7a15ed1c7450c2078b9afe241be9b"
+
+    assert (
+        digest(*bootstrap_set(ScenarioConfig(seed=3), per_class=40, target_count=12))
+        == "ea7dc155f94f897c0732db3389fa206f3cca6acd85ce420627ca9967cada3e74"
+    )
+    assert (
+        digest(*test_set(ScenarioConfig(seed=4), per_class=20))
+        == "71eb4ee28efe83125e53eb1bdcd58d6749f7a15ed1c7450c2078b9afe241be9b"
+    )
 
 
 def test_round_stream_draws_frames_as_they_are_played(monkeypatch):

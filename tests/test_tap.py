@@ -1,4 +1,6 @@
-"""harvestnet-tap and harvestnet-replay on a real router, with a real sampler process and traffic this test publishes."""
+"""harvestnet-tap and harvestnet-replay on a real router, with a real sampler process and traffic
+this test publishes."""
+
 import base64
 import json
 import os
@@ -12,9 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 import zenoh
+from conftest import ROOT, free_port
 from mcap.reader import make_reader
 
-from conftest import ROOT, free_port
 from harvestnet import topology
 from harvestnet.bus import keys, schemas
 from harvestnet.bus.codec import decode, decode_all, encode, encode_batch
@@ -43,14 +45,26 @@ class Bus:
         return ["--connect", self.endpoint, "--pipeline", pipeline]
 
     def topology(self, *extra: str) -> list[str]:
-        return ["--topology", "topology.yaml", *(a for o in [*self.overrides, *extra] for a in ("--set", o))]
+        return [
+            "--topology",
+            "topology.yaml",
+            *(a for o in [*self.overrides, *extra] for a in ("--set", o)),
+        ]
 
     def key(self, stage: str, port: str) -> str:
         return self.topo.stages[stage].outputs[port]
 
 
 def start_stage(overrides: list[str], name: str) -> subprocess.Popen:
-    argv = [sys.executable, "-m", "harvestnet.stages", "topology.yaml", name, "--parent-pid", str(os.getpid())]
+    argv = [
+        sys.executable,
+        "-m",
+        "harvestnet.stages",
+        "topology.yaml",
+        name,
+        "--parent-pid",
+        str(os.getpid()),
+    ]
     for o in overrides:  # with --parent-pid the stage stops itself should this test process die
         argv += ["--set", o]
     return subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -65,17 +79,29 @@ def stop(proc: subprocess.Popen | None) -> None:
 
 def wait_for_beat(session, pipeline: str, stage: str, timeout: float = 30.0) -> None:
     beat = threading.Event()
-    sub = subscribe(session, keys.heartbeat_key(pipeline, "local", stage), "state", lambda k, p: beat.set())
+    sub = subscribe(
+        session, keys.heartbeat_key(pipeline, "local", stage), "state", lambda k, p: beat.set()
+    )
     try:
         assert beat.wait(timeout), f"stage {stage} of {pipeline} never beat"
     finally:
         sub.undeclare()
 
 
-def run_all(*commands: list[str], module: str = "harvestnet.tools.tap", timeout: float = 30) -> list:
+def run_all(
+    *commands: list[str], module: str = "harvestnet.tools.tap", timeout: float = 30
+) -> list:
     """Run tool invocations in parallel (each is a process of its own); CompletedProcess-like results."""
-    procs = [subprocess.Popen([sys.executable, "-m", module, *c], cwd=ROOT, stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True) for c in commands]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-m", module, *c],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for c in commands
+    ]
     results = []
     try:
         for p in procs:
@@ -103,12 +129,35 @@ class Traffic(threading.Thread):
         start, seq, batch = time.monotonic(), 0, []
         while not self.done.wait(max(0.0, start + seq / RATE_HZ - time.monotonic())):
             fid = f"local-r0-{seq:06d}"
-            self.frames.put(encode(schemas.FRAME, robot="local", round=0, seq=seq, frame_id=fid, t_ns=time.time_ns(),
-                                   image=PNG, format="png", shape=[32, 32, 3], truth=3))
+            self.frames.put(
+                encode(
+                    schemas.FRAME,
+                    robot="local",
+                    round=0,
+                    seq=seq,
+                    frame_id=fid,
+                    t_ns=time.time_ns(),
+                    image=PNG,
+                    format="png",
+                    shape=[32, 32, 3],
+                    truth=3,
+                )
+            )
             # predictions in batches of two, as the inference sends a model call's: the sampler's decisions
             # of them come batched too, and every command below shows, counts or records them one by one
-            batch.append(dict(robot="local", round=0, seq=seq, frame_id=fid, label=3, conf=CONF.tobytes(),
-                              embedding=np.zeros(16, np.float32).tobytes(), model_version=0, truth=None))
+            batch.append(
+                dict(
+                    robot="local",
+                    round=0,
+                    seq=seq,
+                    frame_id=fid,
+                    label=3,
+                    conf=CONF.tobytes(),
+                    embedding=np.zeros(16, np.float32).tobytes(),
+                    model_version=0,
+                    truth=None,
+                )
+            )
             if len(batch) == 2:
                 self.predictions.put(encode_batch(schemas.PREDICTION, batch))
                 batch = []
@@ -122,15 +171,20 @@ def bus(tmp_path_factory):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     # Zenoh 1.10's implicit shared memory (messages over 3 KB) lost bursts of reliable frames on the
     # router -> this process link (4 runs in 50 here; eclipse-zenoh/zenoh#2628): not what is tested.
-    overrides = [f"storage.root={tmp_path_factory.mktemp('run')}", f"zenoh.router.listen=[{endpoint}]",
-                 'zenoh.config={"transport/shared_memory/enabled": false}']
+    overrides = [
+        f"storage.root={tmp_path_factory.mktemp('run')}",
+        f"zenoh.router.listen=[{endpoint}]",
+        'zenoh.config={"transport/shared_memory/enabled": false}',
+    ]
     topo = topology.load(ROOT / "topology.yaml", overrides)
     router = open_router(topo)
     session = proc = spare = traffic = None
     try:
         session = open_session(topo, "local")
         proc = start_stage(overrides, "sampler")
-        spare = start_stage([*overrides, f"pipeline={SPARE}"], "sampler")  # started together: each takes seconds
+        spare = start_stage(
+            [*overrides, f"pipeline={SPARE}"], "sampler"
+        )  # started together: each takes seconds
         wait_for_beat(session, "demo", "sampler")
         wait_for_beat(session, SPARE, "sampler")
         b = Bus(endpoint, overrides, topo, session, spare)
@@ -150,24 +204,59 @@ def bus(tmp_path_factory):
 
 def test_list_shows_the_stages_and_marks_a_stopped_one_stale(bus):
     pipeline, proc = SPARE, bus.spare
-    ghost = Publisher(bus.session, keys.heartbeat_key(pipeline, "local", "ghost"), "state")  # a beat, no token
-    ghost.put(encode(schemas.HEARTBEAT, stage="ghost", kind="sampler", host="local", pid=1, seq=1, uptime_s=1.0,
-                     state="stopping", counters={}))
+    ghost = Publisher(
+        bus.session, keys.heartbeat_key(pipeline, "local", "ghost"), "state"
+    )  # a beat, no token
+    ghost.put(
+        encode(
+            schemas.HEARTBEAT,
+            stage="ghost",
+            kind="sampler",
+            host="local",
+            pid=1,
+            seq=1,
+            uptime_s=1.0,
+            state="stopping",
+            counters={},
+        )
+    )
     try:
-        listed, table = run_all(["list", "--json", *bus.topology(f"pipeline={pipeline}")],
-                                ["list", *bus.connect(pipeline)])
+        listed, table = run_all(
+            ["list", "--json", *bus.topology(f"pipeline={pipeline}")],
+            ["list", *bus.connect(pipeline)],
+        )
         assert listed.returncode == 0, listed.stderr
         rows = {r["stage"]: r for r in json.loads(listed.stdout)}
         assert rows.keys() == {"sampler", "ghost"}
         s = rows["sampler"]
-        assert (s["host"], s["kind"], s["status"], s["state"], s["pid"]) == ("local", "sampler", "ok", "running", proc.pid)
+        assert (s["host"], s["kind"], s["status"], s["state"], s["pid"]) == (
+            "local",
+            "sampler",
+            "ok",
+            "running",
+            proc.pid,
+        )
         assert 0 <= s["heartbeat_age_s"] < tap.STALE_S and "loop_lag_ms" in s["counters"]
         assert rows["ghost"]["status"] == "gone" and not rows["ghost"]["token"]
         head, *lines = table.stdout.splitlines()
-        assert head.split() == ["STAGE", "HOST", "KIND", "STATUS", "STATE", "PID", "UPTIME", "BEAT", "COUNTERS"]
-        assert any(line.split()[:5] == ["sampler", "local", "sampler", "ok", "running"] for line in lines), table.stdout
+        assert head.split() == [
+            "STAGE",
+            "HOST",
+            "KIND",
+            "STATUS",
+            "STATE",
+            "PID",
+            "UPTIME",
+            "BEAT",
+            "COUNTERS",
+        ]
+        assert any(
+            line.split()[:5] == ["sampler", "local", "sampler", "ok", "running"] for line in lines
+        ), table.stdout
 
-        proc.send_signal(signal.SIGSTOP)  # its token stays with the router for a lease, its beats stop
+        proc.send_signal(
+            signal.SIGSTOP
+        )  # its token stays with the router for a lease, its beats stop
         (stopped,) = run_all(["list", "--json", *bus.connect(pipeline)])
         s = {r["stage"]: r for r in json.loads(stopped.stdout)}["sampler"]
         assert s["status"] == "STALE" and s["token"] and s["heartbeat_age_s"] is None, s
@@ -178,11 +267,24 @@ def test_list_shows_the_stages_and_marks_a_stopped_one_stale(bus):
 
 def test_echo_decodes_real_messages_and_summarises_bytes(bus):
     frame, decisions, junk, beat, silent = run_all(
-        ["echo", "source/frames", "--once", *bus.topology()],  # a shorthand resolved against the topology
+        [
+            "echo",
+            "source/frames",
+            "--once",
+            *bus.topology(),
+        ],  # a shorthand resolved against the topology
         ["echo", "sampler.decisions", "--count", "3", "--json", *bus.connect()],
         ["echo", "harvestnet/demo/local/junk/out", "--once", *bus.connect()],
-        ["echo", "sampler/heartbeat", "--once", "--timeout", "5", *bus.connect()],  # state: the last beat at once
-        ["echo", "nobody/here", "--timeout", "1", *bus.connect()])
+        [
+            "echo",
+            "sampler/heartbeat",
+            "--once",
+            "--timeout",
+            "5",
+            *bus.connect(),
+        ],  # state: the last beat at once
+        ["echo", "nobody/here", "--timeout", "1", *bus.connect()],
+    )
     assert frame.returncode == 0, frame.stderr
     (line,) = frame.stdout.splitlines()
     assert f" {bus.key('source', 'frames')} Frame " in line
@@ -197,15 +299,21 @@ def test_echo_decodes_real_messages_and_summarises_bytes(bus):
         assert m["msg"]["schema"] == "harvestnet.Decision" and m["msg"]["cached"] in (True, False)
         assert np.array_equal(np.frombuffer(base64.b64decode(m["msg"]["conf"]), np.float32), CONF)
 
-    assert junk.returncode == 0 and junk.stdout.rstrip().endswith(f"<malformed: {len(JUNK)} bytes>"), junk.stdout
-    assert beat.returncode == 0 and " Heartbeat " in beat.stdout and 'stage="sampler"' in beat.stdout, beat.stderr
+    assert junk.returncode == 0 and junk.stdout.rstrip().endswith(
+        f"<malformed: {len(JUNK)} bytes>"
+    ), junk.stdout
+    assert (
+        beat.returncode == 0 and " Heartbeat " in beat.stdout and 'stage="sampler"' in beat.stdout
+    ), beat.stderr
     assert silent.returncode == 1
     assert "error: 0 message(s) on harvestnet/demo/*/nobody/here within 1 s" in silent.stderr
 
 
 def test_hz_and_bw_report_the_publish_rate(bus):
-    hz, bw = run_all(["hz", "source/frames", "--window", "1", "--duration", "3.5", "--json", *bus.connect()],
-                     ["bw", "source/frames", "--window", "1", "--duration", "3.5", "--json", *bus.connect()])
+    hz, bw = run_all(
+        ["hz", "source/frames", "--window", "1", "--duration", "3.5", "--json", *bus.connect()],
+        ["bw", "source/frames", "--window", "1", "--duration", "3.5", "--json", *bus.connect()],
+    )
     assert hz.returncode == 0 and bw.returncode == 0, hz.stderr + bw.stderr
     rates = [json.loads(x) for x in hz.stdout.splitlines()]
     sizes = [json.loads(x) for x in bw.stdout.splitlines()]
@@ -214,22 +322,51 @@ def test_hz_and_bw_report_the_publish_rate(bus):
     # two noisy cores: generous bounds around the 50 Hz the traffic thread keeps
     assert 0.7 * RATE_HZ < np.median([r["rate_hz"] for r in rates]) < 1.3 * RATE_HZ, rates
     assert all(r["min_s"] <= 1 / r["rate_hz"] <= r["max_s"] for r in rates)
-    frame_bytes = len(encode(schemas.FRAME, robot="local", round=0, seq=100, frame_id="local-r0-000100",
-                             t_ns=time.time_ns(), image=PNG, format="png", shape=[32, 32, 3], truth=3))
+    frame_bytes = len(
+        encode(
+            schemas.FRAME,
+            robot="local",
+            round=0,
+            seq=100,
+            frame_id="local-r0-000100",
+            t_ns=time.time_ns(),
+            image=PNG,
+            format="png",
+            shape=[32, 32, 3],
+            truth=3,
+        )
+    )
     assert all(abs(s["mean_bytes"] - frame_bytes) < 16 for s in sizes), (frame_bytes, sizes)
-    assert 0.7 * RATE_HZ * frame_bytes < np.median([s["bytes_per_s"] for s in sizes]) < 1.3 * RATE_HZ * frame_bytes
+    assert (
+        0.7 * RATE_HZ * frame_bytes
+        < np.median([s["bytes_per_s"] for s in sizes])
+        < 1.3 * RATE_HZ * frame_bytes
+    )
 
 
 def test_record_writes_foxglove_readable_mcap_and_replay_reproduces_it(bus, tmp_path):
     originals: dict[str, list] = {}
-    watch = subscribe(bus.session, "harvestnet/demo/**", "stream",
-                      lambda k, p: originals.setdefault(k, []).append(p))
+    watch = subscribe(
+        bus.session,
+        "harvestnet/demo/**",
+        "stream",
+        lambda k, p: originals.setdefault(k, []).append(p),
+    )
     run_mcap, with_beats = tmp_path / "run.mcap", tmp_path / "beats.mcap"
     try:
         rec, rec_beats = run_all(
             ["record", "-o", str(run_mcap), "--duration", "2.5", *bus.connect()],
-            ["record", "-o", str(with_beats), "harvestnet/demo/**", "sampler/heartbeat", "--duration", "2.5",
-             *bus.connect()])
+            [
+                "record",
+                "-o",
+                str(with_beats),
+                "harvestnet/demo/**",
+                "sampler/heartbeat",
+                "--duration",
+                "2.5",
+                *bus.connect(),
+            ],
+        )
     finally:
         watch.undeclare()
     assert rec.returncode == 0 and rec_beats.returncode == 0, rec.stderr + rec_beats.stderr
@@ -239,12 +376,23 @@ def test_record_writes_foxglove_readable_mcap_and_replay_reproduces_it(bus, tmp_
         reader = make_reader(f)
         summary = reader.get_summary()
         recorded = [(ch.topic, sc, m) for sc, ch, m in reader.iter_messages(log_time_order=True)]
-    frames, predictions, decisions = bus.key("source", "frames"), bus.key("inference", "predictions"), bus.key(
-        "sampler", "decisions")
-    assert {c.topic for c in summary.channels.values()} == {frames, predictions, decisions}  # no heartbeats, no junk
+    frames, predictions, decisions = (
+        bus.key("source", "frames"),
+        bus.key("inference", "predictions"),
+        bus.key("sampler", "decisions"),
+    )
+    assert {c.topic for c in summary.channels.values()} == {
+        frames,
+        predictions,
+        decisions,
+    }  # no heartbeats, no junk
     assert {c.message_encoding for c in summary.channels.values()} == {"json"}
     by_name = {s.name: s for s in summary.schemas.values()}
-    assert by_name.keys() == {"foxglove.CompressedImage", "harvestnet.Prediction", "harvestnet.Decision"}
+    assert by_name.keys() == {
+        "foxglove.CompressedImage",
+        "harvestnet.Prediction",
+        "harvestnet.Decision",
+    }
     assert {s.encoding for s in by_name.values()} == {"jsonschema"}
     image_schema = json.loads(by_name["foxglove.CompressedImage"].data)
     assert image_schema["title"] == "harvestnet.Frame"
@@ -255,22 +403,39 @@ def test_record_writes_foxglove_readable_mcap_and_replay_reproduces_it(bus, tmp_
         if topic == frames:
             n_frames += 1
             assert schema.name == "foxglove.CompressedImage" and body["format"] == "png"
-            assert np.array_equal(decode_image(base64.b64decode(body["data"], validate=True), "png"), IMAGE)
+            assert np.array_equal(
+                decode_image(base64.b64decode(body["data"], validate=True), "png"), IMAGE
+            )
             assert body["timestamp"] == {"sec": body["t_ns"] // 10**9, "nsec": body["t_ns"] % 10**9}
             assert m.publish_time == body["t_ns"] <= m.log_time
     assert n_frames >= RATE_HZ  # 2.5 s at 50 Hz, less the start
 
     with open(with_beats, "rb") as f:
-        seqs = [(ch.topic, json.loads(m.data)["seq"]) for _, ch, m in make_reader(f).iter_messages()]
-    assert sum(t == keys.heartbeat_key("demo", "local", "sampler") for t, _ in seqs) >= 2  # asked for explicitly
+        seqs = [
+            (ch.topic, json.loads(m.data)["seq"]) for _, ch, m in make_reader(f).iter_messages()
+        ]
+    assert (
+        sum(t == keys.heartbeat_key("demo", "local", "sampler") for t, _ in seqs) >= 2
+    )  # asked for explicitly
     assert len(seqs) == len(set(seqs))  # overlapping expressions record each message once
 
     # Replay into a fresh subscriber, under another prefix so the live sampler does not see it.
     replayed: list[tuple[str, bytes]] = []
-    fresh = subscribe(bus.session, "harvestnet/replayed/**", "stream", lambda k, p: replayed.append((k, p)))
+    fresh = subscribe(
+        bus.session, "harvestnet/replayed/**", "stream", lambda k, p: replayed.append((k, p))
+    )
     try:
-        (rep,) = run_all([str(run_mcap), "--rate", "0", "--remap", "harvestnet/demo/=harvestnet/replayed/",
-                          *bus.connect()], module="harvestnet.tools.replay")
+        (rep,) = run_all(
+            [
+                str(run_mcap),
+                "--rate",
+                "0",
+                "--remap",
+                "harvestnet/demo/=harvestnet/replayed/",
+                *bus.connect(),
+            ],
+            module="harvestnet.tools.replay",
+        )
         assert rep.returncode == 0, rep.stderr
         assert rep.stdout.startswith(f"replayed {len(recorded)} messages on 3 keys"), rep.stdout
         end = time.monotonic() + 10
@@ -278,31 +443,62 @@ def test_record_writes_foxglove_readable_mcap_and_replay_reproduces_it(bus, tmp_
             time.sleep(0.05)
     finally:
         fresh.undeclare()
-    assert [k for k, _ in replayed] == [t.replace("harvestnet/demo/", "harvestnet/replayed/") for t, _, _ in recorded]
+    assert [k for k, _ in replayed] == [
+        t.replace("harvestnet/demo/", "harvestnet/replayed/") for t, _, _ in recorded
+    ]
     got: dict[str, list] = {}
     for k, p in replayed:
         got.setdefault(k.replace("harvestnet/replayed/", "harvestnet/demo/"), []).append(p)
     for key, payloads in got.items():  # the same decoded messages as on the live bus, in order
-        schema = schemas.ALL[json.loads(recorded[[t for t, _, _ in recorded].index(key)][2].data)["schema"]]
-        live = [m for p in originals[key] for m in decode_all(p, schema)[0]]  # a batch, live, is replayed one by one
+        schema = schemas.ALL[
+            json.loads(recorded[[t for t, _, _ in recorded].index(key)][2].data)["schema"]
+        ]
+        live = [
+            m for p in originals[key] for m in decode_all(p, schema)[0]
+        ]  # a batch, live, is replayed one by one
         again = [decode(p, schema) for p in payloads]
         start = live.index(again[0])
-        assert again == live[start:start + len(again)], key
+        assert again == live[start : start + len(again)], key
 
 
 def test_replay_keeps_the_recorded_pace_and_filters_topics(bus, tmp_path):
     recording = tmp_path / "pace.mcap"
-    (rec,) = run_all(["record", "-o", str(recording), "source/frames", "inference/predictions", "--duration", "2",
-                      *bus.connect()])
+    (rec,) = run_all(
+        [
+            "record",
+            "-o",
+            str(recording),
+            "source/frames",
+            "inference/predictions",
+            "--duration",
+            "2",
+            *bus.connect(),
+        ]
+    )
     assert rec.returncode == 0, rec.stderr
     with open(recording, "rb") as f:
-        frames = [m.log_time for _, ch, m in make_reader(f).iter_messages() if ch.topic.endswith("/frames")]
+        frames = [
+            m.log_time
+            for _, ch, m in make_reader(f).iter_messages()
+            if ch.topic.endswith("/frames")
+        ]
     span = (frames[-1] - frames[0]) / 1e9
     got = []
     sub = subscribe(bus.session, "harvestnet/paced/**", "stream", lambda k, p: got.append(k))
     try:
-        (rep,) = run_all([str(recording), "--rate", "2", "--topics", "source/frames", "--remap",
-                          "harvestnet/demo/=harvestnet/paced/", *bus.connect()], module="harvestnet.tools.replay")
+        (rep,) = run_all(
+            [
+                str(recording),
+                "--rate",
+                "2",
+                "--topics",
+                "source/frames",
+                "--remap",
+                "harvestnet/demo/=harvestnet/paced/",
+                *bus.connect(),
+            ],
+            module="harvestnet.tools.replay",
+        )
     finally:
         sub.undeclare()
     assert rep.returncode == 0, rep.stderr
@@ -314,21 +510,63 @@ def test_replay_keeps_the_recorded_pace_and_filters_topics(bus, tmp_path):
 
 def test_no_router_is_one_clear_line():
     port = free_port()
-    (run,) = run_all(["list", "--connect", f"tcp/127.0.0.1:{port}", "--pipeline", "demo", "--connect-timeout", "1"])
+    (run,) = run_all(
+        [
+            "list",
+            "--connect",
+            f"tcp/127.0.0.1:{port}",
+            "--pipeline",
+            "demo",
+            "--connect-timeout",
+            "1",
+        ]
+    )
     assert run.returncode == 1
     assert run.stderr == f"error: no Zenoh router answered at tcp/127.0.0.1:{port} within 1 s\n"
 
 
 def test_recorded_json_restores_every_byte_and_shorthands_are_checked(bus):
-    frame = decode(encode(schemas.FRAME, robot="r", round=1, seq=2, frame_id="f", t_ns=3_000_000_007, image=PNG,
-                          format="png", shape=[32, 32, 3], truth=None), schemas.FRAME)
+    frame = decode(
+        encode(
+            schemas.FRAME,
+            robot="r",
+            round=1,
+            seq=2,
+            frame_id="f",
+            t_ns=3_000_000_007,
+            image=PNG,
+            format="png",
+            shape=[32, 32, 3],
+            truth=None,
+        ),
+        schemas.FRAME,
+    )
     body = json.loads(json.dumps(tap.to_record(frame)))
-    assert body["timestamp"] == {"sec": 3, "nsec": 7} and base64.b64decode(body["data"]) == PNG and "image" not in body
+    assert (
+        body["timestamp"] == {"sec": 3, "nsec": 7}
+        and base64.b64decode(body["data"]) == PNG
+        and "image" not in body
+    )
     assert tap.from_record(body) == frame
     # bytes outside a schema's bytes fields (a newer writer's extra field) survive JSON too
-    item = {**decode(encode(schemas.ITEM, robot="r", sampler="s", round=0, item_id="i", image=b"\x00\xff", format="raw",
-                            shape=[1, 1, 2], truth=1, prediction={"conf": [0.5]}), schemas.ITEM),
-            "extra": {"blob": b"\x01\x02", "list": [b"\x03"]}}
+    item = {
+        **decode(
+            encode(
+                schemas.ITEM,
+                robot="r",
+                sampler="s",
+                round=0,
+                item_id="i",
+                image=b"\x00\xff",
+                format="raw",
+                shape=[1, 1, 2],
+                truth=1,
+                prediction={"conf": [0.5]},
+            ),
+            schemas.ITEM,
+        ),
+        "extra": {"blob": b"\x01\x02", "list": [b"\x03"]},
+    }
     assert tap.from_record(json.loads(json.dumps(tap.to_record(item)))) == item
 
     b = tap.Bus("demo", [bus.endpoint], bus.topo, {})
@@ -337,5 +575,8 @@ def test_recorded_json_restores_every_byte_and_shorthands_are_checked(bus):
     assert tap.resolve("*/heartbeat", b) == "harvestnet/demo/*/*/heartbeat"
     with pytest.raises(tap.ToolError, match="no stage named 'nosuch'"):
         tap.resolve("nosuch.frames", b)
-    with pytest.raises(tap.ToolError, match="publishes no 'frames'; it publishes: decisions, rounds, ready, heartbeat$"):
+    with pytest.raises(
+        tap.ToolError,
+        match="publishes no 'frames'; it publishes: decisions, rounds, ready, heartbeat$",
+    ):
         tap.resolve("sampler.frames", b)

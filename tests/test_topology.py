@@ -1,4 +1,5 @@
 """Topology validation: every error names the file, the line and the field."""
+
 import signal
 import socket
 import subprocess
@@ -27,7 +28,16 @@ def line_of(text: str, needle: str) -> int:
 
 def test_default_topology_resolves_keys_from_names():
     topo = topology.load(ROOT / "topology.yaml")
-    assert list(topo.stages) == ["source", "inference", "sampler", "cache", "uploader", "annotator", "trainer", "tuner"]
+    assert list(topo.stages) == [
+        "source",
+        "inference",
+        "sampler",
+        "cache",
+        "uploader",
+        "annotator",
+        "trainer",
+        "tuner",
+    ]
     inf = topo.stages["inference"]
     assert inf.host == "local"
     assert inf.inputs["frames"] == ["harvestnet/demo/local/source/frames"]
@@ -37,7 +47,9 @@ def test_default_topology_resolves_keys_from_names():
 
 
 def test_set_overrides_are_typed_and_validated(tmp_path):
-    topo = topology.load(ROOT / "topology.yaml", ["stages.sampler.params.cache_size=7", "rounds.count=2"])
+    topo = topology.load(
+        ROOT / "topology.yaml", ["stages.sampler.params.cache_size=7", "rounds.count=2"]
+    )
     assert topo.stages["sampler"].params.cache_size == 7 and topo.model.rounds.count == 2
     with pytest.raises(TopologyError) as err:
         topology.load(ROOT / "topology.yaml", ["stages.sampler.params.cache_size=lots"])
@@ -46,28 +58,90 @@ def test_set_overrides_are_typed_and_validated(tmp_path):
         topology.load(ROOT / "topology.yaml", ["rounds.count"])
 
 
-@pytest.mark.parametrize("old,new,needle,field,message", [
-    ("cache_size: 40", "cache_size: many", "cache_size: many", "stages.sampler.params.cache_size", "valid integer"),
-    ("kind: sampler", "kind: samplr", "kind: samplr", "stages.sampler.kind", "unknown stage kind 'samplr'"),
-    ("mode: lockstep", "mode: sometimes", "mode: sometimes", "rounds.mode", "'lockstep' or 'live'"),
-    ("count: 6 ", "count: 0 ", "count: 0", "rounds.count", "greater than or equal to 1"),
-    ("model: trainer.model}", "model: trainer.weights}", "model: trainer.weights", "stages.inference.inputs.model",
-     "publishes no 'weights'"),
-    ("model: trainer.model}", "model: nobody.model}", "model: nobody.model", "stages.inference.inputs.model",
-     "no stage named 'nobody'"),
-    ("model: trainer.model}", "model: trainer.metrics}", "model: trainer.metrics", "stages.inference.inputs.model",
-     "carries harvestnet.Metrics"),
-    ("progress: sampler.decisions", "progress: sampler.rounds", "progress: sampler.rounds",
-     "stages.source.inputs.progress", "carries harvestnet.RoundMarker, this input expects harvestnet.Prediction or "
-                                      "harvestnet.Decision"),
-    ("threshold: 0.5}", "threshold: 0.5, colour: red}", "colour: red", "stages.sampler.params.colour",
-     "Extra inputs are not permitted"),
-    ("  trainer:\n    kind: trainer\n", "  trainer:\n    kind: trainer\n    host: mars\n", "host: mars",
-     "stages.trainer.host", "unknown host 'mars'"),
-    ("inputs: {labelled: annotator.labelled}", "inputs: {}", "inputs: {}", "stages.trainer.inputs",
-     "needs input 'labelled'"),
-    ("pipeline: demo", "pipeline: demo/x", "pipeline: demo/x", "pipeline", "should match pattern"),
-])
+@pytest.mark.parametrize(
+    "old,new,needle,field,message",
+    [
+        (
+            "cache_size: 40",
+            "cache_size: many",
+            "cache_size: many",
+            "stages.sampler.params.cache_size",
+            "valid integer",
+        ),
+        (
+            "kind: sampler",
+            "kind: samplr",
+            "kind: samplr",
+            "stages.sampler.kind",
+            "unknown stage kind 'samplr'",
+        ),
+        (
+            "mode: lockstep",
+            "mode: sometimes",
+            "mode: sometimes",
+            "rounds.mode",
+            "'lockstep' or 'live'",
+        ),
+        ("count: 6 ", "count: 0 ", "count: 0", "rounds.count", "greater than or equal to 1"),
+        (
+            "model: trainer.model}",
+            "model: trainer.weights}",
+            "model: trainer.weights",
+            "stages.inference.inputs.model",
+            "publishes no 'weights'",
+        ),
+        (
+            "model: trainer.model}",
+            "model: nobody.model}",
+            "model: nobody.model",
+            "stages.inference.inputs.model",
+            "no stage named 'nobody'",
+        ),
+        (
+            "model: trainer.model}",
+            "model: trainer.metrics}",
+            "model: trainer.metrics",
+            "stages.inference.inputs.model",
+            "carries harvestnet.Metrics",
+        ),
+        (
+            "progress: sampler.decisions",
+            "progress: sampler.rounds",
+            "progress: sampler.rounds",
+            "stages.source.inputs.progress",
+            "carries harvestnet.RoundMarker, this input expects harvestnet.Prediction or "
+            "harvestnet.Decision",
+        ),
+        (
+            "threshold: 0.5}",
+            "threshold: 0.5, colour: red}",
+            "colour: red",
+            "stages.sampler.params.colour",
+            "Extra inputs are not permitted",
+        ),
+        (
+            "  trainer:\n    kind: trainer\n",
+            "  trainer:\n    kind: trainer\n    host: mars\n",
+            "host: mars",
+            "stages.trainer.host",
+            "unknown host 'mars'",
+        ),
+        (
+            "inputs: {labelled: annotator.labelled}",
+            "inputs: {}",
+            "inputs: {}",
+            "stages.trainer.inputs",
+            "needs input 'labelled'",
+        ),
+        (
+            "pipeline: demo",
+            "pipeline: demo/x",
+            "pipeline: demo/x",
+            "pipeline",
+            "should match pattern",
+        ),
+    ],
+)
 def test_errors_name_file_line_and_field(tmp_path, old, new, needle, field, message):
     assert old in DEFAULT
     text = DEFAULT.replace(old, new, 1)
@@ -84,7 +158,9 @@ def test_missing_required_section_and_duplicates(tmp_path):
     with pytest.raises(TopologyError, match=r"topo.yaml:1: stages: Field required"):
         topology.load(write(tmp_path, "pipeline: x\n"))
     text = "pipeline: x\nstages:\n  a: {kind: trainer}\n  a: {kind: trainer}\n"
-    with pytest.raises(TopologyError, match=r"topo.yaml:4: stages.a: duplicate key 'a': already given at line 3"):
+    with pytest.raises(
+        TopologyError, match=r"topo.yaml:4: stages.a: duplicate key 'a': already given at line 3"
+    ):
         topology.load(write(tmp_path, text))
 
 
@@ -115,8 +191,13 @@ def closed_port() -> int:
 
 def launch_until(args: list[str], line_start: str, timeout: float) -> tuple[str, int | None]:
     """harvestnet-launch until it prints a line starting with `line_start` (then Ctrl-C) or exits."""
-    proc = subprocess.Popen([sys.executable, "-m", "harvestnet.tools.launch", *args], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "harvestnet.tools.launch", *args],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     lines, end = [], time.monotonic() + timeout
     try:
         for line in proc.stdout:
@@ -130,39 +211,81 @@ def launch_until(args: list[str], line_start: str, timeout: float) -> tuple[str,
             proc.kill()
 
 
-STAGE_KINDS = "frame_source, inference, sampler, cache_writer, uploader, annotator, trainer, threshold_tuner"
+STAGE_KINDS = (
+    "frame_source, inference, sampler, cache_writer, uploader, annotator, trainer, threshold_tuner"
+)
 STAGE_NAMES = "source, inference, sampler, cache, uploader, annotator, trainer, tuner"
 
 # (case, the change to the default topology, the line the error names, its message after "file:line: ")
 BAD_FILES = [
-    ("missing field", ("  sampler:\n    kind: sampler\n", "  sampler:\n"), "  sampler:",
-     "stages.sampler.kind: Field required"),
-    ("wrong type", ("cache_size: 40", "cache_size: many"), "cache_size: many",
-     "stages.sampler.params.cache_size: Input should be a valid integer, unable to parse string as an integer"),
-    ("a stage that is not a mapping", ("  tuner:\n    kind: threshold_tuner\n    params: {method: logistic, "
-                                       "class_weight: balanced, targets: [3]}\n    inputs: {model: trainer.model}",
-                                       "  tuner: threshold_tuner"), "  tuner: threshold_tuner",
-     "stages.tuner: should be a mapping, got the string 'threshold_tuner'"),
-    ("unknown stage kind", ("kind: sampler", "kind: samplr"), "kind: samplr",
-     f"stages.sampler.kind: unknown stage kind 'samplr' (did you mean 'sampler'?); known: {STAGE_KINDS}"),
-    ("duplicate stage names", ("  tuner:\n", "  sampler:\n"), ("  sampler:", 2),
-     "stages.sampler: duplicate key 'sampler': already given at line {first}; each stage needs a name of its own"),
-    ("an input from a stage that does not exist", ("model: trainer.model}", "model: trainr.model}"), "trainr.model",
-     f"stages.inference.inputs.model: no stage named 'trainr' (did you mean 'trainer'?); stages: {STAGE_NAMES}"),
-    ("a port no stage publishes", ("model: trainer.model}", "model: trainer.weights}"), "trainer.weights",
-     "stages.inference.inputs.model: stage 'trainer' (trainer) publishes no 'weights'; it publishes: model, metrics"),
-    ("a key no stage publishes", ("model: trainer.model}", "model: harvestnet/demo/local/trainer/weights}"),
-     "trainer/weights", "stages.inference.inputs.model: no stage publishes harvestnet/demo/local/trainer/weights: "
-                        "stage 'trainer' (trainer) publishes harvestnet/demo/local/trainer/model, "
-                        "harvestnet/demo/local/trainer/metrics"),
-    ("not a key expression", ("model: trainer.model}", "model: harvestnet//model}"), "harvestnet//model",
-     "stages.inference.inputs.model: 'harvestnet//model' is not a Zenoh key expression: Invalid Key Expr "
-     "`harvestnet//model`: empty chunks are forbidden, as well as leading and trailing slashes"),
+    (
+        "missing field",
+        ("  sampler:\n    kind: sampler\n", "  sampler:\n"),
+        "  sampler:",
+        "stages.sampler.kind: Field required",
+    ),
+    (
+        "wrong type",
+        ("cache_size: 40", "cache_size: many"),
+        "cache_size: many",
+        "stages.sampler.params.cache_size: Input should be a valid integer, unable to parse string as an integer",
+    ),
+    (
+        "a stage that is not a mapping",
+        (
+            "  tuner:\n    kind: threshold_tuner\n    params: {method: logistic, "
+            "class_weight: balanced, targets: [3]}\n    inputs: {model: trainer.model}",
+            "  tuner: threshold_tuner",
+        ),
+        "  tuner: threshold_tuner",
+        "stages.tuner: should be a mapping, got the string 'threshold_tuner'",
+    ),
+    (
+        "unknown stage kind",
+        ("kind: sampler", "kind: samplr"),
+        "kind: samplr",
+        f"stages.sampler.kind: unknown stage kind 'samplr' (did you mean 'sampler'?); known: {STAGE_KINDS}",
+    ),
+    (
+        "duplicate stage names",
+        ("  tuner:\n", "  sampler:\n"),
+        ("  sampler:", 2),
+        "stages.sampler: duplicate key 'sampler': already given at line {first}; each stage needs a name of its own",
+    ),
+    (
+        "an input from a stage that does not exist",
+        ("model: trainer.model}", "model: trainr.model}"),
+        "trainr.model",
+        f"stages.inference.inputs.model: no stage named 'trainr' (did you mean 'trainer'?); stages: {STAGE_NAMES}",
+    ),
+    (
+        "a port no stage publishes",
+        ("model: trainer.model}", "model: trainer.weights}"),
+        "trainer.weights",
+        "stages.inference.inputs.model: stage 'trainer' (trainer) publishes no 'weights'; it publishes: model, metrics",
+    ),
+    (
+        "a key no stage publishes",
+        ("model: trainer.model}", "model: harvestnet/demo/local/trainer/weights}"),
+        "trainer/weights",
+        "stages.inference.inputs.model: no stage publishes harvestnet/demo/local/trainer/weights: "
+        "stage 'trainer' (trainer) publishes harvestnet/demo/local/trainer/model, "
+        "harvestnet/demo/local/trainer/metrics",
+    ),
+    (
+        "not a key expression",
+        ("model: trainer.model}", "model: harvestnet//model}"),
+        "harvestnet//model",
+        "stages.inference.inputs.model: 'harvestnet//model' is not a Zenoh key expression: Invalid Key Expr "
+        "`harvestnet//model`: empty chunks are forbidden, as well as leading and trailing slashes",
+    ),
 ]
 
 
 @pytest.mark.parametrize("case,edit,needle,message", BAD_FILES, ids=[c[0] for c in BAD_FILES])
-def test_a_bad_topology_file_is_refused_with_its_line_and_a_plain_message(tmp_path, case, edit, needle, message):
+def test_a_bad_topology_file_is_refused_with_its_line_and_a_plain_message(
+    tmp_path, case, edit, needle, message
+):
     old, new = edit
     assert old in DEFAULT
     text = DEFAULT.replace(old, new, 1)
@@ -177,30 +300,72 @@ def test_a_bad_topology_file_is_refused_with_its_line_and_a_plain_message(tmp_pa
 
 def test_an_unreachable_router_is_named_at_once_and_the_launch_fails_within_seconds(tmp_path):
     endpoint = f"tcp/127.0.0.1:{closed_port()}"
-    out, code = launch_until(["topology.yaml", "--set", f"storage.root={tmp_path}",
-                              "--set", "zenoh.router.embedded=false", "--set", f"zenoh.connect=[{endpoint}]"],
-                             "error:", timeout=120)
+    out, code = launch_until(
+        [
+            "topology.yaml",
+            "--set",
+            f"storage.root={tmp_path}",
+            "--set",
+            "zenoh.router.embedded=false",
+            "--set",
+            f"zenoh.connect=[{endpoint}]",
+        ],
+        "error:",
+        timeout=120,
+    )
     assert code == 1, out
     lines = out.splitlines()
-    assert lines[0] == (f"[launch] warning: the Zenoh router at {endpoint} does not answer (Connection refused): "
-                        "waiting up to 10 s for it")
+    assert lines[0] == (
+        f"[launch] warning: the Zenoh router at {endpoint} does not answer (Connection refused): "
+        "waiting up to 10 s for it"
+    )
     assert lines[-1] == f"error: no Zenoh router answered at {endpoint} within 10 s"
-    assert not (tmp_path / "logs").exists() or not any((tmp_path / "logs").iterdir()), "a stage was started"
+    assert not (tmp_path / "logs").exists() or not any((tmp_path / "logs").iterdir()), (
+        "a stage was started"
+    )
 
 
 def test_an_unreachable_host_link_is_named_before_the_stages_start(tmp_path, router_endpoint):
     endpoint = f"tcp/127.0.0.1:{closed_port()}"
-    out, code = launch_until(["topology.yaml", "--set", f"storage.root={tmp_path}",
-                              "--set", f"zenoh.router.listen=[{router_endpoint}]",
-                              "--set", f"hosts.local.connect=[{endpoint}]"], "[launch] started", timeout=120)
+    out, code = launch_until(
+        [
+            "topology.yaml",
+            "--set",
+            f"storage.root={tmp_path}",
+            "--set",
+            f"zenoh.router.listen=[{router_endpoint}]",
+            "--set",
+            f"hosts.local.connect=[{endpoint}]",
+        ],
+        "[launch] started",
+        timeout=120,
+    )
     lines = out.splitlines()
-    assert lines[1] == (f"[launch] warning: host local's link to {endpoint} does not answer (Connection refused): "
-                        "its stages reach the others only through the router"), out
+    assert lines[1] == (
+        f"[launch] warning: host local's link to {endpoint} does not answer (Connection refused): "
+        "its stages reach the others only through the router"
+    ), out
     assert code == 130, out  # stopped by the Ctrl-C
-    doctor = subprocess.run([sys.executable, "-m", "harvestnet.tools.doctor", "topology.yaml", "--wait", "1",
-                             "--set", f"zenoh.router.listen=[{router_endpoint}]",
-                             "--set", f"hosts.local.connect=[{endpoint}]"], cwd=ROOT, capture_output=True, text=True,
-                            timeout=120)
-    assert (f"FAIL  host local connects to {endpoint} does not answer (Connection refused): is the machine it "
-            "names up, and listening there?") in doctor.stdout, doctor.stdout
+    doctor = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "harvestnet.tools.doctor",
+            "topology.yaml",
+            "--wait",
+            "1",
+            "--set",
+            f"zenoh.router.listen=[{router_endpoint}]",
+            "--set",
+            f"hosts.local.connect=[{endpoint}]",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert (
+        f"FAIL  host local connects to {endpoint} does not answer (Connection refused): is the machine it "
+        "names up, and listening there?"
+    ) in doctor.stdout, doctor.stdout
     assert doctor.returncode == 1

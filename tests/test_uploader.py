@@ -1,11 +1,13 @@
 """The uploader's bandwidth limit, with the real uploader and annotator processes on a real router."""
+
 import re
 import sqlite3
 import time
 
 import numpy as np
-
 from conftest import wait_for
+from test_runtime import ROOT, start_stage
+
 from harvestnet import topology
 from harvestnet.bus import keys, schemas
 from harvestnet.bus.codec import decode, decode_all, encode
@@ -14,29 +16,55 @@ from harvestnet.images import encode_image
 from harvestnet.storage import layout
 from harvestnet.storage.dataset import content_hash
 from harvestnet.storage.round_cache import CachedItem, RoundCacheWriter, read_round_cache
-from test_runtime import ROOT, start_stage
 
 RATE = 20_000  # bytes/s
 
 
 def write_cache(storage, n: int, round_index: int = 0) -> tuple:
-    writer = RoundCacheWriter(layout.cache_dir(storage, "local"), robot="local", sampler="sampler",
-                              round_index=round_index)
+    writer = RoundCacheWriter(
+        layout.cache_dir(storage, "local"),
+        robot="local",
+        sampler="sampler",
+        round_index=round_index,
+    )
     sizes = []
     for i in range(n):
-        png = encode_image(np.random.default_rng((round_index, i)).integers(0, 256, (32, 32, 3), dtype=np.uint8), "png")
+        png = encode_image(
+            np.random.default_rng((round_index, i)).integers(0, 256, (32, 32, 3), dtype=np.uint8),
+            "png",
+        )
         sizes.append(len(png))
-        writer.add(CachedItem(frame_id=f"f{i}", seq=i, t_ns=i, image=png, image_format="png", shape=None, truth=i % 4,
-                              prediction={"label": 0, "confidences": [1.0, 0, 0, 0], "model_version": 0},
-                              decision={"score": 0.9, "threshold": 0.5, "params_version": 1, "policy": "threshold"}))
+        writer.add(
+            CachedItem(
+                frame_id=f"f{i}",
+                seq=i,
+                t_ns=i,
+                image=png,
+                image_format="png",
+                shape=None,
+                truth=i % 4,
+                prediction={"label": 0, "confidences": [1.0, 0, 0, 0], "model_version": 0},
+                decision={
+                    "score": 0.9,
+                    "threshold": 0.5,
+                    "params_version": 1,
+                    "policy": "threshold",
+                },
+            )
+        )
     return writer.close(), sizes
 
 
-def test_a_bandwidth_limit_holds_the_upload_to_its_rate_and_loses_nothing(tmp_path, router_endpoint):
+def test_a_bandwidth_limit_holds_the_upload_to_its_rate_and_loses_nothing(
+    tmp_path, router_endpoint
+):
     cache, sizes = write_cache(tmp_path, 40)
     assert sum(sizes) > 5 * RATE  # long enough that the limit, not start-up, sets the pace
-    overrides = [f"storage.root={tmp_path}", f"zenoh.router.listen=[{router_endpoint}]",
-                 f"stages.uploader.params.max_bytes_per_s={RATE}"]
+    overrides = [
+        f"storage.root={tmp_path}",
+        f"zenoh.router.listen=[{router_endpoint}]",
+        f"stages.uploader.params.max_bytes_per_s={RATE}",
+    ]
     router = open_router(topology.load(ROOT / "topology.yaml", overrides))
     procs = [start_stage(overrides, "annotator"), start_stage(overrides, "uploader")]
     try:
@@ -47,12 +75,16 @@ def test_a_bandwidth_limit_holds_the_upload_to_its_rate_and_loses_nothing(tmp_pa
             p.wait(timeout=30)
         router.close()
     db = sqlite3.connect(layout.dataset_path(tmp_path))
-    stored = [t for (t,) in db.execute("SELECT added_at FROM items WHERE round = 0 ORDER BY added_at")]
+    stored = [
+        t for (t,) in db.execute("SELECT added_at FROM items WHERE round = 0 ORDER BY added_at")
+    ]
     db.close()
     assert len(stored) == 40
     # One second's worth may go at once (the bucket), then the rate holds: storing the rest took at
     # least (bytes - burst) / rate, less a tick's slack.
-    assert stored[-1] - stored[0] >= (sum(sizes) - RATE - max(sizes)) / RATE - 0.3, stored[-1] - stored[0]
+    assert stored[-1] - stored[0] >= (sum(sizes) - RATE - max(sizes)) / RATE - 0.3, (
+        stored[-1] - stored[0]
+    )
 
 
 def acked(cache) -> set[str]:
@@ -60,16 +92,24 @@ def acked(cache) -> set[str]:
     return set(acks.read_text().splitlines()) if acks.exists() else set()
 
 
-def test_uploads_survive_a_cloud_outage_and_kill_9_of_both_ends_and_store_each_item_once(tmp_path, router_endpoint):
+def test_uploads_survive_a_cloud_outage_and_kill_9_of_both_ends_and_store_each_item_once(
+    tmp_path, router_endpoint
+):
     caches = [write_cache(tmp_path, 30, round_index=r)[0] for r in (0, 1)]
     item_ids = {content_hash(it.image) for c in caches for it in read_round_cache(c)}
     # ~3 KB items at 15 KB/s: the upload spans several seconds, so the kills land in the middle of it
-    overrides = [f"storage.root={tmp_path}", f"zenoh.router.listen=[{router_endpoint}]",
-                 "stages.uploader.params.max_bytes_per_s=15000", "stages.uploader.params.resend_s=0.5"]
+    overrides = [
+        f"storage.root={tmp_path}",
+        f"zenoh.router.listen=[{router_endpoint}]",
+        "stages.uploader.params.max_bytes_per_s=15000",
+        "stages.uploader.params.resend_s=0.5",
+    ]
     router = open_router(topology.load(ROOT / "topology.yaml", overrides))
     procs = {"uploader": start_stage(overrides, "uploader")}
     try:
-        time.sleep(3)  # the cloud is down: items go out, nobody acknowledges them, nothing is marked
+        time.sleep(
+            3
+        )  # the cloud is down: items go out, nobody acknowledges them, nothing is marked
         assert not any(acked(c) for c in caches)
         assert not any(c.with_name(c.name + ".uploaded").exists() for c in caches)
         procs["annotator"] = start_stage(overrides, "annotator")
@@ -80,20 +120,26 @@ def test_uploads_survive_a_cloud_outage_and_kill_9_of_both_ends_and_store_each_i
         before = acked(caches[0]) | acked(caches[1])
         assert before and not caches[1].with_name(caches[1].name + ".uploaded").exists()
         procs = {name: start_stage(overrides, name) for name in ("annotator", "uploader")}
-        assert wait_for(lambda: all(c.with_name(c.name + ".uploaded").exists() for c in caches), timeout=90)
+        assert wait_for(
+            lambda: all(c.with_name(c.name + ".uploaded").exists() for c in caches), timeout=90
+        )
     finally:
         for p in procs.values():
             p.terminate()
             p.wait(timeout=30)
         router.close()
     log = procs["uploader"].stdout.read()
-    assert re.search(r"round 0: queued round-00000\.mcap \(30 items, [1-9]\d* already acknowledged\)", log), log
+    assert re.search(
+        r"round 0: queued round-00000\.mcap \(30 items, [1-9]\d* already acknowledged\)", log
+    ), log
     db = sqlite3.connect(layout.dataset_path(tmp_path))
     rows = db.execute("SELECT id, round FROM items WHERE round >= 0").fetchall()
     db.close()
     assert sorted(i for i, _ in rows) == sorted(item_ids)  # every item, each once
     assert {r for _, r in rows} == {0, 1}
-    assert all(acked(c) == {"", *(content_hash(it.image) for it in read_round_cache(c))} for c in caches)
+    assert all(
+        acked(c) == {"", *(content_hash(it.image) for it in read_round_cache(c))} for c in caches
+    )
 
 
 def test_each_uploader_hears_only_its_own_robot_s_acks(tmp_path, router_endpoint):
@@ -113,11 +159,21 @@ def test_each_uploader_hears_only_its_own_robot_s_acks(tmp_path, router_endpoint
     def count(robot):
         def on_payload(_key, payload):
             heard[robot] += len(decode_all(payload, schemas.ACK)[0])
+
         return on_payload
 
-    subs = [subscribe(session, keys.robot_key(acks_key, robot), "stream", count(robot)) for robot in heard]
-    subs.append(subscribe(session, keys.heartbeat_key(topo.pipeline, "local", "uploader"), "state",
-                          lambda _k, p: beats.append(decode(p, schemas.HEARTBEAT))))
+    subs = [
+        subscribe(session, keys.robot_key(acks_key, robot), "stream", count(robot))
+        for robot in heard
+    ]
+    subs.append(
+        subscribe(
+            session,
+            keys.heartbeat_key(topo.pipeline, "local", "uploader"),
+            "state",
+            lambda _k, p: beats.append(decode(p, schemas.HEARTBEAT)),
+        )
+    )
     procs = [start_stage(overrides, "annotator"), start_stage(overrides, "uploader")]
     try:
         assert wait_for(lambda: cache.with_name(cache.name + ".uploaded").exists(), timeout=60)
@@ -126,14 +182,31 @@ def test_each_uploader_hears_only_its_own_robot_s_acks(tmp_path, router_endpoint
         ids = [content_hash(png) for png in images]
         manifests = session.declare_publisher(uploader.outputs["manifests"])
         items = session.declare_publisher(uploader.outputs["items"])
-        manifests.put(encode(schemas.MANIFEST, robot="robot-2", sampler="sampler", round=0, item_ids=ids))
+        manifests.put(
+            encode(schemas.MANIFEST, robot="robot-2", sampler="sampler", round=0, item_ids=ids)
+        )
         for item_id, png in zip(ids, images):
-            items.put(encode(schemas.ITEM, robot="robot-2", sampler="sampler", round=0, item_id=item_id, image=png,
-                             format="png", shape=[32, 32, 3], truth=1, prediction={}))
-        assert wait_for(lambda: heard["robot-2"] == 6, timeout=30), heard  # 5 items and the manifest
+            items.put(
+                encode(
+                    schemas.ITEM,
+                    robot="robot-2",
+                    sampler="sampler",
+                    round=0,
+                    item_id=item_id,
+                    image=png,
+                    format="png",
+                    shape=[32, 32, 3],
+                    truth=1,
+                    prediction={},
+                )
+            )
+        assert wait_for(lambda: heard["robot-2"] == 6, timeout=30), (
+            heard
+        )  # 5 items and the manifest
         # a heartbeat after the last ack: the uploader took its own acks and never robot-2's
-        assert wait_for(lambda: beats and beats[-1]["counters"].get("in.acks") == heard["local"], timeout=10), \
-            (beats[-1]["counters"] if beats else None, heard)
+        assert wait_for(
+            lambda: beats and beats[-1]["counters"].get("in.acks") == heard["local"], timeout=10
+        ), (beats[-1]["counters"] if beats else None, heard)
         assert heard["local"] >= 11  # its 10 items and the manifest, at least once each
     finally:
         for p in procs:

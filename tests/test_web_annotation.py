@@ -1,5 +1,6 @@
 """The annotator's web mode: the desk and its server over real HTTP, the page in a real headless
 Chromium, and the mode through the launcher until a round is labelled by "a person"."""
+
 import json
 import logging
 import os
@@ -12,9 +13,9 @@ import urllib.request
 
 import numpy as np
 import pytest
+from conftest import ROOT, wait_for
 from pydantic import ValidationError
 
-from conftest import ROOT, wait_for
 from harvestnet import scenario, topology
 from harvestnet.images import decode_image, encode_image
 from harvestnet.stages.annotator import Params, class_names
@@ -32,9 +33,17 @@ def item_msg(seed: int, *, round_index: int = 0, predicted: int = 3, fmt: str = 
     image = encode_image(rgb, fmt)
     confidences = [0.1, 0.1, 0.1, 0.1]
     confidences[predicted] = 0.7
-    return {"robot": "local", "sampler": "sampler", "round": round_index, "item_id": content_hash(image),
-            "image": image, "format": fmt, "shape": list(rgb.shape), "truth": None,
-            "prediction": {"label": predicted, "confidences": confidences, "model_version": 2}}
+    return {
+        "robot": "local",
+        "sampler": "sampler",
+        "round": round_index,
+        "item_id": content_hash(image),
+        "image": image,
+        "format": fmt,
+        "shape": list(rgb.shape),
+        "truth": None,
+        "prediction": {"label": predicted, "confidences": confidences, "model_version": 2},
+    }
 
 
 @pytest.fixture
@@ -52,7 +61,15 @@ def server(desk):
     web.close()
 
 
-def call(base: str, method: str, path: str, body=None, *, token: str | None = TOKEN, raw: bytes | None = None):
+def call(
+    base: str,
+    method: str,
+    path: str,
+    body=None,
+    *,
+    token: str | None = TOKEN,
+    raw: bytes | None = None,
+):
     """(status, decoded JSON or raw bytes) of one request; the token travels as the header."""
     data = raw if raw is not None else (None if body is None else json.dumps(body).encode())
     request = urllib.request.Request(base + path, data=data, method=method)
@@ -60,7 +77,11 @@ def call(base: str, method: str, path: str, body=None, *, token: str | None = TO
         request.add_header(TOKEN_HEADER, token)
     try:
         with urllib.request.urlopen(request, timeout=10) as response:
-            status, content, kind = response.status, response.read(), response.headers["Content-Type"]
+            status, content, kind = (
+                response.status,
+                response.read(),
+                response.headers["Content-Type"],
+            )
     except urllib.error.HTTPError as exc:
         status, content, kind = exc.code, exc.read(), exc.headers["Content-Type"]
     return status, json.loads(content) if kind == "application/json" else content
@@ -73,7 +94,9 @@ def base_of(server: WebServer) -> str:
 def stored(path, item_id):
     db = Dataset(path)
     try:
-        row = db._conn.execute("SELECT label, annotator, round FROM items WHERE id = ?", (item_id,)).fetchone()
+        row = db._conn.execute(
+            "SELECT label, annotator, round FROM items WHERE id = ?", (item_id,)
+        ).fetchone()
         return row, db.version(), db.count()
     finally:
         db.close()
@@ -81,13 +104,17 @@ def stored(path, item_id):
 
 # ---- the desk and its server over real HTTP ----
 
+
 def test_every_request_needs_the_token(server, desk):
     desk.offer(item_msg(0))
     base = base_of(server)
-    for method, path, body in (("GET", "/", None), ("GET", "/api/next", None),
-                               ("GET", f"/api/image/{item_msg(0)['item_id']}", None),
-                               ("POST", "/api/label", {"item_id": item_msg(0)["item_id"], "label": 1}),
-                               ("POST", "/api/undo", {})):
+    for method, path, body in (
+        ("GET", "/", None),
+        ("GET", "/api/next", None),
+        ("GET", f"/api/image/{item_msg(0)['item_id']}", None),
+        ("POST", "/api/label", {"item_id": item_msg(0)["item_id"], "label": 1}),
+        ("POST", "/api/undo", {}),
+    ):
         for token in (None, "", "test-token-0123456788", TOKEN + "x"):
             status, payload = call(base, method, path, body, token=token)
             assert status == 403, (method, path, token)
@@ -102,16 +129,27 @@ def test_every_request_needs_the_token(server, desk):
 
 def test_a_label_is_stored_as_it_is_given_and_handed_to_the_stage(server, desk, tmp_path):
     first, second = item_msg(0, predicted=3), item_msg(1, predicted=0, round_index=1)
-    assert [desk.offer(m) for m in (first, second, first)] == [Offered.QUEUED, Offered.QUEUED,
-                                                                 Offered.ALREADY_WAITING]
+    assert [desk.offer(m) for m in (first, second, first)] == [
+        Offered.QUEUED,
+        Offered.QUEUED,
+        Offered.ALREADY_WAITING,
+    ]
     base = base_of(server)
     status, view = call(base, "GET", "/api/next")
     assert status == 200
     assert view["item"]["id"] == first["item_id"] and view["item"]["stored_label"] is None
-    assert view["item"]["prediction"] == {"label": 3, "name": "road_work", "confidence": pytest.approx(0.7),
-                                          "model_version": 2}
-    assert [(c["name"], c["key"]) for c in view["classes"]] == [("road", "1"), ("vehicle", "2"),
-                                                                 ("pedestrian", "3"), ("road_work", "4")]
+    assert view["item"]["prediction"] == {
+        "label": 3,
+        "name": "road_work",
+        "confidence": pytest.approx(0.7),
+        "model_version": 2,
+    }
+    assert [(c["name"], c["key"]) for c in view["classes"]] == [
+        ("road", "1"),
+        ("vehicle", "2"),
+        ("pedestrian", "3"),
+        ("road_work", "4"),
+    ]
     assert view["progress"] == {"labelled": 0, "waiting": 2} and not view["can_undo"]
     status, image = call(base, "GET", f"/api/image/{first['item_id']}")
     assert status == 200 and image == first["image"]
@@ -122,13 +160,17 @@ def test_a_label_is_stored_as_it_is_given_and_handed_to_the_stage(server, desk, 
     assert (label, annotator, round_index) == (1, "web", 0), "in the dataset before the answer came"
     assert call(base, "GET", "/api/next")[1]["item"]["id"] == second["item_id"]
     taken = desk.take_stored()
-    assert [(s.item_id, s.label, s.inserted, s.relabelled) for s in taken] == [(first["item_id"], 1, True, False)]
+    assert [(s.item_id, s.label, s.inserted, s.relabelled) for s in taken] == [
+        (first["item_id"], 1, True, False)
+    ]
     assert desk.take_stored() == []
     # a resend of what is stored now is acknowledged as a duplicate, never queued again
     assert desk.offer(first) is Offered.ALREADY_STORED
 
 
-def test_undo_puts_the_item_back_first_and_its_next_label_replaces_the_stored_one(server, desk, tmp_path):
+def test_undo_puts_the_item_back_first_and_its_next_label_replaces_the_stored_one(
+    server, desk, tmp_path
+):
     first, second = item_msg(0), item_msg(1)
     desk.offer(first), desk.offer(second)
     base = base_of(server)
@@ -142,7 +184,9 @@ def test_undo_puts_the_item_back_first_and_its_next_label_replaces_the_stored_on
     assert view["progress"] == {"labelled": 0, "waiting": 2}
 
     assert call(base, "POST", "/api/label", {"item_id": first["item_id"], "label": 3})[0] == 200
-    (label, annotator, _), new_version, new_size = stored(tmp_path / "dataset.sqlite", first["item_id"])
+    (label, annotator, _), new_version, new_size = stored(
+        tmp_path / "dataset.sqlite", first["item_id"]
+    )
     assert (label, new_size) == (3, size), "replaced, not added"
     assert new_version > version, "the trainer must see the dataset changed"
     assert [(s.label, s.relabelled) for s in desk.take_stored()] == [(1, False), (3, True)]
@@ -154,7 +198,13 @@ def test_bad_requests_get_a_clear_4xx_and_the_server_goes_on(server, desk):
     desk.offer(msg)
     base = base_of(server)
     cases = [
-        ("POST", "/api/label", {"item_id": msg["item_id"], "label": 4}, 400, "class index from 0 to 3"),
+        (
+            "POST",
+            "/api/label",
+            {"item_id": msg["item_id"], "label": 4},
+            400,
+            "class index from 0 to 3",
+        ),
         ("POST", "/api/label", {"item_id": msg["item_id"], "label": "road"}, 400, "class index"),
         ("POST", "/api/label", {"item_id": msg["item_id"], "label": True}, 400, "class index"),
         ("POST", "/api/label", {"item_id": msg["item_id"]}, 400, "class index"),
@@ -179,7 +229,9 @@ def test_raw_images_are_served_as_png(server, desk):
     desk.offer(msg)
     status, png = call(base_of(server), "GET", f"/api/image/{msg['item_id']}")
     assert status == 200
-    assert np.array_equal(decode_image(png, "png"), decode_image(msg["image"], "raw", tuple(msg["shape"])))
+    assert np.array_equal(
+        decode_image(png, "png"), decode_image(msg["image"], "raw", tuple(msg["shape"]))
+    )
 
 
 def test_without_class_names_the_classes_are_numbers(tmp_path):
@@ -193,10 +245,21 @@ def test_without_class_names_the_classes_are_numbers(tmp_path):
 
 def test_relabel_grows_the_version_even_for_the_newest_item(tmp_path):
     db = Dataset(tmp_path / "dataset.sqlite")
-    ids = [db.add(image=item_msg(i)["image"], image_format="png", label=0, round_index=0, robot="r",
-                  annotator="web")[0] for i in range(3)]
+    ids = [
+        db.add(
+            image=item_msg(i)["image"],
+            image_format="png",
+            label=0,
+            round_index=0,
+            robot="r",
+            annotator="web",
+        )[0]
+        for i in range(3)
+    ]
     version = db.version()
-    assert db.relabel(ids[-1], 2, annotator="web") is True  # the newest row: delete + insert would reuse its seq
+    assert (
+        db.relabel(ids[-1], 2, annotator="web") is True
+    )  # the newest row: delete + insert would reuse its seq
     assert db.version() == version + 1 and db.count() == 3
     assert db.labels(ids) == {ids[0]: 0, ids[1]: 0, ids[2]: 2}
     assert db.relabel(ids[0], 0, annotator="web") is False and db.version() == version + 1
@@ -225,18 +288,30 @@ def test_class_names_come_from_the_topology():
 
 # ---- the page in a real headless browser ----
 
+
 @pytest.fixture
 def browser(tmp_path):
     if not (os.access(CHROMIUM, os.X_OK) and os.access(CHROMEDRIVER, os.X_OK)):
-        pytest.skip(f"needs Debian's chromium and chromium-driver ({CHROMIUM}, {CHROMEDRIVER}); .ci/run installs them")
+        pytest.skip(
+            f"needs Debian's chromium and chromium-driver ({CHROMIUM}, {CHROMEDRIVER}); .ci/run installs them"
+        )
     webdriver = pytest.importorskip("selenium.webdriver", reason="needs selenium (the test extra)")
     from selenium.webdriver.chrome.service import Service
 
     options = webdriver.ChromeOptions()
     options.binary_location = CHROMIUM
-    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                f"--user-data-dir={tmp_path / 'chromium-profile'}", "--window-size=1000,900"):
+    for arg in (
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        f"--user-data-dir={tmp_path / 'chromium-profile'}",
+        "--window-size=1000,900",
+    ):
         options.add_argument(arg)
     driver = webdriver.Chrome(options=options, service=Service(CHROMEDRIVER))
     yield driver
@@ -255,13 +330,21 @@ def test_a_person_labels_in_the_browser_with_keys_clicks_and_undo(server, desk, 
     image_loaded = "const i = document.getElementById('image'); return !i.hidden && i.complete && i.naturalWidth"
     wait.until(lambda d: d.execute_script(image_loaded) == 32)
     assert items[0]["item_id"] in browser.find_element(By.ID, "image").get_attribute("src")
-    assert browser.find_element(By.ID, "image").value_of_css_property("image-rendering") == "pixelated"
-    assert browser.find_element(By.ID, "prediction").text == "Robot says road_work (70.0 % confident)"
+    assert (
+        browser.find_element(By.ID, "image").value_of_css_property("image-rendering") == "pixelated"
+    )
+    assert (
+        browser.find_element(By.ID, "prediction").text == "Robot says road_work (70.0 % confident)"
+    )
     assert browser.find_element(By.ID, "progress").text == "0 labelled / 3 waiting"
     buttons = browser.find_elements(By.CSS_SELECTOR, "#classes button")
     # each button shows its shortcut key, then the class name
     assert [(b.find_element(By.TAG_NAME, "kbd").text, b.text) for b in buttons] == [
-        ("1", "1road"), ("2", "2vehicle"), ("3", "3pedestrian"), ("4", "4road_work")]
+        ("1", "1road"),
+        ("2", "2vehicle"),
+        ("3", "3pedestrian"),
+        ("4", "4road_work"),
+    ]
     body = browser.find_element(By.TAG_NAME, "body")
     db_path = tmp_path / "dataset.sqlite"
 
@@ -300,18 +383,37 @@ def test_a_person_labels_in_the_browser_with_keys_clicks_and_undo(server, desk, 
 
 # ---- the mode through the launcher ----
 
+
 @pytest.mark.integration
 def test_web_mode_labels_a_round_through_the_pipeline(tmp_path, router_endpoint):
     run_root = tmp_path / "run"
-    overrides = [f"storage.root={run_root}", f"zenoh.router.listen=[{router_endpoint}]", "rounds.count=1",
-                 "rounds.frames_per_round=200", "stages.sampler.params.policy=random",
-                 "stages.sampler.params.cache_size=4", "stages.trainer.params.epochs_bootstrap=2",
-                 "stages.trainer.params.epochs=1", "stages.trainer.params.bootstrap_per_class=30",
-                 "stages.trainer.params.test_per_class=20", "stages.annotator.params.mode=web",
-                 f"stages.annotator.params.token={TOKEN}"]
-    launcher = subprocess.Popen([sys.executable, "-m", "harvestnet.tools.launch", "topology.yaml",
-                                 *sum((["--set", o] for o in overrides), [])],
-                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    overrides = [
+        f"storage.root={run_root}",
+        f"zenoh.router.listen=[{router_endpoint}]",
+        "rounds.count=1",
+        "rounds.frames_per_round=200",
+        "stages.sampler.params.policy=random",
+        "stages.sampler.params.cache_size=4",
+        "stages.trainer.params.epochs_bootstrap=2",
+        "stages.trainer.params.epochs=1",
+        "stages.trainer.params.bootstrap_per_class=30",
+        "stages.trainer.params.test_per_class=20",
+        "stages.annotator.params.mode=web",
+        f"stages.annotator.params.token={TOKEN}",
+    ]
+    launcher = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "harvestnet.tools.launch",
+            "topology.yaml",
+            *sum((["--set", o] for o in overrides), []),
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     url_file = run_root / "cloud" / "annotator.url"
     labelled = []
     try:
@@ -329,8 +431,13 @@ def test_web_mode_labels_a_round_through_the_pipeline(tmp_path, router_endpoint)
             if view["item"] is None:
                 time.sleep(0.2)
                 continue
-            guess = view["item"]["prediction"]["label"]  # the robot's guess, taken as the person's label
-            assert call(base, "POST", "/api/label", {"item_id": view["item"]["id"], "label": guess})[0] == 200
+            guess = view["item"]["prediction"][
+                "label"
+            ]  # the robot's guess, taken as the person's label
+            assert (
+                call(base, "POST", "/api/label", {"item_id": view["item"]["id"], "label": guess})[0]
+                == 200
+            )
             labelled.append((view["item"]["id"], guess))
         out = launcher.communicate(timeout=60)[0]
     finally:

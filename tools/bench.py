@@ -11,6 +11,7 @@ reads the rest from the run's report and storage. Finished runs are kept: run th
 and it goes on with what is missing. Output in OUT (default bench-out/<name>): results.json,
 report.md, PNG plots (bench_report.py).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -63,8 +64,15 @@ class Bench:
         self.targets = bench_spec.target_indices(spec, self.classes)
 
     def _topology(self, seed: int, arm: str, folder: Path) -> Path:
-        topo = bench_spec.topology_for(self.spec, self.base, self.targets, seed=seed, arm=arm,
-                                       storage=folder / "storage", endpoint=free_endpoint())
+        topo = bench_spec.topology_for(
+            self.spec,
+            self.base,
+            self.targets,
+            seed=seed,
+            arm=arm,
+            storage=folder / "storage",
+            endpoint=free_endpoint(),
+        )
         return write_topology(folder, topo)
 
     def run(self) -> dict:
@@ -80,8 +88,10 @@ class Bench:
                     say(f"seed {seed} {arm}: kept from an earlier run ({result})")
                 else:
                     f0 = self._bootstrap(seed)
-                    say(f"seed {seed} {arm} ({done + 1}/{total}): running {self.spec.rounds} rounds "
-                        f"of {self.spec.frames_per_round} frames")
+                    say(
+                        f"seed {seed} {arm} ({done + 1}/{total}): running {self.spec.rounds} rounds "
+                        f"of {self.spec.frames_per_round} frames"
+                    )
                     runs[seed][arm] = self._run_arm(seed, arm, folder, f0)
                     result.write_text(json.dumps(runs[seed][arm]))
                 if self._retrain(seed, arm, folder, runs[seed][arm]):
@@ -97,9 +107,12 @@ class Bench:
             return False
         say(f"seed {seed} {arm}: retraining the final model {missing} more time(s)")
         have = result["retrained"] = have + bench_retrain.retrain_final(
-            folder / "topology.yaml", missing, first=len(have), storage=folder / "storage")
+            folder / "topology.yaml", missing, first=len(have), storage=folder / "storage"
+        )
         f1 = [m["target_f1"] for m in [result["metrics"][-1], *have]]
-        say(f"seed {seed} {arm}: final target F1 {f1[0]:.3f}; retrained {', '.join(f'{x:.3f}' for x in f1[1:])}")
+        say(
+            f"seed {seed} {arm}: final target F1 {f1[0]:.3f}; retrained {', '.join(f'{x:.3f}' for x in f1[1:])}"
+        )
         return True
 
     # ---- f^0, once per seed ----
@@ -117,12 +130,17 @@ class Bench:
         started = time.monotonic()
         router = open_router(topo)
         log = open(folder / "trainer.log", "w")
-        proc = subprocess.Popen([sys.executable, "-m", "harvestnet.stages", str(path), "trainer"], stdout=log,
-                                stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "harvestnet.stages", str(path), "trainer"],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
         try:
             while not (registry / "v000000.json").exists():
                 if proc.poll() is not None:
-                    raise RuntimeError(f"the trainer exited with {proc.returncode} before f^0; see {log.name}")
+                    raise RuntimeError(
+                        f"the trainer exited with {proc.returncode} before f^0; see {log.name}"
+                    )
                 time.sleep(BOOTSTRAP_POLL_S)
         finally:
             proc.terminate()
@@ -143,8 +161,11 @@ class Bench:
             tap = Tap(topo, self.targets)
             started = time.monotonic()
             with open(folder / "launch.log", "w") as log:
-                proc = subprocess.Popen([sys.executable, "-m", "harvestnet.tools.launch", str(path)], stdout=log,
-                                        stderr=subprocess.STDOUT)
+                proc = subprocess.Popen(
+                    [sys.executable, "-m", "harvestnet.tools.launch", str(path)],
+                    stdout=log,
+                    stderr=subprocess.STDOUT,
+                )
                 tap.start(lambda line: say(f"seed {seed} {arm}: {line}"))
                 try:
                     code = proc.wait(timeout=self.spec.rounds * self.spec.deadline_s + 600)
@@ -154,18 +175,26 @@ class Bench:
                         proc.wait(timeout=60)
                     tap.stop()
             # the free port we picked was taken before the router bound it (a busy machine): another one
-            if code != 0 and "the port is taken" in (folder / "launch.log").read_text() and attempt < PORT_ATTEMPTS:
+            if (
+                code != 0
+                and "the port is taken" in (folder / "launch.log").read_text()
+                and attempt < PORT_ATTEMPTS
+            ):
                 say(f"seed {seed} {arm}: the router's port was taken meanwhile; again on another")
                 continue
             break
         if code != 0 or not (storage / "report.json").exists():
-            raise RuntimeError(f"seed {seed} {arm}: the pipeline exited with {code}; see {folder / 'launch.log'}")
+            raise RuntimeError(
+                f"seed {seed} {arm}: the pipeline exited with {code}; see {folder / 'launch.log'}"
+            )
         result = collect(storage, tap, self.targets)
         result["wall_s"] = round(time.monotonic() - started, 1)
         last = result["metrics"][-1]
-        say(f"seed {seed} {arm}: done in {result['wall_s']:.0f} s; target F1 {result['metrics'][0]['target_f1']:.3f} "
+        say(
+            f"seed {seed} {arm}: done in {result['wall_s']:.0f} s; target F1 {result['metrics'][0]['target_f1']:.3f} "
             f"(f^0) -> {last['target_f1']:.3f}, {sum(r['cached'] for r in result['rounds'])} cached, "
-            f"{sum(r['targets_cached'] for r in result['rounds'])} targets")
+            f"{sum(r['targets_cached'] for r in result['rounds'])} targets"
+        )
         return result
 
 
@@ -176,7 +205,10 @@ def _copy_cloud(f0: Path, storage: Path) -> None:
     models.mkdir(parents=True, exist_ok=True)
     for f in layout.models_dir(f0).glob("v000000.*"):
         shutil.copy2(f, models / f.name)
-    src, dst = sqlite3.connect(layout.dataset_path(f0)), sqlite3.connect(layout.dataset_path(storage))
+    src, dst = (
+        sqlite3.connect(layout.dataset_path(f0)),
+        sqlite3.connect(layout.dataset_path(storage)),
+    )
     try:
         src.backup(dst)
     finally:
@@ -191,7 +223,9 @@ class Tap:
     def __init__(self, topo, targets: list[int]):
         self.topo, self.targets = topo, targets
         self.truth: dict[str, int | None] = {}
-        self.scores: dict[int, list[tuple[str, float, bool]]] = defaultdict(list)  # round -> (frame, score, cached)
+        self.scores: dict[int, list[tuple[str, float, bool]]] = defaultdict(
+            list
+        )  # round -> (frame, score, cached)
         self.frame_bytes: dict[int, int] = defaultdict(int)
         self.frames: dict[int, int] = defaultdict(int)
         self.malformed = 0
@@ -221,14 +255,24 @@ class Tap:
         if session is None:
             return
         st = self.topo.stages
-        handlers = [(st["source"].outputs["frames"], schemas.FRAME, self._on_frame),
-                    (st["inference"].outputs["predictions"], schemas.PREDICTION, self._on_prediction),
-                    (st["sampler"].outputs["decisions"], schemas.DECISION, self._on_decision),
-                    (st["trainer"].outputs["metrics"], schemas.METRICS,
-                     lambda m: progress(f"model v{m['model_version']} (through round {m['through_round']}): "
-                                        f"target F1 {m['values']['target_f1']:.3f}, "
-                                        f"accuracy {m['values']['accuracy']:.3f}"))]
-        subs = [subscribe(session, key, "stream", self._decoding(schema, handler)) for key, schema, handler in handlers]
+        handlers = [
+            (st["source"].outputs["frames"], schemas.FRAME, self._on_frame),
+            (st["inference"].outputs["predictions"], schemas.PREDICTION, self._on_prediction),
+            (st["sampler"].outputs["decisions"], schemas.DECISION, self._on_decision),
+            (
+                st["trainer"].outputs["metrics"],
+                schemas.METRICS,
+                lambda m: progress(
+                    f"model v{m['model_version']} (through round {m['through_round']}): "
+                    f"target F1 {m['values']['target_f1']:.3f}, "
+                    f"accuracy {m['values']['accuracy']:.3f}"
+                ),
+            ),
+        ]
+        subs = [
+            subscribe(session, key, "stream", self._decoding(schema, handler))
+            for key, schema, handler in handlers
+        ]
         self._stop.wait()
         for sub in subs:
             sub.undeclare()
@@ -244,6 +288,7 @@ class Tap:
                 self.malformed += len(malformed)
                 for msg in messages:
                     handler(msg)
+
         return on_payload
 
     def _on_frame(self, m: dict) -> None:
@@ -262,9 +307,15 @@ class Tap:
             for r in range(rounds):
                 rows = [(s, c, self.truth.get(f)) for f, s, c in self.scores[r]]
                 target = [t is not None and t in self.targets for _, _, t in rows]
-                out.append({"frames_tapped": self.frames[r], "frame_bytes": self.frame_bytes[r],
-                            "scores": [s for s, _, _ in rows], "is_target": target,
-                            "score_cached": [c for _, c, _ in rows]})
+                out.append(
+                    {
+                        "frames_tapped": self.frames[r],
+                        "frame_bytes": self.frame_bytes[r],
+                        "scores": [s for s, _, _ in rows],
+                        "is_target": target,
+                        "score_cached": [c for _, c, _ in rows],
+                    }
+                )
             return out
 
 
@@ -278,18 +329,34 @@ def collect(storage: Path, tap: Tap, targets: list[int]) -> dict:
     tapped = tap.per_round(report["rounds"])
     db = sqlite3.connect(layout.dataset_path(storage))
     try:
-        stored = dict(db.execute("SELECT round, SUM(LENGTH(image)) FROM items WHERE round >= 0 GROUP BY round"))
-        labelled = dict(db.execute("SELECT round, COUNT(*) FROM items WHERE round >= 0 GROUP BY round"))
+        stored = dict(
+            db.execute(
+                "SELECT round, SUM(LENGTH(image)) FROM items WHERE round >= 0 GROUP BY round"
+            )
+        )
+        labelled = dict(
+            db.execute("SELECT round, COUNT(*) FROM items WHERE round >= 0 GROUP BY round")
+        )
     finally:
         db.close()
     rounds = []
     for r in range(report["rounds"]):
         sampler = next(iter(rows[r]["sampler"].values()))
         cache = next(iter(rows[r]["caches"].values()))
-        rounds.append({"round": r, "seen": sampler["seen"], "cached": cache["items"],
-                       "targets_cached": cache["targets"] or 0, "cache_bytes": cache["bytes"],
-                       "threshold": sampler["threshold"], "params_version": sampler["params_version"],
-                       "labelled": labelled.get(r, 0), "stored_bytes": stored.get(r, 0), **tapped[r]})
+        rounds.append(
+            {
+                "round": r,
+                "seen": sampler["seen"],
+                "cached": cache["items"],
+                "targets_cached": cache["targets"] or 0,
+                "cache_bytes": cache["bytes"],
+                "threshold": sampler["threshold"],
+                "params_version": sampler["params_version"],
+                "labelled": labelled.get(r, 0),
+                "stored_bytes": stored.get(r, 0),
+                **tapped[r],
+            }
+        )
     return {"metrics": metrics, "rounds": rounds, "tap_malformed": tap.malformed}
 
 
@@ -301,11 +368,16 @@ def keep_only_runs_of(out: Path, spec: bench_spec.BenchSpec) -> None:
     mine = json.loads(spec.model_dump_json())
     if saved.exists():
         theirs = json.loads(saved.read_text())
-        changed = sorted(k for k in mine.keys() | theirs.keys()
-                         if k not in ("seeds", "arms", "retrain_seeds") and mine.get(k) != theirs.get(k))
+        changed = sorted(
+            k
+            for k in mine.keys() | theirs.keys()
+            if k not in ("seeds", "arms", "retrain_seeds") and mine.get(k) != theirs.get(k)
+        )
         if changed:
-            raise ValueError(f"{out} holds runs of another spec (it differs in {', '.join(changed)}); "
-                             "give another --out, or delete the folder")
+            raise ValueError(
+                f"{out} holds runs of another spec (it differs in {', '.join(changed)}); "
+                "give another --out, or delete the folder"
+            )
     saved.write_text(json.dumps(mine, indent=2))
 
 
@@ -319,7 +391,9 @@ def overrides_from(args) -> list[str]:
         if getattr(args, flag) is not None:
             sets.append(f"{flag}={getattr(args, flag)}")
     if args.data:
-        sets.append("data=" + json.dumps({"kind": "folder", "root": str(Path(args.data).resolve())}))
+        sets.append(
+            "data=" + json.dumps({"kind": "folder", "root": str(Path(args.data).resolve())})
+        )
     if args.target:
         sets.append(f"targets={json.dumps(args.target)}")
     return sets + args.set
@@ -335,7 +409,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cache-size", type=int)
     ap.add_argument("--data", help="a class-per-folder tree to replay instead of the spec's data")
     ap.add_argument("--target", nargs="+", help="the target class folder name(s)")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any spec field, as YAML")
+    ap.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="any spec field, as YAML"
+    )
     ap.add_argument("--out", type=Path, help="output folder (default bench-out/<name>)")
     args = ap.parse_args(argv)
     try:
@@ -349,8 +425,10 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    say(f"{spec.name}: {len(spec.seeds)} seed(s) x {len(spec.arms)} arms ({', '.join(spec.arms)}), "
-        f"{spec.rounds} rounds of {spec.frames_per_round} frames, N_cache {spec.cache_size}; output in {bench.out}")
+    say(
+        f"{spec.name}: {len(spec.seeds)} seed(s) x {len(spec.arms)} arms ({', '.join(spec.arms)}), "
+        f"{spec.rounds} rounds of {spec.frames_per_round} frames, N_cache {spec.cache_size}; output in {bench.out}"
+    )
     started = time.monotonic()
     try:
         runs = bench.run()

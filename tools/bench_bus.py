@@ -18,10 +18,10 @@
 Not a test: it prints figures. Absolute times depend on the machine and its load; compare the
 ratios printed in one run, not figures across machines.
 """
+
 from __future__ import annotations
 
 import argparse
-from importlib import metadata
 import multiprocessing as mp
 import os
 import platform
@@ -33,6 +33,7 @@ import sys
 import tempfile
 import threading
 import time
+from importlib import metadata
 from pathlib import Path
 
 import msgpack
@@ -68,8 +69,18 @@ def overrides(port: int, shm: bool | None, root: str) -> list[str]:
 
 # ---- messages ------------------------------------------------------------------------------------
 def frame_message(seq: int, image: bytes) -> bytes:
-    return encode(schemas.FRAME, robot="local", round=0, seq=seq, frame_id=f"local-r0-{seq:06d}",
-                  t_ns=time.time_ns(), image=image, format="raw", shape=[250, 200, 3], truth=None)
+    return encode(
+        schemas.FRAME,
+        robot="local",
+        round=0,
+        seq=seq,
+        frame_id=f"local-r0-{seq:06d}",
+        t_ns=time.time_ns(),
+        image=image,
+        format="raw",
+        shape=[250, 200, 3],
+        truth=None,
+    )
 
 
 CONF = np.array([0.05, 0.05, 0.1, 0.8], dtype=np.float32).tobytes()
@@ -77,8 +88,17 @@ EMB = np.zeros(EMBEDDING, dtype=np.float32).tobytes()
 
 
 def prediction_fields(seq: int) -> dict:
-    return dict(robot="local", round=0, seq=seq, frame_id=f"local-r0-{seq:06d}", label=3, conf=CONF, embedding=EMB,
-                model_version=0, truth=None)
+    return dict(
+        robot="local",
+        round=0,
+        seq=seq,
+        frame_id=f"local-r0-{seq:06d}",
+        label=3,
+        conf=CONF,
+        embedding=EMB,
+        model_version=0,
+        truth=None,
+    )
 
 
 def prediction_message(seq: int) -> bytes:
@@ -92,10 +112,14 @@ def message_size(kind: str) -> int:
 def raw_publisher(session: zenoh.Session, key: str, qos: str):
     """A plain Zenoh publisher with the settings harvestnet's Publisher uses for `qos`."""
     if qos == "frames":
-        return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
-                                         priority=zenoh.Priority.DATA)
-    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
-                                     reliability=zenoh.Reliability.RELIABLE)
+        return session.declare_publisher(
+            key, congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA
+        )
+    return session.declare_publisher(
+        key,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+    )
 
 
 # ---- worker processes (spawned: a Zenoh session is never carried across a fork) -----------------
@@ -120,6 +144,7 @@ def sub_worker(conn, topo_path: str, ovr: list[str]) -> None:
                 inbox.add_ring("in", RING)
             sub = subscribe(session, key, qos, lambda k, p: inbox.put("in", k, p))
         else:
+
             def count(sample: zenoh.Sample) -> None:
                 n = len(sample.payload)
                 now = time.monotonic_ns()
@@ -128,6 +153,7 @@ def sub_worker(conn, topo_path: str, ovr: list[str]) -> None:
                     st["bytes"] += n
                     st["last"] = now
                     st["first"] = st["first"] or now
+
             sub = session.declare_subscriber(key, count)
         conn.send("ready")
         stopping_at = None
@@ -190,8 +216,12 @@ def pub_worker(conn, topo_path: str, ovr: list[str]) -> None:
         t0 = time.monotonic_ns()
         if side == "batched":  # predictions only
             for first in range(0, n, BATCH):
-                hp.put(encode_batch(schemas.PREDICTION, [prediction_fields(seq)
-                                                          for seq in range(first, min(first + BATCH, n))]))
+                hp.put(
+                    encode_batch(
+                        schemas.PREDICTION,
+                        [prediction_fields(seq) for seq in range(first, min(first + BATCH, n))],
+                    )
+                )
         elif side == "harvestnet":
             if kind == "frame":
                 for seq in range(n):
@@ -222,15 +252,19 @@ def echo_worker(conn, topo_path: str, ovr: list[str], key_in: str, key_out: str)
 
 
 # ---- throughput ----------------------------------------------------------------------------------
-def throughput(topo_path: str, shm: bool | None, cases, sides, repeats: int, tmp: str) -> list[dict]:
+def throughput(
+    topo_path: str, shm: bool | None, cases, sides, repeats: int, tmp: str
+) -> list[dict]:
     port = free_port()
     ovr = overrides(port, shm, tmp)
     router = open_router(topology.load(topo_path, ovr))
     ctx = mp.get_context("spawn")
     sub_conn, sub_child = ctx.Pipe()
     pub_conn, pub_child = ctx.Pipe()
-    procs = [ctx.Process(target=sub_worker, args=(sub_child, topo_path, ovr), daemon=True),
-             ctx.Process(target=pub_worker, args=(pub_child, topo_path, ovr), daemon=True)]
+    procs = [
+        ctx.Process(target=sub_worker, args=(sub_child, topo_path, ovr), daemon=True),
+        ctx.Process(target=pub_worker, args=(pub_child, topo_path, ovr), daemon=True),
+    ]
     for p in procs:
         p.start()
     assert sub_conn.recv() == "up" and pub_conn.recv() == "up"
@@ -242,7 +276,9 @@ def throughput(topo_path: str, shm: bool | None, cases, sides, repeats: int, tmp
             case_sides = [side for side in sides if side != "batched" or kind == "prediction"]
             results = {side: [] for side in case_sides}
             for _ in range(repeats):
-                for side in case_sides:  # interleaved, so a change in the machine's load hits all alike
+                for (
+                    side
+                ) in case_sides:  # interleaved, so a change in the machine's load hits all alike
                     trial += 1
                     key = f"bench/{os.getpid()}/{trial}"
                     sub_conn.send((side, qos, key, kind))
@@ -254,19 +290,37 @@ def throughput(topo_path: str, shm: bool | None, cases, sides, repeats: int, tmp
                     pub_conn.send("undeclare")
                     pub_conn.recv()
                     span = max(got["last"], sent["t1"]) - sent["t0"]
-                    results[side].append({"n": n, "got": got, "span_s": span / 1e9,
-                                          "rate": got["count"] / (span / 1e9) if got["count"] else 0.0,
-                                          "matched": sent["matched"]})
+                    results[side].append(
+                        {
+                            "n": n,
+                            "got": got,
+                            "span_s": span / 1e9,
+                            "rate": got["count"] / (span / 1e9) if got["count"] else 0.0,
+                            "matched": sent["matched"],
+                        }
+                    )
             for side in case_sides:
                 best = max(results[side], key=lambda r: r["rate"])
-                rows.append({"shm": shm, "qos": qos, "kind": kind, "size": size, "side": side,
-                             "rate": best["rate"], "mbps": best["rate"] * size / 1e6,
-                             "sent": n * repeats, "received": sum(r["got"]["count"] for r in results[side]),
-                             "malformed": sum(r["got"]["malformed"] for r in results[side]),
-                             "disorder": sum(r["got"]["disorder"] for r in results[side]),
-                             "ring_drops": sum(r["got"].get("dropped_in_ring", 0) for r in results[side]),
-                             "unmatched": sum(not r["matched"] for r in results[side]),
-                             "per_repeat_received": [r["got"]["count"] for r in results[side]]})
+                rows.append(
+                    {
+                        "shm": shm,
+                        "qos": qos,
+                        "kind": kind,
+                        "size": size,
+                        "side": side,
+                        "rate": best["rate"],
+                        "mbps": best["rate"] * size / 1e6,
+                        "sent": n * repeats,
+                        "received": sum(r["got"]["count"] for r in results[side]),
+                        "malformed": sum(r["got"]["malformed"] for r in results[side]),
+                        "disorder": sum(r["got"]["disorder"] for r in results[side]),
+                        "ring_drops": sum(
+                            r["got"].get("dropped_in_ring", 0) for r in results[side]
+                        ),
+                        "unmatched": sum(not r["matched"] for r in results[side]),
+                        "per_repeat_received": [r["got"]["count"] for r in results[side]],
+                    }
+                )
     finally:
         for c in (sub_conn, pub_conn):
             try:
@@ -313,18 +367,23 @@ class Probe:
             time.sleep(0.05)
         measured = [s for s in sent if s >= base + warmup]
         lat = np.array([(self.recv[s] - sent[s]) / 1e6 for s in measured if s in self.recv])
-        return {"n": len(measured), "lost": len(measured) - len(lat),
-                "p50": float(np.percentile(lat, 50)) if len(lat) else float("nan"),
-                "p99": float(np.percentile(lat, 99)) if len(lat) else float("nan"),
-                "max": float(lat.max()) if len(lat) else float("nan"),
-                "achieved_rate": (warmup + n) / (time.perf_counter() - start)}
+        return {
+            "n": len(measured),
+            "lost": len(measured) - len(lat),
+            "p50": float(np.percentile(lat, 50)) if len(lat) else float("nan"),
+            "p99": float(np.percentile(lat, 99)) if len(lat) else float("nan"),
+            "max": float(lat.max()) if len(lat) else float("nan"),
+            "achieved_rate": (warmup + n) / (time.perf_counter() - start),
+        }
 
     def close(self) -> None:
         self.sub.undeclare()
         self.pub.undeclare()
 
 
-def latency(topo_path: str, shm: bool | None, n: int, rate: float, repeats: int, tmp: str) -> list[tuple[str, dict]]:
+def latency(
+    topo_path: str, shm: bool | None, n: int, rate: float, repeats: int, tmp: str
+) -> list[tuple[str, dict]]:
     port = free_port()
     ovr = overrides(port, shm, tmp)
     topo = topology.load(topo_path, ovr)
@@ -336,23 +395,36 @@ def latency(topo_path: str, shm: bool | None, n: int, rate: float, repeats: int,
     ctx = mp.get_context("spawn")
     echo_conn, echo_child = ctx.Pipe()
     echo_in, echo_out = f"bench/{os.getpid()}/echo/in", f"bench/{os.getpid()}/echo/out"
-    echo = ctx.Process(target=echo_worker, args=(echo_child, topo_path, ovr, echo_in, echo_out), daemon=True)
+    echo = ctx.Process(
+        target=echo_worker, args=(echo_child, topo_path, ovr, echo_in, echo_out), daemon=True
+    )
     try:
         # the sampler stage, as the launcher starts it
         beats: list[dict] = []
-        hb = subscribe(session, keys.heartbeat_key(topo.pipeline, "local", "sampler"), "state",
-                       lambda k, p: beats.append(decode(p, schemas.HEARTBEAT)))
+        hb = subscribe(
+            session,
+            keys.heartbeat_key(topo.pipeline, "local", "sampler"),
+            "state",
+            lambda k, p: beats.append(decode(p, schemas.HEARTBEAT)),
+        )
         argv = [sys.executable, "-m", "harvestnet.stages", topo_path, "sampler"]
         for o in ovr:
             argv += ["--set", o]
-        proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                                start_new_session=True)
+        proc = subprocess.Popen(
+            argv,
+            cwd=ROOT,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
+        )
         echo.start()
         assert echo_conn.recv() == "up"
         end = time.monotonic() + 60
         while not any(b["state"] == "running" for b in beats):
             if proc.poll() is not None or time.monotonic() > end:
-                raise RuntimeError(f"the sampler stage did not come up: {proc.stderr.read()[-2000:] if proc.poll() is not None else 'timeout'}")
+                why = proc.stderr.read()[-2000:] if proc.poll() is not None else "timeout"
+                raise RuntimeError(f"the sampler stage did not come up: {why}")
             time.sleep(0.05)
         stage = Probe(session, sampler.inputs["predictions"][0], sampler.outputs["decisions"])
         floor = Probe(session, echo_in, echo_out)
@@ -368,7 +440,12 @@ def latency(topo_path: str, shm: bool | None, n: int, rate: float, repeats: int,
             best = {**best, "lost": sum(r["lost"] for r in rs), "n": sum(r["n"] for r in rs)}
             rows.append((name, best))
         counters = beats[-1]["counters"] if beats else {}
-        rows.append(("sampler counters", {k: v for k, v in counters.items() if k.startswith(("in.", "out.", "malformed"))}))
+        rows.append(
+            (
+                "sampler counters",
+                {k: v for k, v in counters.items() if k.startswith(("in.", "out.", "malformed"))},
+            )
+        )
         stage.close()
         floor.close()
         hb.undeclare()
@@ -394,8 +471,10 @@ def latency(topo_path: str, shm: bool | None, n: int, rate: float, repeats: int,
 def codec_costs(repeats: int = 5) -> list[tuple]:
     image = np.random.default_rng(0).integers(0, 256, FRAME_BYTES, dtype=np.uint8).tobytes()
     rows = []
-    for kind, n, make, schema in (("frame", 300, lambda i: frame_message(i, image), schemas.FRAME),
-                                  ("prediction", 20000, prediction_message, schemas.PREDICTION)):
+    for kind, n, make, schema in (
+        ("frame", 300, lambda i: frame_message(i, image), schemas.FRAME),
+        ("prediction", 20000, prediction_message, schemas.PREDICTION),
+    ):
         payload = make(0)
         zb = zenoh.ZBytes(payload)
 
@@ -407,29 +486,47 @@ def codec_costs(repeats: int = 5) -> list[tuple]:
                     fn(i)
                 times.append(time.perf_counter() - t)
             return min(times) / n * 1e6
-        rows.append((kind, len(payload), best(make), best(lambda i: zb.to_bytes()),
-                     best(lambda i: decode(payload, schema))))
+
+        rows.append(
+            (
+                kind,
+                len(payload),
+                best(make),
+                best(lambda i: zb.to_bytes()),
+                best(lambda i: decode(payload, schema)),
+            )
+        )
     return rows
 
 
 # ---- main ----------------------------------------------------------------------------------------
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m harvestnet.tools.bench_bus", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m harvestnet.tools.bench_bus", description=__doc__.splitlines()[0]
+    )
     ap.add_argument("--topology", default=str(ROOT / "topology.yaml"))
     ap.add_argument("--frames", type=int, default=1000, help="150 KB frames per throughput run")
     ap.add_argument("--predictions", type=int, default=20000, help="predictions per throughput run")
-    ap.add_argument("--repeats", type=int, default=3, help="best of R for rates; losses summed over all R")
+    ap.add_argument(
+        "--repeats", type=int, default=3, help="best of R for rates; losses summed over all R"
+    )
     ap.add_argument("--shm", choices=["both", "on", "off"], default="both")
-    ap.add_argument("--no-frames-qos", action="store_true", help="skip the latest-wins (frames) case")
+    ap.add_argument(
+        "--no-frames-qos", action="store_true", help="skip the latest-wins (frames) case"
+    )
     ap.add_argument("--latency-n", type=int, default=2000, help="predictions per latency run")
-    ap.add_argument("--latency-rate", type=float, default=500.0, help="predictions/s sent in the latency runs")
+    ap.add_argument(
+        "--latency-rate", type=float, default=500.0, help="predictions/s sent in the latency runs"
+    )
     ap.add_argument("--skip-latency", action="store_true")
     ap.add_argument("--skip-throughput", action="store_true")
     args = ap.parse_args(argv)
     load = os.getloadavg()
-    print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cpus, load {load[0]:.1f}/{load[1]:.1f}, "
-          f"python {platform.python_version()}, eclipse-zenoh {metadata.version('eclipse-zenoh')}, "
-          f"msgpack {'.'.join(map(str, msgpack.version))}; loopback TCP via an embedded router, peer sessions")
+    print(
+        f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cpus, load {load[0]:.1f}/{load[1]:.1f}, "
+        f"python {platform.python_version()}, eclipse-zenoh {metadata.version('eclipse-zenoh')}, "
+        f"msgpack {'.'.join(map(str, msgpack.version))}; loopback TCP via an embedded router, peer sessions"
+    )
     tmp = tempfile.mkdtemp(prefix="bench-bus-")
     shms = {"both": [True, False], "on": [True], "off": [False]}[args.shm]
     sides = ["harvestnet", "batched", "raw"]
@@ -438,10 +535,16 @@ def main(argv: list[str] | None = None) -> int:
         cases = [("stream", "frame", args.frames), ("stream", "prediction", args.predictions)]
         if not args.no_frames_qos:
             cases.append(("frames", "frame", args.frames))
-        print(f"\n## throughput: one publisher process -> one subscriber process, best of {args.repeats}")
-        print("   received/sent summed over all repeats; rate = received / (last receipt - first send)")
-        hdr = (f"{'shm':4s} {'qos':7s} {'message':>10s} {'side':10s} {'msgs/s':>9s} {'MB/s':>8s} {'recv/sent':>13s} "
-               f"{'lost':>5s} {'hn/raw':>7s}")
+        print(
+            f"\n## throughput: one publisher process -> one subscriber process, best of {args.repeats}"
+        )
+        print(
+            "   received/sent summed over all repeats; rate = received / (last receipt - first send)"
+        )
+        hdr = (
+            f"{'shm':4s} {'qos':7s} {'message':>10s} {'side':10s} {'msgs/s':>9s} {'MB/s':>8s} {'recv/sent':>13s} "
+            f"{'lost':>5s} {'hn/raw':>7s}"
+        )
         print(hdr)
         for shm in shms:
             rows = throughput(args.topology, shm, cases, sides, args.repeats, tmp)
@@ -449,10 +552,16 @@ def main(argv: list[str] | None = None) -> int:
                 pair = {r["side"]: r for r in rows if r["qos"] == qos and r["kind"] == kind}
                 for side in pair:
                     r = pair[side]
-                    ratio = f"{r['rate'] / pair['raw']['rate']:7.2f}" if side != "raw" and pair["raw"]["rate"] else ""
+                    ratio = (
+                        f"{r['rate'] / pair['raw']['rate']:7.2f}"
+                        if side != "raw" and pair["raw"]["rate"]
+                        else ""
+                    )
                     lost = r["sent"] - r["received"]
-                    print(f"{'on' if shm else 'off':4s} {qos:7s} {r['size']:>8,d} B {side:10s} {r['rate']:9,.0f} "
-                          f"{r['mbps']:8.1f} {r['received']:>6d}/{r['sent']:<6d} {lost:5d} {ratio}")
+                    print(
+                        f"{'on' if shm else 'off':4s} {qos:7s} {r['size']:>8,d} B {side:10s} {r['rate']:9,.0f} "
+                        f"{r['mbps']:8.1f} {r['received']:>6d}/{r['sent']:<6d} {lost:5d} {ratio}"
+                    )
                     extras = []
                     if r["ring_drops"]:
                         extras.append(f"{r['ring_drops']} dropped by the reader's ring ({RING})")
@@ -463,7 +572,9 @@ def main(argv: list[str] | None = None) -> int:
                     if r["unmatched"]:
                         extras.append(f"{r['unmatched']} runs without a matched subscriber")
                     if lost and qos == "stream":
-                        extras.append(f"RELIABLE LOSS; per repeat received {r['per_repeat_received']}")
+                        extras.append(
+                            f"RELIABLE LOSS; per repeat received {r['per_repeat_received']}"
+                        )
                     if qos == "frames":
                         extras.append(f"delivered share {r['received'] / r['sent']:.2f}")
                     if extras:
@@ -471,26 +582,44 @@ def main(argv: list[str] | None = None) -> int:
             sys.stdout.flush()
 
     if not args.skip_throughput:
-        print("\n## in-process cost per message of what the harvestnet side adds (no bus), best of 5")
-        print(f"{'message':>10s} {'encode µs':>10s} {'to_bytes µs':>12s} {'decode µs':>10s} {'sum µs':>8s} {'msgs/s ceiling':>15s}")
-        for kind, size, enc_us, tb_us, dec_us in codec_costs():
+        print(
+            "\n## in-process cost per message of what the harvestnet side adds (no bus), best of 5"
+        )
+        print(
+            f"{'message':>10s} {'encode µs':>10s} {'to_bytes µs':>12s} {'decode µs':>10s} "
+            f"{'sum µs':>8s} {'msgs/s ceiling':>15s}"
+        )
+        for _kind, size, enc_us, tb_us, dec_us in codec_costs():
             total = enc_us + tb_us + dec_us
-            print(f"{size:>8,d} B {enc_us:10.1f} {tb_us:12.1f} {dec_us:10.1f} {total:8.1f} {1e6 / max(enc_us, tb_us + dec_us):15,.0f}")
-        print("   ceiling: one message per max(sender's encode, receiver's copy-out + decode), both on their own core")
+            print(
+                f"{size:>8,d} B {enc_us:10.1f} {tb_us:12.1f} {dec_us:10.1f} {total:8.1f} "
+                f"{1e6 / max(enc_us, tb_us + dec_us):15,.0f}"
+            )
+        print(
+            "   ceiling: one message per max(sender's encode, receiver's copy-out + decode), both on their own core"
+        )
 
     if not args.skip_latency:
         shm = shms[-1]
-        print(f"\n## latency: prediction in -> decision out, {args.latency_rate:.0f}/s, {args.latency_n} per run "
-              f"(+100 warm-up), best p50 of {args.repeats}; shm {'on' if shm else 'off'}")
-        print(f"{'path':22s} {'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} {'lost':>5s} {'sent/s':>7s}")
+        print(
+            f"\n## latency: prediction in -> decision out, {args.latency_rate:.0f}/s, {args.latency_n} per run "
+            f"(+100 warm-up), best p50 of {args.repeats}; shm {'on' if shm else 'off'}"
+        )
+        print(
+            f"{'path':22s} {'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} {'lost':>5s} {'sent/s':>7s}"
+        )
         rows = latency(args.topology, shm, args.latency_n, args.latency_rate, args.repeats, tmp)
         for name, r in rows:
             if name == "sampler counters":
                 print(f"   sampler heartbeat counters: {r}")
                 continue
-            print(f"{name:22s} {r['p50']:8.3f} {r['p99']:8.3f} {r['max']:8.3f} {r['lost']:5d} {r['achieved_rate']:7.0f}")
+            print(
+                f"{name:22s} {r['p50']:8.3f} {r['p99']:8.3f} {r['max']:8.3f} {r['lost']:5d} {r['achieved_rate']:7.0f}"
+            )
         (_, sr), (_, er) = rows[0], rows[1]
-        print(f"   stage - floor: p50 {sr['p50'] - er['p50']:+.3f} ms, p99 {sr['p99'] - er['p99']:+.3f} ms")
+        print(
+            f"   stage - floor: p50 {sr['p50'] - er['p50']:+.3f} ms, p99 {sr['p99'] - er['p99']:+.3f} ms"
+        )
     shutil.rmtree(tmp, ignore_errors=True)
     return 0
 

@@ -2,6 +2,7 @@
 
 Not a benchmark itself. bench_pipeline, bench_feedback, bench_growth and bench_memory import it.
 """
+
 from __future__ import annotations
 
 import os
@@ -24,9 +25,11 @@ TICKS = os.sysconf("SC_CLK_TCK")
 def machine_line() -> str:
     """The header every script prints first: the figures below mean little without the load."""
     load = os.getloadavg()
-    return (f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus, load {load[0]:.1f}/{load[1]:.1f}, "
-            f"python {platform.python_version()}, torch {metadata.version('torch')}, eclipse-zenoh "
-            f"{metadata.version('eclipse-zenoh')}")
+    return (
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus, load {load[0]:.1f}/{load[1]:.1f}, "
+        f"python {platform.python_version()}, torch {metadata.version('torch')}, eclipse-zenoh "
+        f"{metadata.version('eclipse-zenoh')}"
+    )
 
 
 def free_port() -> int:
@@ -112,11 +115,18 @@ def stage_pids(topo_path: Path) -> dict[str, int]:
 
 
 # ---- stage processes -----------------------------------------------------------------------------
-def start_stage(topo_path: Path, name: str, logs: dict, extra: list[str] | tuple = ()) -> subprocess.Popen:
+def start_stage(
+    topo_path: Path, name: str, logs: dict, extra: list[str] | tuple = ()
+) -> subprocess.Popen:
     """`python -m harvestnet.stages TOPO NAME` as the launcher runs it, its output in logs[name]."""
     logs[name] = tempfile.TemporaryFile(mode="w+")
-    return subprocess.Popen([sys.executable, "-m", "harvestnet.stages", str(topo_path), name, *extra],
-                            cwd=ROOT, stdout=logs[name], stderr=subprocess.STDOUT, start_new_session=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "harvestnet.stages", str(topo_path), name, *extra],
+        cwd=ROOT,
+        stdout=logs[name],
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
 
 
 def stop_stages(procs: dict[str, subprocess.Popen], order: list[str], timeout: float = 15) -> None:
@@ -142,7 +152,9 @@ def log_tails(logs: dict, chars: int = 1500) -> str:
     return "\n".join(out)
 
 
-def wait_until(cond, what: str, timeout: float, procs: dict[str, subprocess.Popen], logs: dict) -> None:
+def wait_until(
+    cond, what: str, timeout: float, procs: dict[str, subprocess.Popen], logs: dict
+) -> None:
     """Poll cond() until true; fail with the stages' log tails if one exits or time runs out."""
     end = time.monotonic() + timeout
     while not cond():

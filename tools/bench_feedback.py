@@ -27,6 +27,7 @@ again while the live pipeline runs.
 Not a test: it prints figures. Absolute times depend on the machine and its load; compare the
 ratios printed in one run, not figures across machines.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -48,8 +49,15 @@ from harvestnet.bus import keys, schemas
 from harvestnet.bus.codec import decode, decode_all, encode
 from harvestnet.bus.session import Publisher, open_router, open_session, subscribe
 from harvestnet.tools.bench_bus import echo_worker, raw_publisher
-from harvestnet.tools.bench_common import (free_port, log_tails, machine_line, percentiles, start_stage,
-                                           stop_stages, wait_until)
+from harvestnet.tools.bench_common import (
+    free_port,
+    log_tails,
+    machine_line,
+    percentiles,
+    start_stage,
+    stop_stages,
+    wait_until,
+)
 
 ROBOT = ["sampler", "inference", "source"]  # start order: consumers first
 
@@ -62,25 +70,49 @@ def params_key(pipeline: str) -> str:
     return keys.port_key(pipeline, "cloud", "tuner", "params")
 
 
-def write_topology(folder: Path, pipeline: str, port: int, mode: str, frames: int, rounds: int) -> Path:
+def write_topology(
+    folder: Path, pipeline: str, port: int, mode: str, frames: int, rounds: int
+) -> Path:
     source_inputs = {"progress": "inference.predictions"}
     if mode == "lockstep":
         source_inputs["ready"] = ["inference.ready", "sampler.ready"]
     topo = {
         "pipeline": pipeline,
-        "zenoh": {"mode": "peer", "router": {"embedded": True, "listen": [f"tcp/127.0.0.1:{port}"]}},
+        "zenoh": {
+            "mode": "peer",
+            "router": {"embedded": True, "listen": [f"tcp/127.0.0.1:{port}"]},
+        },
         "hosts": {"local": {}},
         "rounds": {"count": rounds, "frames_per_round": frames, "mode": mode},
         "storage": {"root": str(folder / "run")},
         "stages": {
-            "source": {"kind": "frame_source", "params": {"source": {"kind": "builtin"}, "seed": 0, "encoding": "png"},
-                       "inputs": source_inputs},
-            "inference": {"kind": "inference",
-                          "inputs": {"frames": "source.frames", "rounds": "source.rounds", "model": model_key(pipeline)}},
-            "sampler": {"kind": "sampler",
-                        "params": {"policy": "threshold", "targets": [3], "cache_size": 40, "threshold": 0.5},
-                        "inputs": {"predictions": "inference.predictions", "rounds": "inference.rounds",
-                                   "params": params_key(pipeline)}},
+            "source": {
+                "kind": "frame_source",
+                "params": {"source": {"kind": "builtin"}, "seed": 0, "encoding": "png"},
+                "inputs": source_inputs,
+            },
+            "inference": {
+                "kind": "inference",
+                "inputs": {
+                    "frames": "source.frames",
+                    "rounds": "source.rounds",
+                    "model": model_key(pipeline),
+                },
+            },
+            "sampler": {
+                "kind": "sampler",
+                "params": {
+                    "policy": "threshold",
+                    "targets": [3],
+                    "cache_size": 40,
+                    "threshold": 0.5,
+                },
+                "inputs": {
+                    "predictions": "inference.predictions",
+                    "rounds": "inference.rounds",
+                    "params": params_key(pipeline),
+                },
+            },
         },
     }
     path = folder / f"{pipeline}.yaml"
@@ -95,18 +127,50 @@ def model_payloads(n: int) -> list[bytes]:
     for v in range(n):
         torch.manual_seed(v)
         model = perception.build("small_cnn", 4)
-        meta = {"version": v, "through_round": v - 1, "dataset_version": v, "classes": ["road", "vehicle",
-                "pedestrian", "road_work"], "metrics": {"accuracy": 0.0, "target_f1": 0.0}}
+        meta = {
+            "version": v,
+            "through_round": v - 1,
+            "dataset_version": v,
+            "classes": ["road", "vehicle", "pedestrian", "road_work"],
+            "metrics": {"accuracy": 0.0, "target_f1": 0.0},
+        }
         payload = perception.model_to_bytes(model, "small_cnn", {"num_classes": 4}, meta)
-        out.append(encode(schemas.MODEL, version=v, through_round=v - 1, arch="small_cnn", payload=payload,
-                          dataset_version=v, metrics=meta["metrics"]))
+        out.append(
+            encode(
+                schemas.MODEL,
+                version=v,
+                through_round=v - 1,
+                arch="small_cnn",
+                payload=payload,
+                dataset_version=v,
+                metrics=meta["metrics"],
+            )
+        )
     return out
 
 
 def params_message(version: int, through_round: int, model_version: int, threshold: float) -> bytes:
-    fit = {"on": "val", "auc": 1.0, "n_pos": 4, "n_neg": 62, "coef": 1.0, "intercept": -threshold, "fallback": None}
-    return encode(schemas.PARAMS, version=version, through_round=through_round, model_version=model_version,
-                  targets=[3], threshold=threshold, method="logistic", fit=fit, score="confidence", references=None)
+    fit = {
+        "on": "val",
+        "auc": 1.0,
+        "n_pos": 4,
+        "n_neg": 62,
+        "coef": 1.0,
+        "intercept": -threshold,
+        "fallback": None,
+    }
+    return encode(
+        schemas.PARAMS,
+        version=version,
+        through_round=through_round,
+        model_version=model_version,
+        targets=[3],
+        threshold=threshold,
+        method="logistic",
+        fit=fit,
+        score="confidence",
+        references=None,
+    )
 
 
 # ---- what comes back ----------------------------------------------------------------------------
@@ -117,7 +181,9 @@ class Watch:
     def __init__(self, session, topo):
         self.lock = threading.Lock()
         self.pred_model: dict[int, int] = {}  # model version -> first prediction carrying it
-        self.dec_params: dict[int, tuple[int, int]] = {}  # params version -> (t, round) of the first decision
+        self.dec_params: dict[
+            int, tuple[int, int]
+        ] = {}  # params version -> (t, round) of the first decision
         self.dec_model: dict[int, int] = {}
         self.first_dec_round: dict[int, int] = {}  # round -> its first decision
         self.ready: dict[tuple[str, int], int] = {}  # (stage, version) -> t
@@ -126,7 +192,9 @@ class Watch:
         self.decisions = 0
         st = topo.stages
         self.subs = [
-            subscribe(session, st["inference"].outputs["predictions"], "stream", self._on_prediction),
+            subscribe(
+                session, st["inference"].outputs["predictions"], "stream", self._on_prediction
+            ),
             subscribe(session, st["sampler"].outputs["decisions"], "stream", self._on_decision),
             subscribe(session, st["source"].outputs["rounds"], "stream", self._on_source_round),
             subscribe(session, st["sampler"].outputs["rounds"], "stream", self._on_sampler_round),
@@ -195,8 +263,11 @@ class Echo:
         self.key_in, self.key_out = f"{tag}/in", f"{tag}/out"
         ctx = mp.get_context("spawn")  # a Zenoh session is never carried across a fork
         self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=echo_worker, args=(child, str(topo_path), [], self.key_in, self.key_out),
-                                daemon=True)
+        self.proc = ctx.Process(
+            target=echo_worker,
+            args=(child, str(topo_path), [], self.key_in, self.key_out),
+            daemon=True,
+        )
         self.proc.start()
         assert self.conn.recv() == "up"
         self.got: dict[int, int] = {}
@@ -209,6 +280,7 @@ class Echo:
             with self.cv:
                 self.got[seq] = now
                 self.cv.notify()
+
         self.sub = session.declare_subscriber(self.key_out, back)
         self.seq = 0
         time.sleep(0.5)  # let the routes settle
@@ -240,23 +312,52 @@ class Echo:
 
 
 # ---- the runs -----------------------------------------------------------------------------------
-def start_robot(topo_path: Path, session, topo, watch: Watch, models: list[bytes], pubs: dict,
-                first_params: int, timeout: float):
+def start_robot(
+    topo_path: Path,
+    session,
+    topo,
+    watch: Watch,
+    models: list[bytes],
+    pubs: dict,
+    first_params: int,
+    timeout: float,
+):
     """Model v0 and θ v(first_params) are on the bus (state QoS) before the stages start, as after
     the cloud's bootstrap; the consumers start first and the source once both hold them."""
     procs, logs, beats = {}, {}, {}
-    hb = [subscribe(session, keys.heartbeat_key(topo.pipeline, "local", n), "state",
-                    lambda k, p: beats.__setitem__(keys.parse(k)[2], decode(p, schemas.HEARTBEAT)))
-          for n in ROBOT]
+    hb = [
+        subscribe(
+            session,
+            keys.heartbeat_key(topo.pipeline, "local", n),
+            "state",
+            lambda k, p: beats.__setitem__(keys.parse(k)[2], decode(p, schemas.HEARTBEAT)),
+        )
+        for n in ROBOT
+    ]
     pubs["model"].put(models[0])
     pubs["params"].put(params_message(first_params, -1, 0, 0.5))
     try:
         for name in ROBOT:
             if name == "source":
-                wait_until(lambda: watch.ready.get(("inference", 0)) and watch.ready.get(("sampler", first_params)),
-                           "the consumers' ready replies", timeout, procs, logs)
-                wait_until(lambda: all(beats.get(n, {}).get("state", "starting") != "starting" for n in procs),
-                           "the consumers' heartbeats", timeout, procs, logs)
+                wait_until(
+                    lambda: (
+                        watch.ready.get(("inference", 0))
+                        and watch.ready.get(("sampler", first_params))
+                    ),
+                    "the consumers' ready replies",
+                    timeout,
+                    procs,
+                    logs,
+                )
+                wait_until(
+                    lambda: all(
+                        beats.get(n, {}).get("state", "starting") != "starting" for n in procs
+                    ),
+                    "the consumers' heartbeats",
+                    timeout,
+                    procs,
+                    logs,
+                )
             procs[name] = start_stage(topo_path, name, logs)
     except BaseException:
         stop_stages(procs, list(reversed(ROBOT)))
@@ -267,19 +368,31 @@ def start_robot(topo_path: Path, session, topo, watch: Watch, models: list[bytes
     return procs, logs
 
 
-def run_live(session, topo_path: Path, echo: Echo, models: list[bytes], updates: int, timeout: float,
-             rng: random.Random, sizes: dict) -> dict:
+def run_live(
+    session,
+    topo_path: Path,
+    echo: Echo,
+    models: list[bytes],
+    updates: int,
+    timeout: float,
+    rng: random.Random,
+    sizes: dict,
+) -> dict:
     topo = topology.load(topo_path)
     watch = Watch(session, topo)
-    pubs = {"model": Publisher(session, model_key(topo.pipeline), "state"),
-            "params": Publisher(session, params_key(topo.pipeline), "state")}
+    pubs = {
+        "model": Publisher(session, model_key(topo.pipeline), "state"),
+        "params": Publisher(session, params_key(topo.pipeline), "state"),
+    }
     procs, logs = start_robot(topo_path, session, topo, watch, models, pubs, 1, timeout)
     out = {"theta": [], "model": [], "loaded": {}}
     try:
         wait_until(lambda: 3 in watch.source_start, "round 3 (warm-up)", timeout, procs, logs)
         with watch.lock:
             starts = sorted(watch.source_start.items())
-        round_s = (starts[-1][1] - starts[1][1]) / 1e9 / (len(starts) - 2)  # only to pick the pauses
+        round_s = (
+            (starts[-1][1] - starts[1][1]) / 1e9 / (len(starts) - 2)
+        )  # only to pick the pauses
         t_rate = (time.monotonic(), watch.decisions, starts[-1][0])
         theta_v, model_v = 1, 0
         for _ in range(updates):
@@ -305,14 +418,23 @@ def run_live(session, topo_path: Path, echo: Echo, models: list[bytes], updates:
                     boundary = min(later) if later else None
                     r_used = used[1] if what == "theta" else None
                     start = watch.source_start.get(r_used) if r_used is not None else None
-                out[what].append({"used_ms": (t_used - t0) / 1e6, "ready_ms": (ready - t0) / 1e6 if ready else None,
-                                  "next_round": r_used == boundary if r_used is not None else None,
-                                  "start_to_use_ms": (t_used - max(start, t0)) / 1e6 if start else None})
+                out[what].append(
+                    {
+                        "used_ms": (t_used - t0) / 1e6,
+                        "ready_ms": (ready - t0) / 1e6 if ready else None,
+                        "next_round": r_used == boundary if r_used is not None else None,
+                        "start_to_use_ms": (t_used - max(start, t0)) / 1e6 if start else None,
+                    }
+                )
         with watch.lock:
             out["fps"] = (watch.decisions - t_rate[1]) / (time.monotonic() - t_rate[0])
             starts = sorted((r, t) for r, t in watch.source_start.items() if r >= t_rate[2])
-        out["round_s"] = (starts[-1][1] - starts[0][1]) / 1e9 / (len(starts) - 1)  # over the updates
-        out["loaded"] = {name: echo.rtt_ms(size, n) for name, (size, n) in sizes.items()}  # stages still running
+        out["round_s"] = (
+            (starts[-1][1] - starts[0][1]) / 1e9 / (len(starts) - 1)
+        )  # over the updates
+        out["loaded"] = {
+            name: echo.rtt_ms(size, n) for name, (size, n) in sizes.items()
+        }  # stages still running
     finally:
         stop_stages(procs, list(reversed(ROBOT)))
         watch.close()
@@ -321,31 +443,46 @@ def run_live(session, topo_path: Path, echo: Echo, models: list[bytes], updates:
     return out
 
 
-def run_lockstep(session, topo_path: Path, models: list[bytes], rounds: int, timeout: float,
-                 rng: random.Random) -> list[dict]:
+def run_lockstep(
+    session, topo_path: Path, models: list[bytes], rounds: int, timeout: float, rng: random.Random
+) -> list[dict]:
     topo = topology.load(topo_path)
     watch = Watch(session, topo)
-    pubs = {"model": Publisher(session, model_key(topo.pipeline), "state"),
-            "params": Publisher(session, params_key(topo.pipeline), "state")}
+    pubs = {
+        "model": Publisher(session, model_key(topo.pipeline), "state"),
+        "params": Publisher(session, params_key(topo.pipeline), "state"),
+    }
     procs, logs = start_robot(topo_path, session, topo, watch, models, pubs, 1, timeout)
     rows = []
     try:
         for r in range(rounds - 1):
-            wait_until(lambda: r in watch.sampler_end, f"the sampler's end of round {r}", timeout, procs, logs)
+            wait_until(
+                lambda: r in watch.sampler_end,
+                f"the sampler's end of round {r}",
+                timeout,
+                procs,
+                logs,
+            )
             # as the cloud answers round r: the model trained through r, then the θ fitted for it
             mv, pv = r + 1, r + 2
             t0 = time.monotonic_ns()
             pubs["model"].put(models[mv])
             t1 = time.monotonic_ns()
             pubs["params"].put(params_message(pv, r, mv, rng.uniform(0.45, 0.55)))
-            got = {"inference ready": watch.get("ready", ("inference", mv), timeout),
-                   "sampler ready": watch.get("ready", ("sampler", pv), timeout),
-                   "source starts the round": watch.get("source_start", r + 1, timeout),
-                   "first prediction (model_version)": watch.get("pred_model", mv, timeout),
-                   "first decision (params_version)": (watch.get("dec_params", pv, timeout) or (None,))[0]}
+            got = {
+                "inference ready": watch.get("ready", ("inference", mv), timeout),
+                "sampler ready": watch.get("ready", ("sampler", pv), timeout),
+                "source starts the round": watch.get("source_start", r + 1, timeout),
+                "first prediction (model_version)": watch.get("pred_model", mv, timeout),
+                "first decision (params_version)": (
+                    watch.get("dec_params", pv, timeout) or (None,)
+                )[0],
+            }
             if any(v is None for v in got.values()):
                 raise RuntimeError(f"round {r + 1}: feedback not used: {got}\n{log_tails(logs)}")
-            rows.append({k: (v - t0) / 1e6 for k, v in got.items()} | {"model put ms": (t1 - t0) / 1e6})
+            rows.append(
+                {k: (v - t0) / 1e6 for k, v in got.items()} | {"model put ms": (t1 - t0) / 1e6}
+            )
     finally:
         stop_stages(procs, list(reversed(ROBOT)))
         watch.close()
@@ -358,6 +495,7 @@ def render_ms(frames: int) -> float:
     """How long the built-in source takes to render a round before its first frame (in-process, median of 3):
     round_stream makes the round's random draws up front, then renders track by track."""
     from harvestnet import scenario
+
     cfg = scenario.ScenarioConfig(frames_per_round=frames, rounds=10)
     times = []
     for r in (1, 2, 3):
@@ -370,30 +508,54 @@ def render_ms(frames: int) -> float:
 def line(name: str, values, ref: float | None = None, extra: str = "") -> str:
     p50, p99 = percentiles(values)
     ratio = f"{p50 / ref:8.0f}" if ref else f"{'':8s}"
-    return (f"{name:52s} {p50:9.2f} {p99:9.2f} {max(values) if len(values) else float('nan'):9.2f} "
-            f"{len(values):4d} {ratio}  {extra}")
+    return (
+        f"{name:52s} {p50:9.2f} {p99:9.2f} {max(values) if len(values) else float('nan'):9.2f} "
+        f"{len(values):4d} {ratio}  {extra}"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m harvestnet.tools.bench_feedback", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m harvestnet.tools.bench_feedback", description=__doc__.splitlines()[0]
+    )
     ap.add_argument("--frames", type=int, default=500, help="frames per round in live mode")
-    ap.add_argument("--updates", type=int, default=25, help="live mode: θ updates and as many model updates")
-    ap.add_argument("--lockstep-rounds", type=int, default=21, help="lockstep rounds (one feedback per boundary)")
+    ap.add_argument(
+        "--updates", type=int, default=25, help="live mode: θ updates and as many model updates"
+    )
+    ap.add_argument(
+        "--lockstep-rounds",
+        type=int,
+        default=21,
+        help="lockstep rounds (one feedback per boundary)",
+    )
     ap.add_argument("--lockstep-frames", type=int, default=200, help="frames per round in lockstep")
-    ap.add_argument("--pings", type=int, default=200, help="echo round trips per baseline payload (model: a fifth)")
+    ap.add_argument(
+        "--pings",
+        type=int,
+        default=200,
+        help="echo round trips per baseline payload (model: a fifth)",
+    )
     ap.add_argument("--seed", type=int, default=0, help="the random publish points")
     ap.add_argument("--timeout", type=float, default=60.0)
     args = ap.parse_args(argv)
-    print(f"# {machine_line()}; stage defaults (inference batch_wait_ms 2, batch_max 32; source window 32, PNG); "
-          f"small_cnn models; loopback TCP via an embedded router, peer sessions")
+    print(
+        f"# {machine_line()}; stage defaults (inference batch_wait_ms 2, batch_max 32; source window 32, PNG); "
+        f"small_cnn models; loopback TCP via an embedded router, peer sessions"
+    )
     folder = Path(tempfile.mkdtemp(prefix="bench-feedback-"))
     port = free_port()
-    live = write_topology(folder, "fblive", port, "live", args.frames, 100_000)  # stopped when the updates are done
-    step = write_topology(folder, "fbstep", port, "lockstep", args.lockstep_frames, args.lockstep_rounds)
+    live = write_topology(
+        folder, "fblive", port, "live", args.frames, 100_000
+    )  # stopped when the updates are done
+    step = write_topology(
+        folder, "fbstep", port, "lockstep", args.lockstep_frames, args.lockstep_rounds
+    )
     rng = random.Random(args.seed)
     models = model_payloads(max(args.updates, args.lockstep_rounds) + 2)
-    sizes = {"Params": (len(params_message(2, 0, 1, 0.5)), args.pings),
-             "Model": (len(models[1]), max(10, args.pings // 5))}
+    sizes = {
+        "Params": (len(params_message(2, 0, 1, 0.5)), args.pings),
+        "Model": (len(models[1]), max(10, args.pings // 5)),
+    }
     topo = topology.load(live)
     router = open_router(topo)  # one router for both topologies and the echo
     session = open_session(topo, "local")
@@ -412,7 +574,9 @@ def main(argv: list[str] | None = None) -> int:
     load = os.getloadavg()
 
     hdr = f"{'what':52s} {'p50 ms':>9s} {'p99 ms':>9s} {'max ms':>9s} {'n':>4s} {'x echo':>8s}"
-    print("\n## baseline: raw Zenoh round trip, publish -> echo process -> back, same router (ping-pong, 10 ms apart)")
+    print(
+        "\n## baseline: raw Zenoh round trip, publish -> echo process -> back, same router (ping-pong, 10 ms apart)"
+    )
     print(hdr)
     for name, (size, _) in sizes.items():
         print(line(f"{name} ({size:,d} B), stages not started", idle[name]))
@@ -421,39 +585,87 @@ def main(argv: list[str] | None = None) -> int:
     echo_live = {n: percentiles(res["loaded"][n])[0] for n in sizes}
     echo_idle = {n: percentiles(idle[n])[0] for n in sizes}
 
-    print(f"\n## live mode: rounds of {args.frames} frames, {res['round_s'] * 1e3:.0f} ms each at "
-          f"{res['fps']:,.0f} frames/s; {args.updates} θ and {args.updates} model updates at random points of a round")
-    print("   x echo: p50 / the raw round trip's p50 for the same payload, measured while the live pipeline ran")
+    print(
+        f"\n## live mode: rounds of {args.frames} frames, {res['round_s'] * 1e3:.0f} ms each at "
+        f"{res['fps']:,.0f} frames/s; {args.updates} θ and {args.updates} model updates at random points of a round"
+    )
+    print(
+        "   x echo: p50 / the raw round trip's p50 for the same payload, measured while the live pipeline ran"
+    )
     print(hdr)
     th, mo = res["theta"], res["model"]
-    print(line("θ: publish -> sampler's ready (θ received)", [u["ready_ms"] for u in th if u["ready_ms"]],
-               echo_live["Params"]))
-    print(line("θ: publish -> first decision with its params_version", [u["used_ms"] for u in th],
-               echo_live["Params"], f"p50/round {percentiles([u['used_ms'] for u in th])[0] / 1e3 / res['round_s']:.2f}"))
-    print(line("   of which: source's round start -> that decision", [u["start_to_use_ms"] for u in th
-               if u["start_to_use_ms"] is not None]))
-    print(f"   (the built-in source renders a round of {args.frames} frames before its first frame goes out: "
-          f"{render_ms(args.frames):.0f} ms in-process, now)")
-    print(line("model: publish -> inference's ready (decoded)", [u["ready_ms"] for u in mo if u["ready_ms"]],
-               echo_live["Model"]))
-    print(line("model: publish -> first prediction with its model_version", [u["used_ms"] for u in mo],
-               echo_live["Model"], f"p50/round {percentiles([u['used_ms'] for u in mo])[0] / 1e3 / res['round_s']:.2f}"))
+    print(
+        line(
+            "θ: publish -> sampler's ready (θ received)",
+            [u["ready_ms"] for u in th if u["ready_ms"]],
+            echo_live["Params"],
+        )
+    )
+    print(
+        line(
+            "θ: publish -> first decision with its params_version",
+            [u["used_ms"] for u in th],
+            echo_live["Params"],
+            f"p50/round {percentiles([u['used_ms'] for u in th])[0] / 1e3 / res['round_s']:.2f}",
+        )
+    )
+    print(
+        line(
+            "   of which: source's round start -> that decision",
+            [u["start_to_use_ms"] for u in th if u["start_to_use_ms"] is not None],
+        )
+    )
+    print(
+        f"   (the built-in source renders a round of {args.frames} frames before its first frame goes out: "
+        f"{render_ms(args.frames):.0f} ms in-process, now)"
+    )
+    print(
+        line(
+            "model: publish -> inference's ready (decoded)",
+            [u["ready_ms"] for u in mo if u["ready_ms"]],
+            echo_live["Model"],
+        )
+    )
+    print(
+        line(
+            "model: publish -> first prediction with its model_version",
+            [u["used_ms"] for u in mo],
+            echo_live["Model"],
+            f"p50/round {percentiles([u['used_ms'] for u in mo])[0] / 1e3 / res['round_s']:.2f}",
+        )
+    )
     nxt = sum(bool(u["next_round"]) for u in th)
-    print(f"   θ took effect in the first round whose decisions began after the publish in {nxt}/{len(th)} updates"
-          + ("" if nxt == len(th) else "; in the others one round later (the θ reached the sampler after that "
-             "round's first prediction)"))
+    print(
+        f"   θ took effect in the first round whose decisions began after the publish in {nxt}/{len(th)} updates"
+        + (
+            ""
+            if nxt == len(th)
+            else "; in the others one round later (the θ reached the sampler after that "
+            "round's first prediction)"
+        )
+    )
 
-    print(f"\n## lockstep: rounds of {args.lockstep_frames} frames; model v(r+1) and θ v(r+2) published on the "
-          f"sampler's end of round r ({len(steps)} boundaries)")
+    print(
+        f"\n## lockstep: rounds of {args.lockstep_frames} frames; model v(r+1) and θ v(r+2) published on the "
+        f"sampler's end of round r ({len(steps)} boundaries)"
+    )
     print("   x echo: p50 / the raw round trip's p50 for a Model-sized payload, stages not started")
     print(hdr)
     for k in steps[0]:
         if k == "model put ms":
             continue
         print(line(f"publish -> {k}", [s[k] for s in steps], echo_idle["Model"]))
-    print(line("   (Publisher.put of the Model message itself)", [s["model put ms"] for s in steps]))
-    print(f"   (rendering a round of {args.lockstep_frames} frames in-process, now: {render_ms(args.lockstep_frames):.0f} ms)")
-    print(f"\n   load after the runs {load[0]:.1f}; Model message {sizes['Model'][0]:,d} B, Params {sizes['Params'][0]:,d} B")
+    print(
+        line("   (Publisher.put of the Model message itself)", [s["model put ms"] for s in steps])
+    )
+    print(
+        f"   (rendering a round of {args.lockstep_frames} frames in-process, "
+        f"now: {render_ms(args.lockstep_frames):.0f} ms)"
+    )
+    print(
+        f"\n   load after the runs {load[0]:.1f}; Model message {sizes['Model'][0]:,d} B, "
+        f"Params {sizes['Params'][0]:,d} B"
+    )
     return 0
 
 

@@ -23,6 +23,7 @@ no router to talk to).
 Not a test: it prints figures. Sizes depend on the machine's libraries and load less than times
 do, but compare within one run.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -39,8 +40,10 @@ from harvestnet.tools.bench_common import ROOT, free_port, machine_line, memory_
 
 # Every stage process validates the whole topology, which imports every stage kind it names.
 ALL_KINDS = "from harvestnet.stages import registry; [registry.kind(k) for k in registry.KINDS]"
-SESSION = ("cfg = zenoh.Config(); cfg.insert_json5('scouting/multicast/enabled', 'false'); "
-           "cfg.insert_json5('listen/endpoints', '[\"tcp/127.0.0.1:0\"]'); session = zenoh.open(cfg)")
+SESSION = (
+    "cfg = zenoh.Config(); cfg.insert_json5('scouting/multicast/enabled', 'false'); "
+    "cfg.insert_json5('listen/endpoints', '[\"tcp/127.0.0.1:0\"]'); session = zenoh.open(cfg)"
+)
 FLOORS = [
     ("python (bare interpreter)", ""),
     ("python -c 'import torch, zenoh' (the floor)", "import torch, zenoh"),
@@ -52,8 +55,13 @@ FLOORS = [
 def floor_memory(code: str) -> dict[str, int]:
     """The memory of a process that has run `code` and waits (read once it says so)."""
     script = f"{code}\nimport sys\nprint('ready', flush=True)\nsys.stdin.read()"
-    p = subprocess.Popen([sys.executable, "-c", script], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-                         cwd=ROOT)
+    p = subprocess.Popen(
+        [sys.executable, "-c", script],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
     try:
         assert p.stdout.readline().strip() == "ready"
         time.sleep(0.3)
@@ -71,7 +79,9 @@ class Sampler(threading.Thread):
         self.topo_path, self.launcher_pid, self.interval = topo_path, launcher_pid, interval
         self.stop = threading.Event()
         self.peak: dict[str, dict[str, int]] = {}  # process -> max of each field
-        self.last: dict[str, dict[str, int]] = {}  # process -> its last reading (VmHWM: its peak to then)
+        self.last: dict[
+            str, dict[str, int]
+        ] = {}  # process -> its last reading (VmHWM: its peak to then)
         self.sum_peak = {"VmRSS": (0, 0.0), "Pss": (0, 0.0)}  # field -> (kB, when)
         self.samples = 0
         self.started = time.monotonic()
@@ -104,11 +114,20 @@ def mib(kb: int | None) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m harvestnet.tools.bench_memory", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m harvestnet.tools.bench_memory", description=__doc__.splitlines()[0]
+    )
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--frames", type=int, default=500, help="frames per round")
-    ap.add_argument("--bootstrap-epochs", type=int, default=10, help="the trainer's epochs_bootstrap (default 40)")
-    ap.add_argument("--epochs", type=int, default=5, help="the trainer's epochs per round (default 15)")
+    ap.add_argument(
+        "--bootstrap-epochs",
+        type=int,
+        default=10,
+        help="the trainer's epochs_bootstrap (default 40)",
+    )
+    ap.add_argument(
+        "--epochs", type=int, default=5, help="the trainer's epochs per round (default 15)"
+    )
     ap.add_argument("--interval", type=float, default=0.25, help="seconds between samples")
     ap.add_argument("--timeout", type=float, default=400.0)
     args = ap.parse_args(argv)
@@ -122,9 +141,13 @@ def main(argv: list[str] | None = None) -> int:
     folder = Path(tempfile.mkdtemp(prefix="bench-memory-"))
     topo_path = folder / "topology.yaml"
     shutil.copy(ROOT / "topology.yaml", topo_path)
-    sets = [f"rounds.count={args.rounds}", f"rounds.frames_per_round={args.frames}",
-            f"stages.trainer.params.epochs_bootstrap={args.bootstrap_epochs}",
-            f"stages.trainer.params.epochs={args.epochs}", f"zenoh.router.listen=[tcp/127.0.0.1:{free_port()}]"]
+    sets = [
+        f"rounds.count={args.rounds}",
+        f"rounds.frames_per_round={args.frames}",
+        f"stages.trainer.params.epochs_bootstrap={args.bootstrap_epochs}",
+        f"stages.trainer.params.epochs={args.epochs}",
+        f"zenoh.router.listen=[tcp/127.0.0.1:{free_port()}]",
+    ]
     argv_launch = [sys.executable, "-m", "harvestnet.tools.launch", str(topo_path)]
     for s in sets:
         argv_launch += ["--set", s]
@@ -146,7 +169,9 @@ def main(argv: list[str] | None = None) -> int:
     if code != 0:
         print(text[-3000:])
         raise SystemExit(f"the launcher exited with {code}")
-    summary = [line for line in text.splitlines() if line.startswith(("Summary", "  target F1", "[round]"))]
+    summary = [
+        line for line in text.splitlines() if line.startswith(("Summary", "  target F1", "[round]"))
+    ]
     load = os.getloadavg()
     shutil.rmtree(folder, ignore_errors=True)
 
@@ -155,33 +180,56 @@ def main(argv: list[str] | None = None) -> int:
     for name, m in floors:
         print(f"{name:48s} {mib(m['VmRSS'])} {mib(m['VmHWM'])} {mib(m.get('Pss'))}")
 
-    print(f"\n## the default pipeline: harvestnet-launch topology.yaml --set {' --set '.join(sets[:4])} "
-          f"({wall:.0f} s, {sampler.samples} samples every {args.interval:g} s)")
-    print("   peak: the highest reading over the run; VmHWM: the kernel's peak RSS at the last reading; "
-          "- floor, x floor: VmHWM against the floor's VmRSS; - imports: VmHWM less that of every stage module + "
-          "a session (the stage's own working set)")
-    print(f"{'process':20s} {'peak RSS':>9s} {'VmHWM':>9s} {'- floor':>9s} {'x floor':>8s} {'- imports':>9s} "
-          f"{'peak Pss':>9s} {'end RSS':>9s}   (MiB)")
-    order = ["launcher + router", "source", "inference", "sampler", "cache", "uploader", "annotator", "trainer",
-             "tuner"]
+    print(
+        f"\n## the default pipeline: harvestnet-launch topology.yaml --set {' --set '.join(sets[:4])} "
+        f"({wall:.0f} s, {sampler.samples} samples every {args.interval:g} s)"
+    )
+    print(
+        "   peak: the highest reading over the run; VmHWM: the kernel's peak RSS at the last reading; "
+        "- floor, x floor: VmHWM against the floor's VmRSS; - imports: VmHWM less that of every stage module + "
+        "a session (the stage's own working set)"
+    )
+    print(
+        f"{'process':20s} {'peak RSS':>9s} {'VmHWM':>9s} {'- floor':>9s} {'x floor':>8s} {'- imports':>9s} "
+        f"{'peak Pss':>9s} {'end RSS':>9s}   (MiB)"
+    )
+    order = [
+        "launcher + router",
+        "source",
+        "inference",
+        "sampler",
+        "cache",
+        "uploader",
+        "annotator",
+        "trainer",
+        "tuner",
+    ]
     names = [n for n in order if n in sampler.peak] + [n for n in sampler.peak if n not in order]
     hwm_sum = 0
     for name in names:
         peak, last = sampler.peak[name], sampler.last[name]
         hwm = last.get("VmHWM", peak["VmRSS"])
         hwm_sum += hwm
-        print(f"{name:20s} {mib(peak['VmRSS'])} {mib(hwm)} {mib(hwm - floor['VmRSS'])} "
-              f"{hwm / floor['VmRSS']:8.2f} {(hwm - imports['VmRSS']) / 1024:9.0f} {mib(peak.get('Pss'))} "
-              f"{mib(last['VmRSS'])}")
+        print(
+            f"{name:20s} {mib(peak['VmRSS'])} {mib(hwm)} {mib(hwm - floor['VmRSS'])} "
+            f"{hwm / floor['VmRSS']:8.2f} {(hwm - imports['VmRSS']) / 1024:9.0f} {mib(peak.get('Pss'))} "
+            f"{mib(last['VmRSS'])}"
+        )
     (rss_peak, rss_at), (pss_peak, pss_at) = sampler.sum_peak["VmRSS"], sampler.sum_peak["Pss"]
     n = len(names)
-    print(f"{'sum of VmHWM':20s} {'':9s} {mib(hwm_sum)} {mib(hwm_sum - n * floor['VmRSS'])} "
-          f"{hwm_sum / floor['VmRSS']:8.2f}   ({n} processes: {n} x the floor would be {n * floor['VmRSS'] / 1024:.0f})")
-    print(f"   peak of the RSS sum: {rss_peak / 1024:.0f} MiB at {rss_at:.0f} s; peak of the Pss sum (what the "
-          f"pipeline really holds): {pss_peak / 1024:.0f} MiB at {pss_at:.0f} s, "
-          f"{pss_peak / total_mem:.1%} of RAM")
-    print(f"   floor process alone: RSS {floor['VmRSS'] / 1024:.0f} MiB, Pss {floor.get('Pss', 0) / 1024:.0f} MiB; "
-          f"load after the run {load[0]:.1f}")
+    print(
+        f"{'sum of VmHWM':20s} {'':9s} {mib(hwm_sum)} {mib(hwm_sum - n * floor['VmRSS'])} "
+        f"{hwm_sum / floor['VmRSS']:8.2f}   ({n} processes: {n} x the floor would be {n * floor['VmRSS'] / 1024:.0f})"
+    )
+    print(
+        f"   peak of the RSS sum: {rss_peak / 1024:.0f} MiB at {rss_at:.0f} s; peak of the Pss sum (what the "
+        f"pipeline really holds): {pss_peak / 1024:.0f} MiB at {pss_at:.0f} s, "
+        f"{pss_peak / total_mem:.1%} of RAM"
+    )
+    print(
+        f"   floor process alone: RSS {floor['VmRSS'] / 1024:.0f} MiB, Pss {floor.get('Pss', 0) / 1024:.0f} MiB; "
+        f"load after the run {load[0]:.1f}"
+    )
     for line in summary[-3:]:
         print(f"   {line}")
     return 0

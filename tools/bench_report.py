@@ -4,6 +4,7 @@ cost table (the paper's Table I), PNG plots (Figs. 5-7) and results.json with ev
 Row "f0" is the model trained on D^0 before any round; row i is the model trained after round i's
 cache was labelled, scored on the independent test set.
 """
+
 from __future__ import annotations
 
 import json
@@ -13,10 +14,14 @@ import numpy as np
 
 from harvestnet.tools.bench_spec import HARVESTNET
 
-SCORES = (("target_f1", "target F1"), ("balanced_accuracy", "balanced accuracy (target vs rest)"),
-          ("target_recall", "target recall"), ("accuracy", "accuracy (all classes)"),
-          # the ROC AUC of conf[target] on the test set: how well the score separates targets, whatever θ
-          ("target_auc", "target AUC"))
+SCORES = (
+    ("target_f1", "target F1"),
+    ("balanced_accuracy", "balanced accuracy (target vs rest)"),
+    ("target_recall", "target recall"),
+    ("accuracy", "accuracy (all classes)"),
+    # the ROC AUC of conf[target] on the test set: how well the score separates targets, whatever θ
+    ("target_auc", "target AUC"),
+)
 
 
 def aggregate(spec, runs: dict[int, dict[str, dict]]) -> dict:
@@ -29,11 +34,19 @@ def aggregate(spec, runs: dict[int, dict[str, dict]]) -> dict:
         per_score = {}
         for key, _ in SCORES:
             # None (an AUC with one class in the test set) counts as missing
-            values = np.array([[_number(r["metrics"][i].get(key)) for i in range(rows)] for r in results], dtype=float)
-            per_score[key] = {"mean": values.mean(0).tolist(), "sd": values.std(0).tolist(),
-                              "per_seed": values.tolist()}
+            values = np.array(
+                [[_number(r["metrics"][i].get(key)) for i in range(rows)] for r in results],
+                dtype=float,
+            )
+            per_score[key] = {
+                "mean": values.mean(0).tolist(),
+                "sd": values.std(0).tolist(),
+                "per_seed": values.tolist(),
+            }
         cached = np.array([[rd["cached"] for rd in r["rounds"]] for r in results], dtype=float)
-        targets = np.array([[rd["targets_cached"] for rd in r["rounds"]] for r in results], dtype=float)
+        targets = np.array(
+            [[rd["targets_cached"] for rd in r["rounds"]] for r in results], dtype=float
+        )
         f1 = np.array(per_score["target_f1"]["per_seed"])[:, 1:]  # the models after each round
         arms[arm] = {
             "scores": per_score,
@@ -52,9 +65,18 @@ def aggregate(spec, runs: dict[int, dict[str, dict]]) -> dict:
     ratios_over_rounds = _ratios(over_rounds)
     everything = _mean_costs([runs[s][spec.arms[0]] for s in seeds], everything=True)
     retrained = _retrained(spec, runs)
-    return {"seeds": seeds, "arms": arms, "final_target_f1": final, "ratios": ratios,
-            "ratios_over_rounds": ratios_over_rounds, "everything": everything, "retrained": retrained,
-            "ratios_retrained": _ratios({a: r["mean"] for a, r in retrained.items()}) if retrained else {}}
+    return {
+        "seeds": seeds,
+        "arms": arms,
+        "final_target_f1": final,
+        "ratios": ratios,
+        "ratios_over_rounds": ratios_over_rounds,
+        "everything": everything,
+        "retrained": retrained,
+        "ratios_retrained": _ratios({a: r["mean"] for a, r in retrained.items()})
+        if retrained
+        else {},
+    }
 
 
 def _retrained(spec, runs: dict[int, dict[str, dict]]) -> dict:
@@ -62,20 +84,34 @@ def _retrained(spec, runs: dict[int, dict[str, dict]]) -> dict:
     their mean over everything, the sd of the seeds' means, and the sd within a seed (the
     retraining noise alone, averaged over seeds). {} unless every run has the spec's retrainings."""
     k = spec.retrain_seeds
-    if k == 0 or any(len(r.get("retrained", [])) < k for arms in runs.values() for r in arms.values()):
+    if k == 0 or any(
+        len(r.get("retrained", [])) < k for arms in runs.values() for r in arms.values()
+    ):
         return {}
     out = {}
     for arm in spec.arms:
-        f1 = np.array([[runs[s][arm]["metrics"][-1]["target_f1"]]
-                       + [m["target_f1"] for m in runs[s][arm]["retrained"][:k]] for s in sorted(runs)])
-        out[arm] = {"mean": float(f1.mean()), "sd_over_seeds": float(f1.mean(1).std()),
-                    "sd_within_seed": float(f1.std(1).mean()), "per_seed": f1.tolist()}
+        f1 = np.array(
+            [
+                [runs[s][arm]["metrics"][-1]["target_f1"]]
+                + [m["target_f1"] for m in runs[s][arm]["retrained"][:k]]
+                for s in sorted(runs)
+            ]
+        )
+        out[arm] = {
+            "mean": float(f1.mean()),
+            "sd_over_seeds": float(f1.mean(1).std()),
+            "sd_within_seed": float(f1.std(1).mean()),
+            "per_seed": f1.tolist(),
+        }
     return out
 
 
 def _ratios(f1: dict[str, float]) -> dict[str, dict[str, float | None]]:
-    return {hn: {other: f1[hn] / f if f > 0 else None for other, f in f1.items() if other != hn}
-            for hn in f1 if hn in HARVESTNET}
+    return {
+        hn: {other: f1[hn] / f if f > 0 else None for other, f in f1.items() if other != hn}
+        for hn in f1
+        if hn in HARVESTNET
+    }
 
 
 def _number(value) -> float:
@@ -93,12 +129,27 @@ def _mean_costs(results: list[dict], everything: bool = False) -> dict:
         tapped = total(r, "frames_tapped")
         frame_bytes = total(r, "frame_bytes") * seen / tapped if tapped else float("nan")
         if everything:
-            costs.append({"seen": seen, "cached": seen, "uploaded_bytes": frame_bytes, "labelled": seen,
-                          "stored_bytes": frame_bytes, "train_s": float("nan")})
+            costs.append(
+                {
+                    "seen": seen,
+                    "cached": seen,
+                    "uploaded_bytes": frame_bytes,
+                    "labelled": seen,
+                    "stored_bytes": frame_bytes,
+                    "train_s": float("nan"),
+                }
+            )
         else:
-            costs.append({"seen": seen, "cached": total(r, "cached"), "uploaded_bytes": total(r, "stored_bytes"),
-                          "labelled": total(r, "labelled"), "stored_bytes": total(r, "stored_bytes"),
-                          "train_s": sum(m["train_s"] for m in r["metrics"][1:])})
+            costs.append(
+                {
+                    "seen": seen,
+                    "cached": total(r, "cached"),
+                    "uploaded_bytes": total(r, "stored_bytes"),
+                    "labelled": total(r, "labelled"),
+                    "stored_bytes": total(r, "stored_bytes"),
+                    "train_s": sum(m["train_s"] for m in r["metrics"][1:]),
+                }
+            )
     return {k: float(np.mean([c[k] for c in costs])) for k in costs[0]}
 
 
@@ -110,57 +161,112 @@ def tables(spec, agg: dict) -> str:
     arms, n = spec.arms, len(agg["seeds"])
     rows = len(agg["arms"][arms[0]]["scores"]["target_f1"]["mean"])
     labels = ["f0"] + [str(i) for i in range(rows - 1)]
-    out = [f"# harvestnet-bench: {spec.name}", "",
-           f"{n} seed(s) {agg['seeds']}, {spec.rounds} rounds × {spec.frames_per_round} frames, "
-           f"N_cache {spec.cache_size}, score {spec.score}, targets {spec.targets}. Scores on the independent test "
-           "set; row i: the model trained after round i (f0: on D^0 only)" + (", mean ± sd over seeds." if n > 1 else ".")]
+    out = [
+        f"# harvestnet-bench: {spec.name}",
+        "",
+        f"{n} seed(s) {agg['seeds']}, {spec.rounds} rounds × {spec.frames_per_round} frames, "
+        f"N_cache {spec.cache_size}, score {spec.score}, targets {spec.targets}. Scores on the independent test "
+        "set; row i: the model trained after round i (f0: on D^0 only)"
+        + (", mean ± sd over seeds." if n > 1 else "."),
+    ]
     for key, title in SCORES:
-        out += ["", f"## {title}", "", "| round | " + " | ".join(arms) + " |", "|---" * (len(arms) + 1) + "|"]
+        out += [
+            "",
+            f"## {title}",
+            "",
+            "| round | " + " | ".join(arms) + " |",
+            "|---" * (len(arms) + 1) + "|",
+        ]
         for i, label in enumerate(labels):
-            cells = [_pm(agg["arms"][a]["scores"][key]["mean"][i], agg["arms"][a]["scores"][key]["sd"][i], n)
-                     for a in arms]
+            cells = [
+                _pm(
+                    agg["arms"][a]["scores"][key]["mean"][i],
+                    agg["arms"][a]["scores"][key]["sd"][i],
+                    n,
+                )
+                for a in arms
+            ]
             out.append(f"| {label} | " + " | ".join(cells) + " |")
-    out += ["", "## Target F1: the final round, and the mean over every round's model", "",
-            "| arm | final round | mean over rounds 0.." + str(rows - 2) + " |", "|---|---|---|"]
+    out += [
+        "",
+        "## Target F1: the final round, and the mean over every round's model",
+        "",
+        "| arm | final round | mean over rounds 0.." + str(rows - 2) + " |",
+        "|---|---|---|",
+    ]
     for a in arms:
         f1, mean = agg["arms"][a]["scores"]["target_f1"], agg["arms"][a]["mean_target_f1"]
-        out.append(f"| {a} | {_pm(f1['mean'][-1], f1['sd'][-1], n)} | {_pm(mean['mean'], mean['sd'], n)} |")
+        out.append(
+            f"| {a} | {_pm(f1['mean'][-1], f1['sd'][-1], n)} | {_pm(mean['mean'], mean['sd'], n)} |"
+        )
     if agg["retrained"]:
         k = spec.retrain_seeds
-        out += ["", f"## Target F1, final round: each run's model and {k} retraining(s) of it", "",
-                f"The last model trained again {k} time(s) from the same previous model on the same data, other "
-                "training seeds (bench_retrain.py). Within a seed: the retraining noise alone.", "",
-                "| arm | the runs | runs and retrainings | sd over seeds | sd within a seed |", "|---|---|---|---|---|"]
+        out += [
+            "",
+            f"## Target F1, final round: each run's model and {k} retraining(s) of it",
+            "",
+            f"The last model trained again {k} time(s) from the same previous model on the same data, other "
+            "training seeds (bench_retrain.py). Within a seed: the retraining noise alone.",
+            "",
+            "| arm | the runs | runs and retrainings | sd over seeds | sd within a seed |",
+            "|---|---|---|---|---|",
+        ]
         for a in arms:
             r, f1 = agg["retrained"][a], agg["arms"][a]["scores"]["target_f1"]
-            out.append(f"| {a} | {f1['mean'][-1]:.3f} | {r['mean']:.3f} | {r['sd_over_seeds']:.3f} | "
-                       f"{r['sd_within_seed']:.3f} |")
-    for key, title in (("ratios", "Final round"), ("ratios_over_rounds", "Mean over rounds"),
-                       ("ratios_retrained", "Final round with its retrainings")):
+            out.append(
+                f"| {a} | {f1['mean'][-1]:.3f} | {r['mean']:.3f} | {r['sd_over_seeds']:.3f} | "
+                f"{r['sd_within_seed']:.3f} |"
+            )
+    for key, title in (
+        ("ratios", "Final round"),
+        ("ratios_over_rounds", "Mean over rounds"),
+        ("ratios_retrained", "Final round with its retrainings"),
+    ):
         if agg[key]:
-            out += ["", f"## {title}: each HarvestNet arm's target F1 over each arm's", "",
-                    "| arm | " + " | ".join(f"/ {a}" for a in arms) + " |", "|---" * (len(arms) + 1) + "|"]
+            out += [
+                "",
+                f"## {title}: each HarvestNet arm's target F1 over each arm's",
+                "",
+                "| arm | " + " | ".join(f"/ {a}" for a in arms) + " |",
+                "|---" * (len(arms) + 1) + "|",
+            ]
             for hn, over in agg[key].items():
-                cells = ["" if a == hn else "-" if over[a] is None else f"{over[a]:.2f}" for a in arms]
+                cells = [
+                    "" if a == hn else "-" if over[a] is None else f"{over[a]:.2f}" for a in arms
+                ]
                 out.append(f"| {hn} | " + " | ".join(cells) + " |")
-    out += ["", "## The caches", "", "| arm | cache fullness | true targets among cached | θ per round (seed "
-            f"{agg['seeds'][0]}) |", "|---|---|---|---|"]
+    out += [
+        "",
+        "## The caches",
+        "",
+        "| arm | cache fullness | true targets among cached | θ per round (seed "
+        f"{agg['seeds'][0]}) |",
+        "|---|---|---|---|",
+    ]
     for a in arms:
         info = agg["arms"][a]
         thetas = ", ".join(f"{t:.3g}" for t in info["thresholds"][0]) if a in HARVESTNET else "-"
-        out.append(f"| {a} | {info['cache_fullness']:.0%} | {info['target_share_of_cached']:.0%} | {thetas} |")
+        out.append(
+            f"| {a} | {info['cache_fullness']:.0%} | {info['target_share_of_cached']:.0%} | {thetas} |"
+        )
     every = agg["everything"]
-    out += ["", "## Cost (the paper's Table I), mean per run", "",
-            "| arm | frames seen | cached | uploaded | labelled | stored | training time |",
-            "|---|---|---|---|---|---|---|",
-            f"| everything | {every['seen']:,.0f} | {every['cached']:,.0f} | {_mb(every['uploaded_bytes'])} | "
-            f"{every['labelled']:,.0f} | {_mb(every['stored_bytes'])} | not run |"]
+    out += [
+        "",
+        "## Cost (the paper's Table I), mean per run",
+        "",
+        "| arm | frames seen | cached | uploaded | labelled | stored | training time |",
+        "|---|---|---|---|---|---|---|",
+        f"| everything | {every['seen']:,.0f} | {every['cached']:,.0f} | {_mb(every['uploaded_bytes'])} | "
+        f"{every['labelled']:,.0f} | {_mb(every['stored_bytes'])} | not run |",
+    ]
     for a in arms:
         c = agg["arms"][a]["costs"]
-        out.append(f"| {a} | {c['seen']:,.0f} | {c['cached']:,.0f} | {_mb(c['uploaded_bytes'])} | "
-                   f"{c['labelled']:,.0f} ({1 - c['labelled'] / every['labelled']:.1%} less) | "
-                   f"{_mb(c['stored_bytes'])} ({1 - c['stored_bytes'] / every['stored_bytes']:.1%} less) | "
-                   f"{c['train_s']:.0f} s |")
+        out.append(
+            f"| {a} | {c['seen']:,.0f} | {c['cached']:,.0f} | {_mb(c['uploaded_bytes'])} | "
+            f"{c['labelled']:,.0f} ({1 - c['labelled'] / every['labelled']:.1%} less) | "
+            f"{_mb(c['stored_bytes'])} ({1 - c['stored_bytes'] / every['stored_bytes']:.1%} less) | "
+            f"{c['train_s']:.0f} s |"
+        )
     return "\n".join(out) + "\n"
 
 
@@ -170,6 +276,7 @@ def _mb(n: float) -> str:
 
 def plots(out: Path, spec, agg: dict, runs: dict) -> list[Path]:
     import matplotlib
+
     matplotlib.use("Agg")  # files only: no screen
     import matplotlib.pyplot as plt
 
@@ -180,7 +287,9 @@ def plots(out: Path, spec, agg: dict, runs: dict) -> list[Path]:
             s = agg["arms"][a]["scores"][key]
             x = np.arange(len(s["mean"]))
             ax.plot(x, s["mean"], marker="o", label=a, linewidth=2.5 if a in HARVESTNET else 1.5)
-            ax.fill_between(x, np.subtract(s["mean"], s["sd"]), np.add(s["mean"], s["sd"]), alpha=0.15)
+            ax.fill_between(
+                x, np.subtract(s["mean"], s["sd"]), np.add(s["mean"], s["sd"]), alpha=0.15
+            )
         ax.set_xticks(x, ["f0"] + [str(i) for i in range(len(x) - 1)])
         ax.set_xlabel("round (model trained after it)")
         ax.set_ylabel(title)
@@ -194,7 +303,9 @@ def plots(out: Path, spec, agg: dict, runs: dict) -> list[Path]:
         written.append(path)
     adaptive = [a for a in spec.arms if a in HARVESTNET]
     if adaptive:
-        written.append(_score_distributions(out, spec, adaptive[0], runs[agg["seeds"][0]][adaptive[0]], plt))
+        written.append(
+            _score_distributions(out, spec, adaptive[0], runs[agg["seeds"][0]][adaptive[0]], plt)
+        )
     return written
 
 
@@ -207,15 +318,21 @@ def _score_distributions(out: Path, spec, arm: str, run: dict, plt) -> Path:
     for ax, rd in zip(axes.flat, rounds):
         scores, target = np.array(rd["scores"], dtype=float), np.array(rd["is_target"], dtype=bool)
         finite = np.isfinite(scores)
-        bins = np.linspace(np.nanmin(scores[finite]), np.nanmax(scores[finite]), 31) if finite.any() else 30
+        bins = (
+            np.linspace(np.nanmin(scores[finite]), np.nanmax(scores[finite]), 31)
+            if finite.any()
+            else 30
+        )
         ax.hist(scores[finite & ~target], bins=bins, alpha=0.6, label="other", density=True)
         if (finite & target).any():
             ax.hist(scores[finite & target], bins=bins, alpha=0.6, label="target", density=True)
         ax.axvline(rd["threshold"], color="k", linestyle="--", label=f"θ = {rd['threshold']:.3g}")
-        ax.set_title(f"{arm}, round {rd['round']}: {int(target.sum())} targets of {len(target)}", fontsize=9)
+        ax.set_title(
+            f"{arm}, round {rd['round']}: {int(target.sum())} targets of {len(target)}", fontsize=9
+        )
         ax.set_xlabel(spec.score)
         ax.legend(fontsize=7)
-    for ax in list(axes.flat)[len(rounds):]:
+    for ax in list(axes.flat)[len(rounds) :]:
         ax.axis("off")
     fig.tight_layout()
     path = out / "score_distributions.png"
@@ -229,10 +346,38 @@ def write(out: Path, spec, targets: list[int], classes, runs: dict) -> str:
     text = tables(spec, agg)
     (out / "report.md").write_text(text)
     pngs = plots(out, spec, agg, runs)
-    slim = {s: {a: {k: v for k, v in r.items() if k != "rounds"} | {"rounds": [
-        {k: v for k, v in rd.items() if k not in ("scores", "is_target", "score_cached")} for rd in r["rounds"]]}
-        for a, r in arms.items()} for s, arms in runs.items()}
-    (out / "results.json").write_text(json.dumps({
-        "spec": json.loads(spec.model_dump_json()), "target_indices": targets,
-        "classes": list(classes) if classes else None, "summary": agg, "runs": slim}, indent=1))
-    return text + "\nplots: " + ", ".join(str(p) for p in pngs) + f"\nevery number: {out / 'results.json'}"
+    slim = {
+        s: {
+            a: {k: v for k, v in r.items() if k != "rounds"}
+            | {
+                "rounds": [
+                    {
+                        k: v
+                        for k, v in rd.items()
+                        if k not in ("scores", "is_target", "score_cached")
+                    }
+                    for rd in r["rounds"]
+                ]
+            }
+            for a, r in arms.items()
+        }
+        for s, arms in runs.items()
+    }
+    (out / "results.json").write_text(
+        json.dumps(
+            {
+                "spec": json.loads(spec.model_dump_json()),
+                "target_indices": targets,
+                "classes": list(classes) if classes else None,
+                "summary": agg,
+                "runs": slim,
+            },
+            indent=1,
+        )
+    )
+    return (
+        text
+        + "\nplots: "
+        + ", ".join(str(p) for p in pngs)
+        + f"\nevery number: {out / 'results.json'}"
+    )

@@ -3,6 +3,7 @@ from the same previous model on the same final dataset with the trainer's own se
 training seeds, and scored on the same test set. A sampler's lead smaller than this spread is not
 the sampler's.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -16,7 +17,9 @@ from harvestnet.storage.layout import dataset_path, models_dir
 from harvestnet.storage.models import ModelRegistry
 
 
-def retrain_final(topology_path: Path, times: int, *, first: int = 0, storage: Path | None = None) -> list[dict]:
+def retrain_final(
+    topology_path: Path, times: int, *, first: int = 0, storage: Path | None = None
+) -> list[dict]:
     """The test scores of `times` retrainings of the run's last model, the i-th with the seed of the
     (first + i + 1)-th version after it: never one the run trained with, the same on every call.
     storage: the run's, where it is no longer where its topology says (a bench folder moved)."""
@@ -35,8 +38,15 @@ def retrain_final(topology_path: Path, times: int, *, first: int = 0, storage: P
         scores = []
         for i in range(times):
             model, _ = perception.model_from_bytes(previous)
-            fit(model, dataset, params, epochs=params.epochs, lr=round_lr(params), fine_tune=params.fine_tune,
-                seed=training_seed(params, last + 1 + first + i))
+            fit(
+                model,
+                dataset,
+                params,
+                epochs=params.epochs,
+                lr=round_lr(params),
+                fine_tune=params.fine_tune,
+                seed=training_seed(params, last + 1 + first + i),
+            )
             scores.append(perception.evaluate(model, *test, target=params.targets))
         return scores
     finally:

@@ -5,6 +5,7 @@
 Not a test: it prints figures. Absolute times depend on the machine and its load; compare the
 ratios printed in one run (e.g. batched vs batch 1), not figures across machines.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -42,12 +43,21 @@ def sampler_costs(frames: int, repeats: int) -> list[tuple[str, float]]:
     ids = [f"f{i}" for i in range(frames)]
     rows = []
     for rule in policies.RULES:
-        for score in (("confidence",) if rule == "oracle" else policies.SCORES):
+        for score in ("confidence",) if rule == "oracle" else policies.SCORES:
+
             def run():
-                p = policies.RoundPolicy(rule, score, [3], 40, 0.5 if score != "distance" else 60.0,
-                                         np.random.default_rng(0), references=refs)
+                p = policies.RoundPolicy(
+                    rule,
+                    score,
+                    [3],
+                    40,
+                    0.5 if score != "distance" else 60.0,
+                    np.random.default_rng(0),
+                    references=refs,
+                )
                 for i in range(frames):
                     p.decide(ids[i], conf[i], emb[i], int(truth[i]))
+
             rows.append((f"{rule}/{score}", best_of(repeats, run) / frames))
     return rows
 
@@ -55,48 +65,82 @@ def sampler_costs(frames: int, repeats: int) -> list[tuple[str, float]]:
 def sampler_message_cost(frames: int, repeats: int) -> float:
     """The stage's per-frame work without the bus: decode a prediction, decide, encode the decision."""
     conf = np.random.default_rng(0).dirichlet(np.ones(CLASSES)).astype(np.float32)
-    payload = encode(schemas.PREDICTION, robot="r", round=0, seq=1, frame_id="r-r0-000001", label=3,
-                     conf=conf.tobytes(), embedding=np.zeros(EMBEDDING, np.float32).tobytes(), model_version=1,
-                     truth=None)
+    payload = encode(
+        schemas.PREDICTION,
+        robot="r",
+        round=0,
+        seq=1,
+        frame_id="r-r0-000001",
+        label=3,
+        conf=conf.tobytes(),
+        embedding=np.zeros(EMBEDDING, np.float32).tobytes(),
+        model_version=1,
+        truth=None,
+    )
 
     def run():
         p = policies.RoundPolicy("threshold", "confidence", [3], 40, 0.5, np.random.default_rng(0))
         for _ in range(frames):
             msg = decode(payload, schemas.PREDICTION)
             c = p.decide(msg["frame_id"], np.frombuffer(msg["conf"], dtype=np.float32))
-            encode(schemas.DECISION, robot=msg["robot"], sampler="s", round=msg["round"], seq=msg["seq"],
-                   frame_id=msg["frame_id"], cached=c.cached, score=c.score, threshold=0.5, params_version=1,
-                   model_version=1, policy="threshold", label=msg["label"], conf=msg["conf"], evicts=c.evicts)
+            encode(
+                schemas.DECISION,
+                robot=msg["robot"],
+                sampler="s",
+                round=msg["round"],
+                seq=msg["seq"],
+                frame_id=msg["frame_id"],
+                cached=c.cached,
+                score=c.score,
+                threshold=0.5,
+                params_version=1,
+                model_version=1,
+                policy="threshold",
+                label=msg["label"],
+                conf=msg["conf"],
+                evicts=c.evicts,
+            )
+
     return best_of(repeats, run) / frames
 
 
-def inference_rates(arch: str, images: np.ndarray, encoded: list[bytes], batches: list[int],
-                    repeats: int) -> list[tuple[str, float]]:
+def inference_rates(
+    arch: str, images: np.ndarray, encoded: list[bytes], batches: list[int], repeats: int
+) -> list[tuple[str, float]]:
     model = perception.build(arch, num_classes=CLASSES).eval()
     rows = []
     for b in batches:
+
         def model_only():
             perception.predict(model, images, batch_size=b)
+
         rows.append((f"{arch} batch {b}", len(images) / best_of(repeats, model_only)))
     b = batches[-1]
 
     def with_decode():
         decoded = np.stack([decode_image(e, "png", images.shape[1:]) for e in encoded])
         perception.predict(model, decoded, batch_size=b)
+
     rows.append((f"{arch} batch {b} + PNG decode", len(images) / best_of(repeats, with_decode)))
     return rows
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m harvestnet.tools.bench_robot", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m harvestnet.tools.bench_robot", description=__doc__.splitlines()[0]
+    )
     ap.add_argument("--frames", type=int, default=20000, help="decisions per policy")
     ap.add_argument("--images", type=int, default=512, help="images per inference measurement")
-    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (the robot default is 1)")
+    ap.add_argument(
+        "--threads", type=int, default=1, help="torch intra-op threads (the robot default is 1)"
+    )
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    print(f"# {platform.processor() or platform.machine()}, python {platform.python_version()}, "
-          f"torch {torch.__version__}, {args.threads} thread(s)")
+    print(
+        f"# {platform.processor() or platform.machine()}, python {platform.python_version()}, "
+        f"torch {torch.__version__}, {args.threads} thread(s)"
+    )
 
     print("\n## sampler: decision cost per frame (in-process)")
     print(f"{'policy (rule/score)':32s} {'µs/frame':>9s} {'decisions/s':>12s}")

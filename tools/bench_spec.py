@@ -14,29 +14,42 @@ runs the same pipeline on the same stream, and differs only in its sampler's pol
 
 Errors name the spec file, the line and the field, as the topology's do.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Literal, Union
+from typing import Any, Literal
 
 from pydantic import Field, model_validator
 
 from harvestnet import scenario, sources, topology
 
 # each arm's sampler params over the spec's (policy threshold, N_cache, no fill)
-SAMPLER = {"harvestnet": {}, "harvestnet_fill": {"fill": True}, "random": {"policy": "random"},
-           "non_adaptive": {"policy": "non_adaptive"}, "priority": {"policy": "priority"},
-           "oracle": {"policy": "oracle"}, "no_harvest": {"cache_size": 0}}
+SAMPLER = {
+    "harvestnet": {},
+    "harvestnet_fill": {"fill": True},
+    "random": {"policy": "random"},
+    "non_adaptive": {"policy": "non_adaptive"},
+    "priority": {"policy": "priority"},
+    "oracle": {"policy": "oracle"},
+    "no_harvest": {"cache_size": 0},
+}
 ARMS = tuple(SAMPLER)
-HARVESTNET = ("harvestnet", "harvestnet_fill")  # the arms whose θ the tuner fits: the ones measured against the rest
+HARVESTNET = (
+    "harvestnet",
+    "harvestnet_fill",
+)  # the arms whose θ the tuner fits: the ones measured against the rest
 
 
 class InitialDataSpec(topology.Strict):
     """D^0: every class, but few targets (the paper's premise)."""
+
     per_class: int = Field(120, ge=1)
     targets: int = Field(12, ge=0)  # built-in scenario: target images
     target_tracks: int = Field(2, ge=0)  # image trees: whole target tracks
-    folder: Path | None = None  # D^0 from this class-per-folder tree instead of the data's own split
+    folder: Path | None = (
+        None  # D^0 from this class-per-folder tree instead of the data's own split
+    )
 
 
 class BenchSpec(topology.Strict):
@@ -44,10 +57,12 @@ class BenchSpec(topology.Strict):
     data: sources.SourceSpec = Field(default_factory=sources.BuiltinSpec)
     test: Path | None = None  # an independent test folder; default: the data's own held-out split
     test_per_class: int = Field(100, ge=1)
-    targets: list[Union[str, int]] = Field(default_factory=lambda: ["road_work"], min_length=1)
+    targets: list[str | int] = Field(default_factory=lambda: ["road_work"], min_length=1)
     rounds: int = Field(6, ge=1)
     frames_per_round: int = Field(1500, ge=1)
-    prevalence: list[sources.Share] | None = None  # target share per round, cycled; None: the data's own
+    prevalence: list[sources.Share] | None = (
+        None  # target share per round, cycled; None: the data's own
+    )
     cache_size: int = Field(40, ge=1)
     seeds: list[int] = Field(default_factory=lambda: [0], min_length=1)
     arms: list[Literal[ARMS]] = Field(default_factory=lambda: list(ARMS), min_length=1)
@@ -94,7 +109,9 @@ def target_indices(spec: BenchSpec, classes: tuple[str, ...] | None) -> list[int
         if isinstance(t, int):
             indices.append(t)
         elif classes is None:
-            raise ValueError(f"targets: {spec.data.kind} data has no class names; give the target as an index")
+            raise ValueError(
+                f"targets: {spec.data.kind} data has no class names; give the target as an index"
+            )
         elif t not in classes:
             near = ", ".join(classes[:8]) + (", ..." if len(classes) > 8 else "")
             raise ValueError(f"targets: no class {t!r} in the data (classes: {near})")
@@ -103,8 +120,16 @@ def target_indices(spec: BenchSpec, classes: tuple[str, ...] | None) -> list[int
     return indices
 
 
-def topology_for(spec: BenchSpec, base: Path, targets: list[int], *, seed: int, arm: str, storage: Path,
-                 endpoint: str) -> dict:
+def topology_for(
+    spec: BenchSpec,
+    base: Path,
+    targets: list[int],
+    *,
+    seed: int,
+    arm: str,
+    storage: Path,
+    endpoint: str,
+) -> dict:
     """The topology one arm of one seed runs: the default pipeline's eight stages, in lockstep."""
     data = spec.data.model_dump(mode="json")
     for field in ("root", "path"):
@@ -117,37 +142,103 @@ def topology_for(spec: BenchSpec, base: Path, targets: list[int], *, seed: int, 
             data["prevalence"] = list(spec.prevalence)
     elif spec.prevalence is not None:
         source["prevalence"] = list(spec.prevalence)
-    trainer = {"targets": targets, "seed": seed, "bootstrap_per_class": spec.d0.per_class,
-               "bootstrap_targets": spec.d0.targets, "bootstrap_target_tracks": spec.d0.target_tracks,
-               "test_per_class": spec.test_per_class, **spec.trainer}
-    for field, value in (("bootstrap_dir", spec.d0.folder), ("test_dir", spec.test), ("weights", trainer.get("weights"))):
+    trainer = {
+        "targets": targets,
+        "seed": seed,
+        "bootstrap_per_class": spec.d0.per_class,
+        "bootstrap_targets": spec.d0.targets,
+        "bootstrap_target_tracks": spec.d0.target_tracks,
+        "test_per_class": spec.test_per_class,
+        **spec.trainer,
+    }
+    for field, value in (
+        ("bootstrap_dir", spec.d0.folder),
+        ("test_dir", spec.test),
+        ("weights", trainer.get("weights")),
+    ):
         if value is not None:
             trainer[field] = str(_absolute(Path(value), base))
-    sampler = {"policy": "threshold", "score": spec.score, "targets": targets, "cache_size": spec.cache_size,
-               "seed": seed, "fill": False, **SAMPLER[arm]}
-    tuner = {"method": "logistic", "class_weight": "balanced", "score": spec.score, **spec.tuner, "targets": targets}
+    sampler = {
+        "policy": "threshold",
+        "score": spec.score,
+        "targets": targets,
+        "cache_size": spec.cache_size,
+        "seed": seed,
+        "fill": False,
+        **SAMPLER[arm],
+    }
+    tuner = {
+        "method": "logistic",
+        "class_weight": "balanced",
+        "score": spec.score,
+        **spec.tuner,
+        "targets": targets,
+    }
     return {
         "pipeline": f"bench-{spec.name}-s{seed}-{arm}".replace("_", "-"),
         "zenoh": {"mode": "peer", "router": {"embedded": True, "listen": [endpoint]}},
         "hosts": {"local": {}},
-        "rounds": {"count": spec.rounds, "frames_per_round": spec.frames_per_round, "mode": "lockstep",
-                   "deadline_s": spec.deadline_s},
+        "rounds": {
+            "count": spec.rounds,
+            "frames_per_round": spec.frames_per_round,
+            "mode": "lockstep",
+            "deadline_s": spec.deadline_s,
+        },
         "storage": {"root": str(storage)},
         "stages": {
-            "source": {"kind": "frame_source", "params": source,
-                       "inputs": {"ready": ["inference.ready", "sampler.ready"], "progress": "inference.predictions"}},
-            "inference": {"kind": "inference", "params": dict(spec.inference),
-                          "inputs": {"frames": "source.frames", "rounds": "source.rounds", "model": "trainer.model"}},
-            "sampler": {"kind": "sampler", "params": sampler,
-                        "inputs": {"predictions": "inference.predictions", "rounds": "inference.rounds",
-                                   "params": "tuner.params"}},
-            "cache": {"kind": "cache_writer",
-                      "inputs": {"frames": "source.frames", "decisions": "sampler.decisions", "rounds": "sampler.rounds"}},
-            "uploader": {"kind": "uploader", "inputs": {"caches": "cache.closed", "acks": "annotator.acks"}},
-            "annotator": {"kind": "annotator", "params": {"mode": "ground_truth"},
-                          "inputs": {"manifests": "uploader.manifests", "items": "uploader.items"}},
-            "trainer": {"kind": "trainer", "params": trainer, "inputs": {"labelled": "annotator.labelled"}},
-            "tuner": {"kind": "threshold_tuner", "params": tuner, "inputs": {"model": "trainer.model"}},
+            "source": {
+                "kind": "frame_source",
+                "params": source,
+                "inputs": {
+                    "ready": ["inference.ready", "sampler.ready"],
+                    "progress": "inference.predictions",
+                },
+            },
+            "inference": {
+                "kind": "inference",
+                "params": dict(spec.inference),
+                "inputs": {
+                    "frames": "source.frames",
+                    "rounds": "source.rounds",
+                    "model": "trainer.model",
+                },
+            },
+            "sampler": {
+                "kind": "sampler",
+                "params": sampler,
+                "inputs": {
+                    "predictions": "inference.predictions",
+                    "rounds": "inference.rounds",
+                    "params": "tuner.params",
+                },
+            },
+            "cache": {
+                "kind": "cache_writer",
+                "inputs": {
+                    "frames": "source.frames",
+                    "decisions": "sampler.decisions",
+                    "rounds": "sampler.rounds",
+                },
+            },
+            "uploader": {
+                "kind": "uploader",
+                "inputs": {"caches": "cache.closed", "acks": "annotator.acks"},
+            },
+            "annotator": {
+                "kind": "annotator",
+                "params": {"mode": "ground_truth"},
+                "inputs": {"manifests": "uploader.manifests", "items": "uploader.items"},
+            },
+            "trainer": {
+                "kind": "trainer",
+                "params": trainer,
+                "inputs": {"labelled": "annotator.labelled"},
+            },
+            "tuner": {
+                "kind": "threshold_tuner",
+                "params": tuner,
+                "inputs": {"model": "trainer.model"},
+            },
         },
     }
 

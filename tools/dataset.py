@@ -8,6 +8,7 @@ while the pipeline runs is safe (WAL). Classes are named as the latest model in 
 them (the trainer records them), else by number. The export writes OUT/<split>/<class>/<id>.png|jpg,
 the layout a folder source or any training script reads back.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -26,7 +27,10 @@ class DatasetError(Exception):
 def storage_root(topology_file: str | None, storage: str | None) -> Path:
     if storage is not None:
         return Path(storage)
-    from harvestnet import topology  # imports every stage kind (torch): only when a topology is read
+    from harvestnet import (
+        topology,
+    )  # imports every stage kind (torch): only when a topology is read
+
     try:
         return topology.load(topology_file or "topology.yaml").storage_root
     except (topology.TopologyError, OSError) as exc:
@@ -48,35 +52,51 @@ def class_names(root: Path) -> list[str] | None:
 
 
 def summary(dataset: Dataset, names: list[str] | None) -> list[str]:
-    name = (lambda c: names[c] if names and c < len(names) else str(c))
-    lines = [f"{dataset.count()} items, version {dataset.version()}: "
-             + ", ".join(f"{s} {dataset.count(s)}" for s in SPLITS)]
+    def name(c):
+        return names[c] if names and c < len(names) else str(c)
+
+    lines = [
+        f"{dataset.count()} items, version {dataset.version()}: "
+        + ", ".join(f"{s} {dataset.count(s)}" for s in SPLITS)
+    ]
     for entry in dataset.rounds_summary():
         label = "D0" if entry["round"] < 0 else f"round {entry['round']}"
-        counts = ", ".join(f"{name(c)} {n}" for c, n in sorted(entry["labels"].items(), key=lambda kv: -kv[1]))
+        counts = ", ".join(
+            f"{name(c)} {n}" for c, n in sorted(entry["labels"].items(), key=lambda kv: -kv[1])
+        )
         lines.append(f"  {label:>9}: {entry['items']:>6} items  ({counts})")
     return lines
 
 
 def export(dataset: Dataset, out: Path, names: list[str] | None, splits: list[str]) -> int:
     if out.exists() and any(out.iterdir()):
-        raise DatasetError(f"{out} is not empty; export into a new folder")  # never mixes two exports
+        raise DatasetError(
+            f"{out} is not empty; export into a new folder"
+        )  # never mixes two exports
     labels = {label for entry in dataset.rounds_summary() for label in entry["labels"]}
     if names is not None and labels and max(labels) >= len(names):
-        raise DatasetError(f"label {max(labels)} has no name among the model's {len(names)} classes; try --numbers")
+        raise DatasetError(
+            f"label {max(labels)} has no name among the model's {len(names)} classes; try --numbers"
+        )
     return dataset.export(out, names, splits)
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="harvestnet-dataset", description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="command", required=True)
-    commands = {"summary": sub.add_parser("summary", help="items per split and per round, with their classes"),
-                "export": sub.add_parser("export", help="write a class-per-folder tree")}
+    commands = {
+        "summary": sub.add_parser(
+            "summary", help="items per split and per round, with their classes"
+        ),
+        "export": sub.add_parser("export", help="write a class-per-folder tree"),
+    }
     commands["export"].add_argument("out", type=Path, help="a new or empty folder")
     commands["export"].add_argument("--split", nargs="+", choices=SPLITS, default=list(SPLITS))
     for p in commands.values():
         where = p.add_mutually_exclusive_group()
-        where.add_argument("--topology", help="the run's topology (default topology.yaml): its storage root")
+        where.add_argument(
+            "--topology", help="the run's topology (default topology.yaml): its storage root"
+        )
         where.add_argument("--storage", help="the storage root itself")
         p.add_argument("--numbers", action="store_true", help="name class folders by label number")
     args = ap.parse_args(argv)

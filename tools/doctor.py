@@ -3,6 +3,7 @@
 Checks, in order: the topology validates; each Zenoh endpoint it names answers (TCP-based ones);
 a router answers; every stage of the topology is on the bus with a fresh heartbeat.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -49,8 +50,11 @@ def diagnose(topo: topology.Topology, wait_s: float) -> list[str]:
         elif why.startswith("not checked"):
             print(f"skip  {what} {ep}: {why}")
         else:
-            hint = (f"is the pipeline running? start it with `harvestnet-launch {topo.path.name}`" if what == "router"
-                    else "is the machine it names up, and listening there?")  # a host's own extra link
+            hint = (
+                f"is the pipeline running? start it with `harvestnet-launch {topo.path.name}`"
+                if what == "router"
+                else "is the machine it names up, and listening there?"
+            )  # a host's own extra link
             problems.append(f"{what} {ep} does not answer ({why}): {hint}")
     z = topo.model.zenoh
     bus = Bus(topo.pipeline, z.router_endpoints, topo, tool_config(topo))
@@ -66,22 +70,36 @@ def diagnose(topo: topology.Topology, wait_s: float) -> list[str]:
         row = rows.pop(st.name, None)
         start = f"`harvestnet-launch {topo.path.name} --host {st.host}`"
         if row is None:
-            problems.append(f"stage {st.name} ({st.kind}, host {st.host}) is not on the bus: start it with {start}")
+            problems.append(
+                f"stage {st.name} ({st.kind}, host {st.host}) is not on the bus: start it with {start}"
+            )
         elif row["status"] != "ok":
-            problems.append(f"stage {st.name} ({st.kind}, host {st.host}) is {row['status']}: its last heartbeat is "
-                            f"{row['heartbeat_age_s']} s old (hung, or its host lost the link)")
+            problems.append(
+                f"stage {st.name} ({st.kind}, host {st.host}) is {row['status']}: its last heartbeat is "
+                f"{row['heartbeat_age_s']} s old (hung, or its host lost the link)"
+            )
         else:
             print(f"ok    stage {st.name} ({st.kind}) on {st.host}: {row['state']}")
     for name, row in rows.items():
-        print(f"note  stage {name} on {row['host']} is on the bus but not in the topology (attached?)")
+        print(
+            f"note  stage {name} on {row['host']} is on the bus but not in the topology (attached?)"
+        )
     return problems
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="harvestnet-doctor", description=__doc__)
     ap.add_argument("topology", nargs="?", default="topology.yaml")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a topology value")
-    ap.add_argument("--wait", type=float, default=3.0, metavar="S", help="how long to wait for answers (default 3)")
+    ap.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a topology value"
+    )
+    ap.add_argument(
+        "--wait",
+        type=float,
+        default=3.0,
+        metavar="S",
+        help="how long to wait for answers (default 3)",
+    )
     args = ap.parse_args(argv)
     try:
         topo = topology.load(args.topology, args.set)

@@ -1,6 +1,7 @@
 """harvestnet-launch: validate a topology, start the embedded Zenoh router, one process per stage,
 merge their logs, apply restart policies, print the round table, and stop everything in order.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -58,8 +59,13 @@ class StageProcess:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         try:
             argv = self.argv + (["--restart", str(self.restarts)] if self.restarts else [])
-            self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env,
-                                         start_new_session=True)  # Ctrl-C reaches the launcher only: it stops stages in order
+            self.proc = subprocess.Popen(
+                argv,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                env=env,
+                start_new_session=True,
+            )  # Ctrl-C reaches the launcher only: it stops stages in order
         except OSError as exc:
             raise RuntimeError(f"stage {self.name} cannot start: {exc}") from None
         t = threading.Thread(target=self._pump, args=(self.proc,), daemon=True)
@@ -85,13 +91,18 @@ class Launcher:
     def __init__(self, topo: topology.Topology, host: str | None):
         self.topo, self.host = topo, host
         # attaching: only the attached stages, beside a pipeline that is already running
-        self.stages = [topo.stages[n] for n in topo.attached] if topo.attached else topo.stages_on(host)
+        self.stages = (
+            [topo.stages[n] for n in topo.attached] if topo.attached else topo.stages_on(host)
+        )
         root = topo.storage_root
         layout.logs_dir(root).mkdir(parents=True, exist_ok=True)
         # Restarts of a stage within this run share it, so a restarted stage can tell its own progress
         # on disk from an earlier run's.
         self.run_id = f"{os.getpid()}-{time.time_ns()}"
-        self.procs = [StageProcess(s, self._argv(s.name), layout.logs_dir(root) / f"{s.name}.log") for s in self.stages]
+        self.procs = [
+            StageProcess(s, self._argv(s.name), layout.logs_dir(root) / f"{s.name}.log")
+            for s in self.stages
+        ]
         samplers = sum(1 for s in topo.stages.values() if s.kind == "sampler")
         self.report = RoundReport(topo.model.rounds.count, samplers)
         self.alive: set[str] = set()
@@ -101,8 +112,17 @@ class Launcher:
         self._subs = []
 
     def _argv(self, name: str) -> list[str]:
-        argv = [sys.executable, "-m", "harvestnet.stages", str(self.topo.path), name, "--parent-pid", str(os.getpid()),
-                "--run-id", self.run_id]
+        argv = [
+            sys.executable,
+            "-m",
+            "harvestnet.stages",
+            str(self.topo.path),
+            name,
+            "--parent-pid",
+            str(os.getpid()),
+            "--run-id",
+            self.run_id,
+        ]
         for s in self.topo.overrides:
             argv += ["--set", s]
         for f in self.topo.attach_files:
@@ -111,20 +131,31 @@ class Launcher:
 
     # ---- watching the bus ----
     def _watch_rounds(self, session) -> None:
-        handlers = {"frame_source": ("rounds", schemas.ROUND, lambda _s, m: self.report.on_source_round(m)),
-                    "sampler": ("rounds", schemas.ROUND, self.report.on_sampler_round),
-                    "cache_writer": ("closed", schemas.CACHE_CLOSED, lambda _s, m: self.report.on_cache_closed(m)),
-                    "trainer": ("metrics", schemas.METRICS, lambda _s, m: self.report.on_metrics(m)),
-                    "threshold_tuner": ("params", schemas.PARAMS, lambda _s, m: self.report.on_params(m))}
+        handlers = {
+            "frame_source": ("rounds", schemas.ROUND, lambda _s, m: self.report.on_source_round(m)),
+            "sampler": ("rounds", schemas.ROUND, self.report.on_sampler_round),
+            "cache_writer": (
+                "closed",
+                schemas.CACHE_CLOSED,
+                lambda _s, m: self.report.on_cache_closed(m),
+            ),
+            "trainer": ("metrics", schemas.METRICS, lambda _s, m: self.report.on_metrics(m)),
+            "threshold_tuner": ("params", schemas.PARAMS, lambda _s, m: self.report.on_params(m)),
+        }
         for st in self.topo.stages.values():
             if st.kind in handlers:
                 port, schema, handler = handlers[st.kind]
                 qos = registry.kind(st.kind).OUTPUTS[port].qos
-                self._subs.append(subscribe(session, st.outputs[port], qos, self._on(st.name, schema, handler)))
+                self._subs.append(
+                    subscribe(session, st.outputs[port], qos, self._on(st.name, schema, handler))
+                )
 
     def _watch_liveliness(self, session) -> None:
-        self._subs.append(session.liveliness().declare_subscriber(
-            keys.pipeline_wildcard(self.topo.pipeline, keys.ALIVE), self._on_alive, history=True))
+        self._subs.append(
+            session.liveliness().declare_subscriber(
+                keys.pipeline_wildcard(self.topo.pipeline, keys.ALIVE), self._on_alive, history=True
+            )
+        )
 
     def _on(self, stage: str, schema, handler):
         def callback(_key: str, payload: bytes) -> None:
@@ -138,6 +169,7 @@ class Launcher:
                 lines = self.report.new_lines()
             if lines:
                 say(*(f"[round] {line}" for line in lines))
+
         return callback
 
     def _on_alive(self, sample) -> None:
@@ -159,23 +191,37 @@ class Launcher:
         end = time.monotonic() + ATTACH_LOOK_S
         while time.monotonic() < end:
             for st in self.stages:
-                if list(session.liveliness().get(keys.alive_key(self.topo.pipeline, st.host, st.name), timeout=1.0)):
-                    raise RuntimeError(f"stage {st.name!r} is already running in pipeline {self.topo.pipeline!r}: "
-                                       "attach refused")
+                if list(
+                    session.liveliness().get(
+                        keys.alive_key(self.topo.pipeline, st.host, st.name), timeout=1.0
+                    )
+                ):
+                    raise RuntimeError(
+                        f"stage {st.name!r} is already running in pipeline {self.topo.pipeline!r}: "
+                        "attach refused"
+                    )
             time.sleep(0.2)
-        say(f"[launch] attaching {', '.join(s.name for s in self.stages)} to the running pipeline "
-            f"{self.topo.pipeline!r}; Ctrl-C detaches them")
+        say(
+            f"[launch] attaching {', '.join(s.name for s in self.stages)} to the running pipeline "
+            f"{self.topo.pipeline!r}; Ctrl-C detaches them"
+        )
 
     def _probe_endpoints(self) -> None:
         """Says at once which endpoints the topology names do not answer, rather than let the sessions
         wait for them in silence: the router to connect to, and the extra links of this run's hosts."""
         hosts = sorted({s.host for s in self.stages})
         routers = {e for h in hosts for e in routers_of(self.topo, h)} - set(
-            self.topo.model.zenoh.router.listen if self._runs_router() else [])
-        ends = [("the Zenoh router at", e, f"waiting up to {CONNECT_WAIT_S:.0f} s for it") for e in sorted(routers)]
+            self.topo.model.zenoh.router.listen if self._runs_router() else []
+        )
+        ends = [
+            ("the Zenoh router at", e, f"waiting up to {CONNECT_WAIT_S:.0f} s for it")
+            for e in sorted(routers)
+        ]
         for h in hosts:
-            ends += [(f"host {h}'s link to", e, "its stages reach the others only through the router")
-                     for e in self.topo.model.hosts[h].connect]
+            ends += [
+                (f"host {h}'s link to", e, "its stages reach the others only through the router")
+                for e in self.topo.model.hosts[h].connect
+            ]
         for what, endpoint, meaning in ends:
             why = probe(endpoint)
             if why is not None and not why.startswith("not checked"):
@@ -184,7 +230,11 @@ class Launcher:
     def _runs_router(self) -> bool:
         """This launcher runs the embedded router: it starts the pipeline on its host (or on every host)."""
         router = self.topo.model.zenoh.router
-        return router.embedded and not self.topo.attached and (self.host is None or router.host in (None, self.host))
+        return (
+            router.embedded
+            and not self.topo.attached
+            and (self.host is None or router.host in (None, self.host))
+        )
 
     # ---- running ----
     def run(self) -> int:
@@ -195,7 +245,9 @@ class Launcher:
             self._probe_endpoints()
         else:
             self._probe_endpoints()  # first: opening the session waits for the router
-            session = open_session(self.topo, self.host or self.stages[0].host, wait_s=CONNECT_WAIT_S)
+            session = open_session(
+                self.topo, self.host or self.stages[0].host, wait_s=CONNECT_WAIT_S
+            )
         try:
             if self.topo.attached:
                 self._refuse_running(session)
@@ -204,8 +256,10 @@ class Launcher:
             self._watch_liveliness(session)
             for p in self.procs:
                 p.start()
-            say(f"[launch] started {len(self.procs)} stages: {', '.join(p.name for p in self.procs)}; "
-                f"logs in {layout.logs_dir(self.topo.storage_root)}")
+            say(
+                f"[launch] started {len(self.procs)} stages: {', '.join(p.name for p in self.procs)}; "
+                f"logs in {layout.logs_dir(self.topo.storage_root)}"
+            )
             code = self._supervise()
             self._stop_all()
             if code == 0 and self.report.done:
@@ -243,19 +297,25 @@ class Launcher:
                     continue
                 policy = p.spec.config.restart
                 wants = policy.policy == "always" or (policy.policy == "on-failure" and code != 0)
-                wants = wants and code != EXIT_CANNOT_START  # its configuration is wrong: say so once
+                wants = (
+                    wants and code != EXIT_CANNOT_START
+                )  # its configuration is wrong: say so once
                 if wants and p.restarts < policy.max_restarts:
-                    delay = min(policy.backoff_s * 2 ** p.restarts, policy.backoff_max_s)
+                    delay = min(policy.backoff_s * 2**p.restarts, policy.backoff_max_s)
                     p.restarts += 1
                     p.restart_at = now + delay
-                    say(f"[launch] stage {p.name} exited with {code}; restart {p.restarts}/{policy.max_restarts} "
-                        f"in {delay:.1f} s")
+                    say(
+                        f"[launch] stage {p.name} exited with {code}; restart {p.restarts}/{policy.max_restarts} "
+                        f"in {delay:.1f} s"
+                    )
                     continue
                 p.finished = True
                 if code != 0:
                     p.failed = True
-                    say(f"[launch] stage {p.name} failed for good (exit {code}, {p.restarts} restarts); "
-                        f"log: {p.log_path}")
+                    say(
+                        f"[launch] stage {p.name} failed for good (exit {code}, {p.restarts} restarts); "
+                        f"log: {p.log_path}"
+                    )
                     return 1
                 say(f"[launch] stage {p.name} finished")
             if all(p.finished for p in self.procs):
@@ -270,7 +330,9 @@ class Launcher:
                 continue
             p.signal(signal.SIGINT)
             if not self._wait(p, p.spec.config.stop_timeout_s):
-                say(f"[launch] {p.name} ignored SIGINT for {p.spec.config.stop_timeout_s:.0f} s: SIGTERM")
+                say(
+                    f"[launch] {p.name} ignored SIGINT for {p.spec.config.stop_timeout_s:.0f} s: SIGTERM"
+                )
                 p.signal(signal.SIGTERM)
                 if not self._wait(p, SIGTERM_GRACE_S):
                     say(f"[launch] {p.name} ignored SIGTERM: SIGKILL")
@@ -294,7 +356,8 @@ class Launcher:
         s = self.report.summary()
         root = self.topo.storage_root
         (root / "report.json").write_text(json.dumps(s, indent=2, default=str))
-        say("",
+        say(
+            "",
             f"Summary: {s['rounds']} rounds, {s['frames_seen']} frames seen, {s['frames_cached']} cached "
             f"({s['targets_cached']} true targets).",
             f"  target F1 {s['f1_first']:.3f} (f^0) -> {s['f1_last']:.3f} (v{s['final_model_version']}); "
@@ -303,35 +366,60 @@ class Launcher:
             f"  dataset: {layout.dataset_path(root)}",
             f"  models:  {layout.models_dir(root)}",
             f"  logs:    {layout.logs_dir(root)}",
-            f"  report:  {root / 'report.json'}")
+            f"  report:  {root / 'report.json'}",
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="harvestnet-launch", description=__doc__)
     ap.add_argument("topology", help="the topology YAML file")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="override a value, e.g. --set rounds.count=3 --set stages.sampler.params.cache_size=20")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a value, e.g. --set rounds.count=3 --set stages.sampler.params.cache_size=20",
+    )
     ap.add_argument("--host", help="start only this host's stages")
-    ap.add_argument("--attach", action="append", default=[], metavar="FILE",
-                    help="add the stages in FILE (a `stages:` mapping) to the pipeline already running")
-    ap.add_argument("--check", action="store_true", help="validate and print the resolved stages and keys")
-    ap.add_argument("--graph", action="store_true", help="with --check: print the stage graph as Mermaid")
+    ap.add_argument(
+        "--attach",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="add the stages in FILE (a `stages:` mapping) to the pipeline already running",
+    )
+    ap.add_argument(
+        "--check", action="store_true", help="validate and print the resolved stages and keys"
+    )
+    ap.add_argument(
+        "--graph", action="store_true", help="with --check: print the stage graph as Mermaid"
+    )
     args = ap.parse_args(argv)
     try:
         topo = topology.load(args.topology, args.set, args.attach)
         if args.host and args.host not in topo.model.hosts:
-            raise topology.TopologyError(args.topology, None, "--host",
-                                         f"no host {args.host!r}; hosts: {', '.join(topo.model.hosts)}")
+            raise topology.TopologyError(
+                args.topology,
+                None,
+                "--host",
+                f"no host {args.host!r}; hosts: {', '.join(topo.model.hosts)}",
+            )
         router = topo.model.zenoh.router
         if args.host and router.embedded and router.host is None and len(topo.model.hosts) > 1:
-            raise topology.TopologyError(args.topology, None, "zenoh.router.host",
-                                         "with --host, say which host's launcher runs the embedded router "
-                                         "(the others connect to zenoh.router.listen)")
+            raise topology.TopologyError(
+                args.topology,
+                None,
+                "zenoh.router.host",
+                "with --host, say which host's launcher runs the embedded router "
+                "(the others connect to zenoh.router.listen)",
+            )
     except topology.TopologyError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if args.check:
-        print(topology.mermaid(topo, args.host) if args.graph else topology.describe(topo, args.host))
+        print(
+            topology.mermaid(topo, args.host) if args.graph else topology.describe(topo, args.host)
+        )
         return 0
     launcher = Launcher(topo, args.host)
 

@@ -1,12 +1,13 @@
 """harvestnet-replay: publish a recording made by `harvestnet-tap record` back onto its keys, at the
 recorded speed, as the very msgpack messages the stages read (bytes fields restored from base64)."""
+
 from __future__ import annotations
 
 import argparse
 import json
 import sys
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import zenoh
 from mcap.exceptions import McapError
@@ -16,7 +17,15 @@ from harvestnet import topology
 from harvestnet.bus.codec import encode
 from harvestnet.bus.schemas import ALL, FRAME, HEARTBEAT, MODEL, PARAMS, READY
 from harvestnet.bus.session import Publisher, QoS
-from harvestnet.tools.tap import Stopper, ToolError, add_bus_args, bus_from_args, from_record, open_client, resolve
+from harvestnet.tools.tap import (
+    Stopper,
+    ToolError,
+    add_bus_args,
+    bus_from_args,
+    from_record,
+    open_client,
+    resolve,
+)
 
 # Their stages publish these with the state QoS: replayed the same way, a stage that joins late still gets them.
 STATE_SCHEMAS = {MODEL.name, PARAMS.name, READY.name, HEARTBEAT.name}
@@ -54,7 +63,8 @@ def remapper(rules: list[str]) -> Callable[[str], str]:
         pairs.append((old, new))
 
     def remap(key: str) -> str:
-        return next((new + key[len(old):] for old, new in pairs if key.startswith(old)), key)
+        return next((new + key[len(old) :] for old, new in pairs if key.startswith(old)), key)
+
     return remap
 
 
@@ -67,13 +77,26 @@ def selector(exprs: list[str]) -> Callable[[str], bool]:
         if topic not in cache:
             cache[topic] = not parsed or any(e.includes(zenoh.KeyExpr(topic)) for e in parsed)
         return cache[topic]
+
     return selected
 
 
 class Replayer:
-    def __init__(self, session: zenoh.Session, rate: float, selected: Callable[[str], bool],
-                 remap: Callable[[str], str], stop: Stopper):
-        self.session, self.rate, self.selected, self.remap, self.stop = session, rate, selected, remap, stop
+    def __init__(
+        self,
+        session: zenoh.Session,
+        rate: float,
+        selected: Callable[[str], bool],
+        remap: Callable[[str], str],
+        stop: Stopper,
+    ):
+        self.session, self.rate, self.selected, self.remap, self.stop = (
+            session,
+            rate,
+            selected,
+            remap,
+            stop,
+        )
         self.publishers: dict[str, Publisher] = {}
         self.sent = self.skipped = 0
 
@@ -93,7 +116,11 @@ class Replayer:
                     continue
                 if self.rate > 0:
                     first_log = message.log_time if first_log is None else first_log
-                    delay = started + (message.log_time - first_log) / 1e9 / self.rate - time.monotonic()
+                    delay = (
+                        started
+                        + (message.log_time - first_log) / 1e9 / self.rate
+                        - time.monotonic()
+                    )
                     if delay > 0 and self.stop.event.wait(delay):
                         return
                 self._publisher(self.remap(channel.topic), schema_name).put(payload)
@@ -120,12 +147,24 @@ def settle(session: zenoh.Session, timeout_s: float = 5.0) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="harvestnet-replay", description=__doc__)
     ap.add_argument("recording", help="an MCAP file written by harvestnet-tap record")
-    ap.add_argument("--rate", type=float, default=1.0, help="speed factor; 0 = as fast as possible (default 1)")
+    ap.add_argument(
+        "--rate", type=float, default=1.0, help="speed factor; 0 = as fast as possible (default 1)"
+    )
     ap.add_argument("--loop", action="store_true", help="start again at the end, until Ctrl-C")
-    ap.add_argument("--topics", nargs="+", default=[], metavar="KEYEXPR",
-                    help="replay only these keys (key expressions or stage.port shorthands)")
-    ap.add_argument("--remap", action="append", default=[], metavar="FROM_PREFIX=TO_PREFIX",
-                    help="publish under another key prefix, e.g. harvestnet/demo/=harvestnet/test/")
+    ap.add_argument(
+        "--topics",
+        nargs="+",
+        default=[],
+        metavar="KEYEXPR",
+        help="replay only these keys (key expressions or stage.port shorthands)",
+    )
+    ap.add_argument(
+        "--remap",
+        action="append",
+        default=[],
+        metavar="FROM_PREFIX=TO_PREFIX",
+        help="publish under another key prefix, e.g. harvestnet/demo/=harvestnet/test/",
+    )
     add_bus_args(ap)
     args = ap.parse_args(argv)
     stop = Stopper()
@@ -160,8 +199,10 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         replayer.close()
         session.close()  # flushes what is still queued
-    print(f"replayed {replayer.sent} messages on {len(replayer.publishers)} keys in {time.monotonic() - started:.2f} s"
-          f" ({passes} pass{'es' if passes != 1 else ''}, {replayer.skipped} skipped)")
+    print(
+        f"replayed {replayer.sent} messages on {len(replayer.publishers)} keys in {time.monotonic() - started:.2f} s"
+        f" ({passes} pass{'es' if passes != 1 else ''}, {replayer.skipped} skipped)"
+    )
     return 0
 
 

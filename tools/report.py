@@ -3,13 +3,16 @@
 Row i is round i: the model and θ the robot ran, what it saw and cached, and the test scores of
 the model trained on D^{i+1} (the data including round i's cache). Row "D0" is the bootstrap.
 """
+
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
 
-HEADER = (f"{'round':>5} {'model':>5} {'θ (ver)':>12} {'seen':>6} {'cached':>6} {'targets':>7} "
-          f"{'acc':>6} {'F1':>6}   (acc, F1: held-out test set, model trained after the round)")
+HEADER = (
+    f"{'round':>5} {'model':>5} {'θ (ver)':>12} {'seen':>6} {'cached':>6} {'targets':>7} "
+    f"{'acc':>6} {'F1':>6}   (acc, F1: held-out test set, model trained after the round)"
+)
 
 
 @dataclass
@@ -44,15 +47,19 @@ class RoundReport:
 
     def on_sampler_round(self, stage: str, msg: dict) -> None:
         if msg["event"] == "end":  # the first: a restarted sampler may close a round again, empty
-            self._row(msg["round"]).sampler.setdefault(stage, {"seen": msg["frames"], "robot": msg["robot"],
-                                                               **msg["info"]})
+            self._row(msg["round"]).sampler.setdefault(
+                stage, {"seen": msg["frames"], "robot": msg["robot"], **msg["info"]}
+            )
 
     def on_cache_closed(self, msg: dict) -> None:
         self._row(msg["round"]).caches[msg["sampler"]] = msg
 
     def on_metrics(self, msg: dict) -> None:
         row = self._row(msg["through_round"])
-        row.metrics, row.metrics_at = {"model_version": msg["model_version"], **msg["values"]}, self.clock()
+        row.metrics, row.metrics_at = (
+            {"model_version": msg["model_version"], **msg["values"]},
+            self.clock(),
+        )
 
     def on_params(self, msg: dict) -> None:
         self._row(msg["through_round"]).params = msg
@@ -63,7 +70,10 @@ class RoundReport:
             return False
         # a cache the trainer went on without (a robot past the round's deadline) is not waited for either
         missing = len(row.metrics.get("caches_missing", []))
-        seen_all = len(row.sampler) + missing >= self.samplers and len(row.caches) + missing >= self.samplers
+        seen_all = (
+            len(row.sampler) + missing >= self.samplers
+            and len(row.caches) + missing >= self.samplers
+        )
         return r < 0 or seen_all or self.clock() - row.metrics_at > self.GRACE_S
 
     @property
@@ -97,8 +107,10 @@ class RoundReport:
         else:  # as labelled in the cloud
             cached, targets = m.get("labelled", "?"), m.get("targets_labelled", "?")
         missing = f"   without {', '.join(m['caches_missing'])}" if m.get("caches_missing") else ""
-        return (f"{r:>5} {model:>5} {theta:>12} {self.seen(r) if s else '?':>6} {cached:>6} {targets:>7} "
-                f"{scores}{missing}")
+        return (
+            f"{r:>5} {model:>5} {theta:>12} {self.seen(r) if s else '?':>6} {cached:>6} {targets:>7} "
+            f"{scores}{missing}"
+        )
 
     def seen(self, r: int) -> int:
         """Frames the robots saw in round r: each robot's once, however many samplers it runs."""
@@ -112,12 +124,24 @@ class RoundReport:
         return {
             "rounds": self.rounds,
             "frames_seen": sum(self.seen(r) for r in range(self.rounds)),
-            "frames_cached": sum(c["items"] for r in range(self.rounds) for c in self.rows[r].caches.values()),
-            "targets_cached": sum(c["targets"] or 0 for r in range(self.rounds)
-                                  for c in self.rows[r].caches.values()),
-            "f1_first": first["target_f1"], "f1_last": last["target_f1"],
-            "accuracy_first": first["accuracy"], "accuracy_last": last["accuracy"],
+            "frames_cached": sum(
+                c["items"] for r in range(self.rounds) for c in self.rows[r].caches.values()
+            ),
+            "targets_cached": sum(
+                c["targets"] or 0 for r in range(self.rounds) for c in self.rows[r].caches.values()
+            ),
+            "f1_first": first["target_f1"],
+            "f1_last": last["target_f1"],
+            "accuracy_first": first["accuracy"],
+            "accuracy_last": last["accuracy"],
             "final_model_version": last["model_version"],
-            "rows": {r: {"sampler": row.sampler, "caches": row.caches, "metrics": row.metrics,
-                         "params": row.params} for r, row in sorted(self.rows.items())},
+            "rows": {
+                r: {
+                    "sampler": row.sampler,
+                    "caches": row.caches,
+                    "metrics": row.metrics,
+                    "params": row.params,
+                }
+                for r, row in sorted(self.rows.items())
+            },
         }
