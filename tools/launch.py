@@ -23,6 +23,7 @@ from harvestnet.stages import registry
 from harvestnet.stages.base import EXIT_CANNOT_START
 from harvestnet.storage import layout
 from harvestnet.tools.doctor import probe
+from harvestnet.tools.kinds import kinds_markdown
 from harvestnet.tools.report import HEADER, RoundReport
 
 SIGTERM_GRACE_S = 3.0  # after SIGTERM, how long before SIGKILL
@@ -372,7 +373,7 @@ class Launcher:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="harvestnet-launch", description=__doc__)
-    ap.add_argument("topology", help="the topology YAML file")
+    ap.add_argument("topology", nargs="?", help="the topology YAML file")
     ap.add_argument(
         "--set",
         action="append",
@@ -394,7 +395,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--graph", action="store_true", help="with --check: print the stage graph as Mermaid"
     )
+    ap.add_argument(
+        "--kinds",
+        action="store_true",
+        help="print every stage kind's ports and params (docs/topology.md holds this text)",
+    )
     args = ap.parse_args(argv)
+    if args.kinds:
+        print(kinds_markdown(), end="")
+        return 0
+    if args.topology is None:
+        ap.error("the topology file is required (or --kinds)")
     try:
         topo = topology.load(args.topology, args.set, args.attach)
         if args.host and args.host not in topo.model.hosts:
