@@ -112,3 +112,21 @@ def splice(doc: str, generated: str) -> str:
     if not begin or not end:
         raise ValueError(f"the document has no {BEGIN!r} ... {END!r} section")
     return f"{head}{BEGIN}\n\n{generated}\n{END}{tail}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m harvestnet.tools.kinds DOC.md`: rewrite DOC's generated section in place."""
+    import sys
+    from pathlib import Path
+
+    args = sys.argv[1:] if argv is None else argv
+    if len(args) != 1:
+        print("usage: python -m harvestnet.tools.kinds DOC.md", file=sys.stderr)
+        return 2
+    path = Path(args[0])
+    path.write_text(splice(path.read_text(), kinds_markdown()))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
