@@ -11,7 +11,9 @@ from conftest import ROOT
 
 from harvestnet import topology
 from harvestnet.images import encode_image
-from harvestnet.tools import bench_report, bench_retrain, bench_spec
+from harvestnet.tools.bench import report as bench_report
+from harvestnet.tools.bench import retrain as bench_retrain
+from harvestnet.tools.bench import spec as bench_spec
 
 
 def tree(root, classes):
@@ -261,7 +263,7 @@ def test_a_small_bench_runs_every_arm_through_the_pipeline_and_resumes(tmp_path)
 
 
 def test_runs_are_reused_only_under_the_spec_that_made_them(tmp_path):
-    from harvestnet.tools.bench import keep_only_runs_of
+    from harvestnet.tools.bench.cli import keep_only_runs_of
 
     keep_only_runs_of(tmp_path, bench_spec.BenchSpec(seeds=[0], cache_size=10))
     keep_only_runs_of(

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from harvestnet.tools.bench_spec import HARVESTNET
+from harvestnet.tools.bench.spec import HARVESTNET
 
 SCORES = (
     ("target_f1", "target F1"),
@@ -80,7 +80,7 @@ def aggregate(spec, runs: dict[int, dict[str, dict]]) -> dict:
 
 
 def _retrained(spec, runs: dict[int, dict[str, dict]]) -> dict:
-    """Per arm, the final-round target F1 of each seed's run and its retrainings (bench_retrain.py):
+    """Per arm, the final-round target F1 of each seed's run and its retrainings (retrain.py):
     their mean over everything, the sd of the seeds' means, and the sd within a seed (the
     retraining noise alone, averaged over seeds). {} unless every run has the spec's retrainings."""
     k = spec.retrain_seeds
@@ -206,7 +206,7 @@ def tables(spec, agg: dict) -> str:
             f"## Target F1, final round: each run's model and {k} retraining(s) of it",
             "",
             f"The last model trained again {k} time(s) from the same previous model on the same data, other "
-            "training seeds (bench_retrain.py). Within a seed: the retraining noise alone.",
+            "training seeds (tools/bench/retrain.py). Within a seed: the retraining noise alone.",
             "",
             "| arm | the runs | runs and retrainings | sd over seeds | sd within a seed |",
             "|---|---|---|---|---|",

@@ -73,7 +73,7 @@ class BenchSpec(topology.Strict):
     tuner: dict[str, Any] = Field(default_factory=dict)
     inference: dict[str, Any] = Field(default_factory=dict)
     deadline_s: float = Field(900.0, gt=0)  # a lockstep round waits this long for its feedback
-    # each run's final model retrained this many more times with other training seeds (bench_retrain.py):
+    # each run's final model retrained this many more times with other training seeds (retrain.py):
     # the retraining noise an arm's final-round lead must exceed
     retrain_seeds: int = Field(0, ge=0)
 

@@ -1,6 +1,6 @@
 """The robot pipeline's frames/s, measured in one run: four stage processes vs the model alone.
 
-    python -m harvestnet.tools.bench_pipeline [--frames N] [--rounds R] [--threads T] [--repeats R]
+    python -m harvestnet.tools.bench.pipeline [--frames N] [--rounds R] [--threads T] [--repeats R]
 
 Pipeline: source -> inference -> sampler -> cache writer, each a real `python -m harvestnet.stages`
 process, on a robot-only topology (written to a temporary folder: rounds.mode live, the source
@@ -38,7 +38,7 @@ from harvestnet.bus.codec import decode, decode_all
 from harvestnet.bus.session import open_router, open_session, subscribe
 from harvestnet.images import decode_image, encode_image
 from harvestnet.initial_data import builtin_scenario
-from harvestnet.tools.bench_common import (
+from harvestnet.tools.bench.common import (
     cpu_s,
     free_port,
     log_tails,
@@ -318,7 +318,7 @@ def codec_cost(topo_path: Path, repeats: int, batch: int) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m harvestnet.tools.bench_pipeline", description=__doc__.splitlines()[0]
+        prog="python -m harvestnet.tools.bench.pipeline", description=__doc__.splitlines()[0]
     )
     ap.add_argument("--frames", type=int, default=2000, help="frames per round")
     ap.add_argument("--rounds", type=int, default=1)

@@ -1,6 +1,6 @@
 """Memory, measured in one run: resident memory per stage and in all of the default pipeline, vs the import floor.
 
-    python -m harvestnet.tools.bench_memory [--rounds R] [--frames F] [--bootstrap-epochs E0] [--epochs E]
+    python -m harvestnet.tools.bench.memory [--rounds R] [--frames F] [--bootstrap-epochs E0] [--epochs E]
                                             [--interval S]
 
 The pipeline: `harvestnet-launch topology.yaml` (the repository's default topology, copied into a
@@ -36,7 +36,7 @@ import threading
 import time
 from pathlib import Path
 
-from harvestnet.tools.bench_common import ROOT, free_port, machine_line, memory_kb, stage_pids
+from harvestnet.tools.bench.common import ROOT, free_port, machine_line, memory_kb, stage_pids
 
 # Every stage process validates the whole topology, which imports every stage kind it names.
 ALL_KINDS = "from harvestnet.stages import registry; [registry.kind(k) for k in registry.KINDS]"
@@ -115,7 +115,7 @@ def mib(kb: int | None) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m harvestnet.tools.bench_memory", description=__doc__.splitlines()[0]
+        prog="python -m harvestnet.tools.bench.memory", description=__doc__.splitlines()[0]
     )
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--frames", type=int, default=500, help="frames per round")

@@ -1,6 +1,6 @@
 """What the benchmark scripts share: the header line, free ports, stage processes, /proc readings.
 
-Not a benchmark itself. bench_pipeline, bench_feedback, bench_growth and bench_memory import it.
+Not a benchmark itself. pipeline, feedback, growth and memory import it.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]  # the repository
 TICKS = os.sysconf("SC_CLK_TCK")
 
 

@@ -4,12 +4,12 @@
                      [--frames-per-round N] [--cache-size N] [--data DIR --target NAME] [--set k=v] [--out DIR]
 
 For each seed, f^0 is trained once on D^0 (Algorithm 1, line 2) and every arm starts from it; each
-arm then runs `harvestnet-launch` on its own topology (bench_spec.py): eight stage processes over
+arm then runs `harvestnet-launch` on its own topology (spec.py): eight stage processes over
 Zenoh in lockstep rounds, its own cache, dataset, models and thresholds. The bench listens on each
 run's bus for what the paper's figures need (every frame's score and truth, the bytes seen) and
 reads the rest from the run's report and storage. Finished runs are kept: run the command again
 and it goes on with what is missing. Output in OUT (default bench-out/<name>): results.json,
-report.md, PNG plots (bench_report.py).
+report.md, PNG plots (report.py).
 """
 
 from __future__ import annotations
@@ -34,7 +34,9 @@ from harvestnet.bus.codec import MalformedMessage, decode_all
 from harvestnet.bus.session import open_router, subscribe, zenoh_config
 from harvestnet.storage import layout
 from harvestnet.storage.models import ModelRegistry
-from harvestnet.tools import bench_report, bench_retrain, bench_spec
+from harvestnet.tools.bench import report as bench_report
+from harvestnet.tools.bench import retrain as bench_retrain
+from harvestnet.tools.bench import spec as bench_spec
 
 BOOTSTRAP_POLL_S = 0.5
 PORT_ATTEMPTS = 3
@@ -442,7 +444,3 @@ def main(argv: list[str] | None = None) -> int:
     say(f"done in {time.monotonic() - started:.0f} s")
     print(summary, flush=True)
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,9 +1,9 @@
 """Growth, measured in one run: cost vs frames per round, and N robot pipelines sharing one cloud.
 
-    python -m harvestnet.tools.bench_growth [--frames-per-round 250,500,1000,2000] [--total N] [--repeats R]
+    python -m harvestnet.tools.bench.growth [--frames-per-round 250,500,1000,2000] [--total N] [--repeats R]
                                             [--robots 1,2,4,8] [--robot-frames F] [--skip-rounds] [--skip-robots]
 
-(a) Frames per round: the robot pipeline of bench_pipeline (source -> inference -> sampler -> cache,
+(a) Frames per round: the robot pipeline of pipeline.py (source -> inference -> sampler -> cache,
     live mode, a local small_cnn, stage defaults: batch_wait_ms 2, window 32) plays the same
     number of frames (--total) cut into rounds of F frames, for each F, `--repeats` times
     interleaved (the run with the least wall time per frame is shown). Per frame over the measured
@@ -52,7 +52,7 @@ from harvestnet import topology
 from harvestnet.bus import keys, schemas
 from harvestnet.bus.codec import decode, decode_all
 from harvestnet.bus.session import open_router, open_session, subscribe
-from harvestnet.tools.bench_common import (
+from harvestnet.tools.bench.common import (
     cpu_s,
     free_port,
     machine_line,
@@ -60,8 +60,8 @@ from harvestnet.tools.bench_common import (
     stop_stages,
     wait_until,
 )
-from harvestnet.tools.bench_pipeline import ROBOT as PIPELINE_STAGES
-from harvestnet.tools.bench_pipeline import run_pipeline, write_topology
+from harvestnet.tools.bench.pipeline import ROBOT as PIPELINE_STAGES
+from harvestnet.tools.bench.pipeline import run_pipeline, write_topology
 
 ROBOT_KINDS = [
     "cache",
@@ -408,7 +408,7 @@ def group_of(stage: str) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m harvestnet.tools.bench_growth", description=__doc__.splitlines()[0]
+        prog="python -m harvestnet.tools.bench.growth", description=__doc__.splitlines()[0]
     )
     ap.add_argument("--frames-per-round", default="250,500,1000,2000", help="(a) the round sizes")
     ap.add_argument("--total", type=int, default=4000, help="(a) frames per run, cut into rounds")

@@ -1,6 +1,6 @@
 """The bus hop, measured in one run: harvestnet's bus layer vs raw Zenoh, and a stage's latency.
 
-    python -m harvestnet.tools.bench_bus [--frames N] [--predictions N] [--repeats R] [--shm both|on|off]
+    python -m harvestnet.tools.bench.bus [--frames N] [--predictions N] [--repeats R] [--shm both|on|off]
 
 1. Throughput: 150 KB frames and ~200 B predictions from a publisher process to a subscriber
    process over an embedded router on loopback. harvestnet side: Publisher + encode() per message
@@ -46,7 +46,7 @@ from harvestnet.bus.codec import decode, decode_all, encode, encode_batch
 from harvestnet.bus.session import Publisher, open_router, open_session, subscribe
 from harvestnet.stages.base import Inbox
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]  # the repository
 FRAME_BYTES = 150_000
 EMBEDDING = 8  # float32s: a ~200 B prediction message
 SHM_KEY = "transport/shared_memory/enabled"
@@ -502,7 +502,7 @@ def codec_costs(repeats: int = 5) -> list[tuple]:
 # ---- main ----------------------------------------------------------------------------------------
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m harvestnet.tools.bench_bus", description=__doc__.splitlines()[0]
+        prog="python -m harvestnet.tools.bench.bus", description=__doc__.splitlines()[0]
     )
     ap.add_argument("--topology", default=str(ROOT / "topology.yaml"))
     ap.add_argument("--frames", type=int, default=1000, help="150 KB frames per throughput run")

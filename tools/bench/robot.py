@@ -1,6 +1,6 @@
 """Robot-side costs, measured in one run: the sampler's decision per frame and inference frames/s.
 
-    python -m harvestnet.tools.bench_robot [--frames N] [--threads T]
+    python -m harvestnet.tools.bench.robot [--frames N] [--threads T]
 
 Not a test: it prints figures. Absolute times depend on the machine and its load; compare the
 ratios printed in one run (e.g. batched vs batch 1), not figures across machines.
@@ -127,7 +127,7 @@ def inference_rates(
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m harvestnet.tools.bench_robot", description=__doc__.splitlines()[0]
+        prog="python -m harvestnet.tools.bench.robot", description=__doc__.splitlines()[0]
     )
     ap.add_argument("--frames", type=int, default=20000, help="decisions per policy")
     ap.add_argument("--images", type=int, default=512, help="images per inference measurement")

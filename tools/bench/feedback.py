@@ -1,6 +1,6 @@
 """Feedback latency, measured in one run: a new θ or model published -> the first decision or prediction using it.
 
-    python -m harvestnet.tools.bench_feedback [--frames N] [--updates N] [--lockstep-rounds N] [--seed S]
+    python -m harvestnet.tools.bench.feedback [--frames N] [--updates N] [--lockstep-rounds N] [--seed S]
 
 The robot's stages (source -> inference -> sampler, the topology's defaults otherwise) run as real
 `python -m harvestnet.stages` processes. Their `model` and `params` inputs are raw keys that this
@@ -48,8 +48,8 @@ from harvestnet import perception, topology
 from harvestnet.bus import keys, schemas
 from harvestnet.bus.codec import decode, decode_all, encode
 from harvestnet.bus.session import Publisher, open_router, open_session, subscribe
-from harvestnet.tools.bench_bus import echo_worker, raw_publisher
-from harvestnet.tools.bench_common import (
+from harvestnet.tools.bench.bus import echo_worker, raw_publisher
+from harvestnet.tools.bench.common import (
     free_port,
     log_tails,
     machine_line,
@@ -256,7 +256,7 @@ class Watch:
 
 # ---- the raw bus round trip ---------------------------------------------------------------------
 class Echo:
-    """A plain Zenoh echo process (bench_bus's, spawned) and a ping-pong timer against it."""
+    """A plain Zenoh echo process (bus.py's, spawned) and a ping-pong timer against it."""
 
     def __init__(self, session, topo_path: Path):
         tag = f"bench/{os.getpid()}/echo"
@@ -516,7 +516,7 @@ def line(name: str, values, ref: float | None = None, extra: str = "") -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m harvestnet.tools.bench_feedback", description=__doc__.splitlines()[0]
+        prog="python -m harvestnet.tools.bench.feedback", description=__doc__.splitlines()[0]
     )
     ap.add_argument("--frames", type=int, default=500, help="frames per round in live mode")
     ap.add_argument(
