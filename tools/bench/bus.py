@@ -24,16 +24,12 @@ from __future__ import annotations
 import argparse
 import multiprocessing as mp
 import os
-import platform
 import shutil
-import signal
-import socket
 import subprocess
 import sys
 import tempfile
 import threading
 import time
-from importlib import metadata
 from pathlib import Path
 
 import msgpack
@@ -45,8 +41,16 @@ from harvestnet.bus import keys, schemas
 from harvestnet.bus.codec import decode, decode_all, encode, encode_batch
 from harvestnet.bus.session import Publisher, open_router, open_session, subscribe
 from harvestnet.stages.base import Inbox
+from harvestnet.tools.bench.common import (
+    ROOT,
+    free_endpoint,
+    log_tails,
+    machine_line,
+    percentiles,
+    start_stage,
+    stop_stages,
+)
 
-ROOT = Path(__file__).resolve().parents[2]  # the repository
 FRAME_BYTES = 150_000
 EMBEDDING = 8  # float32s: a ~200 B prediction message
 SHM_KEY = "transport/shared_memory/enabled"
@@ -54,14 +58,8 @@ RING = 256  # the inference stage's frames ring
 BATCH = 32  # predictions per payload on the batched side: the inference's batch_max
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def overrides(port: int, shm: bool | None, root: str) -> list[str]:
-    out = [f"zenoh.router.listen=[tcp/127.0.0.1:{port}]", f"storage.root={root}"]
+def overrides(endpoint: str, shm: bool | None, root: str) -> list[str]:
+    out = [f"zenoh.router.listen=[{endpoint}]", f"storage.root={root}"]
     if shm is not None:
         out.append(f"zenoh.config={{{SHM_KEY}: {'true' if shm else 'false'}}}")
     return out
@@ -255,8 +253,7 @@ def echo_worker(conn, topo_path: str, ovr: list[str], key_in: str, key_out: str)
 def throughput(
     topo_path: str, shm: bool | None, cases, sides, repeats: int, tmp: str
 ) -> list[dict]:
-    port = free_port()
-    ovr = overrides(port, shm, tmp)
+    ovr = overrides(free_endpoint(), shm, tmp)
     router = open_router(topology.load(topo_path, ovr))
     ctx = mp.get_context("spawn")
     sub_conn, sub_child = ctx.Pipe()
@@ -367,11 +364,12 @@ class Probe:
             time.sleep(0.05)
         measured = [s for s in sent if s >= base + warmup]
         lat = np.array([(self.recv[s] - sent[s]) / 1e6 for s in measured if s in self.recv])
+        p50, p99 = percentiles(lat)
         return {
             "n": len(measured),
             "lost": len(measured) - len(lat),
-            "p50": float(np.percentile(lat, 50)) if len(lat) else float("nan"),
-            "p99": float(np.percentile(lat, 99)) if len(lat) else float("nan"),
+            "p50": p50,
+            "p99": p99,
             "max": float(lat.max()) if len(lat) else float("nan"),
             "achieved_rate": (warmup + n) / (time.perf_counter() - start),
         }
@@ -384,14 +382,14 @@ class Probe:
 def latency(
     topo_path: str, shm: bool | None, n: int, rate: float, repeats: int, tmp: str
 ) -> list[tuple[str, dict]]:
-    port = free_port()
-    ovr = overrides(port, shm, tmp)
+    ovr = overrides(free_endpoint(), shm, tmp)
     topo = topology.load(topo_path, ovr)
     router = open_router(topo)
     session = open_session(topo, "local")
     sampler = topo.stages["sampler"]
     rows = []
-    proc = None
+    procs: dict[str, subprocess.Popen] = {}
+    logs: dict = {}
     ctx = mp.get_context("spawn")
     echo_conn, echo_child = ctx.Pipe()
     echo_in, echo_out = f"bench/{os.getpid()}/echo/in", f"bench/{os.getpid()}/echo/out"
@@ -407,23 +405,14 @@ def latency(
             "state",
             lambda k, p: beats.append(decode(p, schemas.HEARTBEAT)),
         )
-        argv = [sys.executable, "-m", "harvestnet.stages", topo_path, "sampler"]
-        for o in ovr:
-            argv += ["--set", o]
-        proc = subprocess.Popen(
-            argv,
-            cwd=ROOT,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-            text=True,
-            start_new_session=True,
-        )
+        sets = [arg for o in ovr for arg in ("--set", o)]
+        proc = procs["sampler"] = start_stage(Path(topo_path), "sampler", logs, sets)
         echo.start()
         assert echo_conn.recv() == "up"
         end = time.monotonic() + 60
         while not any(b["state"] == "running" for b in beats):
             if proc.poll() is not None or time.monotonic() > end:
-                why = proc.stderr.read()[-2000:] if proc.poll() is not None else "timeout"
+                why = log_tails(logs, 2000) if proc.poll() is not None else "timeout"
                 raise RuntimeError(f"the sampler stage did not come up: {why}")
             time.sleep(0.05)
         stage = Probe(session, sampler.inputs["predictions"][0], sampler.outputs["decisions"])
@@ -450,12 +439,7 @@ def latency(
         floor.close()
         hb.undeclare()
     finally:
-        if proc is not None and proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+        stop_stages(procs, ["sampler"])
         try:
             echo_conn.send("stop")
         except (BrokenPipeError, OSError):
@@ -521,11 +505,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--skip-latency", action="store_true")
     ap.add_argument("--skip-throughput", action="store_true")
     args = ap.parse_args(argv)
-    load = os.getloadavg()
     print(
-        f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cpus, load {load[0]:.1f}/{load[1]:.1f}, "
-        f"python {platform.python_version()}, eclipse-zenoh {metadata.version('eclipse-zenoh')}, "
-        f"msgpack {'.'.join(map(str, msgpack.version))}; loopback TCP via an embedded router, peer sessions"
+        f"# {machine_line()}, msgpack {'.'.join(map(str, msgpack.version))}; "
+        "loopback TCP via an embedded router, peer sessions"
     )
     tmp = tempfile.mkdtemp(prefix="bench-bus-")
     shms = {"both": [True, False], "on": [True], "off": [False]}[args.shm]

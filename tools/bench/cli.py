@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import socket
 import sqlite3
 import subprocess
 import sys
@@ -25,8 +24,6 @@ import threading
 import time
 from collections import defaultdict
 from pathlib import Path
-
-import yaml
 
 from harvestnet import topology
 from harvestnet.bus import schemas
@@ -37,6 +34,7 @@ from harvestnet.storage.models import ModelRegistry
 from harvestnet.tools.bench import report as bench_report
 from harvestnet.tools.bench import retrain as bench_retrain
 from harvestnet.tools.bench import spec as bench_spec
+from harvestnet.tools.bench.common import free_endpoint, write_topology
 
 BOOTSTRAP_POLL_S = 0.5
 PORT_ATTEMPTS = 3
@@ -44,19 +42,6 @@ PORT_ATTEMPTS = 3
 
 def say(line: str) -> None:
     print(f"[bench] {line}", flush=True)
-
-
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
-
-
-def write_topology(folder: Path, topo: dict) -> Path:
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / "topology.yaml"
-    path.write_text("# written by harvestnet-bench\n" + yaml.safe_dump(topo, sort_keys=False))
-    return path
 
 
 class Bench:
@@ -75,7 +60,7 @@ class Bench:
             storage=folder / "storage",
             endpoint=free_endpoint(),
         )
-        return write_topology(folder, topo)
+        return write_topology(folder / "topology.yaml", topo, "written by harvestnet-bench")
 
     def run(self) -> dict:
         runs: dict[int, dict[str, dict]] = {}

@@ -1,6 +1,7 @@
-"""What the benchmark scripts share: the header line, free ports, stage processes, /proc readings.
+"""What harvestnet-bench and the performance scripts share: the header line, free ports, topology
+files, stage processes, /proc readings.
 
-Not a benchmark itself. pipeline, feedback, growth and memory import it.
+Not a benchmark itself: each of these is written here once, for every module of the package.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from importlib import metadata
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 ROOT = Path(__file__).resolve().parents[2]  # the repository
 TICKS = os.sysconf("SC_CLK_TCK")
@@ -33,9 +35,23 @@ def machine_line() -> str:
 
 
 def free_port() -> int:
+    """A loopback TCP port that was free a moment ago (another process may take it before use)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def free_endpoint() -> str:
+    """A Zenoh endpoint on a free loopback port: where a run's embedded router listens."""
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+def write_topology(path: Path, topo: dict, comment: str | None = None) -> Path:
+    """`topo` as the topology file `path` (keys in the order given), `comment` as its first line."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = yaml.safe_dump(topo, sort_keys=False)
+    path.write_text(f"# {comment}\n{text}" if comment else text)
+    return path
 
 
 def percentiles(values, qs=(50, 99)) -> list[float]:

@@ -42,7 +42,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 
 from harvestnet import perception, topology
 from harvestnet.bus import keys, schemas
@@ -50,13 +49,14 @@ from harvestnet.bus.codec import decode, decode_all, encode
 from harvestnet.bus.session import Publisher, open_router, open_session, subscribe
 from harvestnet.tools.bench.bus import echo_worker, raw_publisher
 from harvestnet.tools.bench.common import (
-    free_port,
+    free_endpoint,
     log_tails,
     machine_line,
     percentiles,
     start_stage,
     stop_stages,
     wait_until,
+    write_topology,
 )
 
 ROBOT = ["sampler", "inference", "source"]  # start order: consumers first
@@ -70,8 +70,8 @@ def params_key(pipeline: str) -> str:
     return keys.port_key(pipeline, "cloud", "tuner", "params")
 
 
-def write_topology(
-    folder: Path, pipeline: str, port: int, mode: str, frames: int, rounds: int
+def feedback_topology(
+    folder: Path, pipeline: str, endpoint: str, mode: str, frames: int, rounds: int
 ) -> Path:
     source_inputs = {"progress": "inference.predictions"}
     if mode == "lockstep":
@@ -80,7 +80,7 @@ def write_topology(
         "pipeline": pipeline,
         "zenoh": {
             "mode": "peer",
-            "router": {"embedded": True, "listen": [f"tcp/127.0.0.1:{port}"]},
+            "router": {"embedded": True, "listen": [endpoint]},
         },
         "hosts": {"local": {}},
         "rounds": {"count": rounds, "frames_per_round": frames, "mode": mode},
@@ -115,9 +115,7 @@ def write_topology(
             },
         },
     }
-    path = folder / f"{pipeline}.yaml"
-    path.write_text(yaml.safe_dump(topo, sort_keys=False))
-    return path
+    return write_topology(folder / f"{pipeline}.yaml", topo)
 
 
 # ---- the cloud's messages, in the trainer's and the tuner's schema ------------------------------
@@ -543,12 +541,12 @@ def main(argv: list[str] | None = None) -> int:
         f"small_cnn models; loopback TCP via an embedded router, peer sessions"
     )
     folder = Path(tempfile.mkdtemp(prefix="bench-feedback-"))
-    port = free_port()
-    live = write_topology(
-        folder, "fblive", port, "live", args.frames, 100_000
+    endpoint = free_endpoint()
+    live = feedback_topology(
+        folder, "fblive", endpoint, "live", args.frames, 100_000
     )  # stopped when the updates are done
-    step = write_topology(
-        folder, "fbstep", port, "lockstep", args.lockstep_frames, args.lockstep_rounds
+    step = feedback_topology(
+        folder, "fbstep", endpoint, "lockstep", args.lockstep_frames, args.lockstep_rounds
     )
     rng = random.Random(args.seed)
     models = model_payloads(max(args.updates, args.lockstep_rounds) + 2)

@@ -46,22 +46,21 @@ import time
 from collections import Counter
 from pathlib import Path
 
-import yaml
-
 from harvestnet import topology
 from harvestnet.bus import keys, schemas
 from harvestnet.bus.codec import decode, decode_all
 from harvestnet.bus.session import open_router, open_session, subscribe
 from harvestnet.tools.bench.common import (
     cpu_s,
-    free_port,
+    free_endpoint,
     machine_line,
     start_stage,
     stop_stages,
     wait_until,
+    write_topology,
 )
 from harvestnet.tools.bench.pipeline import ROBOT as PIPELINE_STAGES
-from harvestnet.tools.bench.pipeline import run_pipeline, write_topology
+from harvestnet.tools.bench.pipeline import robot_topology, run_pipeline
 
 ROBOT_KINDS = [
     "cache",
@@ -83,9 +82,9 @@ def rounds_growth(
     for f in [f for _ in range(repeats) for f in sizes]:
         folder = Path(tempfile.mkdtemp(prefix="bench-growth-"))
         try:
-            topo_path = write_topology(
+            topo_path = robot_topology(
                 folder,
-                free_port(),
+                free_endpoint(),
                 f,
                 max(1, total // f),
                 threads=1,
@@ -126,7 +125,7 @@ def rounds_growth(
 # ---- (b) robots sharing one cloud ---------------------------------------------------------------
 def fleet_topology(
     folder: Path,
-    port: int,
+    endpoint: str,
     robots: int,
     frames: int,
     rounds: int,
@@ -208,7 +207,7 @@ def fleet_topology(
         "pipeline": p,
         "zenoh": {
             "mode": "peer",
-            "router": {"embedded": True, "listen": [f"tcp/127.0.0.1:{port}"]},
+            "router": {"embedded": True, "listen": [endpoint]},
         },
         "hosts": {**{f"r{i}": {} for i in range(1, robots + 1)}, "cloud": {}},
         # lockstep with no `ready` inputs: each source waits only, before round 0, for every stage's
@@ -217,9 +216,7 @@ def fleet_topology(
         "storage": {"root": str(folder / "run")},
         "stages": stages,
     }
-    path = folder / "fleet.yaml"
-    path.write_text(yaml.safe_dump(topo, sort_keys=False))
-    return path
+    return write_topology(folder / "fleet.yaml", topo)
 
 
 def threads_in(pids) -> int:
@@ -243,7 +240,7 @@ def run_fleet(
 ) -> dict:
     folder = Path(tempfile.mkdtemp(prefix="bench-fleet-"))
     topo_path = fleet_topology(
-        folder, free_port(), robots, frames, rounds, bootstrap_epochs, epochs
+        folder, free_endpoint(), robots, frames, rounds, bootstrap_epochs, epochs
     )
     topo = topology.load(topo_path)
     router = open_router(topo)

@@ -36,7 +36,7 @@ import threading
 import time
 from pathlib import Path
 
-from harvestnet.tools.bench.common import ROOT, free_port, machine_line, memory_kb, stage_pids
+from harvestnet.tools.bench.common import ROOT, free_endpoint, machine_line, memory_kb, stage_pids
 
 # Every stage process validates the whole topology, which imports every stage kind it names.
 ALL_KINDS = "from harvestnet.stages import registry; [registry.kind(k) for k in registry.KINDS]"
@@ -146,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
         f"rounds.frames_per_round={args.frames}",
         f"stages.trainer.params.epochs_bootstrap={args.bootstrap_epochs}",
         f"stages.trainer.params.epochs={args.epochs}",
-        f"zenoh.router.listen=[tcp/127.0.0.1:{free_port()}]",
+        f"zenoh.router.listen=[{free_endpoint()}]",
     ]
     argv_launch = [sys.executable, "-m", "harvestnet.tools.launch", str(topo_path)]
     for s in sets:

@@ -30,7 +30,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 
 from harvestnet import perception, sources, topology
 from harvestnet.bus import keys, schemas
@@ -40,20 +39,21 @@ from harvestnet.images import decode_image, encode_image
 from harvestnet.initial_data import builtin_scenario
 from harvestnet.tools.bench.common import (
     cpu_s,
-    free_port,
+    free_endpoint,
     log_tails,
     machine_line,
     start_stage,
     stop_stages,
     thread_cpu_s,
+    write_topology,
 )
 
 ROBOT = ["cache", "sampler", "inference", "source"]  # start order: consumers first
 
 
-def write_topology(
+def robot_topology(
     folder: Path,
-    port: int,
+    endpoint: str,
     frames: int,
     rounds: int,
     threads: int,
@@ -66,7 +66,7 @@ def write_topology(
     weights = folder / "small_cnn.pt"
     torch.manual_seed(0)
     torch.save(perception.build("small_cnn", 4).state_dict(), weights)
-    zen = {"mode": "peer", "router": {"embedded": True, "listen": [f"tcp/127.0.0.1:{port}"]}}
+    zen = {"mode": "peer", "router": {"embedded": True, "listen": [endpoint]}}
     if shm is not None:
         zen["config"] = {"transport/shared_memory/enabled": shm}
     topo = {
@@ -116,9 +116,7 @@ def write_topology(
             },
         },
     }
-    path = folder / "robot.yaml"
-    path.write_text(yaml.safe_dump(topo, sort_keys=False))
-    return path
+    return write_topology(folder / "robot.yaml", topo)
 
 
 # ---- the pipeline --------------------------------------------------------------------------------
@@ -352,9 +350,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     folder = Path(tempfile.mkdtemp(prefix="bench-pipeline-"))
     shm = {"default": None, "on": True, "off": False}[args.shm]
-    topo_path = write_topology(
+    topo_path = robot_topology(
         folder,
-        free_port(),
+        free_endpoint(),
         args.frames,
         args.rounds,
         args.threads,

@@ -9,7 +9,6 @@ ratios printed in one run (e.g. batched vs batch 1), not figures across machines
 from __future__ import annotations
 
 import argparse
-import platform
 import time
 
 import numpy as np
@@ -19,6 +18,7 @@ from harvestnet import perception, policies, scenario
 from harvestnet.bus import schemas
 from harvestnet.bus.codec import decode, encode
 from harvestnet.images import decode_image, encode_image
+from harvestnet.tools.bench.common import machine_line
 
 CLASSES = len(scenario.CLASSES)
 EMBEDDING = 64
@@ -137,10 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    print(
-        f"# {platform.processor() or platform.machine()}, python {platform.python_version()}, "
-        f"torch {torch.__version__}, {args.threads} thread(s)"
-    )
+    print(f"# {machine_line()}, {args.threads} thread(s)")
 
     print("\n## sampler: decision cost per frame (in-process)")
     print(f"{'policy (rule/score)':32s} {'µs/frame':>9s} {'decisions/s':>12s}")
