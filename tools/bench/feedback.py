@@ -47,6 +47,7 @@ from harvestnet import perception, topology
 from harvestnet.bus import keys, schemas
 from harvestnet.bus.codec import decode, decode_all, encode
 from harvestnet.bus.session import Publisher, open_router, open_session, subscribe
+from harvestnet.stages import frame_source, inference
 from harvestnet.tools.bench.bus import echo_worker, raw_publisher
 from harvestnet.tools.bench.common import (
     free_endpoint,
@@ -536,8 +537,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="the random publish points")
     ap.add_argument("--timeout", type=float, default=60.0)
     args = ap.parse_args(argv)
+    # the topologies leave these at their defaults: print what the stages will use
+    inference_defaults, source_defaults = inference.Params(), frame_source.Params()
     print(
-        f"# {machine_line()}; stage defaults (inference batch_wait_ms 2, batch_max 32; source window 32, PNG); "
+        f"# {machine_line()}; stage defaults (inference batch_wait_ms "
+        f"{inference_defaults.batch_wait_ms:g}, batch_max {inference_defaults.batch_max}; "
+        f"source window {source_defaults.window}, PNG); "
         f"small_cnn models; loopback TCP via an embedded router, peer sessions"
     )
     folder = Path(tempfile.mkdtemp(prefix="bench-feedback-"))

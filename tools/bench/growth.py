@@ -4,7 +4,8 @@
                                             [--robots 1,2,4,8] [--robot-frames F] [--skip-rounds] [--skip-robots]
 
 (a) Frames per round: the robot pipeline of pipeline.py (source -> inference -> sampler -> cache,
-    live mode, a local small_cnn, stage defaults: batch_wait_ms 2, window 32) plays the same
+    live mode, a local small_cnn, the inference's default batch_wait_ms 2; the source's window 32,
+    its default when docs/benchmarks.md's figures were taken, 64 now) plays the same
     number of frames (--total) cut into rounds of F frames, for each F, `--repeats` times
     interleaved (the run with the least wall time per frame is shown). Per frame over the measured
     span (decision #200 to the last): wall time and CPU of all processes, and the ratio to the
@@ -14,9 +15,9 @@
 (b) Robots: N robot pipelines (source, inference, sampler, cache, uploader; one host each,
     `r1`..`rN`, so each has its own robot name, frame seed and storage folder
     robots/<robot>/caches) and one cloud (annotator, trainer, tuner on host `cloud`), all as
-    `python -m harvestnet.stages` processes on this machine, against one router. There is no fleet
-    construct in the topology yet (issue 9): the script writes each robot's stages out, and the
-    annotator's two inputs are raw key expressions with wildcards
+    `python -m harvestnet.stages` processes on this machine, against one router. The script writes
+    each robot's stages out (a topology could say them once: `robots:` and `{robot}` templates,
+    docs/fleet.md), and the annotator's two inputs are raw key expressions with wildcards
     (harvestnet/<pipeline>/*/*/manifests, .../items), which the topology accepts; every uploader
     hears only its own robot's acks (the annotator sends each on its robot's key); the trainer
     waits for every cache writer's cache of a round. Robots never wait for the cloud (rounds.mode
@@ -89,10 +90,10 @@ def rounds_growth(
                 max(1, total // f),
                 threads=1,
                 batch_max=32,
-                window=32,
+                window=32,  # the figures in docs/benchmarks.md were taken at 32 (the default then)
                 shm=None,
-                batch_wait_ms=2.0,
-            )  # the inference's default
+                batch_wait_ms=2.0,  # the inference's default
+            )
             res = run_pipeline(topo_path, warmup, timeout)
         finally:
             shutil.rmtree(folder, ignore_errors=True)
@@ -132,6 +133,9 @@ def fleet_topology(
     bootstrap_epochs: int,
     epochs: int,
 ) -> Path:
+    # Written out robot by robot, from before fleets could be templated. `robots: [r1, ...]` with
+    # `{robot}` stages and host (docs/fleet.md) would build the same stages and names in one entry
+    # each, the annotator's inputs then `uploader-{robot}.manifests` and `.items`.
     p = "fleet"
     stages = {}
     for i in range(1, robots + 1):
@@ -179,7 +183,7 @@ def fleet_topology(
         "kind": "annotator",
         "host": "cloud",
         "params": {"mode": "ground_truth"},
-        # every robot's uploader: no stage.port list can say that today, a key expression can
+        # every robot's uploader, as a key expression (a fleet template would list them by name)
         "inputs": {
             "manifests": f"harvestnet/{p}/*/*/manifests",
             "items": f"harvestnet/{p}/*/*/items",
@@ -435,7 +439,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timeout", type=float, default=180.0)
     args = ap.parse_args(argv)
     print(
-        f"# {machine_line()}; small_cnn, 32x32 PNG frames, 1 torch thread per robot stage; stage defaults"
+        f"# {machine_line()}; small_cnn, 32x32 PNG frames, 1 torch thread per robot stage; "
+        "stage defaults, (a) at window 32"
     )
 
     if not args.skip_rounds:
