@@ -36,6 +36,7 @@ import threading
 import time
 from pathlib import Path
 
+from harvestnet import topology
 from harvestnet.tools.bench.common import ROOT, free_endpoint, machine_line, memory_kb, stage_pids
 
 # Every stage process validates the whole topology, which imports every stage kind it names.
@@ -195,15 +196,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     order = [
         "launcher + router",
-        "source",
-        "inference",
-        "sampler",
-        "cache",
-        "uploader",
-        "annotator",
-        "trainer",
-        "tuner",
-    ]
+        *topology.load(ROOT / "topology.yaml").stages,
+    ]  # as the file lists them
     names = [n for n in order if n in sampler.peak] + [n for n in sampler.peak if n not in order]
     hwm_sum = 0
     for name in names:
