@@ -1,10 +1,11 @@
 """Growth, measured in one run: cost vs frames per round, and N robot pipelines sharing one cloud.
 
-    python -m harvestnet.tools.bench_growth [--frames-per-round 250,500,1000,2000] [--total N] [--repeats R]
+    python -m harvestnet.tools.bench.growth [--frames-per-round 250,500,1000,2000] [--total N] [--repeats R]
                                             [--robots 1,2,4,8] [--robot-frames F] [--skip-rounds] [--skip-robots]
 
-(a) Frames per round: the robot pipeline of bench_pipeline (source -> inference -> sampler -> cache,
-    live mode, a local small_cnn, stage defaults: batch_wait_ms 2, window 32) plays the same
+(a) Frames per round: the robot pipeline of pipeline.py (source -> inference -> sampler -> cache,
+    live mode, a local small_cnn, the inference's default batch_wait_ms 2; the source's window 32,
+    its default when docs/benchmarks.md's figures were taken, 64 now) plays the same
     number of frames (--total) cut into rounds of F frames, for each F, `--repeats` times
     interleaved (the run with the least wall time per frame is shown). Per frame over the measured
     span (decision #200 to the last): wall time and CPU of all processes, and the ratio to the
@@ -14,9 +15,9 @@
 (b) Robots: N robot pipelines (source, inference, sampler, cache, uploader; one host each,
     `r1`..`rN`, so each has its own robot name, frame seed and storage folder
     robots/<robot>/caches) and one cloud (annotator, trainer, tuner on host `cloud`), all as
-    `python -m harvestnet.stages` processes on this machine, against one router. There is no fleet
-    construct in the topology yet (issue 9): the script writes each robot's stages out, and the
-    annotator's two inputs are raw key expressions with wildcards
+    `python -m harvestnet.stages` processes on this machine, against one router. The script writes
+    each robot's stages out (a topology could say them once: `robots:` and `{robot}` templates,
+    docs/fleet.md), and the annotator's two inputs are raw key expressions with wildcards
     (harvestnet/<pipeline>/*/*/manifests, .../items), which the topology accepts; every uploader
     hears only its own robot's acks (the annotator sends each on its robot's key); the trainer
     waits for every cache writer's cache of a round. Robots never wait for the cloud (rounds.mode
@@ -46,22 +47,21 @@ import time
 from collections import Counter
 from pathlib import Path
 
-import yaml
-
 from harvestnet import topology
 from harvestnet.bus import keys, schemas
 from harvestnet.bus.codec import decode, decode_all
 from harvestnet.bus.session import open_router, open_session, subscribe
-from harvestnet.tools.bench_common import (
+from harvestnet.tools.bench.common import (
     cpu_s,
-    free_port,
+    free_endpoint,
     machine_line,
     start_stage,
     stop_stages,
     wait_until,
+    write_topology,
 )
-from harvestnet.tools.bench_pipeline import ROBOT as PIPELINE_STAGES
-from harvestnet.tools.bench_pipeline import run_pipeline, write_topology
+from harvestnet.tools.bench.pipeline import ROBOT as PIPELINE_STAGES
+from harvestnet.tools.bench.pipeline import robot_topology, run_pipeline
 
 ROBOT_KINDS = [
     "cache",
@@ -83,17 +83,17 @@ def rounds_growth(
     for f in [f for _ in range(repeats) for f in sizes]:
         folder = Path(tempfile.mkdtemp(prefix="bench-growth-"))
         try:
-            topo_path = write_topology(
+            topo_path = robot_topology(
                 folder,
-                free_port(),
+                free_endpoint(),
                 f,
                 max(1, total // f),
                 threads=1,
                 batch_max=32,
-                window=32,
+                window=32,  # the figures in docs/benchmarks.md were taken at 32 (the default then)
                 shm=None,
-                batch_wait_ms=2.0,
-            )  # the inference's default
+                batch_wait_ms=2.0,  # the inference's default
+            )
             res = run_pipeline(topo_path, warmup, timeout)
         finally:
             shutil.rmtree(folder, ignore_errors=True)
@@ -126,13 +126,16 @@ def rounds_growth(
 # ---- (b) robots sharing one cloud ---------------------------------------------------------------
 def fleet_topology(
     folder: Path,
-    port: int,
+    endpoint: str,
     robots: int,
     frames: int,
     rounds: int,
     bootstrap_epochs: int,
     epochs: int,
 ) -> Path:
+    # Written out robot by robot, from before fleets could be templated. `robots: [r1, ...]` with
+    # `{robot}` stages and host (docs/fleet.md) would build the same stages and names in one entry
+    # each, the annotator's inputs then `uploader-{robot}.manifests` and `.items`.
     p = "fleet"
     stages = {}
     for i in range(1, robots + 1):
@@ -180,7 +183,7 @@ def fleet_topology(
         "kind": "annotator",
         "host": "cloud",
         "params": {"mode": "ground_truth"},
-        # every robot's uploader: no stage.port list can say that today, a key expression can
+        # every robot's uploader, as a key expression (a fleet template would list them by name)
         "inputs": {
             "manifests": f"harvestnet/{p}/*/*/manifests",
             "items": f"harvestnet/{p}/*/*/items",
@@ -208,7 +211,7 @@ def fleet_topology(
         "pipeline": p,
         "zenoh": {
             "mode": "peer",
-            "router": {"embedded": True, "listen": [f"tcp/127.0.0.1:{port}"]},
+            "router": {"embedded": True, "listen": [endpoint]},
         },
         "hosts": {**{f"r{i}": {} for i in range(1, robots + 1)}, "cloud": {}},
         # lockstep with no `ready` inputs: each source waits only, before round 0, for every stage's
@@ -217,9 +220,7 @@ def fleet_topology(
         "storage": {"root": str(folder / "run")},
         "stages": stages,
     }
-    path = folder / "fleet.yaml"
-    path.write_text(yaml.safe_dump(topo, sort_keys=False))
-    return path
+    return write_topology(folder / "fleet.yaml", topo)
 
 
 def threads_in(pids) -> int:
@@ -243,7 +244,7 @@ def run_fleet(
 ) -> dict:
     folder = Path(tempfile.mkdtemp(prefix="bench-fleet-"))
     topo_path = fleet_topology(
-        folder, free_port(), robots, frames, rounds, bootstrap_epochs, epochs
+        folder, free_endpoint(), robots, frames, rounds, bootstrap_epochs, epochs
     )
     topo = topology.load(topo_path)
     router = open_router(topo)
@@ -408,7 +409,7 @@ def group_of(stage: str) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m harvestnet.tools.bench_growth", description=__doc__.splitlines()[0]
+        prog="python -m harvestnet.tools.bench.growth", description=__doc__.splitlines()[0]
     )
     ap.add_argument("--frames-per-round", default="250,500,1000,2000", help="(a) the round sizes")
     ap.add_argument("--total", type=int, default=4000, help="(a) frames per run, cut into rounds")
@@ -438,7 +439,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timeout", type=float, default=180.0)
     args = ap.parse_args(argv)
     print(
-        f"# {machine_line()}; small_cnn, 32x32 PNG frames, 1 torch thread per robot stage; stage defaults"
+        f"# {machine_line()}; small_cnn, 32x32 PNG frames, 1 torch thread per robot stage; "
+        "stage defaults, (a) at window 32"
     )
 
     if not args.skip_rounds:

@@ -1,6 +1,6 @@
 """Robot-side costs, measured in one run: the sampler's decision per frame and inference frames/s.
 
-    python -m harvestnet.tools.bench_robot [--frames N] [--threads T]
+    python -m harvestnet.tools.bench.robot [--frames N] [--threads T]
 
 Not a test: it prints figures. Absolute times depend on the machine and its load; compare the
 ratios printed in one run (e.g. batched vs batch 1), not figures across machines.
@@ -9,7 +9,6 @@ ratios printed in one run (e.g. batched vs batch 1), not figures across machines
 from __future__ import annotations
 
 import argparse
-import platform
 import time
 
 import numpy as np
@@ -19,6 +18,7 @@ from harvestnet import perception, policies, scenario
 from harvestnet.bus import schemas
 from harvestnet.bus.codec import decode, encode
 from harvestnet.images import decode_image, encode_image
+from harvestnet.tools.bench.common import machine_line
 
 CLASSES = len(scenario.CLASSES)
 EMBEDDING = 64
@@ -127,7 +127,7 @@ def inference_rates(
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m harvestnet.tools.bench_robot", description=__doc__.splitlines()[0]
+        prog="python -m harvestnet.tools.bench.robot", description=__doc__.splitlines()[0]
     )
     ap.add_argument("--frames", type=int, default=20000, help="decisions per policy")
     ap.add_argument("--images", type=int, default=512, help="images per inference measurement")
@@ -137,10 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    print(
-        f"# {platform.processor() or platform.machine()}, python {platform.python_version()}, "
-        f"torch {torch.__version__}, {args.threads} thread(s)"
-    )
+    print(f"# {machine_line()}, {args.threads} thread(s)")
 
     print("\n## sampler: decision cost per frame (in-process)")
     print(f"{'policy (rule/score)':32s} {'µs/frame':>9s} {'decisions/s':>12s}")

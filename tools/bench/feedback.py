@@ -1,6 +1,6 @@
 """Feedback latency, measured in one run: a new θ or model published -> the first decision or prediction using it.
 
-    python -m harvestnet.tools.bench_feedback [--frames N] [--updates N] [--lockstep-rounds N] [--seed S]
+    python -m harvestnet.tools.bench.feedback [--frames N] [--updates N] [--lockstep-rounds N] [--seed S]
 
 The robot's stages (source -> inference -> sampler, the topology's defaults otherwise) run as real
 `python -m harvestnet.stages` processes. Their `model` and `params` inputs are raw keys that this
@@ -42,21 +42,22 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 
 from harvestnet import perception, topology
 from harvestnet.bus import keys, schemas
 from harvestnet.bus.codec import decode, decode_all, encode
 from harvestnet.bus.session import Publisher, open_router, open_session, subscribe
-from harvestnet.tools.bench_bus import echo_worker, raw_publisher
-from harvestnet.tools.bench_common import (
-    free_port,
+from harvestnet.stages import frame_source, inference
+from harvestnet.tools.bench.bus import echo_worker, raw_publisher
+from harvestnet.tools.bench.common import (
+    free_endpoint,
     log_tails,
     machine_line,
     percentiles,
     start_stage,
     stop_stages,
     wait_until,
+    write_topology,
 )
 
 ROBOT = ["sampler", "inference", "source"]  # start order: consumers first
@@ -70,8 +71,8 @@ def params_key(pipeline: str) -> str:
     return keys.port_key(pipeline, "cloud", "tuner", "params")
 
 
-def write_topology(
-    folder: Path, pipeline: str, port: int, mode: str, frames: int, rounds: int
+def feedback_topology(
+    folder: Path, pipeline: str, endpoint: str, mode: str, frames: int, rounds: int
 ) -> Path:
     source_inputs = {"progress": "inference.predictions"}
     if mode == "lockstep":
@@ -80,7 +81,7 @@ def write_topology(
         "pipeline": pipeline,
         "zenoh": {
             "mode": "peer",
-            "router": {"embedded": True, "listen": [f"tcp/127.0.0.1:{port}"]},
+            "router": {"embedded": True, "listen": [endpoint]},
         },
         "hosts": {"local": {}},
         "rounds": {"count": rounds, "frames_per_round": frames, "mode": mode},
@@ -115,9 +116,7 @@ def write_topology(
             },
         },
     }
-    path = folder / f"{pipeline}.yaml"
-    path.write_text(yaml.safe_dump(topo, sort_keys=False))
-    return path
+    return write_topology(folder / f"{pipeline}.yaml", topo)
 
 
 # ---- the cloud's messages, in the trainer's and the tuner's schema ------------------------------
@@ -256,7 +255,7 @@ class Watch:
 
 # ---- the raw bus round trip ---------------------------------------------------------------------
 class Echo:
-    """A plain Zenoh echo process (bench_bus's, spawned) and a ping-pong timer against it."""
+    """A plain Zenoh echo process (bus.py's, spawned) and a ping-pong timer against it."""
 
     def __init__(self, session, topo_path: Path):
         tag = f"bench/{os.getpid()}/echo"
@@ -516,7 +515,7 @@ def line(name: str, values, ref: float | None = None, extra: str = "") -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m harvestnet.tools.bench_feedback", description=__doc__.splitlines()[0]
+        prog="python -m harvestnet.tools.bench.feedback", description=__doc__.splitlines()[0]
     )
     ap.add_argument("--frames", type=int, default=500, help="frames per round in live mode")
     ap.add_argument(
@@ -538,17 +537,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="the random publish points")
     ap.add_argument("--timeout", type=float, default=60.0)
     args = ap.parse_args(argv)
+    # the topologies leave these at their defaults: print what the stages will use
+    inference_defaults, source_defaults = inference.Params(), frame_source.Params()
     print(
-        f"# {machine_line()}; stage defaults (inference batch_wait_ms 2, batch_max 32; source window 32, PNG); "
+        f"# {machine_line()}; stage defaults (inference batch_wait_ms "
+        f"{inference_defaults.batch_wait_ms:g}, batch_max {inference_defaults.batch_max}; "
+        f"source window {source_defaults.window}, PNG); "
         f"small_cnn models; loopback TCP via an embedded router, peer sessions"
     )
     folder = Path(tempfile.mkdtemp(prefix="bench-feedback-"))
-    port = free_port()
-    live = write_topology(
-        folder, "fblive", port, "live", args.frames, 100_000
+    endpoint = free_endpoint()
+    live = feedback_topology(
+        folder, "fblive", endpoint, "live", args.frames, 100_000
     )  # stopped when the updates are done
-    step = write_topology(
-        folder, "fbstep", port, "lockstep", args.lockstep_frames, args.lockstep_rounds
+    step = feedback_topology(
+        folder, "fbstep", endpoint, "lockstep", args.lockstep_frames, args.lockstep_rounds
     )
     rng = random.Random(args.seed)
     models = model_payloads(max(args.updates, args.lockstep_rounds) + 2)

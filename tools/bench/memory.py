@@ -1,6 +1,6 @@
 """Memory, measured in one run: resident memory per stage and in all of the default pipeline, vs the import floor.
 
-    python -m harvestnet.tools.bench_memory [--rounds R] [--frames F] [--bootstrap-epochs E0] [--epochs E]
+    python -m harvestnet.tools.bench.memory [--rounds R] [--frames F] [--bootstrap-epochs E0] [--epochs E]
                                             [--interval S]
 
 The pipeline: `harvestnet-launch topology.yaml` (the repository's default topology, copied into a
@@ -36,7 +36,8 @@ import threading
 import time
 from pathlib import Path
 
-from harvestnet.tools.bench_common import ROOT, free_port, machine_line, memory_kb, stage_pids
+from harvestnet import topology
+from harvestnet.tools.bench.common import ROOT, free_endpoint, machine_line, memory_kb, stage_pids
 
 # Every stage process validates the whole topology, which imports every stage kind it names.
 ALL_KINDS = "from harvestnet.stages import registry; [registry.kind(k) for k in registry.KINDS]"
@@ -115,7 +116,7 @@ def mib(kb: int | None) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m harvestnet.tools.bench_memory", description=__doc__.splitlines()[0]
+        prog="python -m harvestnet.tools.bench.memory", description=__doc__.splitlines()[0]
     )
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--frames", type=int, default=500, help="frames per round")
@@ -146,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
         f"rounds.frames_per_round={args.frames}",
         f"stages.trainer.params.epochs_bootstrap={args.bootstrap_epochs}",
         f"stages.trainer.params.epochs={args.epochs}",
-        f"zenoh.router.listen=[tcp/127.0.0.1:{free_port()}]",
+        f"zenoh.router.listen=[{free_endpoint()}]",
     ]
     argv_launch = [sys.executable, "-m", "harvestnet.tools.launch", str(topo_path)]
     for s in sets:
@@ -195,15 +196,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     order = [
         "launcher + router",
-        "source",
-        "inference",
-        "sampler",
-        "cache",
-        "uploader",
-        "annotator",
-        "trainer",
-        "tuner",
-    ]
+        *topology.load(ROOT / "topology.yaml").stages,
+    ]  # as the file lists them
     names = [n for n in order if n in sampler.peak] + [n for n in sampler.peak if n not in order]
     hwm_sum = 0
     for name in names:

@@ -4,12 +4,12 @@
                      [--frames-per-round N] [--cache-size N] [--data DIR --target NAME] [--set k=v] [--out DIR]
 
 For each seed, f^0 is trained once on D^0 (Algorithm 1, line 2) and every arm starts from it; each
-arm then runs `harvestnet-launch` on its own topology (bench_spec.py): eight stage processes over
+arm then runs `harvestnet-launch` on its own topology (spec.py): eight stage processes over
 Zenoh in lockstep rounds, its own cache, dataset, models and thresholds. The bench listens on each
 run's bus for what the paper's figures need (every frame's score and truth, the bytes seen) and
 reads the rest from the run's report and storage. Finished runs are kept: run the command again
 and it goes on with what is missing. Output in OUT (default bench-out/<name>): results.json,
-report.md, PNG plots (bench_report.py).
+report.md, PNG plots (report.py).
 """
 
 from __future__ import annotations
@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import socket
 import sqlite3
 import subprocess
 import sys
@@ -26,15 +25,16 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-import yaml
-
 from harvestnet import topology
 from harvestnet.bus import schemas
 from harvestnet.bus.codec import MalformedMessage, decode_all
 from harvestnet.bus.session import open_router, subscribe, zenoh_config
 from harvestnet.storage import layout
 from harvestnet.storage.models import ModelRegistry
-from harvestnet.tools import bench_report, bench_retrain, bench_spec
+from harvestnet.tools.bench import report as bench_report
+from harvestnet.tools.bench import retrain as bench_retrain
+from harvestnet.tools.bench import spec as bench_spec
+from harvestnet.tools.bench.common import free_endpoint, write_topology
 
 BOOTSTRAP_POLL_S = 0.5
 PORT_ATTEMPTS = 3
@@ -42,19 +42,6 @@ PORT_ATTEMPTS = 3
 
 def say(line: str) -> None:
     print(f"[bench] {line}", flush=True)
-
-
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
-
-
-def write_topology(folder: Path, topo: dict) -> Path:
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / "topology.yaml"
-    path.write_text("# written by harvestnet-bench\n" + yaml.safe_dump(topo, sort_keys=False))
-    return path
 
 
 class Bench:
@@ -73,7 +60,7 @@ class Bench:
             storage=folder / "storage",
             endpoint=free_endpoint(),
         )
-        return write_topology(folder, topo)
+        return write_topology(folder / "topology.yaml", topo, "written by harvestnet-bench")
 
     def run(self) -> dict:
         runs: dict[int, dict[str, dict]] = {}
@@ -442,7 +429,3 @@ def main(argv: list[str] | None = None) -> int:
     say(f"done in {time.monotonic() - started:.0f} s")
     print(summary, flush=True)
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
