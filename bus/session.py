@@ -1,10 +1,5 @@
-"""A Zenoh session opened from the topology, and the three qualities of service of DESIGN §4.
-
-- frames: latest-wins. The publisher drops under congestion; the reader keeps a small ring.
-- stream: reliable and in order (predictions, decisions, items, round markers).
-- state:  reliable, versioned, and delivered to late joiners: the publisher caches its last
-          sample and a subscriber started later queries it at once (Zenoh's advanced pub/sub).
-"""
+"""A Zenoh session opened from the topology, and the publishers and subscribers of the three
+qualities of service (bus/qos.py says which schema travels with which)."""
 
 from __future__ import annotations
 
@@ -15,27 +10,33 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import zenoh
 import zenoh.ext as zx
 
+from harvestnet.bus.qos import QoS, delivery_of
 from harvestnet.bus.schemas import Schema
-
-QoS = Literal["frames", "stream", "state"]
 
 
 @dataclass(frozen=True)
 class Port:
     schema: Schema
-    qos: QoS = "stream"
     required: bool = False  # an input the topology must connect
     many: bool = False  # an input that may list several sources
     ring: int = 64  # frames: how many the reader keeps before dropping the oldest
-    history: int = 1  # state: how many of the latest samples a late joiner (a restarted stage) gets
     # One key per robot, `<key>/<robot>` (keys.robot_key): an output sends each message to its `robot`
     # field's; an input hears only its own host's. So N uploaders each get their own acks, not N x theirs.
     per_robot: bool = False
+
+    @property
+    def qos(self) -> QoS:
+        """The schema's, from bus/qos.py."""
+        return delivery_of(self.schema).qos
+
+    @property
+    def history(self) -> int:
+        """state: how many of the latest samples a late joiner gets (the schema's, from bus/qos.py)."""
+        return delivery_of(self.schema).history
 
 
 class BusUnreachable(RuntimeError):

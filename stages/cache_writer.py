@@ -95,7 +95,7 @@ class CacheWriter(RoundFollower):
     kind = "cache_writer"
     Params = Params
     INPUTS = {
-        "frames": Port(schemas.FRAME, qos="frames", required=True, ring=512),
+        "frames": Port(schemas.FRAME, required=True, ring=512),
         "decisions": Port(schemas.DECISION, required=True),
         "rounds": marker_port(required=True),
     }

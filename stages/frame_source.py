@@ -93,12 +93,12 @@ class FrameSource(Stage):
     kind = "frame_source"
     Params = Params
     INPUTS = {
-        "ready": Port(schemas.READY, qos="state", many=True),
+        "ready": Port(schemas.READY, many=True),
         "progress": Port(
             schemas.PROGRESS
         ),  # the last consumer's predictions or decisions: frames it has taken
     }
-    OUTPUTS = {"frames": Port(schemas.FRAME, qos="frames"), "rounds": marker_port()}
+    OUTPUTS = {"frames": Port(schemas.FRAME), "rounds": marker_port()}
     TICK_S = 0.01
     STALL_S = 2.0  # no progress for this long with a full window: assume frames were dropped
 

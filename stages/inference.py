@@ -49,14 +49,14 @@ class Inference(RoundFollower):
     kind = "inference"
     Params = Params
     INPUTS = {
-        "frames": Port(schemas.FRAME, qos="frames", required=True, ring=256),
+        "frames": Port(schemas.FRAME, required=True, ring=256),
         "rounds": marker_port(required=True),
-        "model": Port(schemas.MODEL, qos="state"),
+        "model": Port(schemas.MODEL),
     }
     OUTPUTS = {
         "predictions": Port(schemas.PREDICTION),
         "rounds": marker_port(),
-        "ready": Port(schemas.READY, qos="state"),
+        "ready": Port(schemas.READY),
     }
     TICK_S = 0.05
 

@@ -2,7 +2,7 @@
 said it sent (the count rides on the upstream end-of-round marker), or — if some were lost on a
 latest-wins link — when the marker is in and nothing of r has arrived for `grace_s`.
 
-Markers travel as state that keeps the last MARKER_HISTORY of them: a stage restarted mid-round (or
+Markers travel as state that keeps the last MARKER_HISTORY of them (bus/qos.py): a stage restarted mid-round (or
 cut off by a router outage) is handed the end marker it missed when it subscribes again. A marker
 of a round already closed (such a replay) is ignored and counted as `repeated_markers`; at a first
 start, so is one of a round before the first one the stage got items of (`markers_from_before_start`).
@@ -18,22 +18,15 @@ from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.stages.base import Stage
 
-# Two: the source's `done` follows its last round's `end` at once, and a replay must hold that `end`.
-MARKER_HISTORY = 2
-
 
 def marker_port(required: bool = False) -> Port:
     """The `rounds` port of every stage that publishes or follows round markers."""
-    return Port(schemas.ROUND, qos="state", required=required, history=MARKER_HISTORY)
-
-
-# A restarted trainer must learn which caches are labelled already: the annotator's last few
-# `labelled` announcements (one per cache; a handful of rounds of several samplers) are replayed.
-LABELLED_HISTORY = 32
+    return Port(schemas.ROUND, required=required)
 
 
 def labelled_port(required: bool = False) -> Port:
-    return Port(schemas.LABELLED, qos="state", required=required, history=LABELLED_HISTORY)
+    """The annotator's `labelled` announcements, which a restarted trainer is handed again."""
+    return Port(schemas.LABELLED, required=required)
 
 
 FEEDBACK_WAIT_S = 10.0  # how long a restarted stage's items wait for the feedback's replay

@@ -114,12 +114,12 @@ class Sampler(RoundFollower):
     INPUTS = {
         "predictions": Port(schemas.PREDICTION, required=True),
         "rounds": marker_port(required=True),
-        "params": Port(schemas.PARAMS, qos="state"),
+        "params": Port(schemas.PARAMS),
     }
     OUTPUTS = {
         "decisions": Port(schemas.DECISION),
         "rounds": marker_port(),
-        "ready": Port(schemas.READY, qos="state"),
+        "ready": Port(schemas.READY),
     }
 
     def setup(self) -> None:

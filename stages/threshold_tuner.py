@@ -77,8 +77,8 @@ class LastAnswer:
 class ThresholdTuner(Stage):
     kind = "threshold_tuner"
     Params = Params
-    INPUTS = {"model": Port(schemas.MODEL, qos="state", required=True)}
-    OUTPUTS = {"params": Port(schemas.PARAMS, qos="state")}
+    INPUTS = {"model": Port(schemas.MODEL, required=True)}
+    OUTPUTS = {"params": Port(schemas.PARAMS)}
 
     def setup(self) -> None:
         torch.set_num_threads(self.params.threads)

@@ -106,7 +106,7 @@ class Trainer(Stage):
     kind = "trainer"
     Params = Params
     INPUTS = {"labelled": labelled_port(required=True)}
-    OUTPUTS = {"model": Port(schemas.MODEL, qos="state"), "metrics": Port(schemas.METRICS)}
+    OUTPUTS = {"model": Port(schemas.MODEL), "metrics": Port(schemas.METRICS)}
 
     def setup(self) -> None:
         torch.set_num_threads(self.params.threads)

@@ -15,8 +15,9 @@ from mcap.reader import make_reader
 
 from harvestnet import topology
 from harvestnet.bus.codec import encode
-from harvestnet.bus.schemas import ALL, FRAME, HEARTBEAT, MODEL, PARAMS, READY
-from harvestnet.bus.session import Publisher, QoS
+from harvestnet.bus.qos import BY_SCHEMA, Delivery
+from harvestnet.bus.schemas import ALL, FRAME
+from harvestnet.bus.session import Publisher
 from harvestnet.tools.tap import (
     Stopper,
     ToolError,
@@ -27,17 +28,16 @@ from harvestnet.tools.tap import (
     resolve,
 )
 
-# Their stages publish these with the state QoS: replayed the same way, a stage that joins late still gets them.
-STATE_SCHEMAS = {MODEL.name, PARAMS.name, READY.name, HEARTBEAT.name}
 SETTLE_KEY = "harvestnet/replay-settle"  # matches no token; only the round trip matters
 
 
-def qos_of(schema_name: str, rate: float) -> QoS:
-    if schema_name == FRAME.name:
+def delivery_of(schema_name: str, rate: float) -> Delivery:
+    """As the stages publish it (bus/qos.py): a stage that joins late still gets the state it would."""
+    if schema_name == FRAME.name and rate == 0:
         # Like a paced frame_source: as fast as possible means as fast as the readers take, losing
         # nothing, so frames block instead of dropping; at a recorded pace they are latest-wins.
-        return "frames" if rate > 0 else "stream"
-    return "state" if schema_name in STATE_SCHEMAS else "stream"
+        return Delivery("stream")
+    return BY_SCHEMA[schema_name]
 
 
 def payload_of(data: bytes) -> tuple[str, bytes]:
@@ -128,7 +128,8 @@ class Replayer:
 
     def _publisher(self, key: str, schema_name: str) -> Publisher:
         if key not in self.publishers:
-            self.publishers[key] = Publisher(self.session, key, qos_of(schema_name, self.rate))
+            how = delivery_of(schema_name, self.rate)
+            self.publishers[key] = Publisher(self.session, key, how.qos, history=how.history)
         return self.publishers[key]
 
     def close(self) -> None:
