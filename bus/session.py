@@ -282,11 +282,23 @@ def subscribe(
     def callback(sample: zenoh.Sample) -> None:
         on_payload(str(sample.key_expr), sample.payload.to_bytes())
 
+    return subscribe_samples(session, key, qos, callback, history)
+
+
+def subscribe_samples(
+    session: zenoh.Session,
+    key: str,
+    qos: QoS,
+    on_sample: Callable[[zenoh.Sample], None],
+    history: int = 1,
+):
+    """subscribe, handing over the whole sample (the tools read its timestamp). With the state QoS,
+    the last `history` samples of every state publisher on `key` arrive at once."""
     if qos == "state":
         return zx.declare_advanced_subscriber(
             session,
             key,
-            callback,
+            on_sample,
             history=zx.HistoryConfig(detect_late_publishers=True, max_samples=history),
         )
-    return session.declare_subscriber(key, callback)
+    return session.declare_subscriber(key, on_sample)

@@ -15,6 +15,7 @@ from pydantic import ValidationError
 
 from harvestnet import scenario, sources
 from harvestnet.bus import schemas
+from harvestnet.bus.records import Recorder
 from harvestnet.images import encode_image
 from harvestnet.sources import (
     BuiltinSource,
@@ -35,7 +36,6 @@ from harvestnet.sources import (
     select,
 )
 from harvestnet.storage.round_cache import CachedItem, RoundCacheWriter
-from harvestnet.tools.tap import Recorder
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 

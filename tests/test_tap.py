@@ -18,11 +18,11 @@ from conftest import ROOT, free_port
 from mcap.reader import make_reader
 
 from harvestnet import topology
-from harvestnet.bus import keys, schemas
+from harvestnet.bus import keys, records, schemas
 from harvestnet.bus.codec import decode, decode_all, encode, encode_batch
 from harvestnet.bus.session import Publisher, open_router, open_session, subscribe
 from harvestnet.images import decode_image, encode_image
-from harvestnet.tools import tap
+from harvestnet.tools import client
 
 RATE_HZ = 50  # frames and predictions the test publishes per second
 SPARE = "taplist"  # a pipeline of its own on the same router, for the test that stops its sampler
@@ -236,7 +236,7 @@ def test_list_shows_the_stages_and_marks_a_stopped_one_stale(bus):
             "running",
             proc.pid,
         )
-        assert 0 <= s["heartbeat_age_s"] < tap.STALE_S and "loop_lag_ms" in s["counters"]
+        assert 0 <= s["heartbeat_age_s"] < client.STALE_S and "loop_lag_ms" in s["counters"]
         assert rows["ghost"]["status"] == "gone" and not rows["ghost"]["token"]
         head, *lines = table.stdout.splitlines()
         assert head.split() == [
@@ -541,13 +541,13 @@ def test_recorded_json_restores_every_byte_and_shorthands_are_checked(bus):
         ),
         schemas.FRAME,
     )
-    body = json.loads(json.dumps(tap.to_record(frame)))
+    body = json.loads(json.dumps(records.to_record(frame)))
     assert (
         body["timestamp"] == {"sec": 3, "nsec": 7}
         and base64.b64decode(body["data"]) == PNG
         and "image" not in body
     )
-    assert tap.from_record(body) == frame
+    assert records.from_record(body) == frame
     # bytes outside a schema's bytes fields (a newer writer's extra field) survive JSON too
     item = {
         **decode(
@@ -567,16 +567,16 @@ def test_recorded_json_restores_every_byte_and_shorthands_are_checked(bus):
         ),
         "extra": {"blob": b"\x01\x02", "list": [b"\x03"]},
     }
-    assert tap.from_record(json.loads(json.dumps(tap.to_record(item)))) == item
+    assert records.from_record(json.loads(json.dumps(records.to_record(item)))) == item
 
-    b = tap.Bus("demo", [bus.endpoint], bus.topo, {})
-    assert tap.resolve("sampler.decisions", b) == bus.key("sampler", "decisions")
-    assert tap.resolve("sampler/heartbeat", b) == keys.heartbeat_key("demo", "local", "sampler")
-    assert tap.resolve("*/heartbeat", b) == "harvestnet/demo/*/*/heartbeat"
-    with pytest.raises(tap.ToolError, match="no stage named 'nosuch'"):
-        tap.resolve("nosuch.frames", b)
+    b = client.Bus("demo", [bus.endpoint], bus.topo, {})
+    assert client.resolve("sampler.decisions", b) == bus.key("sampler", "decisions")
+    assert client.resolve("sampler/heartbeat", b) == keys.heartbeat_key("demo", "local", "sampler")
+    assert client.resolve("*/heartbeat", b) == "harvestnet/demo/*/*/heartbeat"
+    with pytest.raises(client.ToolError, match="no stage named 'nosuch'"):
+        client.resolve("nosuch.frames", b)
     with pytest.raises(
-        tap.ToolError,
+        client.ToolError,
         match="publishes no 'frames'; it publishes: decisions, rounds, ready, heartbeat$",
     ):
-        tap.resolve("sampler.frames", b)
+        client.resolve("sampler.frames", b)

@@ -11,7 +11,7 @@ import socket
 import sys
 
 from harvestnet import topology
-from harvestnet.tools.tap import Bus, Stopper, ToolError, live_stages, open_client, tool_config
+from harvestnet.tools.client import Bus, Stopper, ToolError, live_stages, open_client, tool_config
 
 TCP_BASED = ("tcp", "tls", "ws")  # endpoints a plain TCP connect can probe
 

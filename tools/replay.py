@@ -4,7 +4,6 @@ recorded speed, as the very msgpack messages the stages read (bytes fields resto
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from collections.abc import Callable
@@ -14,16 +13,15 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
 from harvestnet import topology
-from harvestnet.bus.codec import encode
 from harvestnet.bus.qos import BY_SCHEMA, Delivery
-from harvestnet.bus.schemas import ALL, FRAME
+from harvestnet.bus.records import payload_of
+from harvestnet.bus.schemas import FRAME
 from harvestnet.bus.session import Publisher
-from harvestnet.tools.tap import (
+from harvestnet.tools.client import (
     Stopper,
     ToolError,
     add_bus_args,
     bus_from_args,
-    from_record,
     open_client,
     resolve,
 )
@@ -38,19 +36,6 @@ def delivery_of(schema_name: str, rate: float) -> Delivery:
         # nothing, so frames block instead of dropping; at a recorded pace they are latest-wins.
         return Delivery("stream")
     return BY_SCHEMA[schema_name]
-
-
-def payload_of(data: bytes) -> tuple[str, bytes]:
-    """(schema name, msgpack payload) of one recorded JSON message; ValueError/KeyError if it is not one."""
-    body = json.loads(data)
-    if not isinstance(body, dict):
-        raise ValueError("not a JSON object")
-    msg = from_record(body)
-    schema = ALL[msg.pop("schema")]
-    version = msg.pop("v")
-    if version != schema.version:
-        raise ValueError(f"{schema.name} v{version}: this build writes v{schema.version}")
-    return schema.name, encode(schema, **msg)
 
 
 def remapper(rules: list[str]) -> Callable[[str], str]:

@@ -1,231 +1,49 @@
 """harvestnet-tap: look at a running pipeline's bus — which stages are alive, what they publish,
 how fast — and record it to MCAP. The tap is a Zenoh client of the pipeline's router and only
-listens; what attaching it costs the pipeline is measured in docs/tools.md.
+listens; what attaching it costs the pipeline is measured in docs/tools.md. This is the command
+line: joining the bus is tools/client.py, the JSON and MCAP form of messages bus/records.py.
 """
 
 from __future__ import annotations
 
 import argparse
-import base64
 import json
 import os
-import signal
 import statistics
 import sys
-import threading
 import time
-from collections import defaultdict, deque
+from collections import defaultdict
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import zenoh
-import zenoh.ext as zx
-from mcap.writer import Writer
 
 from harvestnet import topology
 from harvestnet.bus import keys
-from harvestnet.bus.codec import MalformedMessage, decode, decode_all, schema_of
-from harvestnet.bus.schemas import ALL, FRAME, HEARTBEAT, Schema
-from harvestnet.bus.session import raw_keys
-from harvestnet.stages import registry
-from harvestnet.stages.base import HEARTBEAT_S
+from harvestnet.bus.codec import MalformedMessage, decode_all, schema_of
+from harvestnet.bus.records import Recorder, to_json
+from harvestnet.bus.schemas import ALL, FRAME
+from harvestnet.bus.session import subscribe_samples
+from harvestnet.tools.client import (
+    Bus,
+    Mailbox,
+    Received,
+    Stopper,
+    ToolError,
+    add_bus_args,
+    bus_from_args,
+    live_stages,
+    open_client,
+    resolve,
+)
 
-STALE_S = 3 * HEARTBEAT_S  # three missed beats
 FLOAT32_FIELDS = ("conf", "embedding")  # bytes fields that carry float32 arrays (bus/schemas.py)
 SHORT_FLOATS = 8  # float arrays up to this long are printed in full
-MAILBOX_BYTES = (
-    256 * 1024 * 1024
-)  # past this much unprocessed data the tap drops (and counts) instead of growing
-BYTES_TAG = "$base64"  # bytes outside a schema's bytes fields, in JSON: {"$base64": "..."}
 
 
-class ToolError(RuntimeError):
-    """A one-line reason the command cannot go on."""
-
-
-# ---- finding and joining the bus ----------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Bus:
-    pipeline: str
-    endpoints: list[str]  # the router's
-    topo: topology.Topology | None  # None with --connect: shorthands then match any host
-    config: dict[str, Any]  # raw Zenoh keys from the topology (TLS, ...)
-
-
-def add_bus_args(ap: argparse.ArgumentParser) -> None:
-    g = ap.add_argument_group("where the bus is")
-    g.add_argument(
-        "--topology", help="the pipeline's topology file (default: topology.yaml, unless --connect)"
-    )
-    g.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a topology value"
-    )
-    g.add_argument(
-        "--connect",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="a Zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (instead of the topology's)",
-    )
-    g.add_argument(
-        "--pipeline", help="the pipeline name (required with --connect and no --topology)"
-    )
-    g.add_argument(
-        "--connect-timeout",
-        type=float,
-        default=3.0,
-        metavar="S",
-        help="how long to wait for a router to answer (default 3)",
-    )
-
-
-def bus_from_args(args: argparse.Namespace) -> Bus:
-    topo = None
-    if args.topology or not args.connect:
-        topo = topology.load(args.topology or "topology.yaml", args.set)
-    pipeline = args.pipeline or (topo.pipeline if topo else None)
-    if pipeline is None:
-        raise ToolError("--connect needs --pipeline NAME (or --topology FILE)")
-    if args.connect:
-        endpoints = args.connect
-    else:
-        endpoints = topo.model.zenoh.router_endpoints
-    return Bus(pipeline, endpoints, topo, tool_config(topo) if topo else {})
-
-
-def tool_config(topo: topology.Topology) -> dict[str, Any]:
-    """The tools connect with zenoh.config alone (no host's own keys), its file paths made absolute."""
-    return {raw.key: raw.value for raw in raw_keys(topo, None)}
-
-
-def client_config(bus: Bus, timeout_s: float) -> zenoh.Config:
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"client"')
-    cfg.insert_json5(
-        "scouting/multicast/enabled", "false"
-    )  # like the stages: links come from the topology
-    cfg.insert_json5("timestamping/enabled", "true")  # replay's state publishers cache by timestamp
-    cfg.insert_json5("connect/endpoints", json.dumps(bus.endpoints))
-    cfg.insert_json5(
-        "connect/timeout_ms", json.dumps(int(timeout_s * 1000))
-    )  # keep trying a router that is starting
-    # Zenoh 1.10's implicit shared-memory path (messages over 3 KB between processes on one host)
-    # lost bursts of reliable frames here (docs/tools.md); the tap's own link goes over TCP.
-    cfg.insert_json5("transport/shared_memory/enabled", "false")
-    for key, value in bus.config.items():
-        cfg.insert_json5(key, json.dumps(value))
-    return cfg
-
-
-def open_client(bus: Bus, timeout_s: float) -> zenoh.Session:
-    try:
-        return zenoh.open(client_config(bus, timeout_s))
-    except zenoh.ZError:
-        raise ToolError(
-            f"no Zenoh router answered at {', '.join(bus.endpoints)} within {timeout_s:g} s"
-        ) from None
-
-
-def resolve(expr: str, bus: Bus) -> str:
-    """A key expression, or the shorthand `stage.port` / `stage/port` (checked against the topology)."""
-    if not expr.startswith(keys.ROOT + "/"):
-        stage, sep, port = expr.partition("." if "/" not in expr else "/")
-        if sep and "/" not in port:
-            expr = _shorthand(stage, port, bus)
-    try:
-        zenoh.KeyExpr(expr)
-    except zenoh.ZError:
-        raise ToolError(f"{expr!r} is not a valid key expression") from None
-    return expr
-
-
-def _shorthand(stage: str, port: str, bus: Bus) -> str:
-    if bus.topo is None or "*" in stage + port:
-        return f"{keys.ROOT}/{bus.pipeline}/*/{stage}/{port}"
-    st = bus.topo.stages.get(stage)
-    if st is None:
-        raise ToolError(f"no stage named {stage!r}; stages: {', '.join(bus.topo.stages)}")
-    ports = [*st.outputs, keys.HEARTBEAT]  # its liveliness token is no publication: see `list`
-    if port not in ports:
-        raise ToolError(
-            f"stage {stage!r} ({st.kind}) publishes no {port!r}; it publishes: {', '.join(ports)}"
-        )
-    key = keys.port_key(bus.pipeline, st.host, stage, port)
-    per_robot = port in st.outputs and registry.kind(st.kind).OUTPUTS[port].per_robot
-    return keys.robot_key(key, "*") if per_robot else key  # every robot's share
-
-
-# ---- receiving ------------------------------------------------------------------------------------
-
-
-class Received(NamedTuple):
-    key: str
-    payload: bytes
-    recv_ns: int  # wall clock when it arrived here
-    stamp_ns: int | None  # the publisher's Zenoh timestamp, if its session stamps
-
-
-class Mailbox:
-    """Zenoh callbacks only append here and the main thread does the work: a slow callback would
-    stall every stream of the session. Bounded in bytes, so a tap that falls behind drops (counted)."""
-
-    def __init__(self, max_bytes: int = MAILBOX_BYTES):
-        self._items: deque[Received] = deque()
-        self._cv = threading.Condition()
-        self._bytes = 0
-        self._max_bytes = max_bytes
-        self.dropped = 0
-
-    def callback(
-        self, accept: Callable[[str], bool] = lambda key: True
-    ) -> Callable[[zenoh.Sample], None]:
-        def on_sample(sample: zenoh.Sample) -> None:
-            key = str(sample.key_expr)
-            if not accept(key):
-                return
-            stamp = sample.timestamp
-            item = Received(
-                key,
-                sample.payload.to_bytes(),
-                time.time_ns(),
-                stamp.get_time_as_ntp64().as_nanos() if stamp else None,
-            )
-            with self._cv:
-                if self._bytes + len(item.payload) > self._max_bytes:
-                    self.dropped += 1
-                    return
-                self._items.append(item)
-                self._bytes += len(item.payload)
-                self._cv.notify()
-
-        return on_sample
-
-    def get(self, timeout: float) -> Received | None:
-        with self._cv:
-            if not self._items:
-                self._cv.wait(timeout)
-            if not self._items:
-                return None
-            item = self._items.popleft()
-            self._bytes -= len(item.payload)
-            return item
-
-
-def subscribe(session: zenoh.Session, expr: str, on_sample, *, history: bool):
-    """With history, the last value of every state publisher (model, θ, heartbeats) arrives at once."""
-    if history:
-        return zx.declare_advanced_subscriber(
-            session,
-            expr,
-            on_sample,
-            history=zx.HistoryConfig(detect_late_publishers=True, max_samples=1),
-        )
-    return session.declare_subscriber(expr, on_sample)
+# ---- reading any of our messages ------------------------------------------------------------------
 
 
 def decode_any(payload: bytes) -> tuple[list[dict[str, Any]], int]:
@@ -247,18 +65,6 @@ def message_count(payload: bytes) -> int:
         return len(decode_any(payload)[0]) or 1
     except MalformedMessage:
         return 1
-
-
-class Stopper:
-    """SIGINT/SIGTERM end the command's loop; the command then cleans up and exits normally."""
-
-    def __init__(self) -> None:
-        self.event = threading.Event()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: self.event.set())
-
-    def __bool__(self) -> bool:
-        return self.event.is_set()
 
 
 # ---- showing messages -----------------------------------------------------------------------------
@@ -317,113 +123,6 @@ def json_lines(item: Received) -> list[str]:
     ] * bool(malformed)
 
 
-# ---- the JSON form of a message (echo --json, record, replay) ------------------------------------
-
-
-def to_json(msg: dict[str, Any]) -> dict[str, Any]:
-    """Schema bytes fields as base64 strings; any other bytes tagged, so from_json restores them exactly."""
-    fields = ALL[msg["schema"]].fields
-    return {
-        k: base64.b64encode(v).decode("ascii") if fields.get(k) is bytes else _tag_bytes(v)
-        for k, v in msg.items()
-    }
-
-
-def from_json(body: dict[str, Any]) -> dict[str, Any]:
-    fields = ALL[body["schema"]].fields
-    return {
-        k: base64.b64decode(v, validate=True) if fields.get(k) is bytes else _untag_bytes(v)
-        for k, v in body.items()
-    }
-
-
-def _tag_bytes(value: Any) -> Any:
-    if isinstance(value, bytes):
-        return {BYTES_TAG: base64.b64encode(value).decode("ascii")}
-    if isinstance(value, dict):
-        return {k: _tag_bytes(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_tag_bytes(v) for v in value]
-    return value
-
-
-def _untag_bytes(value: Any) -> Any:
-    if isinstance(value, dict):
-        if value.keys() == {BYTES_TAG}:
-            return base64.b64decode(value[BYTES_TAG], validate=True)
-        return {k: _untag_bytes(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_untag_bytes(v) for v in value]
-    return value
-
-
-def to_record(msg: dict[str, Any]) -> dict[str, Any]:
-    """What record writes: the JSON form; a Frame also as a foxglove.CompressedImage (its frame_id
-    and format already are), with the image under `data` and a timestamp from t_ns."""
-    body = to_json(msg)
-    if msg["schema"] == FRAME.name:
-        body["data"] = body.pop("image")
-        body["timestamp"] = {
-            "sec": msg["t_ns"] // 1_000_000_000,
-            "nsec": msg["t_ns"] % 1_000_000_000,
-        }
-    return body
-
-
-def from_record(body: dict[str, Any]) -> dict[str, Any]:
-    """The message a recorded JSON body was made from (inverse of to_record)."""
-    if body.get("schema") == FRAME.name:
-        body = {k: v for k, v in body.items() if k not in ("data", "timestamp")} | {
-            "image": body["data"]
-        }
-    return from_json(body)
-
-
-# Foxglove recognises an image only by this schema name; our own name is the JSON schema's title
-# and every message's "schema" field.
-FOXGLOVE_IMAGE = "foxglove.CompressedImage"
-_JSON_TYPES = {
-    str: "string",
-    int: "integer",
-    float: "number",
-    bool: "boolean",
-    list: "array",
-    dict: "object",
-    type(None): "null",
-}
-_BASE64 = {"type": "string", "contentEncoding": "base64"}
-_TIME = {
-    "type": "object",
-    "properties": {
-        "sec": {"type": "integer", "minimum": 0},
-        "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
-    },
-}
-
-
-def record_schema(schema: Schema) -> tuple[str, dict[str, Any]]:
-    """(MCAP schema name, JSON schema) of a message type as record writes it."""
-    props: dict[str, Any] = {"schema": {"const": schema.name}, "v": {"const": schema.version}}
-    for field, types in (schema.fields | schema.optional).items():
-        props[field] = dict(_BASE64) if types is bytes else _json_type(types)
-    name = schema.name
-    if schema is FRAME:
-        props["data"] = props.pop("image")
-        props["timestamp"] = _TIME
-        name = FOXGLOVE_IMAGE
-    required = sorted(props.keys() - schema.optional.keys())
-    return name, {"title": schema.name, "type": "object", "properties": props, "required": required}
-
-
-def _json_type(types: type | tuple[type, ...]) -> dict[str, Any]:
-    names = list(
-        dict.fromkeys(_JSON_TYPES[t] for t in (types if isinstance(types, tuple) else (types,)))
-    )
-    if "number" in names and "integer" in names:  # every JSON integer is a number
-        names.remove("integer")
-    return {"type": names[0] if len(names) == 1 else names}
-
-
 # ---- list -----------------------------------------------------------------------------------------
 
 
@@ -436,84 +135,6 @@ def cmd_list(session: zenoh.Session, bus: Bus, args: argparse.Namespace, stop: S
     else:
         print_table(rows)
     return 0
-
-
-def live_stages(
-    session: zenoh.Session, bus: Bus, wait_s: float, stop: Stopper
-) -> list[dict[str, Any]]:
-    """Liveliness tokens joined with each stage's last heartbeat.
-
-    A stopped process cannot answer the heartbeat history query while the router still holds its
-    token (until the lease runs out), so a token without a beat within `wait_s` is STALE too.
-    """
-    replies = session.liveliness().get(
-        keys.pipeline_wildcard(bus.pipeline, keys.ALIVE), timeout=wait_s
-    )
-    tokens = {keys.parse(str(r.ok.key_expr))[1:3] for r in replies if r.ok}
-    mailbox = Mailbox()
-    sub = subscribe(
-        session,
-        keys.pipeline_wildcard(bus.pipeline, keys.HEARTBEAT),
-        mailbox.callback(),
-        history=True,
-    )
-    beats: dict[tuple[str, str], tuple[dict, float]] = {}
-    deadline = time.monotonic() + wait_s
-    settle_at = (
-        None  # once every token has a beat, a moment for beats without a token to arrive too
-    )
-    try:
-        while not stop and time.monotonic() < min(deadline, settle_at or deadline):
-            item = mailbox.get(0.05)
-            if item is not None:
-                try:
-                    beat = decode(item.payload, HEARTBEAT)
-                except MalformedMessage:
-                    continue
-                age = (time.time_ns() - (item.stamp_ns or item.recv_ns)) / 1e9
-                beats[keys.parse(item.key)[1:3]] = (beat, age)
-            if settle_at is None and tokens and tokens <= beats.keys():
-                settle_at = time.monotonic() + 0.2
-    finally:
-        sub.undeclare()
-    order = list(bus.topo.stages) if bus.topo else []
-    rows = [
-        _row(host, stage, (host, stage) in tokens, beats.get((host, stage)), bus)
-        for host, stage in tokens | beats.keys()
-    ]
-    return sorted(
-        rows,
-        key=lambda r: (
-            order.index(r["stage"]) if r["stage"] in order else len(order),
-            r["host"],
-            r["stage"],
-        ),
-    )
-
-
-def _row(
-    host: str, stage: str, token: bool, beat: tuple[dict, float] | None, bus: Bus
-) -> dict[str, Any]:
-    msg, age = beat if beat else ({}, None)
-    known = bus.topo.stages.get(stage) if bus.topo else None
-    if not token:
-        status = "gone"  # a beat but no token: the stage is closing (or the beat is a replayed one)
-    elif age is None or age > STALE_S:
-        status = "STALE"
-    else:
-        status = "ok"
-    return {
-        "stage": stage,
-        "host": host,
-        "kind": msg.get("kind") or (known.kind if known else None),
-        "status": status,
-        "state": msg.get("state"),
-        "pid": msg.get("pid"),
-        "uptime_s": msg.get("uptime_s"),
-        "heartbeat_age_s": None if age is None else round(age, 3),
-        "token": token,
-        "counters": msg.get("counters", {}),
-    }
 
 
 def print_table(rows: list[dict[str, Any]]) -> None:
@@ -553,7 +174,8 @@ def cmd_echo(session: zenoh.Session, bus: Bus, args: argparse.Namespace, stop: S
     expr = resolve(args.keyexpr, bus)
     wanted = 1 if args.once else args.count
     mailbox = Mailbox()
-    sub = subscribe(session, expr, mailbox.callback(), history=True)
+    # as state: the last value of every state publisher (model, θ, heartbeats) arrives at once
+    sub = subscribe_samples(session, expr, "state", mailbox.callback())
     show = json_lines if args.json else human_lines
     deadline = time.monotonic() + args.timeout if args.timeout else None
     n = 0
@@ -586,7 +208,8 @@ def cmd_rates(session: zenoh.Session, bus: Bus, args: argparse.Namespace, stop: 
     """Every --window seconds, per key: message rate (hz) or bandwidth (bw), measured on arrival here."""
     expr = resolve(args.keyexpr, bus)
     mailbox = Mailbox()
-    sub = subscribe(session, expr, mailbox.callback(), history=False)  # history would fake a burst
+    # no history: the cached values would arrive together and fake a burst
+    sub = subscribe_samples(session, expr, "stream", mailbox.callback())
     report = hz_stats if args.command == "hz" else bw_stats
     last_at: dict[str, int] = {}  # so the interval across a window boundary counts
     window: dict[str, list[tuple[int, int]]] = defaultdict(list)
@@ -679,45 +302,6 @@ def bw_stats(
 # ---- record ---------------------------------------------------------------------------------------
 
 
-class Recorder:
-    """Writes decoded messages to MCAP: one channel per key, JSON messages with JSON schemas."""
-
-    def __init__(self, file) -> None:
-        self._writer = Writer(file)  # chunked and indexed (Foxglove seeks), zstd
-        self._writer.start(profile="", library="harvestnet-tap")
-        self._schemas: dict[str, int] = {}
-        self._channels: dict[str, int] = {}
-        self._sequence: dict[str, int] = defaultdict(int)
-        self.counts: dict[str, int] = defaultdict(int)
-
-    def add(self, key: str, msg: dict[str, Any], log_ns: int, publish_ns: int) -> None:
-        data = json.dumps(to_record(msg), separators=(",", ":")).encode()
-        self._sequence[key] += 1
-        self._writer.add_message(
-            self._channel(key, ALL[msg["schema"]]),
-            log_time=log_ns,
-            data=data,
-            publish_time=publish_ns,
-            sequence=self._sequence[key],
-        )
-        self.counts[key] += 1
-
-    def _channel(self, key: str, schema: Schema) -> int:
-        if key not in self._channels:
-            if schema.name not in self._schemas:
-                name, body = record_schema(schema)
-                self._schemas[schema.name] = self._writer.register_schema(
-                    name, "jsonschema", json.dumps(body).encode()
-                )
-            self._channels[key] = self._writer.register_channel(
-                key, "json", self._schemas[schema.name]
-            )
-        return self._channels[key]
-
-    def finish(self) -> None:
-        self._writer.finish()
-
-
 def owner(exprs: list[str]) -> Callable[[str], int | None]:
     """Which of the requested key expressions a key is recorded through: the first that takes it.
     Overlapping expressions would otherwise record a message twice; a heartbeat is taken only by an
@@ -755,7 +339,9 @@ def cmd_record(session: zenoh.Session, bus: Bus, args: argparse.Namespace, stop:
     with open(out, "wb") as f:
         recorder = Recorder(f)
         subs = [
-            subscribe(session, e, mailbox.callback(lambda key, i=i: find(key) == i), history=True)
+            subscribe_samples(
+                session, e, "state", mailbox.callback(lambda key, i=i: find(key) == i)
+            )
             for i, e in enumerate(exprs)
         ]
         print(f"recording {', '.join(exprs)} to {out}", file=sys.stderr, flush=True)
