@@ -53,6 +53,8 @@ BY_SCHEMA: dict[str, Delivery] = {
 
 # What a subscriber to many keys at once (a recording) asks of each state publisher: the deepest
 # history any schema keeps, so each publisher hands over its whole cache, as to its own late joiner.
+# (Asked for 1, Zenoh 1.10 hands a wildcard subscriber one sample per publishing session, not per
+# publisher: measured here, so a late recording held one of a stage's state values.)
 DEEPEST_HISTORY = max(d.history for d in BY_SCHEMA.values())
 
 

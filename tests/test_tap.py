@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 import zenoh
-from conftest import ROOT, free_port
+from conftest import ROOT, free_port, wait_for
 from mcap.reader import make_reader
 
 from harvestnet import topology
@@ -22,7 +22,8 @@ from harvestnet.bus import keys, records, schemas
 from harvestnet.bus.codec import decode, decode_all, encode, encode_batch
 from harvestnet.bus.session import Publisher, open_router, open_session, subscribe
 from harvestnet.images import decode_image, encode_image
-from harvestnet.tools import client
+from harvestnet.stages import registry
+from harvestnet.tools import client, replay
 
 RATE_HZ = 50  # frames and predictions the test publishes per second
 SPARE = "taplist"  # a pipeline of its own on the same router, for the test that stops its sampler
@@ -506,6 +507,88 @@ def test_replay_keeps_the_recorded_pace_and_filters_topics(bus, tmp_path):
     assert 0.9 * span / 2 <= took < span / 2 + 1.0, (span, rep.stdout)
     assert set(got) == {"harvestnet/paced/local/source/frames"}
     assert 0.9 * len(frames) <= len(got) <= len(frames)  # at a recorded pace frames are latest-wins
+
+
+def zero_filled(schema: schemas.Schema, **given) -> dict:
+    """A decoded message of `schema`: the fields given, the other required ones zero of their type."""
+    zero = {str: "", int: 0, float: 0.0, bool: False, list: [], dict: {}, bytes: b""}
+    for name, types in schema.fields.items():
+        given.setdefault(name, zero[types[0] if isinstance(types, tuple) else types])
+    return decode(encode(schema, **given), schema)
+
+
+def test_replayed_state_reaches_a_stage_that_joins_late_and_a_late_recording(bus, tmp_path):
+    """Round markers and `labelled` are state (bus/qos.py): replayed, a stage that subscribes after
+    they went out is still handed the last of them, as it would be by the stages themselves; and a
+    recording started after them holds what such a stage gets."""
+    markers_key = keys.port_key("latejoin", "local", "source", "rounds")
+    labelled_key = keys.port_key("latejoin", "cloud", "annotator", "labelled")
+    markers = [
+        zero_filled(schemas.ROUND, robot="local", round=0, event="end"),
+        zero_filled(schemas.ROUND, robot="local", round=0, event="done"),
+    ]
+    labelled = [
+        zero_filled(schemas.LABELLED, robot="local", sampler="s", round=r, dataset_version=r)
+        for r in (0, 1)
+    ]
+    recording = tmp_path / "state.mcap"
+    with open(recording, "wb") as f:
+        recorder = records.Recorder(f)
+        for i, (key, msg) in enumerate(
+            [(markers_key, m) for m in markers] + [(labelled_key, m) for m in labelled]
+        ):
+            recorder.add(key, msg, log_ns=i + 1, publish_ns=i + 1)
+        recorder.finish()
+
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    stopper = client.Stopper()  # never set; its signal handlers are not this test's
+    for sig, handler in handlers.items():
+        signal.signal(sig, handler)
+    tool_bus = client.Bus("latejoin", [bus.endpoint], None, {})
+    tool_session = client.open_client(tool_bus, 5.0)
+    replayer = replay.Replayer(tool_session, 0, lambda key: True, lambda key: key, stopper)
+    try:
+        replayer.play(str(recording))
+        replay.settle(tool_session)
+        assert replayer.sent == 4
+
+        got: dict[str, list] = {markers_key: [], labelled_key: []}
+        subs = [  # subscribed as these stages' input ports are, after everything went out
+            subscribe(
+                bus.session,
+                key,
+                port.qos,
+                lambda k, p, port=port: got[k].append(decode(p, port.schema)),
+                history=port.history,
+            )
+            for key, port in (
+                (markers_key, registry.kind("cache_writer").INPUTS["rounds"]),
+                (labelled_key, registry.kind("trainer").INPUTS["labelled"]),
+            )
+        ]
+        try:
+            wait_for(lambda: len(got[markers_key]) == 2 and len(got[labelled_key]) == 2, 10)
+        finally:
+            for sub in subs:
+                sub.undeclare()
+        assert got == {markers_key: markers, labelled_key: labelled}
+
+        late = tmp_path / "late.mcap"
+        (rec,) = run_all(
+            ["record", "-o", str(late), "harvestnet/latejoin/**", "--duration", "1.5"]
+            + bus.connect("latejoin")
+        )
+        assert rec.returncode == 0, rec.stderr
+        with open(late, "rb") as f:
+            again = [
+                (ch.topic, records.from_record(json.loads(m.data)))
+                for _, ch, m in make_reader(f).iter_messages(log_time_order=False)
+            ]
+        by_key = {key: [m for k, m in again if k == key] for key in (markers_key, labelled_key)}
+        assert by_key == {markers_key: markers, labelled_key: labelled}
+    finally:
+        replayer.close()
+        tool_session.close()
 
 
 def test_no_router_is_one_clear_line():

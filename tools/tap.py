@@ -21,7 +21,7 @@ import numpy as np
 import zenoh
 
 from harvestnet import topology
-from harvestnet.bus import keys
+from harvestnet.bus import keys, qos
 from harvestnet.bus.codec import MalformedMessage, decode_all, schema_of
 from harvestnet.bus.records import Recorder, to_json
 from harvestnet.bus.schemas import ALL, FRAME
@@ -339,8 +339,13 @@ def cmd_record(session: zenoh.Session, bus: Bus, args: argparse.Namespace, stop:
     with open(out, "wb") as f:
         recorder = Recorder(f)
         subs = [
+            # each state publisher's whole late-joiner cache (bus/qos.py), as a stage joining now gets it
             subscribe_samples(
-                session, e, "state", mailbox.callback(lambda key, i=i: find(key) == i)
+                session,
+                e,
+                "state",
+                mailbox.callback(lambda key, i=i: find(key) == i),
+                qos.DEEPEST_HISTORY,
             )
             for i, e in enumerate(exprs)
         ]
