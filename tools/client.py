@@ -104,7 +104,7 @@ def client_config(bus: Bus, timeout_s: float) -> zenoh.Config:
         "connect/timeout_ms", json.dumps(int(timeout_s * 1000))
     )  # keep trying a router that is starting
     # Zenoh 1.10's implicit shared-memory path (messages over 3 KB between processes on one host)
-    # lost bursts of reliable frames here (docs/tools.md); the tap's own link goes over TCP.
+    # lost bursts of reliable frames here (docs/tools.md); the tools' own links go over TCP.
     cfg.insert_json5("transport/shared_memory/enabled", "false")
     for key, value in bus.config.items():
         cfg.insert_json5(key, json.dumps(value))
