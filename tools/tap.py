@@ -1,8 +1,10 @@
 """harvestnet-tap: look at a running pipeline's bus — which stages are alive, what they publish,
 how fast — and record it to MCAP. The tap is a Zenoh client of the pipeline's router and only
-listens; what attaching it costs the pipeline is measured in docs/tools.md. This is the command
-line: joining the bus is tools/client.py, the JSON and MCAP form of messages bus/records.py.
+listens; what attaching it costs the pipeline is measured in docs/tools.md.
 """
+
+# (The docstring is the --help text.) This module is the command line: joining the bus is
+# tools/client.py, the JSON and MCAP form of messages bus/records.py.
 
 from __future__ import annotations
 
