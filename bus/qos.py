@@ -5,7 +5,8 @@ by harvestnet-tap record and by harvestnet-replay, so a recording replays as its
 - frames: latest-wins. The publisher drops under congestion; the reader keeps a small ring.
 - stream: reliable and in order.
 - state:  reliable, versioned, and delivered to late joiners: the publisher caches its last
-          `history` samples and a subscriber started later queries them at once.
+          `history` samples and a subscriber started later queries them at once (Zenoh's advanced
+          pub/sub).
 
 A frame source paced by its consumer publishes its frames as stream instead (it must lose none);
 that is a choice of one run, made where the stage runs (FrameSource.output_qos, replay --rate 0).
