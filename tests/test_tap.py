@@ -14,15 +14,16 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 import zenoh
-from conftest import ROOT, free_port
+from conftest import ROOT, free_port, wait_for
 from mcap.reader import make_reader
 
 from harvestnet import topology
-from harvestnet.bus import keys, schemas
+from harvestnet.bus import keys, records, schemas
 from harvestnet.bus.codec import decode, decode_all, encode, encode_batch
 from harvestnet.bus.session import Publisher, open_router, open_session, subscribe
 from harvestnet.images import decode_image, encode_image
-from harvestnet.tools import tap
+from harvestnet.stages import registry
+from harvestnet.tools import client, replay
 
 RATE_HZ = 50  # frames and predictions the test publishes per second
 SPARE = "taplist"  # a pipeline of its own on the same router, for the test that stops its sampler
@@ -236,7 +237,7 @@ def test_list_shows_the_stages_and_marks_a_stopped_one_stale(bus):
             "running",
             proc.pid,
         )
-        assert 0 <= s["heartbeat_age_s"] < tap.STALE_S and "loop_lag_ms" in s["counters"]
+        assert 0 <= s["heartbeat_age_s"] < client.STALE_S and "loop_lag_ms" in s["counters"]
         assert rows["ghost"]["status"] == "gone" and not rows["ghost"]["token"]
         head, *lines = table.stdout.splitlines()
         assert head.split() == [
@@ -508,6 +509,88 @@ def test_replay_keeps_the_recorded_pace_and_filters_topics(bus, tmp_path):
     assert 0.9 * len(frames) <= len(got) <= len(frames)  # at a recorded pace frames are latest-wins
 
 
+def zero_filled(schema: schemas.Schema, **given) -> dict:
+    """A decoded message of `schema`: the fields given, the other required ones zero of their type."""
+    zero = {str: "", int: 0, float: 0.0, bool: False, list: [], dict: {}, bytes: b""}
+    for name, types in schema.fields.items():
+        given.setdefault(name, zero[types[0] if isinstance(types, tuple) else types])
+    return decode(encode(schema, **given), schema)
+
+
+def test_replayed_state_reaches_a_stage_that_joins_late_and_a_late_recording(bus, tmp_path):
+    """Round markers and `labelled` are state (bus/qos.py): replayed, a stage that subscribes after
+    they went out is still handed the last of them, as it would be by the stages themselves; and a
+    recording started after them holds what such a stage gets."""
+    markers_key = keys.port_key("latejoin", "local", "source", "rounds")
+    labelled_key = keys.port_key("latejoin", "cloud", "annotator", "labelled")
+    markers = [
+        zero_filled(schemas.ROUND, robot="local", round=0, event="end"),
+        zero_filled(schemas.ROUND, robot="local", round=0, event="done"),
+    ]
+    labelled = [
+        zero_filled(schemas.LABELLED, robot="local", sampler="s", round=r, dataset_version=r)
+        for r in (0, 1)
+    ]
+    recording = tmp_path / "state.mcap"
+    with open(recording, "wb") as f:
+        recorder = records.Recorder(f)
+        for i, (key, msg) in enumerate(
+            [(markers_key, m) for m in markers] + [(labelled_key, m) for m in labelled]
+        ):
+            recorder.add(key, msg, log_ns=i + 1, publish_ns=i + 1)
+        recorder.finish()
+
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    stopper = client.Stopper()  # never set; its signal handlers are not this test's
+    for sig, handler in handlers.items():
+        signal.signal(sig, handler)
+    tool_bus = client.Bus("latejoin", [bus.endpoint], None, {})
+    tool_session = client.open_client(tool_bus, 5.0)
+    replayer = replay.Replayer(tool_session, 0, lambda key: True, lambda key: key, stopper)
+    try:
+        replayer.play(str(recording))
+        replay.settle(tool_session)
+        assert replayer.sent == 4
+
+        got: dict[str, list] = {markers_key: [], labelled_key: []}
+        subs = [  # subscribed as these stages' input ports are, after everything went out
+            subscribe(
+                bus.session,
+                key,
+                port.qos,
+                lambda k, p, port=port: got[k].append(decode(p, port.schema)),
+                history=port.history,
+            )
+            for key, port in (
+                (markers_key, registry.kind("cache_writer").INPUTS["rounds"]),
+                (labelled_key, registry.kind("trainer").INPUTS["labelled"]),
+            )
+        ]
+        try:
+            wait_for(lambda: len(got[markers_key]) == 2 and len(got[labelled_key]) == 2, 10)
+        finally:
+            for sub in subs:
+                sub.undeclare()
+        assert got == {markers_key: markers, labelled_key: labelled}
+
+        late = tmp_path / "late.mcap"
+        (rec,) = run_all(
+            ["record", "-o", str(late), "harvestnet/latejoin/**", "--duration", "1.5"]
+            + bus.connect("latejoin")
+        )
+        assert rec.returncode == 0, rec.stderr
+        with open(late, "rb") as f:
+            again = [
+                (ch.topic, records.from_record(json.loads(m.data)))
+                for _, ch, m in make_reader(f).iter_messages(log_time_order=False)
+            ]
+        by_key = {key: [m for k, m in again if k == key] for key in (markers_key, labelled_key)}
+        assert by_key == {markers_key: markers, labelled_key: labelled}
+    finally:
+        replayer.close()
+        tool_session.close()
+
+
 def test_no_router_is_one_clear_line():
     port = free_port()
     (run,) = run_all(
@@ -541,13 +624,13 @@ def test_recorded_json_restores_every_byte_and_shorthands_are_checked(bus):
         ),
         schemas.FRAME,
     )
-    body = json.loads(json.dumps(tap.to_record(frame)))
+    body = json.loads(json.dumps(records.to_record(frame)))
     assert (
         body["timestamp"] == {"sec": 3, "nsec": 7}
         and base64.b64decode(body["data"]) == PNG
         and "image" not in body
     )
-    assert tap.from_record(body) == frame
+    assert records.from_record(body) == frame
     # bytes outside a schema's bytes fields (a newer writer's extra field) survive JSON too
     item = {
         **decode(
@@ -567,16 +650,16 @@ def test_recorded_json_restores_every_byte_and_shorthands_are_checked(bus):
         ),
         "extra": {"blob": b"\x01\x02", "list": [b"\x03"]},
     }
-    assert tap.from_record(json.loads(json.dumps(tap.to_record(item)))) == item
+    assert records.from_record(json.loads(json.dumps(records.to_record(item)))) == item
 
-    b = tap.Bus("demo", [bus.endpoint], bus.topo, {})
-    assert tap.resolve("sampler.decisions", b) == bus.key("sampler", "decisions")
-    assert tap.resolve("sampler/heartbeat", b) == keys.heartbeat_key("demo", "local", "sampler")
-    assert tap.resolve("*/heartbeat", b) == "harvestnet/demo/*/*/heartbeat"
-    with pytest.raises(tap.ToolError, match="no stage named 'nosuch'"):
-        tap.resolve("nosuch.frames", b)
+    b = client.Bus("demo", [bus.endpoint], bus.topo, {})
+    assert client.resolve("sampler.decisions", b) == bus.key("sampler", "decisions")
+    assert client.resolve("sampler/heartbeat", b) == keys.heartbeat_key("demo", "local", "sampler")
+    assert client.resolve("*/heartbeat", b) == "harvestnet/demo/*/*/heartbeat"
+    with pytest.raises(client.ToolError, match="no stage named 'nosuch'"):
+        client.resolve("nosuch.frames", b)
     with pytest.raises(
-        tap.ToolError,
+        client.ToolError,
         match="publishes no 'frames'; it publishes: decisions, rounds, ready, heartbeat$",
     ):
-        tap.resolve("sampler.frames", b)
+        client.resolve("sampler.frames", b)

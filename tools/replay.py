@@ -4,7 +4,6 @@ recorded speed, as the very msgpack messages the stages read (bytes fields resto
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from collections.abc import Callable
@@ -14,43 +13,29 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
 from harvestnet import topology
-from harvestnet.bus.codec import encode
-from harvestnet.bus.schemas import ALL, FRAME, HEARTBEAT, MODEL, PARAMS, READY
-from harvestnet.bus.session import Publisher, QoS
-from harvestnet.tools.tap import (
+from harvestnet.bus.qos import BY_SCHEMA, Delivery
+from harvestnet.bus.records import payload_of
+from harvestnet.bus.schemas import FRAME
+from harvestnet.bus.session import Publisher
+from harvestnet.tools.client import (
     Stopper,
     ToolError,
     add_bus_args,
     bus_from_args,
-    from_record,
     open_client,
     resolve,
 )
 
-# Their stages publish these with the state QoS: replayed the same way, a stage that joins late still gets them.
-STATE_SCHEMAS = {MODEL.name, PARAMS.name, READY.name, HEARTBEAT.name}
 SETTLE_KEY = "harvestnet/replay-settle"  # matches no token; only the round trip matters
 
 
-def qos_of(schema_name: str, rate: float) -> QoS:
-    if schema_name == FRAME.name:
+def delivery_of(schema_name: str, rate: float) -> Delivery:
+    """As the stages publish it (bus/qos.py): a stage that joins late still gets the state it would."""
+    if schema_name == FRAME.name and rate == 0:
         # Like a paced frame_source: as fast as possible means as fast as the readers take, losing
         # nothing, so frames block instead of dropping; at a recorded pace they are latest-wins.
-        return "frames" if rate > 0 else "stream"
-    return "state" if schema_name in STATE_SCHEMAS else "stream"
-
-
-def payload_of(data: bytes) -> tuple[str, bytes]:
-    """(schema name, msgpack payload) of one recorded JSON message; ValueError/KeyError if it is not one."""
-    body = json.loads(data)
-    if not isinstance(body, dict):
-        raise ValueError("not a JSON object")
-    msg = from_record(body)
-    schema = ALL[msg.pop("schema")]
-    version = msg.pop("v")
-    if version != schema.version:
-        raise ValueError(f"{schema.name} v{version}: this build writes v{schema.version}")
-    return schema.name, encode(schema, **msg)
+        return Delivery("stream")
+    return BY_SCHEMA[schema_name]
 
 
 def remapper(rules: list[str]) -> Callable[[str], str]:
@@ -128,7 +113,8 @@ class Replayer:
 
     def _publisher(self, key: str, schema_name: str) -> Publisher:
         if key not in self.publishers:
-            self.publishers[key] = Publisher(self.session, key, qos_of(schema_name, self.rate))
+            how = delivery_of(schema_name, self.rate)
+            self.publishers[key] = Publisher(self.session, key, how.qos, history=how.history)
         return self.publishers[key]
 
     def close(self) -> None:
