@@ -14,7 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from harvestnet import scenario, sources
+from harvestnet import scenario
+from harvestnet.sources import BuiltinSpec, FolderSpec
+from harvestnet.sources.tree import Entry, ImageTree, load_arrays, select
 
 
 @dataclass(frozen=True)
@@ -47,13 +49,9 @@ def initial_data(topo, params) -> InitialData:
     """D^0 and the test set for a trainer with `params` (bootstrap_per_class, bootstrap_targets,
     bootstrap_target_tracks, test_per_class, targets, bootstrap_dir, test_dir, seed)."""
     src = source_params(topo)
-    spec = src.source if src is not None else sources.BuiltinSpec()
+    spec = src.source if src is not None else BuiltinSpec()
     base = topo.path.parent
-    if (
-        isinstance(spec, sources.BuiltinSpec)
-        and params.bootstrap_dir is None
-        and params.test_dir is None
-    ):
+    if isinstance(spec, BuiltinSpec) and params.bootstrap_dir is None and params.test_dir is None:
         cfg = builtin_scenario(topo)
         return InitialData(
             scenario.CLASSES,
@@ -78,19 +76,19 @@ def initial_data(topo, params) -> InitialData:
     bootstrap = _entries(bootstrap_tree, splits, "bootstrap", "D^0", "bootstrap_dir")
     test = _entries(test_tree, splits, "test", "an independent test set", "test_dir")
     targets = {t: params.bootstrap_target_tracks for t in params.targets}
-    d0 = sources.select(
+    d0 = select(
         bootstrap, per_class=params.bootstrap_per_class, tracks_per_class=targets, seed=params.seed
     )
-    held_out = sources.select(test, per_class=params.test_per_class, seed=params.seed)
+    held_out = select(test, per_class=params.test_per_class, seed=params.seed)
     return InitialData(
         classes,
-        sources.load_arrays(d0, size),
-        sources.load_arrays(held_out, size),
+        load_arrays(d0, size),
+        load_arrays(held_out, size),
         bootstrap_tracks=[e.track for e in d0],
     )
 
 
-def _entries(tree, splits, split: str, what: str, field: str) -> list[sources.Entry]:
+def _entries(tree, splits, split: str, what: str, field: str) -> list[Entry]:
     """A tree the trainer names wins over the folder source's split of the same role."""
     if tree is not None:
         return tree.entries
@@ -102,17 +100,15 @@ def _entries(tree, splits, split: str, what: str, field: str) -> list[sources.En
     )
 
 
-def _tree(path: Path | None, base: Path) -> sources.ImageTree | None:
+def _tree(path: Path | None, base: Path) -> ImageTree | None:
     if path is None:
         return None
-    return sources.ImageTree(path if path.is_absolute() else base / path)
+    return ImageTree(path if path.is_absolute() else base / path)
 
 
 def _source_splits(spec, base: Path):
     """(tree, {split: entries}) of a folder source, or None."""
-    if not isinstance(spec, sources.FolderSpec):
+    if not isinstance(spec, FolderSpec):
         return None
-    tree = sources.ImageTree(
-        spec.root if spec.root.is_absolute() else base / spec.root, spec.track_pattern
-    )
+    tree = ImageTree(spec.root if spec.root.is_absolute() else base / spec.root, spec.track_pattern)
     return tree, tree.split(spec.fractions, spec.split_seed) if spec.fractions else {}

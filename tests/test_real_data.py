@@ -9,7 +9,8 @@ import pytest
 import torch
 from conftest import ROOT, SHARED, launch
 
-from harvestnet import adapt, perception, policies, sources
+from harvestnet import adapt, perception, policies
+from harvestnet.sources.tree import ImageTree, load_arrays
 from harvestnet.storage import layout
 from harvestnet.storage.round_cache import read_round_cache
 
@@ -24,8 +25,8 @@ def test_orl_embedding_distance_finds_a_person_the_model_never_saw():
     the priority queue by distance and the distance threshold ρ (fitted by AdaptThresh on what the
     cloud holds: the references and its images of the known people) must cache mostly that person."""
     torch.set_num_threads(2)
-    tree = sources.ImageTree(DATA / "orl_faces")
-    images, labels = sources.load_arrays(tree.entries, 32)
+    tree = ImageTree(DATA / "orl_faces")
+    images, labels = load_arrays(tree.entries, 32)
     by_person = {c: np.flatnonzero(labels == c) for c in range(len(tree.classes))}
     seen, unseen = list(range(30)), list(range(30, 40))
     torch.manual_seed(0)

@@ -6,34 +6,34 @@ import base64
 import json
 import math
 from pathlib import Path
+from typing import get_args
 
 import cv2
 import numpy as np
 import pytest
 from mcap.writer import Writer as McapWriter
-from pydantic import ValidationError
+from pydantic import ValidationError, create_model
 
-from harvestnet import scenario, sources
+from harvestnet import scenario
 from harvestnet.bus import schemas
 from harvestnet.images import encode_image
 from harvestnet.sources import (
-    BuiltinSource,
-    CameraSource,
+    SOURCE_KINDS,
     FolderSpec,
-    FrameSubsampler,
-    ImageFolderSource,
-    ImageTree,
-    McapSource,
+    Source,
     SourceError,
-    VideoSource,
-    group_tracks,
-    load_arrays,
+    capture,
     open_source,
     parse_source_spec,
-    read_rgb,
-    resize,
-    select,
 )
+from harvestnet.sources.base import read_rgb, resize
+from harvestnet.sources.builtin import BuiltinSource
+from harvestnet.sources.camera import CameraSource
+from harvestnet.sources.capture import FrameSubsampler, stretch_start
+from harvestnet.sources.folder import ImageFolderSource
+from harvestnet.sources.recording import McapSource
+from harvestnet.sources.tree import ImageTree, group_tracks, load_arrays, select
+from harvestnet.sources.video import VideoSource
 from harvestnet.storage.round_cache import CachedItem, RoundCacheWriter
 from harvestnet.tools.tap import Recorder
 
@@ -388,7 +388,8 @@ def test_video_file_is_one_round_with_media_time(clip):
 
 
 def test_a_video_s_tracks_are_stretches_of_media_time(clip, monkeypatch):
-    monkeypatch.setattr(sources, "VIDEO_TRACK_S", 1)  # the 3 s clip at 10 fps: three 1 s stretches
+    # the 3 s clip at 10 fps: three 1 s stretches
+    monkeypatch.setattr(capture, "VIDEO_TRACK_S", 1)
     tracks = [f.track for f in VideoSource(clip).round_frames(0)]
     assert tracks == [f"{clip}@0s"] * 10 + [f"{clip}@1s"] * 10 + [f"{clip}@2s"] * 10
 
@@ -445,7 +446,7 @@ def test_video_folder_of_rounds_and_truth_from_parent(tmp_path):
     assert [f.truth for f in labelled.round_frames(1)] == [1, 1]
     with pytest.raises(SourceError, match="its folder 'positive' is none of the classes"):
         VideoSource(clips, classes=["a", "b"], truth_from="parent")
-    with pytest.raises(ValueError, match="needs the class names"):
+    with pytest.raises(ValueError, match="needs classes"):
         VideoSource(clips, truth_from="parent")
 
 
@@ -493,11 +494,8 @@ def test_a_camera_s_track_is_the_wall_clock_stretch_a_frame_was_grabbed_in(clip)
     )  # a frame every half second of wall time
     with CameraSource(str(clip), frames_per_round=30, clock=lambda: next(grabs)) as camera:
         tracks = [f.track for f in camera.round_frames(0)]
-    start = sources._stretch_start(1_000_000.0)
-    assert tracks == [
-        f"camera:{clip}@{start + sources.VIDEO_TRACK_S * (i // (2 * sources.VIDEO_TRACK_S))}s"
-        for i in range(30)
-    ]
+    start, stretch = stretch_start(1_000_000.0), capture.VIDEO_TRACK_S
+    assert tracks == [f"camera:{clip}@{start + stretch * (i // (2 * stretch))}s" for i in range(30)]
 
 
 # ---- MCAP -----------------------------------------------------------------------------------------
@@ -823,6 +821,20 @@ def test_bad_recordings_are_named(tmp_path):
 
 
 # ---- configuration --------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("kind", list(SOURCE_KINDS))
+def test_each_kind_s_spec_carries_its_kind_and_parses_to_its_class(kind):
+    spec_class, source_class = SOURCE_KINDS[kind]
+    assert get_args(spec_class.model_fields["kind"].annotation) == (kind,)
+    assert issubclass(source_class, Source)
+    with pytest.raises(ValidationError) as caught:
+        parse_source_spec({"kind": kind, "no_such_field": 1})
+    # the union routed it to this kind's spec, which names the field it forbids
+    assert (kind, "no_such_field") in [e["loc"][:2] for e in caught.value.errors()]
+    impostor = create_model("Impostor", kind=(str, kind))()  # the kind's name, not its spec
+    with pytest.raises(TypeError, match="not a source spec"):
+        open_source(impostor, frames_per_round=1, rounds=1, seed=0)
 
 
 def test_specs_validate_and_open(tmp_path, tree, clip):

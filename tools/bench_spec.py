@@ -60,7 +60,7 @@ class BenchSpec(topology.Strict):
     targets: list[str | int] = Field(default_factory=lambda: ["road_work"], min_length=1)
     rounds: int = Field(6, ge=1)
     frames_per_round: int = Field(1500, ge=1)
-    prevalence: list[sources.Share] | None = (
+    prevalence: list[sources.base.Share] | None = (
         None  # target share per round, cycled; None: the data's own
     )
     cache_size: int = Field(40, ge=1)
@@ -97,7 +97,7 @@ def class_names(spec: BenchSpec, base: Path) -> tuple[str, ...] | None:
     if isinstance(data, sources.BuiltinSpec):
         return scenario.CLASSES
     if isinstance(data, sources.FolderSpec):
-        return sources.ImageTree(_absolute(data.root, base), data.track_pattern).classes
+        return sources.tree.ImageTree(_absolute(data.root, base), data.track_pattern).classes
     if isinstance(data, sources.VideoSpec) and data.classes:
         return tuple(data.classes)
     return None

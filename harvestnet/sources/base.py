@@ -1,0 +1,134 @@
+"""What every source kind shares: the `Source` a frame_source stage plays, the `SourceFrame` it hands
+over, `SourceError` for input a source cannot use, the sizes frames are resized to, and the
+`Spec` base and field types every kind's configuration is built from.
+
+A kind is a `Source` subclass with a `from_spec` that builds it from its `Spec` and the run's
+`RunContext`; harvestnet/sources/__init__.py lists the kinds.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from harvestnet import scenario
+
+Size = int | tuple[int, int]  # an int: a square; a pair: (width, height)
+
+
+class SourceError(ValueError):
+    """Input a source cannot use: a missing or empty folder, an unreadable file, an unknown class."""
+
+
+@dataclass(frozen=True)
+class SourceFrame:
+    image: np.ndarray  # (H, W, 3) uint8 RGB, already resized
+    truth: int | None  # class index when the source knows it (replayed labelled data)
+    t_ns: int | None  # media time within its clip/recording, when known
+    ref: str  # where it came from: a path, or "path#frame_index"
+    # the physical object / stretch of clip it shows (GTSRB track, VIDEO_TRACK_S of a video)
+    track: str | None
+
+
+@dataclass(frozen=True)
+class RunContext:
+    """What a spec is opened with besides itself: the run's (the topology's) round shape and seed,
+    the built-in scenario's config, and the folder relative paths are taken from."""
+
+    frames_per_round: int
+    rounds: int
+    seed: int
+    builtin: scenario.ScenarioConfig | None = None
+    base_dir: Path = Path(".")
+
+    def at(self, path: Path) -> Path:
+        """A spec's path: ~ expanded, a relative one taken from base_dir."""
+        path = path.expanduser()
+        return path if path.is_absolute() else self.base_dir / path
+
+
+class Source(ABC):
+    classes: tuple[str, ...] | None = None  # names of the truth indices, when known
+    fps: float | None = None  # the rate at which its frames play in real time; None: no such rate
+
+    @classmethod
+    @abstractmethod
+    def from_spec(cls, spec: Spec, run: RunContext) -> Source:
+        """The source `spec` (this kind's Spec) describes, for the run."""
+
+    @abstractmethod
+    def rounds(self) -> int | None:
+        """How many rounds it can supply; None: unbounded (a camera)."""
+
+    @abstractmethod
+    def round_frames(self, r: int) -> Iterator[SourceFrame]:
+        """Round r's frames in order; the same every time for the same configuration and seed."""
+
+    def close(self) -> None:  # noqa: B027 (most sources hold nothing open)
+        """Releases what the source holds open (a camera)."""
+
+    def __enter__(self) -> Source:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _check_round(self, r: int) -> None:
+        n = self.rounds()
+        if r < 0 or (n is not None and r >= n):
+            raise IndexError(f"round {r} is out of range: this source has {n} rounds")
+
+
+# ---- image sizes and files ------------------------------------------------------------------------
+
+
+def size_wh(size: Size) -> tuple[int, int]:
+    width, height = (size, size) if isinstance(size, int) else size
+    if width < 1 or height < 1:
+        raise ValueError(f"a size needs positive width and height, got {size!r}")
+    return int(width), int(height)
+
+
+def resize(image: np.ndarray, size: Size | None) -> np.ndarray:
+    """The image at `size` (an int: square; a pair: (width, height)); None keeps it as it is.
+    Shrinking uses INTER_AREA, which averages pixels instead of skipping them (no aliasing)."""
+    if size is None:
+        return image
+    width, height = size_wh(size)
+    h, w = image.shape[:2]
+    if (w, h) == (width, height):
+        return image
+    shrinking = width <= w and height <= h
+    return cv2.resize(
+        image, (width, height), interpolation=cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR
+    )
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    """An image file as RGB uint8; grey images (ORL's PGM) get their one channel replicated."""
+    bgr = cv2.imread(
+        str(path), cv2.IMREAD_COLOR
+    )  # IMREAD_COLOR replicates grey into three channels
+    if bgr is None:
+        raise SourceError(f"cannot read image {path}")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+# ---- configuration --------------------------------------------------------------------------------
+
+PositiveInt = Annotated[int, Field(ge=1)]
+SizeSpec = PositiveInt | tuple[PositiveInt, PositiveInt]
+Share = Annotated[float, Field(ge=0, le=1)]
+
+
+class Spec(BaseModel):
+    """The configuration of one source kind: a `kind` literal naming it, then its own fields."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
