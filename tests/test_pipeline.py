@@ -7,7 +7,7 @@ from collections import Counter
 import pytest
 from conftest import ROOT, launch, listen
 from mcap.reader import make_reader
-from test_sources import gtsrb_like
+from source_files import gtsrb_like
 
 from harvestnet import topology
 from harvestnet.bus import schemas
