@@ -60,7 +60,7 @@ class BenchSpec(topology.Strict):
     targets: list[str | int] = Field(default_factory=lambda: ["road_work"], min_length=1)
     rounds: int = Field(6, ge=1)
     frames_per_round: int = Field(1500, ge=1)
-    prevalence: list[sources.base.Share] | None = (
+    prevalence: list[sources.spec.Share] | None = (
         None  # target share per round, cycled; None: the data's own
     )
     cache_size: int = Field(40, ge=1)

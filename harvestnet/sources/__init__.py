@@ -6,11 +6,12 @@ frames are, in which order, and (when it knows) their truth, media time and orig
 `SOURCE_KINDS` lists the kinds: each a spec class (its configuration, with a `kind` literal) and a
 source class (built from the spec by `from_spec`). `SourceSpec` is their pydantic union on `kind`
 and `open_source` turns a spec into its `Source`. Adding a kind: a module with its Spec and Source
-(see base.py), and its line in SOURCE_KINDS.
+(see spec.py and base.py), and its line in SOURCE_KINDS.
 
-The modules: base.py (what every kind shares), tree.py (the image-tree index and its split by
-track, which the trainer also draws its D^0 and test set from), capture.py (what the video and
-camera kinds share), and one module per kind.
+The modules: base.py (the Source, its frames and errors), spec.py (the Spec base, its field types
+and the RunContext a spec is opened with), tree.py (the image-tree index and its split by track,
+which the trainer also draws its D^0 and test set from), capture.py (what the video and camera kinds
+share), and one module per kind: builtin, folder, video, camera, recording (the `mcap` kind).
 """
 
 from __future__ import annotations
@@ -22,11 +23,12 @@ from typing import Annotated, Any, Union
 from pydantic import BaseModel, Field, TypeAdapter
 
 from harvestnet import scenario
-from harvestnet.sources.base import RunContext, Source, SourceError, SourceFrame, Spec
+from harvestnet.sources.base import Source, SourceError, SourceFrame
 from harvestnet.sources.builtin import BuiltinSource, BuiltinSpec
 from harvestnet.sources.camera import CameraSource, CameraSpec
 from harvestnet.sources.folder import FolderSpec, ImageFolderSource
 from harvestnet.sources.recording import McapSource, McapSpec
+from harvestnet.sources.spec import RunContext, Spec
 from harvestnet.sources.video import VideoSource, VideoSpec
 
 __all__ = [

@@ -1,9 +1,7 @@
-"""What every source kind shares: the `Source` a frame_source stage plays, the `SourceFrame` it hands
-over, `SourceError` for input a source cannot use, the sizes frames are resized to, and the
-`Spec` base and field types every kind's configuration is built from.
-
-A kind is a `Source` subclass with a `from_spec` that builds it from its `Spec` and the run's
-`RunContext`; harvestnet/sources/__init__.py lists the kinds.
+"""What every source kind shares at run time: the `Source` a frame_source stage plays, the
+`SourceFrame` it hands over, `SourceError` for input a source cannot use, and the sizes frames are
+resized to. A kind is a `Source` subclass whose `from_spec` builds it from its configuration
+(harvestnet/sources/spec.py); harvestnet/sources/__init__.py lists the kinds.
 """
 
 from __future__ import annotations
@@ -12,13 +10,11 @@ from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
-from harvestnet import scenario
+from harvestnet.sources.spec import RunContext, Spec
 
 Size = int | tuple[int, int]  # an int: a square; a pair: (width, height)
 
@@ -35,23 +31,6 @@ class SourceFrame:
     ref: str  # where it came from: a path, or "path#frame_index"
     # the physical object / stretch of clip it shows (GTSRB track, VIDEO_TRACK_S of a video)
     track: str | None
-
-
-@dataclass(frozen=True)
-class RunContext:
-    """What a spec is opened with besides itself: the run's (the topology's) round shape and seed,
-    the built-in scenario's config, and the folder relative paths are taken from."""
-
-    frames_per_round: int
-    rounds: int
-    seed: int
-    builtin: scenario.ScenarioConfig | None = None
-    base_dir: Path = Path(".")
-
-    def at(self, path: Path) -> Path:
-        """A spec's path: ~ expanded, a relative one taken from base_dir."""
-        path = path.expanduser()
-        return path if path.is_absolute() else self.base_dir / path
 
 
 class Source(ABC):
@@ -86,9 +65,6 @@ class Source(ABC):
             raise IndexError(f"round {r} is out of range: this source has {n} rounds")
 
 
-# ---- image sizes and files ------------------------------------------------------------------------
-
-
 def size_wh(size: Size) -> tuple[int, int]:
     width, height = (size, size) if isinstance(size, int) else size
     if width < 1 or height < 1:
@@ -119,16 +95,3 @@ def read_rgb(path: Path) -> np.ndarray:
     if bgr is None:
         raise SourceError(f"cannot read image {path}")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-
-
-# ---- configuration --------------------------------------------------------------------------------
-
-PositiveInt = Annotated[int, Field(ge=1)]
-SizeSpec = PositiveInt | tuple[PositiveInt, PositiveInt]
-Share = Annotated[float, Field(ge=0, le=1)]
-
-
-class Spec(BaseModel):
-    """The configuration of one source kind: a `kind` literal naming it, then its own fields."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)

@@ -8,7 +8,8 @@ from collections.abc import Iterator
 from typing import Literal
 
 from harvestnet import scenario
-from harvestnet.sources.base import RunContext, Source, SourceFrame, Spec
+from harvestnet.sources.base import Source, SourceFrame
+from harvestnet.sources.spec import RunContext, Spec
 
 
 class BuiltinSpec(Spec):

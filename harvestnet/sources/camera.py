@@ -10,18 +10,9 @@ from typing import Literal
 
 import cv2
 
-from harvestnet.sources.base import (
-    PositiveInt,
-    RunContext,
-    Size,
-    SizeSpec,
-    Source,
-    SourceError,
-    SourceFrame,
-    Spec,
-    resize,
-)
+from harvestnet.sources.base import Size, Source, SourceError, SourceFrame, resize
 from harvestnet.sources.capture import FrameSubsampler, capture_fps, open_capture, stretch_start
+from harvestnet.sources.spec import PositiveInt, RunContext, SizeSpec, Spec
 
 
 class CameraSpec(Spec):

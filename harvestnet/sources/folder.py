@@ -14,18 +14,8 @@ from typing import Literal
 import numpy as np
 from pydantic import Field, model_validator
 
-from harvestnet.sources.base import (
-    RunContext,
-    Share,
-    Size,
-    SizeSpec,
-    Source,
-    SourceError,
-    SourceFrame,
-    Spec,
-    read_rgb,
-    resize,
-)
+from harvestnet.sources.base import Size, Source, SourceError, SourceFrame, read_rgb, resize
+from harvestnet.sources.spec import RunContext, Share, SizeSpec, Spec
 from harvestnet.sources.tree import (
     GTSRB_TRACK_PATTERN,
     Entry,

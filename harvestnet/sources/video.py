@@ -15,17 +15,7 @@ import cv2
 import numpy as np
 from pydantic import Field, model_validator
 
-from harvestnet.sources.base import (
-    PositiveInt,
-    RunContext,
-    Size,
-    SizeSpec,
-    Source,
-    SourceError,
-    SourceFrame,
-    Spec,
-    resize,
-)
+from harvestnet.sources.base import Size, Source, SourceError, SourceFrame, resize
 from harvestnet.sources.capture import (
     FrameSubsampler,
     capture_fps,
@@ -33,6 +23,7 @@ from harvestnet.sources.capture import (
     open_capture,
     stretch_start,
 )
+from harvestnet.sources.spec import PositiveInt, RunContext, SizeSpec, Spec
 
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
 
