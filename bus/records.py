@@ -84,16 +84,23 @@ def from_record(body: dict[str, Any]) -> dict[str, Any]:
     return from_json(body)
 
 
+def message_of(body: dict[str, Any]) -> tuple[Schema, dict[str, Any]]:
+    """(schema, fields) of one recorded JSON body; ValueError/KeyError if it is not a message this
+    build reads."""
+    msg = from_record(body)
+    schema = ALL[msg.pop("schema")]
+    version = msg.pop("v")
+    if version != schema.version:
+        raise ValueError(f"{schema.name} v{version}: this build reads v{schema.version}")
+    return schema, msg
+
+
 def payload_of(data: bytes) -> tuple[str, bytes]:
     """(schema name, msgpack payload) of one recorded JSON message; ValueError/KeyError if it is not one."""
     body = json.loads(data)
     if not isinstance(body, dict):
         raise ValueError("not a JSON object")
-    msg = from_record(body)
-    schema = ALL[msg.pop("schema")]
-    version = msg.pop("v")
-    if version != schema.version:
-        raise ValueError(f"{schema.name} v{version}: this build writes v{schema.version}")
+    schema, msg = message_of(body)
     return schema.name, encode(schema, **msg)
 
 

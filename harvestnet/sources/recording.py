@@ -16,6 +16,7 @@ import numpy as np
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
+from harvestnet.bus import records
 from harvestnet.bus.codec import MalformedMessage, decode, encode
 from harvestnet.bus.schemas import FRAME
 from harvestnet.images import decode_image
@@ -245,9 +246,9 @@ def _stamp_ns(body: dict) -> int:
 
 
 def _decode_recorded(body: dict, channel) -> _Decoded:
-    data = base64.b64decode(body["data"], validate=True)
     if body.get("schema") == FRAME.name:
-        return _decode_frame(body, data)
+        return _decode_frame(body)
+    data = base64.b64decode(body["data"], validate=True)
     if "encoding" in body:  # foxglove.RawImage
         return _Decoded(_raw_rgb(body, data), None, _stamp_ns(body))
     bgr = cv2.imdecode(
@@ -281,13 +282,10 @@ def _raw_rgb(body: dict, data: bytes) -> np.ndarray:
     return pixels.copy()
 
 
-def _decode_frame(body: dict, image: bytes) -> _Decoded:
-    """A harvestnet.Frame in tap record's JSON form (image under `data`, plus a foxglove timestamp),
-    checked the way the bus checks it."""
-    if body.get("v") != FRAME.version:
-        raise ValueError(f"{FRAME.name} v{body.get('v')!r}; this build reads v{FRAME.version}")
-    fields = {k: v for k, v in body.items() if k not in ("schema", "v", "data", "timestamp")}
-    msg = decode(encode(FRAME, **fields, image=image), FRAME)
+def _decode_frame(body: dict) -> _Decoded:
+    """A harvestnet.Frame in the recorded form (bus/records.py), checked the way the bus checks it."""
+    _, fields = records.message_of(body)
+    msg = decode(encode(FRAME, **fields), FRAME)
     return _Decoded(
         decode_image(msg["image"], msg["format"], tuple(msg["shape"])),
         msg["truth"],
