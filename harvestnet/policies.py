@@ -1,8 +1,10 @@
 """Sampling policies (paper eq. 2, Algorithm 1 line 8, and the baselines of section 4.3).
 
-A policy is two choices: a *score* of the frame and a *rule* that turns scores into "cache it?"
-within the round's N_cache. The scores and rules are pure functions below; `RoundPolicy` is the
-thin per-round state (budget, queue, reservoir, random generator) the sampler stage holds.
+A policy is a *score* of the frame and a *rule* that turns scores into "cache it?" within the
+round's N_cache. The scores are pure functions in the `SCORES` table; each rule is a small class
+registered in `POLICIES` under the name a topology gives as `stages.<sampler>.params.policy`. A
+policy object holds one round's state (budget, queue, reservoir, random generator); the sampler
+stage makes a new one at every round boundary with `build`.
 
 scores:  confidence  conf[target] (several targets: the most confident of them)
          distance    median squared L2 distance from the embedding to the target images' embeddings
@@ -15,21 +17,21 @@ rules:   threshold     HarvestNet: score beats θ (distance: below ρ); first N 
          non_adaptive  cache with probability = confidence (distance: by its quantile)
          random        uniform over the round although its length is unknown (reservoir sampling)
          oracle        the true label is a target (the upper bound; needs ground truth)
+
+A new policy is one class here: subclass `FirstPassing` (the first N frames it wants),
+`BestRanked` (the round's N best by its own ranking) or `Policy` itself, give it a `name`, a
+one-line `description` and what it needs (`uses_threshold`, `uses_truth`, `draws`), implement
+`decide`, `resume` (through `restore`), `kept` and `state`, and decorate it with `@register`.
 """
 
 from __future__ import annotations
 
 import heapq
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
-
-Score = Literal["confidence", "distance", "entropy"]
-Rule = Literal["threshold", "priority", "non_adaptive", "random", "oracle"]
-RULES: tuple[str, ...] = Rule.__args__
-SCORES: tuple[str, ...] = Score.__args__
-
 
 # ---- scores ----
 
@@ -149,6 +151,10 @@ class PriorityCache:
     def __len__(self) -> int:
         return len(self._heap)
 
+    def ranked(self) -> list[str]:
+        """The frames kept, weakest first."""
+        return [frame_id for *_, frame_id in sorted(self._heap)]
+
 
 @dataclass(frozen=True)
 class Choice:
@@ -157,42 +163,95 @@ class Choice:
     evicts: str | None = None
 
 
-class RoundPolicy:
-    """One sampler's rule and score for one round; make a new one at every round boundary."""
+# One cached decision as a restarted sampler noted it: (frame id, score, the frame it evicted).
+Noted = tuple[str, float, str | None]
+
+
+# ---- the score table ----
+
+
+@dataclass(frozen=True)
+class ScoreKind:
+    """How a frame is scored, and what that score needs."""
+
+    # (conf, embedding, targets, references) -> score
+    measure: Callable[[np.ndarray, np.ndarray | None, list[int], np.ndarray | None], float]
+    description: str
+    lower_is_better: bool = False
+    # the target images' embeddings (from the tuner), and each frame's own
+    needs_references: bool = False
+    fitted_by_tuner: bool = True  # the tuner fits its θ; otherwise θ is the topology's
+
+
+SCORES: dict[str, ScoreKind] = {
+    "confidence": ScoreKind(
+        lambda conf, embedding, targets, references: target_score(conf, targets),
+        "conf[target] (several targets: the highest)",
+    ),
+    "distance": ScoreKind(
+        lambda conf, embedding, targets, references: median_sq_distance(embedding, references),
+        "median squared L2 from the embedding to the references",
+        lower_is_better=True,
+        needs_references=True,
+    ),
+    "entropy": ScoreKind(
+        lambda conf, embedding, targets, references: normalised_entropy(conf),
+        "normalised softmax entropy (weak points nobody named)",
+        fitted_by_tuner=False,
+    ),
+}
+
+
+# ---- the policies ----
+
+
+class Policy:
+    """One sampler's rule and score for one round; make a new one at every round boundary.
+
+    A subclass declares its name and needs (the class attributes below) and implements decide,
+    restore (what resume replays for each cached decision), kept, and state (what a restart must
+    give back; tests compare it across a resume)."""
+
+    name: ClassVar[str]  # the topology's `policy`
+    description: ClassVar[str]  # one line, for the generated docs
+    uses_threshold: ClassVar[bool] = False  # θ (ρ) enters its decisions
+    uses_truth: ClassVar[bool] = False  # decides on the ground truth (and not on the score)
+    draws: ClassVar[bool] = False  # draws once a frame from the round's random generator
+    evicts: ClassVar[bool] = False  # may give up a cached frame later in the round
+    fill_variant: ClassVar[type[Policy] | None] = None  # what `fill: true` selects; None: no effect
 
     def __init__(
         self,
-        rule: Rule,
-        score: Score,
+        score: str,
         targets: list[int],
         cache_size: int,
         threshold: float,
         rng: np.random.Generator,
         references: np.ndarray | None = None,
         history: RecentScores | None = None,
-        fill: bool = False,
     ) -> None:
-        if rule not in RULES or score not in SCORES:
-            raise ValueError(f"unknown policy {rule!r}/{score!r}; rules {RULES}, scores {SCORES}")
-        if score == "distance" and references is None:
+        if score not in SCORES:
+            raise ValueError(f"unknown score {score!r}; the scores: {', '.join(SCORES)}")
+        kind = SCORES[score]
+        if kind.needs_references and references is None:
             raise ValueError("the distance score needs reference embeddings of the target images")
-        self.rule, self.score_kind, self.targets = rule, score, list(targets)
+        self.score_kind, self.targets, self.cache_size = score, list(targets), cache_size
         self.threshold, self.rng, self.references = threshold, rng, references
-        self.lower_is_better = score == "distance"
-        self.fill = fill and rule == "threshold"
-        self.budget = RoundBudget(cache_size)
-        self.queue = PriorityCache(cache_size)
-        self.reservoir: list[str] = []
+        self.lower_is_better = kind.lower_is_better
+        self._measure = kind.measure
         self.seen = 0
         # distances remembered for the non-adaptive quantile; the stage keeps one across rounds
         self.history = history if history is not None else RecentScores()
 
-    def score(self, conf: np.ndarray, embedding: np.ndarray | None) -> float:
-        if self.score_kind == "confidence":
-            return target_score(conf, self.targets)
-        if self.score_kind == "entropy":
-            return normalised_entropy(conf)
-        return median_sq_distance(embedding, self.references)
+    @classmethod
+    def uses_cloud_params(cls, score: str) -> bool:
+        """Whether the tuner's answer matters to its decisions: a θ the tuner fits, or the references
+        a distance needs (entropy's θ is the topology's)."""
+        kind = SCORES[score]
+        return kind.needs_references or (cls.uses_threshold and kind.fitted_by_tuner)
+
+    def score(self, conf: np.ndarray, embedding: np.ndarray | None, truth: int | None) -> float:
+        return self._measure(conf, embedding, self.targets, self.references)
 
     def decide(
         self,
@@ -201,60 +260,168 @@ class RoundPolicy:
         embedding: np.ndarray | None = None,
         truth: int | None = None,
     ) -> Choice:
-        s = (
-            self.score(conf, embedding)
-            if self.rule != "oracle"
-            else float(is_target(truth, self.targets))
-        )
-        self.seen += 1
-        if self.rule == "priority" or self.fill:
-            kept, evicted = self.queue.offer(frame_id, self._priority(s))
-            return Choice(kept, s, evicted)
-        if self.rule == "random":
-            return self._reservoir(frame_id, s)
-        if self.rule == "threshold":
-            wanted = passes(s, self.threshold, self.lower_is_better)
-        elif self.rule == "non_adaptive":
-            wanted = self.rng.random() < cache_probability(
-                s, self.lower_is_better, self.history.values()
-            )
-            if self.lower_is_better:
-                self.history.add(s)
-        else:  # oracle
-            wanted = s > 0
-        return Choice(wanted and self.budget.take(), s)
+        raise NotImplementedError
 
-    def resume(self, seen: int, cached: list[tuple[str, float, str | None]]) -> None:
+    def resume(self, seen: int, cached: list[Noted]) -> None:
         """Go on with a round whose first `seen` frames another process decided (a restarted sampler);
         `cached` are its cached decisions in order: (frame id, score, the frame it evicted or None)."""
         self.seen = seen
-        self.rng.random(
-            seen
-        )  # the random and non-adaptive rules draw once a frame: draw on from there
+        if self.draws:
+            self.rng.random(seen)  # one draw a frame: draw on from where the other process stopped
         for frame_id, score, evicts in cached:
-            if (
-                self.rule == "priority" or self.fill
-            ):  # offered again in order, the queue and its evictions come out the same
-                self.queue.offer(frame_id, self._priority(score))
-            elif self.rule == "random":
-                if evicts is None:
-                    self.reservoir.append(frame_id)
-                else:
-                    self.reservoir[self.reservoir.index(evicts)] = frame_id
-            else:
-                self.budget.used += 1
+            self.restore(frame_id, score, evicts)
 
-    def _priority(self, s: float) -> tuple[int, float]:
-        """The queue's order. Priority rule: the score. Threshold with fill: any frame that passes θ
-        outranks every frame that does not (and, all equal, the earlier stays: first N that pass);
-        below θ the better score ranks higher."""
-        better = -s if self.lower_is_better else s
-        if self.fill and passes(s, self.threshold, self.lower_is_better):
+    def restore(self, frame_id: str, score: float, evicts: str | None) -> None:
+        """Take back one of the round's cached decisions, in order (see resume)."""
+        raise NotImplementedError
+
+    @property
+    def kept(self) -> int:
+        """Frames in the round's cache now (after evictions)."""
+        raise NotImplementedError
+
+    def state(self) -> dict:
+        """The round's state that decides the rest of it: what resume must give back."""
+        return {"seen": self.seen}
+
+
+POLICIES: dict[str, type[Policy]] = {}
+
+
+def register(cls: type[Policy]) -> type[Policy]:
+    """Make a policy class available to topologies under its `name`."""
+    POLICIES[cls.name] = cls
+    return cls
+
+
+class FirstPassing(Policy):
+    """Caches the first N_cache frames it wants, and never gives one up."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.budget = RoundBudget(self.cache_size)
+
+    def wants(self, s: float) -> bool:
+        raise NotImplementedError
+
+    def decide(self, frame_id, conf, embedding=None, truth=None) -> Choice:
+        s = self.score(conf, embedding, truth)
+        self.seen += 1
+        return Choice(self.wants(s) and self.budget.take(), s)
+
+    def restore(self, frame_id, score, evicts) -> None:
+        self.budget.used += 1
+
+    @property
+    def kept(self) -> int:
+        return self.budget.used
+
+    def state(self) -> dict:
+        return {**super().state(), "used": self.budget.used}
+
+
+class BestRanked(Policy):
+    """Keeps the round's N_cache best frames by `rank`, evicting the weakest kept for a better one."""
+
+    evicts = True
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.queue = PriorityCache(self.cache_size)
+
+    def rank(self, s: float) -> tuple[int, float]:
+        raise NotImplementedError
+
+    def decide(self, frame_id, conf, embedding=None, truth=None) -> Choice:
+        s = self.score(conf, embedding, truth)
+        self.seen += 1
+        kept, evicted = self.queue.offer(frame_id, self.rank(s))
+        return Choice(kept, s, evicted)
+
+    def restore(self, frame_id, score, evicts) -> None:
+        # offered again in order, the queue and its evictions come out the same
+        self.queue.offer(frame_id, self.rank(score))
+
+    @property
+    def kept(self) -> int:
+        return len(self.queue)
+
+    def state(self) -> dict:
+        return {**super().state(), "queue": self.queue.ranked()}
+
+
+class ThresholdFill(BestRanked):
+    name = "threshold"
+    description = (
+        "with `fill: true`: the slots no frame has passed θ for yet hold the round's best frames "
+        "below θ, each given up to a later frame that passes"
+    )
+    uses_threshold = True
+
+    def rank(self, s: float) -> tuple[int, float]:
+        """Any frame that passes θ outranks every frame that does not (and, all equal, the earlier
+        stays: first N that pass); below θ the better score ranks higher."""
+        if passes(s, self.threshold, self.lower_is_better):
             return 1, 0.0
-        return 0, better
+        return 0, -s if self.lower_is_better else s
 
-    def _reservoir(self, frame_id: str, s: float) -> Choice:
-        slot = reservoir_slot(self.seen - 1, self.budget.size, self.rng.random())
+
+@register
+class Threshold(FirstPassing):
+    name = "threshold"
+    description = "HarvestNet: score > θ (distance: < ρ), the first N_cache that pass"
+    uses_threshold = True
+    fill_variant = ThresholdFill
+
+    def wants(self, s: float) -> bool:
+        return passes(s, self.threshold, self.lower_is_better)
+
+
+@register
+class Priority(BestRanked):
+    name = "priority"
+    description = "HarvestNet priority queue: the round's N_cache best scores; evicts the weakest"
+
+    def rank(self, s: float) -> tuple[int, float]:
+        return 0, -s if self.lower_is_better else s
+
+
+@register
+class NonAdaptive(FirstPassing):
+    name = "non_adaptive"
+    description = (
+        "cache with probability = confidence (distance: the share of the last 512 distances "
+        "it beats)"
+    )
+    draws = True
+
+    def wants(self, s: float) -> bool:
+        wanted = self.rng.random() < cache_probability(
+            s, self.lower_is_better, self.history.values()
+        )
+        if self.lower_is_better:
+            self.history.add(s)
+        return wanted
+
+    def state(self) -> dict:
+        return {**super().state(), "rng": self.rng.bit_generator.state}
+
+
+@register
+class Random(Policy):
+    name = "random"
+    description = "reservoir sampling: uniform over a round of unknown length"
+    draws = True
+    evicts = True
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.reservoir: list[str] = []
+
+    def decide(self, frame_id, conf, embedding=None, truth=None) -> Choice:
+        s = self.score(conf, embedding, truth)
+        self.seen += 1
+        slot = reservoir_slot(self.seen - 1, self.cache_size, self.rng.random())
         if slot is None:
             return Choice(False, s)
         if slot == len(self.reservoir):
@@ -263,11 +430,63 @@ class RoundPolicy:
         evicted, self.reservoir[slot] = self.reservoir[slot], frame_id
         return Choice(True, s, evicted)
 
+    def restore(self, frame_id, score, evicts) -> None:
+        if evicts is None:
+            self.reservoir.append(frame_id)
+        else:
+            self.reservoir[self.reservoir.index(evicts)] = frame_id
+
     @property
     def kept(self) -> int:
-        """Frames in the round's cache now (after evictions)."""
-        if self.rule == "priority" or self.fill:
-            return len(self.queue)
-        if self.rule == "random":
-            return len(self.reservoir)
-        return self.budget.used
+        return len(self.reservoir)
+
+    def state(self) -> dict:
+        return {
+            **super().state(),
+            "reservoir": list(self.reservoir),
+            "rng": self.rng.bit_generator.state,
+        }
+
+
+@register
+class Oracle(FirstPassing):
+    name = "oracle"
+    description = "the true label is a target (upper bound; needs ground truth)"
+    uses_truth = True
+
+    def score(self, conf, embedding, truth) -> float:
+        return float(is_target(truth, self.targets))
+
+    def wants(self, s: float) -> bool:
+        return s > 0
+
+
+# the names a sampler's params accept (pydantic lists them when refusing one); made once every
+# policy above is registered
+PolicyName = Literal[tuple(POLICIES)]
+ScoreName = Literal[tuple(SCORES)]
+
+
+def policy_class(name: str, fill: bool = False) -> type[Policy]:
+    """The class a sampler's `policy` (and `fill`) selects."""
+    if name not in POLICIES:
+        raise ValueError(f"unknown policy {name!r}; the policies: {', '.join(POLICIES)}")
+    cls = POLICIES[name]
+    return cls.fill_variant if fill and cls.fill_variant is not None else cls
+
+
+def build(
+    name: str,
+    score: str,
+    targets: list[int],
+    cache_size: int,
+    threshold: float,
+    rng: np.random.Generator,
+    references: np.ndarray | None = None,
+    history: RecentScores | None = None,
+    fill: bool = False,
+) -> Policy:
+    """A fresh round of the named policy (see Policy for the arguments)."""
+    return policy_class(name, fill)(
+        score, targets, cache_size, threshold, rng, references=references, history=history
+    )

@@ -29,8 +29,8 @@ from harvestnet.storage.layout import round_notes_path
 
 
 class Params(NoParams):
-    policy: policies.Rule = "threshold"
-    score: policies.Score = "confidence"
+    policy: policies.PolicyName = "threshold"
+    score: policies.ScoreName = "confidence"
     targets: list[int] = Field(default_factory=lambda: [3], min_length=1)
     cache_size: int = Field(40, ge=0)  # N_cache: frames cached per round
     threshold: float = 0.5  # θ^0 (ρ^0 for distances) until the tuner publishes one
@@ -127,7 +127,7 @@ class Sampler(RoundFollower):
         self.threshold, self.version, self.references = self.params.threshold, 0, None
         self.pending: dict | None = None
         self.round: int | None = None
-        self.policy: policies.RoundPolicy | None = None
+        self.policy: policies.Policy | None = None
         self.history = policies.RecentScores()
         self.decided: Counter = Counter()  # per round: decisions that cached (before evictions)
         self.evicted: Counter = Counter()  # per round: cached frames those decisions displaced
@@ -162,10 +162,9 @@ class Sampler(RoundFollower):
 
     @property
     def uses_cloud_params(self) -> bool:
-        """θ matters to a threshold on confidence; a distance needs the references; the other policies
-        (and entropy, whose θ is the topology's) decide without anything from the tuner."""
+        """Whether θ or the references from the tuner enter this sampler's decisions."""
         p = self.params
-        return p.score == "distance" or (p.policy == "threshold" and p.score == "confidence")
+        return policies.policy_class(p.policy, p.fill).uses_cloud_params(p.score)
 
     def on_params(self, msg: dict) -> None:
         if (
@@ -220,7 +219,7 @@ class Sampler(RoundFollower):
             )
             self.policy = None
         else:
-            self.policy = policies.RoundPolicy(
+            self.policy = policies.build(
                 self.params.policy,
                 self.params.score,
                 self.params.targets,

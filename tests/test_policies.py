@@ -3,10 +3,10 @@ from collections import Counter
 import numpy as np
 import pytest
 
+from harvestnet import policies
 from harvestnet.policies import (
     PriorityCache,
     RoundBudget,
-    RoundPolicy,
     cache_probability,
     median_sq_distance,
     median_sq_distances,
@@ -24,7 +24,7 @@ def conf_with(target_conf: float, classes: int = 4, target: int = 3) -> np.ndarr
 
 
 def policy(rule, score="confidence", size=3, threshold=0.5, seed=0, references=None, fill=False):
-    return RoundPolicy(
+    return policies.build(
         rule,
         score,
         [3],
@@ -206,10 +206,10 @@ def test_entropy_threshold_takes_uncertain_frames():
 
 
 def test_several_targets():
-    p = RoundPolicy("threshold", "confidence", [1, 3], 5, 0.5, np.random.default_rng(0))
+    p = policies.build("threshold", "confidence", [1, 3], 5, 0.5, np.random.default_rng(0))
     assert p.decide("a", np.array([0.1, 0.8, 0.05, 0.05], np.float32)).cached
     assert (
-        RoundPolicy("oracle", "confidence", [1, 3], 5, 0.5, np.random.default_rng(0))
+        policies.build("oracle", "confidence", [1, 3], 5, 0.5, np.random.default_rng(0))
         .decide("b", conf_with(0.0), truth=1)
         .cached
     )
@@ -230,19 +230,79 @@ def test_recent_scores_keeps_the_last_n():
     assert sorted(r.values()) == [2.0, 3.0, 4.0]
 
 
-@pytest.mark.parametrize(
-    "rule, fill",
-    [
-        ("threshold", False),
-        ("threshold", True),
-        ("priority", False),
-        ("non_adaptive", False),
-        ("random", False),
-        ("oracle", False),
-    ],
-)
+# every class a sampler can select: each registered policy, and its fill variant if it has one
+VARIANTS = [(name, False) for name in policies.POLICIES] + [
+    (name, True) for name, cls in policies.POLICIES.items() if cls.fill_variant is not None
+]
+
+
+def test_the_registry_holds_every_policy_a_topology_names():
+    assert list(policies.POLICIES) == ["threshold", "priority", "non_adaptive", "random", "oracle"]
+    assert ("threshold", True) in VARIANTS
+    for name, fill in VARIANTS:
+        cls = policies.policy_class(name, fill)
+        assert cls.name == name and cls.description
+    assert policies.policy_class("threshold", fill=True) is policies.ThresholdFill
+    assert policies.policy_class("priority", fill=True) is policies.Priority  # fill: no effect
+
+
+def test_an_unknown_policy_is_refused_with_the_list_of_policies():
+    listed = "threshold, priority, non_adaptive, random, oracle"
+    with pytest.raises(ValueError, match=f"unknown policy 'greedy'; the policies: {listed}"):
+        policies.policy_class("greedy")
+    with pytest.raises(ValueError, match="unknown score 'loud'; the scores: confidence, distance"):
+        policy("threshold", score="loud")
+
+
+def test_the_sampler_params_accept_the_registered_policies_only():
+    from pydantic import ValidationError
+
+    from stages.sampler import Params
+
+    for name in policies.POLICIES:
+        assert Params(policy=name).policy == name
+    with pytest.raises(ValidationError) as refused:
+        Params(policy="greedy")
+    assert all(repr(name) in str(refused.value) for name in policies.POLICIES)
+
+
+@pytest.mark.parametrize("score", list(policies.SCORES))
+@pytest.mark.parametrize("rule, fill", VARIANTS)
+def test_the_tuners_answer_matters_to_a_threshold_it_fits_and_to_every_distance(rule, fill, score):
+    cls = policies.policy_class(rule, fill)
+    expected = score == "distance" or (rule == "threshold" and score == "confidence")
+    assert cls.uses_cloud_params(score) == expected
+
+
+@pytest.mark.parametrize("stopped_at", [5, 40, 299])
+@pytest.mark.parametrize("score", list(policies.SCORES))
+@pytest.mark.parametrize("rule, fill", VARIANTS)
+def test_every_policy_resumes_the_state_it_had(rule, fill, score, stopped_at):
+    """Whatever a policy holds for the rest of its round (budget, queue, reservoir, random draws),
+    resume rebuilds it from what the sampler noted: frames decided and cached decisions in order."""
+    rng = np.random.default_rng(11)
+    refs = rng.normal(size=(3, 4)).astype(np.float32)
+    frames = [
+        (f"f{i}", rng.dirichlet(np.ones(4)).astype(np.float32), rng.normal(size=4), int(t))
+        for i, t in enumerate(rng.integers(0, 5, 300))
+    ]
+    threshold = 4.0 if score == "distance" else 0.5
+    before = policy(rule, score, size=10, threshold=threshold, seed=2, references=refs, fill=fill)
+    noted = [
+        (f, c.score, c.evicts)
+        for f, conf, emb, t in frames[:stopped_at]
+        if (c := before.decide(f, conf, emb.astype(np.float32), truth=t)).cached
+    ]
+    resumed = policy(rule, score, size=10, threshold=threshold, seed=2, references=refs, fill=fill)
+    resumed.resume(stopped_at, noted)
+    assert resumed.state() == before.state()
+    assert resumed.kept == before.kept <= 10
+    assert type(resumed) is policies.policy_class(rule, fill)
+
+
+@pytest.mark.parametrize("rule, fill", VARIANTS)
 def test_a_resumed_round_decides_as_if_it_had_never_stopped(rule, fill):
-    """A restarted sampler hands RoundPolicy.resume what it noted (frames decided, cached decisions in
+    """A restarted sampler hands Policy.resume what it noted (frames decided, cached decisions in
     order); a policy that goes on from there decides the rest of the round as one that never stopped,
     so the round never caches past N_cache. A fresh policy in its place would."""
     rng = np.random.default_rng(3)

@@ -59,7 +59,7 @@ def test_orl_embedding_distance_finds_a_person_the_model_never_saw():
             direction="below",
         ).threshold
         for rule, out in (("priority", pq_precision), ("threshold", thr_precision)):
-            p = policies.RoundPolicy(
+            p = policies.build(
                 rule, "distance", [target], 7, rho, np.random.default_rng(0), references=refs
             )
             cache = set()

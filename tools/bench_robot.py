@@ -42,11 +42,11 @@ def sampler_costs(frames: int, repeats: int) -> list[tuple[str, float]]:
     truth = rng.integers(0, CLASSES, size=frames)
     ids = [f"f{i}" for i in range(frames)]
     rows = []
-    for rule in policies.RULES:
-        for score in ("confidence",) if rule == "oracle" else policies.SCORES:
+    for rule, cls in policies.POLICIES.items():
+        for score in ("confidence",) if cls.uses_truth else policies.SCORES:
 
             def run():
-                p = policies.RoundPolicy(
+                p = policies.build(
                     rule,
                     score,
                     [3],
@@ -79,7 +79,7 @@ def sampler_message_cost(frames: int, repeats: int) -> float:
     )
 
     def run():
-        p = policies.RoundPolicy("threshold", "confidence", [3], 40, 0.5, np.random.default_rng(0))
+        p = policies.build("threshold", "confidence", [3], 40, 0.5, np.random.default_rng(0))
         for _ in range(frames):
             msg = decode(payload, schemas.PREDICTION)
             c = p.decide(msg["frame_id"], np.frombuffer(msg["conf"], dtype=np.float32))
