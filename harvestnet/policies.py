@@ -6,22 +6,11 @@ registered in `POLICIES` under the name a topology gives as `stages.<sampler>.pa
 policy object holds one round's state (budget, queue, reservoir, random generator); the sampler
 stage makes a new one at every round boundary with `build`.
 
-scores:  confidence  conf[target] (several targets: the most confident of them)
-         distance    median squared L2 distance from the embedding to the target images' embeddings
-         entropy     normalised entropy of the softmax, for weak points nobody has named yet
-rules:   threshold     HarvestNet: score beats θ (distance: below ρ); first N that pass. With `fill`,
-                       the slots no frame has passed for yet hold the round's best-scored frames
-                       below θ, each given up to a later frame that passes: a θ set too strict
-                       still uses the whole cache, on the near misses it was strict about
-         priority      HarvestNet priority queue: the round's N best scores; evicts the weakest
-         non_adaptive  cache with probability = confidence (distance: by its quantile)
-         random        uniform over the round although its length is unknown (reservoir sampling)
-         oracle        the true label is a target (the upper bound; needs ground truth)
-
 A new policy is one class here: subclass `FirstPassing` (the first N frames it wants),
 `BestRanked` (the round's N best by its own ranking) or `Policy` itself, give it a `name`, a
 one-line `description` and what it needs (`uses_threshold`, `uses_truth`, `draws`), implement
-`decide`, `resume` (through `restore`), `kept` and `state`, and decorate it with `@register`.
+what its base leaves open (`decide`, `restore`: what `resume` replays, `kept`, `state`), and
+decorate it with `@register`; tests/test_policies.py then runs it through the resume tests.
 """
 
 from __future__ import annotations
@@ -190,7 +179,7 @@ SCORES: dict[str, ScoreKind] = {
     ),
     "distance": ScoreKind(
         lambda conf, embedding, targets, references: median_sq_distance(embedding, references),
-        "median squared L2 from the embedding to the references",
+        "median squared L2 from the embedding to the target images' (the references)",
         lower_is_better=True,
         needs_references=True,
     ),
@@ -351,6 +340,11 @@ class BestRanked(Policy):
 
 
 class ThresholdFill(BestRanked):
+    """`threshold` with `fill`: the first N that pass θ are cached and never given up, as without
+    fill, but the slots no frame has passed for yet hold the round's best-scored frames below θ,
+    each given up to a later frame that passes: a θ set too strict still uses the whole cache, on
+    the near misses it was strict about."""
+
     name = "threshold"
     description = (
         "with `fill: true`: the slots no frame has passed θ for yet hold the round's best frames "
