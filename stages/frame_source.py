@@ -6,7 +6,7 @@ In lockstep mode it starts round i+1 only when every stage listed in `ready` hol
 threshold fitted after round i (Algorithm 1: the robot runs f^{i+1}, θ^{i+1} in round i+1).
 
 Restart: before each frame goes out the source notes its round and the next frame's seq in
-`<storage>/robots/<host>/<stage>.progress` (with the launcher's run id), and after each end marker
+`<storage>/robots/<host>/<stage>.progress` (a restart note, stages/notes.py), and after each end marker
 the round that is next. Restarted by the launcher, it resumes there: mid-round it sends the rest of
 the round (a replayed source skips what it sent; a camera sends what the round still lacks), so no
 frame id goes out twice; a frame noted but not yet sent is lost and the followers count it missing.
@@ -16,10 +16,8 @@ restarted), so only the frames in flight to it are lost.
 
 from __future__ import annotations
 
-import os
 import time
 from itertools import islice
-from pathlib import Path
 from typing import Literal
 
 from pydantic import Field, field_validator
@@ -30,6 +28,7 @@ from harvestnet.bus.session import Port
 from harvestnet.images import encode_image
 from harvestnet.initial_data import builtin_scenario
 from harvestnet.stages.base import NoParams, Stage
+from harvestnet.stages.notes import RestartNote
 from harvestnet.stages.rounds import marker_port
 from harvestnet.storage.layout import progress_path
 
@@ -55,38 +54,6 @@ class Params(NoParams):
         if v != "native" and v < 0:
             raise ValueError(f"fps must be >= 0 or 'native', got {v}")
         return v
-
-
-class Progress:
-    """Where the source is, rewritten in place: one small pwrite per frame. Not fsynced: a kill -9
-    keeps what the OS was handed, and a power loss ends the whole run anyway."""
-
-    SIZE = 128
-
-    def __init__(self, path: Path, run_id: str):
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self.run_id = run_id
-        self._fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-
-    def read(self) -> tuple[str, int, int] | None:
-        """(phase, round, next seq) as noted in this run; None when this run noted nothing yet."""
-        fields = os.pread(self._fd, self.SIZE, 0).decode(errors="replace").split()
-        if len(fields) != 4 or fields[0] != self.run_id or fields[1] not in ("sending", "waiting"):
-            return None
-        try:
-            return fields[1], int(fields[2]), int(fields[3])
-        except ValueError:
-            return None
-
-    def note(self, phase: str, round_index: int, next_seq: int) -> None:
-        os.pwrite(
-            self._fd,
-            f"{self.run_id} {phase} {round_index} {next_seq}\n".ljust(self.SIZE).encode(),
-            0,
-        )
-
-    def close(self) -> None:
-        os.close(self._fd)
 
 
 class FrameSource(Stage):
@@ -165,12 +132,15 @@ class FrameSource(Stage):
         self.held_since: float | None = None
         self.held_for: list[str] = []  # the stages it waits for
         self.gave_up = False  # ... past the deadline
+        # Where the source is, a head of (phase, round, next seq) rewritten before each frame.
         self.progress = None
         if self.run_id is not None:
-            self.progress = Progress(progress_path(self.storage, self.host, self.name), self.run_id)
-            noted = self.progress.read()
-            if noted is not None:
-                self._resume(*noted)
+            self.progress = RestartNote(
+                progress_path(self.storage, self.host, self.name), self.run_id
+            )
+            noted = self.progress.read(str, int, int)
+            if noted is not None and noted[0][0] in ("sending", "waiting"):
+                self._resume(*noted[0])
 
     def _resume(self, phase: str, r: int, next_seq: int) -> None:
         """A restart within the run: go on from the noted round and frame."""
@@ -267,7 +237,7 @@ class FrameSource(Stage):
 
     def _note(self, phase: str, round_index: int, next_seq: int) -> None:
         if self.progress is not None:
-            self.progress.note(phase, round_index, next_seq)
+            self.progress.head(phase, round_index, next_seq)
 
     def on_ready(self, msg: dict) -> None:
         self.ready[msg["stage"]] = max(msg["through_round"], self.ready.get(msg["stage"], -2))

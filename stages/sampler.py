@@ -6,16 +6,15 @@ decision records its score, the threshold and the versions it used; a priority-q
 policy's decision names the earlier frame it evicts, so the cache writer drops that one.
 
 Restart: before each decision goes out the sampler notes it in `<storage>/robots/<host>/<stage>.round`
-(see RoundNotes), so a restart within the run goes on with the round's budget, queue or reservoir
-instead of starting them afresh, which would cache past N_cache.
+(a restart note, stages/notes.py: a head of round and frames decided, rewritten after each
+decision, and one record per cached decision: frame id, score, the frame it evicted), so a restart
+within the run goes on with the round's budget, queue or reservoir instead of starting them afresh,
+which would cache past N_cache. One write a frame, two for a cached one.
 """
 
 from __future__ import annotations
 
-import json
-import os
 from collections import Counter
-from pathlib import Path
 
 import numpy as np
 from pydantic import Field, model_validator
@@ -24,6 +23,7 @@ from harvestnet import policies
 from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.stages.base import NoParams
+from harvestnet.stages.notes import RestartNote
 from harvestnet.stages.rounds import FEEDBACK_WAIT_S, RoundFollower, UntilFeedback, marker_port
 from harvestnet.storage.layout import round_notes_path
 
@@ -46,66 +46,6 @@ class Params(NoParams):
                 f"threshold must be in [0, 1] for the {self.score} score, got {self.threshold}"
             )
         return self
-
-
-class RoundNotes:
-    """What the sampler decided so far in its current round, as noted in this run.
-
-    A head rewritten in place after each decision (run id, round, frames decided) and, after it, one
-    JSON line per cached decision (frame id, score, the frame it evicted): enough to rebuild any
-    policy's budget, priority queue or reservoir. Like frame_source's Progress: pwrite, no fsync
-    (a kill -9 keeps what the OS was handed); one write a frame, two for a cached one.
-    """
-
-    HEAD = 128
-
-    def __init__(self, path: Path, run_id: str):
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self.run_id = run_id
-        self._fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-        self.round: int | None = None
-        self._end = self.HEAD  # where the next cached decision's line goes
-
-    def read(self) -> tuple[int, int, list[tuple[str, float, str | None]]] | None:
-        """(round, frames decided, its cached decisions in order) as this run noted them, and the notes
-        go on after them; None when this run noted nothing yet."""
-        data = os.pread(self._fd, os.fstat(self._fd).st_size, 0)
-        head = data[: self.HEAD].decode(errors="replace").split()
-        if len(head) != 3 or head[0] != self.run_id:
-            return None
-        try:
-            r, seen = int(head[1]), int(head[2])
-        except ValueError:
-            return None
-        cached, end = [], self.HEAD
-        for line in data[self.HEAD :].splitlines(keepends=True):
-            try:
-                frame_id, score, evicts = json.loads(line)
-            except ValueError:  # cut short by the kill: that decision never went out
-                break
-            cached.append((frame_id, score, evicts))
-            end += len(line)
-        os.ftruncate(self._fd, end)
-        self.round, self._end = r, end
-        return r, seen, cached
-
-    def start(self, r: int) -> None:
-        os.ftruncate(
-            self._fd, self.HEAD
-        )  # first: a kill before the new head leaves the old round's, with no lines
-        self.round, self._end = r, self.HEAD
-        self.decided(0)
-
-    def decided(self, seen: int, cached: tuple[str, float, str | None] | None = None) -> None:
-        """After the round's `seen`-th decision; `cached`: (frame id, score, evicted) if it cached one."""
-        if cached is not None:
-            line = (json.dumps(cached) + "\n").encode()
-            os.pwrite(self._fd, line, self._end)
-            self._end += len(line)
-        os.pwrite(self._fd, f"{self.run_id} {self.round} {seen}\n".ljust(self.HEAD).encode(), 0)
-
-    def close(self) -> None:
-        os.close(self._fd)
 
 
 class Sampler(RoundFollower):
@@ -139,10 +79,12 @@ class Sampler(RoundFollower):
             None  # (round, frames decided, cached decisions)
         )
         if self.run_id is not None:
-            self.notes = RoundNotes(
+            self.notes = RestartNote(
                 round_notes_path(self.storage, self.host, self.name), self.run_id
             )
-            self.resumed = self.notes.read()
+            noted = self.notes.read(int, int)  # (round, frames decided), cached decisions
+            if noted is not None:
+                self.resumed = (*noted[0], noted[1])
         if self.resumed is not None:
             r, seen, cached = self.resumed
             self.closer.handled[r] = seen  # the frames the previous start decided: not missing
@@ -236,7 +178,7 @@ class Sampler(RoundFollower):
             if self.policy is not None:
                 self.policy.resume(*resumed[1:])
         elif self.notes is not None:
-            self.notes.start(r)
+            self.notes.reset(r, 0)
         self.in_force[r] = {
             "threshold": self.threshold,
             "params_version": self.version,
@@ -253,10 +195,9 @@ class Sampler(RoundFollower):
         choice = self._decide(msg)
         if self.notes is not None:
             # noted before it goes out: a kill in between loses this decision rather than overspend the budget
-            self.notes.decided(
-                self.closer.handled[msg["round"]] + 1,
-                (msg["frame_id"], choice.score, choice.evicts) if choice.cached else None,
-            )
+            if choice.cached:
+                self.notes.append((msg["frame_id"], choice.score, choice.evicts))
+            self.notes.head(msg["round"], self.closer.handled[msg["round"]] + 1)
         self.publish(
             "decisions",
             robot=msg["robot"],

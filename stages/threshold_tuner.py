@@ -15,10 +15,8 @@ publishes in `<storage>/cloud/<stage>.params` first, and a restart publishes tha
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Literal
 
-import msgpack
 import numpy as np
 import torch
 from pydantic import Field
@@ -27,8 +25,8 @@ from harvestnet import adapt, perception, policies
 from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.stages.base import NoParams, Stage
+from harvestnet.stages.notes import RestartNote
 from harvestnet.storage.dataset import Dataset
-from harvestnet.storage.files import write_atomic
 from harvestnet.storage.layout import dataset_path, params_note_path
 
 
@@ -47,33 +45,6 @@ class Params(NoParams):
     threads: int = Field(1, ge=1)
 
 
-class LastAnswer:
-    """The params message this tuner published last in this run, with the reference images it chose.
-    Written once a model, whole and atomically (a kill leaves the previous note or this one)."""
-
-    def __init__(self, path: Path, run_id: str):
-        self.path, self.run_id = path, run_id
-
-    def read(self) -> tuple[dict, list[str]] | None:
-        """(the message's fields, reference item ids), or None if this run noted nothing."""
-        try:
-            note = msgpack.unpackb(self.path.read_bytes(), raw=False)
-        except (OSError, ValueError, msgpack.UnpackException):
-            return None
-        if not isinstance(note, dict) or note.get("run_id") != self.run_id:
-            return None
-        return note["params"], note["reference_ids"]
-
-    def write(self, params: dict, reference_ids: list[str]) -> None:
-        write_atomic(
-            self.path,
-            msgpack.packb(
-                {"run_id": self.run_id, "params": params, "reference_ids": reference_ids},
-                use_bin_type=True,
-            ),
-        )
-
-
 class ThresholdTuner(Stage):
     kind = "threshold_tuner"
     Params = Params
@@ -86,12 +57,14 @@ class ThresholdTuner(Stage):
         self.threshold = self.params.threshold
         self.model_version = -1
         self.reference_ids: list[str] = []  # distance: the target images the robot compares with
+        # The params message it published last in this run, with the reference images it chose:
+        # one record, the whole note replaced once a model.
         self.last_answer = None
         if self.run_id is not None:
-            self.last_answer = LastAnswer(params_note_path(self.storage, self.name), self.run_id)
+            self.last_answer = RestartNote(params_note_path(self.storage, self.name), self.run_id)
             noted = self.last_answer.read()
-            if noted is not None:  # a restart: the model it answered is replayed to it, and ignored
-                params, self.reference_ids = noted
+            if noted is not None and noted[1]:  # a restart: the model it answered is replayed to it
+                params, self.reference_ids = noted[1][-1]
                 self.model_version, self.threshold = params["model_version"], params["threshold"]
                 self.publish("params", **params)
                 self.log.warning(
@@ -104,6 +77,8 @@ class ThresholdTuner(Stage):
 
     def teardown(self) -> None:
         self.dataset.close()
+        if self.last_answer is not None:
+            self.last_answer.close()
 
     def on_model(self, msg: dict) -> None:
         if msg["version"] <= self.model_version:
@@ -159,10 +134,8 @@ class ThresholdTuner(Stage):
             score=self.params.score,
             references=None if references is None else [r.tobytes() for r in references],
         )
-        if self.last_answer is not None:
-            self.last_answer.write(
-                params, self.reference_ids
-            )  # first: a restart then answers with this θ
+        if self.last_answer is not None:  # first: a restart then answers with this θ
+            self.last_answer.replace((params, self.reference_ids))
         self.publish("params", **params)
         auc = f"{fit.auc:.3f}" if fit.auc is not None else "n/a"
         self.log.info(
