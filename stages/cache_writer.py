@@ -347,13 +347,9 @@ class CacheWriter(RoundFollower):
         self._progress(r, writer.arrived - arrived)
 
     def _progress(self, r: int, arrived: int) -> None:
-        for _ in range(arrived):
-            self.closer.count(r)
-        if arrived and r in self.later_frame_at:
-            self.later_frame_at[r] = (
-                time.monotonic()
-            )  # still busy: the later round's frame ran ahead
-        self.close_due()
+        if arrived and r in self.later_frame_at:  # still busy: the later round's frame ran ahead
+            self.later_frame_at[r] = time.monotonic()
+        self.handled(r, arrived)
 
     def _write_failed(self, r: int, robot: str, exc: OSError) -> None:
         self.counters["write_failed"] += 1

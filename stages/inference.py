@@ -165,9 +165,9 @@ class Inference(RoundFollower):
                     model_version=self.version,
                     truth=m["truth"],
                 )
-                self.closer.count(m["round"])
             self.counters["batches"] += 1
-            self.close_due()
+            # a batch is one round's frames: on_frames flushes it when a later round's comes
+            self.handled(batch[0]["round"], len(batch))
 
     def _no_model_in_time(self) -> None:
         if self.early.expired():

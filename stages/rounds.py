@@ -79,9 +79,10 @@ class RoundCloser:
         self._last_progress: dict[int, float] = {}
         self.closed: set[int] = set()
 
-    def count(self, round_index: int) -> None:
-        self.handled[round_index] += 1
-        self._last_progress[round_index] = time.monotonic()
+    def count(self, round_index: int, items: int = 1) -> None:
+        if items:
+            self.handled[round_index] += items
+            self._last_progress[round_index] = time.monotonic()
 
     def expect(self, round_index: int, items: int) -> bool:
         """Takes the upstream count for a round; False (and nothing changes) for a round already
@@ -110,8 +111,10 @@ class RoundCloser:
 class RoundFollower(Stage):
     """A stage that closes each round after its upstream stage did (inference, sampler, cache_writer).
 
-    It reads the upstream end-of-round marker on its `rounds` input, counts items with
-    `self.closer.count(r)`, and gets `close_round(r, robot, missing)` once per round.
+    It reads the upstream end-of-round marker on its `rounds` input and gets
+    `close_round(r, robot, missing)` once per round. Of its items it says `self.handled(r)` once
+    each is dealt with; a stage that holds items before it deals with them (a batch, a join) also
+    says `self.saw(r)` as each arrives.
     """
 
     def setup(self) -> None:
@@ -134,9 +137,16 @@ class RoundFollower(Stage):
         raise NotImplementedError
 
     def saw(self, r: int) -> None:
-        """Subclasses call it with each item's round."""
+        """An item of round r arrived (its round is then this start's first, if none came before)."""
         if self.first_round is None:
             self.first_round = r
+
+    def handled(self, r: int, items: int = 1) -> None:
+        """`items` items of round r are dealt with: counted against the upstream marker's promise,
+        and the rounds that are then complete are closed."""
+        self.saw(r)
+        self.closer.count(r, items)
+        self.close_due()
 
     def from_before(self, marker: dict) -> bool:
         """A replayed marker of a round that ended before this stage first started (an attached

@@ -189,7 +189,6 @@ class Sampler(RoundFollower):
         self._no_params_in_time()
         if self.version == 0 and self.pending is None and self.early.hold(msg):
             return
-        self.saw(msg["round"])
         if msg["round"] != self.round:
             self._start_round(msg["round"], msg["model_version"])
         choice = self._decide(msg)
@@ -219,8 +218,7 @@ class Sampler(RoundFollower):
         self.counters["evicted"] += choice.evicts is not None
         self.decided[msg["round"]] += choice.cached
         self.evicted[msg["round"]] += choice.evicts is not None
-        self.closer.count(msg["round"])
-        self.close_due()
+        self.handled(msg["round"])
 
     def _decide(self, msg: dict) -> policies.Choice:
         conf = np.frombuffer(msg["conf"], dtype=np.float32)
