@@ -14,11 +14,13 @@ import os
 import pickle
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Literal
 
 import msgpack
 import numpy as np
 import torch
+from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 from torch.nn import functional as F
 
@@ -225,6 +227,18 @@ class TorchScriptModel(PerceptionModel):
             # would in a backbone's embedding.
             backbone, head = scripted, nn.Identity()
         super().__init__(backbone, head, num_classes, mean=(0.0, 0.0, 0.0), std=(1.0, 1.0, 1.0))
+
+
+class LocalModel(BaseModel):
+    """A model file a stage's params name (inference's `model`, the annotator's `teacher`), loaded
+    with load_model(..., head="load"). TorchScript carries code, so it is taken from a local file only."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    arch: str = "small_cnn"  # the architecture of a state dict; only a name for TorchScript
+    weights: Path  # relative to the topology file (Topology.path_of)
+    format: Literal["state_dict", "torchscript"] = "state_dict"
+    num_classes: int = Field(ge=2)
 
 
 def load_model(

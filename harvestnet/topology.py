@@ -1,4 +1,5 @@
-"""The topology file: parse, override, validate, resolve keys — before any process starts.
+"""The topology file: parse, override, validate, resolve keys — before any process starts — and
+answer what stages ask of it (Topology: paths relative to the file, cache names, a frame path).
 
 Every error names the file, the line and the dotted field, e.g.
 ``topology.yaml:31: stages.sampler.params.cache_size: Input should be a valid integer``.
@@ -152,6 +153,41 @@ class Topology:
 
     def stages_on(self, host: str | None) -> list[ResolvedStage]:
         return [s for s in self.stages.values() if host is None or s.host == host]
+
+    def path_of(self, value: str | Path) -> Path:
+        """A path the topology names (weights, image trees): relative to the topology file."""
+        value = Path(value)
+        return value if value.is_absolute() else self.path.parent / value
+
+    def sampler_of(self, writer: ResolvedStage) -> ResolvedStage | None:
+        """The sampler stage whose decisions a cache writer stores (its N_cache and targets apply)."""
+        for key in writer.inputs["decisions"]:
+            for st in self.stages.values():
+                if st.kind == "sampler" and key in st.outputs.values():
+                    return st
+        return None
+
+    def cache_names(self) -> dict[str, str]:
+        """The name each cache writer files its caches under (its sampler's, or its own) -> its robot."""
+        return {
+            (self.sampler_of(st) or st).name: st.host
+            for st in self.stages.values()
+            if st.kind == "cache_writer"
+        }
+
+    def frame_path(self, source: ResolvedStage) -> set[str]:
+        """The stages that take a frame source's frames, and those it is paced and fed back by."""
+        frames = source.outputs["frames"]
+        path = {
+            st.name for st in self.stages.values() if any(frames in ks for ks in st.inputs.values())
+        }
+        for port in ("ready", "progress"):
+            for key in source.inputs.get(port, []):
+                try:
+                    path.add(keys.parse(key)[2])
+                except ValueError:  # a raw key expression names no stage
+                    pass
+        return path - {source.name}
 
 
 # ---- YAML with line numbers -------------------------------------------------------------------

@@ -22,7 +22,6 @@ from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.images import decode_image
 from harvestnet.stages.base import NoParams, Stage
-from harvestnet.stages.inference import LocalModel
 from harvestnet.stages.rounds import labelled_port
 from harvestnet.stages.web_annotation import LabelDesk, Offered, WebServer
 from harvestnet.storage.dataset import Dataset, content_hash
@@ -37,7 +36,7 @@ TOKEN_CHARS = set(
 
 class Params(NoParams):
     mode: Literal["ground_truth", "teacher", "web"] = "ground_truth"
-    teacher: LocalModel | None = (
+    teacher: perception.LocalModel | None = (
         None  # teacher mode: the checkpoint whose predictions are the labels
     )
     threads: int = Field(1, ge=1)
@@ -79,7 +78,7 @@ def class_names(topo) -> tuple[str, ...] | None:
     if isinstance(spec, sources.FolderSpec):
         trees.append(spec.root)
     for tree in filter(None, trees):
-        root = tree if tree.is_absolute() else topo.path.parent / tree
+        root = topo.path_of(tree)
         try:  # ImageTree's rule, without indexing every image: the sorted visible sub-folders
             return tuple(
                 sorted(
@@ -116,7 +115,7 @@ class Annotator(Stage):
         if self.params.teacher is not None:
             torch.set_num_threads(self.params.threads)
             t = self.params.teacher
-            path = t.weights if t.weights.is_absolute() else self.topo.path.parent / t.weights
+            path = self.topo.path_of(t.weights)
             self.teacher = perception.load_model(t.arch, t.num_classes, path, t.format, head="load")
             self.annotator = f"teacher:{path.name}"
         self.desk = self.web = None

@@ -68,24 +68,6 @@ RETRY_CLOSE_S = (
 )
 
 
-def sampler_of(topo, writer):
-    """The sampler stage whose decisions a cache writer stores (its N_cache and targets apply)."""
-    for key in writer.inputs["decisions"]:
-        for st in topo.stages.values():
-            if st.kind == "sampler" and key in st.outputs.values():
-                return st
-    return None
-
-
-def cache_names(topo) -> dict[str, str]:
-    """The name each cache writer files its caches under (its sampler's, or its own) -> its robot."""
-    return {
-        (sampler_of(topo, st) or st).name: st.host
-        for st in topo.stages.values()
-        if st.kind == "cache_writer"
-    }
-
-
 class Params(NoParams):
     max_items: int | None = Field(None, ge=0)  # None: the cache_size of the sampler feeding it
     max_bytes: int | None = Field(None, ge=1)  # the round's final file
@@ -103,7 +85,7 @@ class CacheWriter(RoundFollower):
 
     def setup(self) -> None:
         super().setup()
-        sampler = sampler_of(self.topo, self.spec)
+        sampler = self.topo.sampler_of(self.spec)
         self.sampler_name = sampler.name if sampler else self.name
         self.targets = set(sampler.params.targets) if sampler else set()
         self.max_items = self.params.max_items

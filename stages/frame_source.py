@@ -121,7 +121,7 @@ class FrameSource(Stage):
         # A paced replay in lockstep loses nothing, so it also holds while a stage its frames go through
         # is off the bus (being restarted) rather than send frames nobody takes; live mode never waits.
         self.holds = self.paced and self.params.fps == 0 and self.rounds.mode == "lockstep"
-        self.frame_path = self._frame_path()
+        self.frame_path = self.topo.frame_path(self.spec)
         # ... every stage but other robots' (in a fleet, a robot that is down must not stall the rest)
         robots = {st.host for st in self.topo.stages.values() if st.kind == "frame_source"} - {
             self.host
@@ -168,22 +168,6 @@ class FrameSource(Stage):
             self.state = "done"
             self.done = True
             self.log.warning("restarted: all %d rounds were sent already", self.n_rounds)
-
-    def _frame_path(self) -> set[str]:
-        """The stages that take this source's frames, and those it is paced and fed back by."""
-        frames = self.spec.outputs["frames"]
-        path = {
-            st.name
-            for st in self.topo.stages.values()
-            if any(frames in ks for ks in st.inputs.values())
-        }
-        for port in ("ready", "progress"):
-            for key in self.spec.inputs.get(port, []):
-                try:
-                    path.add(keys.parse(key)[2])
-                except ValueError:  # a raw key expression names no stage
-                    pass
-        return path - {self.name}
 
     def _path_up(self, now: float) -> bool:
         """False while a stage of the frame path is off the bus (for at most the round deadline)."""

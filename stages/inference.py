@@ -9,8 +9,6 @@ frame of a later round switches to it.
 from __future__ import annotations
 
 import time
-from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import torch
@@ -24,18 +22,10 @@ from harvestnet.stages.base import NoParams
 from harvestnet.stages.rounds import FEEDBACK_WAIT_S, RoundFollower, UntilFeedback, marker_port
 
 
-class LocalModel(NoParams):
-    """A model file on the robot: runs until the cloud's first model arrives (or for good, when no
-    `model` input is wired). TorchScript carries code, so it is taken from a local file only."""
-
-    arch: str = "small_cnn"  # the architecture of a state dict; only a name for TorchScript
-    weights: Path  # relative to the topology file
-    format: Literal["state_dict", "torchscript"] = "state_dict"
-    num_classes: int = Field(ge=2)
-
-
 class Params(NoParams):
-    model: LocalModel | None = None
+    # a model file: runs until the cloud's first model arrives (or for good, when no `model` input
+    # is wired)
+    model: perception.LocalModel | None = None
     batch_max: int = Field(32, ge=1)
     # Measured (docs/benchmarks.md): 0 ms runs batch 1 behind a paced source; 2 ms doubles the robot
     # pipeline's frames/s (743 -> 1,489 on 2 cores) for at most 2 ms more latency. 0: never wait.
@@ -81,11 +71,7 @@ class Inference(RoundFollower):
                 f"stage {self.name}: no model: wire the `model` input or give params.model"
             )
         if local is not None:
-            path = (
-                local.weights
-                if local.weights.is_absolute()
-                else self.topo.path.parent / local.weights
-            )
+            path = self.topo.path_of(local.weights)
             self.model = perception.load_model(
                 local.arch, local.num_classes, path, local.format, head="load"
             )

@@ -20,7 +20,6 @@ from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.initial_data import initial_data
 from harvestnet.stages.base import NoParams, Stage
-from harvestnet.stages.cache_writer import cache_names
 from harvestnet.stages.rounds import labelled_port
 from harvestnet.storage.dataset import Dataset
 from harvestnet.storage.layout import dataset_path, models_dir
@@ -123,7 +122,7 @@ class Trainer(Stage):
         )
         # A round is complete when the cache of every cache_writer in the topology (of every robot)
         # is labelled; caches of stages attached later join the dataset but are not waited for.
-        self.robot_of = cache_names(self.topo)
+        self.robot_of = self.topo.cache_names()
         self.expected = set(self.robot_of)
         self.initial = initial_data(self.topo, self.params)  # here, so a wrong path stops the start
         self.classes = self.initial.classes
@@ -136,9 +135,7 @@ class Trainer(Stage):
                 )
         self.weights = self.params.weights
         if self.weights is not None:
-            self.weights = (
-                self.weights if self.weights.is_absolute() else self.topo.path.parent / self.weights
-            )
+            self.weights = self.topo.path_of(self.weights)
             if not self.weights.is_file():
                 raise ValueError(f"weights: {self.weights} does not exist")
 

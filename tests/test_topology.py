@@ -46,6 +46,22 @@ def test_default_topology_resolves_keys_from_names():
     assert topo.storage_root == (ROOT / "harvestnet-run").resolve()
 
 
+def test_the_topology_answers_what_stages_ask_of_it(tmp_path):
+    topo = topology.load(ROOT / "topology.yaml")
+    assert topo.path_of("weights/teacher.pt") == ROOT / "weights" / "teacher.pt"
+    assert topo.path_of(Path("/abs/teacher.pt")) == Path("/abs/teacher.pt")
+    assert topo.sampler_of(topo.stages["cache"]) is topo.stages["sampler"]
+    assert topo.cache_names() == {"sampler": "local"}  # the cache writer files under its sampler's
+    # frames go to inference and the cache writer; the sampler paces the source and feeds it back
+    assert topo.frame_path(topo.stages["source"]) == {"inference", "sampler", "cache"}
+    # a cache writer fed by no sampler files its caches under its own name
+    text = DEFAULT.replace("decisions: sampler.decisions", "decisions: elsewhere/decisions")
+    assert "elsewhere/decisions" in text
+    alone = topology.load(write(tmp_path, text))
+    assert alone.sampler_of(alone.stages["cache"]) is None
+    assert alone.cache_names() == {"cache": "local"}
+
+
 def test_set_overrides_are_typed_and_validated(tmp_path):
     topo = topology.load(
         ROOT / "topology.yaml", ["stages.sampler.params.cache_size=7", "rounds.count=2"]
