@@ -37,7 +37,6 @@ is never rewritten.
 
 from __future__ import annotations
 
-import re
 import signal
 import threading
 import time
@@ -51,17 +50,9 @@ from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.stages.base import NoParams
 from harvestnet.stages.rounds import RoundFollower, marker_port
-from harvestnet.storage.layout import cache_dir
-from harvestnet.storage.round_cache import (
-    PART_SUFFIX,
-    Added,
-    CachedItem,
-    RoundCacheWriter,
-    journal_path,
-    round_cache_path,
-)
+from harvestnet.storage import layout
+from harvestnet.storage.round_cache import Added, CachedItem, RoundCacheWriter
 
-ROUND_NUMBER = re.compile(r"round-(\d+)\.mcap$")
 FRAME_BUFFER = 2048  # frames kept while their decision is on its way
 RETRY_CLOSE_S = (
     5.0  # a round whose file could not be finished (disk full) is tried again this often
@@ -114,10 +105,9 @@ class CacheWriter(RoundFollower):
     # ---- restart --------------------------------------------------------------------------------
     def _resume(self) -> None:
         """Reopen the rounds a previous run left open (killed, or stopped mid-round)."""
-        for part in sorted(
-            self.storage.glob(f"robots/*/caches/{self.sampler_name}/round-*.mcap{PART_SUFFIX}")
-        ):
-            final = part.with_name(part.name.removesuffix(PART_SUFFIX))
+        folders = layout.sampler_cache_dirs(self.storage, self.sampler_name)
+        for part in [part for folder in folders for part in layout.journals(folder)]:
+            final = layout.cache_of_journal(part)
             if final.exists():  # killed between finishing the round's file and removing its journal
                 part.unlink()
                 self.log.warning(
@@ -151,8 +141,10 @@ class CacheWriter(RoundFollower):
                 writer.evicted_count,
             )
         # Rounds closed before: the sampler's replayed markers for them change nothing.
-        for final in self.storage.glob(f"robots/*/caches/{self.sampler_name}/round-*.mcap"):
-            self.closer.closed.add(int(ROUND_NUMBER.search(final.name).group(1)))
+        for folder in folders:
+            self.closer.closed.update(
+                layout.round_of(final) for final in layout.round_caches(folder)
+            )
 
     def _later_round(self, r: int, *, by_frame: bool) -> None:
         """Round r showed up: a resumed round before it whose marker may have been lost is over."""
@@ -227,8 +219,11 @@ class CacheWriter(RoundFollower):
         """The round's open writer; None once the round is closed (by this run or an earlier one)."""
         if r in self.writers:
             return self.writers[r]
-        directory = cache_dir(self.storage, robot)
-        if r in self.unfinished or round_cache_path(directory, self.sampler_name, r).exists():
+        directory = layout.cache_dir(self.storage, robot)
+        if (
+            r in self.unfinished
+            or layout.round_cache_path(directory, self.sampler_name, r).exists()
+        ):
             return None
         self.writers[r] = RoundCacheWriter(
             directory,
@@ -335,8 +330,8 @@ class CacheWriter(RoundFollower):
 
     def _write_failed(self, r: int, robot: str, exc: OSError) -> None:
         self.counters["write_failed"] += 1
-        journal = journal_path(
-            round_cache_path(cache_dir(self.storage, robot), self.sampler_name, r)
+        journal = layout.journal_path(
+            layout.round_cache_path(layout.cache_dir(self.storage, robot), self.sampler_name, r)
         )
         self._once(
             r,

@@ -9,7 +9,6 @@ cache is marked uploaded only when the manifest and every item are acknowledged.
 from __future__ import annotations
 
 import os
-import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,11 +18,10 @@ from pydantic import Field
 from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.stages.base import NoParams, Stage
+from harvestnet.storage import layout
 from harvestnet.storage.dataset import content_hash
-from harvestnet.storage.layout import cache_dir
 from harvestnet.storage.round_cache import CachedItem, read_round_cache
 
-ROUND_FILE = re.compile(r"round-(\d+)\.mcap$")
 MANIFEST = ""  # the item id an ack of the manifest carries
 
 
@@ -62,7 +60,7 @@ class Uploader(Stage):
     SCAN_S = 1.0
 
     def setup(self) -> None:
-        self.root = cache_dir(self.storage, self.host)
+        self.root = layout.cache_dir(self.storage, self.host)
         self.uploads: dict[Path, Upload] = {}
         self.scanned_at = 0.0
         # token bucket: up to one second's worth of bytes may go at once, then the rate holds
@@ -73,20 +71,18 @@ class Uploader(Stage):
     def _scan(self) -> None:
         """Enqueue every closed cache not yet uploaded, oldest round first."""
         self.scanned_at = time.monotonic()
-        for path in sorted(self.root.glob("*/round-*.mcap")):
-            if path in self.uploads or path.with_name(path.name + ".uploaded").exists():
+        for path in sorted(self.root.glob("*/" + layout.ROUND_CACHE_GLOB)):
+            if path in self.uploads or layout.uploaded_path(path).exists():
                 continue
             items = {content_hash(it.image): it for it in read_round_cache(path)}
-            acks = path.with_name(path.name + ".acks")
+            acks = layout.acks_path(path)
             # one id per line; the manifest's ack is the empty line
             acked = (
                 set(acks.read_text().splitlines()) & (set(items) | {MANIFEST})
                 if acks.exists()
                 else set()
             )
-            self.uploads[path] = Upload(
-                path, path.parent.name, int(ROUND_FILE.search(path.name).group(1)), items, acked
-            )
+            self.uploads[path] = Upload(path, path.parent.name, layout.round_of(path), items, acked)
             self.log.info(
                 "round %d: queued %s (%d items, %d already acknowledged)",
                 self.uploads[path].round,
@@ -108,7 +104,7 @@ class Uploader(Stage):
             ):
                 if msg["item_id"] in up.pending:
                     up.acked.add(msg["item_id"])
-                    with open(up.path.with_name(up.path.name + ".acks"), "a") as f:
+                    with open(layout.acks_path(up.path), "a") as f:
                         f.write(msg["item_id"] + "\n")
                     self.counters["acked"] += 1
                 if not up.pending:
@@ -116,7 +112,7 @@ class Uploader(Stage):
                 return
 
     def _finish(self, up: Upload) -> None:
-        marker = up.path.with_name(up.path.name + ".uploaded")
+        marker = layout.uploaded_path(up.path)
         with open(marker, "w") as f:
             f.write(f"{len(up.items)} items acknowledged at {time.time():.3f}\n")
             f.flush()

@@ -1,8 +1,25 @@
-"""Where things live under the topology's storage root."""
+"""Where things live under the topology's storage root, and the names of the files there.
+
+A round's cache and the files beside it (<root>/robots/<robot>/caches/<sampler>/):
+
+    round-NNNNN.mcap              the closed cache (storage/round_cache.py)
+    round-NNNNN.mcap.part         its journal while the round is open
+    round-NNNNN.mcap.compacting   the closed cache being written, renamed into place when whole
+    round-NNNNN.mcap.acks         the item ids the cloud acknowledged (stages/uploader.py)
+    round-NNNNN.mcap.uploaded     written once every item is acknowledged
+"""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
+
+ROUND_CACHE_GLOB = "round-*.mcap"
+JOURNAL_SUFFIX = ".part"
+COMPACTING_SUFFIX = ".compacting"
+ACKS_SUFFIX = ".acks"
+UPLOADED_SUFFIX = ".uploaded"
+_ROUND_CACHE = re.compile(r"round-(\d+)\.mcap")
 
 
 def cache_dir(root: Path, robot: str) -> Path:
@@ -35,3 +52,54 @@ def progress_path(root: Path, robot: str, stage: str) -> Path:
 def round_notes_path(root: Path, robot: str, stage: str) -> Path:
     """Where a sampler notes what it decided in the current round, so a restart goes on with its budget."""
     return root / "robots" / robot / f"{stage}.round"
+
+
+def sampler_cache_dirs(root: Path, sampler: str) -> list[Path]:
+    """Every robot's folder of the caches filed under `sampler`."""
+    return sorted(root.glob(f"robots/*/caches/{sampler}"))
+
+
+def round_cache_path(directory: Path, sampler: str, round_index: int) -> Path:
+    """Round r's cache; `directory` is a robot's cache_dir."""
+    return Path(directory) / sampler / f"round-{round_index:05d}.mcap"
+
+
+def round_caches(directory: Path) -> list[Path]:
+    """The closed caches in one sampler's folder, oldest round first."""
+    return sorted(directory.glob(ROUND_CACHE_GLOB))
+
+
+def journals(directory: Path) -> list[Path]:
+    """The journals of the rounds still open in one sampler's folder, oldest round first."""
+    return sorted(directory.glob(ROUND_CACHE_GLOB + JOURNAL_SUFFIX))
+
+
+def round_of(cache: Path) -> int:
+    """The round a cache's file holds (ValueError for a name that is not a round cache's)."""
+    match = _ROUND_CACHE.fullmatch(Path(cache).name)
+    if match is None:
+        raise ValueError(f"{cache} is not a round cache (round-NNNNN.mcap)")
+    return int(match.group(1))
+
+
+def journal_path(cache: Path) -> Path:
+    return cache.with_name(cache.name + JOURNAL_SUFFIX)
+
+
+def cache_of_journal(journal: Path) -> Path:
+    """The cache a journal becomes (ValueError for a name that is not a journal's)."""
+    if not journal.name.endswith(".mcap" + JOURNAL_SUFFIX):
+        raise ValueError(f"{journal} is not a round cache journal (.mcap{JOURNAL_SUFFIX})")
+    return journal.with_name(journal.name.removesuffix(JOURNAL_SUFFIX))
+
+
+def compacting_path(cache: Path) -> Path:
+    return cache.with_name(cache.name + COMPACTING_SUFFIX)
+
+
+def acks_path(cache: Path) -> Path:
+    return cache.with_name(cache.name + ACKS_SUFFIX)
+
+
+def uploaded_path(cache: Path) -> Path:
+    return cache.with_name(cache.name + UPLOADED_SUFFIX)

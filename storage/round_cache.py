@@ -6,7 +6,7 @@ known), "/track" (only when the source named the frame's track) and "/decision".
 comes last and is the item's commit marker: after a crash an item counts only if its decision was
 written whole.
 
-A round lives in two files:
+A round lives in two files (their names, and the files beside them, are in storage/layout.py):
 
 - While it is open, its journal ``round-NNNNN.mcap.part``: unchunked MCAP records, each item appended
   whole and handed to the OS at once (no user-space buffer), so a kill -9 loses nothing written; a
@@ -50,10 +50,15 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 from zstandard import ZstdError
 
+from harvestnet.storage.layout import (
+    cache_of_journal,
+    compacting_path,
+    journal_path,
+    round_cache_path,
+)
+
 METADATA_NAME = "harvestnet.round"
 COMPRESSED_FORMATS = ("png", "jpeg")
-PART_SUFFIX = ".part"
-COMPACTING_SUFFIX = ".compacting"
 # The final file's layout. zstd takes about a quarter off base64 images (its entropy coder undoes
 # base64's 8-bits-for-6); see docs/design.md for the measured cost.
 CHUNK_SIZE = 1024 * 1024
@@ -173,14 +178,6 @@ class Added(StrEnum):
     OVER_MAX_BYTES = "over_max_bytes"
 
 
-def round_cache_path(directory: Path, sampler: str, round_index: int) -> Path:
-    return Path(directory) / sampler / f"round-{round_index:05d}.mcap"
-
-
-def journal_path(final: Path) -> Path:
-    return final.with_name(final.name + PART_SUFFIX)
-
-
 @dataclass(frozen=True)
 class _Live:
     """What the writer keeps of a written, not evicted item: enough for the budgets and the report."""
@@ -228,12 +225,12 @@ class RoundCacheWriter:
         FileExistsError when the round's final file exists (the journal is a leftover).
         """
         part = Path(part)
-        final = _final_path(part)
+        final = cache_of_journal(part)
         if final.exists():
             raise FileExistsError(
                 f"round cache {final} is already closed; {part.name} is left over"
             )
-        _compacting_path(final).unlink(missing_ok=True)  # a compaction the crash cut short
+        compacting_path(final).unlink(missing_ok=True)  # a compaction the crash cut short
         scan = _scan_journal(part)
         writer = cls.__new__(cls)
         writer._setup(final, _Journal.reopen(part, scan), scan.meta, scan, max_items, max_bytes)
@@ -430,16 +427,6 @@ def recover_partial(part_path: Path) -> Path:
     a journal cut before its metadata (it holds no items; it is left in place).
     """
     return RoundCacheWriter.resume(part_path).close()
-
-
-def _final_path(part: Path) -> Path:
-    if not part.name.endswith(".mcap" + PART_SUFFIX):
-        raise ValueError(f"{part} is not a round cache journal (.mcap.part)")
-    return part.with_name(part.name.removesuffix(PART_SUFFIX))
-
-
-def _compacting_path(final: Path) -> Path:
-    return final.with_name(final.name + COMPACTING_SUFFIX)
 
 
 def _fsync_dir(directory: Path) -> None:
@@ -644,7 +631,7 @@ def _start_final(
 
 def _compact(final: Path, meta: dict[str, str], items: list[_Found]) -> None:
     """Writes the final file under a temporary name, syncs it and renames it into place."""
-    tmp = _compacting_path(final)
+    tmp = compacting_path(final)
     try:
         with open(tmp, "wb") as f:
             writer, channel_ids = _start_final(f, meta)

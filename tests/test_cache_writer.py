@@ -23,13 +23,8 @@ from harvestnet.bus import keys, schemas
 from harvestnet.bus.codec import decode, encode
 from harvestnet.bus.session import Publisher, open_router, open_session, subscribe
 from harvestnet.images import encode_image
-from harvestnet.storage.layout import cache_dir
-from harvestnet.storage.round_cache import (
-    journal_path,
-    read_journal,
-    read_round_cache,
-    round_cache_path,
-)
+from harvestnet.storage.layout import cache_dir, journal_path, round_cache_path
+from harvestnet.storage.round_cache import read_journal, read_round_cache
 
 pytestmark = pytest.mark.integration
 

@@ -184,7 +184,7 @@ def check_the_harvest(storage, rounds: int, tap: Tap, out: str) -> dict[int, set
     caches' items, each once; no frame was decided twice; round r ran model v r and θ v r+1."""
     report = json.loads((storage / "report.json").read_text())
     assert sorted(int(r) for r in report["rows"]) == list(range(-1, rounds)), out[-3000:]
-    caches = sorted(layout.cache_dir(storage, "local").glob("sampler/round-*.mcap"))
+    caches = layout.round_caches(layout.cache_dir(storage, "local") / "sampler")
     assert [c.name for c in caches] == [f"round-{r:05d}.mcap" for r in range(rounds)]
     cached: dict[int, set[str]] = {}
     frame_ids = []
@@ -192,9 +192,7 @@ def check_the_harvest(storage, rounds: int, tap: Tap, out: str) -> dict[int, set
         items = read_round_cache(path)
         assert len(items) <= N_CACHE
         assert report["rows"][str(r)]["caches"]["sampler"]["items"] == len(items)  # as announced
-        assert (path.parent / (path.name + ".uploaded")).exists(), (
-            f"round {r} was never fully uploaded"
-        )
+        assert layout.uploaded_path(path).exists(), f"round {r} was never fully uploaded"
         cached[r] = {content_hash(it.image) for it in items}
         frame_ids += [it.frame_id for it in items]
     assert len(frame_ids) == len(set(frame_ids)), "a frame is in the caches twice"
@@ -305,7 +303,7 @@ def test_kill_9_of_each_robot_stage_mid_round(tmp_path, router_endpoint):
         or not journal_before
     )
     check_the_harvest(tmp_path, rounds, tap, out)
-    final = layout.cache_dir(tmp_path, "local") / "sampler" / f"round-{cache_round:05d}.mcap"
+    final = layout.round_cache_path(layout.cache_dir(tmp_path, "local"), "sampler", cache_round)
     assert journal_before <= {it.frame_id for it in read_round_cache(final)}, (
         "the kill lost journaled items"
     )
@@ -451,7 +449,7 @@ def test_a_sampler_killed_mid_round_goes_on_with_the_rounds_budget(tmp_path, rou
         # noted but still in the killed process's send queue reached no one: the writer counts it missing.
         info = report["rows"][str(r)]["sampler"][arm]
         assert info["seen"] + info["lost"] == frames and info["cached"] == size[arm], info
-        items = read_round_cache(caches / arm / f"round-{r:05d}.mcap")
+        items = read_round_cache(layout.round_cache_path(caches, arm, r))
         missing = re.search(rf"{writer} +WARNING round {r}: (\d+) cached frames never arrived", out)
         in_flight[arm] = int(missing.group(1)) if missing else 0
         assert len(items) + in_flight[arm] == size[arm], (len(items), in_flight[arm])
@@ -570,7 +568,7 @@ def test_the_router_restarts_mid_round_and_the_loop_goes_on(tmp_path, mode):
     assert " exited with " not in out, "a stage died with the router"
     report = json.loads((tmp_path / "report.json").read_text())
     assert sorted(int(r) for r in report["rows"]) == list(range(-1, rounds)), out[-3000:]
-    caches = sorted(layout.cache_dir(tmp_path, "local").glob("sampler/round-*.mcap"))
+    caches = layout.round_caches(layout.cache_dir(tmp_path, "local") / "sampler")
     harvested = {content_hash(it.image) for c in caches for it in read_round_cache(c)}
     db = sqlite3.connect(layout.dataset_path(tmp_path))
     stored = [i for (i,) in db.execute("SELECT id FROM items WHERE round >= 0")]

@@ -217,11 +217,11 @@ def launch_argv(
 
 
 def caches(storage: Path, robot: str) -> list[Path]:
-    return sorted((layout.cache_dir(storage, robot) / f"sampler-{robot}").glob("round-*.mcap"))
+    return layout.round_caches(layout.cache_dir(storage, robot) / f"sampler-{robot}")
 
 
 def uploaded(path: Path) -> bool:
-    return (path.parent / (path.name + ".uploaded")).exists()
+    return layout.uploaded_path(path).exists()
 
 
 def harvest_of(storage: Path, robot: str) -> set[str]:

@@ -10,12 +10,14 @@ from conftest import ROOT, wait_for
 from netns import Hosts
 from test_fleet import Launch, caches, dataset_items, harvest_of, launch_argv, uploaded
 
+from harvestnet.storage import layout
+
 CUT_S = 30
 ROUNDS = 4
 
 
 def acked(path) -> int:
-    journal = path.parent / (path.name + ".acks")
+    journal = layout.acks_path(path)
     return len(journal.read_text().split()) if journal.exists() else 0
 
 

@@ -56,7 +56,7 @@ def test_default_topology_closes_the_loop(tmp_path, router_endpoint):
     )
 
     # every cache file is valid MCAP with at most N_cache frames, and its round's frames were seen
-    caches = sorted(layout.cache_dir(tmp_path, "local").glob("sampler/round-*.mcap"))
+    caches = layout.round_caches(layout.cache_dir(tmp_path, "local") / "sampler")
     assert [c.name for c in caches] == [f"round-{r:05d}.mcap" for r in range(ROUNDS)]
     cached_ids = {}
     for r, path in enumerate(caches):
@@ -68,7 +68,7 @@ def test_default_topology_closes_the_loop(tmp_path, router_endpoint):
         assert len(images) == len(items) <= N_CACHE
         assert report["rows"][str(r)]["caches"]["sampler"]["items"] == len(items)
         cached_ids[r] = {content_hash(it.image) for it in items}
-        assert (path.parent / (path.name + ".uploaded")).exists()
+        assert layout.uploaded_path(path).exists()
     assert sum(map(len, cached_ids.values())) > 0, "the sampler cached nothing at all"
 
     # the dataset grew by exactly what was cached (items are keyed by content)
@@ -124,7 +124,7 @@ def test_a_folder_source_s_tracks_ride_to_the_dataset_and_keep_each_track_on_one
     assert run.returncode == 0, (run.stdout + run.stderr)[-4000:]
 
     track_of = {}
-    for path in sorted(layout.cache_dir(tmp_path / "run", "local").glob("sampler/round-*.mcap")):
+    for path in layout.round_caches(layout.cache_dir(tmp_path / "run", "local") / "sampler"):
         for it in read_round_cache(path):
             assert it.track is not None and it.track.startswith(f"{it.truth:05d}/"), (
                 it.track

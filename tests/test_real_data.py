@@ -146,7 +146,7 @@ def test_gtsrb_road_work_replay_through_the_pipeline_with_pretrained_resnet20(
         it
         for r in range(2)
         for it in read_round_cache(
-            layout.cache_dir(tmp_path / "run", "local") / "sampler" / f"round-{r:05d}.mcap"
+            layout.round_cache_path(layout.cache_dir(tmp_path / "run", "local"), "sampler", r)
         )
     ]
     assert len(items) == cached and sum(it.truth == ROAD_WORK for it in items) == targets

@@ -14,6 +14,7 @@ from mcap.reader import make_reader
 
 from harvestnet.images import encode_image
 from harvestnet.storage import round_cache
+from harvestnet.storage.layout import round_cache_path
 from harvestnet.storage.round_cache import (
     Added,
     CachedItem,
@@ -21,7 +22,6 @@ from harvestnet.storage.round_cache import (
     read_journal,
     read_round_cache,
     recover_partial,
-    round_cache_path,
 )
 
 FORMATS = ["png", "jpeg", "raw"]

@@ -82,7 +82,7 @@ def test_each_policy_fills_its_own_cache_as_it_should(tmp_path, router_endpoint)
             arm: [d for d in decisions if d["sampler"] == arm and d["round"] == r] for arm in ARMS
         }
         assert all(len(v) == FRAMES for v in seen.values()), {a: len(v) for a, v in seen.items()}
-        items = {arm: read_round_cache(caches / arm / f"round-{r:05d}.mcap") for arm in ARMS}
+        items = {arm: read_round_cache(layout.round_cache_path(caches, arm, r)) for arm in ARMS}
 
         # priority queue: exactly the round's N highest target confidences
         best = sorted(seen["pq"], key=lambda d: (-d["score"], d["seq"]))[:N]

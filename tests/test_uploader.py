@@ -68,7 +68,7 @@ def test_a_bandwidth_limit_holds_the_upload_to_its_rate_and_loses_nothing(
     router = open_router(topology.load(ROOT / "topology.yaml", overrides))
     procs = [start_stage(overrides, "annotator"), start_stage(overrides, "uploader")]
     try:
-        assert wait_for(lambda: cache.with_name(cache.name + ".uploaded").exists(), timeout=60)
+        assert wait_for(lambda: layout.uploaded_path(cache).exists(), timeout=60)
     finally:
         for p in procs:
             p.terminate()
@@ -88,7 +88,7 @@ def test_a_bandwidth_limit_holds_the_upload_to_its_rate_and_loses_nothing(
 
 
 def acked(cache) -> set[str]:
-    acks = cache.with_name(cache.name + ".acks")
+    acks = layout.acks_path(cache)
     return set(acks.read_text().splitlines()) if acks.exists() else set()
 
 
@@ -111,18 +111,16 @@ def test_uploads_survive_a_cloud_outage_and_kill_9_of_both_ends_and_store_each_i
             3
         )  # the cloud is down: items go out, nobody acknowledges them, nothing is marked
         assert not any(acked(c) for c in caches)
-        assert not any(c.with_name(c.name + ".uploaded").exists() for c in caches)
+        assert not any(layout.uploaded_path(c).exists() for c in caches)
         procs["annotator"] = start_stage(overrides, "annotator")
         assert wait_for(lambda: len(acked(caches[0])) >= 5, timeout=60)
         for p in procs.values():  # robot and cloud die mid-upload, without a chance to clean up
             p.kill()
             p.wait(timeout=10)
         before = acked(caches[0]) | acked(caches[1])
-        assert before and not caches[1].with_name(caches[1].name + ".uploaded").exists()
+        assert before and not layout.uploaded_path(caches[1]).exists()
         procs = {name: start_stage(overrides, name) for name in ("annotator", "uploader")}
-        assert wait_for(
-            lambda: all(c.with_name(c.name + ".uploaded").exists() for c in caches), timeout=90
-        )
+        assert wait_for(lambda: all(layout.uploaded_path(c).exists() for c in caches), timeout=90)
     finally:
         for p in procs.values():
             p.terminate()
@@ -176,7 +174,7 @@ def test_each_uploader_hears_only_its_own_robot_s_acks(tmp_path, router_endpoint
     )
     procs = [start_stage(overrides, "annotator"), start_stage(overrides, "uploader")]
     try:
-        assert wait_for(lambda: cache.with_name(cache.name + ".uploaded").exists(), timeout=60)
+        assert wait_for(lambda: layout.uploaded_path(cache).exists(), timeout=60)
         # robot-2's uploader, played by the test on the same keys: a manifest and 5 items
         images = [encode_image(np.full((32, 32, 3), i, np.uint8), "png") for i in range(5)]
         ids = [content_hash(png) for png in images]
