@@ -58,9 +58,36 @@ FRAME = _s(
     shape=list,
     truth=(int, Optional),
 )  # truth rides along for the oracle and annotator only
+# What a follower's end-of-round marker adds (a source's markers carry none): inference the model
+# version it ran and the frames it lost; the sampler what the round's cache must hold (`cached`),
+# its cached decisions, evicted ones included (`decided`: the writes the cache writer waits for),
+# the frames it lost, and the θ, θ's version and the model version it ran on.
+ROUND_VALUES = {
+    "cached": int,
+    "decided": int,
+    "lost": int,
+    "threshold": NUM,
+    "params_version": int,
+    "model_version": int,
+}
 ROUND = _s(
-    "RoundMarker", robot=str, round=int, event=str, frames=int, info=dict
+    "RoundMarker", optional=ROUND_VALUES, robot=str, round=int, event=str, frames=int
 )  # event: start|end|done
+
+
+def marker_values(marker: dict) -> dict:
+    """The ROUND_VALUES a round marker carries. An older writer's marker carries them in an untyped
+    `info` map instead: those of the right type are read from there."""
+    info = marker.get("info")
+    old = info if isinstance(info, dict) else {}
+    values = {}
+    for name, types in ROUND_VALUES.items():
+        value = marker.get(name, old.get(name))
+        if isinstance(value, types) and not isinstance(value, bool):
+            values[name] = value
+    return values
+
+
 PREDICTION = _s(
     "Prediction",
     robot=str,

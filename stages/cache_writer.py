@@ -11,9 +11,9 @@ The contract with the sampler:
   with a full N_cache): the evicted frame is not in the closed cache, whether its frame came before
   this decision or comes after it (it is then not written at all). The journal records it on
   "/evicted" as {frame_id, by}, so a crash does not bring the frame back.
-- The sampler's end-of-round marker carries in ``info``: ``cached``, the frames its closed cache
-  must hold (cached decisions less evictions), and ``decided``, its decisions with ``cached=True``.
-  A sampler that never evicts may leave ``decided`` out: it equals ``cached``.
+- The sampler's end-of-round marker carries ``cached``, the frames its closed cache must hold
+  (cached decisions less evictions), and ``decided``, its decisions with ``cached=True``
+  (bus/schemas.py ROUND_VALUES; a marker without ``decided`` promises nothing).
 - The writer closes the round once it has dealt with ``decided`` frames — each written, refused
   (over a budget, or its write failed), or made unnecessary by its eviction coming first — or, if
   some never arrived, once the marker is in and nothing of the round came for the grace period
@@ -204,15 +204,14 @@ class CacheWriter(RoundFollower):
         if msg["event"] == "end":
             self.unended.pop(r, None)
             self.later_frame_at.pop(r, None)
-            self.promised[r] = int(msg["info"].get("cached", 0))
+            self.promised[r] = schemas.marker_values(msg).get("cached", 0)
         elif msg["event"] == "done":
             for q in list(self.unended):
                 self._end_without_marker(q, "the source is done")
         super().on_rounds(msg)
 
     def expected(self, marker: dict) -> int:
-        info = marker["info"]
-        return int(info.get("decided", info.get("cached", 0)))
+        return schemas.marker_values(marker).get("decided", 0)
 
     # ---- writing --------------------------------------------------------------------------------
     def _writer(self, robot: str, r: int) -> RoundCacheWriter | None:

@@ -162,9 +162,7 @@ class FrameSource(Stage):
         if (
             r >= self.n_rounds
         ):  # its done marker may not have gone out: again (followers ignore a repeat)
-            self.publish(
-                "rounds", robot=self.host, round=self.n_rounds - 1, event="done", frames=0, info={}
-            )
+            self.publish("rounds", robot=self.host, round=self.n_rounds - 1, event="done", frames=0)
             self.state = "done"
             self.done = True
             self.log.warning("restarted: all %d rounds were sent already", self.n_rounds)
@@ -268,9 +266,7 @@ class FrameSource(Stage):
             self.round_base[self.round] = self.sent
             self._note("sending", self.round, 0)
             self.state = f"round {self.round}"
-            self.publish(
-                "rounds", robot=self.host, round=self.round, event="start", frames=0, info={}
-            )
+            self.publish("rounds", robot=self.host, round=self.round, event="start", frames=0)
             self.log.info("round %d: start", self.round)
         while True:
             if not self._may_send():
@@ -296,9 +292,7 @@ class FrameSource(Stage):
             self.seq += 1
             self.sent += 1
             self.counters["frames"] += 1
-        self.publish(
-            "rounds", robot=self.host, round=self.round, event="end", frames=self.seq, info={}
-        )
+        self.publish("rounds", robot=self.host, round=self.round, event="end", frames=self.seq)
         self.log.info("round %d: end after %d frames", self.round, self.seq)
         self.frames = None
         self.round += 1
@@ -306,9 +300,7 @@ class FrameSource(Stage):
         self._note("waiting", self.round, 0)
         self.waiting_since = time.monotonic()
         if self.round == self.n_rounds:
-            self.publish(
-                "rounds", robot=self.host, round=self.round - 1, event="done", frames=0, info={}
-            )
+            self.publish("rounds", robot=self.host, round=self.round - 1, event="done", frames=0)
             self.state = "done"
             self.done = True
 

@@ -192,5 +192,6 @@ class Inference(RoundFollower):
             round=r,
             event="end",
             frames=self.closer.handled[r],
-            info={"model_version": self.version, "lost": missing},
+            model_version=self.version,
+            lost=missing,
         )

@@ -248,7 +248,10 @@ class Sampler(RoundFollower):
             round=r,
             event="end",
             frames=self.closer.handled[r],
-            info={"cached": kept, "decided": decided, "lost": missing, **used},
+            cached=kept,
+            decided=decided,
+            lost=missing,
+            **used,
         )
         self.log.info(
             "round %d: %d frames seen, %d cached (%d evicted; θ v%d = %.3f)",

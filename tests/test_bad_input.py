@@ -45,7 +45,7 @@ GOOD = {
         shape=[32, 32, 3],
         truth=1,
     ),
-    schemas.ROUND.name: dict(robot="local", round=0, event="start", frames=0, info={}),
+    schemas.ROUND.name: dict(robot="local", round=0, event="start", frames=0),
     schemas.PREDICTION.name: dict(
         robot="local",
         round=0,

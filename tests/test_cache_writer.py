@@ -200,7 +200,9 @@ class Bench:
                 round=r,
                 event="end",
                 frames=frames,
-                info={"cached": cached, "decided": decided, "lost": 0},
+                cached=cached,
+                decided=decided,
+                lost=0,
             )
         )
 
@@ -323,9 +325,7 @@ def test_a_round_whose_end_marker_was_lost_closes_when_the_next_round_or_done_co
     bench.kill()
     bench.end(1, frames=1, cached=1, decided=1)
     bench.start()
-    bench.markers.put(
-        encode(schemas.ROUND, robot="local", round=1, event="done", frames=0, info={})
-    )
+    bench.markers.put(encode(schemas.ROUND, robot="local", round=1, event="done", frames=0))
     assert bench.closed_round(1, timeout=3)["items"] == 1
     assert bench.cached_ids(1) == [frame_id(1, 0)]
     bench.wait_counter("rounds_ended_without_marker", 1)  # this run's count: round 1

@@ -1,5 +1,9 @@
 """The launcher's round report: when is a run complete."""
 
+import pytest
+
+from harvestnet.bus import schemas
+from harvestnet.bus.codec import MalformedMessage, decode, encode
 from harvestnet.tools.report import RoundReport
 
 
@@ -11,7 +15,7 @@ def finish(report: RoundReport, r: int) -> None:
     if r >= 0:
         report.on_sampler_round(
             "sampler",
-            {"event": "end", "robot": "local", "round": r, "frames": 10, "info": {"cached": 1}},
+            {"event": "end", "robot": "local", "round": r, "frames": 10, "cached": 1},
         )
         report.on_cache_closed({"round": r, "sampler": "sampler", "items": 1, "targets": 1})
 
@@ -51,7 +55,10 @@ def test_a_fleet_round_counts_each_robot_once_and_is_done_without_a_robot_the_tr
                 "robot": robot,
                 "round": 0,
                 "frames": 10,
-                "info": {"cached": 1, "threshold": 0.5, "params_version": 1, "model_version": 0},
+                "cached": 1,
+                "threshold": 0.5,
+                "params_version": 1,
+                "model_version": 0,
             },
         )
         report.on_cache_closed({"round": 0, "sampler": sampler, "items": 1, "targets": 1})
@@ -93,3 +100,30 @@ def test_a_round_whose_robot_markers_never_came_completes_a_moment_after_its_mod
     now[0] = RoundReport.GRACE_S + 0.1
     assert report.done  # they were lost (a partition): the round is complete all the same
     assert report.format(0).split()[:6] == ["0", "?", "?", "?", "20", "2"]
+
+
+def test_a_sampler_row_holds_the_markers_typed_values_and_an_older_markers_info():
+    report = RoundReport(rounds=2, samplers=1)
+    values = dict(cached=3, decided=4, lost=1, threshold=0.25, params_version=2, model_version=1)
+    marker = decode(
+        encode(schemas.ROUND, robot="local", round=0, event="end", frames=9, **values),
+        schemas.ROUND,
+    )
+    report.on_sampler_round("sampler", marker)
+    assert report.rows[0].sampler["sampler"] == {"seen": 9, "robot": "local", **values}
+    # a marker from before the typed fields: its values rode in `info` (of the wrong type: left out)
+    old = {"event": "end", "robot": "local", "round": 1, "frames": 9}
+    report.on_sampler_round("sampler", {**old, "info": {**values, "lost": "one"}})
+    assert report.rows[1].sampler["sampler"] == {
+        "seen": 9,
+        "robot": "local",
+        **{k: v for k, v in values.items() if k != "lost"},
+    }
+    assert schemas.marker_values({**old, "info": "not a map"}) == {}
+    assert schemas.marker_values(old) == {}
+
+
+def test_a_marker_value_of_the_wrong_type_is_refused_on_the_bus():
+    payload = encode(schemas.ROUND, robot="local", round=0, event="end", frames=9, cached="3")
+    with pytest.raises(MalformedMessage, match="RoundMarker.cached is str"):
+        decode(payload, schemas.ROUND)

@@ -9,6 +9,8 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
+from harvestnet.bus import schemas
+
 HEADER = (
     f"{'round':>5} {'model':>5} {'θ (ver)':>12} {'seen':>6} {'cached':>6} {'targets':>7} "
     f"{'acc':>6} {'F1':>6}   (acc, F1: held-out test set, model trained after the round)"
@@ -18,7 +20,7 @@ HEADER = (
 @dataclass
 class Row:
     round: int
-    sampler: dict = field(default_factory=dict)  # sampler end-of-round info, per sampler
+    sampler: dict = field(default_factory=dict)  # sampler end-of-round values, per sampler
     caches: dict = field(default_factory=dict)  # cache closed, per sampler
     metrics: dict | None = None
     params: dict | None = None
@@ -48,7 +50,7 @@ class RoundReport:
     def on_sampler_round(self, stage: str, msg: dict) -> None:
         if msg["event"] == "end":  # the first: a restarted sampler may close a round again, empty
             self._row(msg["round"]).sampler.setdefault(
-                stage, {"seen": msg["frames"], "robot": msg["robot"], **msg["info"]}
+                stage, {"seen": msg["frames"], "robot": msg["robot"], **schemas.marker_values(msg)}
             )
 
     def on_cache_closed(self, msg: dict) -> None:
