@@ -136,9 +136,9 @@ class FrameSource(Stage):
         self.progress = None
         if self.run_id is not None:
             self.progress = RestartNote(
-                progress_path(self.storage, self.host, self.name), self.run_id
+                progress_path(self.storage, self.host, self.name), self.run_id, head=(str, int, int)
             )
-            noted = self.progress.read(str, int, int)
+            noted = self.progress.read()
             if noted is not None and noted[0][0] in ("sending", "waiting"):
                 self._resume(*noted[0])
 

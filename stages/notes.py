@@ -20,38 +20,43 @@ import msgpack
 
 from harvestnet.storage.files import write_atomic
 
+HEAD = 128  # bytes: the run id and the head's words, padded with spaces
+
 
 class RestartNote:
-    HEAD = 128  # bytes: the run id and the head's words, padded with spaces
+    """`head`: the types of the words after the run id (e.g. round, frames decided: int, int)."""
 
-    def __init__(self, path: Path, run_id: str):
-        self.path, self.run_id = path, run_id
+    HEAD = HEAD
+
+    def __init__(self, path: Path, run_id: str, head: tuple[type, ...] = ()):
+        self.path, self.run_id, self.head_types = path, run_id, head
         self._fd: int | None = None  # opened at the first in-place write (or read)
-        self._end = self.HEAD  # where the next record goes
-        self._forms: dict[int, str] = {}
+        self._end = HEAD  # where the next record goes
+        # the sampler rewrites its head once a frame: a %-format made once
+        self._form = " ".join([run_id.replace("%", "%%"), *["%s"] * len(head)]) + "\n"
 
-    def read(self, *head: type) -> tuple[tuple, list] | None:
-        """(the head's words after the run id, converted by the types in `head`; the records in
-        the order they were appended), as this run noted them; later records go on after these.
-        None when this run noted nothing yet or its head is not that many words of those types."""
+    def read(self) -> tuple[tuple, list] | None:
+        """(the head's words after the run id, of the head's types; the records in the order they
+        were appended), as this run noted them; later records go on after these. None when this
+        run noted nothing yet, or its head is not words of those types."""
         if not self.path.exists():
             return None
         fd = self._file()
         data = os.pread(fd, os.fstat(fd).st_size, 0)
-        words = data[: self.HEAD].decode(errors="replace").split()
-        if len(words) != len(head) + 1 or words[0] != self.run_id:
+        words = data[:HEAD].decode(errors="replace").split()
+        if len(words) != len(self.head_types) + 1 or words[0] != self.run_id:
             return None
         try:
-            values = tuple(kind(word) for kind, word in zip(head, words[1:]))
+            values = tuple(kind(word) for kind, word in zip(self.head_types, words[1:]))
         except ValueError:
             return None
-        records, end = [], self.HEAD
+        records, end = [], HEAD
         unpacker = msgpack.Unpacker(raw=False)
-        unpacker.feed(data[self.HEAD :])
+        unpacker.feed(data[HEAD:])
         try:
             for record in unpacker:  # stops before a record cut short
                 records.append(record)
-                end = self.HEAD + unpacker.tell()
+                end = HEAD + unpacker.tell()
         except ValueError:  # not msgpack: nothing from here on was written whole
             pass
         os.ftruncate(fd, end)
@@ -60,12 +65,13 @@ class RestartNote:
 
     def head(self, *words) -> None:
         """Rewrites the head in place: this run's id and `words`; the records stay."""
-        # inline, and a %-format per number of words: the sampler rewrites its head once a frame
-        form = self._forms.get(len(words)) or self._form(len(words))
-        line = (form % words).encode()
-        if len(line) > self.HEAD:
-            raise ValueError(f"a note's head holds {self.HEAD} bytes: {line!r}")
-        os.pwrite(self._fd if self._fd is not None else self._file(), line.ljust(self.HEAD), 0)
+        line = (self._form % words).encode()
+        if len(line) > HEAD:
+            raise ValueError(f"a note's head holds {HEAD} bytes: {line!r}")
+        try:
+            os.pwrite(self._fd, line.ljust(HEAD), 0)
+        except TypeError:  # not open yet
+            os.pwrite(self._file(), line.ljust(HEAD), 0)
 
     def append(self, record) -> None:
         """Adds a record after the ones noted since the head was last reset."""
@@ -76,14 +82,14 @@ class RestartNote:
     def reset(self, *words) -> None:
         """Drops the records and rewrites the head."""
         # records first: a kill before the new head leaves the old head with no records
-        os.ftruncate(self._file(), self.HEAD)
-        self._end = self.HEAD
+        os.ftruncate(self._file(), HEAD)
+        self._end = HEAD
         self.head(*words)
 
     def replace(self, *records) -> None:
-        """Writes the whole note anew, atomically (a kill leaves the previous note or this one): a
-        head of the run id alone, then `records`."""
-        head = (self.run_id + "\n").encode().ljust(self.HEAD)
+        """Writes the whole note anew, atomically (a kill leaves the previous note or this one): the
+        run id as its head, then `records`."""
+        head = (self._form % ()).encode().ljust(HEAD)  # a note of no head words
         data = head + b"".join(msgpack.packb(r, use_bin_type=True) for r in records)
         write_atomic(self.path, data)
         self.close()  # the open file is the one just replaced
@@ -99,8 +105,3 @@ class RestartNote:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         return self._fd
-
-    def _form(self, words: int) -> str:
-        form = " ".join([self.run_id.replace("%", "%%"), *["%s"] * words]) + "\n"
-        self._forms[words] = form
-        return form

@@ -80,9 +80,9 @@ class Sampler(RoundFollower):
         )
         if self.run_id is not None:
             self.notes = RestartNote(
-                round_notes_path(self.storage, self.host, self.name), self.run_id
+                round_notes_path(self.storage, self.host, self.name), self.run_id, head=(int, int)
             )
-            noted = self.notes.read(int, int)  # (round, frames decided), cached decisions
+            noted = self.notes.read()  # (round, frames decided), cached decisions
             if noted is not None:
                 self.resumed = (*noted[0], noted[1])
         if self.resumed is not None:
