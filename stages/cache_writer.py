@@ -11,9 +11,9 @@ The contract with the sampler:
   with a full N_cache): the evicted frame is not in the closed cache, whether its frame came before
   this decision or comes after it (it is then not written at all). The journal records it on
   "/evicted" as {frame_id, by}, so a crash does not bring the frame back.
-- The sampler's end-of-round marker carries in ``info``: ``cached``, the frames its closed cache
-  must hold (cached decisions less evictions), and ``decided``, its decisions with ``cached=True``.
-  A sampler that never evicts may leave ``decided`` out: it equals ``cached``.
+- The sampler's end-of-round marker carries ``cached``, the frames its closed cache must hold
+  (cached decisions less evictions), and ``decided``, its decisions with ``cached=True``
+  (bus/schemas.py ROUND_VALUES; a marker without ``decided`` promises nothing).
 - The writer closes the round once it has dealt with ``decided`` frames — each written, refused
   (over a budget, or its write failed), or made unnecessary by its eviction coming first — or, if
   some never arrived, once the marker is in and nothing of the round came for the grace period
@@ -37,7 +37,6 @@ is never rewritten.
 
 from __future__ import annotations
 
-import re
 import signal
 import threading
 import time
@@ -51,39 +50,13 @@ from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.stages.base import NoParams
 from harvestnet.stages.rounds import RoundFollower, marker_port
-from harvestnet.storage.layout import cache_dir
-from harvestnet.storage.round_cache import (
-    PART_SUFFIX,
-    Added,
-    CachedItem,
-    RoundCacheWriter,
-    journal_path,
-    round_cache_path,
-)
+from harvestnet.storage import layout
+from harvestnet.storage.round_cache import Added, CachedItem, RoundCacheWriter
 
-ROUND_NUMBER = re.compile(r"round-(\d+)\.mcap$")
 FRAME_BUFFER = 2048  # frames kept while their decision is on its way
 RETRY_CLOSE_S = (
     5.0  # a round whose file could not be finished (disk full) is tried again this often
 )
-
-
-def sampler_of(topo, writer):
-    """The sampler stage whose decisions a cache writer stores (its N_cache and targets apply)."""
-    for key in writer.inputs["decisions"]:
-        for st in topo.stages.values():
-            if st.kind == "sampler" and key in st.outputs.values():
-                return st
-    return None
-
-
-def cache_names(topo) -> dict[str, str]:
-    """The name each cache writer files its caches under (its sampler's, or its own) -> its robot."""
-    return {
-        (sampler_of(topo, st) or st).name: st.host
-        for st in topo.stages.values()
-        if st.kind == "cache_writer"
-    }
 
 
 class Params(NoParams):
@@ -103,7 +76,7 @@ class CacheWriter(RoundFollower):
 
     def setup(self) -> None:
         super().setup()
-        sampler = sampler_of(self.topo, self.spec)
+        sampler = self.topo.sampler_of(self.spec)
         self.sampler_name = sampler.name if sampler else self.name
         self.targets = set(sampler.params.targets) if sampler else set()
         self.max_items = self.params.max_items
@@ -132,10 +105,9 @@ class CacheWriter(RoundFollower):
     # ---- restart --------------------------------------------------------------------------------
     def _resume(self) -> None:
         """Reopen the rounds a previous run left open (killed, or stopped mid-round)."""
-        for part in sorted(
-            self.storage.glob(f"robots/*/caches/{self.sampler_name}/round-*.mcap{PART_SUFFIX}")
-        ):
-            final = part.with_name(part.name.removesuffix(PART_SUFFIX))
+        folders = layout.sampler_cache_dirs(self.storage, self.sampler_name)
+        for part in [part for folder in folders for part in layout.journals(folder)]:
+            final = layout.cache_of_journal(part)
             if final.exists():  # killed between finishing the round's file and removing its journal
                 part.unlink()
                 self.log.warning(
@@ -169,8 +141,10 @@ class CacheWriter(RoundFollower):
                 writer.evicted_count,
             )
         # Rounds closed before: the sampler's replayed markers for them change nothing.
-        for final in self.storage.glob(f"robots/*/caches/{self.sampler_name}/round-*.mcap"):
-            self.closer.closed.add(int(ROUND_NUMBER.search(final.name).group(1)))
+        for folder in folders:
+            self.closer.closed.update(
+                layout.round_of(final) for final in layout.round_caches(folder)
+            )
 
     def _later_round(self, r: int, *, by_frame: bool) -> None:
         """Round r showed up: a resumed round before it whose marker may have been lost is over."""
@@ -230,23 +204,25 @@ class CacheWriter(RoundFollower):
         if msg["event"] == "end":
             self.unended.pop(r, None)
             self.later_frame_at.pop(r, None)
-            self.promised[r] = int(msg["info"].get("cached", 0))
+            self.promised[r] = schemas.marker_values(msg).get("cached", 0)
         elif msg["event"] == "done":
             for q in list(self.unended):
                 self._end_without_marker(q, "the source is done")
         super().on_rounds(msg)
 
     def expected(self, marker: dict) -> int:
-        info = marker["info"]
-        return int(info.get("decided", info.get("cached", 0)))
+        return schemas.marker_values(marker).get("decided", 0)
 
     # ---- writing --------------------------------------------------------------------------------
     def _writer(self, robot: str, r: int) -> RoundCacheWriter | None:
         """The round's open writer; None once the round is closed (by this run or an earlier one)."""
         if r in self.writers:
             return self.writers[r]
-        directory = cache_dir(self.storage, robot)
-        if r in self.unfinished or round_cache_path(directory, self.sampler_name, r).exists():
+        directory = layout.cache_dir(self.storage, robot)
+        if (
+            r in self.unfinished
+            or layout.round_cache_path(directory, self.sampler_name, r).exists()
+        ):
             return None
         self.writers[r] = RoundCacheWriter(
             directory,
@@ -347,18 +323,14 @@ class CacheWriter(RoundFollower):
         self._progress(r, writer.arrived - arrived)
 
     def _progress(self, r: int, arrived: int) -> None:
-        for _ in range(arrived):
-            self.closer.count(r)
-        if arrived and r in self.later_frame_at:
-            self.later_frame_at[r] = (
-                time.monotonic()
-            )  # still busy: the later round's frame ran ahead
-        self.close_due()
+        if arrived and r in self.later_frame_at:  # still busy: the later round's frame ran ahead
+            self.later_frame_at[r] = time.monotonic()
+        self.handled(r, arrived)
 
     def _write_failed(self, r: int, robot: str, exc: OSError) -> None:
         self.counters["write_failed"] += 1
-        journal = journal_path(
-            round_cache_path(cache_dir(self.storage, robot), self.sampler_name, r)
+        journal = layout.journal_path(
+            layout.round_cache_path(layout.cache_dir(self.storage, robot), self.sampler_name, r)
         )
         self._once(
             r,
