@@ -461,6 +461,11 @@ PolicyName = Literal[tuple(POLICIES)]
 ScoreName = Literal[tuple(SCORES)]
 
 
+def choices(table: dict) -> str:
+    """A registry's names with their descriptions, for the sampler's params docs."""
+    return "; ".join(f"`{name}`: {entry.description}" for name, entry in table.items())
+
+
 def policy_class(name: str, fill: bool = False) -> type[Policy]:
     """The class a sampler's `policy` (and `fill`) selects."""
     if name not in POLICIES:

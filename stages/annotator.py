@@ -36,16 +36,20 @@ TOKEN_CHARS = set(
 
 class Params(NoParams):
     mode: Literal["ground_truth", "teacher", "web"] = "ground_truth"
-    teacher: perception.LocalModel | None = (
-        None  # teacher mode: the checkpoint whose predictions are the labels
-    )
+    """Who labels: the truth that rides along, a teacher model, or a person on a web page."""
+    teacher: perception.LocalModel | None = None
+    """Teacher mode: the checkpoint whose predictions are the labels, `{weights: path, num_classes:
+    N, arch: small_cnn | resnet20, format: state_dict | torchscript}`."""
     threads: int = Field(1, ge=1)
-    # web mode: where the page is served (this machine only, unless told otherwise) ...
+    """torch intra-op threads (teacher mode)."""
     host: str = "127.0.0.1"
-    port: int = Field(0, ge=0, le=65535)  # 0: a free port; the URL file says which
-    token: str | None = (
-        None  # ... and the secret every request carries; None: a new random one per start
-    )
+    """Web mode: the address the page is served on (this machine only, unless told otherwise)."""
+    port: int = Field(0, ge=0, le=65535)
+    """Web mode: the port; 0: a free one. The page's URL, token included, is written to
+    `<storage>/cloud/<stage>.url`, readable by its owner only."""
+    token: str | None = None
+    """Web mode: the secret every request carries (at least 16 letters, digits or `._~-`); null: a
+    new random one at each start."""
 
     @field_validator("token")
     @classmethod

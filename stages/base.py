@@ -42,7 +42,8 @@ class CannotStart(Exception):
 
 
 class NoParams(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # a field's docstring is its description: harvestnet-launch --kinds prints it (docs/topology.md)
+    model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True)
 
 
 class Inbox:

@@ -60,8 +60,10 @@ RETRY_CLOSE_S = (
 
 
 class Params(NoParams):
-    max_items: int | None = Field(None, ge=0)  # None: the cache_size of the sampler feeding it
-    max_bytes: int | None = Field(None, ge=1)  # the round's final file
+    max_items: int | None = Field(None, ge=0)
+    """Frames one round's cache holds; null: the `cache_size` of the sampler feeding it."""
+    max_bytes: int | None = Field(None, ge=1)
+    """The most bytes a round's final file may take; null: no limit."""
 
 
 class CacheWriter(RoundFollower):

@@ -35,18 +35,22 @@ from harvestnet.storage.layout import progress_path
 
 class Params(NoParams):
     source: sources.SourceSpec = sources.BuiltinSpec()
+    """Where frames come from: `{kind: builtin}`, `folder`, `video`, `camera` or `mcap` (see Sources)."""
     seed: int = 0
-    prevalence: list[float] | None = (
-        None  # built-in scenario: target share per round (None: its schedule)
-    )
-    drift: float = Field(0.2, ge=0)  # built-in scenario: how far the target's look moves per round
+    """The built-in scenario's and a folder source's draws: the same seed plays the same stream."""
+    prevalence: list[float] | None = None
+    """Built-in scenario: the target's share per round; null: its own schedule."""
+    drift: float = Field(0.2, ge=0)
+    """Built-in scenario: how far the target's look moves per round, up to 1."""
     encoding: Literal["png", "jpeg", "raw"] = "png"
-    # 0: as fast as the pipeline takes (paced by `progress`); "native": the source's own rate
-    # (a video's fps); a number: that many frames per second.
+    """How a frame's image travels."""
     fps: float | Literal["native"] = 0.0
-    # Frames in flight when paced by `progress`: what a killed stage may lose. Measured on the
-    # default topology (docs/benchmarks.md): 64 runs a round in 0.67 s, 32 in 1.05 s, 128 no faster.
+    """0: as fast as `progress` allows; `native`: the source's own rate (a video's fps); a number:
+    that many frames per second."""
+    # Measured on the default topology (docs/benchmarks.md): 64 runs a round in 0.67 s, 32 in 1.05 s,
+    # 128 no faster.
     window: int = Field(64, ge=1)
+    """Frames in flight when paced by `progress`: at most what a killed stage loses."""
 
     @field_validator("fps")
     @classmethod

@@ -23,16 +23,17 @@ from harvestnet.stages.rounds import FEEDBACK_WAIT_S, RoundFollower, UntilFeedba
 
 
 class Params(NoParams):
-    # a model file: runs until the cloud's first model arrives (or for good, when no `model` input
-    # is wired)
     model: perception.LocalModel | None = None
+    """A local model to run until the cloud's first one: `{weights: path, num_classes: N, arch:
+    small_cnn | resnet20, format: state_dict | torchscript}`; needed when no `model` input is wired."""
     batch_max: int = Field(32, ge=1)
+    """The most frames one forward pass takes."""
     # Measured (docs/benchmarks.md): 0 ms runs batch 1 behind a paced source; 2 ms doubles the robot
-    # pipeline's frames/s (743 -> 1,489 on 2 cores) for at most 2 ms more latency. 0: never wait.
+    # pipeline's frames/s (743 -> 1,489 on 2 cores) for at most 2 ms more latency.
     batch_wait_ms: float = Field(2.0, ge=0)
-    threads: int = Field(
-        1, ge=1
-    )  # torch intra-op threads; the robot shares its CPU with other stages
+    """How long a batch may wait for more frames; 0: never."""
+    threads: int = Field(1, ge=1)
+    """torch intra-op threads: the robot shares its CPU with the other stages."""
 
 
 class Inference(RoundFollower):

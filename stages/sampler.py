@@ -29,15 +29,20 @@ from harvestnet.storage.layout import round_notes_path
 
 
 class Params(NoParams):
-    policy: policies.PolicyName = "threshold"
-    score: policies.ScoreName = "confidence"
-    targets: list[int] = Field(default_factory=lambda: [3], min_length=1)
-    cache_size: int = Field(40, ge=0)  # N_cache: frames cached per round
-    threshold: float = 0.5  # θ^0 (ρ^0 for distances) until the tuner publishes one
-    fill: bool = (
-        False  # threshold: top the round's cache up with its best frames below θ (policies.py)
+    # Their meanings are the registry's own (harvestnet/policies.py), so a new one documents itself.
+    policy: policies.PolicyName = Field(
+        "threshold", description=policies.choices(policies.POLICIES)
     )
-    seed: int = 0  # random and non-adaptive draws, per round, so a rerun decides alike
+    score: policies.ScoreName = Field("confidence", description=policies.choices(policies.SCORES))
+    targets: list[int] = Field(default_factory=lambda: [3], min_length=1)
+    """The target class indices."""
+    cache_size: int = Field(40, ge=0)
+    """N_cache: frames cached per round."""
+    threshold: float = 0.5
+    """θ (ρ for distances) until the tuner publishes one."""
+    fill: bool = Field(False, description=policies.Threshold.fill_variant.description)
+    seed: int = 0
+    """Random and non-adaptive draws, per round, so a rerun decides alike."""
 
     @model_validator(mode="after")
     def _confidence_in_unit_interval(self):

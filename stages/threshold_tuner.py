@@ -32,17 +32,24 @@ from harvestnet.storage.layout import dataset_path, params_note_path
 
 class Params(NoParams):
     method: Literal["logistic", "svm"] = "logistic"
+    """AdaptThresh's fit on the validation scores: a logistic regression or a linear SVM."""
     score: Literal["confidence", "distance"] = "confidence"
-    references: int = Field(5, ge=1)  # distance: how many target images the robot compares with
-    class_weight: Literal["balanced", "none"] = (
-        "balanced"  # unbalanced fits put θ too high on rare targets
-    )
+    """θ on conf[target], or ρ on the median squared embedding distance to target images."""
+    references: int = Field(5, ge=1)
+    """Distance: how many target images the robot compares with (their embeddings ride with θ)."""
+    class_weight: Literal["balanced", "none"] = "balanced"
+    """`balanced`: unbalanced fits put θ too high on rare targets."""
     targets: list[int] = Field(default_factory=lambda: [3], min_length=1)
-    threshold: float = Field(0.5, ge=0, le=1)  # θ kept when a fit is impossible
-    min_per_class: int = Field(3, ge=1)  # fewer validation targets than this: fit on train + val
-    # a θ of their own for these robots: fitted on what they harvested (and D^0); None: the whole fleet's
+    """The target class indices, as the sampler's."""
+    threshold: float = Field(0.5, ge=0, le=1)
+    """θ kept while a fit is impossible."""
+    min_per_class: int = Field(3, ge=1)
+    """Fewer validation targets than this: fit on train and validation together."""
     robots: list[str] | None = Field(None, min_length=1)
+    """A θ of their own for these robots, fitted on what they harvested and D^0; null: the whole
+    fleet's."""
     threads: int = Field(1, ge=1)
+    """torch intra-op threads: the tuner scores the validation set with each new model."""
 
 
 class ThresholdTuner(Stage):

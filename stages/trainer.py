@@ -28,35 +28,52 @@ from harvestnet.storage.models import ModelRegistry
 
 class Params(NoParams):
     arch: Literal[tuple(perception.ARCHITECTURES)] = "small_cnn"
-    # a state dict to start from (relative to the topology file), e.g. the pretrained ResNet-20:
-    # its backbone is loaded, its head too when it has our number of classes
+    """The model's architecture."""
     weights: Path | None = None
+    """A state dict to start from, e.g. the pretrained ResNet-20
+    (`../shared/data/weights/resnet20_cifar10.th`): its backbone is loaded, its head too when it
+    has our number of classes."""
     targets: list[int] = Field(default_factory=lambda: [scenario.TARGET_CLASS], min_length=1)
-    bootstrap_per_class: int = Field(120, ge=1)  # D^0: plenty of every other class ...
-    bootstrap_targets: int = Field(
-        12, ge=0
-    )  # ... and only a few targets (built-in scenario: images)
-    bootstrap_target_tracks: int = Field(2, ge=0)  # ... (image trees: whole tracks)
-    bootstrap_dir: Path | None = (
-        None  # D^0 from this class-per-folder tree (see harvestnet/initial_data.py)
-    )
-    test_dir: Path | None = None  # the independent test set from this tree
+    """The target class indices, as the sampler's."""
+    bootstrap_per_class: int = Field(120, ge=1)
+    """D^0: images of every other class."""
+    bootstrap_targets: int = Field(12, ge=0)
+    """D^0: target images (built-in scenario): only a few."""
+    bootstrap_target_tracks: int = Field(2, ge=0)
+    """D^0: target tracks (image trees: whole tracks)."""
+    bootstrap_dir: Path | None = None
+    """D^0 from this class-per-folder tree (harvestnet/initial_data.py); null: the scenario, or a
+    folder source's `bootstrap` split."""
+    test_dir: Path | None = None
+    """The independent test set from this tree; null: the scenario, or a folder source's `test`
+    split."""
     test_per_class: int = Field(100, ge=1)
+    """Test images per class, where the trainer draws them."""
     # Measured on the built-in scenario (5 seeds, 4 rounds): shorter runs leave the small CNN
     # undertrained, and the round-to-round F1 is then dominated by retraining noise.
     epochs_bootstrap: int = Field(40, ge=1)
+    """Epochs for f^0 on D^0."""
     epochs: int = Field(15, ge=1)
+    """Epochs for each round's fine-tune."""
     lr: float = Field(1e-3, gt=0)
-    # each round's fine-tune from f^i; None: lr. A gentler step than f^0's: offline on GTSRB, 1e-4 mostly
-    # narrowed a round's spread of target F1 over training seeds (README, "What limits them")
+    """Adam's step size for f^0 (and the rounds, unless `round_lr`)."""
+    # A gentler step than f^0's: on GTSRB 1e-4 narrowed a round's spread of target F1 over training
+    # seeds 2-4x, and left the lead over random as it was (docs/results/README.md).
     round_lr: float | None = Field(None, gt=0)
+    """Each round's fine-tune from f^i; null: `lr`."""
     batch_size: int = Field(64, ge=1)
+    """Images per training step."""
     patience: int = Field(5, ge=1)
-    # "head": frozen backbone, only the classifier learns; k: the last k backbone blocks and the head
+    """Epochs without a better validation loss before training stops early."""
     fine_tune: Literal["all", "head"] | Annotated[int, Field(strict=True, ge=1)] = "all"
+    """What a round trains: `all`; `head` (a frozen backbone, only the classifier learns); or k,
+    the last k backbone blocks and the head."""
     class_weight: Literal["balanced", "none"] = "balanced"
+    """Weigh the loss by inverse class frequency, so a rare target counts."""
     threads: int = Field(2, ge=1)
+    """torch intra-op threads."""
     seed: int = 0
+    """Training's draws (initialisation, batches, D^0's tracks)."""
 
 
 class _Stopped(Exception):

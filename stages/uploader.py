@@ -26,10 +26,11 @@ MANIFEST = ""  # the item id an ack of the manifest carries
 
 
 class Params(NoParams):
-    resend_s: float = Field(2.0, gt=0)  # resend what is unacknowledged after this long
-    max_bytes_per_s: float | None = Field(
-        None, gt=0
-    )  # the uplink's share for uploads; None: no limit
+    resend_s: float = Field(2.0, gt=0)
+    """Resend what the cloud has not acknowledged after this long. The uploader also rescans its
+    cache folder every second."""
+    max_bytes_per_s: float | None = Field(None, gt=0)
+    """The uplink's share for uploads (a token bucket of one second's bytes); null: no limit."""
 
 
 @dataclass

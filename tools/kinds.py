@@ -6,6 +6,7 @@ code. `harvestnet-launch --kinds` prints it; tests/test_docs.py checks the commi
 from __future__ import annotations
 
 import enum
+import sys
 import types
 import typing
 
@@ -78,8 +79,8 @@ def param_rows(params: type[BaseModel]) -> list[tuple[str, str, str]]:
     for name, field in params.model_fields.items():
         default = "required" if field.is_required() else f"`{_yaml(_default(field))}`"
         choices = _choices(field.annotation)
-        meaning = " ".join((field.description or "").split())
-        if choices:
+        meaning = " ".join((field.description or "").split()).replace("|", CHOICE.strip())
+        if choices and not all(f"`{c}`" in meaning for c in choices):
             meaning = f"{CHOICE.join(f'`{c}`' for c in choices)}. {meaning}".strip()
         rows.append((name, default, meaning))
     return rows
@@ -90,7 +91,10 @@ def kinds_markdown() -> str:
     out = []
     for kind in registry.KINDS:
         cls = registry.kind(kind)
-        summary = " ".join((cls.__doc__ or "").strip().split("\n\n")[0].split())
+        # the module's first paragraph: the paper's line the stage implements
+        summary = " ".join(
+            (sys.modules[cls.__module__].__doc__ or "").strip().split("\n\n")[0].split()
+        )
         inputs = ", ".join(port_text(n, p) for n, p in cls.INPUTS.items()) or "none"
         outputs = ", ".join(port_text(n, p) for n, p in cls.OUTPUTS.items()) or "none"
         out += [f"### `{kind}`", ""]
@@ -116,7 +120,6 @@ def splice(doc: str, generated: str) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """`python -m harvestnet.tools.kinds DOC.md`: rewrite DOC's generated section in place."""
-    import sys
     from pathlib import Path
 
     args = sys.argv[1:] if argv is None else argv
