@@ -70,9 +70,8 @@ ROUND_VALUES = {
     "params_version": int,
     "model_version": int,
 }
-ROUND = _s(
-    "RoundMarker", optional=ROUND_VALUES, robot=str, round=int, event=str, frames=int
-)  # event: start|end|done
+# event: start|end|done
+ROUND = _s("RoundMarker", optional=ROUND_VALUES, robot=str, round=int, event=str, frames=int)
 
 
 def marker_values(marker: dict) -> dict:
@@ -180,9 +179,8 @@ PARAMS = _s(
     score=str,
     references=(list, Optional),
 )
-READY = _s(
-    "Ready", stage=str, through_round=int, version=int
-)  # a robot stage holds feedback for this round
+# a robot stage holds feedback for this round
+READY = _s("Ready", stage=str, through_round=int, version=int)
 HEARTBEAT = _s(
     "Heartbeat",
     stage=str,

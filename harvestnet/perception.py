@@ -277,9 +277,8 @@ def load_model(
 
 def _load_state_dict_file(model: PerceptionModel, path: str | os.PathLike, head: str) -> None:
     try:
-        raw = torch.load(
-            path, map_location="cpu", weights_only=True
-        )  # weights_only: tensors, never code
+        # weights_only: tensors, never code
+        raw = torch.load(path, map_location="cpu", weights_only=True)
     except (pickle.UnpicklingError, RuntimeError, EOFError) as exc:
         raise ValueError(f"{path}: not a weights-only torch file: {exc}") from None
     state = raw["state_dict"] if isinstance(raw, dict) and "state_dict" in raw else raw
@@ -492,9 +491,8 @@ def train(
     if class_weight not in ("balanced", None):
         raise ValueError(f"class_weight must be 'balanced' or None, got {class_weight!r}")
     started = time.perf_counter()
-    rng = np.random.default_rng(
-        seed
-    )  # all of training's randomness, so the global torch RNG stays untouched
+    # all of training's randomness, so the global torch RNG stays untouched
+    rng = np.random.default_rng(seed)
     labels = np.asarray(labels, dtype=np.int64)
     x, y = to_tensor(images), torch.from_numpy(labels)
     weights = (

@@ -33,9 +33,8 @@ def target_score(conf: np.ndarray, targets: list[int] | tuple[int, ...]) -> floa
 def median_sq_distance(embedding: np.ndarray, references: np.ndarray) -> float:
     """Median over the K target images of ||emb - ref_k||² (references: (K, D))."""
     diff = references - embedding
-    sq = np.sort(
-        np.einsum("kd,kd->k", diff, diff)
-    )  # np.median costs ~15 µs of overhead on a handful
+    # np.median costs ~15 µs of overhead on a handful
+    sq = np.sort(np.einsum("kd,kd->k", diff, diff))
     k = len(sq)
     return float(sq[k // 2]) if k % 2 else float(sq[k // 2 - 1] + sq[k // 2]) / 2
 

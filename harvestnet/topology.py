@@ -51,12 +51,10 @@ class RouterConfig(Strict):
 class ZenohConfig(Strict):
     mode: Literal["peer", "client"] = "peer"
     router: RouterConfig = Field(default_factory=RouterConfig)
-    connect: list[str] = Field(
-        default_factory=list
-    )  # an existing router when router.embedded is false
-    config: dict[str, Any] = Field(
-        default_factory=dict
-    )  # raw Zenoh keys for every session and the router
+    # an existing router when router.embedded is false
+    connect: list[str] = Field(default_factory=list)
+    # raw Zenoh keys for every session and the router
+    config: dict[str, Any] = Field(default_factory=dict)
 
     @property
     def router_endpoints(self) -> list[str]:
@@ -68,9 +66,8 @@ class HostConfig(Strict):
     # the router(s) this host's stages connect to instead of the pipeline's (zenoh.router.listen,
     # or zenoh.connect): its site's router, itself linked to the cloud's
     router: list[str] = Field(default_factory=list)
-    mode: Literal["peer", "client"] | None = (
-        None  # this host's stages' Zenoh mode; None: zenoh.mode
-    )
+    # this host's stages' Zenoh mode; None: zenoh.mode
+    mode: Literal["peer", "client"] | None = None
     listen: list[str] = Field(default_factory=list)
     connect: list[str] = Field(default_factory=list)
     # raw Zenoh keys for this host's stages only, over zenoh.config: e.g. its own TLS client
@@ -112,9 +109,8 @@ class StageConfig(Strict):
 
 class TopologyModel(Strict):
     pipeline: str = Field(pattern=NAME)
-    robots: list[str] = Field(
-        default_factory=list
-    )  # a fleet: `{robot}` templates, see harvestnet/fleet.py
+    # a fleet: `{robot}` templates, see harvestnet/fleet.py
+    robots: list[str] = Field(default_factory=list)
     zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
     hosts: dict[str, HostConfig] = Field(default_factory=lambda: {"local": HostConfig()})
     rounds: RoundsConfig = Field(default_factory=RoundsConfig)

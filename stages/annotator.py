@@ -29,9 +29,8 @@ from harvestnet.storage.files import write_atomic
 from harvestnet.storage.layout import dataset_path
 
 WEB_FIELDS = ("host", "port", "token")
-TOKEN_CHARS = set(
-    "ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789._~-"
-)  # URL-safe as they are
+# URL-safe as they are
+TOKEN_CHARS = set("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789._~-")
 
 
 class Params(NoParams):

@@ -54,9 +54,8 @@ from harvestnet.storage import layout
 from harvestnet.storage.round_cache import Added, CachedItem, RoundCacheWriter
 
 FRAME_BUFFER = 2048  # frames kept while their decision is on its way
-RETRY_CLOSE_S = (
-    5.0  # a round whose file could not be finished (disk full) is tried again this often
-)
+# a round whose file could not be finished (disk full) is tried again this often
+RETRY_CLOSE_S = 5.0
 
 
 class Params(NoParams):
@@ -359,9 +358,8 @@ class CacheWriter(RoundFollower):
             self.counters["frames_missing"] += missing
         self.waiting = {k: d for k, d in self.waiting.items() if d["round"] != r}
         try:
-            writer = self._writer(
-                robot, r
-            )  # a round that cached nothing still gets its (empty) file
+            # a round that cached nothing still gets its (empty) file
+            writer = self._writer(robot, r)
         except OSError as exc:
             self.counters["close_failed"] += 1
             self.log.error(

@@ -76,9 +76,8 @@ class Inference(RoundFollower):
             self.model = perception.load_model(
                 local.arch, local.num_classes, path, local.format, head="load"
             )
-            self.state = (
-                f"local model {path.name}"  # version -1: any model from the cloud replaces it
-            )
+            # version -1: any model from the cloud replaces it
+            self.state = f"local model {path.name}"
             self.log.info(
                 "running the local model %s (%s) until the cloud sends one", path, local.format
             )

@@ -80,9 +80,8 @@ class Sampler(RoundFollower):
         # Started by the launcher (a run id): note each decision, and go on with the round noted by this
         # run's previous start, if any.
         self.notes = None
-        self.resumed: tuple[int, int, list] | None = (
-            None  # (round, frames decided, cached decisions)
-        )
+        # (round, frames decided, cached decisions)
+        self.resumed: tuple[int, int, list] | None = None
         if self.run_id is not None:
             self.notes = RestartNote(
                 round_notes_path(self.storage, self.host, self.name), self.run_id, head=(int, int)

@@ -164,9 +164,8 @@ class CachedItem:
     truth: int | None
     prediction: dict  # label, confidences, model_version (frame_id and seq come from the item)
     decision: dict  # score, threshold, params_version, policy (frame_id, seq, cached likewise)
-    track: str | None = (
-        None  # the physical object / stretch of clip it shows, when the source knows
-    )
+    # the physical object / stretch of clip it shows, when the source knows
+    track: str | None = None
 
 
 class Added(StrEnum):
@@ -373,9 +372,8 @@ class RoundCacheWriter:
         )
         self._live = {fid: live for fid, live in self._live.items() if fid in on_disk}
         _compact(self._final, self._meta, survivors)
-        self._closed = (
-            True  # the round's file is on disk, synced: the journal is only a leftover now
-        )
+        # the round's file is on disk, synced: the journal is only a leftover now
+        self._closed = True
         self._journal.close()
         try:
             self._journal.path.unlink(missing_ok=True)
@@ -568,9 +566,8 @@ class _Journal:
         view = memoryview(data)
         try:
             while view:
-                written = self._file.write(
-                    view
-                )  # a short write (file size limit) is followed by an error
+                # a short write (file size limit) is followed by an error
+                written = self._file.write(view)
                 if not written:
                     raise OSError(errno.EIO, f"write to {self.path.name} made no progress")
                 view = view[written:]

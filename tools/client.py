@@ -245,9 +245,8 @@ def live_stages(
     )
     beats: dict[tuple[str, str], tuple[dict, float]] = {}
     deadline = time.monotonic() + wait_s
-    settle_at = (
-        None  # once every token has a beat, a moment for beats without a token to arrive too
-    )
+    # once every token has a beat, a moment for beats without a token to arrive too
+    settle_at = None
     try:
         while not stop and time.monotonic() < min(deadline, settle_at or deadline):
             item = mailbox.get(0.05)

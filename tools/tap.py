@@ -221,9 +221,8 @@ def cmd_rates(session: zenoh.Session, bus: Bus, args: argparse.Namespace, stop: 
         while not stop and (args.duration is None or time.monotonic() - started < args.duration):
             item = mailbox.get(0.05)
             if item is not None:
-                count = message_count(
-                    item.payload
-                )  # a batch: its messages, arrived together, share its bytes
+                # a batch: its messages, arrived together, share its bytes
+                count = message_count(item.payload)
                 size = len(item.payload) if count == 1 else len(item.payload) / count
                 window[item.key] += [(item.recv_ns, size)] * count
                 seen += 1

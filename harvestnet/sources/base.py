@@ -89,9 +89,8 @@ def resize(image: np.ndarray, size: Size | None) -> np.ndarray:
 
 def read_rgb(path: Path) -> np.ndarray:
     """An image file as RGB uint8; grey images (ORL's PGM) get their one channel replicated."""
-    bgr = cv2.imread(
-        str(path), cv2.IMREAD_COLOR
-    )  # IMREAD_COLOR replicates grey into three channels
+    # IMREAD_COLOR replicates grey into three channels
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if bgr is None:
         raise SourceError(f"cannot read image {path}")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)

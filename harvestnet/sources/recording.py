@@ -88,9 +88,8 @@ class McapSource(Source):
             raise SourceError(f"no MCAP file or folder at {self.path}")
         self._round_caches: set[Path] = set()
         self._file_topic: dict[Path, str | None] = {}  # each other file's image topic, once found
-        self.recorded_rounds: list[int] | None = (
-            None  # the Frames' own round numbers, when rounds follow them
-        )
+        # the Frames' own round numbers, when rounds follow them
+        self.recorded_rounds: list[int] | None = None
         images: list[_Recorded] = []
         on_topic = f" on topic {topic}" if topic else ""
         for file in files:
@@ -251,9 +250,8 @@ def _decode_recorded(body: dict, channel) -> _Decoded:
     data = base64.b64decode(body["data"], validate=True)
     if "encoding" in body:  # foxglove.RawImage
         return _Decoded(_raw_rgb(body, data), None, _stamp_ns(body))
-    bgr = cv2.imdecode(
-        np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR
-    )  # foxglove.CompressedImage
+    # foxglove.CompressedImage
+    bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
     if bgr is None:
         raise ValueError(f"bytes are not a decodable {body.get('format')!r} image")
     return _Decoded(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), None, _stamp_ns(body))

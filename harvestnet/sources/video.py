@@ -53,9 +53,8 @@ def check_truth_from(truth_from: str, classes: Sequence[str] | None) -> None:
 class VideoSpec(Spec):
     kind: Literal["video"]
     path: Path  # a file, a folder of clips (one per round) or of sub-folders (one per round)
-    frames_per_round: PositiveInt | None = (
-        None  # a single file only: cut it into rounds of this many
-    )
+    # a single file only: cut it into rounds of this many
+    frames_per_round: PositiveInt | None = None
     every_n: PositiveInt = 1
     every_s: Annotated[float, Field(gt=0)] | None = None
     size: SizeSpec | None = 32

@@ -547,9 +547,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     folder = Path(tempfile.mkdtemp(prefix="bench-feedback-"))
     endpoint = free_endpoint()
-    live = feedback_topology(
-        folder, "fblive", endpoint, "live", args.frames, 100_000
-    )  # stopped when the updates are done
+    # stopped when the updates are done
+    live = feedback_topology(folder, "fblive", endpoint, "live", args.frames, 100_000)
     step = feedback_topology(
         folder, "fbstep", endpoint, "lockstep", args.lockstep_frames, args.lockstep_rounds
     )

@@ -47,9 +47,8 @@ class InitialDataSpec(topology.Strict):
     per_class: int = Field(120, ge=1)
     targets: int = Field(12, ge=0)  # built-in scenario: target images
     target_tracks: int = Field(2, ge=0)  # image trees: whole target tracks
-    folder: Path | None = (
-        None  # D^0 from this class-per-folder tree instead of the data's own split
-    )
+    # D^0 from this class-per-folder tree instead of the data's own split
+    folder: Path | None = None
 
 
 class BenchSpec(topology.Strict):
@@ -60,9 +59,8 @@ class BenchSpec(topology.Strict):
     targets: list[str | int] = Field(default_factory=lambda: ["road_work"], min_length=1)
     rounds: int = Field(6, ge=1)
     frames_per_round: int = Field(1500, ge=1)
-    prevalence: list[sources.spec.Share] | None = (
-        None  # target share per round, cycled; None: the data's own
-    )
+    # target share per round, cycled; None: the data's own
+    prevalence: list[sources.spec.Share] | None = None
     cache_size: int = Field(40, ge=1)
     seeds: list[int] = Field(default_factory=lambda: [0], min_length=1)
     arms: list[Literal[ARMS]] = Field(default_factory=lambda: list(ARMS), min_length=1)
