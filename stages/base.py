@@ -5,6 +5,11 @@ A stage subclass declares INPUTS and OUTPUTS (ports), a Params model, and handle
 the Zenoh session, decoding (one message or a batch), counting and dropping malformed messages,
 sending what a batch of input makes as batches (`batched`), the liveliness token, the heartbeat
 and the signals — lives here.
+
+run() is start() (publishers, setup), the subscriptions and the token, then a loop of tick() and
+dispatch(); publishers are made by open_publisher(). The stage test kit (stages/testing.py) drives
+the same start, receive/dispatch and tick without a session, recording what open_publisher's
+publishers are handed.
 """
 
 from __future__ import annotations
@@ -138,6 +143,7 @@ class Stage:
         )
         self.inbox = Inbox()
         self.session = None
+        self._heartbeat_publisher: Publisher | None = None  # declared by start()
         # Set by the launcher, the same for every start of this stage in one run: a stage that finds
         # its own run's progress on disk was restarted and resumes; None (started by hand): never resumes.
         self.run_id: str | None = None
@@ -176,9 +182,7 @@ class Stage:
             return self._publishers[port]
         key = keys.robot_key(self.spec.outputs[port], message["robot"])
         if key not in self._robot_publishers:  # a robot's first message: its key is declared now
-            self._robot_publishers[key] = Publisher(
-                self.session, key, spec.qos, history=spec.history
-            )
+            self._robot_publishers[key] = self.open_publisher(key, spec.qos, spec.history)
         return self._robot_publishers[key]
 
     @contextmanager
@@ -240,6 +244,32 @@ class Stage:
         return self.topo.storage_root
 
     # ---- runtime ----
+    def open_publisher(self, key: str, qos: str, history: int = 1) -> Publisher:
+        """Every publisher the stage declares is made here; the test kit (stages/testing.py) swaps
+        it for one that records, so a stage runs without a session."""
+        return Publisher(self.session, key, qos, history=history)
+
+    def start(self) -> None:
+        """All of a start that needs no bus of its own: the output publishers and the heartbeat's,
+        setup(), and the rings of the frames ports. run() subscribes after it."""
+        for port, key in self.spec.outputs.items():
+            self._publishers[port] = self.open_publisher(
+                key, self.output_qos(port), history=self.OUTPUTS[port].history
+            )
+        self._heartbeat_publisher = self.open_publisher(
+            keys.heartbeat_key(self.topo.pipeline, self.host, self.name), "state"
+        )
+        try:
+            self.setup()
+        except (ValueError, FileNotFoundError, NotADirectoryError, PermissionError) as exc:
+            # a source folder that does not exist, a bad model file; other OSErrors may pass
+            # (a busy device, a full disk) and take the restart policy
+            raise CannotStart(str(exc)) from exc
+        for port in self.spec.inputs:
+            spec = self.INPUTS[port]
+            if spec.qos == "frames":
+                self.inbox.add_ring(port, spec.ring)
+
     def run(self, parent_pid: int | None = None) -> int:
         started = time.monotonic()
         try:
@@ -251,30 +281,16 @@ class Stage:
         subscribers = []
         token = None
         try:
-            for port, key in self.spec.outputs.items():
-                self._publishers[port] = Publisher(
-                    self.session, key, self.output_qos(port), history=self.OUTPUTS[port].history
-                )
-            hb = Publisher(
-                self.session, keys.heartbeat_key(self.topo.pipeline, self.host, self.name), "state"
-            )
-            try:
-                self.setup()
-            except (ValueError, FileNotFoundError, NotADirectoryError, PermissionError) as exc:
-                # a source folder that does not exist, a bad model file; other OSErrors may pass
-                # (a busy device, a full disk) and take the restart policy
-                raise CannotStart(str(exc)) from exc
+            self.start()
             for port, key_list in self.spec.inputs.items():
                 spec = self.INPUTS[port]
-                if spec.qos == "frames":
-                    self.inbox.add_ring(port, spec.ring)
                 for key in key_list:
                     subscribers.append(
                         subscribe(
                             self.session,
                             key,
                             spec.qos,
-                            lambda k, p, port=port: self._receive(port, k, p),
+                            lambda k, p, port=port: self.receive(port, k, p),
                             history=spec.history,
                         )
                     )
@@ -284,7 +300,7 @@ class Stage:
             self.state = "running"
             self.log.info("up (pid %d) on host %s", os.getpid(), self.host)
             beating = threading.Thread(
-                target=self._heartbeat, args=(hb, started, parent_pid), daemon=True
+                target=self._heartbeat, args=(started, parent_pid), daemon=True
             )
             beating.start()
             self._next_tick = 0.0
@@ -298,13 +314,13 @@ class Stage:
                 item = self.inbox.get(timeout=max(0.0, self._next_tick - time.monotonic()))
                 if item is not None:
                     self._loop_at = time.monotonic()
-                    self._dispatch(*item)
+                    self.dispatch(*item)
             self.state = "stopping"
             self.log.info("stopping: %s", self._stop_reason)
             self.teardown()
             self._beats_done.set()
             beating.join(timeout=2 * HEARTBEAT_S)
-            self._beat(hb, started)
+            self.beat(started)
         finally:
             for sub in subscribers:
                 sub.undeclare()
@@ -313,7 +329,7 @@ class Stage:
             self.session.close()
         return self._exit_code
 
-    def _receive(self, port: str, key: str, payload: bytes) -> None:
+    def receive(self, port: str, key: str, payload: bytes) -> None:
         """On a Zenoh thread. An oversized payload is dropped here, so a flood of them never fills the inbox."""
         schema = self.INPUTS[port].schema
         if len(payload) > schema.max_bytes:
@@ -329,7 +345,8 @@ class Stage:
             return
         self.inbox.put(port, key, payload)
 
-    def _dispatch(self, port: str, key: str, payload: bytes) -> None:
+    def dispatch(self, port: str, key: str, payload: bytes) -> None:
+        """Decode one payload taken from the inbox and hand each message to its handler."""
         try:
             messages, malformed = decode_all(payload, self.INPUTS[port].schema)
         except MalformedMessage as exc:
@@ -360,22 +377,29 @@ class Stage:
                     "handling a message on %s (%s) failed; dropped it and went on", port, key
                 )
 
-    def _heartbeat(self, hb: Publisher, started: float, parent_pid: int | None) -> None:
+    def _heartbeat(self, started: float, parent_pid: int | None) -> None:
         """On its own thread, so a long handler (training) still beats; loop_lag_s shows it is busy."""
         while not self._beats_done.wait(HEARTBEAT_S):
-            self._beat(hb, started)
+            self.beat(started)
             if parent_pid and os.getppid() != parent_pid:
                 self.stop("the launcher is gone")
 
-    def _beat(self, hb: Publisher, started: float) -> None:
-        self._beat_seq += 1
-        now = time.monotonic()
+    def heartbeat_counters(self) -> dict:
+        """The counters a heartbeat carries: the stage's, the inbox's drops, and the loop lag."""
         counters = dict(self.counters)
         dropped, oversized = self.inbox.drop_counts()
         counters.update({f"dropped.{p}": n for p, n in dropped.items()})
         counters.update({f"malformed.{p}.oversized": n for p, n in oversized.items()})
-        counters["loop_lag_ms"] = int(1000 * (now - self._loop_at)) if self._loop_at else 0
-        hb.put(
+        counters["loop_lag_ms"] = (
+            int(1000 * (time.monotonic() - self._loop_at)) if self._loop_at else 0
+        )
+        return counters
+
+    def beat(self, started: float) -> None:
+        """Publish one heartbeat; `started`: the time.monotonic() of the start, for the uptime."""
+        self._beat_seq += 1
+        now = time.monotonic()
+        self._heartbeat_publisher.put(
             encode(
                 schemas.HEARTBEAT,
                 stage=self.name,
@@ -385,7 +409,7 @@ class Stage:
                 seq=self._beat_seq,
                 uptime_s=round(now - started, 3),
                 state=self.state,
-                counters=counters,
+                counters=self.heartbeat_counters(),
             )
         )
 
