@@ -4,11 +4,10 @@ import re
 import signal
 import subprocess
 import sys
-import threading
 import time
 
-from conftest import ROOT, launch
-from test_runtime import RunningLauncher, wait_for
+from conftest import ROOT, launch, logged, start_launcher, wait_for
+from test_runtime import running_launcher
 
 EXTRA = "docs/examples/attach-sampler.yaml"
 
@@ -19,31 +18,18 @@ def test_attach_a_sampler_live_then_detach_it(tmp_path, router_endpoint):
         "rounds.count=4",
         "rounds.frames_per_round=1000",
     ]  # long enough for the attached pair to cache a round
-    with RunningLauncher(tmp_path, router_endpoint, *rounds) as base:
+    with running_launcher(tmp_path, router_endpoint, *rounds) as base:
         # attach only once θ is out, so the attached sampler is truly a late joiner
-        assert wait_for(lambda: any("[round]    D0" in ln for ln in base.lines), timeout=120), (
-            base.out
-        )
-        argv = [sys.executable, "-m", "harvestnet.tools.launch", "topology.yaml", "--attach", EXTRA]
-        for o in common + rounds:
-            argv += ["--set", o]
-        extra = subprocess.Popen(
-            argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
-        )
-        lines: list[str] = []
-        reader = threading.Thread(target=lambda: lines.extend(extra.stdout), daemon=True)
-        reader.start()
-        try:
-            assert wait_for(lambda: any("all 2 stages up" in ln for ln in lines), timeout=90), (
-                "".join(lines)
-            )
+        base.expect("[round]    D0", timeout=120)
+        with start_launcher("topology.yaml", "--attach", EXTRA, overrides=common + rounds) as extra:
+            extra.expect("all 2 stages up", timeout=90)
             # the late joiner gets the current θ at once, without waiting for the next fit
             assert wait_for(
-                lambda: any(
-                    "sampler_small" in ln and "θ v" in ln and "received" in ln for ln in lines
+                lambda: re.search(
+                    r"^\S+ sampler_small +INFO +θ v\d+ = .* received", extra.out, re.M
                 ),
                 timeout=20,
-            ), "".join(lines)
+            ), extra.out
             again = launch(
                 "topology.yaml",
                 "--attach",
@@ -58,23 +44,14 @@ def test_attach_a_sampler_live_then_detach_it(tmp_path, router_endpoint):
                 again.stderr,
             ), again.stderr
             small = tmp_path / "robots" / "local" / "caches" / "sampler_small"
-            assert wait_for(lambda: any(small.glob("round-*.mcap.uploaded")), timeout=120), "".join(
-                lines
+            assert wait_for(lambda: any(small.glob("round-*.mcap.uploaded")), timeout=120), (
+                extra.out
             )
-            extra.send_signal(signal.SIGINT)
-            assert extra.wait(timeout=60) == 130
-        finally:
-            if extra.poll() is None:
-                extra.kill()
-            reader.join(timeout=5)
-        assert base.proc.wait(timeout=300) == 0, base.out[
-            -3000:
-        ]  # the pipeline went on undisturbed
-    out = "".join(lines)
-    assert (
-        "sampler_small INFO  stopping: SIGINT" in out
-        and "cache_small INFO  stopping: SIGINT" in out
-    )
+            assert extra.stop(timeout=60) == 130
+        assert base.wait(timeout=300) == 0, base.out[-3000:]  # the pipeline went on undisturbed
+    out = extra.out
+    assert logged(out, "sampler_small", "INFO", "stopping: SIGINT")
+    assert logged(out, "cache_small", "INFO", "stopping: SIGINT")
     assert "[round]     3" in base.out
 
 
@@ -110,7 +87,7 @@ def test_doctor_says_what_is_missing(tmp_path, router_endpoint):
     )
     assert down.returncode == 1
     assert f"FAIL  router {router_endpoint} does not answer" in down.stdout
-    with RunningLauncher(tmp_path, router_endpoint) as run:
+    with running_launcher(tmp_path, router_endpoint) as run:
         pids = run.pids()
         os.kill(pids["uploader"], signal.SIGSTOP)  # hung: its token stays, its heartbeat stops
         time.sleep(4)
@@ -128,8 +105,7 @@ def test_doctor_says_what_is_missing(tmp_path, router_endpoint):
             timeout=60,
         )
         os.kill(pids["uploader"], signal.SIGCONT)
-        run.proc.send_signal(signal.SIGINT)
-        run.proc.wait(timeout=120)
+        run.stop()
     assert f"ok    router {router_endpoint} accepts connections" in up.stdout, up.stdout + up.stderr
     assert "ok    stage trainer (trainer) on local" in up.stdout
     assert "FAIL  stage uploader (uploader, host local) is STALE" in up.stdout, up.stdout

@@ -5,21 +5,16 @@ and the stage goes on handling good messages."""
 
 import os
 import signal
-import subprocess
-import sys
-import threading
 import time
 
 import msgpack
 import numpy as np
 import pytest
-import zenoh
-from conftest import ROOT, wait_for
+from conftest import ROOT, start_stage, wait_for
 
 from harvestnet import topology
 from harvestnet.bus import keys, schemas
-from harvestnet.bus.codec import decode, decode_all, encode
-from harvestnet.bus.session import open_router, open_session, subscribe
+from harvestnet.bus.codec import decode_all, encode
 from harvestnet.images import encode_image
 from harvestnet.stages import registry
 
@@ -150,32 +145,17 @@ def wire(port) -> schemas.Schema:
 
 
 class StageUnderTest:
-    """One stage process of the default topology, its log collected, its heartbeats watched."""
+    """One stage process of the default topology on the test's bus, its heartbeats watched."""
 
-    def __init__(self, tmp_path, endpoint, name):
-        self.overrides = [f"storage.root={tmp_path}", f"zenoh.router.listen=[{endpoint}]", *CHEAP]
+    def __init__(self, tmp_path, bus, name):
+        self.overrides = [f"storage.root={tmp_path}", *bus.overrides, *CHEAP]
         self.topo = topology.load(ROOT / "topology.yaml", self.overrides)
         self.spec = self.topo.stages[name]
-        self.router = open_router(self.topo)
-        self.session = open_session(self.topo, "local")
-        self.beats = []
-        self.beat_sub = subscribe(
-            self.session,
-            keys.heartbeat_key(self.topo.pipeline, "local", name),
-            "state",
-            lambda k, p: self.beats.append(decode(p, schemas.HEARTBEAT)),
+        self.bus = bus
+        self.beats = bus.listen(
+            keys.heartbeat_key(self.topo.pipeline, "local", name), schemas.HEARTBEAT, "state"
         )
-        argv = [sys.executable, "-m", "harvestnet.stages", "topology.yaml", name]
-        for o in self.overrides:
-            argv += ["--set", o]
-        self.proc = subprocess.Popen(
-            argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
-        )
-        self.lines: list[str] = []
-        self.reader = threading.Thread(
-            target=lambda: self.lines.extend(self.proc.stdout), daemon=True
-        )
-        self.reader.start()
+        self.proc = start_stage(name, self.overrides)
         self.publishers = {}
 
     def counters(self) -> dict:
@@ -186,32 +166,19 @@ class StageUnderTest:
         if (
             key not in self.publishers
         ):  # reliable and blocking: nothing we send may be lost on the way
-            self.publishers[key] = self.session.declare_publisher(
-                key,
-                congestion_control=zenoh.CongestionControl.BLOCK,
-                reliability=zenoh.Reliability.RELIABLE,
-            )
+            self.publishers[key] = self.bus.publisher(key, "stream")
         self.publishers[key].put(payload)
 
     def close(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            code = self.proc.wait(timeout=self.spec.config.stop_timeout_s + 5)
-        finally:
-            if self.proc.poll() is None:
-                self.proc.kill()
-            self.reader.join(timeout=5)
-            for p in self.publishers.values():
-                p.undeclare()
-            self.beat_sub.undeclare()
-            self.session.close()
-            self.router.close()
-        return code
+        return self.proc.stop(timeout=self.spec.config.stop_timeout_s + 5, sig=signal.SIGTERM)
 
     @property
     def out(self) -> str:
-        return "".join(self.lines)
+        return self.proc.out
+
+    @property
+    def lines(self) -> list[str]:
+        return self.out.splitlines()
 
 
 STAGE_OF_KIND = {st.kind: name for name, st in topology.load(ROOT / "topology.yaml").stages.items()}
@@ -219,9 +186,9 @@ STAGE_OF_KIND = {st.kind: name for name, st in topology.load(ROOT / "topology.ya
 
 @pytest.mark.parametrize("kind", list(registry.KINDS))
 def test_every_input_counts_drops_and_logs_bad_messages_once_per_kind_and_goes_on(
-    tmp_path, router_endpoint, kind
+    tmp_path, bus, kind
 ):
-    stage = StageUnderTest(tmp_path, router_endpoint, STAGE_OF_KIND[kind])
+    stage = StageUnderTest(tmp_path, bus, STAGE_OF_KIND[kind])
     ports = registry.kind(kind).INPUTS
     try:
         assert wait_for(
@@ -247,7 +214,7 @@ def test_every_input_counts_drops_and_logs_bad_messages_once_per_kind_and_goes_o
             for bad_kind in bad_payloads(wire(spec)):
                 assert counters.get(f"malformed.{port}.{bad_kind}") == 2, (port, bad_kind, counters)
             assert not counters.get(f"handler_failed.{port}"), stage.out[-3000:]
-        assert stage.proc.poll() is None, "the stage died"
+        assert stage.proc.proc.poll() is None, "the stage died"
     finally:
         code = stage.close()
     assert code == 0, stage.out[-3000:]
@@ -267,13 +234,11 @@ FLOOD, GOOD_EVERY = (
 )  # garbage messages; a good prediction after every GOOD_EVERY of them
 
 
-def test_a_flood_of_garbage_is_counted_and_the_stage_keeps_deciding(tmp_path, router_endpoint):
-    stage = StageUnderTest(tmp_path, router_endpoint, "sampler")
+def test_a_flood_of_garbage_is_counted_and_the_stage_keeps_deciding(tmp_path, bus):
+    stage = StageUnderTest(tmp_path, bus, "sampler")
     decisions, times = [], []
-    sub = subscribe(
-        stage.session,
+    bus.on(
         stage.spec.outputs["decisions"],
-        "stream",
         lambda k, p: (
             decisions.extend(decode_all(p, schemas.DECISION)[0]),
             times.append(time.monotonic()),
@@ -327,7 +292,6 @@ def test_a_flood_of_garbage_is_counted_and_the_stage_keeps_deciding(tmp_path, ro
         ), stage.counters()
         lag_ms = max(b["counters"].get("loop_lag_ms", 0) for b in stage.beats)
     finally:
-        sub.undeclare()
         stage.close()
     assert sum("dropped a malformed message on predictions" in line for line in stage.lines) == len(
         garbage
@@ -338,4 +302,7 @@ def test_a_flood_of_garbage_is_counted_and_the_stage_keeps_deciding(tmp_path, ro
         f"handled in {flood_s:.2f} s ({rate:,.0f} messages/s); the good ones alone: {alone_s:.2f} s; "
         f"max loop lag {lag_ms} ms"
     )
-    assert rate > 1000, "the stage could not keep up with the flood"
+    # docs/design.md, Faults, bad input: "59,600–87,500 messages/s through the sampler ..., loop lag
+    # 0 ms". Bounds with room for a loaded 2-core machine: a sixth of the rate, a lag under 0.5 s.
+    assert rate > 10_000, f"the stage could not keep up with the flood: {rate:,.0f} messages/s"
+    assert lag_ms < 500, f"a heartbeat saw the loop {lag_ms} ms into one message"

@@ -1,28 +1,23 @@
-"""The cache_writer stage as a real process on a real Zenoh router on loopback: evictions, kill -9, lost markers.
+"""The cache_writer stage: evictions, joins in either order, restarts, lost markers, a full disk.
 
-The test plays the frame source and the sampler: it publishes frames, decisions and end markers on
-the keys the writer subscribes to (the sampler is declared in the topology, so the writer files its
-caches under the sampler's name and takes its N_cache, but it is never started).
+The test plays the frame source and the sampler: it feeds frames, decisions and end markers to the
+writer (the sampler is declared in the topology, so the writer files its caches under the sampler's
+name and takes its N_cache, but it is never started). Most tests run the writer with the stage test
+kit (no bus; a restart is a new stage on the same disk); the full disk needs a file size limit, so
+it runs the writer as a real process on a real router.
 """
 
-import os
 import resource
 import signal
-import subprocess
-import sys
-import threading
-import time
 
-import numpy as np
 import pytest
-from conftest import ROOT, wait_for
+from conftest import start_stage, wait_for
 from mcap.reader import make_reader
 
 from harvestnet import topology
 from harvestnet.bus import keys, schemas
-from harvestnet.bus.codec import decode, encode
-from harvestnet.bus.session import Publisher, open_router, open_session, subscribe
-from harvestnet.images import encode_image
+from harvestnet.bus.codec import encode
+from harvestnet.stages.testing import StageKit, frame_id, make
 from harvestnet.storage.layout import cache_dir
 from harvestnet.storage.round_cache import (
     journal_path,
@@ -30,8 +25,6 @@ from harvestnet.storage.round_cache import (
     read_round_cache,
     round_cache_path,
 )
-
-pytestmark = pytest.mark.integration
 
 FRAMES_KEY = "test/frames"
 CACHE_SIZE = 6
@@ -51,171 +44,48 @@ stages:
     kind: cache_writer
     inputs: {{frames: {frames}, decisions: sampler.decisions, rounds: sampler.rounds}}
 """
-CONF = np.array([0.05, 0.05, 0.1, 0.8], dtype=np.float32).tobytes()
 
 
-def frame_id(r: int, seq: int) -> str:
-    return f"local-r{r}-{seq:06d}"
+def topology_text(tmp_path, endpoint: str = "tcp/127.0.0.1:7447") -> str:
+    return TOPOLOGY.format(
+        endpoint=endpoint, root=tmp_path / "run", cache_size=CACHE_SIZE, frames=FRAMES_KEY
+    )
 
 
-class Bench:
-    """A router, the test's session with its publishers and listeners, and the writer process."""
+def fid(r: int, seq: int) -> str:
+    return frame_id("local", r, seq)
 
-    def __init__(self, tmp_path, endpoint: str):
-        path = tmp_path / "topology.yaml"
-        path.write_text(
-            TOPOLOGY.format(
-                endpoint=endpoint, root=tmp_path / "run", cache_size=CACHE_SIZE, frames=FRAMES_KEY
-            )
-        )
-        self.path = path
-        self.topo = topology.load(path)
-        self.router = open_router(self.topo)
-        self.session = open_session(self.topo, "local")
-        sampler, cache = self.topo.stages["sampler"], self.topo.stages["cache"]
-        self.frames = Publisher(self.session, FRAMES_KEY, "stream")
-        self.decisions = Publisher(self.session, sampler.outputs["decisions"], "stream")
-        self.markers = Publisher(self.session, sampler.outputs["rounds"], "stream")
-        self.beats: list[dict] = []
-        self.closed: list[dict] = []
-        self.subs = [
-            subscribe(
-                self.session,
-                keys.heartbeat_key("cwtest", "local", "cache"),
-                "state",
-                lambda k, p: self.beats.append(decode(p, schemas.HEARTBEAT)),
-            ),
-            subscribe(
-                self.session,
-                cache.outputs["closed"],
-                "stream",
-                lambda k, p: self.closed.append(decode(p, schemas.CACHE_CLOSED)),
-            ),
-        ]
-        self.tokens: list[
-            str
-        ] = []  # the writer's liveliness token: PUT when it is up, DELETE when gone
-        self.subs.append(
-            self.session.liveliness().declare_subscriber(
-                keys.alive_key("cwtest", "local", "cache"),
-                lambda s: self.tokens.append(str(s.kind)),
-                history=True,
-            )
-        )
-        self.caches = cache_dir(self.topo.storage_root, "local")
-        self.proc: subprocess.Popen | None = None
-        self.lines: list[str] = []
 
-    def start(self, file_size_limit: int | None = None) -> None:
-        def limit() -> None:  # a full disk without root: writes past the limit fail (EFBIG)
-            resource.setrlimit(resource.RLIMIT_FSIZE, (file_size_limit, resource.RLIM_INFINITY))
+class Writer:
+    """The cache writer run by the kit, and the test playing its source and sampler."""
 
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "harvestnet.stages", str(self.path), "cache"],
-            cwd=ROOT,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-            preexec_fn=limit if file_size_limit else None,
-        )
-        threading.Thread(target=self.lines.extend, args=(self.proc.stdout,), daemon=True).start()
-        # The token is declared after the subscribers: once it is up, what the test publishes is heard.
-        assert wait_for(lambda: self.tokens and self.tokens[-1].endswith("PUT")), self.out
+    def __init__(self, tmp_path):
+        self.kit = StageKit(topology_text(tmp_path), "cache", tmp_path)
+        self.caches = cache_dir(self.kit.topo.storage_root, "local")
+        self.kit.start()
 
-    def kill(self) -> None:
-        os.kill(self.proc.pid, signal.SIGKILL)
-        assert self.proc.wait(timeout=10) == -signal.SIGKILL
-        assert wait_for(lambda: self.tokens[-1].endswith("DELETE")), (
-            "the router did not see the writer go"
-        )
-
-    def stop(self) -> None:
-        self.proc.send_signal(signal.SIGTERM)
-        assert self.proc.wait(timeout=10) == 0, self.out
-
-    def _beat(self) -> dict | None:
-        mine = [b for b in self.beats if self.proc and b["pid"] == self.proc.pid]
-        return mine[-1] if mine else None
-
-    def counters(self) -> dict | None:
-        beat = self._beat()
-        return None if beat is None else beat["counters"]
-
-    def wait_counter(self, name: str, value: int) -> None:
-        assert wait_for(lambda: (self.counters() or {}).get(name) == value), (
-            name,
-            self.counters(),
-            self.out,
-        )
-
-    @property
-    def out(self) -> str:
-        return "".join(self.lines)
-
-    # ---- playing the source and the sampler ----
-    def frame(self, r: int, seq: int, side: int = 8) -> None:
-        rgb = np.random.default_rng(1000 * r + seq).integers(
-            0, 256, (side, side, 3), dtype=np.uint8
-        )
-        self.frames.put(
-            encode(
-                schemas.FRAME,
-                robot="local",
-                round=r,
-                seq=seq,
-                frame_id=frame_id(r, seq),
-                t_ns=1_700_000_000_000_000_000 + seq,
-                image=encode_image(rgb, "png"),
-                format="png",
-                shape=[side, side, 3],
-                truth=seq % 4,
-            )
-        )
+    def frame(self, r: int, seq: int) -> None:
+        self.kit.feed("frames", make.frame(round=r, seq=seq))
 
     def decide(self, r: int, seq: int, cached: bool = True, evicts: int | None = None) -> None:
-        self.decisions.put(
-            encode(
-                schemas.DECISION,
-                robot="local",
-                sampler="sampler",
-                round=r,
-                seq=seq,
-                frame_id=frame_id(r, seq),
-                cached=cached,
-                score=0.5 + seq / 100,
-                threshold=0.5,
-                params_version=1,
-                model_version=0,
-                policy="priority",
-                label=3,
-                conf=CONF,
-                evicts=None if evicts is None else frame_id(r, evicts),
-            )
-        )
+        self.kit.feed("decisions", make.decision(round=r, seq=seq, cached=cached, evicts=evicts))
 
     def item(self, r: int, seq: int, evicts: int | None = None) -> None:
         self.decide(r, seq, evicts=evicts)
         self.frame(r, seq)
 
     def end(self, r: int, frames: int, cached: int, decided: int) -> None:
-        self.markers.put(
-            encode(
-                schemas.ROUND,
-                robot="local",
-                round=r,
-                event="end",
-                frames=frames,
-                info={"cached": cached, "decided": decided, "lost": 0},
-            )
+        self.kit.feed(
+            "rounds", make.marker(round=r, frames=frames, cached=cached, decided=decided, lost=0)
         )
 
-    def closed_round(self, r: int, timeout: float = 15.0) -> dict:
-        assert wait_for(lambda: any(c["round"] == r for c in self.closed), timeout), (
-            self.closed,
-            self.counters(),
-            self.out,
-        )
-        return next(c for c in self.closed if c["round"] == r)
+    def closed(self) -> list[dict]:
+        return self.kit.published("closed")
+
+    def closed_round(self, r: int) -> dict:
+        closed = [c for c in self.closed() if c["round"] == r]
+        assert len(closed) == 1, (self.closed(), self.kit.counters(), self.kit.logs())
+        return closed[0]
 
     def journal(self, r: int) -> tuple[list[str], set[str]]:
         """Frame ids written to round r's open journal so far, and those evicted."""
@@ -225,150 +95,152 @@ class Bench:
         items, evicted = read_journal(part)
         return [item.frame_id for item in items], evicted
 
-    def wait_journal(self, r: int, written: int, evicted: int = 0) -> None:
-        assert wait_for(lambda: tuple(map(len, self.journal(r))) == (written, evicted)), (
-            self.journal(r),
-            self.out,
-        )
-
     def cached_ids(self, r: int) -> list[str]:
         return [
             item.frame_id for item in read_round_cache(round_cache_path(self.caches, "sampler", r))
         ]
 
-    def close(self) -> None:
-        if self.proc and self.proc.poll() is None:
-            self.proc.kill()
-        for sub in self.subs:
-            sub.undeclare()
-        self.session.close()
-        self.router.close()
-
 
 @pytest.fixture
-def bench(tmp_path, router_endpoint):
-    b = Bench(tmp_path, router_endpoint)
+def writer(tmp_path):
+    w = Writer(tmp_path)
     try:
-        yield b
+        yield w
     finally:
-        b.close()
+        w.kit.close()
 
 
-def test_priority_queue_evictions_in_either_order_leave_the_evicted_frames_out(bench):
-    bench.start()
-    bench.decide(0, 0)
-    bench.frame(0, 0)
-    bench.decide(0, 1)
-    bench.decide(0, 2, cached=False)
-    bench.frame(0, 1)
-    bench.frame(0, 2)
-    bench.wait_journal(0, written=2)
-    bench.decide(0, 3, evicts=1)  # frame 1 is written: it comes out at compaction
-    bench.decide(0, 4)  # cached now: 0, 3, 4
-    bench.decide(0, 5, evicts=4)  # frame 4 is not here yet: it must never be written
-    bench.wait_journal(0, written=2, evicted=2)
+def test_priority_queue_evictions_in_either_order_leave_the_evicted_frames_out(writer):
+    writer.decide(0, 0)
+    writer.frame(0, 0)
+    writer.decide(0, 1)
+    writer.decide(0, 2, cached=False)
+    writer.frame(0, 1)
+    writer.frame(0, 2)
+    assert tuple(map(len, writer.journal(0))) == (2, 0)
+    writer.decide(0, 3, evicts=1)  # frame 1 is written: it comes out at compaction
+    writer.decide(0, 4)  # cached now: 0, 3, 4
+    writer.decide(0, 5, evicts=4)  # frame 4 is not here yet: it must never be written
+    assert tuple(map(len, writer.journal(0))) == (2, 2)
     for seq in (3, 4, 5):
-        bench.frame(0, seq)
-    bench.end(0, frames=6, cached=3, decided=5)
+        writer.frame(0, seq)
+    writer.end(0, frames=6, cached=3, decided=5)
 
-    closed = bench.closed_round(0)
+    closed = writer.closed_round(0)
     assert (closed["items"], closed["targets"]) == (3, 1)  # truth = seq % 4: frame 3 is the target
-    assert bench.cached_ids(0) == [frame_id(0, s) for s in (0, 3, 5)]
+    assert writer.cached_ids(0) == [fid(0, s) for s in (0, 3, 5)]
     with open(closed["path"], "rb") as f:
         summary = make_reader(f).get_summary()
     assert summary.chunk_indexes and "/evicted" not in {c.topic for c in summary.channels.values()}
-    bench.wait_counter("in.frames", 6)
-    assert (
-        bench.counters()["cached"] == 4
-    )  # 0, 1, 3 and 5: frame 4 came after its eviction and was dropped
-    assert "frames_missing" not in bench.counters()
-    bench.stop()
+    counters = writer.kit.counters()
+    assert counters["in.frames"] == 6
+    assert counters["cached"] == 4  # 0, 1, 3 and 5: frame 4 came after its eviction and was dropped
+    assert "frames_missing" not in counters
+    writer.kit.stop()
 
 
-def test_a_writer_killed_mid_round_resumes_the_round_and_loses_nothing_it_wrote(bench):
-    bench.start()
+def test_a_writer_restarted_mid_round_resumes_the_round_and_loses_nothing_it_wrote(writer):
     for seq in range(4):
-        bench.item(0, seq)
-    bench.wait_journal(0, written=4)
-    bench.kill()
-    bench.item(0, 4)  # published while the writer is down: lost
-    bench.start()
-    bench.item(0, 5)
-    bench.item(0, 6)
-    bench.item(0, 7, evicts=1)  # displaces a frame written before the kill
-    bench.end(0, frames=8, cached=7, decided=8)
+        writer.item(0, seq)
+    assert tuple(map(len, writer.journal(0))) == (4, 0)
+    writer.kit.restart()  # killed: no teardown; frame 4 is published while it is down, and lost
+    writer.kit.stage.closer.grace_s = 0.05  # not the 5 s of a live link: the test waits it out
+    writer.item(0, 5)
+    writer.item(0, 6)
+    writer.item(0, 7, evicts=1)  # displaces a frame written before the kill
+    writer.end(0, frames=8, cached=7, decided=8)
+    assert not writer.closed()  # frame 4 is waited for, for the grace period ...
+    assert wait_for(lambda: writer.kit.tick() or writer.closed(), timeout=5)  # ... not forever
 
-    closed = bench.closed_round(0)  # after the grace period: frame 4 is not waited for forever
-    assert bench.cached_ids(0) == [frame_id(0, s) for s in (0, 2, 3, 5, 6, 7)]
+    closed = writer.closed_round(0)
+    assert writer.cached_ids(0) == [fid(0, s) for s in (0, 2, 3, 5, 6, 7)]
     assert closed["items"] == 6
-    assert not journal_path(round_cache_path(bench.caches, "sampler", 0)).exists()
-    bench.wait_counter("frames_missing", 1)
-    assert bench.counters()["rounds_resumed"] == 1
-    assert "round 0: resumed from a previous run with 4 items (0 evicted)" in bench.out
-    bench.stop()
-
-
-def test_a_round_whose_end_marker_was_lost_closes_when_the_next_round_or_done_comes(bench):
-    bench.start()
-    for seq in range(3):
-        bench.item(0, seq)
-    bench.wait_journal(0, written=3)
-    bench.kill()
-    bench.end(0, frames=3, cached=3, decided=3)  # nobody hears it
-    bench.start()
-    bench.frame(1, 0)  # a live source runs ahead of the sampler: round 0 may still be deciding
-    time.sleep(1.0)
-    assert not bench.closed
-    bench.decide(1, 0)  # the sampler has moved on: round 0 is over
-
-    assert bench.closed_round(0, timeout=3)["items"] == 3  # at once, not after the grace period
-    assert bench.cached_ids(0) == [frame_id(0, s) for s in range(3)]
-    # Killed again in round 1, the last: its end marker is lost too, and the source's "done" closes it.
-    bench.wait_journal(1, written=1)
-    bench.kill()
-    bench.end(1, frames=1, cached=1, decided=1)
-    bench.start()
-    bench.markers.put(
-        encode(schemas.ROUND, robot="local", round=1, event="done", frames=0, info={})
+    assert not journal_path(round_cache_path(writer.caches, "sampler", 0)).exists()
+    counters = writer.kit.counters()
+    assert counters["frames_missing"] == 1 and counters["rounds_resumed"] == 1
+    assert "round 0: resumed from a previous run with 4 items (0 evicted); continuing it" in (
+        writer.kit.logs()
     )
-    assert bench.closed_round(1, timeout=3)["items"] == 1
-    assert bench.cached_ids(1) == [frame_id(1, 0)]
-    bench.wait_counter("rounds_ended_without_marker", 1)  # this run's count: round 1
-    assert "frames_missing" not in bench.counters()
-    bench.stop()
+    writer.kit.stop()
 
 
-def test_an_end_marker_that_overtakes_its_rounds_first_item_still_closes_the_round(bench):
+def test_a_round_whose_end_marker_was_lost_closes_when_the_next_round_or_done_comes(writer):
+    for seq in range(3):
+        writer.item(0, seq)
+    writer.kit.restart()  # killed; round 0's end marker goes out while it is down: nobody hears it
+    writer.frame(1, 0)  # a live source runs ahead of the sampler: round 0 may still be deciding
+    writer.kit.tick()
+    assert not writer.closed()
+    writer.decide(1, 0)  # the sampler has moved on: round 0 is over
+
+    assert writer.closed_round(0)["items"] == 3  # at once, not after the grace period
+    assert writer.cached_ids(0) == [fid(0, s) for s in range(3)]
+    # Killed again in round 1, the last: its end marker is lost too, and the source's "done" closes it.
+    assert tuple(map(len, writer.journal(1))) == (1, 0)
+    writer.kit.restart()
+    writer.kit.feed("rounds", make.marker(round=1, event="done"))
+    assert writer.closed_round(1)["items"] == 1
+    assert writer.cached_ids(1) == [fid(1, 0)]
+    counters = writer.kit.counters()
+    assert counters["rounds_ended_without_marker"] == 1  # this start's count: round 1
+    assert "frames_missing" not in counters
+    writer.kit.stop()
+
+
+def test_an_end_marker_that_overtakes_its_rounds_first_item_still_closes_the_round(writer):
     # Markers and items travel on different keys (and, while a peer link comes up, on different
     # routes): a fresh writer's first message may be the marker of the round it is about to get.
-    bench.start()
-    bench.end(0, frames=3, cached=3, decided=3)
-    bench.wait_counter("in.rounds", 1)
+    writer.end(0, frames=3, cached=3, decided=3)
+    assert writer.kit.counters()["in.rounds"] == 1
     for seq in range(3):
-        bench.item(0, seq)
+        writer.item(0, seq)
+    writer.kit.tick()  # the held marker is taken at the first tick after an item came
 
-    assert bench.closed_round(0, timeout=5)["items"] == 3
-    assert "markers_from_before_start" not in bench.counters()
-    bench.stop()
+    assert writer.closed_round(0)["items"] == 3
+    assert "markers_from_before_start" not in writer.kit.counters()
+    writer.kit.stop()
 
 
-def test_a_full_disk_drops_the_frames_it_cannot_write_and_the_writer_keeps_going(bench):
-    bench.start(file_size_limit=64 * 1024)  # room for three or four ~17 KB items in the journal
-    for seq in range(CACHE_SIZE):
-        bench.decide(0, seq)
-        bench.frame(0, seq, side=64)
-    bench.end(0, frames=CACHE_SIZE, cached=CACHE_SIZE, decided=CACHE_SIZE)
+@pytest.mark.integration
+def test_a_full_disk_drops_the_frames_it_cannot_write_and_the_writer_keeps_going(tmp_path, bus):
+    path = tmp_path / "topology.yaml"
+    path.write_text(topology_text(tmp_path, bus.endpoint))
+    sampler, cache = (topology.load(path).stages[name] for name in ("sampler", "cache"))
+    beats = bus.listen(keys.heartbeat_key("cwtest", "local", "cache"), schemas.HEARTBEAT, "state")
+    closed = bus.listen(cache.outputs["closed"], schemas.CACHE_CLOSED)
+    tokens = bus.tokens(keys.alive_key("cwtest", "local", "cache"))
+    frames, decisions = bus.publisher(FRAMES_KEY), bus.publisher(sampler.outputs["decisions"])
+    markers = bus.publisher(sampler.outputs["rounds"], "state")
 
-    closed = bench.closed_round(
-        0
-    )  # at once: a frame that could not be written has arrived all the same
-    bench.wait_counter("in.frames", CACHE_SIZE)
-    counters = bench.counters()
-    assert counters["cached"] >= 1 and counters["write_failed"] >= 1, counters
-    assert (
-        counters["cached"] + counters["write_failed"] == CACHE_SIZE
-        and "frames_missing" not in counters
-    )
-    assert closed["items"] == counters["cached"] == len(bench.cached_ids(0))
-    assert bench.out.count("cannot write to ") == 1, bench.out  # once per round, not per frame
-    bench.stop()  # still running, and stops cleanly
+    def limit() -> None:  # a full disk without root: writes past the limit fail (EFBIG)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (64 * 1024, resource.RLIM_INFINITY))
+
+    # room for three or four ~17 KB items in the journal
+    with start_stage("cache", topology_file=path, preexec_fn=limit) as proc:
+        # The token is declared after the subscribers: once it is up, what the test publishes is heard.
+        assert wait_for(lambda: tokens and tokens[-1].endswith("PUT")), proc.out
+        for seq in range(CACHE_SIZE):
+            decisions.put(encode(schemas.DECISION, **make.decision(seq=seq)))
+            frames.put(encode(schemas.FRAME, **make.frame(seq=seq, side=64)))
+        marker = make.marker(frames=CACHE_SIZE, cached=CACHE_SIZE, decided=CACHE_SIZE, lost=0)
+        markers.put(encode(schemas.ROUND, **marker))
+
+        # at once: a frame that could not be written has arrived all the same
+        assert wait_for(lambda: closed, timeout=15), proc.out
+
+        def mine() -> list[dict]:
+            return [b["counters"] for b in beats if b["pid"] == proc.proc.pid]
+
+        assert wait_for(lambda: mine() and mine()[-1].get("in.frames") == CACHE_SIZE), proc.out
+        counters = mine()[-1]
+        assert counters["cached"] >= 1 and counters["write_failed"] >= 1, counters
+        assert counters["cached"] + counters["write_failed"] == CACHE_SIZE
+        assert "frames_missing" not in counters
+        cached = read_round_cache(
+            round_cache_path(cache_dir(tmp_path / "run", "local"), "sampler", 0)
+        )
+        assert closed[0]["items"] == counters["cached"] == len(cached)
+        assert proc.out.count("cannot write to ") == 1, proc.out  # once per round, not per frame
+        assert proc.stop(sig=signal.SIGTERM, timeout=10) == 0, (
+            proc.out
+        )  # still running, stops cleanly

@@ -1,18 +1,18 @@
 """The uploader's bandwidth limit, with the real uploader and annotator processes on a real router."""
 
 import re
+import signal
 import sqlite3
 import time
 
 import numpy as np
-from conftest import wait_for
-from test_runtime import ROOT, start_stage
+from conftest import ROOT, start_stage, wait_for
 
 from harvestnet import topology
 from harvestnet.bus import keys, schemas
-from harvestnet.bus.codec import decode, decode_all, encode
-from harvestnet.bus.session import open_router, open_session, subscribe
+from harvestnet.bus.codec import decode_all, encode
 from harvestnet.images import encode_image
+from harvestnet.stages.testing import make
 from harvestnet.storage import layout
 from harvestnet.storage.dataset import content_hash
 from harvestnet.storage.round_cache import CachedItem, RoundCacheWriter, read_round_cache
@@ -55,25 +55,20 @@ def write_cache(storage, n: int, round_index: int = 0) -> tuple:
     return writer.close(), sizes
 
 
-def test_a_bandwidth_limit_holds_the_upload_to_its_rate_and_loses_nothing(
-    tmp_path, router_endpoint
-):
+def test_a_bandwidth_limit_holds_the_upload_to_its_rate_and_loses_nothing(tmp_path, bus):
     cache, sizes = write_cache(tmp_path, 40)
     assert sum(sizes) > 5 * RATE  # long enough that the limit, not start-up, sets the pace
     overrides = [
         f"storage.root={tmp_path}",
-        f"zenoh.router.listen=[{router_endpoint}]",
+        *bus.overrides,
         f"stages.uploader.params.max_bytes_per_s={RATE}",
     ]
-    router = open_router(topology.load(ROOT / "topology.yaml", overrides))
-    procs = [start_stage(overrides, "annotator"), start_stage(overrides, "uploader")]
+    procs = [start_stage("annotator", overrides), start_stage("uploader", overrides)]
     try:
         assert wait_for(lambda: cache.with_name(cache.name + ".uploaded").exists(), timeout=60)
     finally:
         for p in procs:
-            p.terminate()
-            p.wait(timeout=30)
-        router.close()
+            p.stop(timeout=30, sig=signal.SIGTERM)
     db = sqlite3.connect(layout.dataset_path(tmp_path))
     stored = [
         t for (t,) in db.execute("SELECT added_at FROM items WHERE round = 0 ORDER BY added_at")
@@ -93,42 +88,38 @@ def acked(cache) -> set[str]:
 
 
 def test_uploads_survive_a_cloud_outage_and_kill_9_of_both_ends_and_store_each_item_once(
-    tmp_path, router_endpoint
+    tmp_path, bus
 ):
     caches = [write_cache(tmp_path, 30, round_index=r)[0] for r in (0, 1)]
     item_ids = {content_hash(it.image) for c in caches for it in read_round_cache(c)}
     # ~3 KB items at 15 KB/s: the upload spans several seconds, so the kills land in the middle of it
     overrides = [
         f"storage.root={tmp_path}",
-        f"zenoh.router.listen=[{router_endpoint}]",
+        *bus.overrides,
         "stages.uploader.params.max_bytes_per_s=15000",
         "stages.uploader.params.resend_s=0.5",
     ]
-    router = open_router(topology.load(ROOT / "topology.yaml", overrides))
-    procs = {"uploader": start_stage(overrides, "uploader")}
+    procs = {"uploader": start_stage("uploader", overrides)}
     try:
         time.sleep(
             3
         )  # the cloud is down: items go out, nobody acknowledges them, nothing is marked
         assert not any(acked(c) for c in caches)
         assert not any(c.with_name(c.name + ".uploaded").exists() for c in caches)
-        procs["annotator"] = start_stage(overrides, "annotator")
+        procs["annotator"] = start_stage("annotator", overrides)
         assert wait_for(lambda: len(acked(caches[0])) >= 5, timeout=60)
         for p in procs.values():  # robot and cloud die mid-upload, without a chance to clean up
             p.kill()
-            p.wait(timeout=10)
         before = acked(caches[0]) | acked(caches[1])
         assert before and not caches[1].with_name(caches[1].name + ".uploaded").exists()
-        procs = {name: start_stage(overrides, name) for name in ("annotator", "uploader")}
+        procs = {name: start_stage(name, overrides) for name in ("annotator", "uploader")}
         assert wait_for(
             lambda: all(c.with_name(c.name + ".uploaded").exists() for c in caches), timeout=90
         )
     finally:
         for p in procs.values():
-            p.terminate()
-            p.wait(timeout=30)
-        router.close()
-    log = procs["uploader"].stdout.read()
+            p.stop(timeout=30, sig=signal.SIGTERM)
+    log = procs["uploader"].out
     assert re.search(
         r"round 0: queued round-00000\.mcap \(30 items, [1-9]\d* already acknowledged\)", log
     ), log
@@ -142,19 +133,16 @@ def test_uploads_survive_a_cloud_outage_and_kill_9_of_both_ends_and_store_each_i
     )
 
 
-def test_each_uploader_hears_only_its_own_robot_s_acks(tmp_path, router_endpoint):
+def test_each_uploader_hears_only_its_own_robot_s_acks(tmp_path, bus):
     """A second robot's items reach the same annotator: their acks go to that robot's key, and the
     real uploader of robot `local` receives its own acks and none of the other's."""
     cache, _ = write_cache(tmp_path, 10)
-    overrides = [f"storage.root={tmp_path}", f"zenoh.router.listen=[{router_endpoint}]"]
+    overrides = [f"storage.root={tmp_path}", *bus.overrides]
     topo = topology.load(ROOT / "topology.yaml", overrides)
     uploader = topo.stages["uploader"]
     acks_key = topo.stages["annotator"].outputs["acks"]
     assert uploader.inputs["acks"] == [keys.robot_key(acks_key, "local")]
-    router = open_router(topo)
-    session = open_session(topo, "local")
     heard: dict[str, int] = {"local": 0, "robot-2": 0}
-    beats = []
 
     def count(robot):
         def on_payload(_key, payload):
@@ -162,44 +150,23 @@ def test_each_uploader_hears_only_its_own_robot_s_acks(tmp_path, router_endpoint
 
         return on_payload
 
-    subs = [
-        subscribe(session, keys.robot_key(acks_key, robot), "stream", count(robot))
-        for robot in heard
-    ]
-    subs.append(
-        subscribe(
-            session,
-            keys.heartbeat_key(topo.pipeline, "local", "uploader"),
-            "state",
-            lambda _k, p: beats.append(decode(p, schemas.HEARTBEAT)),
-        )
+    for robot in heard:
+        bus.on(keys.robot_key(acks_key, robot), count(robot))
+    beats = bus.listen(
+        keys.heartbeat_key(topo.pipeline, "local", "uploader"), schemas.HEARTBEAT, "state"
     )
-    procs = [start_stage(overrides, "annotator"), start_stage(overrides, "uploader")]
+    procs = [start_stage("annotator", overrides), start_stage("uploader", overrides)]
     try:
         assert wait_for(lambda: cache.with_name(cache.name + ".uploaded").exists(), timeout=60)
         # robot-2's uploader, played by the test on the same keys: a manifest and 5 items
         images = [encode_image(np.full((32, 32, 3), i, np.uint8), "png") for i in range(5)]
         ids = [content_hash(png) for png in images]
-        manifests = session.declare_publisher(uploader.outputs["manifests"])
-        items = session.declare_publisher(uploader.outputs["items"])
-        manifests.put(
-            encode(schemas.MANIFEST, robot="robot-2", sampler="sampler", round=0, item_ids=ids)
-        )
+        manifests = bus.publisher(uploader.outputs["manifests"])
+        items = bus.publisher(uploader.outputs["items"])
+        manifests.put(encode(schemas.MANIFEST, **make.manifest(robot="robot-2", item_ids=ids)))
         for item_id, png in zip(ids, images):
-            items.put(
-                encode(
-                    schemas.ITEM,
-                    robot="robot-2",
-                    sampler="sampler",
-                    round=0,
-                    item_id=item_id,
-                    image=png,
-                    format="png",
-                    shape=[32, 32, 3],
-                    truth=1,
-                    prediction={},
-                )
-            )
+            item = make.item(robot="robot-2", item_id=item_id, image=png, shape=[32, 32, 3])
+            items.put(encode(schemas.ITEM, **item))
         assert wait_for(lambda: heard["robot-2"] == 6, timeout=30), (
             heard
         )  # 5 items and the manifest
@@ -210,9 +177,4 @@ def test_each_uploader_hears_only_its_own_robot_s_acks(tmp_path, router_endpoint
         assert heard["local"] >= 11  # its 10 items and the manifest, at least once each
     finally:
         for p in procs:
-            p.terminate()
-            p.wait(timeout=30)
-        for sub in subs:
-            sub.undeclare()
-        session.close()
-        router.close()
+            p.stop(timeout=30, sig=signal.SIGTERM)
