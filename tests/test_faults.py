@@ -2,7 +2,7 @@
 of sampler, to check it goes on with the round's budget), and a router that goes away and comes back.
 Each run must complete, lose nothing a cache holds, and store every item once. And a tuner killed and
 restarted by itself must answer a model again with the θ it published. The figures (restart times,
-frames lost) are printed; run with -s to see them."""
+frames lost) are printed (run with -s to see them) and held to the bounds docs/design.md quotes."""
 
 import json
 import os
@@ -11,20 +11,28 @@ import signal
 import sqlite3
 import subprocess
 import sys
-import threading
 import time
 from collections import Counter, defaultdict
 
 import numpy as np
 import pytest
 import torch
-import zenoh
-from conftest import ROOT, free_port, listen, wait_for
+from conftest import (
+    ROOT,
+    Client,
+    Running,
+    free_port,
+    log_line,
+    logged,
+    start_launcher,
+    start_stage,
+    wait_for,
+)
 
 from harvestnet import perception, topology
 from harvestnet.bus import keys, schemas
-from harvestnet.bus.codec import decode, decode_all, encode
-from harvestnet.bus.session import Publisher, open_router, open_session, subscribe
+from harvestnet.bus.codec import decode_all, encode
+from harvestnet.stages.testing import make
 from harvestnet.storage import layout
 from harvestnet.storage.dataset import Dataset, content_hash
 from harvestnet.storage.round_cache import read_journal, read_round_cache
@@ -47,65 +55,43 @@ SMALL = [
 ]
 
 
-class Launcher:
-    """harvestnet-launch in the background; every output line kept with the time it was read."""
-
-    def __init__(self, overrides: list[str], topology_file="topology.yaml"):
-        argv = [sys.executable, "-m", "harvestnet.tools.launch", str(topology_file)]
-        for o in overrides:
-            argv += ["--set", o]
-        self.proc = subprocess.Popen(
-            argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
-        )
-        self.lines: list[tuple[float, str]] = []
-        self.reader = threading.Thread(target=self._read, daemon=True)
-        self.reader.start()
-
-    def _read(self) -> None:
-        for line in self.proc.stdout:
-            self.lines.append((time.monotonic(), line))
-
-    @property
-    def out(self) -> str:
-        return "".join(line for _, line in self.lines)
-
-    def ups(self, stage: str) -> list[tuple[float, int]]:
-        """(when, pid) of each start of the stage, from its 'up (pid N)' log line."""
-        pattern = re.compile(rf"^\S+ {re.escape(stage)}\s+INFO  up \(pid (\d+)\)")
-        return [(t, int(m.group(1))) for t, line in list(self.lines) if (m := pattern.match(line))]
-
-    def pid(self, stage: str) -> int:
-        assert wait_for(lambda: self.ups(stage), timeout=60), (
-            f"{stage} never came up:\n{self.out[-3000:]}"
-        )
-        return self.ups(stage)[-1][1]
-
-    def kill(self, stage: str, then=None) -> float:
-        """SIGKILL the stage's current process and, once it is dead, call then(); returns how long
-        until the stage was up again (s)."""
-        starts = len(self.ups(stage))
-        pid = self.pid(stage)
-        os.kill(pid, signal.SIGKILL)
-        killed = time.monotonic()
-        assert wait_for(lambda: dead(pid), timeout=10)
-        if then is not None:
-            then()
-        # generous: on a loaded 2-core machine a fresh python + torch takes tens of seconds to start
-        assert wait_for(lambda: len(self.ups(stage)) > starts, timeout=240), (
-            f"{stage} was not restarted:\n{self.out[-3000:]}"
-        )
-        return self.ups(stage)[-1][0] - killed
-
-    def wait(self, timeout: float) -> int:
-        try:
-            return self.proc.wait(timeout=timeout)
-        finally:
-            if self.proc.poll() is None:
-                self.proc.kill()
-            self.reader.join(timeout=10)
+# Bounds on the figures docs/design.md quotes ("Faults (tested, measured)"), with room for a loaded
+# 2-core machine: the doc's figures are ranges of runs at a load average of 5-9.
+RESTART_MAX_S = (
+    60.0  # "Kill to `up` again ... 3.8–7.9 s ...; under a load average of 10–36 ... 8–32 s"
+)
+RUN_MAX_S = 600.0  # the runs take 31–114 s; one that waits out rounds.deadline_s (600 s) fails
 
 
-def every_victim_restarted_once(run: Launcher, code: int, victims) -> str:
+def launcher(overrides: list[str], topology_file="topology.yaml") -> Running:
+    return start_launcher(str(topology_file), overrides=overrides)
+
+
+def pid(run: Running, stage: str) -> int:
+    assert wait_for(lambda: run.ups(stage), timeout=60), (
+        f"{stage} never came up:\n{run.out[-3000:]}"
+    )
+    return run.ups(stage)[-1][1]
+
+
+def kill(run: Running, stage: str, then=None) -> float:
+    """SIGKILL the stage's current process and, once it is dead, call then(); returns how long
+    until the stage was up again (s)."""
+    starts = len(run.ups(stage))
+    victim = pid(run, stage)
+    os.kill(victim, signal.SIGKILL)
+    killed = time.monotonic()
+    assert wait_for(lambda: dead(victim), timeout=10)
+    if then is not None:
+        then()
+    # generous: on a loaded 2-core machine a fresh python + torch takes tens of seconds to start
+    assert wait_for(lambda: len(run.ups(stage)) > starts, timeout=240), (
+        f"{stage} was not restarted:\n{run.out[-3000:]}"
+    )
+    return run.ups(stage)[-1][0] - killed
+
+
+def every_victim_restarted_once(run: Running, code: int, victims) -> str:
     """The run ended well and the launcher restarted each killed stage once; its output."""
     out = run.out
     assert code == 0, out[-4000:]
@@ -122,56 +108,26 @@ def dead(pid: int) -> bool:
         return True
 
 
-class Tap:
+class Tap(Client):
     """Our own client session on the pipeline's router: what the stages publish, as it happens."""
 
     def __init__(self, endpoint: str, topo: topology.Topology):
-        cfg = zenoh.Config()
-        cfg.insert_json5("mode", '"client"')
-        cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
-        cfg.insert_json5("scouting/multicast/enabled", "false")
-        assert wait_for(lambda: self._open(cfg), timeout=60), "the launcher's router never came up"
-        self.seq: dict[int, int] = defaultdict(
-            lambda: -1
-        )  # round -> the highest prediction seq seen
+        super().__init__(endpoint)  # waits for the launcher's router
+        self.seq: dict[int, int] = defaultdict(lambda: -1)  # round -> the highest prediction seq
         self.acks: Counter = Counter()  # round -> items the cloud acknowledged
-        self.decisions: list[dict] = []
         st = topo.stages
-        self.subs = [
-            self.session.declare_subscriber(
-                st["inference"].outputs["predictions"], self._on_prediction
-            ),
-            self.session.declare_subscriber(
-                keys.robot_key(st["annotator"].outputs["acks"], "*"), self._on_ack
-            ),
-            self.session.declare_subscriber(
-                st["sampler"].outputs["decisions"],
-                lambda s: self.decisions.extend(
-                    decode_all(s.payload.to_bytes(), schemas.DECISION)[0]
-                ),
-            ),
-        ]
+        self.on(st["inference"].outputs["predictions"], self._on_prediction)
+        self.on(keys.robot_key(st["annotator"].outputs["acks"], "*"), self._on_ack)
+        self.decisions = self.listen(st["sampler"].outputs["decisions"], schemas.DECISION)
 
-    def _open(self, cfg) -> bool:
-        try:
-            self.session = zenoh.open(cfg)
-            return True
-        except zenoh.ZError:
-            return False
-
-    def _on_prediction(self, sample) -> None:
-        for msg in decode_all(sample.payload.to_bytes(), schemas.PREDICTION)[0]:
+    def _on_prediction(self, _key, payload) -> None:
+        for msg in decode_all(payload, schemas.PREDICTION)[0]:
             self.seq[msg["round"]] = max(self.seq[msg["round"]], msg["seq"])
 
-    def _on_ack(self, sample) -> None:
-        msg = decode(sample.payload.to_bytes(), schemas.ACK)
-        if msg["item_id"]:
-            self.acks[msg["round"]] += 1
-
-    def close(self) -> None:
-        for s in self.subs:
-            s.undeclare()
-        self.session.close()
+    def _on_ack(self, _key, payload) -> None:
+        for msg in decode_all(payload, schemas.ACK)[0]:
+            if msg["item_id"]:
+                self.acks[msg["round"]] += 1
 
 
 def mid_frames(tap: Tap, r: int) -> bool:
@@ -262,9 +218,9 @@ def test_kill_9_of_each_robot_stage_mid_round(tmp_path, router_endpoint):
     ]
     topo = topology.load(ROOT / "topology.yaml", overrides)
     started = time.monotonic()
-    run = Launcher(overrides)
+    run = launcher(overrides)
     tap = Tap(router_endpoint, topo)
-    restart_s, journal_before = {}, set()
+    restart_s, at_kill, journal_before = {}, {}, set()
     part = (
         layout.cache_dir(tmp_path, "local")
         / "sampler"
@@ -283,22 +239,28 @@ def test_kill_9_of_each_robot_stage_mid_round(tmp_path, router_endpoint):
                 assert wait_for(lambda: tap.acks[r] >= 5, timeout=300), run.out[-3000:]
             else:
                 assert wait_for(lambda: mid_frames(tap, r), timeout=300), run.out[-3000:]
-            at_kill = tap.seq[r]
-            restart_s[victim] = run.kill(
-                victim, then=snapshot_journal if victim == "cache" else None
+            at_kill[victim] = tap.seq[r]
+            restart_s[victim] = kill(
+                run, victim, then=snapshot_journal if victim == "cache" else None
             )
             if victim != "uploader":
-                assert at_kill < FRAMES - 1, f"{victim}: round {r}'s frames were over at the kill"
+                assert at_kill[victim] < FRAMES - 1, (
+                    f"{victim}: round {r}'s frames were over at the kill"
+                )
         code = run.wait(timeout=900)
+        run_s = time.monotonic() - started
     finally:
         tap.close()
-        if run.proc.poll() is None:
-            run.proc.kill()
+        run.kill()
     out = every_victim_restarted_once(run, code, victims)
-    resumed = re.search(r"source     WARNING restarted: resuming round 0 at frame (\d+)", out)
-    assert resumed and int(resumed.group(1)) >= FRAMES // 3, out[
-        -3000:
-    ]  # not round 0's frame 0 again
+    resumed = log_line("source", "WARNING", r"restarted: resuming round 0 at frame (\d+)").search(
+        out
+    )
+    # not round 0's frame 0 again: the frame it was at ("killed at frame ~450 ..., it resumed there")
+    assert resumed and int(resumed.group(1)) >= max(FRAMES // 3, at_kill["source"]), (
+        at_kill,
+        out[-3000:],
+    )
     cache_round = victims.index("cache")
     assert (
         f"round {cache_round}: resumed from a previous run with {len(journal_before)} items" in out
@@ -311,15 +273,18 @@ def test_kill_9_of_each_robot_stage_mid_round(tmp_path, router_endpoint):
     )
     # The source holds while a stage of the frame path is down, and is paced by the sampler's
     # decisions: a kill loses at most the window in flight, not the two thirds of the round to come.
-    lost = frames_lost(tap, rounds)
-    assert max(lost) <= topo.stages["source"].params.window, lost
-    figures(
-        "robot kills",
-        restart_s,
-        time.monotonic() - started,
-        lost,
-        not_in_cache(tap, tmp_path, rounds),
-    )
+    lost, uncached = frames_lost(tap, rounds), not_in_cache(tap, tmp_path, rounds)
+    figures("robot kills", restart_s, run_s, lost, uncached)
+    window = topo.stages["source"].params.window
+    assert max(lost) <= window, lost
+    # docs/design.md: "Lost: only what was in flight to the killed stage — 0–1 frames for the
+    # source ..., 64 ... for inference, ... 8 cached frames for the cache writer"
+    assert lost[victims.index("source")] <= 2, lost
+    assert uncached[cache_round] <= 20, uncached
+    # "... every cached decision of its round is in the cache" (the sampler's round included)
+    assert [n for r, n in enumerate(uncached) if r != cache_round] == [0] * (rounds - 1), uncached
+    assert max(restart_s.values()) <= RESTART_MAX_S, restart_s
+    assert run_s <= RUN_MAX_S, run_s  # "Runtime: 93–114 s (robot side)"
 
 
 def with_a_priority_sampler(tmp_path, budget: int, queue: int):
@@ -379,20 +344,10 @@ def test_a_sampler_killed_mid_round_goes_on_with_the_rounds_budget(tmp_path, rou
         *SMALL_TRAINER,
     ]
     topo = topology.load(path, overrides)
-    decisions, stop = [], threading.Event()
-    tap = threading.Thread(
-        target=listen,
-        args=(
-            router_endpoint,
-            keys.pipeline_wildcard(topo.pipeline, "decisions"),
-            schemas.DECISION,
-            decisions,
-            stop,
-        ),
-    )
     started = time.monotonic()
-    run = Launcher(overrides, path)
-    tap.start()
+    run = launcher(overrides, path)
+    tap = Client(router_endpoint)  # waits for the launcher's router
+    decisions = tap.listen(keys.pipeline_wildcard(topo.pipeline, "decisions"), schemas.DECISION)
 
     def of(arm: str, r: int) -> list[dict]:
         return [d for d in list(decisions) if d["sampler"] == arm and d["round"] == r]
@@ -408,22 +363,25 @@ def test_a_sampler_killed_mid_round_goes_on_with_the_rounds_budget(tmp_path, rou
             ("pq", 1, lambda: len(of("pq", 1)) >= frames // 3),
         ):
             assert wait_for(due, timeout=300), run.out[-3000:]
-            restart_s[arm] = run.kill(arm)
+            restart_s[arm] = kill(run, arm)
             assert len(of(arm, r)) < frames - 1, f"{arm}: round {r}'s frames were over at the kill"
         code = run.wait(timeout=600)
+        run_s = time.monotonic() - started
     finally:
-        stop.set()
-        tap.join()
-        if run.proc.poll() is None:
-            run.proc.kill()
+        tap.close()
+        run.kill()
     out = run.out
     assert code == 0, out[-4000:]
     resumed = {
-        m.group(1): tuple(int(g) for g in m.groups()[1:])
-        for m in re.finditer(
-            r"(sampler|pq) +WARNING restarted: round (\d+) goes on after (\d+) frames decided, "
-            r"(\d+) cached \((\d+) evicted\)",
-            out,
+        arm: tuple(int(g) for g in m.groups())
+        for arm in ("sampler", "pq")
+        if (
+            m := log_line(
+                arm,
+                "WARNING",
+                r"restarted: round (\d+) goes on after (\d+) frames decided, "
+                r"(\d+) cached \((\d+) evicted\)",
+            ).search(out)
         )
     }
     assert set(resumed) == {"sampler", "pq"}, out[-3000:]
@@ -452,16 +410,23 @@ def test_a_sampler_killed_mid_round_goes_on_with_the_rounds_budget(tmp_path, rou
         info = report["rows"][str(r)]["sampler"][arm]
         assert info["seen"] + info["lost"] == frames and info["cached"] == size[arm], info
         items = read_round_cache(caches / arm / f"round-{r:05d}.mcap")
-        missing = re.search(rf"{writer} +WARNING round {r}: (\d+) cached frames never arrived", out)
+        missing = log_line(writer, "WARNING", rf"round {r}: (\d+) cached frames never arrived")
+        missing = missing.search(out)
         in_flight[arm] = int(missing.group(1)) if missing else 0
         assert len(items) + in_flight[arm] == size[arm], (len(items), in_flight[arm])
-    assert "over_max_items" not in out, "the cache writer refused frames over N_cache"
     print(
-        f"\n[sampler kills] run {time.monotonic() - started:.0f} s; restart (kill -9 to 'up' again): "
+        f"\n[sampler kills] run {run_s:.0f} s; restart (kill -9 to 'up' again): "
         + ", ".join(f"{s} {t:.1f} s" for s, t in restart_s.items())
         + f"; at the restart (round, frames decided, cached, evicted): {resumed}; frames over N_cache: "
         f"{overspent}; cached decisions lost in flight at the kill: {in_flight}"
     )
+    # docs/design.md, kill -9 of a sampler: "the writer refused nothing, and every cache came out
+    # full (43–46 s a run ...). A decision still in the killed process's send queue is lost to
+    # everyone ... (seen once: 99 of 100)"
+    assert "over_max_items" not in out, "the cache writer refused frames over N_cache"
+    assert max(in_flight.values()) <= 3, in_flight
+    assert max(restart_s.values()) <= RESTART_MAX_S, restart_s
+    assert run_s <= RUN_MAX_S, run_s
 
 
 @pytest.mark.integration
@@ -478,34 +443,37 @@ def test_kill_9_of_each_cloud_stage_mid_round(tmp_path, router_endpoint):
     ]
     topo = topology.load(ROOT / "topology.yaml", overrides)
     started = time.monotonic()
-    run = Launcher(overrides)
+    run = launcher(overrides)
     tap = Tap(router_endpoint, topo)
     restart_s = {}
     try:
         # annotator: mid-upload of round 0's cache
         assert wait_for(lambda: tap.acks[0] >= 5, timeout=300), run.out[-3000:]
-        restart_s["annotator"] = run.kill("annotator")
+        restart_s["annotator"] = kill(run, "annotator")
         # trainer: while it fine-tunes on round 1's harvest (its first epoch is logged)
-        assert wait_for(lambda: "trainer    INFO  v2 [#####" in run.out, timeout=300), run.out[
-            -3000:
-        ]
-        restart_s["trainer"] = run.kill("trainer")
+        assert wait_for(lambda: logged(run.out, "trainer", "INFO", "v2 [#####"), timeout=300), (
+            run.out[-3000:]
+        )
+        restart_s["trainer"] = kill(run, "trainer")
         # tuner: during round 2's frames
         assert wait_for(lambda: mid_frames(tap, 2), timeout=300), run.out[-3000:]
-        restart_s["tuner"] = run.kill("tuner")
+        restart_s["tuner"] = kill(run, "tuner")
         code = run.wait(timeout=900)
+        run_s = time.monotonic() - started
     finally:
         tap.close()
-        if run.proc.poll() is None:
-            run.proc.kill()
+        run.kill()
     out = every_victim_restarted_once(run, code, victims)
-    assert (
-        "trainer    INFO  resumed model v1 (through round 0)" in out
-    )  # v2's training was cut short
+    # v2's training was cut short
+    assert logged(out, "trainer", "INFO", "resumed model v1 (through round 0)"), out[-3000:]
     check_the_harvest(tmp_path, rounds, tap, out)
     lost, uncached = frames_lost(tap, rounds), not_in_cache(tap, tmp_path, rounds)
+    figures("cloud kills", restart_s, run_s, lost, uncached)
+    # docs/design.md: "annotator, trainer, tuner 4.8–6.1 s; ... nothing [lost] on the cloud side.
+    # Runtime: ... 70–73 s (cloud side)"
     assert lost == uncached == [0] * rounds  # the robot side never noticed
-    figures("cloud kills", restart_s, time.monotonic() - started, lost, uncached)
+    assert max(restart_s.values()) <= RESTART_MAX_S, restart_s
+    assert run_s <= RUN_MAX_S, run_s
 
 
 ROUTER = """
@@ -549,7 +517,7 @@ def test_the_router_restarts_mid_round_and_the_loop_goes_on(tmp_path, mode):
     topo = topology.load(ROOT / "topology.yaml", overrides)
     router = start_router(endpoint)
     started = time.monotonic()
-    run = Launcher(overrides)
+    run = launcher(overrides)
     tap = Tap(endpoint, topo)
     try:
         assert wait_for(lambda: mid_frames(tap, 1), timeout=300), run.out[-3000:]
@@ -559,10 +527,10 @@ def test_the_router_restarts_mid_round_and_the_loop_goes_on(tmp_path, mode):
         time.sleep(outage_s)
         router = start_router(endpoint)
         code = run.wait(timeout=900)
+        run_s = time.monotonic() - started
     finally:
         tap.close()
-        if run.proc.poll() is None:
-            run.proc.kill()
+        run.kill()
         router.terminate()
         router.wait(timeout=10)
     out = run.out
@@ -576,30 +544,33 @@ def test_the_router_restarts_mid_round_and_the_loop_goes_on(tmp_path, mode):
     stored = [i for (i,) in db.execute("SELECT id FROM items WHERE round >= 0")]
     db.close()
     assert len(caches) == rounds and sorted(stored) == sorted(harvested)
-    if (
-        mode == "client"
-    ):  # every link went through the router: the source noticed, held, and went on
-        assert re.search(
-            r"source     WARNING round 1: holding at frame \d+: .*not on the bus", out
-        ), out[-3000:]
+    holding = log_line("source", "WARNING", r"round 1: holding at frame \d+: .*not on the bus")
     held = re.search(r"round 1: .* back after ([\d.]+) s", out)
-    seen = int(re.search(r"sampler    INFO  round 1: (\d+) frames seen", out).group(1))
+    seen = int(log_line("sampler", "INFO", r"round 1: (\d+) frames seen").search(out).group(1))
     print(
-        f"\n[router restart, {mode}] run {time.monotonic() - started:.0f} s; router down {outage_s:.0f} s in round 1;"
+        f"\n[router restart, {mode}] run {run_s:.0f} s; router down {outage_s:.0f} s in round 1;"
         f" the source held {held.group(1) if held else 0} s; round 1 lost {FRAMES - seen} frames; the run "
         f"finished {time.monotonic() - down_at:.0f} s after the router went down"
     )
+    # docs/design.md, the router restarts: "In peer mode nothing notices ... In client mode ... the
+    # source held for 7.0 s (3 s down, ~4 s to reconnect ...), round 1 lost 64–88 frames in flight
+    # ... (31–49 s peer, 47–77 s client)"
+    if mode == "client":  # every link went through the router: the source noticed, held, went on
+        assert holding.search(out), out[-3000:]
+        assert held and outage_s <= float(held.group(1)) <= 30, out[-3000:]
+        assert FRAMES - seen <= 2 * topo.stages["source"].params.window, seen
+    else:
+        assert not holding.search(out) and seen == FRAMES, (seen, out[-3000:])
+    assert run_s <= RUN_MAX_S, run_s
 
 
-def test_a_restarted_tuner_answers_a_model_again_with_the_theta_it_published(
-    tmp_path, router_endpoint
-):
+def test_a_restarted_tuner_answers_a_model_again_with_the_theta_it_published(tmp_path, bus):
     """θ v(k+1) answers model v k. Samplers ignore a version they already hold, so a tuner restarted
     after the dataset grew must not refit model v k and put another θ under v(k+1): a sampler that
     (re)starts later would get that one. Killed and restarted within the run, it publishes the same."""
     overrides = [
         f"storage.root={tmp_path}",
-        f"zenoh.router.listen=[{router_endpoint}]",
+        *bus.overrides,
         "stages.tuner.params.min_per_class=1000",
     ]  # fit on train + val: every item counts
     topo = topology.load(ROOT / "topology.yaml", overrides)
@@ -619,48 +590,14 @@ def test_a_restarted_tuner_answers_a_model_again_with_the_theta_it_published(
     first = order[::2]
     dataset.bootstrap(images[first], np.where(conf[first] > np.median(conf), 3, 0))
 
-    def start_tuner(run_id: str, *more: str) -> subprocess.Popen:
-        return subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "harvestnet.stages",
-                "topology.yaml",
-                "tuner",
-                "--run-id",
-                run_id,
-                *sum((["--set", o] for o in overrides), []),
-                *more,
-            ],
-            cwd=ROOT,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
+    def start_tuner(run_id: str, *more: str) -> Running:
+        return start_stage("tuner", overrides, "--run-id", run_id, *more)
 
-    router = open_router(topo)
-    session = open_session(topo, "local")
-    got: list[dict] = []
-    subs = [
-        subscribe(
-            session,
-            topo.stages["tuner"].outputs["params"],
-            "state",
-            lambda k, p: got.append(decode(p, schemas.PARAMS)),
-        )
-    ]
-    model_pub = Publisher(session, topo.stages["trainer"].outputs["model"], "state")
-    model_pub.put(
-        encode(
-            schemas.MODEL,
-            version=1,
-            through_round=0,
-            arch="small_cnn",
-            dataset_version=1,
-            metrics={},
-            payload=perception.model_to_bytes(model, "small_cnn", {"num_classes": 4}, {}),
-        )
-    )
+    params_key = topo.stages["tuner"].outputs["params"]
+    got = bus.listen(params_key, schemas.PARAMS, "state")
+    model_pub = bus.publisher(topo.stages["trainer"].outputs["model"], "state")
+    payload = perception.model_to_bytes(model, "small_cnn", {"num_classes": 4}, {})
+    model_pub.put(encode(schemas.MODEL, **make.model(version=1, payload=payload)))
     tuner = start_tuner("one-run")
     try:
         assert wait_for(lambda: got, timeout=120), "no θ for model v1"
@@ -670,19 +607,10 @@ def test_a_restarted_tuner_answers_a_model_again_with_the_theta_it_published(
         rest = order[1::2]
         dataset.bootstrap(images[rest], np.where(conf[rest] > np.quantile(conf, 0.2), 3, 0))
         tuner.kill()
-        tuner.wait(timeout=10)
         tuner = start_tuner("one-run", "--restart", "1")
         assert wait_for(lambda: len(got) > 1, timeout=120), "the restarted tuner published nothing"
         time.sleep(1.0)  # anything else it would publish for the replayed model v1
-        late: list[dict] = []  # a sampler starting now asks the tuner's cache
-        subs.append(
-            subscribe(
-                session,
-                topo.stages["tuner"].outputs["params"],
-                "state",
-                lambda k, p: late.append(decode(p, schemas.PARAMS)),
-            )
-        )
+        late = bus.listen(params_key, schemas.PARAMS, "state")  # as a sampler starting now
         assert wait_for(lambda: late, timeout=10)
         for msg in got[1:] + late:
             assert (msg["version"], msg["threshold"]) == (2, published["threshold"]), (
@@ -690,7 +618,7 @@ def test_a_restarted_tuner_answers_a_model_again_with_the_theta_it_published(
                 msg,
             )
         tuner.kill()
-        out = tuner.communicate(timeout=30)[0]
+        out = tuner.out
         assert (
             f"restarted: published θ v2 = {published['threshold']:.4f} for model v1 again" in out
         ), out[-3000:]
@@ -709,14 +637,12 @@ def test_a_restarted_tuner_answers_a_model_again_with_the_theta_it_published(
         )
     finally:
         tuner.kill()
-        tuner.communicate(timeout=30)
-        for s in subs:
-            s.undeclare()
-        model_pub.undeclare()
         dataset.close()
-        session.close()
-        router.close()
     print(
         f"\n[tuner restart] θ v2 = {published['threshold']:.4f} before and after the restart; "
         f"a refit on the grown dataset: {refit['threshold']:.4f}"
     )
+    # docs/design.md, the tuner restarts: "the restart published θ v2 = 0.2090 again; a fresh fit
+    # on the grown dataset gives 0.2046"
+    assert round(published["threshold"], 4) == 0.2090, published
+    assert round(refit["threshold"], 4) == 0.2046, refit
