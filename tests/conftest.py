@@ -126,6 +126,10 @@ class Client:
         )
         return kinds
 
+    def declare_token(self, key: str) -> None:
+        """A liveliness token of the test's own: on the bus as a stage, until close()."""
+        self._declared.append(self.session.liveliness().declare_token(key))
+
     def close(self) -> None:
         for declared in reversed(self._declared):
             declared.undeclare()

@@ -1,17 +1,15 @@
 """A fleet: `robots:` and `{robot}` templates expanded with their lines; robots and cloud as separate
 launchers (`--host`), on this machine and as hosts in network namespaces made by the test."""
 
-import re
-import signal
+import functools
 import sqlite3
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import pytest
-from conftest import ROOT, free_port, wait_for
+from conftest import LAUNCHER, ROOT, Running, free_port, launch, log_line, sets, wait_for
 from netns import Hosts
 from test_topology import line_of, write
 
@@ -162,12 +160,7 @@ def test_with_host_the_topology_must_say_which_host_runs_the_router(tmp_path):
     path = write(
         tmp_path, TEXT.replace("    host: cloud                   # the cloud's launcher", "    # ")
     )
-    run = subprocess.run(
-        [sys.executable, "-m", "harvestnet.tools.launch", str(path), "--host", "robot-1"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    run = launch(str(path), "--host", "robot-1", timeout=60)
     assert run.returncode == 2
     assert (
         "zenoh.router.host: with --host, say which host's launcher runs the embedded router"
@@ -178,42 +171,18 @@ def test_with_host_the_topology_must_say_which_host_runs_the_router(tmp_path):
 # ---- running a fleet --------------------------------------------------------------------------
 
 
-class Launch:
-    """One host's harvestnet-launch in the background, its output kept line by line."""
-
-    def __init__(self, proc: subprocess.Popen):
-        self.proc, self.lines = proc, []
-        self.reader = threading.Thread(target=lambda: self.lines.extend(proc.stdout), daemon=True)
-        self.reader.start()
-
-    @property
-    def out(self) -> str:
-        return "".join(self.lines)
-
-    def stop(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-        try:
-            return self.proc.wait(timeout=120)
-        finally:
-            if self.proc.poll() is None:
-                self.proc.kill()
-            self.reader.join(timeout=10)
-
-
 def launch_argv(
     host: str, storage: Path, endpoint: str, robots: list[str], *more: str, path: Path = FLEET
 ) -> list[str]:
-    argv = ["-m", "harvestnet.tools.launch", str(path), "--host", host]
-    for o in [
+    """The arguments of one host's harvestnet-launch (for conftest.Running)."""
+    overrides = [
         f"robots=[{', '.join(robots)}]",
         f"zenoh.router.listen=[{endpoint}]",
         f"storage.root={storage}",
         *SMALL,
         *more,
-    ]:
-        argv += ["--set", o]
-    return argv
+    ]
+    return [*LAUNCHER, str(path), "--host", host, *sets(overrides)]
 
 
 def caches(storage: Path, robot: str) -> list[Path]:
@@ -251,16 +220,8 @@ def test_a_silent_robot_misses_the_deadline_and_a_late_one_gets_the_current_mode
     robots = ["robot-1", "robot-2"]
     more = ["rounds.count=20", "rounds.deadline_s=6"]
 
-    def start(host: str) -> Launch:
-        return Launch(
-            subprocess.Popen(
-                [sys.executable, *launch_argv(host, tmp_path / host, endpoint, robots, *more)],
-                cwd=ROOT,
-                stdout=subprocess.PIPE,
-                stderr=subprocess.STDOUT,
-                text=True,
-            )
-        )
+    def start(host: str) -> Running:
+        return Running(*launch_argv(host, tmp_path / host, endpoint, robots, *more))
 
     launches = [start("cloud")]
     cloud = launches[0]
@@ -277,8 +238,8 @@ def test_a_silent_robot_misses_the_deadline_and_a_late_one_gets_the_current_mode
             late.out[-3000:] + cloud.out[-3000:]
         )
     finally:
-        for launch in reversed(launches):
-            launch.stop()
+        for running in reversed(launches):
+            running.stop()
     # a late joiner is handed the latest model and θ before its first frame: never f^0 or θ v1
     received = [line for line in late.out.splitlines() if " received (" in line]
     assert received and all("model v0 " not in line and "θ v1 " not in line for line in received), (
@@ -301,17 +262,9 @@ def test_three_hosts_in_network_namespaces_run_full_rounds(tmp_path):
     with Hosts(["cloud", *robots]) as hosts:
         endpoint = f"tcp/{hosts.addr['cloud']}:7447"
 
-        def start(host: str) -> Launch:
-            return Launch(
-                hosts.python(
-                    host,
-                    *launch_argv(host, tmp_path / host, endpoint, robots, path=path),
-                    cwd=ROOT,
-                    stdout=subprocess.PIPE,
-                    stderr=subprocess.STDOUT,
-                    text=True,
-                )
-            )
+        def start(host: str) -> Running:
+            argv = launch_argv(host, tmp_path / host, endpoint, robots, path=path)
+            return Running(*argv, python=functools.partial(hosts.python, host))
 
         started = time.monotonic()
         cloud = start("cloud")
@@ -324,8 +277,8 @@ def test_three_hosts_in_network_namespaces_run_full_rounds(tmp_path):
                     lambda: all(uploaded(p) for p in caches(tmp_path / robot, robot)), 30
                 )
         finally:
-            for launch in fleet:
-                launch.stop()
+            for running in fleet:
+                running.stop()
             cloud.stop()
         print(
             f"\n[3 hosts in namespaces] 2 rounds x 200 frames per robot in {time.monotonic() - started:.0f} s"
@@ -337,8 +290,10 @@ def test_three_hosts_in_network_namespaces_run_full_rounds(tmp_path):
         out = fleet[robots.index(robot)].out
         assert "[launch] all 5 stages up" in out
         # its sampler ran round 1 on the θ its own tuner fitted on its harvest after round 0
-        fitted = re.search(rf"tuner-{robot} +INFO  θ v2 = ([0-9.]+) for model v1", cloud.out)
-        ran = re.search(rf"sampler-{robot} +INFO  round 1: .*θ v2 = ([0-9.]+)\)", out)
+        fitted = log_line(f"tuner-{robot}", "INFO", r"θ v2 = ([0-9.]+) for model v1").search(
+            cloud.out
+        )
+        ran = log_line(f"sampler-{robot}", "INFO", r"round 1: .*θ v2 = ([0-9.]+)\)").search(out)
         assert fitted and ran and f"{float(fitted.group(1)):.3f}" == ran.group(1), (fitted, ran)
         assert len(caches(tmp_path / robot, robot)) == 2
         assert {i for i, r in stored if r == robot} == harvest_of(tmp_path / robot, robot) != set()
@@ -366,17 +321,8 @@ def test_a_robot_behind_its_site_router_reaches_the_cloud_through_it(tmp_path):
     cloud_ep, site_ep = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
     more = ["zenoh.mode=client", f"hosts.{{robot}}.router=[{site_ep}]"]
 
-    def start(host: str) -> Launch:
-        argv = launch_argv(host, tmp_path / host, cloud_ep, ["robot-1"], *more)
-        return Launch(
-            subprocess.Popen(
-                [sys.executable, *argv],
-                cwd=ROOT,
-                stdout=subprocess.PIPE,
-                stderr=subprocess.STDOUT,
-                text=True,
-            )
-        )
+    def start(host: str) -> Running:
+        return Running(*launch_argv(host, tmp_path / host, cloud_ep, ["robot-1"], *more))
 
     launches = [start("cloud")]
     site = None
@@ -402,8 +348,8 @@ def test_a_robot_behind_its_site_router_reaches_the_cloud_through_it(tmp_path):
             lambda: all(uploaded(p) for p in caches(tmp_path / "robot-1", "robot-1")), 30
         )
     finally:
-        for launch in reversed(launches):
-            launch.stop()
+        for running in reversed(launches):
+            running.stop()
         if site is not None:
             site.stdin.close()
             site.wait(timeout=30)

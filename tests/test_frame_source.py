@@ -4,18 +4,15 @@ The test plays the consumer the source is paced by (its `progress`) and the stag
 starts each lockstep round (its `ready`), on raw keys, and counts the frames the source sends.
 """
 
-import subprocess
-import sys
-import threading
 import time
 
 import pytest
-from conftest import ROOT, wait_for
+from conftest import Running, start_stage, wait_for
 
 from harvestnet import topology
 from harvestnet.bus import keys, schemas
-from harvestnet.bus.codec import decode, encode
-from harvestnet.bus.session import Publisher, open_router, open_session, subscribe
+from harvestnet.bus.codec import decode, decode_all, encode
+from harvestnet.stages.testing import make
 
 pytestmark = pytest.mark.integration
 
@@ -38,39 +35,34 @@ stages:
 
 
 class Consumer:
-    """The router, the frames and markers the source sends, and the test's progress and ready."""
+    """The frames and markers the source sends, and the test's progress and ready, on the bus."""
 
-    def __init__(self, tmp_path, endpoint: str):
+    def __init__(self, tmp_path, bus):
         path = tmp_path / "topology.yaml"
         path.write_text(
             TOPOLOGY.format(
-                endpoint=endpoint, root=tmp_path / "run", frames=FRAMES, window=WINDOW, ready=READY
+                endpoint=bus.endpoint,
+                root=tmp_path / "run",
+                frames=FRAMES,
+                window=WINDOW,
+                ready=READY,
             )
         )
         self.path = path
         self.topo = topology.load(path)
-        self.router = open_router(self.topo)
-        self.session = open_session(self.topo, "local")
         source = self.topo.stages["source"]
         self.frames: list[tuple[int, int]] = []
         self.ends: list[int] = []
-        self.subs = [
-            subscribe(
-                self.session,
-                source.outputs["frames"],
-                "stream",
-                lambda k, p: self.frames.append(_round_seq(decode(p, schemas.FRAME))),
-            ),
-            subscribe(self.session, source.outputs["rounds"], "state", self._on_marker, history=2),
-        ]
-        # On the bus as a stage: the source holds while a stage it is fed back by is off it.
-        self.token = self.session.liveliness().declare_token(
-            keys.alive_key("fstest", "local", "tester")
+        bus.on(
+            source.outputs["frames"],
+            lambda k, p: self.frames.extend(_round_seq(f) for f in decode_all(p, schemas.FRAME)[0]),
         )
-        self.progress = Publisher(self.session, "test/progress", "stream")
-        self.ready = Publisher(self.session, READY, "state")
-        self.proc: subprocess.Popen | None = None
-        self.lines: list[str] = []
+        bus.on(source.outputs["rounds"], self._on_marker, "state", history=2)
+        # On the bus as a stage: the source holds while a stage it is fed back by is off it.
+        bus.declare_token(keys.alive_key("fstest", "local", "tester"))
+        self.progress = bus.publisher("test/progress", "stream")
+        self.ready = bus.publisher(READY, "state")
+        self.proc: Running | None = None
 
     def _on_marker(self, _key, payload) -> None:
         marker = decode(payload, schemas.ROUND)
@@ -78,41 +70,18 @@ class Consumer:
             self.ends.append(marker["round"])
 
     def feedback(self, through_round: int) -> None:
-        self.ready.put(
-            encode(
-                schemas.READY,
-                stage="tester",
-                through_round=through_round,
-                version=through_round + 1,
-            )
-        )
+        ready = make.ready(stage="tester", through_round=through_round, version=through_round + 1)
+        self.ready.put(encode(schemas.READY, **ready))
 
     def start(self) -> None:
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "harvestnet.stages", str(self.path), "source"],
-            cwd=ROOT,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        threading.Thread(target=self.lines.extend, args=(self.proc.stdout,), daemon=True).start()
+        self.proc = start_stage("source", topology_file=self.path)
 
     def took(self, r: int, seq: int) -> None:
         """The consumer's prediction of frame (r, seq): it has taken every frame up to it."""
-        self.progress.put(
-            encode(
-                schemas.PREDICTION,
-                robot="local",
-                round=r,
-                seq=seq,
-                frame_id=f"local-r{r}-{seq:06d}",
-                label=0,
-                conf=b"",
-                embedding=b"",
-                model_version=r,
-                truth=None,
-            )
+        prediction = make.prediction(
+            round=r, seq=seq, label=0, conf=b"", embedding=b"", model_version=r, truth=None
         )
+        self.progress.put(encode(schemas.PREDICTION, **prediction))
 
     def of_round(self, r: int) -> int:
         return sum(1 for q, _ in self.frames if q == r)
@@ -124,17 +93,11 @@ class Consumer:
 
     @property
     def out(self) -> str:
-        return "".join(self.lines)
+        return self.proc.out if self.proc else ""
 
     def close(self) -> None:
-        if self.proc and self.proc.poll() is None:
+        if self.proc:
             self.proc.kill()
-            self.proc.wait(timeout=10)
-        for sub in self.subs:
-            sub.undeclare()
-        self.token.undeclare()
-        self.session.close()
-        self.router.close()
 
 
 def _round_seq(frame: dict) -> tuple[int, int]:
@@ -142,8 +105,8 @@ def _round_seq(frame: dict) -> tuple[int, int]:
 
 
 @pytest.fixture
-def consumer(tmp_path, router_endpoint):
-    c = Consumer(tmp_path, router_endpoint)
+def consumer(tmp_path, bus):
+    c = Consumer(tmp_path, bus)
     try:
         yield c
     finally:

@@ -2,13 +2,13 @@
 cut for 30 s in the middle of an upload, then healed. The robot keeps sampling meanwhile, and every
 cached item reaches the dataset exactly once."""
 
-import subprocess
+import functools
 import time
 
 import pytest
-from conftest import ROOT, wait_for
+from conftest import Running, wait_for
 from netns import Hosts
-from test_fleet import Launch, caches, dataset_items, harvest_of, launch_argv, uploaded
+from test_fleet import caches, dataset_items, harvest_of, launch_argv, uploaded
 
 CUT_S = 30
 ROUNDS = 4
@@ -37,18 +37,9 @@ def test_a_30_s_partition_mid_upload_loses_nothing_and_the_robot_keeps_sampling(
     with Hosts(["cloud", robot]) as hosts:
         endpoint = f"tcp/{hosts.addr['cloud']}:7447"
 
-        def start(host: str) -> Launch:
+        def start(host: str) -> Running:
             argv = launch_argv(host, tmp_path / host, endpoint, [robot], *more)
-            return Launch(
-                hosts.python(
-                    host,
-                    *argv,
-                    cwd=ROOT,
-                    stdout=subprocess.PIPE,
-                    stderr=subprocess.STDOUT,
-                    text=True,
-                )
-            )
+            return Running(*argv, python=functools.partial(hosts.python, host))
 
         cloud = start("cloud")
         assert wait_for(lambda: "embedded Zenoh router listening" in cloud.out, 60), cloud.out
@@ -102,3 +93,7 @@ def test_a_30_s_partition_mid_upload_loses_nothing_and_the_robot_keeps_sampling(
         f"{len(closed_during)} round(s) closed on the robot meanwhile; acks again {resumed_after:.1f} s after the "
         f"heal; every cache uploaded and the run done {done_after:.0f} s after it; {len(stored)} items, each once"
     )
+    # docs/design.md, a robot–cloud partition: "Acks resume 0.4 s after the heal; every cache is
+    # uploaded and the run is done 40 s later, at the upload limit" (room for a loaded machine)
+    assert resumed_after <= 15, resumed_after
+    assert done_after <= 180, done_after

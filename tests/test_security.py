@@ -5,14 +5,14 @@ the script the docs give (docs/examples/make-certs.sh, openssl)."""
 import json
 import re
 import shutil
+import signal
 import subprocess
-import sys
 import time
 
 import numpy as np
 import pytest
 import zenoh
-from conftest import ROOT, free_port, launch, wait_for
+from conftest import ROOT, client_config, free_port, launch, start_stage, wait_for
 
 from harvestnet import topology
 from harvestnet.bus import schemas
@@ -112,17 +112,6 @@ def prediction(seq: int) -> bytes:
     )
 
 
-def raw_client(endpoint: str, keys: dict | None = None) -> zenoh.Config:
-    """A client configured by hand, outside the topology: what an outsider would try."""
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"client"')
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    for key, value in (keys or {}).items():
-        cfg.insert_json5(key, json.dumps(value))
-    return cfg
-
-
 def test_a_stage_talks_over_tls_and_plain_tcp_gets_nothing(pki, tmp_path):
     port = free_port()
     topo = secure_topology(pki, tmp_path, *TLS_ONLY, port=port)
@@ -140,35 +129,16 @@ def test_a_stage_talks_over_tls_and_plain_tcp_gets_nothing(pki, tmp_path):
             "stream",
             lambda k, p: decisions.extend(decode_all(p, schemas.DECISION)[0]),
         )
-        proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "harvestnet.stages",
-                str(pki / "secure.yaml"),
-                "sampler",
-                *sum(
-                    (
-                        ["--set", o]
-                        for o in [
-                            f"zenoh.router.listen=[tls/localhost:{port}]",
-                            f"storage.root={tmp_path}",
-                            *TLS_ONLY,
-                        ]
-                    ),
-                    [],
-                ),
-            ],
-            cwd=ROOT,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
+        proc = start_stage(
+            "sampler",
+            [f"zenoh.router.listen=[tls/localhost:{port}]", f"storage.root={tmp_path}", *TLS_ONLY],
+            topology_file=pki / "secure.yaml",
         )
         robot = open_session(topo, "robot-1")
         pub = Publisher(robot, sampler.inputs["predictions"][0], "stream")
         # the sampler subscribes once it is up: offer predictions until one comes back decided
         assert wait_for(lambda: pub.put(prediction(len(decisions))) or decisions, timeout=60), (
-            proc.poll()
+            proc.out
         )
         assert decisions[0]["cached"] and decisions[0]["frame_id"].startswith("f")
         links = [str(link) for link in router.info.links()]
@@ -180,10 +150,10 @@ def test_a_stage_talks_over_tls_and_plain_tcp_gets_nothing(pki, tmp_path):
 
         # plain TCP to the TLS port: no session at all; nor TLS to a router we do not trust
         with pytest.raises(zenoh.ZError):
-            zenoh.open(raw_client(f"tcp/127.0.0.1:{port}"))
+            zenoh.open(client_config(f"tcp/127.0.0.1:{port}"))
         with pytest.raises(zenoh.ZError):
             zenoh.open(
-                raw_client(
+                client_config(
                     f"tls/localhost:{port}",
                     {f"{TLS}/root_ca_certificate": str(pki / "certs" / "intruder.pem")},
                 )
@@ -191,9 +161,7 @@ def test_a_stage_talks_over_tls_and_plain_tcp_gets_nothing(pki, tmp_path):
         sub.undeclare()
     finally:
         if proc is not None:
-            proc.terminate()
-            out = proc.communicate(timeout=30)[0]
-            assert proc.returncode == 0, out[-3000:]
+            assert proc.stop(timeout=30, sig=signal.SIGTERM) == 0, proc.out[-3000:]
         cloud.close()
         router.close()
 

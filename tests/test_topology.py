@@ -1,18 +1,16 @@
 """Topology validation: every error names the file, the line and the field."""
 
-import signal
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
+from conftest import ROOT, start_launcher, wait_for
 
 from harvestnet import topology
 from harvestnet.topology import TopologyError
 
-ROOT = Path(__file__).resolve().parents[1]
 DEFAULT = (ROOT / "topology.yaml").read_text()
 
 
@@ -191,24 +189,16 @@ def closed_port() -> int:
 
 def launch_until(args: list[str], line_start: str, timeout: float) -> tuple[str, int | None]:
     """harvestnet-launch until it prints a line starting with `line_start` (then Ctrl-C) or exits."""
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "harvestnet.tools.launch", *args],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    lines, end = [], time.monotonic() + timeout
-    try:
-        for line in proc.stdout:
-            lines.append(line)
-            if line.startswith(line_start) or time.monotonic() > end:
-                break
-        proc.send_signal(signal.SIGINT)
-        return "".join(lines) + proc.communicate(timeout=60)[0], proc.returncode
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    with start_launcher(*args) as run:
+        wait_for(
+            lambda: (
+                run.proc.poll() is not None
+                or any(line.startswith(line_start) for _, line in list(run.lines))
+            ),
+            timeout=timeout,
+        )
+        code = run.stop(timeout=60)
+    return run.out, code
 
 
 STAGE_KINDS = (

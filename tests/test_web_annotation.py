@@ -5,15 +5,13 @@ import json
 import logging
 import os
 import stat
-import subprocess
-import sys
 import time
 import urllib.error
 import urllib.request
 
 import numpy as np
 import pytest
-from conftest import ROOT, wait_for
+from conftest import ROOT, start_launcher, wait_for
 from pydantic import ValidationError
 
 from harvestnet import scenario, topology
@@ -401,19 +399,7 @@ def test_web_mode_labels_a_round_through_the_pipeline(tmp_path, router_endpoint)
         "stages.annotator.params.mode=web",
         f"stages.annotator.params.token={TOKEN}",
     ]
-    launcher = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "harvestnet.tools.launch",
-            "topology.yaml",
-            *sum((["--set", o] for o in overrides), []),
-        ],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
+    launcher = start_launcher("topology.yaml", overrides=overrides)
     url_file = run_root / "cloud" / "annotator.url"
     labelled = []
     try:
@@ -423,7 +409,7 @@ def test_web_mode_labels_a_round_through_the_pipeline(tmp_path, router_endpoint)
         assert url.startswith("http://127.0.0.1:") and url.endswith(f"/?token={TOKEN}")
         base = url.split("/?")[0]
         deadline = time.monotonic() + 150
-        while launcher.poll() is None and time.monotonic() < deadline:
+        while launcher.proc.poll() is None and time.monotonic() < deadline:
             try:
                 view = call(base, "GET", "/api/next")[1]
             except OSError:  # the pipeline is done and the annotator has stopped serving
@@ -439,12 +425,11 @@ def test_web_mode_labels_a_round_through_the_pipeline(tmp_path, router_endpoint)
                 == 200
             )
             labelled.append((view["item"]["id"], guess))
-        out = launcher.communicate(timeout=60)[0]
+        code = launcher.wait(timeout=60)
     finally:
-        if launcher.poll() is None:
-            launcher.kill()
-            launcher.communicate()
-    assert launcher.returncode == 0, out[-4000:]
+        launcher.kill()
+    out = launcher.out
+    assert code == 0, out[-4000:]
     assert len(labelled) == 4, out[-4000:]
     assert "round 0 from local/sampler labelled: 4 items" in out
     assert not url_file.exists(), "the URL is removed once the page is gone"
