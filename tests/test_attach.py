@@ -20,7 +20,7 @@ def test_attach_a_sampler_live_then_detach_it(tmp_path, router_endpoint):
     ]  # long enough for the attached pair to cache a round
     with running_launcher(tmp_path, router_endpoint, *rounds) as base:
         # attach only once θ is out, so the attached sampler is truly a late joiner
-        base.expect("[round]    D0", timeout=120)
+        assert wait_for(lambda: re.search(r"^\[round\] +D0", base.out, re.M), timeout=120), base.out
         with start_launcher("topology.yaml", "--attach", EXTRA, overrides=common + rounds) as extra:
             extra.expect("all 2 stages up", timeout=90)
             # the late joiner gets the current θ at once, without waiting for the next fit
@@ -52,7 +52,7 @@ def test_attach_a_sampler_live_then_detach_it(tmp_path, router_endpoint):
     out = extra.out
     assert logged(out, "sampler_small", "INFO", "stopping: SIGINT")
     assert logged(out, "cache_small", "INFO", "stopping: SIGINT")
-    assert "[round]     3" in base.out
+    assert re.search(r"^\[round\] +3 ", base.out, re.M), base.out[-3000:]
 
 
 def test_graph_is_mermaid_with_an_edge_per_input():
