@@ -197,6 +197,10 @@ def launch_until(args: list[str], line_start: str, timeout: float) -> tuple[str,
             ),
             timeout=timeout,
         )
+        try:  # a launcher that printed its last line may still be exiting: not Ctrl-C'd then
+            run.proc.wait(timeout=2)
+        except subprocess.TimeoutExpired:
+            pass
         code = run.stop(timeout=60)
     return run.out, code
 
