@@ -152,6 +152,31 @@ class Bus(Client):
         self.router.close()
 
 
+ROUTER = """
+import json, signal, sys, zenoh
+cfg = zenoh.Config()
+cfg.insert_json5("mode", '"router"')
+cfg.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
+cfg.insert_json5("connect/endpoints", json.dumps(sys.argv[2:]))
+cfg.insert_json5("scouting/multicast/enabled", "false")
+cfg.insert_json5("timestamping/enabled", "true")
+session = zenoh.open(cfg)
+print("router up", flush=True)
+signal.sigwait({signal.SIGINT, signal.SIGTERM})
+session.close()
+"""
+
+
+def start_router(listen: str, *connect: str) -> subprocess.Popen:
+    """A Zenoh router as a process of its own (one to kill, or a site's linked to `connect`);
+    stop it with terminate()."""
+    proc = subprocess.Popen(
+        [sys.executable, "-c", ROUTER, listen, *connect], stdout=subprocess.PIPE, text=True
+    )
+    assert proc.stdout.readline().strip() == "router up"
+    return proc
+
+
 @pytest.fixture
 def bus():
     b = Bus()

@@ -9,8 +9,6 @@ import os
 import re
 import signal
 import sqlite3
-import subprocess
-import sys
 import time
 from collections import Counter, defaultdict
 
@@ -25,6 +23,7 @@ from conftest import (
     log_line,
     logged,
     start_launcher,
+    start_router,
     start_stage,
     wait_for,
 )
@@ -474,29 +473,6 @@ def test_kill_9_of_each_cloud_stage_mid_round(tmp_path, router_endpoint):
     assert lost == uncached == [0] * rounds  # the robot side never noticed
     assert max(restart_s.values()) <= RESTART_MAX_S, restart_s
     assert run_s <= RUN_MAX_S, run_s
-
-
-ROUTER = """
-import json, signal, sys, zenoh
-cfg = zenoh.Config()
-cfg.insert_json5("mode", '"router"')
-cfg.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
-cfg.insert_json5("scouting/multicast/enabled", "false")
-cfg.insert_json5("timestamping/enabled", "true")
-session = zenoh.open(cfg)
-print("router up", flush=True)
-signal.sigwait({signal.SIGINT, signal.SIGTERM})
-session.close()
-"""
-
-
-def start_router(endpoint: str) -> subprocess.Popen:
-    """A Zenoh router of its own, as a separate process (the pipeline connects to it)."""
-    proc = subprocess.Popen(
-        [sys.executable, "-c", ROUTER, endpoint], stdout=subprocess.PIPE, text=True
-    )
-    assert proc.stdout.readline().strip() == "router up"
-    return proc
 
 
 @pytest.mark.integration

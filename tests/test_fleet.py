@@ -3,13 +3,21 @@ launchers (`--host`), on this machine and as hosts in network namespaces made by
 
 import functools
 import sqlite3
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
-from conftest import LAUNCHER, ROOT, Running, free_port, launch, log_line, sets, wait_for
+from conftest import (
+    LAUNCHER,
+    ROOT,
+    Running,
+    free_port,
+    launch,
+    log_line,
+    sets,
+    start_router,
+    wait_for,
+)
 from netns import Hosts
 from test_topology import line_of, write
 
@@ -299,20 +307,6 @@ def test_three_hosts_in_network_namespaces_run_full_rounds(tmp_path):
         assert {i for i, r in stored if r == robot} == harvest_of(tmp_path / robot, robot) != set()
 
 
-SITE_ROUTER = """
-import json, sys, time, zenoh
-cfg = zenoh.Config()
-cfg.insert_json5("mode", '"router"')
-cfg.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
-cfg.insert_json5("connect/endpoints", json.dumps([sys.argv[2]]))
-cfg.insert_json5("scouting/multicast/enabled", "false")
-session = zenoh.open(cfg)
-print("router up", flush=True)
-sys.stdin.read()  # until the test closes our stdin
-session.close()
-"""
-
-
 @pytest.mark.integration
 def test_a_robot_behind_its_site_router_reaches_the_cloud_through_it(tmp_path):
     """Client mode; the robot's host names its site's router (`hosts.<name>.router`), a Zenoh router
@@ -334,13 +328,7 @@ def test_a_robot_behind_its_site_router_reaches_the_cloud_through_it(tmp_path):
         assert wait_for(
             lambda: f"the Zenoh router at {site_ep} does not answer" in launches[1].out, 30
         ), launches[1].out  # the site's router is not up yet: the robot names it, not the cloud's
-        site = subprocess.Popen(
-            [sys.executable, "-c", SITE_ROUTER, site_ep, cloud_ep],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            text=True,
-        )
-        assert site.stdout.readline().strip() == "router up"
+        site = start_router(site_ep, cloud_ep)
         assert launches[0].proc.wait(timeout=300) == 0, (
             launches[0].out[-3000:] + launches[1].out[-3000:]
         )
@@ -351,7 +339,7 @@ def test_a_robot_behind_its_site_router_reaches_the_cloud_through_it(tmp_path):
         for running in reversed(launches):
             running.stop()
         if site is not None:
-            site.stdin.close()
+            site.terminate()
             site.wait(timeout=30)
     stored = dataset_items(tmp_path / "cloud")
     assert len(caches(tmp_path / "robot-1", "robot-1")) == 2
