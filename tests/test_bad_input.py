@@ -17,6 +17,7 @@ from harvestnet.bus import keys, schemas
 from harvestnet.bus.codec import decode_all, encode
 from harvestnet.images import encode_image
 from harvestnet.stages import registry
+from harvestnet.stages.testing import make
 
 # Cheap cloud stages: the trainer pre-trains f^0 before it reads its inbox.
 CHEAP = [
@@ -40,7 +41,7 @@ GOOD = {
         shape=[32, 32, 3],
         truth=1,
     ),
-    schemas.ROUND.name: dict(robot="local", round=0, event="start", frames=0, info={}),
+    schemas.ROUND.name: make.marker(event="start"),
     schemas.PREDICTION.name: dict(
         robot="local",
         round=0,
