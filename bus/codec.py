@@ -83,9 +83,8 @@ def decode_all(
 
 
 def _envelope(payload: bytes, expected: Schema) -> dict[str, Any]:
-    if (
-        len(payload) > expected.max_bytes
-    ):  # checked first: parsing a huge payload is the cost to avoid
+    # checked first: parsing a huge payload is the cost to avoid
+    if len(payload) > expected.max_bytes:
         raise MalformedMessage(
             "oversized", f"{len(payload)} bytes > {expected.max_bytes} for {expected.name}"
         )

@@ -178,9 +178,8 @@ class Annotator(Stage):
         if self.desk is None:
             return
         for stored in self.desk.take_stored():
-            if (
-                stored.relabelled
-            ):  # acknowledged already; the dataset's version grew for the trainer
+            # acknowledged already; the dataset's version grew for the trainer
+            if stored.relabelled:
                 self.counters["relabelled"] += 1
                 self.log.info("item %s relabelled %d", stored.item_id, stored.label)
             else:

@@ -139,9 +139,8 @@ class Stage:
         self._exit_code = 0
         self._publishers: dict[str, Publisher] = {}  # by port
         self._robot_publishers: dict[str, Publisher] = {}  # a per-robot port's, by key
-        self._held: list[tuple[str, list[dict]]] | None = (
-            None  # inside batched(): (port, messages) in order
-        )
+        # inside batched(): (port, messages) in order
+        self._held: list[tuple[str, list[dict]]] | None = None
         self.inbox = Inbox()
         self.session = None
         self._heartbeat_publisher: Publisher | None = None  # declared by start()
@@ -217,9 +216,8 @@ class Stage:
         payload = (
             encode(schema, **messages[0]) if len(messages) == 1 else encode_batch(schema, messages)
         )
-        if (
-            len(payload) > schema.max_bytes and len(messages) > 1
-        ):  # too big for the receivers to read: halve it
+        # too big for the receivers to read: halve it
+        if len(payload) > schema.max_bytes and len(messages) > 1:
             half = len(messages) // 2
             self._put_many(port, messages[:half])
             self._put_many(port, messages[half:])
@@ -368,9 +366,8 @@ class Stage:
         self.counters[f"in.{port}"] += 1
         try:
             getattr(self, f"on_{port}")(msg)
-        except (
-            Exception
-        ):  # a message its handler cannot take (an undecodable image, say) must not end the stage
+        # a message its handler cannot take (an undecodable image, say) must not end the stage
+        except Exception:
             tag = f"handler_failed.{port}"
             self.counters[tag] += 1
             if self.counters[tag] == 1:

@@ -151,9 +151,8 @@ class FrameSource(Stage):
         self.round = r
         if phase == "sending":
             frames = self.source.round_frames(r)
-            if (
-                self.source.rounds() is None
-            ):  # live: nothing to replay; the round gets what it still lacks
+            # live: nothing to replay; the round gets what it still lacks
+            if self.source.rounds() is None:
                 frames = islice(frames, max(0, self.rounds.frames_per_round - next_seq))
             else:  # replayed: the same frames again, so skip the ones already sent
                 frames = islice(frames, next_seq, None)
@@ -163,9 +162,8 @@ class FrameSource(Stage):
             self.log.warning("restarted: resuming round %d at frame %d", r, next_seq)
         elif r < self.n_rounds:
             self.log.warning("restarted: round %d is next", r)
-        if (
-            r >= self.n_rounds
-        ):  # its done marker may not have gone out: again (followers ignore a repeat)
+        # its done marker may not have gone out: again (followers ignore a repeat)
+        if r >= self.n_rounds:
             self.publish("rounds", robot=self.host, round=self.n_rounds - 1, event="done", frames=0)
             self.state = "done"
             self.done = True

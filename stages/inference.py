@@ -175,9 +175,8 @@ class Inference(RoundFollower):
         return bool(self.batch)
 
     def close_round(self, r: int, robot: str, missing: int) -> None:
-        if (
-            missing and self.restarts
-        ):  # frames handled before the restart count as missing to this start
+        # frames handled before the restart count as missing to this start
+        if missing and self.restarts:
             self.log.info(
                 "round %d: closed; %d of its frames not seen since the restart (handled before it, or "
                 "lost with the stage)",

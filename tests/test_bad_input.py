@@ -164,9 +164,8 @@ class StageUnderTest:
 
     def put(self, port: str, payload: bytes) -> None:
         key = self.spec.inputs[port][0]
-        if (
-            key not in self.publishers
-        ):  # reliable and blocking: nothing we send may be lost on the way
+        # reliable and blocking: nothing we send may be lost on the way
+        if key not in self.publishers:
             self.publishers[key] = self.bus.publisher(key, "stream")
         self.publishers[key].put(payload)
 

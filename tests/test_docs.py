@@ -1,5 +1,7 @@
-"""The docs that are generated from the code match it: docs/topology.md's stage kinds."""
+"""The docs that are generated from the code, or show it, match it: docs/topology.md's stage
+kinds, and the README's stage kit example."""
 
+import textwrap
 from pathlib import Path
 
 from harvestnet.tools import kinds
@@ -28,3 +30,11 @@ def test_every_param_of_every_kind_has_a_meaning():
 def test_splice_rewrites_only_between_the_markers():
     doc = f"head\n{kinds.BEGIN}\nold\n{kinds.END}\ntail\n"
     assert kinds.splice(doc, "new\n") == f"head\n{kinds.BEGIN}\n\nnew\n\n{kinds.END}\ntail\n"
+
+
+def test_the_readmes_stage_kit_example_runs(tmp_path):
+    readme = (TOPOLOGY_DOC.parent.parent / "README.md").read_text()
+    contributing = readme[readme.index("## Contributing") :]
+    example = textwrap.dedent(contributing.split("```python\n", 1)[1].split("```", 1)[0])
+    topology = (TOPOLOGY_DOC.parent.parent / "topology.yaml").read_text()
+    exec(example, {"TOPOLOGY_YAML": topology, "tmp_path": tmp_path})  # its assert is the check

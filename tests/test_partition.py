@@ -61,9 +61,8 @@ def test_a_30_s_partition_mid_upload_loses_nothing_and_the_robot_keeps_sampling(
             cache = mid_upload()
             acked_at_cut, before = acked(cache), {p.name for p in caches(storage, robot)}
             closed_during = set()
-            while (
-                time.monotonic() - cut_at < CUT_S
-            ):  # the robot goes on: rounds close while it is cut off
+            # the robot goes on: rounds close while it is cut off
+            while time.monotonic() - cut_at < CUT_S:
                 closed_during |= {p.name for p in caches(storage, robot)} - before
                 time.sleep(0.5)
             assert acked(cache) == acked_at_cut and not uploaded(

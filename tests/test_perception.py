@@ -185,9 +185,8 @@ def test_malformed_payloads_are_rejected(trained, change, message):
 
 
 def test_training_on_d0_learns_the_classes():
-    cfg = ScenarioConfig(
-        seed=5, drift=0.0
-    )  # test targets in D0's look: this checks learning, not drift
+    # test targets in D0's look: this checks learning, not drift
+    cfg = ScenarioConfig(seed=5, drift=0.0)
     images, labels = bootstrap_set(cfg, per_class=60, target_count=30)
     test_images, test_labels = test_set(cfg, per_class=40)
     torch.manual_seed(0)
@@ -344,9 +343,8 @@ def test_option_a_shortcut_subsamples_and_zero_pads_both_sides(size):
 
 def test_normalisation_belongs_to_the_model_and_survives_bytes():
     model = _resnet()
-    with (
-        torch.no_grad()
-    ):  # non-default BatchNorm statistics, so the round trip has something to carry
+    # non-default BatchNorm statistics, so the round trip has something to carry
+    with torch.no_grad():
         for module in model.modules():
             if isinstance(module, torch.nn.BatchNorm2d):
                 module.running_mean.uniform_(-0.5, 0.5)

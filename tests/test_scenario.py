@@ -133,9 +133,8 @@ def test_test_set_is_balanced_covers_all_looks_and_is_independent():
     assert images.shape == (240, 32, 32, 3) and images.dtype == np.uint8
     assert np.bincount(labels).tolist() == [60] * 4
     targets = images[labels == TARGET_CLASS]
-    hues = np.array(
-        [_warm_hue(t[None]) for t in targets if _warm_pixels(t[None]).any()]
-    )  # skip tiny, dim ones
+    # skip tiny, dim ones
+    hues = np.array([_warm_hue(t[None]) for t in targets if _warm_pixels(t[None]).any()])
     d0_images, d0_labels = bootstrap_set(CFG)
     assert hues.mean() > _warm_hue(d0_images[d0_labels == TARGET_CLASS]) + 4  # more than D0's look
     first, last = _round(CFG, 0), _round(CFG, 5)

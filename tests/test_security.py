@@ -361,9 +361,8 @@ def test_a_stage_whose_certificate_is_missing_says_why_once_and_is_not_restarted
     )
     out = run.stdout + run.stderr
     assert run.returncode == 1, out[-3000:]
-    robot_stage = (
-        "(source|inference|sampler|cache|uploader)"  # the five on robot-1: any may be the first
-    )
+    # the five on robot-1: any may be the first
+    robot_stage = "(source|inference|sampler|cache|uploader)"
     missing = re.escape(
         f"hosts.robot-1.config: {TLS}/connect_certificate: no such file {pki / 'certs' / 'robot-9.pem'}"
     )

@@ -125,9 +125,8 @@ def test_tap_recording_replays_by_the_frames_round(tmp_path):
     with open(path, "wb") as f:
         recorder = Recorder(f)
         # arrival order: seq 1 before seq 0 (the source sorts a round by seq), a marker in between
-        sent[0][2][0]["track"] = (
-            "00025/00012"  # a newer frame source's track rides along; older frames have none
-        )
+        # a newer frame source's track rides along; older frames have none
+        sent[0][2][0]["track"] = "00025/00012"
         order = [sent[0][1], sent[0][0], sent[0][2], sent[0][3], sent[1][0], sent[1][1], sent[1][2]]
         for i, (msg, _) in enumerate(order):
             recorder.add(frames_key, msg, log_ns=10 + i, publish_ns=msg["t_ns"])
@@ -193,9 +192,8 @@ def test_foxglove_image_channels_replay_one_file_per_round(tmp_path):
     rgb = np.random.default_rng(0).integers(0, 256, size=(3, 4, 3), dtype=np.uint8)
     grey = rgb[..., 0]
     stamp = {"sec": 2, "nsec": 5}
-    padded_bgr = np.pad(
-        rgb[..., ::-1].reshape(3, 12), ((0, 0), (0, 4))
-    )  # 16-byte rows for 12 bytes of pixels
+    # 16-byte rows for 12 bytes of pixels
+    padded_bgr = np.pad(rgb[..., ::-1].reshape(3, 12), ((0, 0), (0, 4)))
     channels = {
         "/cam/proto": ("foxglove.CompressedImage", "protobuf"),
         "/cam/compressed": ("foxglove.CompressedImage", "json"),

@@ -18,9 +18,8 @@ def tree(tmp_path) -> ImageTree:
 
 
 def test_tree_indexes_classes_tracks_and_frame_order(tmp_path):
-    root = gtsrb_like(
-        tmp_path / "signs", [2, 1], frames=12
-    )  # 12 frames: FFFFF order is numeric, not by name
+    # 12 frames: FFFFF order is numeric, not by name
+    root = gtsrb_like(tmp_path / "signs", [2, 1], frames=12)
     write_rgb(root / "00001" / "odd name.jpg", pixel(1, 9, 0))  # no GTSRB name: a track of its own
     tree = ImageTree(root)
     assert tree.classes == ("00000", "00001")

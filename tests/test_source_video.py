@@ -152,9 +152,8 @@ def test_camera_rounds_run_until_the_device_stops(clip):
 
 
 def test_a_camera_s_track_is_the_wall_clock_stretch_a_frame_was_grabbed_in(clip):
-    grabs = iter(
-        1_000_000.0 + 0.5 * i for i in range(100)
-    )  # a frame every half second of wall time
+    # a frame every half second of wall time
+    grabs = iter(1_000_000.0 + 0.5 * i for i in range(100))
     with CameraSource(str(clip), frames_per_round=30, clock=lambda: next(grabs)) as camera:
         tracks = [f.track for f in camera.round_frames(0)]
     start, stretch = stretch_start(1_000_000.0), capture.VIDEO_TRACK_S

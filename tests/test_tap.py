@@ -183,9 +183,8 @@ def bus(tmp_path_factory):
     try:
         session = open_session(topo, "local")
         proc = start_stage(overrides, "sampler")
-        spare = start_stage(
-            [*overrides, f"pipeline={SPARE}"], "sampler"
-        )  # started together: each takes seconds
+        # started together: each takes seconds
+        spare = start_stage([*overrides, f"pipeline={SPARE}"], "sampler")
         wait_for_beat(session, "demo", "sampler")
         wait_for_beat(session, SPARE, "sampler")
         b = Bus(endpoint, overrides, topo, session, spare)
@@ -205,9 +204,8 @@ def bus(tmp_path_factory):
 
 def test_list_shows_the_stages_and_marks_a_stopped_one_stale(bus):
     pipeline, proc = SPARE, bus.spare
-    ghost = Publisher(
-        bus.session, keys.heartbeat_key(pipeline, "local", "ghost"), "state"
-    )  # a beat, no token
+    # a beat, no token
+    ghost = Publisher(bus.session, keys.heartbeat_key(pipeline, "local", "ghost"), "state")
     ghost.put(
         encode(
             schemas.HEARTBEAT,

@@ -230,9 +230,8 @@ def cmd_rates(session: zenoh.Session, bus: Bus, args: argparse.Namespace, stop: 
             if now - window_start >= args.window:
                 _print_window(window, last_at, now - window_start, report, args.json)
                 window, window_start = defaultdict(list), now
-        if (
-            time.monotonic() - window_start >= args.window / 2
-        ):  # a sliver of a last window would mislead
+        # a sliver of a last window would mislead
+        if time.monotonic() - window_start >= args.window / 2:
             _print_window(window, last_at, time.monotonic() - window_start, report, args.json)
     finally:
         sub.undeclare()

@@ -9,7 +9,10 @@ ratios printed in one run (e.g. batched vs batch 1), not figures across machines
 from __future__ import annotations
 
 import argparse
+import shutil
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -18,6 +21,7 @@ from harvestnet import perception, policies, scenario
 from harvestnet.bus import schemas
 from harvestnet.bus.codec import decode, encode
 from harvestnet.images import decode_image, encode_image
+from harvestnet.stages.notes import RestartNote
 from harvestnet.tools.bench.common import machine_line
 
 CLASSES = len(scenario.CLASSES)
@@ -125,6 +129,34 @@ def inference_rates(
     return rows
 
 
+def restart_note_costs(frames: int, repeats: int) -> tuple[float, float]:
+    """What a launched sampler adds to each decision by noting it (stages/sampler.py): the head
+    rewritten per frame, and a record appended per cached frame. (per frame, extra per cached)."""
+    folder = Path(tempfile.mkdtemp(prefix="harvestnet-note-"))
+
+    def noting(cached_every: int):
+        note = RestartNote(folder / "sampler.round", "run-0123456789abcdef", head=(int, int))
+        note.reset(0, 0)
+
+        def run():
+            for i in range(frames):
+                if i % cached_every == 0:
+                    note.append((f"r-r0-{i:06d}", 0.73, None))
+                note.head(0, i + 1)
+
+        return note, run
+
+    try:
+        costs = []
+        for cached_every in (frames + 1, 1):  # one cached frame; every frame cached
+            note, run = noting(cached_every)
+            costs.append(best_of(repeats, run) / frames)
+            note.close()
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+    return costs[0], costs[1] - costs[0]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m harvestnet.tools.bench.robot", description=__doc__.splitlines()[0]
@@ -145,6 +177,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name:32s} {cost * 1e6:9.2f} {1 / cost:12,.0f}")
     cost = sampler_message_cost(args.frames, args.repeats)
     print(f"{'stage work: decode+decide+encode':32s} {cost * 1e6:9.2f} {1 / cost:12,.0f}")
+    per_frame, per_cached = restart_note_costs(args.frames, args.repeats)
+    print(
+        f"{'+ its restart note':32s} {per_frame * 1e6:9.2f}   (+{per_cached * 1e6:.2f} µs per "
+        "cached frame)"
+    )
 
     print("\n## inference: frames/s, model alone on decoded 32x32 frames")
     cfg = scenario.ScenarioConfig(frames_per_round=args.images)
