@@ -36,6 +36,7 @@ from harvestnet.bus.codec import decode_all, encode, encode_batch
 from harvestnet.images import encode_image
 from harvestnet.stages import registry
 from harvestnet.stages.base import Stage
+from harvestnet.storage import layout
 
 HEARTBEAT = "heartbeat"  # the port name the kit files the stage's heartbeats under
 
@@ -297,7 +298,7 @@ class make:  # lower case: read as a namespace, make.frame(...), make.decision(.
                 robot=robot,
                 sampler="sampler",
                 round=round,
-                path=f"/tmp/round-{round:05d}.mcap",
+                path=str(layout.round_cache_path(Path("/tmp/caches"), "sampler", round)),
                 items=0,
                 bytes=0,
                 targets=0,
