@@ -22,7 +22,6 @@ from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.images import decode_image
 from harvestnet.stages.base import NoParams, Stage
-from harvestnet.stages.rounds import labelled_port
 from harvestnet.stages.web_annotation import LabelDesk, Offered, WebServer
 from harvestnet.storage.dataset import Dataset, content_hash
 from harvestnet.storage.files import write_atomic
@@ -102,7 +101,7 @@ class Annotator(Stage):
         ),  # many: every robot's uploader
         "items": Port(schemas.ITEM, required=True, many=True),
     }
-    OUTPUTS = {"acks": Port(schemas.ACK, per_robot=True), "labelled": labelled_port()}
+    OUTPUTS = {"acks": Port(schemas.ACK, per_robot=True), "labelled": Port(schemas.LABELLED)}
     WEB_TICK_S = 0.1  # web mode: how soon a label given on the page is acknowledged on the bus
 
     def setup(self) -> None:

@@ -49,7 +49,7 @@ from pydantic import Field
 from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.stages.base import NoParams
-from harvestnet.stages.rounds import RoundFollower, marker_port
+from harvestnet.stages.rounds import RoundFollower
 from harvestnet.storage import layout
 from harvestnet.storage.round_cache import Added, CachedItem, RoundCacheWriter
 
@@ -71,7 +71,7 @@ class CacheWriter(RoundFollower):
     INPUTS = {
         "frames": Port(schemas.FRAME, required=True, ring=512),
         "decisions": Port(schemas.DECISION, required=True),
-        "rounds": marker_port(required=True),
+        "rounds": Port(schemas.ROUND, required=True),
     }
     OUTPUTS = {"closed": Port(schemas.CACHE_CLOSED)}
 

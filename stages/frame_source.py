@@ -29,7 +29,6 @@ from harvestnet.images import encode_image
 from harvestnet.initial_data import builtin_scenario
 from harvestnet.stages.base import NoParams, Stage
 from harvestnet.stages.notes import RestartNote
-from harvestnet.stages.rounds import marker_port
 from harvestnet.storage.layout import progress_path
 
 
@@ -69,7 +68,7 @@ class FrameSource(Stage):
             schemas.PROGRESS
         ),  # the last consumer's predictions or decisions: frames it has taken
     }
-    OUTPUTS = {"frames": Port(schemas.FRAME), "rounds": marker_port()}
+    OUTPUTS = {"frames": Port(schemas.FRAME), "rounds": Port(schemas.ROUND)}
     TICK_S = 0.01
     STALL_S = 2.0  # no progress for this long with a full window: assume frames were dropped
 

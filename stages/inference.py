@@ -19,7 +19,7 @@ from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.images import decode_image
 from harvestnet.stages.base import NoParams
-from harvestnet.stages.rounds import FEEDBACK_WAIT_S, RoundFollower, UntilFeedback, marker_port
+from harvestnet.stages.rounds import FEEDBACK_WAIT_S, RoundFollower, UntilFeedback
 
 
 class Params(NoParams):
@@ -41,12 +41,12 @@ class Inference(RoundFollower):
     Params = Params
     INPUTS = {
         "frames": Port(schemas.FRAME, required=True, ring=256),
-        "rounds": marker_port(required=True),
+        "rounds": Port(schemas.ROUND, required=True),
         "model": Port(schemas.MODEL),
     }
     OUTPUTS = {
         "predictions": Port(schemas.PREDICTION),
-        "rounds": marker_port(),
+        "rounds": Port(schemas.ROUND),
         "ready": Port(schemas.READY),
     }
     TICK_S = 0.05

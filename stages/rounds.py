@@ -14,20 +14,7 @@ from __future__ import annotations
 import time
 from collections import Counter, deque
 
-from harvestnet.bus import schemas
-from harvestnet.bus.session import Port
 from harvestnet.stages.base import Stage
-
-
-def marker_port(required: bool = False) -> Port:
-    """The `rounds` port of every stage that publishes or follows round markers."""
-    return Port(schemas.ROUND, required=required)
-
-
-def labelled_port(required: bool = False) -> Port:
-    """The annotator's `labelled` announcements, which a restarted trainer is handed again."""
-    return Port(schemas.LABELLED, required=required)
-
 
 FEEDBACK_WAIT_S = 10.0  # how long a restarted stage's items wait for the feedback's replay
 

@@ -24,7 +24,7 @@ from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.stages.base import NoParams
 from harvestnet.stages.notes import RestartNote
-from harvestnet.stages.rounds import FEEDBACK_WAIT_S, RoundFollower, UntilFeedback, marker_port
+from harvestnet.stages.rounds import FEEDBACK_WAIT_S, RoundFollower, UntilFeedback
 from harvestnet.storage.layout import round_notes_path
 
 
@@ -58,12 +58,12 @@ class Sampler(RoundFollower):
     Params = Params
     INPUTS = {
         "predictions": Port(schemas.PREDICTION, required=True),
-        "rounds": marker_port(required=True),
+        "rounds": Port(schemas.ROUND, required=True),
         "params": Port(schemas.PARAMS),
     }
     OUTPUTS = {
         "decisions": Port(schemas.DECISION),
-        "rounds": marker_port(),
+        "rounds": Port(schemas.ROUND),
         "ready": Port(schemas.READY),
     }
 

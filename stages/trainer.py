@@ -20,7 +20,6 @@ from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.initial_data import initial_data
 from harvestnet.stages.base import NoParams, Stage
-from harvestnet.stages.rounds import labelled_port
 from harvestnet.storage.dataset import Dataset
 from harvestnet.storage.layout import dataset_path, models_dir
 from harvestnet.storage.models import ModelRegistry
@@ -121,7 +120,7 @@ def fit(
 class Trainer(Stage):
     kind = "trainer"
     Params = Params
-    INPUTS = {"labelled": labelled_port(required=True)}
+    INPUTS = {"labelled": Port(schemas.LABELLED, required=True)}
     OUTPUTS = {"model": Port(schemas.MODEL), "metrics": Port(schemas.METRICS)}
 
     def setup(self) -> None:
