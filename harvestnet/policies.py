@@ -473,18 +473,6 @@ def policy_class(name: str, fill: bool = False) -> type[Policy]:
     return cls.fill_variant if fill and cls.fill_variant is not None else cls
 
 
-def build(
-    name: str,
-    score: str,
-    targets: list[int],
-    cache_size: int,
-    threshold: float,
-    rng: np.random.Generator,
-    references: np.ndarray | None = None,
-    history: RecentScores | None = None,
-    fill: bool = False,
-) -> Policy:
-    """A fresh round of the named policy (see Policy for the arguments)."""
-    return policy_class(name, fill)(
-        score, targets, cache_size, threshold, rng, references=references, history=history
-    )
+def build(name: str, *args, fill: bool = False, **kwargs) -> Policy:
+    """A fresh round of the named policy; the other arguments are Policy's."""
+    return policy_class(name, fill)(*args, **kwargs)

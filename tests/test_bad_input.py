@@ -8,14 +8,12 @@ import signal
 import time
 
 import msgpack
-import numpy as np
 import pytest
 from conftest import ROOT, start_stage, wait_for
 
 from harvestnet import topology
 from harvestnet.bus import keys, schemas
 from harvestnet.bus.codec import decode_all, encode
-from harvestnet.images import encode_image
 from harvestnet.stages import registry
 from harvestnet.stages.testing import make
 
@@ -25,97 +23,24 @@ CHEAP = [
     "stages.trainer.params.bootstrap_per_class=10",
     "stages.trainer.params.test_per_class=5",
 ]
-PNG = encode_image(np.zeros((32, 32, 3), dtype=np.uint8), "png")
-CONF = np.array([0.05, 0.05, 0.1, 0.8], dtype=np.float32).tobytes()
 
 # A valid message of each schema an input takes: what a stage must still handle after the bad ones.
+# Nothing in it may change a run: the cloud's messages name another sampler, a decision caches
+# nothing, a model is no model, and every feedback is of before round 0.
 GOOD = {
-    schemas.FRAME.name: dict(
-        robot="local",
-        round=0,
-        seq=0,
-        frame_id="local-r0-000000",
-        t_ns=0,
-        image=PNG,
-        format="png",
-        shape=[32, 32, 3],
-        truth=1,
-    ),
+    schemas.FRAME.name: make.frame(side=32, truth=1),
     schemas.ROUND.name: make.marker(event="start"),
-    schemas.PREDICTION.name: dict(
-        robot="local",
-        round=0,
-        seq=0,
-        frame_id="local-r0-000000",
-        label=3,
-        conf=CONF,
-        embedding=b"",
-        model_version=0,
-        truth=None,
-    ),
-    schemas.DECISION.name: dict(
-        robot="local",
-        sampler="sampler",
-        round=0,
-        seq=0,
-        frame_id="local-r0-000000",
-        cached=False,
-        score=0.1,
-        threshold=0.5,
-        params_version=1,
-        model_version=0,
-        policy="threshold",
-        label=0,
-        conf=CONF,
-        evicts=None,
-    ),
-    schemas.CACHE_CLOSED.name: dict(
-        robot="local", sampler="sampler", round=0, path="/nowhere", items=0, bytes=0, targets=None
-    ),
-    schemas.MANIFEST.name: dict(robot="local", sampler="elsewhere", round=0, item_ids=[]),
-    schemas.ITEM.name: dict(
-        robot="local",
-        sampler="elsewhere",
-        round=0,
-        item_id="x",
-        image=PNG,
-        format="png",
-        shape=[32, 32, 3],
-        truth=1,
-        prediction={},
-    ),
-    schemas.ACK.name: dict(robot="local", sampler="sampler", round=0, item_id="x", status="stored"),
-    schemas.LABELLED.name: dict(
-        robot="local",
-        sampler="elsewhere",
-        round=0,
-        items=0,
-        new_items=0,
-        targets=0,
-        dataset_version=0,
-        dataset_size=0,
-    ),
+    schemas.PREDICTION.name: make.prediction(truth=None),
+    schemas.DECISION.name: make.decision(cached=False, score=0.1, policy="threshold", label=0),
+    schemas.CACHE_CLOSED.name: make.cache_closed(path="/nowhere", targets=None),
+    schemas.MANIFEST.name: make.manifest(sampler="elsewhere"),
+    schemas.ITEM.name: make.item(sampler="elsewhere", item_id="x", side=32),
+    schemas.ACK.name: make.ack(item_id="x"),
+    schemas.LABELLED.name: make.labelled(sampler="elsewhere", dataset_version=0),
     # a payload no architecture loads: the handler rejects it on its own terms (counted as such)
-    schemas.MODEL.name: dict(
-        version=0,
-        through_round=-1,
-        arch="small_cnn",
-        payload=b"not a model",
-        dataset_version=0,
-        metrics={},
-    ),
-    schemas.PARAMS.name: dict(
-        version=1,
-        through_round=-1,
-        model_version=0,
-        targets=[3],
-        threshold=0.5,
-        method="logistic",
-        fit={},
-        score="confidence",
-        references=None,
-    ),
-    schemas.READY.name: dict(stage="nobody", through_round=-1, version=0),
+    schemas.MODEL.name: make.model(version=0, payload=b"not a model", dataset_version=0),
+    schemas.PARAMS.name: make.params(through_round=-1, method="logistic"),
+    schemas.READY.name: make.ready(stage="nobody", through_round=-1, version=0),
 }
 
 

@@ -5,7 +5,6 @@ code. `harvestnet-launch --kinds` prints it; tests/test_docs.py checks the commi
 
 from __future__ import annotations
 
-import enum
 import sys
 import types
 import typing
@@ -57,8 +56,6 @@ def _yaml(value: object) -> str:
         return "{" + ", ".join(f"{k}: {_yaml(v)}" for k, v in value.model_dump().items()) + "}"
     if isinstance(value, list | tuple):
         return "[" + ", ".join(_yaml(v) for v in value) + "]"
-    if isinstance(value, enum.Enum):
-        return _yaml(value.value)
     return str(value)
 
 
