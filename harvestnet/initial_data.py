@@ -2,20 +2,23 @@
 
 - the built-in scenario: drawn from the scenario itself (its own seed streams, never a round's frame);
 - a class-per-folder source split by track: its `bootstrap` and `test` splits, which no round replays;
-- anything else (video, camera, MCAP): class-per-folder trees the trainer names (`bootstrap_dir`,
-  `test_dir`); those also override the source's splits.
+- anything else (video, camera, MCAP): class-per-folder trees of images or clips the trainer names
+  (`bootstrap_dir`, `test_dir`); those also override the source's splits.
 D^0 holds every class but only a few target examples (the paper's premise: targets are rare).
+
+`plan` finds the data from names alone (no pixels), so `harvestnet-launch --check` refuses a trainer
+that has none, with the topology line of the field to set; `initial_data` then loads the pixels, at
+the size of the trainer's model.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-from harvestnet import scenario
-from harvestnet.sources import BuiltinSpec, FolderSpec
+from harvestnet import perception, scenario
+from harvestnet.sources import BuiltinSpec, FolderSpec, SourceError
 from harvestnet.sources.tree import Entry, ImageTree, load_arrays, select
 
 
@@ -25,6 +28,16 @@ class InitialData:
     bootstrap: tuple[np.ndarray, np.ndarray]  # images uint8 (N, H, W, 3), labels
     test: tuple[np.ndarray, np.ndarray]
     bootstrap_tracks: list[str] | None = None  # each D^0 image's track, so train/val split by track
+
+
+@dataclass(frozen=True)
+class DataPlan:
+    """Where D^0 and the test set come from: the built-in scenario (entries None), or these entries
+    of class-per-folder trees (of images or clips) sharing `classes`."""
+
+    classes: tuple[str, ...]
+    bootstrap: list[Entry] | None = None
+    test: list[Entry] | None = None
 
 
 def source_params(topo):
@@ -45,70 +58,118 @@ def builtin_scenario(topo, params=None) -> scenario.ScenarioConfig:
     return scenario.ScenarioConfig(**cfg)
 
 
-def initial_data(topo, params) -> InitialData:
-    """D^0 and the test set for a trainer with `params` (bootstrap_per_class, bootstrap_targets,
-    bootstrap_target_tracks, test_per_class, targets, bootstrap_dir, test_dir, seed)."""
+def plan(topo, params, stage: str = "trainer") -> DataPlan:
+    """Where the trainer `stage` with `params` finds D^0 and its test set; a TopologyError at the
+    field to set when it finds none, when a tree cannot be indexed, or when the class lists of the
+    trees, the stream and the targets disagree."""
+
+    def fail(field: str, message: str):
+        return topo.error(("stages", stage, "params", field), message)
+
     src = source_params(topo)
     spec = src.source if src is not None else BuiltinSpec()
-    base = topo.path.parent
     if isinstance(spec, BuiltinSpec) and params.bootstrap_dir is None and params.test_dir is None:
+        classes = scenario.CLASSES
+        _check_targets(params, classes, fail)
+        return DataPlan(classes)
+    trees, splits = {}, {}
+    for field, path in (("bootstrap_dir", params.bootstrap_dir), ("test_dir", params.test_dir)):
+        if path is not None:
+            try:
+                trees[field] = ImageTree(
+                    topo.path_of(path), every_n=params.clip_every_n, every_s=params.clip_every_s
+                )
+            except SourceError as exc:
+                raise fail(field, str(exc)) from None
+    if isinstance(spec, FolderSpec):
+        try:
+            tree = spec.tree(topo.path.parent)
+        except SourceError as exc:
+            raise topo.error(
+                ("stages", _source_name(topo), "params", "source", "root"), str(exc)
+            ) from None
+        trees["source"] = tree
+        splits = tree.split(spec.fractions, spec.split_seed) if spec.fractions else {}
+    bootstrap = _entries(trees, splits, "bootstrap", "D^0", spec, fail)
+    test = _entries(trees, splits, "test", "an independent test set", spec, fail)
+    classes = _shared_classes(trees, spec, fail)
+    _check_targets(params, classes, fail)
+    return DataPlan(classes, bootstrap, test)
+
+
+def initial_data(topo, params, stage: str = "trainer") -> InitialData:
+    """D^0 and the test set for a trainer with `params` (those `plan` reads, and bootstrap_per_class,
+    bootstrap_targets, bootstrap_target_tracks, test_per_class, seed), at its model's input size."""
+    where = plan(topo, params, stage)
+    if where.bootstrap is None:
         cfg = builtin_scenario(topo)
         return InitialData(
-            scenario.CLASSES,
+            where.classes,
             scenario.bootstrap_set(
                 cfg, per_class=params.bootstrap_per_class, target_count=params.bootstrap_targets
             ),
             scenario.test_set(cfg, per_class=params.test_per_class),
         )
-    size = getattr(spec, "size", None) or 32
-    splits = _source_splits(spec, base)
-    bootstrap_tree, test_tree = _tree(params.bootstrap_dir, base), _tree(params.test_dir, base)
-    trees = [t for t in (bootstrap_tree, test_tree) if t is not None] + (
-        [splits[0]] if splits else []
-    )
-    classes = trees[0].classes
-    for tree in trees[1:]:
-        if tree.classes != classes:
-            raise ValueError(
-                f"{tree.root} has classes {tree.classes[:5]}..., {trees[0].root} has {classes[:5]}...: "
-                "D^0, the test set and the stream must share one class list"
-            )
-    bootstrap = _entries(bootstrap_tree, splits, "bootstrap", "D^0", "bootstrap_dir")
-    test = _entries(test_tree, splits, "test", "an independent test set", "test_dir")
+    size = perception.ARCHITECTURES[params.arch].INPUT_SIZE
     targets = {t: params.bootstrap_target_tracks for t in params.targets}
     d0 = select(
-        bootstrap, per_class=params.bootstrap_per_class, tracks_per_class=targets, seed=params.seed
+        where.bootstrap,
+        per_class=params.bootstrap_per_class,
+        tracks_per_class=targets,
+        seed=params.seed,
     )
-    held_out = select(test, per_class=params.test_per_class, seed=params.seed)
+    held_out = select(where.test, per_class=params.test_per_class, seed=params.seed)
     return InitialData(
-        classes,
+        where.classes,
         load_arrays(d0, size),
         load_arrays(held_out, size),
         bootstrap_tracks=[e.track for e in d0],
     )
 
 
-def _entries(tree, splits, split: str, what: str, field: str) -> list[Entry]:
+def _source_name(topo) -> str:
+    return next(name for name, st in topo.stages.items() if st.kind == "frame_source")
+
+
+def _entries(trees, splits, split: str, what: str, spec, fail) -> list[Entry]:
     """A tree the trainer names wins over the folder source's split of the same role."""
-    if tree is not None:
-        return tree.entries
-    if splits and split in splits[1]:
-        return splits[1][split]
-    raise ValueError(
-        f"the trainer needs {what}: give it {field} (a class-per-folder tree), or split the folder "
-        f"source with a {split!r} fraction"
+    field = f"{split}_dir"
+    if field in trees:
+        return trees[field].entries
+    if split in splits:
+        return splits[split]
+    if isinstance(spec, FolderSpec):
+        also = f", or give the folder source a {split!r} fraction"
+    else:
+        also = ""
+    raise fail(
+        field,
+        f"the trainer needs {what} and the {spec.kind} source gives none: set {field} to a "
+        f"class-per-folder tree of labelled images or clips{also}",
     )
 
 
-def _tree(path: Path | None, base: Path) -> ImageTree | None:
-    if path is None:
-        return None
-    return ImageTree(path if path.is_absolute() else base / path)
+def _shared_classes(trees: dict, spec, fail) -> tuple[str, ...]:
+    """One class list for D^0, the test set and the stream's truth (a video source's `classes`)."""
+    named = {field: tree.classes for field, tree in trees.items()}  # the trainer's trees first
+    if getattr(spec, "classes", None):
+        named["source"] = tuple(spec.classes)
+    first, *others = named
+    for field in others:
+        if named[field] != named[first]:
+            raise fail(
+                field if field != "source" else first,
+                f"classes {list(named[field])[:6]} ({field}) differ from {list(named[first])[:6]} "
+                f"({first}): D^0, the test set and the stream must share one class list (the "
+                "class folders' sorted names)",
+            )
+    return named[first]
 
 
-def _source_splits(spec, base: Path):
-    """(tree, {split: entries}) of a folder source, or None."""
-    if not isinstance(spec, FolderSpec):
-        return None
-    tree = ImageTree(spec.root if spec.root.is_absolute() else base / spec.root, spec.track_pattern)
-    return tree, tree.split(spec.fractions, spec.split_seed) if spec.fractions else {}
+def _check_targets(params, classes, fail) -> None:
+    bad = [t for t in params.targets if not 0 <= t < len(classes)]
+    if bad:
+        raise fail(
+            "targets",
+            f"{bad} are not class indices: there are {len(classes)} classes (0-{len(classes) - 1})",
+        )

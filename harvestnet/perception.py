@@ -24,6 +24,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 from torch.nn import functional as F
 
+from harvestnet.images import resize
+
 MODEL_FORMAT = "harvestnet.model"
 MODEL_FORMAT_VERSION = 1
 _DTYPES = {"float32": np.float32, "float64": np.float64, "float16": np.float16, "int64": np.int64}
@@ -40,11 +42,16 @@ FineTune = Literal["all", "head"] | int  # what train() updates; see _trained_mo
 class PerceptionModel(nn.Module):
     """The contract that inference, trainer and tuner rely on, for every model.
 
-    Input: float32 (N, 3, H, W) RGB in [0, 1], as to_tensor gives it, of any size H, W. The model
-    normalises its input itself, so weights never part from the statistics they were trained with
-    (in predict, in train, after a round trip through bytes). embed(x) is the backbone's embedding
+    Input: float32 (N, 3, H, W) RGB in [0, 1], as to_tensor gives it. The backbones pool globally, so
+    any H, W runs, but a model is trained and run at its `input_size` (width, height): predict and
+    train resize images to it (harvestnet/images.py), so frames travel at their native size and
+    only the model sees them small. The model normalises its input itself, so weights never part
+    from the statistics they were trained with (in predict, in train, after a round trip through
+    bytes). embed(x) is the backbone's embedding
     (N, D); head maps it to logits (N, num_classes); forward(x) = head(embed(x)).
     """
+
+    INPUT_SIZE: tuple[int, int] = (32, 32)  # the CIFAR-sized architectures built here
 
     def __init__(
         self,
@@ -53,9 +60,11 @@ class PerceptionModel(nn.Module):
         num_classes: int,
         mean: Sequence[float],
         std: Sequence[float],
+        input_size: tuple[int, int] | None = None,
     ) -> None:
         super().__init__()
         self.backbone, self.head, self.num_classes = backbone, head, num_classes
+        self.input_size = tuple(input_size or self.INPUT_SIZE)
         # Not persistent: the architecture fixes them, so state dicts and payloads carry weights only.
         self.register_buffer(
             "mean", torch.tensor(mean, dtype=torch.float32).view(1, 3, 1, 1), persistent=False
@@ -218,7 +227,9 @@ class TorchScriptModel(PerceptionModel):
     """A local TorchScript file behind the same contract. It carries its own code, preprocessing
     included, so it gets to_tensor's [0, 1] RGB as it is: no normalisation is added."""
 
-    def __init__(self, scripted: torch.jit.ScriptModule, num_classes: int) -> None:
+    def __init__(
+        self, scripted: torch.jit.ScriptModule, num_classes: int, input_size: tuple[int, int]
+    ) -> None:
         if hasattr(scripted, "embed") and hasattr(scripted, "head"):
             backbone, head = _ScriptedEmbedding(scripted), scripted.head
         else:
@@ -226,7 +237,7 @@ class TorchScriptModel(PerceptionModel):
             # coarse one (num_classes dimensions): similarity and diversity scores see less than they
             # would in a backbone's embedding.
             backbone, head = scripted, nn.Identity()
-        super().__init__(backbone, head, num_classes, mean=(0.0, 0.0, 0.0), std=(1.0, 1.0, 1.0))
+        super().__init__(backbone, head, num_classes, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), input_size)
 
 
 class LocalModel(BaseModel):
@@ -239,6 +250,8 @@ class LocalModel(BaseModel):
     weights: Path  # relative to the topology file (Topology.path_of)
     format: Literal["state_dict", "torchscript"] = "state_dict"
     num_classes: int = Field(ge=2)
+    # a TorchScript file's input (width, height); an architecture built here knows its own
+    input_size: tuple[int, int] | None = None
 
 
 def load_model(
@@ -248,6 +261,7 @@ def load_model(
     format: Literal["state_dict", "torchscript"] = "state_dict",
     *,
     head: Literal["auto", "fresh", "load"] = "auto",
+    input_size: tuple[int, int] | None = None,
 ) -> PerceptionModel:
     """A model named in the topology: a local file, never a payload from the bus.
 
@@ -264,7 +278,7 @@ def load_model(
             scripted = torch.jit.load(os.fspath(weights), map_location="cpu")
         except RuntimeError as exc:  # a torch.save file, say: a zip, but no TorchScript archive
             raise ValueError(f"{weights}: not a TorchScript file: {exc}") from None
-        return TorchScriptModel(scripted, num_classes).eval()
+        return TorchScriptModel(scripted, num_classes, input_size or (32, 32)).eval()
     if format != "state_dict":
         raise ValueError(f"format must be 'state_dict' or 'torchscript', got {format!r}")
     if head not in ("auto", "fresh", "load"):
@@ -339,6 +353,42 @@ def _listed(names: list[str], most: int = 12) -> str:
     return str(names) if len(names) <= most else f"{names[:most]} and {len(names) - most} more"
 
 
+def pick_device(name: str = "auto") -> torch.device:
+    """`auto` (a CUDA GPU, else Apple's MPS, else the CPU), `cpu`, `cuda`, `cuda:N` or `mps`; a
+    ValueError naming what this host has when the device is not there."""
+    cuda, mps = torch.cuda.is_available(), torch.backends.mps.is_available()
+    if name == "auto":
+        return torch.device("cuda" if cuda else "mps" if mps else "cpu")
+    device = torch.device(name)  # RuntimeError on a malformed name: Params' pattern refuses those
+    there = {
+        "cpu": True,
+        "cuda": cuda and (device.index or 0) < torch.cuda.device_count(),
+        "mps": mps,
+    }.get(device.type, False)
+    if not there:
+        present = ["cpu"] + [f"cuda:{i}" for i in range(torch.cuda.device_count())] * cuda
+        present += ["mps"] * mps
+        raise ValueError(
+            f"device {name}: not on this host (torch {torch.__version__} sees {', '.join(present)})"
+        )
+    return device
+
+
+DEVICE_PATTERN = r"^(auto|cpu|mps|cuda(:\d+)?)$"  # what the stages' `device` params accept
+
+
+def device_of(model: nn.Module) -> torch.device:
+    return next(model.parameters(), torch.empty(0)).device
+
+
+def model_inputs(images: np.ndarray, model: PerceptionModel) -> np.ndarray:
+    """uint8 (N, H, W, 3) images at the model's input size (a no-op when they are)."""
+    width, height = model.input_size
+    if images.shape[1:3] == (height, width):
+        return images
+    return np.stack([resize(image, (width, height)) for image in images])
+
+
 def to_tensor(images: np.ndarray) -> torch.Tensor:
     """uint8 (N, H, W, 3) RGB -> float32 (N, 3, H, W) in [0, 1]; each model normalises it its own way."""
     if images.dtype != np.uint8 or images.ndim != 4 or images.shape[3] != 3:
@@ -355,15 +405,17 @@ def predict(
     """Labels (N,) int64, softmax confidences (N, C) float32 and embeddings (N, D) float32."""
     model.eval()
     confidences, embeddings = [], []
+    device = device_of(model)
     for start in range(0, len(images), batch_size):
-        emb = model.embed(to_tensor(images[start : start + batch_size]))
+        batch = model_inputs(images[start : start + batch_size], model)
+        emb = model.embed(to_tensor(batch).to(device))
         logits = model.head(emb)
         if logits.shape[1] != model.num_classes:  # a TorchScript file may not have said the truth
             raise ValueError(
                 f"the model gives {logits.shape[1]} outputs, it was declared with {model.num_classes}"
             )
-        confidences.append(torch.softmax(logits, dim=1).numpy())
-        embeddings.append(emb.numpy())
+        confidences.append(torch.softmax(logits, dim=1).cpu().numpy())
+        embeddings.append(emb.cpu().numpy())
     if not confidences:
         raise ValueError("predict needs at least one image")
     conf = np.concatenate(confidences).astype(np.float32)
@@ -494,13 +546,14 @@ def train(
     # all of training's randomness, so the global torch RNG stays untouched
     rng = np.random.default_rng(seed)
     labels = np.asarray(labels, dtype=np.int64)
-    x, y = to_tensor(images), torch.from_numpy(labels)
+    device = device_of(model)
+    x, y = to_tensor(model_inputs(images, model)), torch.from_numpy(labels)
     weights = (
         balanced_weights(labels, model.num_classes)
         if class_weight == "balanced"
         else np.ones(model.num_classes)
     )
-    criterion = nn.CrossEntropyLoss(weight=torch.from_numpy(weights).float())
+    criterion = nn.CrossEntropyLoss(weight=torch.from_numpy(weights).float().to(device))
     trained_modules = _trained_modules(model, fine_tune)
     trained = list({id(p): p for m in trained_modules for p in m.parameters()}.values())
     if not trained:
@@ -511,7 +564,10 @@ def train(
     frozen = [p for p in model.parameters() if id(p) not in trained_ids]
     optimizer = torch.optim.Adam(trained, lr=lr)
     val_xy = (
-        (to_tensor(val[0]), torch.from_numpy(np.asarray(val[1], dtype=np.int64)))
+        (
+            to_tensor(model_inputs(val[0], model)),
+            torch.from_numpy(np.asarray(val[1], dtype=np.int64)),
+        )
         if val is not None
         else None
     )
@@ -530,7 +586,7 @@ def train(
             for batch in np.array_split(rng.permutation(len(x)), max(1, -(-len(x) // batch_size))):
                 index = torch.from_numpy(batch)
                 inputs = _augment(x[index], rng) if augment else x[index]
-                loss = criterion(model(inputs), y[index])
+                loss = criterion(model(inputs.to(device)), y[index].to(device))
                 optimizer.zero_grad()
                 loss.backward()
                 optimizer.step()
@@ -602,7 +658,9 @@ def _validate(
     model: PerceptionModel, criterion: nn.Module, x: torch.Tensor, y: torch.Tensor
 ) -> tuple[float, float]:
     model.eval()
-    logits = torch.cat([model(x[i : i + 256]) for i in range(0, len(x), 256)])
+    device = device_of(model)
+    logits = torch.cat([model(x[i : i + 256].to(device)) for i in range(0, len(x), 256)])
+    y = y.to(device)
     return criterion(logits, y).item(), (logits.argmax(1) == y).float().mean().item()
 
 

@@ -11,7 +11,7 @@ import difflib
 import json
 import re
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -137,6 +137,12 @@ class Topology:
     stages: dict[str, ResolvedStage]  # in file order
     attach_files: tuple[Path, ...] = ()  # extra stage files attached to a running pipeline
     attached: tuple[str, ...] = ()  # ... and the stages they add
+    lines: dict = field(default_factory=dict, repr=False, compare=False)  # Lines, for error()
+
+    def error(self, loc: tuple, message: str) -> TopologyError:
+        """An error at a field found after loading (a tree the trainer names), with its line."""
+        where, line = _where(self.lines, loc, str(self.path))
+        return TopologyError(where, line, _dotted(loc), message)
 
     @property
     def pipeline(self) -> str:
@@ -520,6 +526,7 @@ def load(
         resolved,
         tuple(Path(a).resolve() for a in attach),
         tuple(attached),
+        lines,
     )
 
 

@@ -118,7 +118,9 @@ class Annotator(Stage):
             torch.set_num_threads(self.params.threads)
             t = self.params.teacher
             path = self.topo.path_of(t.weights)
-            self.teacher = perception.load_model(t.arch, t.num_classes, path, t.format, head="load")
+            self.teacher = perception.load_model(
+                t.arch, t.num_classes, path, t.format, head="load", input_size=t.input_size
+            )
             self.annotator = f"teacher:{path.name}"
         self.desk = self.web = None
         if self.params.mode == "web":
@@ -201,7 +203,8 @@ class Annotator(Stage):
     def _label(self, msg: dict) -> int | None:
         if self.teacher is None:
             return msg["truth"]
-        image = decode_image(msg["image"], msg["format"], tuple(msg["shape"]) or None)
+        shape = tuple(msg["shape"]) or None
+        image = decode_image(msg["image"], msg["format"], shape, self.teacher.input_size)
         labels, _, _ = perception.predict(self.teacher, image[np.newaxis])
         return int(labels[0])
 

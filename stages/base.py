@@ -157,6 +157,11 @@ class Stage:
     def output_qos(self, port: str) -> str:
         return self.OUTPUTS[port].qos
 
+    @classmethod
+    def check(cls, topo, spec) -> None:
+        """What `harvestnet-launch --check` can find wrong in the stage's configuration beyond its
+        params' own validation, from names alone (no pixels, no bus): a TopologyError at the field."""
+
     def setup(self) -> None: ...
     def tick(self) -> None: ...
     def teardown(self) -> None: ...

@@ -34,6 +34,9 @@ class Params(NoParams):
     """How long a batch may wait for more frames; 0: never."""
     threads: int = Field(1, ge=1)
     """torch intra-op threads: the robot shares its CPU with the other stages."""
+    device: str = Field("auto", pattern=perception.DEVICE_PATTERN)
+    """Where the model runs: `auto` (a CUDA GPU, else Apple's MPS, else the CPU), `cpu`, `cuda`,
+    `cuda:N` or `mps`; one that is not there stops the start."""
 
 
 class Inference(RoundFollower):
@@ -54,6 +57,7 @@ class Inference(RoundFollower):
     def setup(self) -> None:
         super().setup()
         torch.set_num_threads(self.params.threads)
+        self.device = perception.pick_device(self.params.device)
         self.model = None
         self.version = -1
         self.pending = None  # (version, through_round, model) waiting for the round boundary
@@ -74,13 +78,19 @@ class Inference(RoundFollower):
         if local is not None:
             path = self.topo.path_of(local.weights)
             self.model = perception.load_model(
-                local.arch, local.num_classes, path, local.format, head="load"
-            )
+                local.arch,
+                local.num_classes,
+                path,
+                local.format,
+                head="load",
+                input_size=local.input_size,
+            ).to(self.device)
             # version -1: any model from the cloud replaces it
             self.state = f"local model {path.name}"
             self.log.info(
                 "running the local model %s (%s) until the cloud sends one", path, local.format
             )
+        self.log.info("models run on %s", self.device)
 
     def on_model(self, msg: dict) -> None:
         if msg["version"] <= max(self.version, self.pending[0] if self.pending else -1):
@@ -91,7 +101,7 @@ class Inference(RoundFollower):
             self.counters["rejected_models"] += 1
             self.log.error("rejected model v%d: %s", msg["version"], exc)
             return
-        self.pending = (msg["version"], msg["through_round"], model)
+        self.pending = (msg["version"], msg["through_round"], model.to(self.device))
         self.log.info(
             "model v%d received (trained through round %d)", msg["version"], msg["through_round"]
         )
@@ -134,7 +144,12 @@ class Inference(RoundFollower):
         if not self.batch:
             return
         batch, self.batch = self.batch, []
-        images = np.stack([decode_image(m["image"], m["format"], tuple(m["shape"])) for m in batch])
+        # each frame decoded straight to the model's input size: a batch of 720p frames never sits
+        # in memory at full size
+        size = self.model.input_size
+        images = np.stack(
+            [decode_image(m["image"], m["format"], tuple(m["shape"]), size) for m in batch]
+        )
         labels, conf, emb = perception.predict(self.model, images)
         conf, emb = conf.astype(np.float32, copy=False), emb.astype(np.float32, copy=False)
         with self.batched():  # the batch's predictions in one put

@@ -97,7 +97,7 @@ class ThresholdTuner(Stage):
             self.log.error("rejected model v%d: %s", msg["version"], exc)
             return
         self.model_version = msg["version"]
-        images, labels, split = self._fit_data()
+        images, labels, split = self._fit_data(model.input_size)
         _, conf, embeddings = perception.predict(model, images)
         references = None
         if self.params.score == "distance":
@@ -161,7 +161,7 @@ class ThresholdTuner(Stage):
     def _references(self, model) -> np.ndarray | None:
         """The embeddings of a few training targets. The first draw (the lowest content hashes) is
         kept while those items stay, so the robot compares with the same images under every model."""
-        images, labels, ids = self.dataset.arrays("train")
+        images, labels, ids = self.dataset.arrays("train", size=model.input_size)
         targets = {ids[i]: i for i, label in enumerate(labels) if label in self.params.targets}
         self.reference_ids = [i for i in self.reference_ids if i in targets]
         for item_id in sorted(targets):
@@ -176,11 +176,12 @@ class ThresholdTuner(Stage):
         )
         return embeddings.astype(np.float32)
 
-    def _fit_data(self):
-        """The validation split, unless it holds too few targets to draw a boundary through."""
+    def _fit_data(self, size):
+        """The validation split, unless it holds too few targets to draw a boundary through; each
+        image at `size` (the model's input)."""
         robots = self.params.robots
-        images, labels, _ = self.dataset.arrays("val", robots=robots)
+        images, labels, _ = self.dataset.arrays("val", robots=robots, size=size)
         if np.isin(labels, self.params.targets).sum() >= self.params.min_per_class:
             return images, labels, "val"
-        images, labels, _ = self.dataset.arrays(["train", "val"], robots=robots)
+        images, labels, _ = self.dataset.arrays(["train", "val"], robots=robots, size=size)
         return images, labels, "train+val"

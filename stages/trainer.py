@@ -13,12 +13,12 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import torch
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from harvestnet import perception, scenario
 from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
-from harvestnet.initial_data import initial_data
+from harvestnet.initial_data import initial_data, plan
 from harvestnet.stages.base import NoParams, Stage
 from harvestnet.storage.dataset import Dataset
 from harvestnet.storage.layout import dataset_path, models_dir
@@ -71,8 +71,21 @@ class Params(NoParams):
     """Weigh the loss by inverse class frequency, so a rare target counts."""
     threads: int = Field(2, ge=1)
     """torch intra-op threads."""
+    device: str = Field("auto", pattern=perception.DEVICE_PATTERN)
+    """Where training runs: `auto` (a CUDA GPU, else Apple's MPS, else the CPU), `cpu`, `cuda`,
+    `cuda:N` or `mps`; one that is not there stops the start."""
+    clip_every_n: int = Field(1, ge=1)
+    """Clips in bootstrap_dir / test_dir: keep every n-th frame."""
+    clip_every_s: float | None = Field(None, gt=0)
+    """Clips in bootstrap_dir / test_dir: keep a frame every so many seconds (instead of every_n)."""
     seed: int = 0
     """Training's draws (initialisation, batches, D^0's tracks)."""
+
+    @model_validator(mode="after")
+    def _one_clip_rate(self) -> Params:
+        if self.clip_every_s is not None and self.clip_every_n != 1:
+            raise ValueError("clip_every_n or clip_every_s, not both")
+        return self
 
 
 class _Stopped(Exception):
@@ -100,7 +113,8 @@ def fit(
     progress=None,
 ) -> dict:
     """Train `model` in place on the dataset's train split, stopping early on its val split."""
-    train, val = dataset.arrays("train"), dataset.arrays("val")
+    size = model.input_size  # the harvest keeps its native size; the model sees its own
+    train, val = dataset.arrays("train", size=size), dataset.arrays("val", size=size)
     return perception.train(
         model,
         train[0],
@@ -123,8 +137,15 @@ class Trainer(Stage):
     INPUTS = {"labelled": Port(schemas.LABELLED, required=True)}
     OUTPUTS = {"model": Port(schemas.MODEL), "metrics": Port(schemas.METRICS)}
 
+    @classmethod
+    def check(cls, topo, spec) -> None:
+        plan(
+            topo, spec.params, spec.name
+        )  # a trainer with no D^0 or test set, or the wrong classes
+
     def setup(self) -> None:
         torch.set_num_threads(self.params.threads)
+        self.device = perception.pick_device(self.params.device)
         self.dataset = Dataset(dataset_path(self.storage))
         self.registry = ModelRegistry(models_dir(self.storage))
         self.model = None
@@ -140,7 +161,8 @@ class Trainer(Stage):
         # is labelled; caches of stages attached later join the dataset but are not waited for.
         self.robot_of = self.topo.cache_names()
         self.expected = set(self.robot_of)
-        self.initial = initial_data(self.topo, self.params)  # here, so a wrong path stops the start
+        # here, so a trainer without data (a wrong path, a video source alone) stops the start
+        self.initial = initial_data(self.topo, self.params, self.name)
         self.classes = self.initial.classes
         if isinstance(self.params.fine_tune, int):  # fail at the start, not after the bootstrap
             blocks = len(perception.build(self.params.arch, len(self.classes)).blocks())
@@ -182,11 +204,13 @@ class Trainer(Stage):
             self.dataset.bootstrap(*data.bootstrap, groups=data.bootstrap_tracks)
         if self.dataset.count("test") == 0:
             self.dataset.add_test_set(*data.test)
-        self.test = self.dataset.arrays("test")[:2]
+        size = perception.ARCHITECTURES[self.params.arch].INPUT_SIZE
+        self.test = self.dataset.arrays("test", size=size)[:2]
         latest = self.registry.latest()
         if latest is not None:  # a restarted trainer resumes from its registry
             self.version, payload, meta = latest
-            self.model, _ = perception.model_from_bytes(payload)
+            model, _ = perception.model_from_bytes(payload)
+            self.model = model.to(self.device)
             self.through_round = meta["through_round"]
             self.log.info(
                 "resumed model v%d (through round %d) from %s",
@@ -200,6 +224,8 @@ class Trainer(Stage):
         torch.manual_seed(self.params.seed)  # build() initialises weights from torch's global RNG
         weights = self.weights
         model = perception.load_model(self.params.arch, len(self.classes), weights)
+        model.to(self.device)
+        self.log.info("training on %s", self.device)
         if weights is not None:
             self.log.info("%s: backbone from %s", self.params.arch, weights.name)
         if self._fit(model, self.params.epochs_bootstrap, self.params.lr, fine_tune="all"):

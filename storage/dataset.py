@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from harvestnet.images import decode_image, encode_image
+from harvestnet.images import Size, decode_image, encode_image
 
 SPLITS = ("train", "val", "test")
 BOOTSTRAP_ROUND = -1
@@ -147,11 +147,16 @@ class Dataset:
             )
 
     def arrays(
-        self, split: str | Sequence[str], *, robots: Sequence[str] | None = None
+        self,
+        split: str | Sequence[str],
+        *,
+        robots: Sequence[str] | None = None,
+        size: Size | None = None,
     ) -> tuple[np.ndarray, np.ndarray, list[str]]:
         """Decoded images (N, H, W, 3) uint8, labels int64 and item ids of the splits, in insertion
-        order; with `robots`, only what those robots harvested (and D0). No items gives images of
-        shape (0, 0, 0, 3)."""
+        order; with `robots`, only what those robots harvested (and D0). Items keep the size they
+        came at (a 720p harvest beside a 32x32 D^0): `size` (a model's input) decodes each to it,
+        and is needed when the sizes differ. No items gives images of shape (0, 0, 0, 3)."""
         where, params = _split_filter(split)
         if robots is not None:
             where += f" AND (source != 'harvest' OR robot IN ({','.join('?' * len(robots))}))"
@@ -162,9 +167,16 @@ class Dataset:
         ).fetchall()
         if not rows:
             return np.zeros((0, 0, 0, 3), np.uint8), np.zeros(0, np.int64), []
-        images = np.stack(
-            [decode_image(image, fmt, _shape(shape)) for _, image, fmt, shape, _ in rows]
-        )
+        decoded = [
+            decode_image(image, fmt, _shape(shape), size) for _, image, fmt, shape, _ in rows
+        ]
+        sizes = {image.shape for image in decoded}
+        if len(sizes) > 1:
+            raise ValueError(
+                f"the {split} images come in {len(sizes)} sizes ({', '.join(map(str, sorted(sizes)[:3]))}"
+                "...): ask for a size"
+            )
+        images = np.stack(decoded)
         labels = np.array([row[4] for row in rows], dtype=np.int64)
         return images, labels, [row[0] for row in rows]
 

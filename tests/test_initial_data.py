@@ -23,6 +23,9 @@ def trainer_params(**kw):
         bootstrap_dir=None,
         test_dir=None,
         seed=0,
+        arch="small_cnn",
+        clip_every_n=1,
+        clip_every_s=None,
     )
     p.update(kw)
     return SimpleNamespace(**p)
@@ -71,7 +74,7 @@ def test_folder_source_splits_by_track_and_keeps_the_target_rare(tmp_path):
     data = initial_data(topo, trainer_params())
     assert data.classes == ("c0", "c1", "c2")
     images, labels = data.bootstrap
-    assert images.shape[1:] == (8, 8, 3)
+    assert images.shape[1:] == (32, 32, 3)  # the trainer's model's input size, not the source's
     assert (labels == 2).sum() == 5  # one whole track of the target
     assert (labels == 0).sum() == 10  # both bootstrap tracks of c0 (2 of 6 tracks)
     assert len(data.bootstrap_tracks) == len(labels) and len(set(data.bootstrap_tracks)) == 5

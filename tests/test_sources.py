@@ -11,6 +11,7 @@ from pydantic import ValidationError, create_model
 from source_files import level, signs_tree, thirty_frame_clip
 
 from harvestnet import scenario
+from harvestnet.images import resize
 from harvestnet.sources import (
     SOURCE_KINDS,
     FolderSpec,
@@ -19,7 +20,6 @@ from harvestnet.sources import (
     open_source,
     parse_source_spec,
 )
-from harvestnet.sources.base import resize
 from harvestnet.sources.builtin import BuiltinSource
 from harvestnet.sources.tree import ImageTree
 

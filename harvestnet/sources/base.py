@@ -1,6 +1,6 @@
 """What every source kind shares at run time: the `Source` a frame_source stage plays, the
-`SourceFrame` it hands over, `SourceError` for input a source cannot use, and the sizes frames are
-resized to. A kind is a `Source` subclass whose `from_spec` builds it from its configuration
+`SourceFrame` it hands over, `SourceError` for input a source cannot use; frames are resized with
+harvestnet/images.py's `resize`. A kind is a `Source` subclass whose `from_spec` builds it from its configuration
 (harvestnet/sources/spec.py); harvestnet/sources/__init__.py lists the kinds.
 """
 
@@ -15,8 +15,6 @@ import cv2
 import numpy as np
 
 from harvestnet.sources.spec import RunContext, Spec
-
-Size = int | tuple[int, int]  # an int: a square; a pair: (width, height)
 
 
 class SourceError(ValueError):
@@ -63,28 +61,6 @@ class Source(ABC):
         n = self.rounds()
         if r < 0 or (n is not None and r >= n):
             raise IndexError(f"round {r} is out of range: this source has {n} rounds")
-
-
-def size_wh(size: Size) -> tuple[int, int]:
-    width, height = (size, size) if isinstance(size, int) else size
-    if width < 1 or height < 1:
-        raise ValueError(f"a size needs positive width and height, got {size!r}")
-    return int(width), int(height)
-
-
-def resize(image: np.ndarray, size: Size | None) -> np.ndarray:
-    """The image at `size` (an int: square; a pair: (width, height)); None keeps it as it is.
-    Shrinking uses INTER_AREA, which averages pixels instead of skipping them (no aliasing)."""
-    if size is None:
-        return image
-    width, height = size_wh(size)
-    h, w = image.shape[:2]
-    if (w, h) == (width, height):
-        return image
-    shrinking = width <= w and height <= h
-    return cv2.resize(
-        image, (width, height), interpolation=cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR
-    )
 
 
 def read_rgb(path: Path) -> np.ndarray:

@@ -10,7 +10,8 @@ from typing import Literal
 
 import cv2
 
-from harvestnet.sources.base import Size, Source, SourceError, SourceFrame, resize
+from harvestnet.images import Size, resize
+from harvestnet.sources.base import Source, SourceError, SourceFrame
 from harvestnet.sources.capture import FrameSubsampler, capture_fps, open_capture, stretch_start
 from harvestnet.sources.spec import PositiveInt, RunContext, SizeSpec, Spec
 

@@ -15,6 +15,8 @@ from harvestnet.sources.base import SourceError
 # VIDEO_TRACK_S stretch of a clip (of a camera's wall-clock time) is one track, so a long recording
 # still splits into many.
 VIDEO_TRACK_S = 10
+# the files the video kind plays and a class-per-folder tree indexes as clips
+VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
 
 
 def stretch_start(seconds: float) -> int:

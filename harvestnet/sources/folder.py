@@ -9,13 +9,15 @@ import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 from pydantic import Field, model_validator
 
-from harvestnet.sources.base import Size, Source, SourceError, SourceFrame, read_rgb, resize
-from harvestnet.sources.spec import RunContext, Share, SizeSpec, Spec
+from harvestnet.images import Size, resize
+from harvestnet.sources.base import Source, SourceError, SourceFrame
+from harvestnet.sources.capture import FrameSubsampler
+from harvestnet.sources.spec import PositiveInt, RunContext, Share, SizeSpec, Spec, resolve
 from harvestnet.sources.tree import (
     GTSRB_TRACK_PATTERN,
     Entry,
@@ -23,6 +25,7 @@ from harvestnet.sources.tree import (
     check_fractions,
     compile_track_pattern,
     group_tracks,
+    read_entries,
 )
 
 
@@ -40,6 +43,9 @@ class FolderSpec(Spec):
     prevalence: list[Share] | None = None
     size: SizeSpec | None = 32  # None: as stored
     track_pattern: str = GTSRB_TRACK_PATTERN
+    # a clip's frames in the tree: every n-th, or one every_s seconds of media time
+    every_n: PositiveInt = 1
+    every_s: Annotated[float, Field(gt=0)] | None = None
 
     @model_validator(mode="after")
     def _consistent(self) -> FolderSpec:
@@ -56,7 +62,14 @@ class FolderSpec(Spec):
         if self.prevalence is not None and (not self.prevalence or not self.targets):
             raise ValueError("prevalence needs at least one share and the target classes")
         compile_track_pattern(self.track_pattern)
+        FrameSubsampler(self.every_n, self.every_s)  # every_n or every_s, not both
         return self
+
+    def tree(self, base_dir: Path) -> ImageTree:
+        """The tree it names, as the source and the trainer's D^0 and test set both index it."""
+        return ImageTree(
+            resolve(self.root, base_dir), self.track_pattern, self.every_n, self.every_s
+        )
 
 
 @dataclass(frozen=True)
@@ -120,9 +133,11 @@ class ImageFolderSource(Source):
         seed: int = 0,
         size: Size | None = 32,
         classes: Sequence[str] | None = None,
+        fps: float | None = None,
     ):
         if isinstance(tree_or_entries, ImageTree):
             entries, classes = tree_or_entries.entries, tree_or_entries.classes
+            fps = tree_or_entries.fps
         else:
             entries = list(tree_or_entries)
         if not entries:
@@ -145,14 +160,14 @@ class ImageFolderSource(Source):
                 )
         self.frames_per_round, self.targets = frames_per_round, tuple(targets)
         self.prevalence = tuple(prevalence) if prevalence is not None else None
-        self.size = size
+        self.size, self.fps = size, fps  # fps: a tree of clips' rate
         self._tracks = group_tracks(entries)
         self.plans: tuple[RoundPlan, ...] = self._plan(rounds, np.random.default_rng(seed))
 
     @classmethod
     def from_spec(cls, spec: FolderSpec, run: RunContext) -> ImageFolderSource:
         """The tree (or its split `spec.split`) at the run's frames_per_round and rounds."""
-        tree = ImageTree(run.at(spec.root), spec.track_pattern)
+        tree = spec.tree(run.base_dir)
         entries = (
             tree.split(spec.fractions, spec.split_seed)[spec.split] if spec.split else tree.entries
         )
@@ -167,6 +182,7 @@ class ImageFolderSource(Source):
             run.seed,
             spec.size,
             classes=tree.classes,
+            fps=tree.fps,
         )
 
     @property
@@ -184,12 +200,13 @@ class ImageFolderSource(Source):
     def round_frames(self, r: int) -> Iterator[SourceFrame]:
         self._check_round(r)
         for cut in self.plans[r].tracks:
-            for entry in self._tracks[cut.track][: cut.frames]:
+            entries = self._tracks[cut.track][: cut.frames]
+            for entry, rgb in zip(entries, read_entries(entries)):
                 yield SourceFrame(
-                    resize(read_rgb(entry.path), self.size),
+                    resize(rgb, self.size),
                     entry.label,
-                    None,
-                    str(entry.path),
+                    entry.t_ns,
+                    str(entry.path) if entry.at is None else f"{entry.path}#{entry.at}",
                     entry.track,
                 )
 

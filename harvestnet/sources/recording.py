@@ -19,8 +19,8 @@ from mcap.reader import make_reader
 from harvestnet.bus import records
 from harvestnet.bus.codec import MalformedMessage, decode, encode
 from harvestnet.bus.schemas import FRAME
-from harvestnet.images import decode_image
-from harvestnet.sources.base import Size, Source, SourceError, SourceFrame, resize
+from harvestnet.images import Size, decode_image, resize
+from harvestnet.sources.base import Source, SourceError, SourceFrame
 from harvestnet.sources.spec import PositiveInt, RunContext, SizeSpec, Spec
 from harvestnet.storage.round_cache import METADATA_NAME as ROUND_CACHE_METADATA
 from harvestnet.storage.round_cache import CachedItem, read_round_cache

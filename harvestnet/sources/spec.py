@@ -36,6 +36,10 @@ class RunContext:
     base_dir: Path = Path(".")
 
     def at(self, path: Path) -> Path:
-        """A spec's path: ~ expanded, a relative one taken from base_dir."""
-        path = path.expanduser()
-        return path if path.is_absolute() else self.base_dir / path
+        return resolve(path, self.base_dir)
+
+
+def resolve(path: Path, base_dir: Path) -> Path:
+    """A spec's path: ~ expanded, a relative one taken from base_dir."""
+    path = path.expanduser()
+    return path if path.is_absolute() else base_dir / path

@@ -1,8 +1,10 @@
-"""The class-per-folder image tree (GTSRB's 000NN/, ORL's sX/) as an index of names: `ImageTree`,
-its `Entry`s grouped into tracks, the seeded `split` by track, `select` of whole tracks per class and
-`load_arrays` of a selection. The folder source replays one split; the trainer (through
-harvestnet/initial_data.py) draws its D^0 and test set from the others of the same tree, so no
-physical object is both trained on and streamed.
+"""The class-per-folder tree of images or clips (GTSRB's 000NN/, ORL's sX/, dashcam's
+positive/negative/*.mp4) as an index of names: `ImageTree`, its `Entry`s grouped into tracks, the
+seeded `split` by track, `select` of whole tracks per class, `read_entries` and `load_arrays` of a
+selection. The folder source replays one split; the trainer (through harvestnet/initial_data.py)
+draws its D^0 and test set from the others of the same tree, so no physical object is both trained
+on and streamed. A clip's kept frames (`every_n`/`every_s`) are entries too; each VIDEO_TRACK_S
+stretch of a clip is a track, as the video kind's are.
 """
 
 from __future__ import annotations
@@ -11,15 +13,25 @@ import hashlib
 import math
 import os
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from harvestnet.sources.base import Size, SourceError, read_rgb, resize, size_wh
+from harvestnet.images import Size, resize, size_wh
+from harvestnet.sources.base import SourceError, read_rgb
+from harvestnet.sources.capture import (
+    VIDEO_EXTENSIONS,
+    FrameSubsampler,
+    capture_fps,
+    open_capture,
+    stretch_start,
+)
 
 IMAGE_EXTENSIONS = (".ppm", ".pgm", ".png", ".jpg", ".jpeg", ".bmp")
+MEDIA = IMAGE_EXTENSIONS + VIDEO_EXTENSIONS  # what a class folder may hold
 # GTSRB names a file TTTTT_FFFFF.ppm: track T (one physical sign), frame F (the car approaching it).
 GTSRB_TRACK_PATTERN = r"(?P<track>\d+)_(?P<frame>\d+)\.[^.]+"
 
@@ -36,29 +48,42 @@ def _shown(names: Sequence[str], most: int = 12) -> str:
 @dataclass(frozen=True, order=True)
 class Entry:
     label: int  # index of its class folder in the tree's sorted class names
-    track: str  # "<class folder>/<track id>", or "<class folder>/<file name>" for a file of its own
+    # "<class folder>/<track id>", "<class folder>/<file name>" for a file of its own, or
+    # "<class folder>/<clip name>@<stretch start>s" for a clip's frames
+    track: str
     frame: int  # position within its track, in frame order
     path: Path
+    at: int | None = None  # a clip's frame: its index in the clip
+    t_ns: int | None = None  # a clip's frame: its media time (index / the clip's rate)
 
 
 class ImageTree:
     """An index of a class-per-folder image tree (GTSRB's 000NN/, ORL's sX/): class names are the
     sorted sub-folder names, a class index their position. Track ids come from file names through
     `track_pattern` (a regex with a `track` group and optionally a `frame` group, matched against
-    the whole name); a file that does not match is a track of its own. Only the names are read
-    here; pixels are read when a frame is played or loaded."""
+    the whole name); a file that does not match is a track of its own. A clip's frames, kept by
+    every_n / every_s, are entries of the clip's VIDEO_TRACK_S stretches. Only names and a clip's
+    frame count and rate are read here; pixels are read when a frame is played or loaded. `fps` is
+    the kept frames' rate when the tree holds clips of one rate (None otherwise)."""
 
-    def __init__(self, root: str | Path, track_pattern: str = GTSRB_TRACK_PATTERN):
+    def __init__(
+        self,
+        root: str | Path,
+        track_pattern: str = GTSRB_TRACK_PATTERN,
+        every_n: int = 1,
+        every_s: float | None = None,
+    ):
         self.root = Path(root)
         self.track_pattern = compile_track_pattern(track_pattern)
+        FrameSubsampler(every_n, every_s)  # checks them now
+        self.every_n, self.every_s = every_n, every_s
+        self._rates: set[float] = set()
         if not self.root.is_dir():
             raise SourceError(f"image folder {self.root} does not exist")
         with os.scandir(self.root) as it:
             children = sorted((e for e in it if not e.name.startswith(".")), key=lambda e: e.name)
         class_dirs = [e.name for e in children if e.is_dir()]
-        loose = [
-            e.name for e in children if e.is_file() and e.name.lower().endswith(IMAGE_EXTENSIONS)
-        ]
+        loose = [e.name for e in children if e.is_file() and e.name.lower().endswith(MEDIA)]
         if loose:
             raise SourceError(
                 f"{self.root} holds images outside class folders ({_shown(loose, 3)}); "
@@ -72,17 +97,23 @@ class ImageTree:
             found = self._index_class(label, self.root / name)
             if not found:
                 raise SourceError(
-                    f"class folder {self.root / name} holds no images ({' '.join(IMAGE_EXTENSIONS)})"
+                    f"class folder {self.root / name} holds no images or clips ({' '.join(MEDIA)})"
                 )
             entries += found
         self.entries: list[Entry] = sorted(entries)
+        rate = next(iter(self._rates)) if len(self._rates) == 1 else None
+        self.fps = FrameSubsampler(every_n, every_s).kept_rate(rate)
 
     def _index_class(self, label: int, class_dir: Path) -> list[Entry]:
         tracks: dict[str, list[tuple[int, str, Path]]] = {}
+        clips: list[Path] = []
         for dirpath, dirnames, filenames in os.walk(class_dir):
             dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
             folder = Path(dirpath).relative_to(self.root).as_posix()
             for name in filenames:
+                if name.lower().endswith(VIDEO_EXTENSIONS):
+                    clips.append(Path(dirpath) / name)
+                    continue
                 if not name.lower().endswith(IMAGE_EXTENSIONS):
                     continue  # GTSRB's GT-000NN.csv, ORL's README
                 match = self.track_pattern.fullmatch(name)
@@ -90,11 +121,36 @@ class ImageTree:
                 frame = match.groupdict().get("frame") if match else None
                 order = int(frame) if frame and frame.isdigit() else 0
                 tracks.setdefault(track, []).append((order, name, Path(dirpath) / name))
-        return [
+        images = [
             Entry(label, track, i, path)
             for track, files in tracks.items()
             for i, (_, _, path) in enumerate(sorted(files))
         ]
+        return images + [e for clip in clips for e in self._index_clip(label, clip)]
+
+    def _index_clip(self, label: int, clip: Path) -> list[Entry]:
+        """The clip's kept frames, from its container's frame count and rate (a constant rate, as
+        a camera records)."""
+        capture = open_capture(
+            str(clip), f"video {clip} (not a video, or a codec this OpenCV build lacks)"
+        )
+        try:
+            count, fps = int(capture.get(cv2.CAP_PROP_FRAME_COUNT)), capture_fps(capture)
+        finally:
+            capture.release()
+        if count <= 0 or fps is None:
+            raise SourceError(f"video {clip}: its container gives no frame count or rate")
+        self._rates.add(fps)
+        name = clip.relative_to(self.root).as_posix()
+        subsampler, per_track = FrameSubsampler(self.every_n, self.every_s), {}
+        entries = []
+        for index in range(count):
+            t_ns = round(index * 1e9 / fps)
+            if subsampler.keep(index, t_ns):
+                track = f"{name}@{stretch_start(t_ns / 1e9)}s"
+                frame = per_track[track] = per_track.get(track, -1) + 1
+                entries.append(Entry(label, track, frame, clip, index, t_ns))
+        return entries
 
     def tracks(self) -> dict[str, list[Entry]]:
         return group_tracks(self.entries)
@@ -209,12 +265,44 @@ def select(
     return sorted(chosen)
 
 
+def read_entries(entries: Iterable[Entry]) -> Iterator[np.ndarray]:
+    """Each entry's pixels, RGB uint8, in the order given: an image file read, a clip's frame
+    decoded by reading on through the clip (reopened only when the order goes back in it)."""
+    capture, clip, position = None, None, 0  # position: the index of the next frame to grab
+    try:
+        for entry in entries:
+            if entry.at is None:
+                yield read_rgb(entry.path)
+                continue
+            if entry.path != clip or entry.at < position:
+                if capture is not None:
+                    capture.release()
+                capture, clip, position = (
+                    open_capture(str(entry.path), f"video {entry.path}"),
+                    entry.path,
+                    0,
+                )
+            while position <= entry.at:
+                if not capture.grab():
+                    raise SourceError(
+                        f"video {clip}: frame {entry.at} could not be read (it holds {position})"
+                    )
+                position += 1
+            ok, bgr = capture.retrieve()
+            if not ok:
+                raise SourceError(f"video {clip}: frame {entry.at} could not be decoded")
+            yield cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    finally:
+        if capture is not None:
+            capture.release()
+
+
 def load_arrays(entries: Sequence[Entry], size: Size) -> tuple[np.ndarray, np.ndarray]:
     """(images uint8 (N, H, W, 3) RGB at `size`, labels int64 (N,)), e.g. for D^0 or a test set."""
     if not entries:
         raise SourceError("no images to load: the selection is empty")
     width, height = size_wh(size)
     images = np.empty((len(entries), height, width, 3), dtype=np.uint8)
-    for i, entry in enumerate(entries):
-        images[i] = resize(read_rgb(entry.path), (width, height))
+    for i, rgb in enumerate(read_entries(entries)):
+        images[i] = resize(rgb, (width, height))
     return images, np.array([e.label for e in entries], dtype=np.int64)

@@ -15,8 +15,10 @@ import cv2
 import numpy as np
 from pydantic import Field, model_validator
 
-from harvestnet.sources.base import Size, Source, SourceError, SourceFrame, resize
+from harvestnet.images import Size, resize
+from harvestnet.sources.base import Source, SourceError, SourceFrame
 from harvestnet.sources.capture import (
+    VIDEO_EXTENSIONS,
     FrameSubsampler,
     capture_fps,
     media_time_ns,
@@ -24,8 +26,6 @@ from harvestnet.sources.capture import (
     stretch_start,
 )
 from harvestnet.sources.spec import PositiveInt, RunContext, SizeSpec, Spec
-
-VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
 
 
 def _is_video(path: Path) -> bool:
