@@ -42,7 +42,10 @@ class Params(NoParams):
     drift: float = Field(0.2, ge=0)
     """Built-in scenario: how far the target's look moves per round, up to 1."""
     encoding: Literal["png", "jpeg", "raw"] = "png"
-    """How a frame's image travels."""
+    """How a frame's image travels: `jpeg` for camera-sized frames (a 1280x720 frame is ~150 KB at
+    quality 90, 2.7 MB raw)."""
+    jpeg_quality: int = Field(90, ge=1, le=100)
+    """JPEG's quality, 1-100, when the encoding is jpeg."""
     fps: float | Literal["native"] = 0.0
     """0: as fast as `progress` allows; `native`: the source's own rate (a video's fps); a number:
     that many frames per second."""
@@ -283,8 +286,8 @@ class FrameSource(Stage):
                 round=self.round,
                 seq=self.seq,
                 frame_id=f"{self.host}-r{self.round}-{self.seq:06d}",
-                t_ns=time.time_ns(),
-                image=encode_image(frame.image, self.params.encoding),
+                t_ns=frame.captured_ns or time.time_ns(),
+                image=encode_image(frame.image, self.params.encoding, self.params.jpeg_quality),
                 format=self.params.encoding,
                 shape=list(frame.image.shape),
                 truth=frame.truth,

@@ -66,6 +66,34 @@ def write_video(path: Path, n: int, first: int = 0) -> Path:
     return path
 
 
+def write_clip(path: Path, value: int, n: int, size=(1280, 720), fps: float = 25) -> Path:
+    """An mp4 clip of n frames of grey `value` (several values apart survive compression), each
+    frame with a small white square at its own place, so no two frames are the same bytes."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, size)
+    assert writer.isOpened(), "this OpenCV build cannot write mp4v"
+    side = max(2, size[1] // 9)  # still a pixel or two at a model's 32x32
+    cols = size[0] // side
+    for i in range(n):
+        frame = np.full((size[1], size[0], 3), value, dtype=np.uint8)
+        x, y = (i % cols) * side, (i // cols % 9) * side
+        frame[y : y + side, x : x + side] = 255
+        writer.write(frame)
+    writer.release()
+    return path
+
+
+def clip_tree(root: Path, clips: int, n: int, size=(1280, 720), first: int = 0) -> dict[str, int]:
+    """root/c{0,1}/clip{k}.mp4, each clip its own grey level; returns each clip's track -> level."""
+    levels = {}
+    for c in range(2):
+        for k in range(clips):
+            value = 20 + 16 * (first + 2 * k + c)
+            write_clip(root / f"c{c}" / f"clip{k}.mp4", value, n, size)
+            levels[f"c{c}/clip{k}.mp4@0s"] = value
+    return levels
+
+
 def level(frame) -> int:
     return round(float(frame.image.mean()) / 8)
 

@@ -1,11 +1,14 @@
 """D^0 and the test set: from the scenario, from a folder source's splits, or from trees the trainer names."""
 
+import subprocess
+import sys
 from pathlib import Path
 from types import SimpleNamespace
 
 import cv2
 import numpy as np
 import pytest
+from source_files import clip_tree, write_clip
 
 from harvestnet import scenario, sources, topology
 from harvestnet.initial_data import initial_data
@@ -114,3 +117,68 @@ def test_trees_with_other_classes_are_refused(tmp_path):
     topo = folder_topology(tmp_path, "{kind: folder, root: tree, targets: [c2], size: 8}")
     with pytest.raises(ValueError, match="share one class list"):
         initial_data(topo, trainer_params(bootstrap_dir=Path("d0"), test_dir=Path("tree")))
+
+
+def test_trees_of_labelled_clips_give_d0_and_the_test_set_split_by_clip(tmp_path):
+    levels = clip_tree(tmp_path / "d0", clips=3, n=10, size=(160, 90))
+    clip_tree(tmp_path / "held_out", clips=2, n=10, size=(160, 90), first=6)
+    write_clip(tmp_path / "drive.mp4", 90, 10, size=(160, 90))
+    topo = folder_topology(tmp_path, "{kind: video, path: drive.mp4, size: null}")
+    params = trainer_params(
+        targets=[1], bootstrap_dir=Path("d0"), test_dir=Path("held_out"), clip_every_n=2
+    )
+    data = initial_data(topo, params)
+    assert data.classes == ("c0", "c1")
+    images, labels = data.bootstrap
+    assert images.shape[1:] == (32, 32, 3)
+    # every non-target clip, one whole target clip (bootstrap_target_tracks), 5 kept frames each
+    assert labels.tolist().count(0) == 15 and labels.tolist().count(1) == 5
+    assert set(data.bootstrap_tracks) <= set(levels)
+    for image, track in zip(images, data.bootstrap_tracks):
+        assert abs(float(image.mean()) - levels[track]) < 6  # the clip's own frames
+    assert len(data.test[1]) == 2 * 2 * 5
+
+
+def _check(tmp_path, *args):
+    return subprocess.run(
+        [sys.executable, "-m", "harvestnet.tools.launch", str(tmp_path / "topo.yaml"), *args],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+    )
+
+
+def test_a_trainer_without_d0_is_refused_by_check_and_at_launch_at_the_field_to_set(tmp_path):
+    write_clip(tmp_path / "drive.mp4", 90, 10, size=(160, 90))
+    topo = folder_topology(tmp_path, "{kind: video, path: drive.mp4, size: null}")
+    line = next(
+        i for i, text in enumerate(topo.path.read_text().splitlines(), 1) if "kind: trainer" in text
+    )
+    for args in (["--check"], []):
+        run = _check(tmp_path, *args)
+        assert run.returncode == 2, run.stderr
+        assert run.stderr.count("\n") == 1 and "Traceback" not in run.stderr
+        assert (
+            f"topo.yaml:{line + 1}: stages.trainer.params.bootstrap_dir: the trainer needs D^0"
+            in (run.stderr)
+        )
+    assert not (tmp_path / "harvestnet-run").exists()  # nothing was started
+    clip_tree(tmp_path / "d0", clips=2, n=4, size=(160, 90))
+    run = _check(tmp_path, "--check", "--set", "stages.trainer.params.bootstrap_dir=d0")
+    assert "stages.trainer.params.test_dir: the trainer needs an independent test set" in run.stderr
+    run = _check(
+        tmp_path,
+        "--check",
+        "--set",
+        "stages.trainer.params={bootstrap_dir: d0, test_dir: d0, targets: [2]}",
+    )
+    assert "stages.trainer.params.targets: [2] are not class indices: there are 2 classes" in (
+        run.stderr
+    )
+    run = _check(
+        tmp_path,
+        "--check",
+        "--set",
+        "stages.trainer.params={bootstrap_dir: d0, test_dir: d0, targets: [1]}",
+    )
+    assert run.returncode == 0, run.stderr

@@ -5,12 +5,15 @@ import threading
 from collections import Counter
 
 import pytest
-from conftest import ROOT, launch, listen
+import yaml
+from conftest import ROOT, launch, listen, logged, sets
 from mcap.reader import make_reader
-from source_files import gtsrb_like
+from source_files import clip_tree, gtsrb_like
 
 from harvestnet import topology
 from harvestnet.bus import schemas
+from harvestnet.images import decode_image
+from harvestnet.sources import FolderSpec
 from harvestnet.storage import layout
 from harvestnet.storage.dataset import Dataset, content_hash
 from harvestnet.storage.models import ModelRegistry
@@ -132,7 +135,10 @@ def test_a_folder_source_s_tracks_ride_to_the_dataset_and_keep_each_track_on_one
             track_of[content_hash(it.image)] = it.track
     ds = Dataset(layout.dataset_path(tmp_path / "run"))
     split_of = {
-        i: split for split in ("train", "val") for i in ds.arrays(split)[2] if i in track_of
+        i: split
+        for split in ("train", "val")
+        for i in ds.arrays(split, size=16)[2]  # D^0 at the model's 32x32, the harvest at 16x16
+        if i in track_of
     }
     ds.close()
     assert split_of.keys() == track_of.keys()  # every cached frame was stored
@@ -144,3 +150,54 @@ def test_a_folder_source_s_tracks_ride_to_the_dataset_and_keep_each_track_on_one
     )  # tracks cached several times
     assert all(len(s) == 1 for s in splits_of_track.values()), splits_of_track
     assert {"train", "val"} <= set().union(*splits_of_track.values())
+
+
+@pytest.mark.integration
+def test_720p_clips_go_through_all_eight_stages_at_full_size(tmp_path, router_endpoint):
+    levels = clip_tree(tmp_path / "clips", clips=4, n=20)  # 1280x720 at 25 fps, 0.8 s each
+    clip_tree(tmp_path / "held_out", clips=1, n=20, first=8)
+    spec = (
+        f"{{kind: folder, root: {tmp_path / 'clips'}, split: stream, "
+        "fractions: {bootstrap: 0.5, stream: 0.5}, size: null}"
+    )
+    overrides = [
+        "rounds.count=2",
+        "rounds.frames_per_round=40",
+        f"storage.root={tmp_path / 'run'}",
+        f"zenoh.router.listen=[{router_endpoint}]",
+        f"stages.source.params={{source: {spec}, encoding: jpeg}}",
+        "stages.sampler.params={policy: random, targets: [1], cache_size: 10, seed: 1}",
+        f"stages.trainer.params={{targets: [1], test_dir: {tmp_path / 'held_out'}, "
+        "bootstrap_per_class: 40, bootstrap_target_tracks: 2, test_per_class: 20, "
+        "epochs_bootstrap: 2, epochs: 1}",
+        "stages.tuner.params.targets=[1]",
+    ]
+    run = launch("topology.yaml", *sets(overrides), timeout=600)
+    out = run.stdout + run.stderr
+    assert run.returncode == 0, out[-4000:]
+
+    cached = [
+        it
+        for path in layout.round_caches(layout.cache_dir(tmp_path / "run", "local") / "sampler")
+        for it in read_round_cache(path)
+    ]
+    assert len(cached) == 2 * 10
+    assert {decode_image(it.image, it.image_format).shape for it in cached} == {(720, 1280, 3)}
+    ds = Dataset(layout.dataset_path(tmp_path / "run"))
+    try:
+        rows = ds._conn.execute("SELECT source, image, image_format FROM items").fetchall()
+    finally:
+        ds.close()
+    harvest = [decode_image(image, fmt) for source, image, fmt in rows if source == "harvest"]
+    assert len(harvest) == len(cached) and {im.shape for im in harvest} == {(720, 1280, 3)}
+
+    # D^0: every frame of the bootstrap split's clips, and only theirs (each clip its own grey)
+    tree = FolderSpec.model_validate(yaml.safe_load(spec)).tree(tmp_path)
+    bootstrap_clips = {e.track for e in tree.split({"bootstrap": 0.5, "stream": 0.5})["bootstrap"]}
+    d0 = [decode_image(image, fmt) for source, image, fmt in rows if source == "bootstrap"]
+    assert len(d0) == 2 * 2 * 20 and logged(out, "trainer", "INFO", "pre-training f^0 on D^0: 80")
+    bootstrap_levels = {levels[t] for t in bootstrap_clips}
+    assert {
+        min(bootstrap_levels, key=lambda v: abs(v - im.mean())) for im in d0
+    } == bootstrap_levels
+    assert all(min(abs(v - im.mean()) for v in bootstrap_levels) < 6 for im in d0)

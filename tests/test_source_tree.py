@@ -5,7 +5,7 @@ and the loading of a selection."""
 import cv2
 import numpy as np
 import pytest
-from source_files import gtsrb_like, needs, pixel, signs_tree, whose, write_rgb
+from source_files import gtsrb_like, needs, pixel, signs_tree, whose, write_clip, write_rgb
 
 from harvestnet.sources import SourceError
 from harvestnet.sources.base import read_rgb
@@ -159,3 +159,22 @@ def test_orl_faces_load_as_rgb():
     )
     assert images.shape == (10, 112, 92, 3) and set(labels.tolist()) == {tree.class_index("s1")}
     assert (images[..., 0] == images[..., 1]).all() and (images[..., 1] == images[..., 2]).all()
+
+
+def test_a_tree_of_clips_indexes_their_kept_frames_as_tracks_of_10_s(tmp_path):
+    write_clip(tmp_path / "tree" / "a" / "long.mp4", 60, 300, size=(64, 48), fps=25)  # 12 s
+    write_clip(tmp_path / "tree" / "b" / "short.mp4", 180, 20, size=(64, 48), fps=25)
+    tree = ImageTree(tmp_path / "tree", every_n=5)
+    assert tree.classes == ("a", "b") and tree.fps == 5
+    tracks = tree.tracks()
+    assert [len(tracks[t]) for t in ("a/long.mp4@0s", "a/long.mp4@10s", "b/short.mp4@0s")] == [
+        50,
+        10,
+        4,
+    ]
+    assert [e.at for e in tracks["a/long.mp4@10s"][:2]] == [250, 255]
+    images, labels = load_arrays(tracks["a/long.mp4@10s"][:3] + tracks["b/short.mp4@0s"], 8)
+    assert images.shape == (7, 8, 8, 3) and labels.tolist() == [0] * 3 + [1] * 4
+    assert abs(int(images[0].mean()) - 60) <= 4 and abs(int(images[-1].mean()) - 180) <= 4
+    with pytest.raises(ValueError, match="not both"):
+        ImageTree(tmp_path / "tree", every_n=2, every_s=1.0)

@@ -29,6 +29,7 @@ class SourceFrame:
     ref: str  # where it came from: a path, or "path#frame_index"
     # the physical object / stretch of clip it shows (GTSRB track, VIDEO_TRACK_S of a video)
     track: str | None
+    captured_ns: int | None = None  # a live camera's: unix time (ns) at capture
 
 
 class Source(ABC):

@@ -64,7 +64,7 @@ class CameraSource(Source):
                 raise SourceError(
                     f"camera {self.device!r} stopped delivering frames after {self._index}"
                 )
-            grabbed_at = self._clock()
+            grabbed_at = self._clock()  # at capture, before the frame is decoded
             index, self._index = self._index, self._index + 1
             if not self.subsampler.keep(index, None):
                 continue
@@ -78,6 +78,7 @@ class CameraSource(Source):
                 None,
                 f"camera:{self.device}#{index}",
                 f"camera:{self.device}@{stretch_start(grabbed_at)}s",
+                captured_ns=round(grabbed_at * 1e9),
             )
             kept += 1
 
