@@ -1,12 +1,14 @@
 """The inference stage with a model from a local file (TorchScript), run by the stage test kit."""
 
+import cv2
 import numpy as np
 import pytest
 import torch
 from conftest import ROOT, wait_for
 
 from harvestnet import perception, scenario
-from harvestnet.images import encode_image
+from harvestnet.images import decode_image, encode_image
+from harvestnet.stages.base import CannotStart
 from harvestnet.stages.testing import StageKit, make
 
 
@@ -49,3 +51,50 @@ def test_a_local_torchscript_model_runs_without_the_cloud(tmp_path):
     assert all(p["model_version"] == -1 for p in predictions)
     got = np.stack([np.frombuffer(p["conf"], np.float32) for p in predictions])
     assert np.allclose(got, expected, atol=1e-5)
+
+
+def test_a_720p_jpeg_frame_is_decoded_to_the_model_s_input_and_predicted_as_at_that_size(tmp_path):
+    torch.manual_seed(0)
+    model = perception.build("small_cnn", 4).eval()
+    torch.save(model.state_dict(), tmp_path / "model.th")
+    rng = np.random.default_rng(0)
+    big = cv2.resize(rng.integers(0, 256, (9, 16, 3), dtype=np.uint8), (1280, 720))
+    jpeg = encode_image(big, "jpeg")
+    overrides = [
+        "stages.inference.inputs={frames: source.frames, rounds: source.rounds}",
+        f"stages.inference.params.model={{weights: {tmp_path / 'model.th'}, num_classes: 4}}",
+        "stages.inference.params.device=cpu",
+    ]
+    kit = StageKit((ROOT / "topology.yaml").read_text(), "inference", tmp_path, overrides=overrides)
+    threads = torch.get_num_threads()
+    try:
+        kit.start()
+        frame = make.frame(seq=0, frame_id="f0", image=jpeg)
+        kit.feed("frames", {**frame, "format": "jpeg", "shape": [720, 1280, 3]})
+        assert wait_for(lambda: kit.tick() or kit.published("predictions"), timeout=10)
+        [prediction] = kit.published("predictions")
+        kit.stop()
+    finally:
+        kit.close()
+        torch.set_num_threads(threads)
+    # what the model gives for the frame shrunk to its 32x32 (the reduced JPEG decode is close to
+    # a full decode shrunk by area)
+    small = cv2.resize(decode_image(jpeg, "jpeg"), (32, 32), interpolation=cv2.INTER_AREA)
+    _, expected, _ = perception.predict(model, small[np.newaxis])
+    assert np.allclose(np.frombuffer(prediction["conf"], np.float32), expected[0], atol=0.02)
+
+
+def test_a_device_that_is_not_there_stops_the_start_with_one_line(tmp_path):
+    if torch.cuda.is_available():
+        pytest.skip("this host has a CUDA GPU")
+    kit = StageKit(
+        (ROOT / "topology.yaml").read_text(),
+        "inference",
+        tmp_path,
+        overrides=["stages.inference.params.device=cuda:1"],
+    )
+    # CannotStart: the launcher does not restart it
+    with pytest.raises(CannotStart, match=r"device cuda:1: not on this host \(torch .* sees cpu"):
+        kit.start()
+    kit.close()
+    assert perception.pick_device("auto").type == "cpu"
