@@ -27,6 +27,7 @@ from harvestnet.bus import keys, schemas
 from harvestnet.bus.session import Port
 from harvestnet.images import encode_image
 from harvestnet.initial_data import builtin_scenario
+from harvestnet.sources.spec import resolve
 from harvestnet.stages.base import NoParams, Stage
 from harvestnet.stages.notes import RestartNote
 from harvestnet.storage.layout import progress_path
@@ -81,6 +82,17 @@ class FrameSource(Stage):
         if port == "frames" and "progress" in self.spec.inputs and self.params.fps == 0:
             return "stream"
         return super().output_qos(port)
+
+    @classmethod
+    def check(cls, topo, spec) -> None:
+        source = spec.params.source
+        for field in ("root", "path"):  # a folder, video or MCAP source's files
+            value = getattr(source, field, None)
+            if value is not None and not resolve(value, topo.path.parent).exists():
+                raise topo.error(
+                    ("stages", spec.name, "params", "source", field),
+                    f"no such file or folder {resolve(value, topo.path.parent)}",
+                )
 
     def setup(self) -> None:
         self.source = sources.open_source(

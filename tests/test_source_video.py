@@ -155,7 +155,14 @@ def test_a_camera_s_track_is_the_wall_clock_stretch_a_frame_was_grabbed_in(clip)
     # a frame every half second of wall time
     grabs = iter(1_000_000.0 + 0.5 * i for i in range(100))
     with CameraSource(str(clip), frames_per_round=30, clock=lambda: next(grabs)) as camera:
-        tracks = [f.track for f in camera.round_frames(0)]
+        frames = list(camera.round_frames(0))
+    tracks = [f.track for f in frames]
+    # each frame timestamped when it was grabbed, not when it is sent
+    assert [f.captured_ns for f in frames[:3]] == [
+        1_000_000_000_000_000,
+        1_000_000_500_000_000,
+        1_000_001_000_000_000,
+    ]
     start, stretch = stretch_start(1_000_000.0), capture.VIDEO_TRACK_S
     assert tracks == [f"camera:{clip}@{start + stretch * (i // (2 * stretch))}s" for i in range(30)]
 

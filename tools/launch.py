@@ -424,7 +424,7 @@ def main(argv: list[str] | None = None) -> int:
                 "with --host, say which host's launcher runs the embedded router "
                 "(the others connect to zenoh.router.listen)",
             )
-        for st in topo.stages.values():
+        for st in topo.stages_on(args.host):  # another host's files are not here to check
             registry.kind(st.kind).check(topo, st)
     except topology.TopologyError as exc:
         print(f"error: {exc}", file=sys.stderr)
