@@ -139,9 +139,17 @@ class Trainer(Stage):
 
     @classmethod
     def check(cls, topo, spec) -> None:
-        plan(
-            topo, spec.params, spec.name
-        )  # a trainer with no D^0 or test set, or the wrong classes
+        # a trainer with no D^0 or test set, or the wrong classes
+        classes = plan(topo, spec.params, spec.name).classes
+        # the trainer's data say how many classes there are: every other stage's targets too
+        for st in topo.stages.values():
+            bad = [t for t in getattr(st.params, "targets", ()) if not 0 <= t < len(classes)]
+            if bad and st.kind != "trainer":
+                raise topo.error(
+                    ("stages", st.name, "params", "targets"),
+                    f"{bad} are not class indices: the trainer's data have {len(classes)} "
+                    f"classes (0-{len(classes) - 1})",
+                )
 
     def setup(self) -> None:
         torch.set_num_threads(self.params.threads)
@@ -269,15 +277,16 @@ class Trainer(Stage):
             level = logging.INFO if p["epoch"] % max(1, epochs // 4) == 0 else logging.DEBUG
             self.log.log(
                 level,
-                "v%d [%s%s] epoch %d/%d: train loss %.4f, val loss %.4f, val acc %.3f",
+                "v%d [%s%s] epoch %d/%d: train loss %.4f, %s",
                 self.version + 1,
                 "#" * done,
                 "." * (20 - done),
                 p["epoch"],
                 epochs,
                 p["train_loss"],
-                p["val_loss"] or float("nan"),
-                p["val_acc"] or float("nan"),
+                "no val split (no early stopping)"
+                if p["val_loss"] is None
+                else f"val loss {p['val_loss']:.4f}, val acc {p['val_acc']:.3f}",
             )
             if self.stopping:
                 raise _Stopped

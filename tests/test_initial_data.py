@@ -175,10 +175,18 @@ def test_a_trainer_without_d0_is_refused_by_check_and_at_launch_at_the_field_to_
     assert "stages.trainer.params.targets: [2] are not class indices: there are 2 classes" in (
         run.stderr
     )
-    run = _check(
-        tmp_path,
-        "--check",
-        "--set",
-        "stages.trainer.params={bootstrap_dir: d0, test_dir: d0, targets: [1]}",
+    good = ["--set", "stages.trainer.params={bootstrap_dir: d0, test_dir: d0, targets: [1]}"]
+    run = _check(tmp_path, "--check", *good)
+    # the trainer's two classes are every stage's: the sampler's default target 3 is not one
+    assert (
+        "stages.sampler.params.targets: [3] are not class indices: the trainer's data have 2"
+        in (run.stderr)
     )
+    targets = [
+        "--set",
+        "stages.sampler.params.targets=[1]",
+        "--set",
+        "stages.tuner.params.targets=[1]",
+    ]
+    run = _check(tmp_path, "--check", *good, *targets)
     assert run.returncode == 0, run.stderr
