@@ -13,11 +13,20 @@ import re
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ByteSize,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+)
+from pydantic_core import PydanticCustomError
 
 from harvestnet import fleet
 from harvestnet.bus import keys
@@ -93,6 +102,22 @@ class RestartConfig(Strict):
     backoff_max_s: float = Field(30.0, ge=0)
 
 
+# A buffer's bound: below 1 MiB no 720p JPEG frame fits; above 1 TiB is a typo, not a machine.
+BUFFER_MIN, BUFFER_MAX = 1 << 20, 1 << 40
+
+
+def _buffer_bound(size: ByteSize) -> int:
+    if not BUFFER_MIN <= size <= BUFFER_MAX:
+        raise PydanticCustomError(
+            "buffer_bound", "a buffer's bound is 1 MiB to 1 TiB, got {size} bytes", {"size": size}
+        )
+    return int(size)
+
+
+# bytes: a number, or one with a unit (`192 MiB`, `1.5 GB`)
+BufferBytes = Annotated[ByteSize, AfterValidator(_buffer_bound)]
+
+
 class StageConfig(Strict):
     kind: str
     host: str | None = None  # None: the only host
@@ -100,6 +125,9 @@ class StageConfig(Strict):
     params: dict[str, Any] = Field(default_factory=dict)
     restart: RestartConfig = Field(default_factory=RestartConfig)
     stop_timeout_s: float = Field(10.0, gt=0)
+    # buffer name -> its bound in bytes, over the kind's defaults (Stage.buffers() names them; the
+    # runtime's, like stop_timeout_s, so here rather than in the kind's params)
+    buffers: dict[str, BufferBytes] = Field(default_factory=dict)
 
     @field_validator("restart", mode="before")
     @classmethod
@@ -479,6 +507,14 @@ def load(
         except ValidationError as exc:
             first = exc.errors()[0]
             raise error(loc + ("params",) + tuple(first["loc"]), _message(first)) from None
+        known = kinds[name].buffers()
+        for buffer in st.buffers:
+            if buffer not in known:
+                raise error(
+                    loc + ("buffers", buffer),
+                    f"{st.kind} has no buffer {buffer!r}{_did_you_mean(buffer, known)}; "
+                    f"buffers: {', '.join(known)}",
+                )
         resolved[name] = ResolvedStage(name, st.kind, host, st, params, {}, outputs_by_stage[name])
 
     producer = {key: name for name, outs in outputs_by_stage.items() for key in outs.values()}
@@ -582,6 +618,8 @@ def _message(error: dict) -> str:
     """pydantic's message, in the file's terms where pydantic names its own classes."""
     if error["type"] in ("model_type", "dict_type"):
         return f"should be a mapping, got {_yaml_type(error['input'])}"
+    if error["type"] in ("byte_size", "byte_size_unit"):
+        return f"should be a size in bytes (e.g. 192 MiB, 1.5 GB), got {_yaml_type(error['input'])}"
     return error["msg"]
 
 

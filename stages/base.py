@@ -23,6 +23,7 @@ import time
 from collections import Counter, deque
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 from pydantic import BaseModel, ConfigDict
@@ -51,36 +52,100 @@ class NoParams(BaseModel):
     model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True)
 
 
+MiB = 1 << 20
+# Default bounds, for a 2-core robot with ~1 GB to spare at 720p: a frames ring holds the source's
+# pacing window (64) of raw 1280x720 frames (2.64 MiB each); the reliable inbox holds control
+# messages, a model or a few items (one message is always taken, whatever its size).
+RING_BYTES = 192 * MiB
+INBOX_BYTES = 32 * MiB
+
+
+@dataclass(frozen=True)
+class Buffer:
+    """A buffer of a stage that holds frames or images: its default bound in bytes (the topology's
+    `stages.<name>.buffers.<buffer>` overrides it) and what happens at the bound."""
+
+    default: int
+    at_bound: str
+
+
+def payload_bytes(payload: Any) -> int:
+    """What a payload or an image takes in a buffer: the one place buffers measure what they hold
+    (bytes, or a zero-copy buffer by its nbytes)."""
+    nbytes = getattr(payload, "nbytes", None)
+    return nbytes if nbytes is not None else len(payload)
+
+
+class _Ring:
+    """A frames port's latest-wins ring, bounded in frames (Port.ring) and in bytes."""
+
+    def __init__(self, frames: int, max_bytes: int):
+        self.items: deque = deque()
+        self.frames, self.max_bytes, self.bytes, self.peak = frames, max_bytes, 0, 0
+
+
 class Inbox:
     """Where Zenoh callbacks drop payloads for the stage's single worker thread.
 
     Reliable ports share one FIFO, so their messages are handled in arrival order; each frames
-    port has its own ring that drops the oldest frame when the stage falls behind (counted).
+    port has its own ring. Both are bounded in bytes (payload_bytes):
+
+    - a ring drops its oldest frame when a new one would pass its frame count or its bytes
+      (counted as `dropped.<port>`); the newest frame always stays;
+    - the FIFO never drops: a put that would pass its bytes waits for room (counted in
+      `waited.inbox` and `waited_ms.inbox`). The Zenoh thread that delivered it waits, so the link's
+      reception stops and the publisher's BLOCK congestion control holds the sender back. An
+      empty FIFO takes a message of any size, a put from the worker thread itself never waits
+      (it would wait for itself), nor does one after close() (the stage is stopping).
     """
 
-    def __init__(self) -> None:
-        self._cv = threading.Condition()
+    def __init__(self, fifo_bytes: int = INBOX_BYTES) -> None:
+        lock = threading.Lock()
+        self._cv = threading.Condition(lock)  # the worker waits here for messages
+        self._room = threading.Condition(lock)  # Zenoh threads wait here for room in the FIFO
         self._fifo: deque = deque()
-        self._rings: dict[str, deque] = {}
+        self.fifo_bytes = fifo_bytes
+        self._fifo_held = self._fifo_peak = 0
+        self._rings: dict[str, _Ring] = {}
         self.dropped: Counter = Counter()
-        self.oversized: Counter = (
-            Counter()
-        )  # per port: payloads over the schema's limit, never queued
-        self._woken = False
+        # per port: payloads over the schema's limit, never queued
+        self.oversized: Counter = Counter()
+        self._waits, self._waited_s = 0, 0.0
+        self._woken = self._closed = False
+        self.worker: int | None = None  # the worker thread's ident (Stage.start)
 
-    def add_ring(self, port: str, size: int) -> None:
-        self._rings[port] = deque(maxlen=size)
+    def add_ring(self, port: str, size: int, max_bytes: int = RING_BYTES) -> None:
+        self._rings[port] = _Ring(size, max_bytes)
 
     def put(self, port: str, key: str, payload: bytes) -> None:
+        size = payload_bytes(payload)
         with self._cv:
             ring = self._rings.get(port)
             if ring is None:
-                self._fifo.append((port, key, payload))
+                self._wait_for_room(size)
+                self._fifo.append((port, key, payload, size))
+                self._fifo_held += size
+                self._fifo_peak = max(self._fifo_peak, self._fifo_held)
             else:
-                if len(ring) == ring.maxlen:
+                ring.items.append((port, key, payload, size))
+                ring.bytes += size
+                while len(ring.items) > 1 and (
+                    len(ring.items) > ring.frames or ring.bytes > ring.max_bytes
+                ):
+                    ring.bytes -= ring.items.popleft()[3]
                     self.dropped[port] += 1
-                ring.append((port, key, payload))
+                ring.peak = max(ring.peak, ring.bytes)
             self._cv.notify()
+
+    def _wait_for_room(self, size: int) -> None:
+        if threading.get_ident() == self.worker:
+            return
+        if self._fifo and self._fifo_held + size > self.fifo_bytes and not self._closed:
+            self._waits += 1
+            began = time.monotonic()
+            while self._fifo and self._fifo_held + size > self.fifo_bytes and not self._closed:
+                self._room.wait()
+            self._waited_s += time.monotonic() - began
 
     def refuse(self, port: str) -> int:
         """Counts a payload dropped before queueing; returns how many the port has dropped so."""
@@ -93,16 +158,27 @@ class Inbox:
             self._woken = True
             self._cv.notify()
 
+    def close(self) -> None:
+        """The stage is stopping: no put waits for room any more."""
+        with self._cv:
+            self._closed = True
+            self._room.notify_all()
+
     def get(self, timeout: float):
-        """The next message (control before frames), or None on timeout or wake()."""
+        """The next (port, key, payload) (control before frames), or None on timeout or wake()."""
         with self._cv:
             end = time.monotonic() + timeout
             while True:
                 if self._fifo:
-                    return self._fifo.popleft()
+                    port, key, payload, size = self._fifo.popleft()
+                    self._fifo_held -= size
+                    self._room.notify_all()
+                    return port, key, payload
                 for ring in self._rings.values():
-                    if ring:
-                        return ring.popleft()
+                    if ring.items:
+                        port, key, payload, size = ring.items.popleft()
+                        ring.bytes -= size
+                        return port, key, payload
                 left = end - time.monotonic()
                 if self._woken or left <= 0:
                     self._woken = False
@@ -114,9 +190,20 @@ class Inbox:
         with self._cv:
             return dict(self.dropped), dict(self.oversized)
 
+    def buffer_counters(self) -> dict[str, int]:
+        """The FIFO's waits for room, and each buffer's peak bytes, for the heartbeat."""
+        with self._cv:
+            out = {
+                "waited.inbox": self._waits,
+                "waited_ms.inbox": int(1000 * self._waited_s),
+                "peak_bytes.inbox": self._fifo_peak,
+            }
+            out.update({f"peak_bytes.{port}": r.peak for port, r in self._rings.items()})
+            return out
+
     def pending(self) -> int:
         with self._cv:
-            return len(self._fifo) + sum(len(r) for r in self._rings.values())
+            return len(self._fifo) + sum(len(r.items) for r in self._rings.values())
 
 
 class Stage:
@@ -125,6 +212,8 @@ class Stage:
     INPUTS: ClassVar[dict[str, Port]] = {}
     OUTPUTS: ClassVar[dict[str, Port]] = {}
     TICK_S: ClassVar[float] = 0.5
+    # the kind's own buffers beyond the inbox and its frames rings (see buffers())
+    BUFFERS: ClassVar[dict[str, Buffer]] = {}
 
     def __init__(self, topo, spec) -> None:
         self.topo = topo
@@ -141,7 +230,7 @@ class Stage:
         self._robot_publishers: dict[str, Publisher] = {}  # a per-robot port's, by key
         # inside batched(): (port, messages) in order
         self._held: list[tuple[str, list[dict]]] | None = None
-        self.inbox = Inbox()
+        self.inbox = Inbox(self.buffer_bytes("inbox"))
         self.session = None
         self._heartbeat_publisher: Publisher | None = None  # declared by start()
         # Set by the launcher, the same for every start of this stage in one run: a stage that finds
@@ -152,6 +241,30 @@ class Stage:
         self._beat_seq = 0
         self._loop_at = 0.0
         self._next_tick = 0.0
+
+    @classmethod
+    def buffers(cls) -> dict[str, Buffer]:
+        """Every buffer of the kind that the topology bounds (`stages.<name>.buffers`): the reliable
+        inbox, a ring per frames input, and the kind's own."""
+        out = {
+            "inbox": Buffer(
+                INBOX_BYTES,
+                "the reliable inputs' FIFO: a message waits for room (back-pressure on its "
+                "sender; counted `waited.inbox`), none is dropped",
+            )
+        }
+        for port, spec in cls.INPUTS.items():
+            if spec.qos == "frames":
+                out[port] = Buffer(
+                    RING_BYTES,
+                    f"the `{port}` ring (also at most {spec.ring} frames): the oldest frame is "
+                    f"dropped, counted `dropped.{port}`",
+                )
+        return {**out, **cls.BUFFERS}
+
+    def buffer_bytes(self, name: str) -> int:
+        """The bound of one of buffers(): the topology's, else the kind's default."""
+        return self.spec.config.buffers.get(name, self.buffers()[name].default)
 
     # ---- for subclasses ----
     def output_qos(self, port: str) -> str:
@@ -267,7 +380,8 @@ class Stage:
         for port in self.spec.inputs:
             spec = self.INPUTS[port]
             if spec.qos == "frames":
-                self.inbox.add_ring(port, spec.ring)
+                self.inbox.add_ring(port, spec.ring, self.buffer_bytes(port))
+        self.inbox.worker = threading.get_ident()  # run()'s loop, or the test kit's thread
 
     def run(self, parent_pid: int | None = None) -> int:
         started = time.monotonic()
@@ -315,12 +429,14 @@ class Stage:
                     self._loop_at = time.monotonic()
                     self.dispatch(*item)
             self.state = "stopping"
+            self.inbox.close()
             self.log.info("stopping: %s", self._stop_reason)
             self.teardown()
             self._beats_done.set()
             beating.join(timeout=2 * HEARTBEAT_S)
             self.beat(started)
         finally:
+            self.inbox.close()  # a Zenoh thread waiting for room must not hold up the undeclare
             for sub in subscribers:
                 sub.undeclare()
             if token is not None:
@@ -388,6 +504,7 @@ class Stage:
         dropped, oversized = self.inbox.drop_counts()
         counters.update({f"dropped.{p}": n for p, n in dropped.items()})
         counters.update({f"malformed.{p}.oversized": n for p, n in oversized.items()})
+        counters.update(self.inbox.buffer_counters())
         counters["loop_lag_ms"] = (
             int(1000 * (time.monotonic() - self._loop_at)) if self._loop_at else 0
         )

@@ -83,6 +83,19 @@ def param_rows(params: type[BaseModel]) -> list[tuple[str, str, str]]:
     return rows
 
 
+def _size(n: int) -> str:
+    """A byte count as the topology may write it: `192 MiB`."""
+    for unit, scale in (("GiB", 1 << 30), ("MiB", 1 << 20), ("KiB", 1 << 10)):
+        if n >= scale and n % scale == 0:
+            return f"{n // scale} {unit}"
+    return str(n)
+
+
+def buffer_rows(cls) -> list[tuple[str, str, str]]:
+    """(name, default bound, what happens at it) of each buffer a kind's topology may bound."""
+    return [(name, _size(b.default), b.at_bound) for name, b in cls.buffers().items()]
+
+
 def kinds_markdown() -> str:
     """The generated section: one sub-section per kind, in the registry's (pipeline) order."""
     out = []
@@ -103,6 +116,9 @@ def kinds_markdown() -> str:
             out += ["| param | default | meaning |", "|---|---|---|"]
             out += [f"| `{n}` | {d} | {m} |" for n, d, m in rows]
             out.append("")
+        out += ["| buffer | bound | at the bound |", "|---|---|---|"]
+        out += [f"| `{n}` | {d} | {m} |" for n, d, m in buffer_rows(cls)]
+        out.append("")
     return "\n".join(out).rstrip() + "\n"
 
 
