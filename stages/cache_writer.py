@@ -19,6 +19,14 @@ The contract with the sampler:
   some never arrived, once the marker is in and nothing of the round came for the grace period
   (counted as ``frames_missing``).
 
+The join buffer (frames whose decision is on its way) is bounded in bytes (`buffers.join`). At
+the bound the oldest frame goes: it is the likeliest to have no decision coming (one lost on the
+way), and every frame in the buffer is still undecided, so this is the only choice that never
+touches a frame known to be wanted. It is counted `join_dropped`; if its decision then comes and
+caches it, the frame is refused in the journal as `lost_in_join_buffer` (counted `join_lost`), so
+the round closes on its count without waiting for the grace, and its close says how many were
+lost so. A round's frames still waiting when it closes can have no use and are let go.
+
 Budgets: ``max_items`` (default: the sampler's N_cache) bounds the items in the cache at any time;
 ``max_bytes`` bounds the round's final file. An item over either is not written; the stage counts
 it and warns once per round. A failed write (a full disk) is logged once per round and counted;
@@ -40,7 +48,7 @@ from __future__ import annotations
 import signal
 import threading
 import time
-from collections import OrderedDict
+from collections import Counter, OrderedDict
 from pathlib import Path
 
 import numpy as np
@@ -48,12 +56,13 @@ from pydantic import Field
 
 from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
-from harvestnet.stages.base import NoParams
+from harvestnet.stages.base import Buffer, MiB, NoParams, payload_bytes
 from harvestnet.stages.rounds import RoundFollower
 from harvestnet.storage import layout
 from harvestnet.storage.round_cache import Added, CachedItem, RoundCacheWriter
 
-FRAME_BUFFER = 2048  # frames kept while their decision is on its way
+# A held frame's decoded fields beyond its image (ids, shape, timestamps), counted against the bound.
+FRAME_OVERHEAD = 1024
 # a round whose file could not be finished (disk full) is tried again this often
 RETRY_CLOSE_S = 5.0
 
@@ -74,6 +83,13 @@ class CacheWriter(RoundFollower):
         "rounds": Port(schemas.ROUND, required=True),
     }
     OUTPUTS = {"closed": Port(schemas.CACHE_CLOSED)}
+    BUFFERS = {
+        "join": Buffer(
+            192 * MiB,
+            "frames waiting for their decision: the oldest is dropped (`join_dropped`); if it "
+            "was to be cached it counts as `join_lost` and the round's close reports it",
+        )
+    }
 
     def setup(self) -> None:
         super().setup()
@@ -83,7 +99,12 @@ class CacheWriter(RoundFollower):
         self.max_items = self.params.max_items
         if self.max_items is None and sampler is not None:
             self.max_items = sampler.params.cache_size
+        # the join buffer: frames waiting for their decision, oldest first, and their bytes
         self.frames: OrderedDict[str, dict] = OrderedDict()
+        self.frames_bytes = 0
+        self.join_bound = self.buffer_bytes("join")
+        self.join_dropped: dict[str, int] = {}  # frame id -> round, of frames the bound let go
+        self.join_lost: Counter = Counter()  # per round: cached frames lost so
         self.waiting: dict[str, dict] = {}  # cached decisions whose frame has not arrived yet
         self.writers: dict[int, RoundCacheWriter] = {}
         self.promised: dict[
@@ -177,22 +198,57 @@ class CacheWriter(RoundFollower):
         if decision is not None:
             self._write(msg, decision)
             return
+        if msg["round"] in self.closer.closed or msg["frame_id"] in self.frames:
+            return  # no decision of a closed round is written; a duplicate changes nothing
         self.frames[msg["frame_id"]] = msg
-        if len(self.frames) > FRAME_BUFFER:
-            self.frames.popitem(last=False)
+        self.frames_bytes += _held_bytes(msg)
+        while self.frames_bytes > self.join_bound and len(self.frames) > 1:
+            frame_id, old = self.frames.popitem(last=False)
+            self.frames_bytes -= _held_bytes(old)
+            self.join_dropped[frame_id] = old["round"]
+            self.counters["join_dropped"] += 1
+        self.counters["peak_bytes.join"] = max(self.counters["peak_bytes.join"], self.frames_bytes)
+
+    def _unhold(self, frame_id: str) -> dict | None:
+        frame = self.frames.pop(frame_id, None)
+        if frame is not None:
+            self.frames_bytes -= _held_bytes(frame)
+        return frame
 
     def on_decisions(self, msg: dict) -> None:
         self.saw(msg["round"])
         self._later_round(msg["round"], by_frame=False)
-        frame = self.frames.pop(msg["frame_id"], None)
+        frame = self._unhold(msg["frame_id"])
+        dropped = self.join_dropped.pop(msg["frame_id"], None) is not None
         if not msg["cached"]:
             return
         if msg["evicts"] is not None:
             self._evict(msg)  # first: the displaced frame makes room for this one
-        if frame is None:
+        if dropped:
+            self._lost_in_join(msg)
+        elif frame is None:
             self.waiting[msg["frame_id"]] = msg
         else:
             self._write(frame, msg)
+
+    def _lost_in_join(self, decision: dict) -> None:
+        """A cached decision for a frame the join buffer's bound let go: refused in the journal, so
+        the round counts it as dealt with (now, and after a restart)."""
+        r = decision["round"]
+        self.counters["join_lost"] += 1
+        self.join_lost[r] += 1
+        try:
+            writer = self._writer(decision["robot"], r)
+            if writer is None:
+                self.counters["round_already_closed"] += 1
+                return
+            arrived = writer.arrived
+            writer.refuse(decision["frame_id"], "lost_in_join_buffer")
+        except OSError as exc:
+            self._write_failed(r, decision["robot"], exc)
+            self._progress(r, 1)
+            return
+        self._progress(r, writer.arrived - arrived)
 
     def on_rounds(self, msg: dict) -> None:
         r = msg["round"]
@@ -238,7 +294,7 @@ class CacheWriter(RoundFollower):
     def _evict(self, decision: dict) -> None:
         r, victim = decision["round"], decision["evicts"]
         self.waiting.pop(victim, None)  # its frame is not needed any more
-        self.frames.pop(victim, None)
+        self._unhold(victim)
         try:
             writer = self._writer(decision["robot"], r)
         except OSError as exc:  # the round's journal cannot even be created
@@ -356,7 +412,19 @@ class CacheWriter(RoundFollower):
                 "round %d: %d cached frames never arrived; closing without them", r, missing
             )
             self.counters["frames_missing"] += missing
+        if self.join_lost[r]:
+            self.log.warning(
+                "round %d: %d cached frames were lost in the join buffer, dropped at its bound "
+                "(buffers.join = %d bytes) before their decision came",
+                r,
+                self.join_lost[r],
+                self.join_bound,
+            )
+        self.join_lost.pop(r, None)
         self.waiting = {k: d for k, d in self.waiting.items() if d["round"] != r}
+        for frame_id in [k for k, f in self.frames.items() if f["round"] == r]:
+            self._unhold(frame_id)  # decisions of a closed round are not written
+        self.join_dropped = {k: q for k, q in self.join_dropped.items() if q != r}
         try:
             # a round that cached nothing still gets its (empty) file
             writer = self._writer(robot, r)
@@ -442,6 +510,10 @@ class CacheWriter(RoundFollower):
             self.log.warning(
                 "round %d: stopped with its cache still open; the next start resumes its journal", r
             )
+
+
+def _held_bytes(frame: dict) -> int:
+    return payload_bytes(frame["image"]) + FRAME_OVERHEAD
 
 
 def _floats(conf: bytes) -> list[float]:

@@ -38,6 +38,7 @@ import errno
 import io
 import json
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
@@ -45,6 +46,7 @@ from typing import IO, Any
 
 from mcap.data_stream import RecordBuilder
 from mcap.exceptions import EndOfFile, McapError
+from mcap.reader import SeekingReader
 from mcap.records import Channel, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
@@ -335,6 +337,13 @@ class RoundCacheWriter:
         self._live[item.frame_id] = _Live(item.seq, len(data), len(messages), item.truth)
         return Added.WRITTEN
 
+    def refuse(self, frame_id: str, why: str) -> None:
+        """Counts a cached frame as dealt with though it is not written (the writer lost it before
+        it came to be written): noted on "/refused", so a resumed writer counts it too."""
+        self._check_open()
+        if frame_id not in self._written and frame_id not in self._refused:
+            self._refuse(frame_id, why)
+
     def _refuse(self, frame_id: str, why: str) -> None:
         self._refused.add(frame_id)
         try:
@@ -407,6 +416,38 @@ def read_round_cache(path: Path) -> list[CachedItem]:
                 f"{path}: a chunk does not decompress ({exc}); the file is corrupt"
             ) from None
     return [found.item for found in scan.items if found.item.frame_id not in scan.evicted]
+
+
+def iter_round_cache(path: Path) -> Iterator[CachedItem]:
+    """read_round_cache's items one at a time: one chunk and one item in memory, not the round."""
+    with open(path, "rb") as f:
+        scan = _JournalScan()
+        try:
+            for found in _scan_items(f, scan, tolerate_truncation=False):
+                if found.item.frame_id not in scan.evicted:  # a compacted file holds none
+                    yield found.item
+        except ZstdError as exc:
+            raise ValueError(
+                f"{path}: a chunk does not decompress ({exc}); the file is corrupt"
+            ) from None
+
+
+def read_round_cache_item(path: Path, frame_id: str, t_ns: int) -> CachedItem:
+    """One item of a closed round cache, found through the file's chunk index by its log time
+    (the frame's t_ns): only the chunks around it are read. KeyError when it is not there."""
+    parts: dict[str, Any] = {"messages": []}
+    with open(path, "rb") as f:
+        reader = SeekingReader(f, validate_crcs=True)
+        for _, channel, message in reader.iter_messages(starting_at=t_ns, ending_at=t_ns):
+            body = json.loads(message.data)
+            if body.get("frame_id") == frame_id and channel.topic in _CHANNELS:
+                parts[channel.topic] = body
+                parts["messages"].append((channel.topic, message))
+                if channel.topic in _IMAGE_TOPICS:
+                    parts["t_ns"] = message.log_time
+    if "/decision" not in parts or not any(t in parts for t in _IMAGE_TOPICS):
+        raise KeyError(f"{path} holds no item {frame_id!r} at {t_ns}")
+    return _item(parts)
 
 
 def read_journal(part: Path) -> tuple[list[CachedItem], set[str]]:
@@ -771,6 +812,15 @@ def _scan(file: IO[bytes], *, tolerate_truncation: bool) -> _JournalScan:
     unchunked journal only: the stream reader has read exactly up to the end of each record it yields.
     """
     scan = _JournalScan()
+    scan.items.extend(_scan_items(file, scan, tolerate_truncation=tolerate_truncation))
+    return scan
+
+
+def _scan_items(
+    file: IO[bytes], scan: _JournalScan, *, tolerate_truncation: bool
+) -> Iterator[_Found]:
+    """_scan's reading: yields each complete item as it is read (first of each frame id) and fills
+    in the rest of `scan` (meta, evictions, refusals, commit points)."""
     topics: dict[int, str] = {}
     next_schema_id = 1
     pending: dict[str, dict[str, Any]] = {}
@@ -814,16 +864,15 @@ def _scan(file: IO[bytes], *, tolerate_truncation: bool) -> _JournalScan:
                     parts["t_ns"] = record.log_time
                 elif topic == "/decision":
                     del pending[body["frame_id"]]
+                    commit()
                     if body["frame_id"] not in seen:
                         seen.add(body["frame_id"])
-                        scan.items.append(_Found(_item(parts), parts["messages"]))
-                    commit()
+                        yield _Found(_item(parts), parts["messages"])
     except (McapError, ValueError, KeyError):
         # A crash cuts the last record (EndOfFile). After a power loss the tail may also be garbage:
         # a bad record length (McapError), undecodable JSON (ValueError) or an unknown channel id.
         if not tolerate_truncation:
             raise
-    return scan
 
 
 def _item(parts: dict[str, Any]) -> CachedItem:
