@@ -21,8 +21,8 @@ from harvestnet import initial_data, perception, scenario, sources
 from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.images import decode_image
-from harvestnet.stages.base import NoParams, Stage
-from harvestnet.stages.web_annotation import LabelDesk, Offered, WebServer
+from harvestnet.stages.base import Buffer, NoParams, Stage
+from harvestnet.stages.web_annotation import QUEUE_BYTES, LabelDesk, Offered, WebServer
 from harvestnet.storage.dataset import Dataset, content_hash
 from harvestnet.storage.files import write_atomic
 from harvestnet.storage.layout import dataset_path
@@ -102,6 +102,14 @@ class Annotator(Stage):
         "items": Port(schemas.ITEM, required=True, many=True),
     }
     OUTPUTS = {"acks": Port(schemas.ACK, per_robot=True), "labelled": Port(schemas.LABELLED)}
+    BUFFERS = {
+        "queue": Buffer(
+            QUEUE_BYTES,
+            "web mode: the images waiting for a person and the undo history's; the oldest undo "
+            "entries go first, then a new item is refused unacknowledged (`queue_full`): it stays "
+            "in the robot's cache and is sent again",
+        )
+    }
     WEB_TICK_S = 0.1  # web mode: how soon a label given on the page is acknowledged on the bus
 
     def setup(self) -> None:
@@ -132,6 +140,7 @@ class Annotator(Stage):
             Dataset(dataset_path(self.storage), any_thread=True),
             class_names(self.topo),
             annotator=self.annotator,
+            max_bytes=self.buffer_bytes("queue"),
         )
         token = self.params.token or secrets.token_urlsafe(24)
         try:
@@ -184,6 +193,7 @@ class Annotator(Stage):
             else:
                 self._stored(stored.msg, stored.item_id, stored.inserted)
         self.counters["waiting"] = self.desk.progress()["waiting"]
+        self.counters["bytes.queue"], self.counters["peak_bytes.queue"] = self.desk.held_bytes()
 
     def on_manifests(self, msg: dict) -> None:
         cache = (msg["robot"], msg["sampler"], msg["round"])
@@ -261,6 +271,14 @@ class Annotator(Stage):
             self._stored(msg, item_id, inserted=False)
         elif offered is Offered.QUEUED:
             self.counters["queued"] += 1
+        elif offered is Offered.FULL:
+            self.counters["queue_full"] += 1
+            if self.counters["queue_full"] == 1:
+                self.log.warning(
+                    "web annotator: the queue holds its bound of images (buffers.queue = %d "
+                    "bytes); items beyond it are not acknowledged and come again",
+                    self.desk.max_bytes,
+                )
 
     def _hash_mismatch(self, msg: dict, item_id: str) -> None:
         self.counters["hash_mismatch"] += 1

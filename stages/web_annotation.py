@@ -13,7 +13,10 @@ parameter `token` or the header `X-Harvestnet-Token`; anything else gets 403.
     POST /api/undo             the last label's item goes back to the front; its next label replaces it
 
 Waiting items live in memory only: an item is acknowledged once labelled, so after a restart the
-uploader sends the unlabelled ones again.
+uploader sends the unlabelled ones again. The desk's images (waiting items and the undo history)
+are bounded in bytes (`max_bytes`, the topology's `buffers.queue`): at the bound the oldest undo
+entries go first (undo then reaches less far back), then a new item is refused (`Offered.FULL`):
+it is not acknowledged, so it stays in the robot's cache and the uploader sends it again.
 """
 
 from __future__ import annotations
@@ -31,12 +34,14 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from urllib.parse import parse_qs, quote, urlsplit
 
 from harvestnet.images import decode_image, encode_image
+from harvestnet.stages.base import MiB, payload_bytes
 from harvestnet.storage.dataset import Dataset
 
 TOKEN_HEADER = "X-Harvestnet-Token"
 # Digits first (1..9, 0), then letters; u and U are undo's, so they name no class.
 SHORTCUTS = "1234567890" + "abcdefghijklmnopqrstvwxyz" + "ABCDEFGHIJKLMNOPQRSTVWXYZ"
 UNDO_DEPTH = 100  # how many labels back undo can go
+QUEUE_BYTES = 256 * MiB  # the desk's images: ~1,700 720p JPEGs, or 97 raw 720p frames
 MAX_BODY = 16 * 1024  # a label request is a few dozen bytes
 _CONTENT_TYPES = {"png": "image/png", "jpeg": "image/jpeg", "raw": "image/png"}
 
@@ -45,6 +50,7 @@ class Offered(Enum):
     QUEUED = "queued"
     ALREADY_WAITING = "already_waiting"  # a resend of an item that waits for its label
     ALREADY_STORED = "already_stored"  # labelled in the meantime: acknowledge it as a duplicate
+    FULL = "full"  # the desk holds max_bytes of images: not queued, nor acknowledged
 
 
 @dataclass(frozen=True)
@@ -78,17 +84,19 @@ class LabelDesk:
         *,
         annotator: str = "web",
         undo_depth: int = UNDO_DEPTH,
+        max_bytes: int = QUEUE_BYTES,
     ):
         self._dataset = dataset
         self._class_names = tuple(class_names) if class_names else None
         self._annotator = annotator
         self._lock = threading.Lock()
         self._waiting: OrderedDict[str, _Waiting] = OrderedDict()  # item id -> item, head first
-        self._history: deque[tuple[dict, int]] = deque(
-            maxlen=undo_depth
-        )  # (msg, label), newest last
+        self._history: deque[tuple[dict, int]] = deque()  # (msg, label), newest last
+        self._undo_depth = undo_depth
         self._stored: list[Stored] = []
         self._labelled = 0
+        # the images held, waiting or in the undo history (a message moves between the two)
+        self.max_bytes, self._bytes, self.peak_bytes = max_bytes, 0, 0
 
     def offer(self, msg: dict) -> Offered:
         """Queues an Item message whose image the caller checked: it hashes to its item_id and decodes."""
@@ -98,8 +106,19 @@ class LabelDesk:
                 return Offered.ALREADY_WAITING
             if self._dataset.contains(item_id):
                 return Offered.ALREADY_STORED
+            size = payload_bytes(msg["image"])
+            while self._history and self._bytes + size > self.max_bytes:
+                self._forget_oldest_undo()
+            if self._waiting and self._bytes + size > self.max_bytes:
+                return Offered.FULL  # an empty desk takes an item of any size
             self._waiting[item_id] = _Waiting(msg)
+            self._bytes += size
+            self.peak_bytes = max(self.peak_bytes, self._bytes)
             return Offered.QUEUED
+
+    def _forget_oldest_undo(self) -> None:
+        msg, _ = self._history.popleft()
+        self._bytes -= payload_bytes(msg["image"])
 
     def is_waiting(self, item_id: str) -> bool:
         with self._lock:
@@ -163,6 +182,8 @@ class LabelDesk:
                 stored = Stored(msg, item_id, label, inserted=False, relabelled=True)
             del self._waiting[item_id]
             self._history.append((msg, label))
+            if len(self._history) > self._undo_depth:
+                self._forget_oldest_undo()
             self._labelled += 1
             self._stored.append(stored)
             return stored
@@ -201,6 +222,11 @@ class LabelDesk:
     def progress(self) -> dict:
         with self._lock:
             return self._progress()
+
+    def held_bytes(self) -> tuple[int, int]:
+        """The image bytes held now (waiting and undo), and the most held at once."""
+        with self._lock:
+            return self._bytes, self.peak_bytes
 
     def close(self) -> None:
         with self._lock:
