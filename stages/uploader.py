@@ -4,6 +4,10 @@ The cache folder is the queue: every closed ``round-*.mcap`` without an ``.uploa
 pending, so nothing is lost across restarts. Each item is resent until the cloud acknowledges it
 (acknowledged ids are appended to ``<cache>.acks`` so a restart resumes where it stopped); the
 cache is marked uploaded only when the manifest and every item are acknowledged.
+
+The queue holds references, not images: each item's frame id and time, by which its image is read
+back from the cache file (through its chunk index) when it is sent. So a backlog of rounds (a long
+partition) costs a few hundred bytes an item, and the images in memory are one item's at a time.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ from harvestnet.bus.session import Port
 from harvestnet.stages.base import NoParams, Stage
 from harvestnet.storage import layout
 from harvestnet.storage.dataset import content_hash
-from harvestnet.storage.round_cache import CachedItem, read_round_cache
+from harvestnet.storage.round_cache import iter_round_cache, read_round_cache_item
 
 MANIFEST = ""  # the item id an ack of the manifest carries
 
@@ -33,12 +37,21 @@ class Params(NoParams):
     """The uplink's share for uploads (a token bucket of one second's bytes); null: no limit."""
 
 
+@dataclass(frozen=True)
+class ItemRef:
+    """Where an item's image is: the cache file's item of this frame id and log time."""
+
+    frame_id: str
+    t_ns: int
+    size: int  # its image's bytes
+
+
 @dataclass
 class Upload:
     path: Path
     sampler: str
     round: int
-    items: dict[str, CachedItem]
+    items: dict[str, ItemRef]
     acked: set[str]
     sent_at: dict[str, float] = field(default_factory=dict)
 
@@ -75,7 +88,10 @@ class Uploader(Stage):
         for path in sorted(self.root.glob("*/" + layout.ROUND_CACHE_GLOB)):
             if path in self.uploads or layout.uploaded_path(path).exists():
                 continue
-            items = {content_hash(it.image): it for it in read_round_cache(path)}
+            items = {
+                content_hash(it.image): ItemRef(it.frame_id, it.t_ns, len(it.image))
+                for it in iter_round_cache(path)
+            }
             acks = layout.acks_path(path)
             # one id per line; the manifest's ack is the empty line
             acked = (
@@ -130,7 +146,7 @@ class Uploader(Stage):
         self._send()
         self.counters["items_pending"] = sum(len(u.pending) for u in self.uploads.values())
         self.counters["bytes_pending"] = sum(
-            len(u.items[i].image) for u in self.uploads.values() for i in u.pending if i != MANIFEST
+            u.items[i].size for u in self.uploads.values() for i in u.pending if i != MANIFEST
         )
 
     def _send(self) -> None:
@@ -158,7 +174,13 @@ class Uploader(Stage):
                         item_ids=sorted(up.items),
                     )
                     continue
-                it = up.items[item_id]
+                ref = up.items[item_id]
+                try:
+                    it = read_round_cache_item(up.path, ref.frame_id, ref.t_ns)
+                except (OSError, KeyError, ValueError) as exc:  # the file changed under us
+                    self.counters["unreadable"] += 1
+                    self.log.error("round %d: cannot read %s back (%s)", up.round, item_id, exc)
+                    continue
                 self.publish(
                     "items",
                     robot=self.host,
