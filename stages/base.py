@@ -52,7 +52,7 @@ class NoParams(BaseModel):
     model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True)
 
 
-MiB = 1 << 20
+MiB = schemas.MiB
 # Default bounds, for a 2-core robot with ~1 GB to spare at 720p: a frames ring holds the source's
 # pacing window (64) of raw 1280x720 frames (2.64 MiB each); the reliable inbox holds control
 # messages, a model or a few items (one message is always taken, whatever its size).

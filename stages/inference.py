@@ -18,7 +18,7 @@ from harvestnet import perception
 from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.images import decode_image
-from harvestnet.stages.base import NoParams
+from harvestnet.stages.base import Buffer, MiB, NoParams, payload_bytes
 from harvestnet.stages.rounds import FEEDBACK_WAIT_S, RoundFollower, UntilFeedback
 
 
@@ -53,6 +53,13 @@ class Inference(RoundFollower):
         "ready": Port(schemas.READY),
     }
     TICK_S = 0.05
+    BUFFERS = {
+        "early": Buffer(
+            192 * MiB,
+            "a restarted inference's frames that came before the cloud's model (at most "
+            "10 s): the oldest is dropped, counted `dropped_waiting_for_feedback`",
+        )
+    }
 
     def setup(self) -> None:
         super().setup()
@@ -70,6 +77,8 @@ class Inference(RoundFollower):
             self,
             self.restarts > 0 and local is None and "model" in self.spec.inputs,
             most=self.INPUTS["frames"].ring,
+            max_bytes=self.buffer_bytes("early"),
+            size_of=lambda msg: payload_bytes(msg["image"]),
         )
         if local is None and "model" not in self.spec.inputs:
             raise ValueError(

@@ -24,18 +24,31 @@ class UntilFeedback:
     on (the model, θ): they wait here for it, at most FEEDBACK_WAIT_S, then go on as they always
     would. A first start is never held (the source waits for the feedback before round 0)."""
 
-    def __init__(self, stage: Stage, active: bool, most: int = 256):
+    def __init__(
+        self,
+        stage: Stage,
+        active: bool,
+        most: int = 256,
+        max_bytes: int | None = None,
+        size_of=lambda msg: 0,
+    ):
+        """At most `most` items, and `max_bytes` of them as `size_of` measures one; the oldest
+        goes first (counted `dropped_waiting_for_feedback`)."""
         self.stage, self.active = stage, active
         self.until = time.monotonic() + FEEDBACK_WAIT_S
         self.items: deque = deque()
-        self.most = most
+        self.most, self.max_bytes, self.size_of, self.bytes = most, max_bytes, size_of, 0
 
     def hold(self, msg: dict) -> bool:
         """True if msg is kept for later (call release() once the feedback is in)."""
         if not self.active or time.monotonic() > self.until:
             return False
-        if len(self.items) == self.most:
-            self.items.popleft()
+        self.bytes += self.size_of(msg)
+        while self.items and (
+            len(self.items) >= self.most
+            or (self.max_bytes is not None and self.bytes > self.max_bytes)
+        ):
+            self.bytes -= self.size_of(self.items.popleft())
             self.stage.counters["dropped_waiting_for_feedback"] += 1
         self.items.append(msg)
         self.stage.counters["held_for_feedback"] += 1
@@ -44,7 +57,7 @@ class UntilFeedback:
 
     def release(self) -> list[dict]:
         self.active = False
-        items, self.items = list(self.items), deque()
+        items, self.items, self.bytes = list(self.items), deque(), 0
         return items
 
     def expired(self) -> bool:

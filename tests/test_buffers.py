@@ -17,6 +17,7 @@ from harvestnet import topology
 from harvestnet.bus import schemas
 from harvestnet.bus.codec import encode
 from harvestnet.stages.base import MiB
+from harvestnet.stages.rounds import UntilFeedback
 from harvestnet.stages.testing import StageKit, make
 from harvestnet.storage import layout
 from harvestnet.storage.dataset import content_hash
@@ -278,3 +279,21 @@ def test_the_uploader_queues_references_and_sends_full_size_images_read_back(kit
     sent = kit.published("items")
     assert sorted(m["image"] for m in sent) == sorted(raw(i) for i in range(ITEMS))
     assert all(m["shape"] == SHAPE and m["item_id"] == content_hash(m["image"]) for m in sent)
+
+
+def test_a_restarted_inference_holds_early_frames_within_its_byte_bound():
+    class Stage:  # what UntilFeedback asks of its stage
+        counters: dict = {}
+
+        def tick_by(self, at):
+            pass
+
+    stage = Stage()
+    stage.counters = {"dropped_waiting_for_feedback": 0, "held_for_feedback": 0}
+    early = UntilFeedback(
+        stage, True, most=256, max_bytes=3 * MiB, size_of=lambda m: len(m["image"])
+    )
+    frames = [{"seq": i, "image": bytes(MiB)} for i in range(5)]
+    assert all(early.hold(f) for f in frames)
+    assert [f["seq"] for f in early.release()] == [2, 3, 4]  # the newest 3 MiB
+    assert stage.counters["dropped_waiting_for_feedback"] == 2
