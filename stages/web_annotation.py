@@ -462,9 +462,10 @@ PAGE = b"""<!doctype html>
  body { font: 16px system-ui, sans-serif; margin: 0; background: #1d1f21; color: #e8e8e8; }
  header { display: flex; justify-content: space-between; padding: .6em 1em; background: #2a2d30; }
  main { display: flex; flex-direction: column; align-items: center; gap: .8em; padding: 1em; }
- #image { width: min(62vh, 90vw); height: min(62vh, 90vw); object-fit: contain; image-rendering: pixelated;
+ #image { width: min(111vh, 94vw); height: min(62vh, 53vw); object-fit: contain;
           background: #000; border: 1px solid #444; }
- #empty { height: min(62vh, 90vw); display: flex; align-items: center; color: #aaa; }
+ #image.small { image-rendering: pixelated; }  /* a thumbnail blown up: crisp pixels, not blur */
+ #empty { height: min(62vh, 53vw); display: flex; align-items: center; color: #aaa; }
  #prediction { font-size: 1.2em; } #prediction b { color: #ffd479; }
  #meta, #status { color: #aaa; font-size: .9em; min-height: 1.2em; } #status.error { color: #ff8080; }
  #classes { display: flex; flex-wrap: wrap; justify-content: center; gap: .5em; max-width: 60em; }
@@ -534,6 +535,8 @@ function show(view) {
   if (changed) {
     $("image").hidden = !item; $("empty").hidden = !!item;
     $("empty").textContent = "Nothing waiting: new uploads appear here by themselves.";
+    // a camera frame at its own size; only an image smaller than the box is shown pixelated
+    $("image").onload = e => e.target.classList.toggle("small", e.target.naturalWidth < e.target.clientWidth);
     if (item) $("image").src = "/api/image/" + encodeURIComponent(item.id) + "?token=" + encodeURIComponent(token);
     const pred = item && item.prediction;
     $("prediction").replaceChildren();

@@ -9,6 +9,7 @@ import time
 import urllib.error
 import urllib.request
 
+import cv2
 import numpy as np
 import pytest
 from conftest import ROOT, start_launcher, wait_for
@@ -377,6 +378,29 @@ def test_a_person_labels_in_the_browser_with_keys_clicks_and_undo(server, desk, 
     assert browser.find_element(By.ID, "progress").text == "3 labelled / 0 waiting"
     assert [label_of(m) for m in items] == [1, 0, 2]
     assert stored(db_path, items[0]["item_id"])[2] == 3, "three items, relabelled in place"
+
+
+def test_a_camera_frame_is_shown_at_its_full_size(server, desk, browser):
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    rgb = cv2.resize(np.random.default_rng(0).integers(0, 256, (9, 16, 3), np.uint8), (1280, 720))
+    image = encode_image(rgb, "jpeg")
+    desk.offer(
+        {
+            **item_msg(0),
+            "image": image,
+            "item_id": content_hash(image),
+            "format": "jpeg",
+            "shape": [720, 1280, 3],
+        }
+    )
+    browser.get(server.url)
+    loaded = "const i = document.getElementById('image'); return i.complete && i.naturalWidth"
+    WebDriverWait(browser, 15).until(lambda d: d.execute_script(loaded) == 1280)
+    shown = browser.find_element(By.ID, "image")
+    assert shown.value_of_css_property("image-rendering") != "pixelated"  # shrunk smoothly
+    assert shown.size["width"] > 1.5 * shown.size["height"]  # a 16:9 box, not a square
 
 
 # ---- the mode through the launcher ----
