@@ -16,7 +16,7 @@ from typing import Any
 
 from mcap.writer import Writer
 
-from harvestnet.bus.codec import encode
+from harvestnet.bus.codec import Wire, encode
 from harvestnet.bus.schemas import ALL, FRAME, Schema
 
 BYTES_TAG = "$base64"  # bytes outside a schema's bytes fields, in JSON: {"$base64": "..."}
@@ -95,8 +95,9 @@ def message_of(body: dict[str, Any]) -> tuple[Schema, dict[str, Any]]:
     return schema, msg
 
 
-def payload_of(data: bytes) -> tuple[str, bytes]:
-    """(schema name, msgpack payload) of one recorded JSON message; ValueError/KeyError if it is not one."""
+def payload_of(data: bytes) -> tuple[str, Wire]:
+    """(schema name, what a put of it carries) of one recorded JSON message, in the wire form its
+    stage sends (bus/codec.py); ValueError/KeyError if it is not one."""
     body = json.loads(data)
     if not isinstance(body, dict):
         raise ValueError("not a JSON object")

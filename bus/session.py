@@ -14,6 +14,7 @@ from pathlib import Path
 import zenoh
 import zenoh.ext as zx
 
+from harvestnet.bus.codec import Wire
 from harvestnet.bus.qos import QoS, delivery_of
 from harvestnet.bus.schemas import Schema
 
@@ -263,8 +264,12 @@ class Publisher:
                 reliability=zenoh.Reliability.RELIABLE,
             )
 
-    def put(self, payload: bytes) -> None:
-        self._pub.put(payload)
+    def put(self, wire: Wire | bytes) -> None:
+        """One put: a codec.Wire, or bare bytes (a payload without attachment)."""
+        if isinstance(wire, Wire):
+            self._pub.put(wire.payload, attachment=wire.attachment)
+        else:
+            self._pub.put(wire)
 
     def undeclare(self) -> None:
         self._pub.undeclare()
@@ -274,15 +279,22 @@ def subscribe(
     session: zenoh.Session,
     key: str,
     qos: QoS,
-    on_payload: Callable[[str, bytes], None],
+    on_payload: Callable[[str, Wire], None],
     history: int = 1,
 ):
-    """The callback runs on a Zenoh thread: it must only hand the bytes over (see stages.base.Inbox)."""
+    """The callback runs on a Zenoh thread: it must only hand the message over (see stages.base.Inbox)."""
 
     def callback(sample: zenoh.Sample) -> None:
-        on_payload(str(sample.key_expr), sample.payload.to_bytes())
+        on_payload(str(sample.key_expr), wire_of(sample))
 
     return subscribe_samples(session, key, qos, callback, history)
+
+
+def wire_of(sample: zenoh.Sample) -> Wire:
+    """A sample's payload and attachment as Python bytes: the one copy out of Zenoh's buffers
+    (zenoh-python's ZBytes has no buffer protocol, so no view of them can be had)."""
+    attachment = sample.attachment
+    return Wire(sample.payload.to_bytes(), None if attachment is None else attachment.to_bytes())
 
 
 def subscribe_samples(

@@ -28,7 +28,7 @@ from typing import Any, ClassVar
 from pydantic import BaseModel, ConfigDict
 
 from harvestnet.bus import keys, schemas
-from harvestnet.bus.codec import MalformedMessage, decode_all, encode, encode_batch
+from harvestnet.bus.codec import BLOB, MalformedMessage, Wire, decode_all, encode, encode_batch
 from harvestnet.bus.session import (
     BusMisconfigured,
     BusUnreachable,
@@ -213,6 +213,10 @@ class Stage:
                 self._put_many(port, [m for m in messages if m["robot"] == robot])
             return
         schema = self.OUTPUTS[port].schema
+        if schema.name in BLOB and len(messages) > 1:  # an image is a put's payload, alone
+            for msg in messages:
+                self._publisher(port, msg).put(encode(schema, **msg))
+            return
         payload = (
             encode(schema, **messages[0]) if len(messages) == 1 else encode_batch(schema, messages)
         )
@@ -328,7 +332,7 @@ class Stage:
             self.session.close()
         return self._exit_code
 
-    def receive(self, port: str, key: str, payload: bytes) -> None:
+    def receive(self, port: str, key: str, payload: Wire) -> None:
         """On a Zenoh thread. An oversized payload is dropped here, so a flood of them never fills the inbox."""
         schema = self.INPUTS[port].schema
         if len(payload) > schema.max_bytes:
@@ -344,7 +348,7 @@ class Stage:
             return
         self.inbox.put(port, key, payload)
 
-    def dispatch(self, port: str, key: str, payload: bytes) -> None:
+    def dispatch(self, port: str, key: str, payload: Wire) -> None:
         """Decode one payload taken from the inbox and hand each message to its handler."""
         try:
             messages, malformed = decode_all(payload, self.INPUTS[port].schema)

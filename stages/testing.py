@@ -32,7 +32,7 @@ import yaml
 
 from harvestnet import topology as topology_module
 from harvestnet.bus import keys, schemas
-from harvestnet.bus.codec import decode_all, encode, encode_batch
+from harvestnet.bus.codec import Wire, decode_all, encode, encode_batch
 from harvestnet.images import encode_image
 from harvestnet.stages import registry
 from harvestnet.stages.base import Stage
@@ -57,7 +57,7 @@ class _Recorder:
     def __init__(self, kit: StageKit, port: str, key: str, schema: schemas.Schema):
         self.kit, self.port, self.key, self.schema = kit, port, key, schema
 
-    def put(self, payload: bytes) -> None:
+    def put(self, payload: Wire) -> None:
         messages, malformed = decode_all(payload, self.schema)
         assert not malformed, f"the stage published malformed {self.schema.name}: {malformed}"
         self.kit.sent.append(Put(self.port, self.key, messages))
@@ -153,11 +153,12 @@ class StageKit:
             payload = encode_batch(schema, list(messages))
         self.feed_payload(port, payload, key=key)
 
-    def feed_payload(self, port: str, payload: bytes, key: str | None = None) -> None:
-        """Hand the stage raw bytes on an input port (a malformed message, say)."""
+    def feed_payload(self, port: str, payload: Wire | bytes, key: str | None = None) -> None:
+        """Hand the stage what a put carries on an input port (bytes: a payload without attachment;
+        a malformed message, say)."""
         if key is None:
             key = self.spec.inputs[port][0]
-        self.stage.receive(port, key, payload)
+        self.stage.receive(port, key, payload if isinstance(payload, Wire) else Wire(payload))
         self.drain()
 
     def drain(self) -> None:

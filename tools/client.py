@@ -20,9 +20,9 @@ import zenoh
 
 from harvestnet import topology
 from harvestnet.bus import keys, qos
-from harvestnet.bus.codec import MalformedMessage, decode
+from harvestnet.bus.codec import MalformedMessage, Wire, decode
 from harvestnet.bus.schemas import HEARTBEAT
-from harvestnet.bus.session import raw_keys, subscribe_samples
+from harvestnet.bus.session import raw_keys, subscribe_samples, wire_of
 from harvestnet.stages import registry
 from harvestnet.stages.base import HEARTBEAT_S
 
@@ -154,7 +154,7 @@ def _shorthand(stage: str, port: str, bus: Bus) -> str:
 
 class Received(NamedTuple):
     key: str
-    payload: bytes
+    payload: Wire  # len(): all its bytes
     recv_ns: int  # wall clock when it arrived here
     stamp_ns: int | None  # the publisher's Zenoh timestamp, if its session stamps
 
@@ -182,7 +182,7 @@ class Mailbox:
             stamp = sample.timestamp
             item = Received(
                 key,
-                sample.payload.to_bytes(),
+                wire_of(sample),
                 time.time_ns(),
                 stamp.get_time_as_ntp64().as_nanos() if stamp else None,
             )
