@@ -1,4 +1,5 @@
-"""harvestnet-bench: its spec, the topologies it runs, its aggregation, and one small real run."""
+"""harvestnet-bench: its spec, the topologies it runs, its aggregation, and one small real run; and
+the pipeline benchmark's defaults."""
 
 import json
 import re
@@ -273,3 +274,16 @@ def test_runs_are_reused_only_under_the_spec_that_made_them(tmp_path):
         ValueError, match="holds runs of another spec .it differs in cache_size, rounds."
     ):
         keep_only_runs_of(tmp_path, bench_spec.BenchSpec(seeds=[0], cache_size=20, rounds=2))
+
+
+def test_the_pipeline_bench_runs_the_stages_at_their_own_defaults():
+    from harvestnet.stages import frame_source, inference
+    from harvestnet.tools.bench import pipeline
+
+    args = pipeline.parser().parse_args([])
+    stage, source = inference.Params(), frame_source.Params()
+    assert (args.batch_max, args.batch_wait_ms, args.window) == (
+        stage.batch_max,
+        stage.batch_wait_ms,
+        source.window,
+    )

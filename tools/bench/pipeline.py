@@ -37,6 +37,7 @@ from harvestnet.bus.codec import decode, decode_all
 from harvestnet.bus.session import open_router, open_session, subscribe
 from harvestnet.images import decode_image, encode_image
 from harvestnet.initial_data import builtin_scenario
+from harvestnet.stages import frame_source, inference
 from harvestnet.tools.bench.common import (
     cpu_s,
     free_endpoint,
@@ -60,7 +61,7 @@ def robot_topology(
     batch_max: int,
     window: int,
     shm: bool | None,
-    batch_wait_ms: float = 0.0,
+    batch_wait_ms: float,
     progress: str = "sampler.decisions",
 ) -> Path:
     weights = folder / "small_cnn.pt"
@@ -314,7 +315,7 @@ def codec_cost(topo_path: Path, repeats: int, batch: int) -> float:
     return best / len(payloads)
 
 
-def main(argv: list[str] | None = None) -> int:
+def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="python -m harvestnet.tools.bench.pipeline", description=__doc__.splitlines()[0]
     )
@@ -326,11 +327,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--threads", type=int, default=1, help="torch threads, the inference stage's and the loop's"
     )
-    ap.add_argument("--batch-max", type=int, default=32, help="the inference stage's batch_max")
+    # the stages' own defaults, from their Params: a bench run at its defaults is a product run
+    stage, source = inference.Params(), frame_source.Params()
     ap.add_argument(
-        "--batch-wait-ms", type=float, default=0.0, help="the inference stage's batch_wait_ms"
+        "--batch-max",
+        type=int,
+        default=stage.batch_max,
+        help="the inference stage's batch_max (its default: %(default)s)",
     )
-    ap.add_argument("--window", type=int, default=64, help="the source's frames in flight")
+    ap.add_argument(
+        "--batch-wait-ms",
+        type=float,
+        default=stage.batch_wait_ms,
+        help="the inference stage's batch_wait_ms (its default: %(default)s)",
+    )
+    ap.add_argument(
+        "--window",
+        type=int,
+        default=source.window,
+        help="the source's frames in flight (its default: %(default)s)",
+    )
     ap.add_argument(
         "--progress",
         choices=["sampler.decisions", "inference.predictions"],
@@ -342,7 +358,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--shm", choices=["default", "on", "off"], default="default")
     ap.add_argument("--timeout", type=float, default=90.0)
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
     print(
         f"# {machine_line()}, {args.threads} thread(s), small_cnn, 32x32 PNG frames; "
         f"inference batch_max {args.batch_max}, batch_wait_ms {args.batch_wait_ms:g}; "
