@@ -1,7 +1,8 @@
 """Bad input on every input of every stage kind, as real stage processes on a real router: random
 bytes, another schema, another version, a missing or mistyped field, a payload over the schema's
-size limit, and a flood. Each is counted as malformed.<port>.<kind>, dropped, logged once per kind,
-and the stage goes on handling good messages."""
+size limit, an attachment the wire form has no place for, and a flood. Each is counted as
+malformed.<port>.<kind>, dropped, logged once per kind, and the stage goes on handling good
+messages."""
 
 import os
 import signal
@@ -13,7 +14,7 @@ from conftest import ROOT, start_stage, wait_for
 
 from harvestnet import topology
 from harvestnet.bus import keys, schemas
-from harvestnet.bus.codec import decode_all, encode
+from harvestnet.bus.codec import Wire, decode_all, encode
 from harvestnet.stages import registry
 from harvestnet.stages.testing import make
 
@@ -49,7 +50,7 @@ def packed(schema, **changes) -> bytes:
     return msgpack.packb({k: v for k, v in body.items() if v is not ...}, use_bin_type=True)
 
 
-def bad_payloads(schema) -> dict[str, bytes]:
+def bad_payloads(schema) -> dict[str, bytes | Wire]:
     """One payload per kind of malformed message, keyed by the kind the stage counts it as."""
     first_field = next(iter(schema.fields))
     other = schemas.READY if schema is not schemas.READY else schemas.ACK
@@ -62,6 +63,9 @@ def bad_payloads(schema) -> dict[str, bytes]:
         "missing-field": packed(schema, **{first_field: ...}),
         "wrong-type": packed(schema, **{first_field: 1.5}),
         "oversized": b"\x00" * (schema.max_bytes + 1),
+        # a header as the attachment that holds every field: only an image may ride apart, and
+        # then not also in the header (bus/codec.py)
+        "wrong-form": Wire(b"x", packed(schema)),
     }
 
 

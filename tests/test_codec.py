@@ -1,20 +1,28 @@
-"""The msgpack codec: round trips, and malformed payloads are rejected with a kind to count them by."""
+"""The wire format (bus/codec.py): round trips, the image as the Zenoh payload and the rest as its
+attachment (also over a real Zenoh session), and malformed payloads rejected with a kind to count
+them by."""
 
 import os
 
 import msgpack
 import pytest
+from conftest import ROOT, free_endpoint, wait_for
 
+from harvestnet import topology
 from harvestnet.bus import schemas
 from harvestnet.bus.codec import (
+    BLOB,
     MAX_PAYLOAD,
     MalformedMessage,
+    Wire,
     decode,
     decode_all,
     encode,
     encode_batch,
     schema_of,
 )
+from harvestnet.bus.session import Publisher, open_router, open_session, subscribe
+from harvestnet.stages.testing import make
 
 FIELDS = dict(
     robot="r",
@@ -197,3 +205,103 @@ def test_one_message_is_also_read_by_decode_all_and_a_batch_is_refused_by_decode
     assert err.value.kind == "wrong-type"
     with pytest.raises(ValueError, match="needs label"):
         encode_batch(schemas.PREDICTION, [{k: v for k, v in FIELDS.items() if k != "label"}])
+
+
+def test_an_image_is_the_payload_itself_and_the_other_fields_the_attachment():
+    image = os.urandom(3000)
+    wire = encode(schemas.FRAME, **{**FRAME_FIELDS, "image": image})
+    assert wire.payload is image  # not copied on the way out
+    rest = {k: v for k, v in FRAME_FIELDS.items() if k != "image"}
+    assert msgpack.unpackb(wire.attachment) == {"schema": "harvestnet.Frame", "v": 1, **rest}
+    assert decode(wire, schemas.FRAME) == {
+        "schema": "harvestnet.Frame",
+        "v": 1,
+        **rest,
+        "image": image,
+    }
+    assert len(wire) == len(image) + len(wire.attachment) and schema_of(wire) == schemas.FRAME.name
+    item = encode(schemas.ITEM, **make.item(image=image))
+    assert item.payload is image and decode(item, schemas.ITEM)["image"] == image
+    # every other schema is one msgpack payload without attachment; only images ride apart
+    assert encode(schemas.PREDICTION, **FIELDS).attachment is None
+    assert BLOB == {schemas.FRAME.name: "image", schemas.ITEM.name: "image"}
+    with pytest.raises(ValueError, match="Frame.image is memoryview"):
+        encode(schemas.FRAME, **{**FRAME_FIELDS, "image": memoryview(image)})
+
+
+def test_an_older_writers_frame_with_its_image_inside_still_reads():
+    packed = msgpack.packb({"schema": "harvestnet.Frame", "v": 1, **FRAME_FIELDS})
+    assert decode(packed, schemas.FRAME)["image"] == FRAME_FIELDS["image"]
+    batch = encode_batch(schemas.FRAME, [FRAME_FIELDS, {**FRAME_FIELDS, "seq": 1}])
+    assert [m["seq"] for m in decode_all(batch, schemas.FRAME)[0]] == [0, 1]
+
+
+def test_an_attachment_where_the_wire_form_has_none_is_malformed():
+    header = msgpack.packb({"schema": "harvestnet.Frame", "v": 1, **FRAME_FIELDS})
+    cases = {
+        "a prediction with an attachment": (
+            Wire(b"x", encode(schemas.PREDICTION, **FIELDS).payload),
+            schemas.PREDICTION,
+        ),
+        "an image in the header too": (Wire(b"x", header), schemas.FRAME),
+        "a batch in the header": (
+            Wire(b"x", encode_batch(schemas.FRAME, [FRAME_FIELDS]).payload),
+            schemas.FRAME,
+        ),
+    }
+    for what, (wire, schema) in cases.items():
+        with pytest.raises(MalformedMessage) as err:
+            decode_all(wire, schema)
+        assert err.value.kind == "wrong-form", what
+    garbage = Wire(b"image", b"\xc1 not msgpack")
+    with pytest.raises(MalformedMessage) as err:
+        decode(garbage, schemas.FRAME)
+    assert err.value.kind == "not-msgpack"
+
+
+def test_the_size_limit_counts_the_attachment_and_is_checked_before_parsing():
+    limit = schemas.PREDICTION.max_bytes
+    # neither part alone is over the limit; unparsable, so only the size check can refuse it
+    wire = Wire(b"\0" * (limit // 2 + 1), b"\xc1" * (limit // 2 + 1))
+    with pytest.raises(MalformedMessage) as err:
+        decode(wire, schemas.PREDICTION)
+    assert err.value.kind == "oversized"
+
+
+@pytest.mark.parametrize("qos", ["frames", "stream"])
+def test_a_frame_crosses_a_real_zenoh_session_as_payload_and_attachment(tmp_path, qos):
+    topo = topology.load(
+        ROOT / "topology.yaml",
+        [f"zenoh.router.listen=[{free_endpoint()}]", f"storage.root={tmp_path}"],
+    )
+    router = open_router(topo)
+    sender, receiver = open_session(topo, "local"), open_session(topo, "local")
+    got: list = []
+    try:
+        sub = subscribe(receiver, "test/frames", qos, lambda _k, wire: got.append(wire))
+        state = subscribe(receiver, "test/beat", "state", lambda _k, wire: got.append(wire))
+        pub, beat = Publisher(sender, "test/frames", qos), Publisher(sender, "test/beat", "state")
+        image = os.urandom(200_000)  # over Zenoh's shared-memory threshold, where it is on
+        frame = {**FRAME_FIELDS, "image": image}
+        heartbeat = make.heartbeat()
+        frames, beats = [], []
+
+        def both_arrived() -> bool:
+            pub.put(encode(schemas.FRAME, **frame))
+            beat.put(encode(schemas.HEARTBEAT, **heartbeat))
+            frames[:] = [w for w in got if w.attachment is not None]
+            beats[:] = [w for w in got if w.attachment is None]  # state QoS adds none of its own
+            return bool(frames and beats)
+
+        assert wait_for(both_arrived, timeout=20)
+        assert frames[0].payload == image
+        assert decode(frames[0], schemas.FRAME) == decode(
+            encode(schemas.FRAME, **frame), schemas.FRAME
+        )
+        assert decode(beats[0], schemas.HEARTBEAT)["stage"] == heartbeat["stage"]
+        for declared in (sub, state, pub, beat):
+            declared.undeclare()
+    finally:
+        sender.close()
+        receiver.close()
+        router.close()

@@ -72,3 +72,20 @@ def test_a_publisher_on_a_key_that_is_not_an_output_is_refused(tmp_path):
     kit.start()
     with pytest.raises(AssertionError, match="not one of its outputs"):
         kit.stage.open_publisher("somewhere/else", "stream")
+
+
+def test_images_published_inside_a_batch_go_out_one_per_put_and_the_rest_batched(tmp_path):
+    kit = StageKit(DEFAULT, "uploader", tmp_path)
+    stage = kit.start()
+    items = items_of("local", 3, 0)
+    with stage.batched():
+        for item in items:
+            stage.publish("items", **item)
+        stage.publish("manifests", **make.manifest(item_ids=["a"]))
+        stage.publish("manifests", **make.manifest(item_ids=["b"]))
+    # an image is a put's payload by itself (bus/codec.py); other stream messages share one put
+    assert [[m["item_id"] for m in put] for put in kit.payloads("items")] == [
+        [i["item_id"]] for i in items
+    ]
+    assert [[m["item_ids"] for m in put] for put in kit.payloads("manifests")] == [[["a"], ["b"]]]
+    kit.stop()
