@@ -1,16 +1,26 @@
 """The bus hop, measured in one run: harvestnet's bus layer vs raw Zenoh, and a stage's latency.
 
-    python -m harvestnet.tools.bench.bus [--frames N] [--predictions N] [--repeats R] [--shm both|on|off]
+    python -m harvestnet.tools.bench.bus [--frames N] [--big-frames N] [--predictions N]
+                                         [--repeats R] [--shm both|on|off]
 
-1. Throughput: 150 KB frames and ~200 B predictions from a publisher process to a subscriber
-   process over an embedded router on loopback. harvestnet side: Publisher + encode() per message
-   on the sender, subscribe() -> Inbox -> one worker thread decode() on the receiver (what a stage
-   does per message); raw side: session.declare_publisher() with the same reliability/congestion
-   settings and a subscriber that only counts the bytes (payloads of the same size). Messages
-   received are counted against messages sent: losses are printed, never hidden. Each case runs
-   with Zenoh's shared memory transport (`transport/shared_memory/enabled`) on and off.
-   Predictions also run batched: the bus layer with 32 per payload (codec.encode_batch, decode_all:
-   what the inference sends for one model call), counted as messages.
+1. Throughput: frames of 150 KB and of 2.7 MB (a 1280x720 raw RGB image) and ~200 B predictions
+   from a publisher process to a subscriber process over an embedded router on loopback.
+   - harvestnet: Publisher + encode() per message on the sender (a frame's image is the Zenoh
+     payload, its other fields the attachment: bus/codec.py), subscribe() -> Inbox -> one worker
+     thread decode_all() on the receiver (what a stage does per message).
+   - packed (frames only): the same layer with the image inside the msgpack payload, the form
+     before the attachment (3 more copies: pack, and unpack of the copied-out payload).
+   - callback: the harvestnet side decoding in Zenoh's callback, without the Inbox hand-off to a
+     worker thread (which a stage needs: a slow handler must not stall Zenoh's thread): what the
+     hand-off costs.
+   - batched (predictions only): 32 per payload (codec.encode_batch, decode_all: what the
+     inference sends for one model call), counted as messages.
+   - raw: session.declare_publisher() with the same reliability/congestion settings, payloads of
+     the same size, and a subscriber that only counts the bytes.
+   - raw+copy: raw, with the subscriber copying each payload out (`payload.to_bytes()`): the least
+     a Python reader of the bytes does, since zenoh-python's ZBytes has no buffer protocol.
+   Messages received are counted against messages sent: losses are printed, never hidden. Each
+   case runs with Zenoh's shared memory transport (`transport/shared_memory/enabled`) on and off.
 2. Latency: prediction in -> decision out through a real sampler stage process
    (`python -m harvestnet.stages TOPOLOGY sampler`), at a modest rate, vs a raw Zenoh echo process
    (republishes what it gets) as the floor.
@@ -38,7 +48,7 @@ import zenoh
 
 from harvestnet import topology
 from harvestnet.bus import keys, schemas
-from harvestnet.bus.codec import decode, decode_all, encode, encode_batch
+from harvestnet.bus.codec import Wire, decode, decode_all, encode, encode_batch
 from harvestnet.bus.session import Publisher, open_router, open_session, subscribe
 from harvestnet.stages.base import Inbox
 from harvestnet.tools.bench.common import (
@@ -51,7 +61,8 @@ from harvestnet.tools.bench.common import (
     stop_stages,
 )
 
-FRAME_BYTES = 150_000
+# image bytes: a 250x200 RGB frame, and a 1280x720 one
+FRAME_SHAPES = {"frame": [250, 200, 3], "frame720": [720, 1280, 3]}
 EMBEDDING = 8  # float32s: a ~200 B prediction message
 SHM_KEY = "transport/shared_memory/enabled"
 RING = 256  # the inference stage's frames ring
@@ -66,9 +77,8 @@ def overrides(endpoint: str, shm: bool | None, root: str) -> list[str]:
 
 
 # ---- messages ------------------------------------------------------------------------------------
-def frame_message(seq: int, image: bytes) -> bytes:
-    return encode(
-        schemas.FRAME,
+def frame_fields(seq: int, image: bytes, shape: list[int]) -> dict:
+    return dict(
         robot="local",
         round=0,
         seq=seq,
@@ -76,9 +86,25 @@ def frame_message(seq: int, image: bytes) -> bytes:
         t_ns=time.time_ns(),
         image=image,
         format="raw",
-        shape=[250, 200, 3],
+        shape=shape,
         truth=None,
     )
+
+
+def frame_message(seq: int, image: bytes, shape: list[int]) -> Wire:
+    return encode(schemas.FRAME, **frame_fields(seq, image, shape))
+
+
+def packed_frame(seq: int, image: bytes, shape: list[int]) -> bytes:
+    """A frame with its image inside the msgpack payload: the wire form before the attachment
+    (decode still reads it)."""
+    fields = {"schema": schemas.FRAME.name, "v": schemas.FRAME.version}
+    return msgpack.packb(fields | frame_fields(seq, image, shape), use_bin_type=True)
+
+
+def image_of(kind: str) -> bytes:
+    n = int(np.prod(FRAME_SHAPES[kind]))
+    return np.random.default_rng(0).integers(0, 256, n, dtype=np.uint8).tobytes()
 
 
 CONF = np.array([0.05, 0.05, 0.1, 0.8], dtype=np.float32).tobytes()
@@ -99,12 +125,20 @@ def prediction_fields(seq: int) -> dict:
     )
 
 
-def prediction_message(seq: int) -> bytes:
+def prediction_message(seq: int) -> Wire:
     return encode(schemas.PREDICTION, **prediction_fields(seq))
 
 
+def raw_payload(kind: str) -> bytes:
+    """What the raw side sends: as many bytes as the harvestnet side's put carries."""
+    if kind == "prediction":
+        return prediction_message(0).payload
+    wire = frame_message(0, image_of(kind), FRAME_SHAPES[kind])
+    return wire.payload + wire.attachment
+
+
 def message_size(kind: str) -> int:
-    return len(frame_message(0, bytes(FRAME_BYTES)) if kind == "frame" else prediction_message(0))
+    return len(raw_payload(kind))
 
 
 def raw_publisher(session: zenoh.Session, key: str, qos: str):
@@ -133,18 +167,32 @@ def sub_worker(conn, topo_path: str, ovr: list[str]) -> None:
         if cmd is None:
             break
         side, qos, key, kind = cmd
-        schema = schemas.FRAME if kind == "frame" else schemas.PREDICTION
+        schema = schemas.PREDICTION if kind == "prediction" else schemas.FRAME
         lock = threading.Lock()
         st = {"count": 0, "bytes": 0, "malformed": 0, "disorder": 0, "first": 0, "last": 0}
         inbox = Inbox()
-        if side != "raw":
+        layer = side not in ("raw", "raw+copy", "callback")
+        if layer:
             if qos == "frames":
                 inbox.add_ring("in", RING)
             sub = subscribe(session, key, qos, lambda k, p: inbox.put("in", k, p))
+        elif side == "callback":
+
+            def decode_here(_key: str, wire: Wire) -> None:
+                messages, _ = decode_all(wire, schema)
+                now = time.monotonic_ns()
+                with lock:
+                    st["count"] += len(messages)
+                    st["bytes"] += len(wire)
+                    st["last"] = now
+                    st["first"] = st["first"] or now
+
+            sub = subscribe(session, key, qos, decode_here)
         else:
+            copy = side == "raw+copy"
 
             def count(sample: zenoh.Sample) -> None:
-                n = len(sample.payload)
+                n = len(sample.payload.to_bytes() if copy else sample.payload)
                 now = time.monotonic_ns()
                 with lock:
                     st["count"] += 1
@@ -160,7 +208,7 @@ def sub_worker(conn, topo_path: str, ovr: list[str]) -> None:
             if stopping_at is None and conn.poll():
                 conn.recv()  # the publisher is done: drain, then report
                 stopping_at = time.monotonic()
-            if side != "raw":
+            if layer:
                 item = inbox.get(timeout=0.1)
                 if item is not None:
                     try:
@@ -194,18 +242,18 @@ def sub_worker(conn, topo_path: str, ovr: list[str]) -> None:
 def pub_worker(conn, topo_path: str, ovr: list[str]) -> None:
     session = _open(topo_path, ovr)
     conn.send("up")
-    image = np.random.default_rng(0).integers(0, 256, FRAME_BYTES, dtype=np.uint8).tobytes()
+    images = {kind: image_of(kind) for kind in FRAME_SHAPES}
     while True:
         cmd = conn.recv()
         if cmd is None:
             break
         side, qos, key, kind, n = cmd
-        if side != "raw":
+        if side.startswith("raw"):
+            zpub = raw_publisher(session, key, qos)
+            payload = raw_payload(kind)
+        else:
             hp = Publisher(session, key, qos)
             zpub = hp._pub
-        else:
-            zpub = raw_publisher(session, key, qos)
-            payload = frame_message(0, image) if kind == "frame" else prediction_message(0)
         deadline = time.monotonic() + 5
         while not zpub.matching_status.matching and time.monotonic() < deadline:
             time.sleep(0.01)
@@ -220,13 +268,14 @@ def pub_worker(conn, topo_path: str, ovr: list[str]) -> None:
                         [prediction_fields(seq) for seq in range(first, min(first + BATCH, n))],
                     )
                 )
-        elif side == "harvestnet":
-            if kind == "frame":
-                for seq in range(n):
-                    hp.put(frame_message(seq, image))
-            else:
-                for seq in range(n):
-                    hp.put(prediction_message(seq))
+        elif side in ("harvestnet", "callback", "packed") and kind != "prediction":
+            make = frame_message if side == "harvestnet" else packed_frame
+            image, shape = images[kind], FRAME_SHAPES[kind]
+            for seq in range(n):
+                hp.put(make(seq, image, shape))
+        elif side in ("harvestnet", "callback"):
+            for seq in range(n):
+                hp.put(prediction_message(seq))
         else:
             for _ in range(n):
                 zpub.put(payload)
@@ -250,6 +299,15 @@ def echo_worker(conn, topo_path: str, ovr: list[str], key_in: str, key_out: str)
 
 
 # ---- throughput ----------------------------------------------------------------------------------
+SIDES = ["harvestnet", "packed", "callback", "batched", "raw", "raw+copy"]
+
+
+def side_fits(side: str, kind: str) -> bool:
+    if side == "batched":
+        return kind == "prediction"
+    return side != "packed" or kind != "prediction"
+
+
 def throughput(
     topo_path: str, shm: bool | None, cases, sides, repeats: int, tmp: str
 ) -> list[dict]:
@@ -270,7 +328,7 @@ def throughput(
     try:
         for qos, kind, n in cases:
             size = message_size(kind)
-            case_sides = [side for side in sides if side != "batched" or kind == "prediction"]
+            case_sides = [side for side in sides if side_fits(side, kind)]
             results = {side: [] for side in case_sides}
             for _ in range(repeats):
                 for (
@@ -453,14 +511,29 @@ def latency(
 
 
 def codec_costs(repeats: int = 5) -> list[tuple]:
-    image = np.random.default_rng(0).integers(0, 256, FRAME_BYTES, dtype=np.uint8).tobytes()
+    """(message, form, bytes, encode µs, copy-out µs, decode µs) per message, in-process: what the
+    harvestnet side does beyond a raw put and a raw subscriber that only counts."""
     rows = []
-    for kind, n, make, schema in (
-        ("frame", 300, lambda i: frame_message(i, image), schemas.FRAME),
-        ("prediction", 20000, prediction_message, schemas.PREDICTION),
-    ):
-        payload = make(0)
-        zb = zenoh.ZBytes(payload)
+    cases = [
+        (kind, form, n, schemas.FRAME)
+        for kind, n in (("frame", 2000), ("frame720", 100))
+        for form in ("harvestnet", "packed")
+    ] + [("prediction", "harvestnet", 20000, schemas.PREDICTION)]
+    for kind, form, n, schema in cases:
+        if kind == "prediction":
+            make = prediction_message
+        else:
+            image, shape = image_of(kind), FRAME_SHAPES[kind]
+            wrap = frame_message if form == "harvestnet" else packed_frame
+            make = lambda i, wrap=wrap, image=image, shape=shape: wrap(i, image, shape)  # noqa: E731
+        wire = make(0)
+        wire = wire if isinstance(wire, Wire) else Wire(wire)
+        # what a subscriber is handed, as zenoh-python holds it (the same copy-out as wire_of)
+        payload = zenoh.ZBytes(wire.payload)
+        attachment = None if wire.attachment is None else zenoh.ZBytes(wire.attachment)
+
+        def copy_out(_i):
+            return Wire(payload.to_bytes(), None if attachment is None else attachment.to_bytes())
 
         def best(fn):
             times = []
@@ -474,10 +547,11 @@ def codec_costs(repeats: int = 5) -> list[tuple]:
         rows.append(
             (
                 kind,
-                len(payload),
+                form,
+                len(wire),
                 best(make),
-                best(lambda i: zb.to_bytes()),
-                best(lambda i: decode(payload, schema)),
+                best(copy_out),
+                best(lambda i, wire=wire: decode(wire, schema)),
             )
         )
     return rows
@@ -489,12 +563,20 @@ def main(argv: list[str] | None = None) -> int:
         prog="python -m harvestnet.tools.bench.bus", description=__doc__.splitlines()[0]
     )
     ap.add_argument("--topology", default=str(ROOT / "topology.yaml"))
-    ap.add_argument("--frames", type=int, default=1000, help="150 KB frames per throughput run")
+    ap.add_argument("--frames", type=int, default=2000, help="150 KB frames per throughput run")
+    ap.add_argument(
+        "--big-frames", type=int, default=300, help="2.7 MB (720p raw) frames per throughput run"
+    )
     ap.add_argument("--predictions", type=int, default=20000, help="predictions per throughput run")
     ap.add_argument(
         "--repeats", type=int, default=3, help="best of R for rates; losses summed over all R"
     )
     ap.add_argument("--shm", choices=["both", "on", "off"], default="both")
+    ap.add_argument(
+        "--sides",
+        default=",".join(SIDES),
+        help=f"which of {', '.join(SIDES)} to run (raw is always run)",
+    )
     ap.add_argument(
         "--no-frames-qos", action="store_true", help="skip the latest-wins (frames) case"
     )
@@ -511,21 +593,26 @@ def main(argv: list[str] | None = None) -> int:
     )
     tmp = tempfile.mkdtemp(prefix="bench-bus-")
     shms = {"both": [True, False], "on": [True], "off": [False]}[args.shm]
-    sides = ["harvestnet", "batched", "raw"]
+    sides = [s for s in SIDES if s in args.sides.split(",") or s == "raw"]
 
     if not args.skip_throughput:
-        cases = [("stream", "frame", args.frames), ("stream", "prediction", args.predictions)]
+        frames = [("frame", args.frames), ("frame720", args.big_frames)]
+        cases = [("stream", kind, n) for kind, n in frames]
+        cases.append(("stream", "prediction", args.predictions))
         if not args.no_frames_qos:
-            cases.append(("frames", "frame", args.frames))
+            cases += [("frames", kind, n) for kind, n in frames]
         print(
             f"\n## throughput: one publisher process -> one subscriber process, best of {args.repeats}"
         )
         print(
             "   received/sent summed over all repeats; rate = received / (last receipt - first send)"
         )
+        print(
+            "   /raw, /raw+copy: this side's rate over raw Zenoh's and raw+copy's, in the same run"
+        )
         hdr = (
-            f"{'shm':4s} {'qos':7s} {'message':>10s} {'side':10s} {'msgs/s':>9s} {'MB/s':>8s} {'recv/sent':>13s} "
-            f"{'lost':>5s} {'hn/raw':>7s}"
+            f"{'shm':4s} {'qos':7s} {'message':>12s} {'side':10s} {'msgs/s':>9s} {'MB/s':>8s} {'recv/sent':>13s} "
+            f"{'lost':>5s} {'/raw':>6s} {'/raw+copy':>9s}"
         )
         print(hdr)
         for shm in shms:
@@ -534,15 +621,17 @@ def main(argv: list[str] | None = None) -> int:
                 pair = {r["side"]: r for r in rows if r["qos"] == qos and r["kind"] == kind}
                 for side in pair:
                     r = pair[side]
-                    ratio = (
-                        f"{r['rate'] / pair['raw']['rate']:7.2f}"
-                        if side != "raw" and pair["raw"]["rate"]
+                    ratios = [
+                        f"{r['rate'] / pair[base]['rate']:.2f}"
+                        if side not in ("raw", base) and pair.get(base, {}).get("rate")
                         else ""
-                    )
+                        for base in ("raw", "raw+copy")
+                    ]
                     lost = r["sent"] - r["received"]
                     print(
-                        f"{'on' if shm else 'off':4s} {qos:7s} {r['size']:>8,d} B {side:10s} {r['rate']:9,.0f} "
-                        f"{r['mbps']:8.1f} {r['received']:>6d}/{r['sent']:<6d} {lost:5d} {ratio}"
+                        f"{'on' if shm else 'off':4s} {qos:7s} {r['size']:>10,d} B {side:10s} {r['rate']:9,.0f} "
+                        f"{r['mbps']:8.1f} {r['received']:>6d}/{r['sent']:<6d} {lost:5d} {ratios[0]:>6s} "
+                        f"{ratios[1]:>9s}"
                     )
                     extras = []
                     if r["ring_drops"]:
@@ -560,7 +649,7 @@ def main(argv: list[str] | None = None) -> int:
                     if qos == "frames":
                         extras.append(f"delivered share {r['received'] / r['sent']:.2f}")
                     if extras:
-                        print(f"{'':>27s}-> " + "; ".join(extras))
+                        print(f"{'':>29s}-> " + "; ".join(extras))
             sys.stdout.flush()
 
     if not args.skip_throughput:
@@ -568,17 +657,18 @@ def main(argv: list[str] | None = None) -> int:
             "\n## in-process cost per message of what the harvestnet side adds (no bus), best of 5"
         )
         print(
-            f"{'message':>10s} {'encode µs':>10s} {'to_bytes µs':>12s} {'decode µs':>10s} "
+            f"{'message':>12s} {'form':10s} {'encode µs':>10s} {'copy-out µs':>12s} {'decode µs':>10s} "
             f"{'sum µs':>8s} {'msgs/s ceiling':>15s}"
         )
-        for _kind, size, enc_us, tb_us, dec_us in codec_costs():
-            total = enc_us + tb_us + dec_us
+        for _kind, form, size, enc_us, out_us, dec_us in codec_costs():
+            total = enc_us + out_us + dec_us
             print(
-                f"{size:>8,d} B {enc_us:10.1f} {tb_us:12.1f} {dec_us:10.1f} {total:8.1f} "
-                f"{1e6 / max(enc_us, tb_us + dec_us):15,.0f}"
+                f"{size:>10,d} B {form:10s} {enc_us:10.1f} {out_us:12.1f} {dec_us:10.1f} {total:8.1f} "
+                f"{1e6 / max(enc_us, out_us + dec_us):15,.0f}"
             )
         print(
-            "   ceiling: one message per max(sender's encode, receiver's copy-out + decode), both on their own core"
+            "   copy-out: payload and attachment to Python bytes (session.wire_of); ceiling: one message per\n"
+            "   max(sender's encode, receiver's copy-out + decode), both on their own core"
         )
 
     if not args.skip_latency:
