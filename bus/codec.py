@@ -8,7 +8,7 @@ Any other payload, with no attachment, holds one message, {"schema", "v", **fiel
 of messages of one schema, {"schema", "v", "batch": [{**fields}, ...]}: one put for what a stage
 made of one batch of input (the inference's predictions of one model call), so the per-put cost is
 paid once per batch. The stages never batch a blob schema (one image per put is the cheap way), but
-a batch of one, or an older writer's message with its image inside, reads all the same.
+a batch of them, or an older writer's message with its image inside the map, reads all the same.
 `decode_all` reads either; `decode` reads one message only.
 """
 

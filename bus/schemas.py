@@ -1,6 +1,7 @@
 """The messages on the bus: a name, a version and typed fields for each.
 
-A message is a msgpack map {"schema": name, "v": version, **fields}. Fields not listed are
+A message is a msgpack map {"schema": name, "v": version, **fields} (a Frame's or an Item's image
+rides beside it as the Zenoh payload: bus/codec.py). Fields not listed are
 allowed (a newer minor writer may add some) and ignored; listed fields must be present and typed;
 optional ones may be absent (an older writer's message) and are typed when present.
 Each schema has a size limit: a bigger payload is dropped unread (counted `malformed.<port>.oversized`).
