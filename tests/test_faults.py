@@ -31,6 +31,7 @@ from conftest import (
 from harvestnet import perception, topology
 from harvestnet.bus import keys, schemas
 from harvestnet.bus.codec import decode_all, encode
+from harvestnet.stages.inference import Inference
 from harvestnet.stages.testing import make
 from harvestnet.storage import layout
 from harvestnet.storage.dataset import Dataset, content_hash
@@ -417,9 +418,10 @@ def test_a_sampler_killed_mid_round_goes_on_with_the_rounds_budget(tmp_path, rou
     )
     # docs/design.md, kill -9 of a sampler: "the writer refused nothing, and every cache came out
     # full (43–46 s a run ...). A decision still in the killed process's send queue is lost to
-    # everyone ... (seen once: 99 of 100)"
+    # everyone ... at most one batch (inference's `batch_max`, 32)"
     assert "over_max_items" not in out, "the cache writer refused frames over N_cache"
-    assert max(in_flight.values()) <= 3, in_flight
+    # one put carries the decisions of one batch of predictions: at most that is in flight
+    assert max(in_flight.values()) <= Inference.Params().batch_max, in_flight
     assert max(restart_s.values()) <= RESTART_MAX_S, restart_s
     assert run_s <= RUN_MAX_S, run_s
 

@@ -166,6 +166,8 @@ def test_a_stage_that_ignores_the_stop_is_terminated_then_killed(tmp_path, route
 
 
 def test_a_stage_that_cannot_start_says_why_once_and_is_not_restarted(tmp_path, router_endpoint):
+    # a model file that is no model: only loading it tells (a missing path --check refuses first)
+    (tmp_path / "model.th").write_bytes(b"not a torch file")
     run = launch(
         "topology.yaml",
         "--set",
@@ -173,18 +175,15 @@ def test_a_stage_that_cannot_start_says_why_once_and_is_not_restarted(tmp_path, 
         "--set",
         f"zenoh.router.listen=[{router_endpoint}]",
         "--set",
-        f"stages.source.params.source={{kind: folder, root: {tmp_path / 'nowhere'}}}",
+        f"stages.inference.params.model={{weights: {tmp_path / 'model.th'}, num_classes: 4}}",
         timeout=120,
     )
     out = run.stdout + run.stderr
     assert run.returncode == 1, out[-3000:]
-    # The trainer reads its D^0 from the same folder, so either stage may be the first to fail.
     assert re.search(
-        rf"(source|trainer) +ERROR cannot start: image folder {re.escape(str(tmp_path / 'nowhere'))} "
-        "does not exist",
+        rf"inference +ERROR cannot start: {re.escape(str(tmp_path / 'model.th'))}: not a "
+        "weights-only torch file",
         out,
     ), out[-3000:]
-    assert re.search(r"stage (source|trainer) failed for good \(exit 2, 0 restarts\)", out), out[
-        -3000:
-    ]
+    assert "stage inference failed for good (exit 2, 0 restarts)" in out, out[-3000:]
     assert "Traceback" not in out

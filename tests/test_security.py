@@ -198,12 +198,17 @@ def test_only_the_cloud_may_publish_models_and_parameters(pki, tmp_path):
     got: dict[str, list[bytes]] = {model_key: [], params_key: [], frames_key: []}
     subs = [
         subscribe(
-            cloud, key, "frames" if key == frames_key else "state", lambda k, p: got[k].append(p)
+            cloud,
+            key,
+            "frames" if key == frames_key else "state",
+            lambda k, p: got[k].append(p.payload),
         )
         for key in got
     ]
     robot_models: list[bytes] = []
-    subs.append(subscribe(inference, model_key, "state", lambda k, p: robot_models.append(p)))
+    subs.append(
+        subscribe(inference, model_key, "state", lambda k, p: robot_models.append(p.payload))
+    )
     pubs = []
     try:
         forged_model, forged_params = (
@@ -234,7 +239,7 @@ def test_only_the_cloud_may_publish_models_and_parameters(pki, tmp_path):
 
         # a late joiner asks every publisher's cache: the robot's answer with its forgery is refused too
         late: list[bytes] = []
-        subs.append(subscribe(cloud, model_key, "state", lambda k, p: late.append(p)))
+        subs.append(subscribe(cloud, model_key, "state", lambda k, p: late.append(p.payload)))
         assert wait_for(lambda: late, timeout=10)
         time.sleep(0.5)
         assert late == [b"real model"]
