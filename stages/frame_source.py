@@ -313,6 +313,7 @@ class FrameSource(Stage):
         if self.holds and not self._path_up(now):
             return False
         if self.interval and now < self.next_frame_at:
+            self.tick_by(self.next_frame_at)  # wake at the slot, not up to TICK_S after it
             return False
         if self.paced and self.sent - self.taken >= self.params.window:
             if self.full_since is None:
@@ -329,5 +330,9 @@ class FrameSource(Stage):
             self.taken = self.sent
         self.full_since = None
         if self.interval:  # the slot is spent only when a frame may go
-            self.next_frame_at = max(now, self.next_frame_at) + self.interval
+            # Each slot follows the last one's, not the moment a tick noticed it: a tick's lateness
+            # would add to every interval (25 fps ran at 21.5). Behind by more than a slot (a pause,
+            # a hold), the schedule starts again from now instead of catching up in a burst.
+            behind = now - self.next_frame_at > self.interval
+            self.next_frame_at = (now if behind else self.next_frame_at) + self.interval
         return True

@@ -141,3 +141,40 @@ def test_the_window_bounds_the_frames_in_flight_and_a_pause_between_rounds_is_no
         consumer.out
     )
     assert consumer.frames == [(r, s) for r in range(2) for s in range(FRAMES)]
+
+
+LIVE = """
+pipeline: fstest
+zenoh:
+  mode: peer
+  router: {{embedded: true, listen: ["{endpoint}"]}}
+hosts: {{local: {{}}}}
+storage: {{root: "{root}"}}
+rounds: {{count: 1, frames_per_round: 60, mode: live}}
+stages:
+  source:
+    kind: frame_source
+    params: {{source: {{kind: builtin}}, fps: 30}}
+"""
+
+
+def test_a_source_at_a_set_rate_keeps_it(tmp_path, bus):
+    # Each slot follows the last one's: scheduled from when a tick noticed the slot, a slot between
+    # two 10 ms ticks added the tick's lateness to every interval (30 fps sent 25, 25 fps at 720p 21.5).
+    path = tmp_path / "topology.yaml"
+    path.write_text(LIVE.format(endpoint=bus.endpoint, root=tmp_path / "run"))
+    sent: dict[int, int] = {}
+    key = topology.load(path).stages["source"].outputs["frames"]
+    bus.on(
+        key,
+        lambda k, p: sent.update({f["seq"]: f["t_ns"] for f in decode_all(p, schemas.FRAME)[0]}),
+        "frames",
+    )
+    proc = start_stage("source", topology_file=path)
+    try:
+        assert wait_for(lambda: 59 in sent, timeout=60), proc.out
+        first, last = min(sent), max(sent)
+        interval_ms = (sent[last] - sent[first]) / (last - first) / 1e6
+        assert interval_ms == pytest.approx(1000 / 30, abs=1.0), (interval_ms, sorted(sent))
+    finally:
+        proc.kill()
