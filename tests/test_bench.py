@@ -273,3 +273,41 @@ def test_runs_are_reused_only_under_the_spec_that_made_them(tmp_path):
         ValueError, match="holds runs of another spec .it differs in cache_size, rounds."
     ):
         keep_only_runs_of(tmp_path, bench_spec.BenchSpec(seeds=[0], cache_size=20, rounds=2))
+
+
+@pytest.mark.integration
+def test_the_realtime_bench_plays_a_video_through_the_stages_and_reports_every_figure(tmp_path):
+    out = tmp_path / "realtime.json"
+    args = [
+        *("--sizes", "64x48", "--seconds", "2", "--warmup-s", "0.5", "--arch", "small_cnn"),
+        *("--shm", "off", "--modes", "camera", "--repeats", "1", "--json", str(out)),
+    ]
+    done = subprocess.run(
+        [sys.executable, "-m", "harvestnet.tools.bench.realtime", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+    )
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    text = done.stdout
+    assert text.startswith("# ") and "load " in text.splitlines()[0]  # the machine line
+    assert "\n## 64x48 camera, shm off (load " in text
+    for line in (
+        "frames/s: sent ",
+        "frame -> decision latency: p50 ",
+        "   model alone at 32x32, ",
+        "goals: 25 fps ",
+        "\n## summary\n",
+    ):
+        assert line in text, text
+    assert re.search(r"^\s+64x48\s+camera\s+off\s", text, re.M), text
+    (run,) = json.loads(out.read_text())["runs"]
+    assert (run["size"], run["mode"], run["shm"]) == ([64, 48], "camera", False)
+    stages = {"source", "inference", "sampler", "cache"}
+    assert set(run["cpu_ms"]) == stages | {"router + probe (this process)"}
+    assert set(run["rss_mb"]) == stages and all(m["VmRSS"] > 0 for m in run["rss_mb"].values())
+    assert run["frames"] == 50 and 0 < run["decided"] <= run["sent"] <= run["frames"]
+    assert len(run["latency_ms"]) == 2 and run["latency_samples"] > 0
+    assert {"video_decode", "jpeg_encode", "jpeg_decode", "predict"} <= set(run["alone"])
+    assert {"fps", "dropped", "p99", "non_model", "non_model_core"} <= set(run["goals"])
