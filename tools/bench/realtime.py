@@ -72,6 +72,7 @@ from harvestnet.tools.bench.common import (
 ROBOT = ["cache", "sampler", "inference", "source"]  # start order: consumers first
 SIZES = ((320, 240), (640, 480), (1280, 720))
 FPS = 25
+ALONE_FRAMES = 250  # the model alone runs on the video's first frames (10 s at 25 fps)
 # the product's defaults, read from the stages' params so the bench cannot drift from them
 JPEG_QUALITY = frame_source.Params.model_fields["jpeg_quality"].default
 BATCH_MAX = inference.Params.model_fields["batch_max"].default
@@ -109,10 +110,11 @@ def make_video(path: Path, width: int, height: int, fps: int, seconds: float) ->
     return frames
 
 
-def video_rgb(path: Path) -> list[np.ndarray]:
+def video_rgb(path: Path, most: int) -> list[np.ndarray]:
+    """The video's first `most` frames, RGB, decoded as the video source does."""
     capture = cv2.VideoCapture(str(path))
     out = []
-    while True:
+    while len(out) < most:
         ok, bgr = capture.read()
         if not ok:
             break
@@ -173,7 +175,9 @@ def realtime_topology(
 
 
 # ---- one run of the stages -----------------------------------------------------------------------
-def run_stages(topo_path: Path, warmup: int, timeout_s: float) -> dict:
+def run_stages(
+    topo_path: Path, warmup: int, frames: int, timeout_s: float, probe: bool = True
+) -> dict:
     """Plays the topology's video once; the probe's readings, the marks and the final heartbeats."""
     topo = topology.load(topo_path)
     router = open_router(topo)
@@ -197,22 +201,28 @@ def run_stages(topo_path: Path, warmup: int, timeout_s: float) -> dict:
         )
 
     def on_frame(_k, payload):
-        msg = decode(payload, schemas.FRAME)
+        # a paced source's frames that answer a batch of decisions go out as one batch
+        messages, _ = decode_all(payload, schemas.FRAME)
         with lock:
-            sent_ns[msg["seq"]] = msg["t_ns"]
-            count["probe_frames"] += 1
+            for msg in messages:
+                sent_ns[msg["seq"]] = msg["t_ns"]
+                count["probe_frames"] += 1
 
     def on_decision(_k, payload):
         now = time.time_ns()
         messages, _ = decode_all(payload, schemas.DECISION)
         with lock:
+            last = False
             for msg in messages:
                 decided_ns[msg["seq"]] = now
+                last = last or msg["seq"] == frames - 1
                 if msg["seq"] >= warmup and "start" not in marks:
-                    marks["start"] = snapshot()
+                    marks["start"] = marks["end"] = snapshot()
                     threads["start"] = {n: thread_cpu_s(p.pid) for n, p in procs.items()}
                 count["decisions"] += 1
-            if "start" in marks:
+            # /proc read at most every 50 ms: at a replay's hundreds of decisions a second, reading it
+            # for every one would make this process the bottleneck and the arrival times late
+            if "start" in marks and (last or time.monotonic() - marks["end"][0] >= 0.05):
                 marks["end"] = snapshot()
 
     def on_beat(_k, payload):
@@ -220,10 +230,9 @@ def run_stages(topo_path: Path, warmup: int, timeout_s: float) -> dict:
         beats[b["stage"]] = b
 
     stages = topo.stages
-    subs = [
-        subscribe(session, stages["source"].outputs["frames"], "frames", on_frame),
-        subscribe(session, stages["sampler"].outputs["decisions"], "stream", on_decision),
-    ]
+    subs = [subscribe(session, stages["sampler"].outputs["decisions"], "stream", on_decision)]
+    if probe:  # a third reader of the frames: the source sends each once more
+        subs.append(subscribe(session, stages["source"].outputs["frames"], "frames", on_frame))
     for name in ROBOT:
         subs.append(
             subscribe(session, keys.heartbeat_key(topo.pipeline, "local", name), "state", on_beat)
@@ -291,13 +300,28 @@ def best_of(repeats: int, fn) -> float:
     return best
 
 
-def model_alone(video: Path, weights: Path, arch: str, batch: int, repeats: int) -> dict:
+def paced_predict(model, batches: list[np.ndarray], interval_s: float, most: int = 50) -> float:
+    """CPU s of predict per call, one call per `interval_s` as a camera's frames come (between calls
+    the other stages run and the model's weights leave the caches), over the first `most` batches."""
+    spent, calls = 0.0, batches[:most]
+    for b in calls:
+        c0, t0 = time.thread_time(), time.monotonic()
+        perception.predict(model, b)
+        spent += time.thread_time() - c0
+        time.sleep(max(0.0, interval_s - (time.monotonic() - t0)))
+    return spent / len(calls)
+
+
+def model_alone(
+    video: Path, weights: Path, arch: str, batch: int, repeats: int, interval_s: float
+) -> dict:
     """CPU ms per frame of what the inference and the source do around the bus, each alone, in this
     process: the source's video decode and JPEG encode, the inference's decode to the model's input
-    and its predict (in batches of `batch`, the stage's thread count)."""
+    and its predict (in batches of `batch`, the stage's thread count; back to back, and one batch
+    per `interval_s`)."""
     torch.set_num_threads(THREADS)
     model = perception.load_model(arch, NUM_CLASSES, weights, head="load")
-    images = video_rgb(video)
+    images = video_rgb(video, ALONE_FRAMES)
     n = len(images)
     encoded = [encode_image(im, "jpeg", JPEG_QUALITY) for im in images]
     shape = images[0].shape
@@ -310,7 +334,7 @@ def model_alone(video: Path, weights: Path, arch: str, batch: int, repeats: int)
             np.stack([decode_image(d, "jpeg", shape, size) for d in encoded[i : i + batch]])
 
     out = {
-        "video_decode": best_of(repeats, lambda: video_rgb(video)),
+        "video_decode": best_of(repeats, lambda: video_rgb(video, ALONE_FRAMES)),
         "jpeg_encode": best_of(
             repeats, lambda: [encode_image(im, "jpeg", JPEG_QUALITY) for im in images]
         ),
@@ -318,6 +342,7 @@ def model_alone(video: Path, weights: Path, arch: str, batch: int, repeats: int)
         "predict": best_of(repeats, lambda: [perception.predict(model, b) for b in batches]),
     }
     ms = {k: v / n * 1e3 for k, v in out.items()}
+    ms["predict_paced"] = paced_predict(model, batches, interval_s) / batch * 1e3
     ms["jpeg_bytes"] = float(np.mean([len(d) for d in encoded]))
     ms["input"] = list(size)
     return ms
@@ -393,9 +418,11 @@ def figures(res: dict, warmup: int, frames: int, mode: str) -> dict:
 
 def goals(fig: dict, alone: dict) -> dict:
     """Issue 19's goals against one run: what was missed is False. Non-model work: every stage's
-    CPU but the model's forward pass (the JPEG decode to its input included)."""
+    CPU but the model's forward pass (the JPEG decode to its input included), the forward pass
+    taken at the camera's pace (one call a frame: cold caches cost it more than back to back)."""
     stages = sum(v for k, v in fig["cpu_ms"].items() if k in ROBOT)
-    non_model_core = (stages - alone["predict"]) / 1e3 * fig["fps_decided"]
+    non_model_core = (stages - alone["predict_paced"]) / 1e3 * fig["fps_decided"]
+    back_to_back_core = (stages - alone["predict"]) / 1e3 * fig["fps_decided"]
     # what a camera would not do: decode a video file (it hands over pixels)
     no_video_core = non_model_core - alone["video_decode"] / 1e3 * fig["fps_decided"]
     # a frame lost on the way to a decision, or to the cache writer (which could not store it)
@@ -406,6 +433,7 @@ def goals(fig: dict, alone: dict) -> dict:
         "p99": fig["latency_ms"][1] <= GOAL_P99_MS,
         "non_model": non_model_core <= GOAL_NON_MODEL_CORE,
         "non_model_core": non_model_core,
+        "non_model_core_back_to_back": back_to_back_core,
         "non_model_core_without_video_decode": no_video_core,
         "frames_lost": lost,
     }
@@ -452,7 +480,8 @@ def print_run(label: str, fig: dict, alone: dict, goal: dict | None) -> None:
         f"   model alone at {alone['input'][0]}x{alone['input'][1]}, batch {alone['batch']}: "
         f"decode {alone['jpeg_decode']:.2f} + predict {alone['predict']:.2f} = {model:.2f} ms/frame; "
         f"inference outside it {fig['cpu_ms']['inference'] - model:.2f} ms/frame "
-        f"(mean batch {fig['mean_batch']:.1f})"
+        f"(mean batch {fig['mean_batch']:.1f}); predict one batch per {alone['batch']} frame "
+        f"interval(s): {alone['predict_paced']:.2f} ms/frame"
     )
     print(
         f"   source parts alone: video decode {alone['video_decode']:.2f} + JPEG encode "
@@ -472,7 +501,8 @@ def print_run(label: str, fig: dict, alone: dict, goal: dict | None) -> None:
         f"({goal['frames_lost']} lost); p99 <= {GOAL_P99_MS:.0f} ms {mark[goal['p99']]}; "
         f"non-model work {goal['non_model_core'] * 100:.0f} % of a core (<= "
         f"{GOAL_NON_MODEL_CORE * 100:.0f} %) {mark[goal['non_model']]}; "
-        f"{goal['non_model_core_without_video_decode'] * 100:.0f} % without the video decode"
+        f"{goal['non_model_core_without_video_decode'] * 100:.0f} % without the video decode, "
+        f"{goal['non_model_core_back_to_back'] * 100:.0f} % less the model's back-to-back cost"
     )
 
 
@@ -515,7 +545,13 @@ def main(argv: list[str] | None = None) -> int:
         default=list(SIZES),
         help="WxH,WxH,... (default 320x240,640x480,1280x720)",
     )
-    ap.add_argument("--seconds", type=float, default=10.0, help="length of each video")
+    ap.add_argument("--seconds", type=float, default=10.0, help="length of the camera's video")
+    ap.add_argument(
+        "--replay-seconds",
+        type=float,
+        default=40.0,
+        help="length of the replay's video (it plays at hundreds of frames/s)",
+    )
     ap.add_argument("--fps", type=int, default=FPS, help="the video's rate")
     ap.add_argument(
         "--warmup-s", type=float, default=2.0, help="video seconds before the measured span"
@@ -530,13 +566,19 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--repeats", type=int, default=3, help="model-alone runs (least CPU of)")
     ap.add_argument("--timeout", type=float, default=180.0, help="seconds per run of the stages")
+    ap.add_argument(
+        "--no-probe",
+        action="store_true",
+        help="no frame reader here: no latency, and the source sends each frame to two readers",
+    )
     ap.add_argument("--json", type=Path, help="also write every figure to this file")
     args = ap.parse_args(argv)
     if not args.modes or set(args.modes) - {"camera", "replay"}:
         ap.error(f"--modes: camera, replay or both, got {','.join(args.modes)}")
     print(
         f"# {machine_line()}; {args.arch} (random weights), {THREADS} torch thread(s); video "
-        f"{args.fps} fps x {args.seconds:g} s, JPEG quality {JPEG_QUALITY}, warm-up "
+        f"{args.fps} fps x {args.seconds:g} s (replay {args.replay_seconds:g} s), JPEG quality "
+        f"{JPEG_QUALITY}, warm-up "
         f"{args.warmup_s:g} s; shm {args.shm}; modes {','.join(args.modes)}"
     )
     shms = {"both": [True, False], "on": [True], "off": [False]}[args.shm]
@@ -548,10 +590,11 @@ def main(argv: list[str] | None = None) -> int:
     runs = []
     try:
         for width, height in args.sizes:
-            video = folder / f"clip-{width}x{height}.mp4"
-            frames = make_video(video, width, height, args.fps, args.seconds)
             alone_at: dict[int, dict] = {}  # by batch
             for mode in args.modes:
+                seconds = args.seconds if mode == "camera" else args.replay_seconds
+                video = folder / f"clip-{width}x{height}-{seconds:g}s.mp4"
+                frames = make_video(video, width, height, args.fps, seconds)
                 for shm in shms:
                     topo_path = realtime_topology(
                         folder / f"{width}x{height}-{mode}-shm-{shm}",
@@ -564,13 +607,13 @@ def main(argv: list[str] | None = None) -> int:
                         mode,
                     )
                     load_before = os.getloadavg()[0]
-                    res = run_stages(topo_path, warmup, args.timeout)
+                    res = run_stages(topo_path, warmup, frames, args.timeout, not args.no_probe)
                     fig = figures(res, warmup, frames, mode)
                     mean = fig["mean_batch"]
                     batch = min(BATCH_MAX, max(1, round(mean))) if mean == mean else 1
                     if batch not in alone_at:
                         alone_at[batch] = model_alone(
-                            video, weights, args.arch, batch, args.repeats
+                            video, weights, args.arch, batch, args.repeats, batch / args.fps
                         )
                         alone_at[batch]["batch"] = batch
                     alone = alone_at[batch]
