@@ -147,10 +147,15 @@ class Inference(RoundFollower):
         # each frame decoded straight to the model's input size: a batch of 720p frames never sits
         # in memory at full size
         size = self.model.input_size
+        c0 = time.process_time()
         images = np.stack(
             [decode_image(m["image"], m["format"], tuple(m["shape"]), size) for m in batch]
         )
+        c1 = time.process_time()
         labels, conf, emb = perception.predict(self.model, images)
+        # CPU of the decode and of the model, apart: what the rest of the stage costs is the difference
+        self.counters["decode_cpu_us"] += round((c1 - c0) * 1e6)
+        self.counters["model_cpu_us"] += round((time.process_time() - c1) * 1e6)
         conf, emb = conf.astype(np.float32, copy=False), emb.astype(np.float32, copy=False)
         with self.batched():  # the batch's predictions in one put
             for m, label, c, e in zip(batch, labels.tolist(), conf, emb):

@@ -40,6 +40,7 @@ def test_a_local_torchscript_model_runs_without_the_cloud(tmp_path):
             lambda: kit.tick() or len(kit.published("predictions")) == len(images), timeout=10
         )
         predictions = kit.published("predictions")
+        counters = kit.counters()
         kit.stop()
     finally:
         kit.close()
@@ -49,3 +50,5 @@ def test_a_local_torchscript_model_runs_without_the_cloud(tmp_path):
     assert all(p["model_version"] == -1 for p in predictions)
     got = np.stack([np.frombuffer(p["conf"], np.float32) for p in predictions])
     assert np.allclose(got, expected, atol=1e-5)
+    # the model's and the decode's CPU apart from the stage's: what a benchmark tells the rest by
+    assert counters["model_cpu_us"] > 0 and counters["decode_cpu_us"] > 0, counters
