@@ -191,6 +191,7 @@ def run_stages(
     marks: dict[str, tuple] = {}
     count = {"decisions": 0, "probe_frames": 0}
     threads: dict[str, dict] = {}
+    inference_beats: list[dict] = []  # its counters, a heartbeat at a time
 
     def snapshot():
         return (
@@ -228,6 +229,8 @@ def run_stages(
     def on_beat(_k, payload):
         b = decode(payload, schemas.HEARTBEAT)
         beats[b["stage"]] = b
+        if b["stage"] == "inference":
+            inference_beats.append(b["counters"])
 
     stages = topo.stages
     subs = [subscribe(session, stages["sampler"].outputs["decisions"], "stream", on_decision)]
@@ -278,6 +281,7 @@ def run_stages(
             "decisions": count["decisions"],
             "threads": threads,
             "memory": memory,
+            "inference_beats": list(inference_beats),
         }
     finally:
         stop_stages(procs, list(reversed(ROBOT)))  # source first, as the launcher stops them
@@ -362,9 +366,12 @@ def figures(res: dict, warmup: int, frames: int, mode: str) -> dict:
         if len(measured) > 1
         else float("nan")
     )
-    latencies = [
-        (t - sent_ns[s]) / 1e6 for s, t in res["decided_ns"].items() if s >= warmup and s in sent_ns
-    ]
+    by_seq = {
+        s: round((t - sent_ns[s]) / 1e6, 2)
+        for s, t in sorted(res["decided_ns"].items())
+        if s >= warmup and s in sent_ns
+    }
+    latencies = list(by_seq.values())
     cpu_ms = {n: (cpu1[n] - cpu0[n]) / max(decided, 1) * 1e3 for n in cpu1}
     cpu_ms["router + probe (this process)"] = (me1 - me0) / max(decided, 1) * 1e3
     t0s, t1s = res["threads"].get("start", {}), res["threads"].get("end", {})
@@ -373,6 +380,18 @@ def figures(res: dict, warmup: int, frames: int, mode: str) -> dict:
         for n in t1s
     }
     batches = inf.get("batches", 0)
+    # the inference's own split of its CPU (its decode_cpu_us and model_cpu_us counters), between
+    # its first heartbeat past the warm-up and its last
+    span_beats = [b for b in res["inference_beats"] if b.get("out.predictions", 0) >= warmup]
+    in_stage = {}
+    if len(span_beats) > 1 and "model_cpu_us" in span_beats[0]:
+        first, last = span_beats[0], span_beats[-1]
+        n = last["out.predictions"] - first["out.predictions"]
+        if n > 0:
+            in_stage = {
+                k: (last[f"{k}_cpu_us"] - first[f"{k}_cpu_us"]) / n / 1e3
+                for k in ("decode", "model")
+            }
     dropped = {
         f"{n}.{k}": v for n, c in counters.items() for k, v in c.items() if k.startswith("dropped.")
     }
@@ -406,9 +425,11 @@ def figures(res: dict, warmup: int, frames: int, mode: str) -> dict:
         ),
         "latency_ms": percentiles(latencies),
         "latency_samples": len(latencies),
+        "latency_ms_by_frame": by_seq,
         "cpu_ms": cpu_ms,
         "thread_cpu_s": per_thread,
         "mean_batch": inf.get("out.predictions", 0) / batches if batches else float("nan"),
+        "inference_split_ms": in_stage,
         "rss_mb": {
             n: {k: round(v / 1024, 1) for k, v in (m or {}).items()}
             for n, m in res["memory"].items()
@@ -418,10 +439,12 @@ def figures(res: dict, warmup: int, frames: int, mode: str) -> dict:
 
 def goals(fig: dict, alone: dict) -> dict:
     """Issue 19's goals against one run: what was missed is False. Non-model work: every stage's
-    CPU but the model's forward pass (the JPEG decode to its input included), the forward pass
-    taken at the camera's pace (one call a frame: cold caches cost it more than back to back)."""
+    CPU but the model's forward pass (the JPEG decode to its input included), the forward pass as
+    the inference counted it (else as it ran alone at the camera's pace: one call a frame, where
+    cold caches cost it more than back to back)."""
     stages = sum(v for k, v in fig["cpu_ms"].items() if k in ROBOT)
-    non_model_core = (stages - alone["predict_paced"]) / 1e3 * fig["fps_decided"]
+    model = fig["inference_split_ms"].get("model", alone["predict_paced"])
+    non_model_core = (stages - model) / 1e3 * fig["fps_decided"]
     back_to_back_core = (stages - alone["predict"]) / 1e3 * fig["fps_decided"]
     # what a camera would not do: decode a video file (it hands over pixels)
     no_video_core = non_model_core - alone["video_decode"] / 1e3 * fig["fps_decided"]
@@ -487,6 +510,13 @@ def print_run(label: str, fig: dict, alone: dict, goal: dict | None) -> None:
         f"   source parts alone: video decode {alone['video_decode']:.2f} + JPEG encode "
         f"{alone['jpeg_encode']:.2f} ms/frame ({alone['jpeg_bytes'] / 1e3:.0f} KB a frame)"
     )
+    split = fig["inference_split_ms"]
+    if split:
+        print(
+            f"   in the inference (its counters): decode {split['decode']:.2f} + model "
+            f"{split['model']:.2f} ms/frame, the rest of the stage "
+            f"{fig['cpu_ms']['inference'] - split['decode'] - split['model']:.2f}"
+        )
     for name, groups in fig["thread_cpu_s"].items():
         top = sorted(groups.items(), key=lambda x: -x[1])
         print(
