@@ -2,7 +2,8 @@
 stages at camera sizes, with Zenoh's shared memory on and off, against the model alone.
 
     python -m harvestnet.tools.bench.realtime [--sizes 320x240,640x480,1280x720] [--seconds S]
-        [--arch resnet20|small_cnn] [--shm both|on|off] [--modes camera,replay] [--json FILE]
+        [--arch resnet20|small_cnn] [--shm both|on|off] [--modes camera,replay] [--no-probe]
+        [--json FILE]
 
 For each size: an mp4v video (OpenCV's VideoWriter, 25 fps, a panning texture and a moving box, so
 frames differ) in a temporary folder, played by a `video` source at `size: null`, `fps: native`,
@@ -20,11 +21,12 @@ Printed per size and shm setting:
 - frame -> decision latency p50/p99: a decision's arrival here minus its frame's t_ns (the source's
   wall clock as it encodes the frame), read by a probe in this process that subscribes to the frames;
 - CPU ms per frame of each stage (utime+stime from /proc over the measured span) and of this
-  process (router + probe); the inference's CPU outside the model; RSS per stage;
+  process (router + probe); the inference's split (its decode_cpu_us and model_cpu_us counters)
+  and its CPU outside the model; RSS per stage;
 - the model alone at the same input, in this process after the stages stop: the same frames
   JPEG-encoded as the source does, decoded straight to the model's input as the stage does, and
-  predicted in batches of the size the stage ran; and the source's parts alone (video decode,
-  JPEG encode);
+  predicted in batches of the size the stage ran, back to back and one batch per frame interval
+  (as a camera's frames come); and the source's parts alone (video decode, JPEG encode);
 - reliable (stream) messages lost: predictions the inference sent vs the sampler took, decisions
   the sampler sent vs this process got; in replay mode the frames too (sent vs the inference's
   and the cache writer's), and the source's stalls (a window full for 2 s: frames taken as lost).
