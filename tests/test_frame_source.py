@@ -160,3 +160,40 @@ def test_check_refuses_a_source_path_that_is_not_there_at_its_line(tmp_path):
         f"error: {tmp_path / 'topo.yaml'}:{line}: stages.source.params.source.path: "
         f"no such file or folder {tmp_path / 'drive.mp4'}\n"
     )
+
+
+LIVE = """
+pipeline: fstest
+zenoh:
+  mode: peer
+  router: {{embedded: true, listen: ["{endpoint}"]}}
+hosts: {{local: {{}}}}
+storage: {{root: "{root}"}}
+rounds: {{count: 1, frames_per_round: 60, mode: live}}
+stages:
+  source:
+    kind: frame_source
+    params: {{source: {{kind: builtin}}, fps: 30}}
+"""
+
+
+def test_a_source_at_a_set_rate_keeps_it(tmp_path, bus):
+    # Each slot follows the last one's: scheduled from when a tick noticed the slot, a slot between
+    # two 10 ms ticks added the tick's lateness to every interval (30 fps sent 25, 25 fps at 720p 21.5).
+    path = tmp_path / "topology.yaml"
+    path.write_text(LIVE.format(endpoint=bus.endpoint, root=tmp_path / "run"))
+    sent: dict[int, int] = {}
+    key = topology.load(path).stages["source"].outputs["frames"]
+    bus.on(
+        key,
+        lambda k, p: sent.update({f["seq"]: f["t_ns"] for f in decode_all(p, schemas.FRAME)[0]}),
+        "frames",
+    )
+    proc = start_stage("source", topology_file=path)
+    try:
+        assert wait_for(lambda: 59 in sent, timeout=60), proc.out
+        first, last = min(sent), max(sent)
+        interval_ms = (sent[last] - sent[first]) / (last - first) / 1e6
+        assert interval_ms == pytest.approx(1000 / 30, abs=1.0), (interval_ms, sorted(sent))
+    finally:
+        proc.kill()
