@@ -10,6 +10,7 @@ from __future__ import annotations
 import difflib
 import json
 import re
+import typing
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -191,11 +192,30 @@ class Topology:
 
     def sampler_of(self, writer: ResolvedStage) -> ResolvedStage | None:
         """The sampler stage whose decisions a cache writer stores (its N_cache and targets apply)."""
-        for key in writer.inputs["decisions"]:
+        st = self.producer_of(writer, "decisions")
+        return st if st is not None and st.kind == "sampler" else None
+
+    def producer_of(self, stage: ResolvedStage, port: str) -> ResolvedStage | None:
+        """The stage of this topology that publishes what `stage`'s input `port` hears, if any."""
+        for key in stage.inputs.get(port, ()):
             for st in self.stages.values():
-                if st.kind == "sampler" and key in st.outputs.values():
+                if key in st.outputs.values():
                     return st
         return None
+
+    def check_same_targets(self, stage: ResolvedStage, port: str, kind: str) -> None:
+        """A TopologyError when `stage` works for other targets than the `kind` stage its `port`
+        hears: a θ fitted, or a model scored, for one class and used for another."""
+        source = self.producer_of(stage, port)
+        if source is None or source.kind != kind:
+            return
+        mine, theirs = stage.params.targets, source.params.targets
+        if sorted(mine) != sorted(theirs):
+            raise self.error(
+                ("stages", stage.name, "params", "targets"),
+                f"{mine}, but its `{port}` input comes from {source.name}, whose targets are {theirs}: "
+                "give both the same targets",
+            )
 
     def cache_names(self) -> dict[str, str]:
         """The name each cache writer files its caches under (its sampler's, or its own) -> its robot."""
@@ -294,11 +314,15 @@ def apply_override(data: dict, assignment: str, lines: Lines) -> None:
         raise TopologyError("--set", None, assignment, "expected dotted.key=value")
     path = tuple(dotted.split("."))
     node = data
-    for part in path[:-1]:
+    for depth, part in enumerate(path[:-1], 1):
+        if part not in node:
+            lines[path[:depth]] = ("--set", None)  # made by this --set, not the file
         node = node.setdefault(part, {})
         if not isinstance(node, dict):
             raise TopologyError("--set", None, dotted, f"{part!r} is not a mapping")
     node[path[-1]] = yaml.safe_load(raw) if raw != "" else ""
+    for below in [k for k in lines if k[: len(path)] == path]:  # what the file had there is gone
+        del lines[below]
     lines[path] = ("--set", None)
 
 
@@ -308,10 +332,53 @@ def apply_override(data: dict, assignment: str, lines: Lines) -> None:
 OWNED_ZENOH_KEYS = ("mode", "listen", "connect", "listen/endpoints", "connect/endpoints")
 
 
+# the link protocols of Zenoh 1.x (zenoh-link-*)
+ZENOH_PROTOCOLS = (
+    "tcp",
+    "udp",
+    "tls",
+    "quic",
+    "ws",
+    "unixsock-stream",
+    "unixpipe",
+    "serial",
+    "vsock",
+)
+
+
+def _endpoint_problem(endpoint: str) -> str | None:
+    """Why a Zenoh endpoint (`tcp/127.0.0.1:7447`) is malformed, or None: its form checked by Zenoh,
+    its protocol against Zenoh's."""
+    try:
+        zenoh.Config().insert_json5("listen/endpoints", json.dumps([endpoint]))
+    except zenoh.ZError:
+        return f"{endpoint!r} is not a Zenoh endpoint: expected <protocol>/<address>, e.g. tcp/{endpoint}"
+    protocol = endpoint.split("/", 1)[0]
+    if protocol not in ZENOH_PROTOCOLS:
+        return (
+            f"{endpoint!r}: no Zenoh protocol {protocol!r}{_did_you_mean(protocol, ZENOH_PROTOCOLS)}; "
+            f"known: {', '.join(ZENOH_PROTOCOLS)}"
+        )
+    return None
+
+
 def check_zenoh(model: TopologyModel, error) -> None:
     """The raw Zenoh keys, checked by Zenoh itself (names, types, values) so a typo fails here with
     its line rather than at start; and the links the topology secures must not be bypassed."""
     z = model.zenoh
+    endpoints = [
+        (("zenoh", "router", "listen"), z.router.listen),
+        (("zenoh", "connect"), z.connect),
+    ]
+    for name, host in model.hosts.items():
+        endpoints += [
+            (("hosts", name, f), getattr(host, f)) for f in ("router", "listen", "connect")
+        ]
+    for loc, values in endpoints:
+        for i, endpoint in enumerate(values):
+            problem = _endpoint_problem(endpoint)
+            if problem:
+                raise error(loc + (i,), problem)
     sections = [(("zenoh", "config"), z.config), (("zenoh", "router", "config"), z.router.config)]
     sections += [(("hosts", name, "config"), host.config) for name, host in model.hosts.items()]
     for loc, items in sections:
@@ -471,7 +538,9 @@ def load(
         model = TopologyModel.model_validate(data)
     except ValidationError as exc:
         first = exc.errors()[0]
-        raise error(tuple(first["loc"]), _message(first)) from None
+        raise error(
+            tuple(first["loc"]), _stage_message(first, data) or _message(first, TopologyModel)
+        ) from None
 
     from harvestnet.stages import registry  # stage kinds know their ports and parameters
 
@@ -512,7 +581,8 @@ def load(
             params = kinds[name].Params.model_validate(st.params)
         except ValidationError as exc:
             first = exc.errors()[0]
-            raise error(loc + ("params",) + tuple(first["loc"]), _message(first)) from None
+            message = _message(first, kinds[name].Params)
+            raise error(loc + ("params",) + tuple(first["loc"]), message) from None
         known = kinds[name].buffers()
         for buffer in st.buffers:
             if buffer not in known:
@@ -616,18 +686,57 @@ def _raw_key(ref, spec, model, kinds, outputs_by_stage, fail) -> str:
     return _resolve_ref(f"{stage}.{port}", spec, model, kinds, outputs_by_stage, fail)
 
 
+def _stage_message(error: dict, data: dict) -> str | None:
+    """A stage with no kind is a stage name the file does not have (a `--set` typo, mostly)."""
+    loc = tuple(error["loc"])
+    if error["type"] != "missing" or len(loc) != 3 or loc[0] != "stages" or loc[2] != "kind":
+        return None
+    others = [
+        n for n, st in (data.get("stages") or {}).items() if isinstance(st, dict) and "kind" in st
+    ]
+    return f"no stage {loc[1]!r} here{_did_you_mean(str(loc[1]), others)}, and a new stage needs a kind"
+
+
 def _did_you_mean(word: str, known) -> str:
     close = difflib.get_close_matches(word, list(known), n=1)
     return f" (did you mean {close[0]!r}?)" if close else ""
 
 
-def _message(error: dict) -> str:
-    """pydantic's message, in the file's terms where pydantic names its own classes."""
+def _message(error: dict, model: type[BaseModel] | None = None) -> str:
+    """pydantic's message, in the file's terms where pydantic names its own classes; an unknown
+    field of `model` (what was validated) with the nearest known name."""
+    if error["type"] == "extra_forbidden" and model is not None:
+        known = _fields_at(model, error["loc"][:-1])
+        if known:
+            return f"unknown field{_did_you_mean(str(error['loc'][-1]), known)}; fields: {', '.join(known)}"
     if error["type"] in ("model_type", "dict_type"):
         return f"should be a mapping, got {_yaml_type(error['input'])}"
     if error["type"] in ("byte_size", "byte_size_unit"):
         return f"should be a size in bytes (e.g. 192 MiB, 1.5 GB), got {_yaml_type(error['input'])}"
     return error["msg"]
+
+
+def _fields_at(model: Any, loc: tuple) -> list[str]:
+    """The field names of the pydantic model that `loc` leads to from `model` (through nested
+    models, optional ones, and dicts and lists of them), or [] where it leads elsewhere."""
+    for part in loc:
+        if isinstance(model, type) and issubclass(model, BaseModel):
+            field = model.model_fields.get(part) if isinstance(part, str) else None
+            if field is None:
+                return []
+            model = field.annotation
+        elif typing.get_origin(model) in (dict, list):
+            model = typing.get_args(model)[-1]  # a key or an index: the values' type
+        else:
+            return []
+        models = [
+            a for a in typing.get_args(model) if isinstance(a, type) and issubclass(a, BaseModel)
+        ]
+        if typing.get_origin(model) not in (dict, list) and models:
+            model = models[0]  # Optional[Model], Model | None
+    if isinstance(model, type) and issubclass(model, BaseModel):
+        return list(model.model_fields)
+    return []
 
 
 def _yaml_type(value: Any) -> str:

@@ -75,6 +75,7 @@ class FrameSource(Stage):
     OUTPUTS = {"frames": Port(schemas.FRAME), "rounds": Port(schemas.ROUND)}
     TICK_S = 0.01
     STALL_S = 2.0  # no progress for this long with a full window: assume frames were dropped
+    WAIT_LOG_S = 30.0  # a lockstep wait says whom it waits for this often
 
     def output_qos(self, port: str) -> str:
         # A paced source (a replay) must not lose frames: its window already bounds what is queued,
@@ -129,6 +130,7 @@ class FrameSource(Stage):
         self.round_base: dict[int, int] = {}  # round -> the index its seq 0 has (or would have had)
         self.full_since: float | None = None  # when the window last filled up
         self.waiting_since = time.monotonic()
+        self.next_wait_log = self.WAIT_LOG_S  # seconds into the wait
         self.paced = "progress" in self.spec.inputs
         self.next_frame_at = 0.0
         self.done = False
@@ -261,7 +263,8 @@ class FrameSource(Stage):
             behind += sorted(self.waits_for - self.alive)
         if not behind:
             return True
-        if time.monotonic() - self.waiting_since > self.rounds.deadline_s:
+        waited = time.monotonic() - self.waiting_since
+        if waited > self.rounds.deadline_s:
             self.log.warning(
                 "round %d starts without feedback from %s: deadline %.0f s passed",
                 self.round,
@@ -269,6 +272,22 @@ class FrameSource(Stage):
                 self.rounds.deadline_s,
             )
             return True
+        if waited >= self.next_wait_log:  # a silent wait looks like a hang
+            self.next_wait_log += self.WAIT_LOG_S
+            self.state = f"round {self.round}: waiting for {', '.join(behind)}"
+            feedback = (
+                "f^0 and θ, fitted on D^0"
+                if self.round == 0
+                else f"the model and θ fitted after round {self.round - 1}"
+            )
+            self.log.info(
+                "round %d: waiting %.0f s for %s to hold %s (deadline %.0f s)",
+                self.round,
+                waited,
+                ", ".join(behind),
+                feedback,
+                self.rounds.deadline_s,
+            )
         return False
 
     def _pump(self) -> None:
@@ -315,6 +334,7 @@ class FrameSource(Stage):
         # noted after the marker: a kill in between sends the marker again, which followers ignore
         self._note("waiting", self.round, 0)
         self.waiting_since = time.monotonic()
+        self.next_wait_log = self.WAIT_LOG_S  # seconds into the wait
         if self.round == self.n_rounds:
             self.publish("rounds", robot=self.host, round=self.round - 1, event="done", frames=0)
             self.state = "done"

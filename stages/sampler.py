@@ -67,6 +67,10 @@ class Sampler(RoundFollower):
         "ready": Port(schemas.READY),
     }
 
+    @classmethod
+    def check(cls, topo, spec) -> None:
+        topo.check_same_targets(spec, "params", "threshold_tuner")  # θ fitted for its targets
+
     def setup(self) -> None:
         super().setup()
         self.threshold, self.version, self.references = self.params.threshold, 0, None

@@ -58,6 +58,10 @@ class ThresholdTuner(Stage):
     INPUTS = {"model": Port(schemas.MODEL, required=True)}
     OUTPUTS = {"params": Port(schemas.PARAMS)}
 
+    @classmethod
+    def check(cls, topo, spec) -> None:
+        topo.check_same_targets(spec, "model", "trainer")  # the model scored for its targets
+
     def setup(self) -> None:
         torch.set_num_threads(self.params.threads)
         self.dataset = Dataset(dataset_path(self.storage))

@@ -379,3 +379,72 @@ def test_an_unreachable_host_link_is_named_before_the_stages_start(tmp_path, rou
         "names up, and listening there?"
     ) in doctor.stdout, doctor.stdout
     assert doctor.returncode == 1
+
+
+@pytest.mark.parametrize(
+    "assignment,message",
+    [
+        (
+            "zenoh.router.listen=[127.0.0.1:7600]",
+            "--set: zenoh.router.listen.0: '127.0.0.1:7600' is not a Zenoh endpoint: expected "
+            "<protocol>/<address>, e.g. tcp/127.0.0.1:7600",
+        ),
+        (
+            "hosts.local.connect=[tpc/10.0.0.1:7447]",
+            "--set: hosts.local.connect.0: 'tpc/10.0.0.1:7447': no Zenoh protocol 'tpc' (did you "
+            "mean 'tcp'?); known: tcp, udp, tls, quic, ws, unixsock-stream, unixpipe, serial, vsock",
+        ),
+        (
+            "stages.smapler.params.cache_size=3",
+            "--set: stages.smapler.kind: no stage 'smapler' here (did you mean 'sampler'?), and a "
+            "new stage needs a kind",
+        ),
+        (
+            "stages.sampler.params.cahce_size=3",
+            "--set: stages.sampler.params.cahce_size: unknown field (did you mean 'cache_size'?); "
+            "fields: policy, score, targets, cache_size, threshold, fill, seed",
+        ),
+        (
+            "rounds.cuont=3",
+            "--set: rounds.cuont: unknown field (did you mean 'count'?); fields: count, "
+            "frames_per_round, mode, deadline_s",
+        ),
+    ],
+)
+def test_typos_in_endpoints_stage_and_field_names_are_named_with_the_nearest_good_one(
+    assignment, message
+):
+    with pytest.raises(TopologyError) as err:
+        topology.load(ROOT / "topology.yaml", [assignment])
+    assert str(err.value) == message
+
+
+def _launch(*args, cwd):
+    return subprocess.run(
+        [sys.executable, "-m", "harvestnet.tools.launch", str(ROOT / "topology.yaml"), *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+    )
+
+
+def test_check_wants_one_target_list_along_the_feedback_and_graph_starts_nothing(tmp_path):
+    run = _launch("--check", "--set", "stages.sampler.params.targets=[2]", cwd=tmp_path)
+    assert run.returncode == 2 and run.stderr == (
+        "error: --set: stages.sampler.params.targets: [2], but its `params` input comes from tuner, "
+        "whose targets are [3]: give both the same targets\n"
+    )
+    run = _launch("--check", "--set", "stages.tuner.params.targets=[0, 3]", cwd=tmp_path)
+    assert "its `params` input comes from tuner, whose targets are [0, 3]" in run.stderr
+    run = _launch(
+        "--check",
+        *("--set", "stages.tuner.params.targets=[0]", "--set", "stages.sampler.params.targets=[0]"),
+        cwd=tmp_path,
+    )
+    assert (
+        run.returncode == 2
+        and "stages.tuner.params.targets: [0], but its `model` input comes" in (run.stderr)
+    )
+    run = _launch("--graph", "--set", f"storage.root={tmp_path / 'run'}", cwd=tmp_path)
+    assert run.returncode == 0 and run.stdout.startswith("flowchart"), run.stderr
+    assert not (tmp_path / "run").exists()  # drawn, not started

@@ -393,7 +393,7 @@ def main(argv: list[str] | None = None) -> int:
         "--check", action="store_true", help="validate and print the resolved stages and keys"
     )
     ap.add_argument(
-        "--graph", action="store_true", help="with --check: print the stage graph as Mermaid"
+        "--graph", action="store_true", help="check, and print the stage graph as Mermaid"
     )
     ap.add_argument(
         "--kinds",
@@ -429,7 +429,7 @@ def main(argv: list[str] | None = None) -> int:
     except topology.TopologyError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    if args.check:
+    if args.check or args.graph:  # --graph draws the topology, it never starts it
         print(
             topology.mermaid(topo, args.host) if args.graph else topology.describe(topo, args.host)
         )
