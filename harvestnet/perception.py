@@ -250,7 +250,8 @@ class LocalModel(BaseModel):
     weights: Path  # relative to the topology file (Topology.path_of)
     format: Literal["state_dict", "torchscript"] = "state_dict"
     num_classes: int = Field(ge=2)
-    # a TorchScript file's input (width, height); an architecture built here knows its own
+    # the (width, height) frames are resized to for it; None: the architecture's own (32x32),
+    # or 32x32 for a TorchScript file
     input_size: tuple[int, int] | None = None
 
 
@@ -270,6 +271,7 @@ def load_model(
     takes the file's head too (a full model), "fresh" keeps the backbone only (a pretrained backbone
     for our classes), "auto" loads the head when the file has one of num_classes outputs.
     format "torchscript": any TorchScript file (arch is then only a name); it runs code from the file.
+    input_size (width, height): what predict resizes images to; None: the architecture's (32x32).
     """
     if format == "torchscript":
         if weights is None:
@@ -284,6 +286,8 @@ def load_model(
     if head not in ("auto", "fresh", "load"):
         raise ValueError(f"head must be 'auto', 'fresh' or 'load', got {head!r}")
     model = build(arch, num_classes)
+    if input_size is not None:  # the backbones pool globally: any input size runs
+        model.input_size = tuple(input_size)
     if weights is not None:
         _load_state_dict_file(model, weights, head)
     return model.eval()
