@@ -793,7 +793,9 @@ def mermaid(topo: Topology, host: str | None = None) -> str:
     for st in topo.stages.values():
         for port, ks in st.inputs.items():
             for key in ks:
-                src, out_port = producer.get(key, (None, key))
+                # a per-robot input hears `<output>/<robot>` (keys.robot_key): its producer's output
+                parent = key.rsplit("/", 1)[0]
+                src, out_port = producer.get(key) or producer.get(parent) or (None, key)
                 if st.name in shown or src in shown:
                     source = src or f'key{zlib.crc32(key.encode())}["{key}"]'
                     label = out_port if out_port == port else f"{out_port} → {port}"

@@ -62,6 +62,7 @@ def test_graph_is_mermaid_with_an_edge_per_input():
     assert lines[0] == "flowchart LR"
     assert "  source -- frames --> inference" in lines
     assert "  cache -- closed → caches --> uploader" in lines
+    assert "  annotator -- acks --> uploader" in lines  # the per-robot share: the loop closes
     assert sum(" --> " in ln for ln in lines) == 18  # every input of the default topology
 
 
