@@ -65,7 +65,7 @@ class Dataset:
         # Set first, so even switching to WAL waits for another process instead of failing.
         self._conn.execute("PRAGMA busy_timeout = 30000")
         # WAL: readers in other processes (the trainer) never block the annotator, nor it them.
-        self._conn.execute("PRAGMA journal_mode = WAL")
+        _wal(self._conn)
         # FULL fsyncs the WAL at every commit. Once an item is committed, the robot may drop its
         # cache; NORMAL would keep the file consistent but could lose the last commits on power loss.
         self._conn.execute("PRAGMA synchronous = FULL")
@@ -363,6 +363,21 @@ class Dataset:
             "val" if (int(label), str(group)) in val else "train"
             for label, group in zip(labels, groups)
         ]
+
+
+def _wal(conn: sqlite3.Connection, wait_s: float = 30.0) -> None:
+    """Switch to WAL. A stage opening the file while another is still creating it (the trainer
+    writing D^0) can get "database is locked" here at once: SQLite does not call the busy handler
+    for every lock this pragma needs (seen in CI: the annotator's start failed so). Retried."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            conn.execute("PRAGMA journal_mode = WAL")
+            return
+        except sqlite3.OperationalError as exc:
+            if "locked" not in str(exc) or time.monotonic() > deadline:
+                raise
+            time.sleep(0.05)
 
 
 def _refuse_test(split: str | None) -> None:
