@@ -539,7 +539,8 @@ def load(
     except ValidationError as exc:
         first = exc.errors()[0]
         raise error(
-            tuple(first["loc"]), _stage_message(first, data) or _message(first, TopologyModel)
+            tuple(first["loc"]),
+            _stage_message(first, data, lines) or _message(first, TopologyModel),
         ) from None
 
     from harvestnet.stages import registry  # stage kinds know their ports and parameters
@@ -686,11 +687,13 @@ def _raw_key(ref, spec, model, kinds, outputs_by_stage, fail) -> str:
     return _resolve_ref(f"{stage}.{port}", spec, model, kinds, outputs_by_stage, fail)
 
 
-def _stage_message(error: dict, data: dict) -> str | None:
-    """A stage with no kind is a stage name the file does not have (a `--set` typo, mostly)."""
+def _stage_message(error: dict, data: dict, lines: Lines) -> str | None:
+    """A stage with no kind that a `--set` made is a stage name the file does not have: a typo."""
     loc = tuple(error["loc"])
     if error["type"] != "missing" or len(loc) != 3 or loc[0] != "stages" or loc[2] != "kind":
         return None
+    if lines.get(loc[:2], ("",))[0] != "--set":
+        return None  # the file's own stage, without its kind: pydantic says so
     others = [
         n for n, st in (data.get("stages") or {}).items() if isinstance(st, dict) and "kind" in st
     ]

@@ -131,7 +131,7 @@ def test_set_overrides_are_typed_and_validated(tmp_path):
             "threshold: 0.5, colour: red}",
             "colour: red",
             "stages.sampler.params.colour",
-            "Extra inputs are not permitted",
+            "unknown field; fields: policy, score, targets, cache_size, threshold, fill, seed",
         ),
         (
             "  trainer:\n    kind: trainer\n",
