@@ -17,7 +17,6 @@ from harvestnet import topology
 from harvestnet.bus import schemas
 from harvestnet.bus.codec import encode
 from harvestnet.stages.base import MiB
-from harvestnet.stages.rounds import UntilFeedback
 from harvestnet.stages.testing import StageKit, make
 from harvestnet.storage import layout
 from harvestnet.storage.dataset import content_hash
@@ -281,19 +280,20 @@ def test_the_uploader_queues_references_and_sends_full_size_images_read_back(kit
     assert all(m["shape"] == SHAPE and m["item_id"] == content_hash(m["image"]) for m in sent)
 
 
-def test_a_restarted_inference_holds_early_frames_within_its_byte_bound():
-    class Stage:  # what UntilFeedback asks of its stage
-        counters: dict = {}
-
-        def tick_by(self, at):
-            pass
-
-    stage = Stage()
-    stage.counters = {"dropped_waiting_for_feedback": 0, "held_for_feedback": 0}
-    early = UntilFeedback(
-        stage, True, most=256, max_bytes=3 * MiB, size_of=lambda m: len(m["image"])
+def test_a_restarted_inference_holds_early_frames_within_its_byte_bound(tmp_path):
+    # restarted, with the cloud's model not replayed yet: frames wait for it, 3 MiB of them
+    kit = StageKit(
+        (ROOT / "topology.yaml").read_text(),
+        "inference",
+        tmp_path,
+        overrides=["stages.inference.buffers={early: 3 MiB}"],
+        restarts=1,
     )
-    frames = [{"seq": i, "image": bytes(MiB)} for i in range(5)]
-    assert all(early.hold(f) for f in frames)
-    assert [f["seq"] for f in early.release()] == [2, 3, 4]  # the newest 3 MiB
-    assert stage.counters["dropped_waiting_for_feedback"] == 2
+    try:
+        stage = kit.start()
+        for seq in range(5):
+            kit.feed("frames", make.frame(seq=seq, frame_id=f"f{seq}", image=bytes(MiB)))
+        assert [m["seq"] for m in stage.early.items] == [2, 3, 4]  # the newest 3 MiB
+        assert kit.counters()["dropped_waiting_for_feedback"] == 2
+    finally:
+        kit.close()

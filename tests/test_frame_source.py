@@ -4,12 +4,10 @@ The test plays the consumer the source is paced by (its `progress`) and the stag
 starts each lockstep round (its `ready`), on raw keys, and counts the frames the source sends.
 """
 
-import subprocess
-import sys
 import time
 
 import pytest
-from conftest import ROOT, Running, start_stage, wait_for
+from conftest import ROOT, Running, launch, start_stage, wait_for
 
 from harvestnet import topology
 from harvestnet.bus import keys, schemas
@@ -150,11 +148,7 @@ def test_check_refuses_a_source_path_that_is_not_there_at_its_line(tmp_path):
     text = text.replace("{source: {kind: builtin},", "{source: {kind: video, path: drive.mp4},")
     (tmp_path / "topo.yaml").write_text(text)
     line = next(i for i, t in enumerate(text.splitlines(), 1) if "drive.mp4" in t)
-    run = subprocess.run(
-        [sys.executable, "-m", "harvestnet.tools.launch", str(tmp_path / "topo.yaml"), "--check"],
-        capture_output=True,
-        text=True,
-    )
+    run = launch(str(tmp_path / "topo.yaml"), "--check", timeout=120)
     assert run.returncode == 2
     assert run.stderr == (
         f"error: {tmp_path / 'topo.yaml'}:{line}: stages.source.params.source.path: "

@@ -1,13 +1,12 @@
 """D^0 and the test set: from the scenario, from a folder source's splits, or from trees the trainer names."""
 
-import subprocess
-import sys
 from pathlib import Path
 from types import SimpleNamespace
 
 import cv2
 import numpy as np
 import pytest
+from conftest import launch
 from source_files import clip_tree, write_clip
 
 from harvestnet import scenario, sources, topology
@@ -140,12 +139,7 @@ def test_trees_of_labelled_clips_give_d0_and_the_test_set_split_by_clip(tmp_path
 
 
 def _check(tmp_path, *args):
-    return subprocess.run(
-        [sys.executable, "-m", "harvestnet.tools.launch", str(tmp_path / "topo.yaml"), *args],
-        capture_output=True,
-        text=True,
-        cwd=tmp_path,
-    )
+    return launch(str(tmp_path / "topo.yaml"), *args, timeout=120)
 
 
 def test_a_trainer_without_d0_is_refused_by_check_and_at_launch_at_the_field_to_set(tmp_path):

@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import ROOT, start_launcher, wait_for
+from conftest import ROOT, launch, start_launcher, wait_for
 
 from harvestnet import topology
 from harvestnet.topology import TopologyError
@@ -419,32 +419,30 @@ def test_typos_in_endpoints_stage_and_field_names_are_named_with_the_nearest_goo
     assert str(err.value) == message
 
 
-def _launch(*args, cwd):
-    return subprocess.run(
-        [sys.executable, "-m", "harvestnet.tools.launch", str(ROOT / "topology.yaml"), *args],
-        capture_output=True,
-        text=True,
-        cwd=cwd,
-    )
-
-
 def test_check_wants_one_target_list_along_the_feedback_and_graph_starts_nothing(tmp_path):
-    run = _launch("--check", "--set", "stages.sampler.params.targets=[2]", cwd=tmp_path)
+    run = launch(
+        "topology.yaml", "--check", "--set", "stages.sampler.params.targets=[2]", timeout=120
+    )
     assert run.returncode == 2 and run.stderr == (
         "error: --set: stages.sampler.params.targets: [2], but its `params` input comes from tuner, "
         "whose targets are [3]: give both the same targets\n"
     )
-    run = _launch("--check", "--set", "stages.tuner.params.targets=[0, 3]", cwd=tmp_path)
+    run = launch(
+        "topology.yaml", "--check", "--set", "stages.tuner.params.targets=[0, 3]", timeout=120
+    )
     assert "its `params` input comes from tuner, whose targets are [0, 3]" in run.stderr
-    run = _launch(
+    run = launch(
+        "topology.yaml",
         "--check",
         *("--set", "stages.tuner.params.targets=[0]", "--set", "stages.sampler.params.targets=[0]"),
-        cwd=tmp_path,
+        timeout=120,
     )
     assert (
         run.returncode == 2
         and "stages.tuner.params.targets: [0], but its `model` input comes" in (run.stderr)
     )
-    run = _launch("--graph", "--set", f"storage.root={tmp_path / 'run'}", cwd=tmp_path)
+    run = launch(
+        "topology.yaml", "--graph", "--set", f"storage.root={tmp_path / 'run'}", timeout=120
+    )
     assert run.returncode == 0 and run.stdout.startswith("flowchart"), run.stderr
     assert not (tmp_path / "run").exists()  # drawn, not started

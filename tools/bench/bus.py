@@ -53,6 +53,7 @@ from harvestnet.bus.session import Publisher, open_router, open_session, subscri
 from harvestnet.stages.base import Inbox
 from harvestnet.tools.bench.common import (
     ROOT,
+    SHM_KEY,
     free_endpoint,
     log_tails,
     machine_line,
@@ -64,7 +65,6 @@ from harvestnet.tools.bench.common import (
 # image bytes: a 250x200 RGB frame, and a 1280x720 one
 FRAME_SHAPES = {"frame": [250, 200, 3], "frame720": [720, 1280, 3]}
 EMBEDDING = 8  # float32s: a ~200 B prediction message
-SHM_KEY = "transport/shared_memory/enabled"
 RING = 256  # the inference stage's frames ring
 BATCH = 32  # predictions per payload on the batched side: the inference's batch_max
 

@@ -54,6 +54,58 @@ def write_topology(path: Path, topo: dict, comment: str | None = None) -> Path:
     return path
 
 
+SHM_KEY = "transport/shared_memory/enabled"  # Zenoh's shared-memory switch, measured on and off
+
+
+def write_robot_topology(
+    path: Path,
+    *,
+    pipeline: str,
+    endpoint: str,
+    shm: bool | None,
+    rounds: int,
+    frames: int,
+    source: dict,
+    inference_params: dict,
+    sampler_params: dict | None = None,
+) -> Path:
+    """The robot's four stages (source -> inference -> sampler -> cache writer) on one host, live
+    rounds, an embedded router at `endpoint`: the topology the pipeline and real-time benches run.
+    `source` is the frame_source stage's entry (params, and a progress input if paced)."""
+    zen = {"mode": "peer", "router": {"embedded": True, "listen": [endpoint]}}
+    if shm is not None:
+        zen["config"] = {SHM_KEY: shm}
+    sampler = {"kind": "sampler"}
+    if sampler_params:
+        sampler["params"] = sampler_params
+    sampler["inputs"] = {"predictions": "inference.predictions", "rounds": "inference.rounds"}
+    topo = {
+        "pipeline": pipeline,
+        "zenoh": zen,
+        "hosts": {"local": {}},
+        "rounds": {"count": rounds, "frames_per_round": frames, "mode": "live"},
+        "storage": {"root": str(path.parent / "run")},
+        "stages": {
+            "source": {"kind": "frame_source", **source},
+            "inference": {
+                "kind": "inference",
+                "params": inference_params,
+                "inputs": {"frames": "source.frames", "rounds": "source.rounds"},
+            },
+            "sampler": sampler,
+            "cache": {
+                "kind": "cache_writer",
+                "inputs": {
+                    "frames": "source.frames",
+                    "decisions": "sampler.decisions",
+                    "rounds": "sampler.rounds",
+                },
+            },
+        },
+    }
+    return write_topology(path, topo)
+
+
 def percentiles(values, qs=(50, 99)) -> list[float]:
     if not len(values):
         return [float("nan")] * len(qs)

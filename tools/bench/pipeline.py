@@ -46,7 +46,7 @@ from harvestnet.tools.bench.common import (
     start_stage,
     stop_stages,
     thread_cpu_s,
-    write_topology,
+    write_robot_topology,
 )
 
 ROBOT = ["cache", "sampler", "inference", "source"]  # start order: consumers first
@@ -67,57 +67,30 @@ def robot_topology(
     weights = folder / "small_cnn.pt"
     torch.manual_seed(0)
     torch.save(perception.build("small_cnn", 4).state_dict(), weights)
-    zen = {"mode": "peer", "router": {"embedded": True, "listen": [endpoint]}}
-    if shm is not None:
-        zen["config"] = {"transport/shared_memory/enabled": shm}
-    topo = {
-        "pipeline": "bench",
-        "zenoh": zen,
-        "hosts": {"local": {}},
-        "rounds": {"count": rounds, "frames_per_round": frames, "mode": "live"},
-        "storage": {"root": str(folder / "run")},
-        "stages": {
-            "source": {
-                "kind": "frame_source",
-                "params": {
-                    "source": {"kind": "builtin"},
-                    "seed": 0,
-                    "encoding": "png",
-                    "window": window,
-                },
-                "inputs": {"progress": progress},
+    return write_robot_topology(
+        folder / "robot.yaml",
+        pipeline="bench",
+        endpoint=endpoint,
+        shm=shm,
+        rounds=rounds,
+        frames=frames,
+        source={
+            "params": {
+                "source": {"kind": "builtin"},
+                "seed": 0,
+                "encoding": "png",
+                "window": window,
             },
-            "inference": {
-                "kind": "inference",
-                "params": {
-                    "model": {"weights": str(weights), "num_classes": 4, "arch": "small_cnn"},
-                    "batch_max": batch_max,
-                    "batch_wait_ms": batch_wait_ms,
-                    "threads": threads,
-                },
-                "inputs": {"frames": "source.frames", "rounds": "source.rounds"},
-            },
-            "sampler": {
-                "kind": "sampler",
-                "params": {
-                    "policy": "threshold",
-                    "targets": [3],
-                    "cache_size": 40,
-                    "threshold": 0.5,
-                },
-                "inputs": {"predictions": "inference.predictions", "rounds": "inference.rounds"},
-            },
-            "cache": {
-                "kind": "cache_writer",
-                "inputs": {
-                    "frames": "source.frames",
-                    "decisions": "sampler.decisions",
-                    "rounds": "sampler.rounds",
-                },
-            },
+            "inputs": {"progress": progress},
         },
-    }
-    return write_topology(folder / "robot.yaml", topo)
+        inference_params={
+            "model": {"weights": str(weights), "num_classes": 4, "arch": "small_cnn"},
+            "batch_max": batch_max,
+            "batch_wait_ms": batch_wait_ms,
+            "threads": threads,
+        },
+        sampler_params={"policy": "threshold", "targets": [3], "cache_size": 40, "threshold": 0.5},
+    )
 
 
 # ---- the pipeline --------------------------------------------------------------------------------

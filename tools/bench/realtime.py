@@ -57,7 +57,6 @@ from harvestnet.bus.codec import decode, decode_all
 from harvestnet.bus.session import open_router, open_session, subscribe
 from harvestnet.images import decode_image, encode_image
 from harvestnet.stages import frame_source, inference
-from harvestnet.tools.bench.bus import SHM_KEY
 from harvestnet.tools.bench.common import (
     cpu_s,
     free_endpoint,
@@ -68,7 +67,7 @@ from harvestnet.tools.bench.common import (
     start_stage,
     stop_stages,
     thread_cpu_s,
-    write_topology,
+    write_robot_topology,
 )
 
 ROBOT = ["cache", "sampler", "inference", "source"]  # start order: consumers first
@@ -132,7 +131,6 @@ def realtime_topology(
     """mode "camera": the source at the video's own rate, no progress input, latest-wins frames;
     "replay": as fast as the sampler's decisions allow (fps 0), frames sent reliably."""
     source = {
-        "kind": "frame_source",
         "params": {
             "source": {"kind": "video", "path": str(video), "size": None},
             "encoding": "jpeg",
@@ -141,39 +139,18 @@ def realtime_topology(
     }
     if mode == "replay":
         source["inputs"] = {"progress": "sampler.decisions"}
-    zen = {"mode": "peer", "router": {"embedded": True, "listen": [endpoint]}}
-    if shm is not None:
-        zen["config"] = {SHM_KEY: shm}
-    topo = {
-        "pipeline": "realtime",
-        "zenoh": zen,
-        "hosts": {"local": {}},
-        "rounds": {"count": 1, "frames_per_round": frames, "mode": "live"},
-        "storage": {"root": str(folder / "run")},
-        "stages": {
-            "source": source,
-            "inference": {
-                "kind": "inference",
-                "params": {
-                    "model": {"weights": str(weights), "num_classes": NUM_CLASSES, "arch": arch}
-                },
-                "inputs": {"frames": "source.frames", "rounds": "source.rounds"},
-            },
-            "sampler": {
-                "kind": "sampler",
-                "inputs": {"predictions": "inference.predictions", "rounds": "inference.rounds"},
-            },
-            "cache": {
-                "kind": "cache_writer",
-                "inputs": {
-                    "frames": "source.frames",
-                    "decisions": "sampler.decisions",
-                    "rounds": "sampler.rounds",
-                },
-            },
+    return write_robot_topology(
+        folder / "realtime.yaml",
+        pipeline="realtime",
+        endpoint=endpoint,
+        shm=shm,
+        rounds=1,
+        frames=frames,
+        source=source,
+        inference_params={
+            "model": {"weights": str(weights), "num_classes": NUM_CLASSES, "arch": arch}
         },
-    }
-    return write_topology(folder / "realtime.yaml", topo)
+    )
 
 
 # ---- one run of the stages -----------------------------------------------------------------------
