@@ -95,3 +95,74 @@ def resize(image: np.ndarray, size: Size | None) -> np.ndarray:
     return cv2.resize(
         image, (width, height), interpolation=cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR
     )
+
+
+# ---- raw pixels as ROS 2's sensor_msgs/Image and Foxglove's RawImage carry them ------------------
+
+# encoding -> (channels, bytes per channel, what turns the pixels into RGB); the encoding names are
+# ROS 2's (sensor_msgs/image_encodings.hpp), which foxglove.RawImage uses too. A Bayer mosaic's
+# name gives its top-left 2x2 cell; OpenCV names the pattern by its second row's middle pair, so
+# ROS's rggb is OpenCV's BG (as in cv_bridge).
+_RAW_ENCODINGS: dict[str, tuple[int, int, int | None]] = {
+    "rgb8": (3, 1, None),
+    "bgr8": (3, 1, cv2.COLOR_BGR2RGB),
+    "rgba8": (4, 1, cv2.COLOR_RGBA2RGB),
+    "bgra8": (4, 1, cv2.COLOR_BGRA2RGB),
+    "mono8": (1, 1, cv2.COLOR_GRAY2RGB),
+    "8UC1": (1, 1, cv2.COLOR_GRAY2RGB),
+    "8UC3": (3, 1, cv2.COLOR_BGR2RGB),  # OpenCV's own order, as cv_bridge takes it
+    "mono16": (1, 2, cv2.COLOR_GRAY2RGB),
+    "rgb16": (3, 2, None),
+    "bgr16": (3, 2, cv2.COLOR_BGR2RGB),
+    "bayer_rggb8": (1, 1, cv2.COLOR_BayerBG2RGB),
+    "bayer_bggr8": (1, 1, cv2.COLOR_BayerRG2RGB),
+    "bayer_gbrg8": (1, 1, cv2.COLOR_BayerGR2RGB),
+    "bayer_grbg8": (1, 1, cv2.COLOR_BayerGB2RGB),
+    "bayer_rggb16": (1, 2, cv2.COLOR_BayerBG2RGB),
+    "bayer_bggr16": (1, 2, cv2.COLOR_BayerRG2RGB),
+    "bayer_gbrg16": (1, 2, cv2.COLOR_BayerGR2RGB),
+    "bayer_grbg16": (1, 2, cv2.COLOR_BayerGB2RGB),
+    "uyvy": (2, 1, cv2.COLOR_YUV2RGB_UYVY),  # ROS's yuv422
+    "yuv422": (2, 1, cv2.COLOR_YUV2RGB_UYVY),
+    "yuyv": (2, 1, cv2.COLOR_YUV2RGB_YUYV),
+    "yuv422_yuy2": (2, 1, cv2.COLOR_YUV2RGB_YUYV),
+}
+RAW_ENCODINGS = tuple(_RAW_ENCODINGS)
+
+
+def check_raw_encoding(encoding: str) -> str:
+    """The encoding, if raw_to_rgb reads it; ValueError naming those it reads otherwise."""
+    if encoding not in _RAW_ENCODINGS:
+        raise ValueError(
+            f"raw encoding {encoding!r} is not readable; readable: {', '.join(RAW_ENCODINGS)}"
+        )
+    return encoding
+
+
+def raw_to_rgb(
+    data, width: int, height: int, step: int, encoding: str, bigendian: bool = False
+) -> np.ndarray:
+    """RGB uint8 (H, W, 3) from a raw image's bytes in one of RAW_ENCODINGS; rows may be padded
+    to `step` bytes. 16-bit pixels keep their top 8 bits. ValueError: an unknown encoding, or bytes
+    that do not hold the image."""
+    if encoding not in _RAW_ENCODINGS:
+        raise ValueError(
+            f"raw encoding {encoding!r} is not readable; readable: {', '.join(RAW_ENCODINGS)}"
+        )
+    channels, depth, to_rgb = _RAW_ENCODINGS[encoding]
+    row_bytes = width * channels * depth
+    rows = np.frombuffer(data, dtype=np.uint8)
+    if width < 1 or height < 1 or step < row_bytes or rows.size < step * (height - 1) + row_bytes:
+        raise ValueError(
+            f"{rows.size} bytes do not hold {height} rows of step {step} ({width}x{height} {encoding})"
+        )
+    # the last row may lack its padding
+    rows = np.pad(rows[: step * height], (0, max(0, step * height - rows.size)))
+    pixels = rows.reshape(height, step)[:, :row_bytes]
+    if depth == 2:
+        pixels = pixels.view(">u2" if bigendian else "<u2")
+        pixels = (pixels >> 8).astype(np.uint8)
+    pixels = np.ascontiguousarray(pixels).reshape(height, width, channels)
+    if channels == 1:
+        pixels = pixels[:, :, 0]
+    return cv2.cvtColor(pixels, to_rgb) if to_rgb is not None else pixels.copy()

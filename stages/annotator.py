@@ -112,6 +112,21 @@ class Annotator(Stage):
     }
     WEB_TICK_S = 0.1  # web mode: how soon a label given on the page is acknowledged on the bus
 
+    @classmethod
+    def check(cls, topo, spec) -> None:
+        # Ground truth rides along only with replayed labelled frames; a camera's or a bag's items
+        # would wait for a label that never comes.
+        if spec.params.mode != "ground_truth":
+            return
+        for st in topo.stages.values():
+            source = st.params.source if st.kind == "frame_source" else None
+            if source is not None and not source.gives_truth:
+                raise topo.error(
+                    ("stages", spec.name, "params", "mode"),
+                    f"ground_truth, but the {source.kind} source of {st.name} gives no truth: "
+                    "label with mode: web (a person) or teacher (a model)",
+                )
+
     def setup(self) -> None:
         self.dataset = Dataset(dataset_path(self.storage))
         self.manifests: dict[

@@ -94,6 +94,10 @@ class FrameSource(Stage):
                     ("stages", spec.name, "params", "source", field),
                     f"no such file or folder {resolve(value, topo.path.parent)}",
                 )
+        try:
+            source.check(topo.path.parent)
+        except sources.SourceError as exc:
+            raise topo.error(("stages", spec.name, "params", "source"), str(exc)) from None
 
     def setup(self) -> None:
         self.source = sources.open_source(
@@ -289,6 +293,11 @@ class FrameSource(Stage):
                 self.rounds.deadline_s,
             )
         return False
+
+    def heartbeat_counters(self) -> dict:
+        counters = super().heartbeat_counters()
+        counters.update({f"source.{k}": n for k, n in dict(self.source.counters).items()})
+        return counters
 
     def _pump(self) -> None:
         if self.done:

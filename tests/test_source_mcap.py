@@ -277,7 +277,7 @@ def test_foxglove_image_channels_replay_one_file_per_round(tmp_path):
                     "timestamp": stamp,
                     "width": 4,
                     "height": 3,
-                    "encoding": "yuv422",
+                    "encoding": "32FC1",
                     "step": 8,
                     "data": b64(bytes(24)),
                 },
@@ -285,7 +285,7 @@ def test_foxglove_image_channels_replay_one_file_per_round(tmp_path):
         ],
     )
     with pytest.raises(
-        SourceError, match="c.mcap: image 0 on /cam/raw is unreadable: raw encoding 'yuv422'"
+        SourceError, match="c.mcap: image 0 on /cam/raw is unreadable: raw encoding '32FC1'"
     ):
         list(McapSource(tmp_path / "c.mcap").round_frames(0))
 

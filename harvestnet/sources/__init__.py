@@ -1,5 +1,5 @@
 """Where the robot's frames come from: the built-in scenario, a class-per-folder image tree, video
-files, a camera, or an MCAP recording — each a `Source` that hands the frame_source stage one round
+files, a camera, an MCAP recording, or a ROS 2 bag — each a `Source` that hands the frame_source stage one round
 of frames at a time. Pacing, encoding and publishing are the stage's; a source only says what the
 frames are, in which order, and (when it knows) their truth, media time and origin.
 
@@ -11,7 +11,8 @@ and `open_source` turns a spec into its `Source`. Adding a kind: a module with i
 The modules: base.py (the Source, its frames and errors), spec.py (the Spec base, its field types
 and the RunContext a spec is opened with), tree.py (the image-tree index and its split by track,
 which the trainer also draws its D^0 and test set from), capture.py (what the video and camera kinds
-share), and one module per kind: builtin, folder, video, camera, recording (the `mcap` kind).
+share), and one module per kind: builtin, folder, video, camera, recording (the `mcap` kind),
+rosbag.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from harvestnet.sources.builtin import BuiltinSource, BuiltinSpec
 from harvestnet.sources.camera import CameraSource, CameraSpec
 from harvestnet.sources.folder import FolderSpec, ImageFolderSource
 from harvestnet.sources.recording import McapSource, McapSpec
+from harvestnet.sources.rosbag import RosbagSource, RosbagSpec
 from harvestnet.sources.spec import RunContext, Spec
 from harvestnet.sources.video import VideoSource, VideoSpec
 
@@ -37,6 +39,7 @@ __all__ = [
     "CameraSpec",
     "FolderSpec",
     "McapSpec",
+    "RosbagSpec",
     "Source",
     "SourceError",
     "SourceFrame",
@@ -53,6 +56,7 @@ SOURCE_KINDS: dict[str, tuple[type[Spec], type[Source]]] = {
     "video": (VideoSpec, VideoSource),
     "camera": (CameraSpec, CameraSource),
     "mcap": (McapSpec, McapSource),
+    "rosbag": (RosbagSpec, RosbagSource),
 }
 
 SourceSpec = Annotated[

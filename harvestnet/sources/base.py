@@ -7,9 +7,10 @@ harvestnet/images.py's `resize`. A kind is a `Source` subclass whose `from_spec`
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from types import MappingProxyType
 
 import cv2
 import numpy as np
@@ -35,6 +36,8 @@ class SourceFrame:
 class Source(ABC):
     classes: tuple[str, ...] | None = None  # names of the truth indices, when known
     fps: float | None = None  # the rate at which its frames play in real time; None: no such rate
+    # what it counted on its own (frames it could not decode and skipped), for the stage's heartbeat
+    counters: Mapping[str, int] = MappingProxyType({})
 
     @classmethod
     @abstractmethod

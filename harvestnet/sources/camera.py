@@ -22,6 +22,10 @@ class CameraSpec(Spec):
     size: SizeSpec | None = 32
     every_n: PositiveInt = 1
 
+    @property
+    def gives_truth(self) -> bool:
+        return False
+
 
 class CameraSource(Source):
     """A live camera (cv2.VideoCapture's device index or name; a video file works too). Rounds are

@@ -19,14 +19,13 @@ from mcap.reader import make_reader
 from harvestnet.bus import records
 from harvestnet.bus.codec import MalformedMessage, decode, encode
 from harvestnet.bus.schemas import FRAME
-from harvestnet.images import Size, decode_image, resize
+from harvestnet.images import Size, decode_image, raw_to_rgb, resize
 from harvestnet.sources.base import Source, SourceError, SourceFrame
 from harvestnet.sources.spec import PositiveInt, RunContext, SizeSpec, Spec
 from harvestnet.storage.round_cache import METADATA_NAME as ROUND_CACHE_METADATA
 from harvestnet.storage.round_cache import CachedItem, read_round_cache
 
 IMAGE_SCHEMAS = ("foxglove.CompressedImage", "foxglove.RawImage")
-_RAW_CHANNELS = {"rgb8": 3, "bgr8": 3, "mono8": 1}
 _ROUND_CACHE_TOPICS = {"/camera/image": ("png", "jpeg"), "/camera/image_raw": ("raw",)}
 
 
@@ -258,26 +257,8 @@ def _decode_recorded(body: dict, channel) -> _Decoded:
 
 
 def _raw_rgb(body: dict, data: bytes) -> np.ndarray:
-    """A foxglove.RawImage's pixels as RGB; rows may be padded to `step` bytes."""
-    width, height, step, encoding = body["width"], body["height"], body["step"], body["encoding"]
-    if encoding not in _RAW_CHANNELS:
-        raise ValueError(f"raw encoding {encoding!r}; readable: {', '.join(_RAW_CHANNELS)}")
-    channels = _RAW_CHANNELS[encoding]
-    rows = np.frombuffer(data, dtype=np.uint8)
-    if rows.size < step * height or step < width * channels:
-        raise ValueError(
-            f"{rows.size} bytes do not hold {height} rows of step {step} ({width}x{height} {encoding})"
-        )
-    pixels = (
-        rows[: step * height]
-        .reshape(height, step)[:, : width * channels]
-        .reshape(height, width, channels)
-    )
-    if encoding == "bgr8":
-        return cv2.cvtColor(pixels, cv2.COLOR_BGR2RGB)
-    if encoding == "mono8":
-        return cv2.cvtColor(pixels, cv2.COLOR_GRAY2RGB)
-    return pixels.copy()
+    """A foxglove.RawImage's pixels as RGB (ROS 2's encodings; rows may be padded to `step`)."""
+    return raw_to_rgb(data, body["width"], body["height"], body["step"], body["encoding"])
 
 
 def _decode_frame(body: dict) -> _Decoded:

@@ -23,6 +23,16 @@ class Spec(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
+    @property
+    def gives_truth(self) -> bool:
+        """Whether its frames carry their class (labelled data replayed), so that ground truth can
+        annotate them. A kind that may (a recording of either) says True."""
+        return True
+
+    def check(self, base_dir: Path) -> None:
+        """What `--check` can find wrong without playing the source (SourceError); relative paths
+        are taken from base_dir. Most kinds have nothing to check beyond their fields."""
+
 
 @dataclass(frozen=True)
 class RunContext:

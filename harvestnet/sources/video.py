@@ -61,6 +61,10 @@ class VideoSpec(Spec):
     classes: list[str] | None = None
     truth_from: Literal["none", "parent"] = "none"
 
+    @property
+    def gives_truth(self) -> bool:
+        return self.truth_from != "none"
+
     @model_validator(mode="after")
     def _consistent(self) -> VideoSpec:
         FrameSubsampler(self.every_n, self.every_s)  # every_n or every_s, not both
