@@ -269,23 +269,32 @@ class Dataset:
     ) -> int:
         """Writes <directory>/<split>/<class>/<item id>.png|jpg for the items of `splits`, class
         named by class_names[label] or the label number; returns how many files were written."""
-        where, params = _split_filter(splits)
         written = 0
-        for item_id, image, fmt, shape, label, split in self._conn.execute(
-            f"SELECT id, image, image_format, shape, label, split FROM items WHERE {where} ORDER BY seq",
-            params,
-        ):
+        for item in self.items(splits):
+            label = item["label"]
             folder = (
                 Path(directory)
-                / split
+                / item["split"]
                 / (class_names[label] if class_names is not None else str(label))
             )
             folder.mkdir(parents=True, exist_ok=True)
+            image, fmt = item["image"], item["image_format"]
             if fmt == "raw":
-                image = encode_image(decode_image(image, fmt, _shape(shape)), "png")
-            (folder / f"{item_id}.{_EXTENSIONS[fmt]}").write_bytes(image)
+                image = encode_image(decode_image(image, fmt, item["shape"]), "png")
+            (folder / f"{item['id']}.{_EXTENSIONS[fmt]}").write_bytes(image)
             written += 1
         return written
+
+    def items(self, splits: Sequence[str] = SPLITS) -> Iterator[dict]:
+        """The items of `splits` in the order they were added, each a dict of its columns (shape
+        as a tuple or None)."""
+        where, params = _split_filter(splits)
+        cursor = self._conn.execute(f"SELECT * FROM items WHERE {where} ORDER BY seq", params)
+        columns = [c[0] for c in cursor.description]
+        for row in cursor:
+            item = dict(zip(columns, row))
+            item["shape"] = _shape(item["shape"])
+            yield item
 
     def close(self) -> None:
         self._conn.close()

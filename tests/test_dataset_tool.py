@@ -1,12 +1,16 @@
 """harvestnet-dataset as a user runs it: a real process on a real SQLite dataset and model registry."""
 
+import json
 import subprocess
 import sys
 
 import numpy as np
 from conftest import ROOT
+from rosbags.rosbag2 import Reader
 
+from harvestnet import ros2
 from harvestnet.images import decode_image, encode_image
+from harvestnet.sources.rosbag import RosbagSource
 from harvestnet.storage import layout
 from harvestnet.storage.dataset import Dataset
 from harvestnet.storage.models import ModelRegistry
@@ -107,3 +111,36 @@ def test_labels_beyond_the_named_classes_are_refused(tmp_path):
     done = tool("export", str(tmp_path / "tree"), "--storage", str(tmp_path / "run"))
     assert done.returncode == 1
     assert "label 2 has no name" in done.stderr and "--numbers" in done.stderr
+
+
+def test_export_as_a_ros2_bag_that_the_rosbag_source_and_rosbags_read_back(tmp_path):
+    rgbs = make_run(tmp_path / "run")
+    out = tmp_path / "harvest"
+    done = tool("export", str(out), "--storage", str(tmp_path / "run"), "--format", "rosbag2")
+    assert done.returncode == 0, done.stderr
+    assert done.stdout == f"wrote 5 images to {out} (train, val, test)\n"
+
+    source = RosbagSource(out, "/harvestnet/image")
+    images = [f.image for f in source.round_frames(0)]
+    assert len(images) == 5
+    # the stored bytes pass through: the PNGs give the very pixels, the JPEG what it decodes to
+    jpeg = decode_image(encode_image(rgbs[3], "jpeg"), "jpeg")
+    for got, want in zip(images, [*rgbs[:3], jpeg, rgbs[4]]):
+        assert np.array_equal(got, want)
+    with Reader(out) as bag:
+        labels = [
+            json.loads(ros2.deserialize(raw, c.msgtype).data)
+            for c, _, raw in bag.messages([c for c in bag.connections if c.topic.endswith("label")])
+        ]
+    assert [(lab["class"], lab["split"], lab["round"]) for lab in labels] == [
+        ("road", "train", -1),
+        ("vehicle", "train", -1),
+        ("road_work", "train", 0),
+        ("road_work", "train", 1),
+        ("vehicle", "test", -1),
+    ], labels
+    again = tool("export", str(out), "--storage", str(tmp_path / "run"), "--format", "rosbag2")
+    assert (again.returncode, again.stderr) == (
+        1,
+        f"error: {out} exists; export into a new folder\n",
+    )

@@ -2,19 +2,25 @@
 
     harvestnet-dataset summary [--topology FILE | --storage DIR]
     harvestnet-dataset export OUT [--topology FILE | --storage DIR] [--split train val test] [--numbers]
+                              [--format folder | rosbag2]
 
 The dataset is the SQLite file under the topology's storage root (docs/design.md); reading it
 while the pipeline runs is safe (WAL). Classes are named as the latest model in the registry names
 them (the trainer records them), else by number. The export writes OUT/<split>/<class>/<id>.png|jpg,
-the layout a folder source or any training script reads back.
+the layout a folder source or any training script reads back; `--format rosbag2` writes OUT as a
+ROS 2 bag (MCAP) that ROS tools, Foxglove and the rosbag source read: each item's image on
+/harvestnet/image (sensor_msgs/CompressedImage as stored; a raw one as sensor_msgs/Image) and its
+label on /harvestnet/label (std_msgs/String, JSON), both stamped with when it was added.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
+from harvestnet.images import decode_image
 from harvestnet.storage import layout
 from harvestnet.storage.dataset import SPLITS, Dataset
 from harvestnet.storage.models import ModelRegistry
@@ -68,17 +74,50 @@ def summary(dataset: Dataset, names: list[str] | None) -> list[str]:
     return lines
 
 
-def export(dataset: Dataset, out: Path, names: list[str] | None, splits: list[str]) -> int:
-    if out.exists() and any(out.iterdir()):
+def export(
+    dataset: Dataset, out: Path, names: list[str] | None, splits: list[str], fmt: str = "folder"
+) -> int:
+    if out.exists() and (fmt == "rosbag2" or any(out.iterdir())):  # never mixes two exports
         raise DatasetError(
-            f"{out} is not empty; export into a new folder"
-        )  # never mixes two exports
+            f"{out} {'exists' if fmt == 'rosbag2' else 'is not empty'}; export into a new folder"
+        )
     labels = {label for entry in dataset.rounds_summary() for label in entry["labels"]}
     if names is not None and labels and max(labels) >= len(names):
         raise DatasetError(
             f"label {max(labels)} has no name among the model's {len(names)} classes; try --numbers"
         )
+    if fmt == "rosbag2":
+        return export_rosbag(dataset, out, names, splits)
     return dataset.export(out, names, splits)
+
+
+IMAGE_TOPIC, LABEL_TOPIC = "/harvestnet/image", "/harvestnet/label"
+
+
+def export_rosbag(dataset: Dataset, out: Path, names: list[str] | None, splits: list[str]) -> int:
+    """The items as a ROS 2 bag; returns how many images it holds."""
+    from harvestnet import ros2  # rosbags' typestore: only for this format
+
+    String = ros2.TYPESTORE.types[ros2.STRING]
+
+    def messages():
+        last = 0
+        for item in dataset.items(splits):
+            # A dataset keeps when an item was added, not when it was captured; the log times
+            # only need to be increasing.
+            t_ns = last = max(round(item["added_at"] * 1e9), last + 1)
+            image, fmt = item["image"], item["image_format"]
+            if fmt == "raw":
+                msg = ros2.image_message(decode_image(image, fmt, item["shape"]), t_ns, "camera")
+            else:
+                msg = ros2.compressed_message(image, fmt, t_ns, "camera")
+            label = item["label"]
+            about = {k: item[k] for k in ("id", "label", "split", "round", "robot", "annotator")}
+            about["class"] = names[label] if names is not None else str(label)
+            yield IMAGE_TOPIC, msg, t_ns
+            yield LABEL_TOPIC, String(data=json.dumps(about)), t_ns
+
+    return ros2.write_bag(out, messages()) // 2
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -92,6 +131,12 @@ def main(argv: list[str] | None = None) -> int:
     }
     commands["export"].add_argument("out", type=Path, help="a new or empty folder")
     commands["export"].add_argument("--split", nargs="+", choices=SPLITS, default=list(SPLITS))
+    commands["export"].add_argument(
+        "--format",
+        choices=("folder", "rosbag2"),
+        default="folder",
+        help="a class-per-folder tree (default), or a ROS 2 bag in MCAP",
+    )
     for p in commands.values():
         where = p.add_mutually_exclusive_group()
         where.add_argument(
@@ -108,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.command == "summary":
                 print("\n".join(summary(dataset, names)))
             else:
-                n = export(dataset, args.out, names, args.split)
+                n = export(dataset, args.out, names, args.split, args.format)
                 print(f"wrote {n} images to {args.out} ({', '.join(args.split)})")
         finally:
             dataset.close()
