@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 import pytest
 from conftest import ROOT, launch
+from rosbags.rosbag2 import StoragePlugin, Writer
 
 from harvestnet import ros2
 from harvestnet.images import encode_image
@@ -181,3 +182,14 @@ def test_check_names_the_bag_topics_and_the_annotator_that_cannot_label_a_bag(tm
         "stages.annotator.params.mode: ground_truth, but the rosbag source of source gives no "
         "truth: label with mode: web (a person) or teacher (a model)\n"
     ), run.stderr
+
+
+def test_a_bag_in_sqlite_storage_reads_as_one_in_mcap(tmp_path):
+    """Humble's default storage (.db3), written by the same library."""
+    with Writer(tmp_path / "humble", version=8, storage_plugin=StoragePlugin.SQLITE3) as writer:
+        conn = writer.add_connection("/cam", ros2.IMAGE, typestore=ros2.TYPESTORE)
+        for i in range(3):
+            writer.write(conn, T0 + i, ros2.serialize(ros2.image_message(solid(), T0 + i)))
+    frames = list(RosbagSource(tmp_path / "humble").round_frames(0))
+    assert [f.t_ns for f in frames] == [T0, T0 + 1, T0 + 2]
+    assert all(np.array_equal(f.image, solid()) for f in frames)
