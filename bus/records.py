@@ -2,9 +2,10 @@
 harvestnet-replay and an MCAP frame source read back.
 
 A message's JSON form has its schema's bytes fields as base64 strings and any other bytes tagged
-({"$base64": ...}), so from_json restores every byte. A recorded Frame is also a Foxglove
-CompressedImage (its image under `data`, a `timestamp` from t_ns). A recording is MCAP: one
-channel per key, JSON messages with JSON schemas (docs/tools.md).
+({"$base64": ...}), so from_json restores every byte. A recorded Frame is also a Foxglove image
+(frame_image: a CompressedImage, or a RawImage when raw, its image under `data`, a `timestamp`
+from t_ns). A recording is MCAP: one channel per key, JSON messages with JSON schemas
+(docs/tools.md).
 """
 
 from __future__ import annotations
@@ -63,24 +64,19 @@ def _untag_bytes(value: Any) -> Any:
 
 
 def to_record(msg: dict[str, Any]) -> dict[str, Any]:
-    """What record writes: the JSON form; a Frame also as a foxglove.CompressedImage (its frame_id
-    and format already are), with the image under `data` and a timestamp from t_ns."""
-    body = to_json(msg)
-    if msg["schema"] == FRAME.name:
-        body["data"] = body.pop("image")
-        body["timestamp"] = {
-            "sec": msg["t_ns"] // 1_000_000_000,
-            "nsec": msg["t_ns"] % 1_000_000_000,
-        }
-    return body
+    """What record writes: the JSON form; a Frame also as its Foxglove image (frame_image), the
+    image under `data`. ValueError for a raw Frame whose bytes do not fill its shape."""
+    if msg["schema"] != FRAME.name:
+        return to_json(msg)
+    _, image = frame_image(msg)
+    body = to_json({k: v for k, v in msg.items() if k != "image"})
+    return body | image | {"data": base64.b64encode(image["data"]).decode("ascii")}
 
 
 def from_record(body: dict[str, Any]) -> dict[str, Any]:
     """The message a recorded JSON body was made from (inverse of to_record)."""
     if body.get("schema") == FRAME.name:
-        body = {k: v for k, v in body.items() if k not in ("data", "timestamp")} | {
-            "image": body["data"]
-        }
+        body = {k: v for k, v in body.items() if k not in _IMAGE_ONLY} | {"image": body["data"]}
     return from_json(body)
 
 
@@ -107,9 +103,6 @@ def payload_of(data: bytes) -> tuple[str, Wire]:
 
 # ---- MCAP ---------------------------------------------------------------------------------------
 
-# Foxglove recognises an image only by this schema name; our own name is the JSON schema's title
-# and every message's "schema" field.
-FOXGLOVE_IMAGE = "foxglove.CompressedImage"
 _JSON_TYPES = {
     str: "string",
     int: "integer",
@@ -127,18 +120,77 @@ _TIME = {
         "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
     },
 }
+_UINT32 = {"type": "integer", "minimum": 0}
+
+# Foxglove's image schemas in their JSON form (times {sec, nsec}, bytes base64), field for field as
+# the foxglove-sdk package ships them (tests/test_foxglove_schemas.py). Foxglove recognises an
+# image only by the schema name; our own name is the JSON schema's title and every message's
+# "schema" field.
+COMPRESSED_IMAGE, RAW_IMAGE = "foxglove.CompressedImage", "foxglove.RawImage"
+FOXGLOVE_IMAGES: dict[str, dict[str, Any]] = {
+    COMPRESSED_IMAGE: {
+        "timestamp": _TIME,
+        "frame_id": {"type": "string"},
+        "data": _BASE64,
+        "format": {"type": "string"},
+    },
+    RAW_IMAGE: {
+        "timestamp": _TIME,
+        "frame_id": {"type": "string"},
+        "width": _UINT32,
+        "height": _UINT32,
+        "encoding": {"type": "string"},
+        "step": _UINT32,
+        "data": _BASE64,
+    },
+}
+# what a recorded Frame has only as a Foxglove image
+_IMAGE_ONLY = {f for props in FOXGLOVE_IMAGES.values() for f in props} - FRAME.fields.keys()
 
 
-def record_schema(schema: Schema) -> tuple[str, dict[str, Any]]:
-    """(MCAP schema name, JSON schema) of a message type as record writes it."""
+def image_schema(frame: dict[str, Any]) -> str:
+    """The Foxglove image schema a Frame is shown as: png and jpeg as they are, raw RGB as rgb8."""
+    return RAW_IMAGE if frame["format"] == "raw" else COMPRESSED_IMAGE
+
+
+def frame_image(frame: dict[str, Any]) -> tuple[str, dict[str, Any]]:
+    """(schema name, fields) of the Foxglove image a Frame is, `data` its image bytes unchanged and
+    `timestamp` its t_ns; ValueError for a raw Frame whose bytes do not fill its (H, W, 3) shape."""
+    stamp = {"sec": frame["t_ns"] // 1_000_000_000, "nsec": frame["t_ns"] % 1_000_000_000}
+    image, name = frame["image"], image_schema(frame)
+    if name == COMPRESSED_IMAGE:
+        return name, {
+            "timestamp": stamp,
+            "frame_id": frame["frame_id"],
+            "data": image,
+            "format": frame["format"],
+        }
+    shape = frame["shape"]
+    if len(shape) != 3 or shape[2] != 3 or len(image) != shape[0] * shape[1] * 3:
+        raise ValueError(f"a raw frame of {len(image)} bytes is no RGB image of shape {shape}")
+    height, width, _ = shape
+    return name, {
+        "timestamp": stamp,
+        "frame_id": frame["frame_id"],
+        "width": width,
+        "height": height,
+        "encoding": "rgb8",
+        "step": width * 3,
+        "data": image,
+    }
+
+
+def record_schema(schema: Schema, image: str | None = None) -> tuple[str, dict[str, Any]]:
+    """(MCAP schema name, JSON schema) of a message type as record writes it; a Frame as the
+    Foxglove `image` schema (image_schema; default a CompressedImage)."""
     props: dict[str, Any] = {"schema": {"const": schema.name}, "v": {"const": schema.version}}
     for field, types in (schema.fields | schema.optional).items():
         props[field] = dict(_BASE64) if types is bytes else _json_type(types)
     name = schema.name
     if schema is FRAME:
-        props["data"] = props.pop("image")
-        props["timestamp"] = _TIME
-        name = FOXGLOVE_IMAGE
+        name = image or COMPRESSED_IMAGE
+        del props["image"]
+        props |= FOXGLOVE_IMAGES[name]
     required = sorted(props.keys() - schema.optional.keys())
     return name, {"title": schema.name, "type": "object", "properties": props, "required": required}
 
@@ -158,16 +210,20 @@ class Recorder:
     def __init__(self, file) -> None:
         self._writer = Writer(file)  # chunked and indexed (Foxglove seeks), zstd
         self._writer.start(profile="", library="harvestnet-tap")
-        self._schemas: dict[str, int] = {}
-        self._channels: dict[str, int] = {}
+        # by our schema name or key, and a Frame's Foxglove schema (it depends on its format)
+        self._schemas: dict[tuple[str, str | None], int] = {}
+        self._channels: dict[tuple[str, str | None], int] = {}
         self._sequence: dict[str, int] = defaultdict(int)
         self.counts: dict[str, int] = defaultdict(int)
 
     def add(self, key: str, msg: dict[str, Any], log_ns: int, publish_ns: int) -> None:
+        """Writes one message; ValueError (nothing written) for a Frame that is no image."""
         data = json.dumps(to_record(msg), separators=(",", ":")).encode()
+        schema = ALL[msg["schema"]]
+        channel = self._channel(key, schema, image_schema(msg) if schema is FRAME else None)
         self._sequence[key] += 1
         self._writer.add_message(
-            self._channel(key, ALL[msg["schema"]]),
+            channel,
             log_time=log_ns,
             data=data,
             publish_time=publish_ns,
@@ -175,17 +231,17 @@ class Recorder:
         )
         self.counts[key] += 1
 
-    def _channel(self, key: str, schema: Schema) -> int:
-        if key not in self._channels:
-            if schema.name not in self._schemas:
-                name, body = record_schema(schema)
-                self._schemas[schema.name] = self._writer.register_schema(
+    def _channel(self, key: str, schema: Schema, image: str | None) -> int:
+        if (key, image) not in self._channels:
+            if (schema.name, image) not in self._schemas:
+                name, body = record_schema(schema, image)
+                self._schemas[schema.name, image] = self._writer.register_schema(
                     name, "jsonschema", json.dumps(body).encode()
                 )
-            self._channels[key] = self._writer.register_channel(
-                key, "json", self._schemas[schema.name]
+            self._channels[key, image] = self._writer.register_channel(
+                key, "json", self._schemas[schema.name, image]
             )
-        return self._channels[key]
+        return self._channels[key, image]
 
     def finish(self) -> None:
         self._writer.finish()

@@ -382,9 +382,12 @@ def _record_one(recorder: Recorder, item: Received) -> int:
         return 1
     for msg in messages:
         own = msg.get("t_ns") if msg["schema"] == FRAME.name else None
-        recorder.add(
-            item.key, msg, log_ns=item.recv_ns, publish_ns=own or item.stamp_ns or item.recv_ns
-        )
+        try:
+            recorder.add(
+                item.key, msg, log_ns=item.recv_ns, publish_ns=own or item.stamp_ns or item.recv_ns
+            )
+        except ValueError:  # a Frame that is no image
+            malformed += 1
     return malformed
 
 
