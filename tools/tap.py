@@ -1,10 +1,12 @@
 """harvestnet-tap: look at a running pipeline's bus — which stages are alive, what they publish,
-how fast — and record it to MCAP. The tap is a Zenoh client of the pipeline's router and only
-listens; what attaching it costs the pipeline is measured in docs/tools.md.
+how fast — record it to MCAP, or serve it live to Foxglove. The tap is a Zenoh client of the
+pipeline's router and only listens; what attaching it costs the pipeline is measured in
+docs/tools.md.
 """
 
 # (The docstring is the --help text.) This module is the command line: joining the bus is
-# tools/client.py, the JSON and MCAP form of messages bus/records.py.
+# tools/client.py, the JSON and MCAP form of messages bus/records.py, the Foxglove channels
+# tools/foxglove_bridge.py.
 
 from __future__ import annotations
 
@@ -19,6 +21,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import foxglove
 import numpy as np
 import zenoh
 
@@ -40,6 +43,7 @@ from harvestnet.tools.client import (
     open_client,
     resolve,
 )
+from harvestnet.tools.foxglove_bridge import Bridge
 
 FLOAT32_FIELDS = ("conf", "embedding")  # bytes fields that carry float32 arrays (bus/schemas.py)
 SHORT_FLOATS = 8  # float arrays up to this long are printed in full
@@ -327,28 +331,41 @@ def owner(exprs: list[str]) -> Callable[[str], int | None]:
     return find
 
 
+def subscribe_all(
+    session: zenoh.Session, exprs: list[str], mailbox: Mailbox
+) -> list[zenoh.Subscriber]:
+    """What record and foxglove hear: every message on the expressions, each once, and each state
+    publisher's whole late-joiner cache (bus/qos.py), as a stage joining now gets it."""
+    find = owner(exprs)
+    return [
+        subscribe_samples(
+            session,
+            e,
+            "state",
+            mailbox.callback(lambda key, i=i: find(key) == i),
+            qos.DEEPEST_HISTORY,
+        )
+        for i, e in enumerate(exprs)
+    ]
+
+
+def own_time(item: Received, msg: dict[str, Any]) -> int:
+    """A message's own time: a Frame's t_ns, else the publisher's Zenoh timestamp, else its arrival."""
+    own = msg.get("t_ns") if msg["schema"] == FRAME.name else None
+    return own or item.stamp_ns or item.recv_ns
+
+
 def cmd_record(session: zenoh.Session, bus: Bus, args: argparse.Namespace, stop: Stopper) -> int:
     exprs = [resolve(e, bus) for e in args.keyexpr] or [keys.pipeline_wildcard(bus.pipeline)]
     out = Path(args.output)
     if out.exists():
         raise ToolError(f"{out} exists; choose another -o or remove it")
-    find = owner(exprs)
     mailbox = Mailbox()
     malformed = 0
     started = time.monotonic()
     with open(out, "wb") as f:
         recorder = Recorder(f)
-        subs = [
-            # each state publisher's whole late-joiner cache (bus/qos.py), as a stage joining now gets it
-            subscribe_samples(
-                session,
-                e,
-                "state",
-                mailbox.callback(lambda key, i=i: find(key) == i),
-                qos.DEEPEST_HISTORY,
-            )
-            for i, e in enumerate(exprs)
-        ]
+        subs = subscribe_all(session, exprs, mailbox)
         print(f"recording {', '.join(exprs)} to {out}", file=sys.stderr, flush=True)
         try:
             while not stop and (
@@ -363,15 +380,22 @@ def cmd_record(session: zenoh.Session, bus: Bus, args: argparse.Namespace, stop:
             while (item := mailbox.get(0)) is not None:  # what arrived before the undeclare
                 malformed += _record_one(recorder, item)
             recorder.finish()
-    total = sum(recorder.counts.values())
+    _summary("recorded", f"to {out}", started, recorder.counts, malformed, mailbox.dropped)
+    return 0
+
+
+def _summary(
+    done: str, where: str, started: float, counts: dict[str, int], malformed: int, dropped: int
+) -> None:
+    """The line on exit, then each key's count."""
     print(
-        f"recorded {total} messages on {len(recorder.counts)} keys in {time.monotonic() - started:.1f} s to {out}"
-        f"; skipped {malformed} malformed, dropped {mailbox.dropped} (tap behind)",
+        f"{done} {sum(counts.values())} messages on {len(counts)} keys in "
+        f"{time.monotonic() - started:.1f} s {where}; skipped {malformed} malformed, "
+        f"dropped {dropped} (tap behind)",
         file=sys.stderr,
     )
-    for key, n in sorted(recorder.counts.items()):
+    for key, n in sorted(counts.items()):
         print(f"  {n:8d}  {key}", file=sys.stderr)
-    return 0
 
 
 def _record_one(recorder: Recorder, item: Received) -> int:
@@ -381,11 +405,67 @@ def _record_one(recorder: Recorder, item: Received) -> int:
     except MalformedMessage:
         return 1
     for msg in messages:
-        own = msg.get("t_ns") if msg["schema"] == FRAME.name else None
         try:
-            recorder.add(
-                item.key, msg, log_ns=item.recv_ns, publish_ns=own or item.stamp_ns or item.recv_ns
-            )
+            recorder.add(item.key, msg, log_ns=item.recv_ns, publish_ns=own_time(item, msg))
+        except ValueError:  # a Frame that is no image
+            malformed += 1
+    return malformed
+
+
+# ---- foxglove -------------------------------------------------------------------------------------
+
+
+def cmd_foxglove(session: zenoh.Session, bus: Bus, args: argparse.Namespace, stop: Stopper) -> int:
+    exprs = [resolve(e, bus) for e in args.keyexpr] or [keys.pipeline_wildcard(bus.pipeline)]
+    context = foxglove.Context()
+    bridge = Bridge(context)
+    try:
+        server = foxglove.start_server(
+            name=f"harvestnet {bus.pipeline}",
+            host=args.host,
+            port=args.port,
+            context=context,
+            server_listener=bridge,
+        )
+    except RuntimeError as exc:  # the SDK's FoxgloveError: "...: Failed to bind port: <why>"
+        why = str(exc).rpartition("Failed to bind port: ")[2]
+        raise ToolError(f"cannot serve Foxglove on {args.host}:{args.port}: {why}") from None
+    mailbox = Mailbox()
+    malformed = 0
+    started = time.monotonic()
+    url = f"ws://{f'[{args.host}]' if ':' in args.host else args.host}:{server.port}"
+    try:
+        subs = subscribe_all(session, exprs, mailbox)
+        print(
+            f"serving {', '.join(exprs)} to Foxglove at {url} (Open connection > Foxglove WebSocket)",
+            file=sys.stderr,
+            flush=True,
+        )
+        try:
+            while not stop and (
+                args.duration is None or time.monotonic() - started < args.duration
+            ):
+                item = mailbox.get(0.1)
+                if item is not None:
+                    malformed += _serve_one(bridge, item)
+        finally:
+            for sub in subs:
+                sub.undeclare()
+    finally:
+        server.stop()
+    _summary("served", f"at {url}", started, bridge.counts, malformed, mailbox.dropped)
+    return 0
+
+
+def _serve_one(bridge: Bridge, item: Received) -> int:
+    """Serve the payload's messages, each at its own time; returns how many were malformed."""
+    try:
+        messages, malformed = decode_any(item.payload)
+    except MalformedMessage:
+        return 1
+    for msg in messages:
+        try:
+            bridge.add(item.key, msg, own_time(item, msg))
         except ValueError:  # a Frame that is no image
             malformed += 1
     return malformed
@@ -430,9 +510,28 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("-o", "--output", required=True, help="the MCAP file to write (must not exist)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S s (else Ctrl-C)")
+    p = sub.add_parser(
+        "foxglove", help="a Foxglove WebSocket server of the bus: camera, decisions, θ, metrics"
+    )
+    p.add_argument(
+        "keyexpr",
+        nargs="*",
+        help="what to serve (default: harvestnet/<pipeline>/**, no heartbeats)",
+    )
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    p.add_argument(
+        "--port", type=_port, default=8765, help="port to listen on (default 8765; 0: any free one)"
+    )
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S s (else Ctrl-C)")
     for p in sub.choices.values():
         add_bus_args(p)
     return ap
+
+
+def _port(text: str) -> int:
+    if not text.isdigit() or int(text) > 65535:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port (0-65535)")
+    return int(text)
 
 
 COMMANDS = {
@@ -441,6 +540,7 @@ COMMANDS = {
     "hz": cmd_rates,
     "bw": cmd_rates,
     "record": cmd_record,
+    "foxglove": cmd_foxglove,
 }
 
 
