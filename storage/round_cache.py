@@ -52,6 +52,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 from zstandard import ZstdError
 
+from harvestnet.bus.records import COMPRESSED_IMAGE, FOXGLOVE_IMAGES, RAW_IMAGE
 from harvestnet.storage.layout import (
     cache_of_journal,
     compacting_path,
@@ -66,38 +67,10 @@ COMPRESSED_FORMATS = ("png", "jpeg")
 CHUNK_SIZE = 1024 * 1024
 COMPRESSION = CompressionType.ZSTD
 
-_TIME = {
-    "type": "object",
-    "properties": {
-        "sec": {"type": "integer", "minimum": 0},
-        "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
-    },
-}
-_BASE64 = {"type": "string", "contentEncoding": "base64"}
-
-# topic -> (schema name, JSON schema); Foxglove's JSON form of its image schemas, bytes as base64.
+# topic -> (schema name, JSON schema); the images in Foxglove's JSON form (bus/records.py).
 _CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
-    "/camera/image": (
-        "foxglove.CompressedImage",
-        {
-            "timestamp": _TIME,
-            "frame_id": {"type": "string"},
-            "data": _BASE64,
-            "format": {"type": "string"},
-        },
-    ),
-    "/camera/image_raw": (
-        "foxglove.RawImage",
-        {
-            "timestamp": _TIME,
-            "frame_id": {"type": "string"},
-            "width": {"type": "integer", "minimum": 0},
-            "height": {"type": "integer", "minimum": 0},
-            "encoding": {"type": "string"},
-            "step": {"type": "integer", "minimum": 0},
-            "data": _BASE64,
-        },
-    ),
+    "/camera/image": (COMPRESSED_IMAGE, FOXGLOVE_IMAGES[COMPRESSED_IMAGE]),
+    "/camera/image_raw": (RAW_IMAGE, FOXGLOVE_IMAGES[RAW_IMAGE]),
     "/prediction": (
         "harvestnet.Prediction",
         {
