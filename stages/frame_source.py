@@ -233,6 +233,12 @@ class FrameSource(Stage):
         else:
             self.alive.discard(stage)
 
+    def stop(self, reason: str, exit_code: int = 0) -> None:
+        super().stop(reason, exit_code)
+        source = getattr(self, "source", None)  # none before setup()
+        if source is not None:
+            source.interrupt()  # a live source waiting on a silent topic would hold the loop
+
     def teardown(self) -> None:
         self._tokens.undeclare()
         self.source.close()
@@ -317,6 +323,8 @@ class FrameSource(Stage):
                 return  # paced: the rest of the round goes out as the pipeline takes it
             frame = next(self.frames, None)
             if frame is None:
+                if self.stopping:  # a live source gave up waiting: the round is not over
+                    return
                 break
             # noted before it goes: a kill in between loses this frame rather than sending it twice
             self._note("sending", self.round, self.seq + 1)

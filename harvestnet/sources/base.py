@@ -52,6 +52,10 @@ class Source(ABC):
     def round_frames(self, r: int) -> Iterator[SourceFrame]:
         """Round r's frames in order; the same every time for the same configuration and seed."""
 
+    def interrupt(self) -> None:  # noqa: B027 (a source that never waits long has nothing to do)
+        """The stage is stopping: a round_frames waiting for a live frame ends soon after (without
+        its frame). Called from any thread, a signal handler included, so it only sets a flag."""
+
     def close(self) -> None:  # noqa: B027 (most sources hold nothing open)
         """Releases what the source holds open (a camera)."""
 
