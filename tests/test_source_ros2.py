@@ -1,13 +1,27 @@
-"""rmw_zenoh's wire format (harvestnet/rmw_zenoh.py): its keys and its attachment."""
+"""The ros2 source: a live ROS 2 image topic as rmw_zenoh puts it on Zenoh. No ROS install: a plain
+Zenoh session on a loopback router publishes CDR messages with rmw_zenoh's attachment on its keys
+(harvestnet/rmw_zenoh.py), as an rmw_zenoh publisher would."""
 
+import signal
+import threading
+import time
+
+import cv2
+import numpy as np
 import pytest
 import zenoh
+from conftest import start_stage, wait_for
+from pydantic import ValidationError
 from zenoh.ext import Int64, z_serialize
 
-from harvestnet import rmw_zenoh, ros2
+from harvestnet import rmw_zenoh, ros2, topology
+from harvestnet.bus import keys, schemas
+from harvestnet.sources import parse_source_spec
+from harvestnet.sources.ros2 import QUEUE_FRAMES, Ros2Source
 
 TOPIC = "/camera/image_raw"
 GID = bytes(range(16))
+T0 = 1_700_000_000_123_456_789  # a header stamp, ns
 
 
 def test_keys_are_rmw_zenohs():
@@ -53,3 +67,171 @@ def test_the_attachment_is_zenoh_ext_serialization_of_seq_stamp_and_gid():
     ]:
         with pytest.raises(ValueError, match=why):
             rmw_zenoh.Attachment.parse(bad)
+
+
+def test_the_spec_checks_topic_and_endpoints():
+    spec = parse_source_spec({"kind": "ros2", "topic": "camera/image_raw"})
+    assert spec.topic == TOPIC and spec.connect == ["tcp/localhost:7447"]
+    assert spec.domain_id == 0 and not spec.gives_truth
+    with pytest.raises(ValidationError, match="not a ROS 2 topic name"):
+        parse_source_spec({"kind": "ros2", "topic": "/camera image"})
+    with pytest.raises(ValidationError, match="no Zenoh protocol 'tpc'"):
+        parse_source_spec({"kind": "ros2", "topic": TOPIC, "connect": ["tpc/localhost:7447"]})
+
+
+class Robot:
+    """What an rmw_zenoh publisher puts on the bus: CDR payloads with the attachment, on the key of
+    the message's type and type hash."""
+
+    def __init__(self, session: zenoh.Session, topic: str = TOPIC):
+        self.session, self.topic, self.seq = session, topic, 0
+        self._pubs: dict[str, zenoh.Publisher] = {}
+
+    def publisher(self, msgtype: str) -> zenoh.Publisher:
+        if msgtype not in self._pubs:
+            key = rmw_zenoh.topic_key(0, self.topic, msgtype, ros2.type_hash(msgtype))
+            self._pubs[msgtype] = self.session.declare_publisher(key)
+        return self._pubs[msgtype]
+
+    def heard(self, msgtype: str = ros2.IMAGE) -> None:
+        assert wait_for(lambda: self.publisher(msgtype).matching_status.matching, 10)
+
+    def put(self, msgtype: str, payload: bytes, source_ns: int = T0 + 5, seq: int | None = None):
+        self.seq = self.seq + 1 if seq is None else seq
+        attachment = rmw_zenoh.Attachment(self.seq, source_ns, GID).to_bytes()
+        self.publisher(msgtype).put(payload, attachment=attachment)
+
+    def image(self, rgb: np.ndarray, stamp_ns: int = T0, **kw) -> None:
+        self.put(ros2.IMAGE, ros2.serialize(ros2.image_message(rgb, stamp_ns)), **kw)
+
+    def png(self, rgb: np.ndarray, stamp_ns: int = T0, **kw) -> None:
+        ok, data = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        msg = ros2.compressed_message(data.tobytes(), "png", stamp_ns)
+        self.put(ros2.COMPRESSED_IMAGE, ros2.serialize(msg), **kw)
+
+    def close(self) -> None:
+        for pub in self._pubs.values():
+            pub.undeclare()
+
+
+class Reader:
+    """The source's frames, read on a thread of their own as the frame_source stage would."""
+
+    def __init__(self, source: Ros2Source, rounds: int = 1):
+        self.source, self.frames = source, []
+        self.thread = threading.Thread(target=self._run, args=(rounds,), daemon=True)
+        self.thread.start()
+
+    def _run(self, rounds: int) -> None:
+        for r in range(rounds):
+            self.frames.extend(self.source.round_frames(r))
+
+    def wait(self, n: int) -> list:
+        assert wait_for(lambda: len(self.frames) >= n, 10), (self.frames, self.source.counters)
+        return self.frames
+
+
+@pytest.fixture
+def robot(bus):
+    r = Robot(bus.session)
+    try:
+        yield r
+    finally:
+        r.close()
+
+
+def _rgb(seed: int, h: int = 6, w: int = 8) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 256, (h, w, 3), dtype=np.uint8)
+
+
+def test_images_arrive_with_their_pixels_and_stamps_and_bad_messages_are_counted(bus, robot):
+    source = Ros2Source(TOPIC, 3, connect=[bus.endpoint], clock=lambda: 42)
+    try:
+        robot.heard(ros2.IMAGE)
+        robot.heard(ros2.COMPRESSED_IMAGE)
+        reader = Reader(source, rounds=2)
+        robot.image(_rgb(1))
+        robot.put(ros2.IMAGE, b"\x00\x01\x00\x00 not CDR")  # a payload that does not decode
+        robot.png(_rgb(2), stamp_ns=0)  # no header stamp: the publish time stands in
+        reader.wait(2)  # taken: the queue never overflows, however slow the reader thread
+        wrong = rmw_zenoh.topic_key(0, TOPIC, ros2.STRING, ros2.type_hash(ros2.STRING))
+        robot.session.put(
+            wrong, b"\x00\x01\x00\x00", attachment=rmw_zenoh.Attachment(1, 1, GID).to_bytes()
+        )
+        robot.publisher(ros2.IMAGE).put(ros2.serialize(ros2.image_message(_rgb(9), T0)))  # none
+        robot.image(_rgb(3), stamp_ns=0, source_ns=0)  # neither: its arrival
+        robot.image(_rgb(4), seq=robot.seq + 3)  # two that never came
+        frames = reader.wait(4)
+        assert [f.image.tolist() for f in frames] == [_rgb(s).tolist() for s in (1, 2, 3, 4)]
+        assert [f.captured_ns for f in frames] == [T0, T0 + 5, 42, T0]
+        assert all(f.truth is None and f.t_ns is None for f in frames)
+        assert frames[0].track == f"ros2:{TOPIC}@{T0 // 10**10 * 10}s"
+        assert frames[0].ref == f"ros2:{TOPIC}#1"
+        counted = dict(source.counters)
+        assert counted == {"undecodable": 2, "wrong_type": 1, "dropped": 0, "missed": 2}, counted
+    finally:
+        source.interrupt()
+        reader.thread.join(timeout=2)
+        assert not reader.thread.is_alive(), "interrupt() did not end the wait"
+        source.close()
+
+
+def test_frames_the_pipeline_does_not_take_in_time_are_dropped_oldest_first(bus, robot):
+    source = Ros2Source(TOPIC, 100, connect=[bus.endpoint], size=(4, 3), every_n=2)
+    try:
+        robot.heard()
+        for s in range(12):  # nobody reads: the queue keeps the latest
+            robot.image(_rgb(s))
+        kept = 6  # every_n: 2
+        assert wait_for(lambda: source.counters["dropped"] == kept - QUEUE_FRAMES, 10)
+        reader = Reader(source)
+        frames = reader.wait(QUEUE_FRAMES)
+        assert [f.ref for f in frames] == [f"ros2:{TOPIC}#{s}" for s in (5, 7, 9, 11)]
+        assert frames[0].image.shape == (3, 4, 3)  # size (w, h)
+    finally:
+        source.interrupt()
+        source.close()
+
+
+LIVE = """
+pipeline: r2test
+zenoh:
+  mode: peer
+  router: {{embedded: true, listen: ["{endpoint}"]}}
+hosts: {{local: {{}}}}
+storage: {{root: "{root}"}}
+rounds: {{count: 2, frames_per_round: 2, mode: live}}
+stages:
+  source:
+    kind: frame_source
+    params: {{source: {{kind: ros2, topic: {topic}, connect: ["{endpoint}"], size: null}}, encoding: png}}
+"""
+
+
+def test_a_frame_source_stage_reports_undecodable_frames_and_stops_on_a_silent_topic(
+    tmp_path, bus, robot
+):
+    # One router for both, as on a robot whose rmw_zenohd our pipeline also uses.
+    path = tmp_path / "topology.yaml"
+    path.write_text(LIVE.format(endpoint=bus.endpoint, root=tmp_path / "run", topic=TOPIC))
+    topo = topology.load(path)
+    beats = bus.listen(keys.heartbeat_key("r2test", "local", "source"), schemas.HEARTBEAT, "state")
+    frames = bus.listen(topo.stages["source"].outputs["frames"], schemas.FRAME)
+    proc = start_stage("source", topology_file=path)
+    try:
+        robot.heard()
+        robot.put(ros2.IMAGE, b"garbage")
+        robot.image(_rgb(5))
+
+        def counted() -> int:
+            return max((b["counters"].get("source.undecodable", 0) for b in beats), default=0)
+
+        assert wait_for(lambda: counted() == 1 and frames, 30), (proc.out, beats[-1:])
+        assert frames[0]["t_ns"] == T0 and frames[0]["shape"] == [6, 8, 3]
+        time.sleep(0.3)  # the topic is silent now: the stage waits in the source for frame 2
+        began = time.monotonic()
+        assert proc.stop(timeout=10, sig=signal.SIGTERM) == 0, proc.out
+        assert time.monotonic() - began < 3, proc.out
+        assert "stopping: SIGTERM" in proc.out and "exiting hard" not in proc.out
+    finally:
+        proc.kill()

@@ -1,7 +1,8 @@
 """Where the robot's frames come from: the built-in scenario, a class-per-folder image tree, video
-files, a camera, an MCAP recording, or a ROS 2 bag — each a `Source` that hands the frame_source stage one round
-of frames at a time. Pacing, encoding and publishing are the stage's; a source only says what the
-frames are, in which order, and (when it knows) their truth, media time and origin.
+files, a camera, an MCAP recording, a ROS 2 bag or a live ROS 2 topic — each a `Source` that hands
+the frame_source stage one round of frames at a time. Pacing, encoding and publishing are the
+stage's; a source only says what the frames are, in which order, and (when it knows) their truth,
+media time and origin.
 
 `SOURCE_KINDS` lists the kinds: each a spec class (its configuration, with a `kind` literal) and a
 source class (built from the spec by `from_spec`). `SourceSpec` is their pydantic union on `kind`
@@ -12,7 +13,7 @@ The modules: base.py (the Source, its frames and errors), spec.py (the Spec base
 and the RunContext a spec is opened with), tree.py (the image-tree index and its split by track,
 which the trainer also draws its D^0 and test set from), capture.py (what the video and camera kinds
 share), and one module per kind: builtin, folder, video, camera, recording (the `mcap` kind),
-rosbag.
+rosbag, ros2.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from harvestnet.sources.builtin import BuiltinSource, BuiltinSpec
 from harvestnet.sources.camera import CameraSource, CameraSpec
 from harvestnet.sources.folder import FolderSpec, ImageFolderSource
 from harvestnet.sources.recording import McapSource, McapSpec
+from harvestnet.sources.ros2 import Ros2Source, Ros2Spec
 from harvestnet.sources.rosbag import RosbagSource, RosbagSpec
 from harvestnet.sources.spec import RunContext, Spec
 from harvestnet.sources.video import VideoSource, VideoSpec
@@ -39,6 +41,7 @@ __all__ = [
     "CameraSpec",
     "FolderSpec",
     "McapSpec",
+    "Ros2Spec",
     "RosbagSpec",
     "Source",
     "SourceError",
@@ -57,6 +60,7 @@ SOURCE_KINDS: dict[str, tuple[type[Spec], type[Source]]] = {
     "camera": (CameraSpec, CameraSource),
     "mcap": (McapSpec, McapSource),
     "rosbag": (RosbagSpec, RosbagSource),
+    "ros2": (Ros2Spec, Ros2Source),
 }
 
 SourceSpec = Annotated[

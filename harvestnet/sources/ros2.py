@@ -1,0 +1,245 @@
+"""The `ros2` kind: a live ROS 2 image topic as rmw_zenoh puts it on Zenoh (harvestnet/rmw_zenoh.py),
+heard through the robot's Zenoh router, in rounds of frames_per_round frames that never run out.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Literal
+
+import zenoh
+from pydantic import Field, field_validator
+
+from harvestnet import rmw_zenoh, ros2
+from harvestnet.bus.session import BusUnreachable, zenoh_reason
+from harvestnet.images import Size, resize
+from harvestnet.sources.base import Source, SourceFrame
+from harvestnet.sources.capture import FrameSubsampler, stretch_start
+from harvestnet.sources.spec import PositiveInt, RunContext, SizeSpec, Spec
+from harvestnet.topology import _endpoint_problem  # the topology's own rule for an endpoint
+
+# rmw_zenohd's default endpoint, where a robot's ROS 2 nodes find each other
+ROUTER = "tcp/localhost:7447"
+# A camera driver keeps a few frames and drops the oldest: so does this queue (and at most
+# QUEUE_BYTES of them, the newest always kept), so the pipeline takes the latest frames.
+QUEUE_FRAMES = 4
+QUEUE_BYTES = 64 * 2**20
+WAIT_S = 0.1  # a wait for the next frame looks this often whether the stage is stopping
+ROUTER_WAIT_S = 10.0  # as long as a stage waits for its own router
+COUNTERS = ("undecodable", "wrong_type", "dropped", "missed")
+
+log = logging.getLogger(__name__)
+
+
+class Ros2Spec(Spec):
+    kind: Literal["ros2"]
+    topic: str  # a sensor_msgs/msg/Image or CompressedImage topic, e.g. /camera/image_raw
+    domain_id: int = Field(0, ge=0)  # the robot's ROS_DOMAIN_ID
+    connect: list[str] = Field(default_factory=lambda: [ROUTER], min_length=1)
+    size: SizeSpec | None = 32
+    every_n: PositiveInt = 1
+
+    @property
+    def gives_truth(self) -> bool:
+        return False
+
+    @field_validator("topic")
+    @classmethod
+    def _topic(cls, v: str) -> str:
+        return rmw_zenoh.topic_name(v)
+
+    @field_validator("connect")
+    @classmethod
+    def _endpoints(cls, v: list[str]) -> list[str]:
+        for endpoint in v:
+            problem = _endpoint_problem(endpoint)
+            if problem:
+                raise ValueError(problem)
+        return v
+
+
+@dataclass(frozen=True)
+class _Sample:
+    msgtype: str
+    payload: bytes
+    attachment: rmw_zenoh.Attachment
+    arrived_ns: int
+
+
+class Ros2Source(Source):
+    """The images on one ROS 2 topic, sensor_msgs/msg/Image (the raw encodings of
+    harvestnet/images.py) or sensor_msgs/msg/CompressedImage (jpeg, png), the type read off each
+    message's key. Its own Zenoh session, in client mode, connects to `connect` (the robot's
+    rmw_zenohd) and subscribes to the topic of every type and type hash, volatile: what was sent
+    before it subscribed is not asked for. Rounds are consecutive stretches of frames_per_round
+    frames and never run out; there is no truth. A frame keeps its header stamp (the publish time
+    where the stamp is 0, the arrival where that is 0 too); its track is the VIDEO_TRACK_S stretch
+    of that time, as a camera's.
+
+    Counted (`counters`): `undecodable`, a message whose attachment, CDR or pixels do not decode;
+    `wrong_type`, a message on the topic that is no image; `dropped`, frames that came faster than
+    the pipeline took them (the oldest go); `missed`, gaps in a publisher's sequence numbers (sent
+    but never heard: best-effort QoS, a congested link). Each is logged the first time."""
+
+    def __init__(
+        self,
+        topic: str,
+        frames_per_round: int,
+        *,
+        domain_id: int = 0,
+        connect: list[str] | tuple[str, ...] = (ROUTER,),
+        size: Size | None = None,
+        every_n: int = 1,
+        clock=time.time_ns,
+        router_wait_s: float = ROUTER_WAIT_S,
+    ):
+        if frames_per_round < 1:
+            raise ValueError(f"frames_per_round must be >= 1, got {frames_per_round}")
+        self.topic = rmw_zenoh.topic_name(topic)
+        self.frames_per_round, self.size = frames_per_round, size
+        self.subsampler = FrameSubsampler(every_n)
+        # The heartbeat copies it from its own thread: its keys are all there from the start.
+        self.counters: Counter = Counter(dict.fromkeys(COUNTERS, 0))
+        self._clock = clock
+        self._ready = threading.Condition()
+        self._queue: deque[_Sample] = deque()
+        self._queued_bytes = 0
+        self._arrived = 0  # image messages heard, for every_n
+        self._last_seq: dict[bytes, int] = {}  # publisher gid -> its last sequence number
+        self._stopped = False  # a plain flag: interrupt() may run in a signal handler
+        self._session = _open_client(list(connect), router_wait_s)
+        key = rmw_zenoh.topic_subscription(domain_id, self.topic)
+        self._subscriber = self._session.declare_subscriber(key, self._on_sample)
+
+    @classmethod
+    def from_spec(cls, spec: Ros2Spec, run: RunContext) -> Ros2Source:
+        """Rounds of the run's frames_per_round."""
+        return cls(
+            spec.topic,
+            run.frames_per_round,
+            domain_id=spec.domain_id,
+            connect=spec.connect,
+            size=spec.size,
+            every_n=spec.every_n,
+        )
+
+    def rounds(self) -> None:
+        return None
+
+    def round_frames(self, r: int) -> Iterator[SourceFrame]:
+        self._check_round(r)
+        kept = 0
+        while kept < self.frames_per_round:
+            sample = self._next()
+            if sample is None:
+                return  # interrupted: the stage is stopping
+            try:
+                msg = ros2.deserialize(sample.payload, sample.msgtype)
+                image = ros2.to_rgb(msg, sample.msgtype)
+            except ValueError as exc:
+                self._count("undecodable", str(exc))
+                continue
+            stamp = ros2.stamp_ns(msg) or sample.attachment.source_timestamp_ns or sample.arrived_ns
+            yield SourceFrame(
+                resize(image, self.size),
+                None,
+                None,
+                f"ros2:{self.topic}#{sample.attachment.sequence_number}",
+                f"ros2:{self.topic}@{stretch_start(stamp / 1e9)}s",
+                captured_ns=stamp,
+            )
+            kept += 1
+
+    def interrupt(self) -> None:
+        self._stopped = True
+
+    def close(self) -> None:
+        self._stopped = True
+        self._subscriber.undeclare()
+        self._session.close()
+
+    def _next(self) -> _Sample | None:
+        """The oldest queued frame, waiting for one; None once interrupted."""
+        with self._ready:
+            while not self._queue:
+                if self._stopped:
+                    return None
+                self._ready.wait(WAIT_S)
+            sample = self._queue.popleft()
+            self._queued_bytes -= len(sample.payload)
+            return sample
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        """On a Zenoh thread: checks the key and attachment, and queues the payload undecoded."""
+        key = str(sample.key_expr)
+        try:
+            msgtype = rmw_zenoh.parse_topic_key(key).msgtype
+        except ValueError:
+            msgtype = key
+        if msgtype not in ros2.IMAGE_TYPES:
+            images = ", ".join(ros2.IMAGE_TYPES)
+            self._count("wrong_type", f"a {msgtype} message, not an image ({images})")
+            return
+        try:
+            raw = sample.attachment
+            attachment = rmw_zenoh.Attachment.parse(None if raw is None else raw.to_bytes())
+        except ValueError as exc:
+            self._count("undecodable", str(exc))
+            return
+        arrived = self._clock()
+        with self._ready:
+            last = self._last_seq.get(attachment.gid)
+            self._last_seq[attachment.gid] = attachment.sequence_number
+            if last is not None and attachment.sequence_number > last + 1:
+                self._count(
+                    "missed",
+                    "a publisher's messages that never arrived",
+                    n=attachment.sequence_number - last - 1,
+                )
+            index, self._arrived = self._arrived, self._arrived + 1
+            if not self.subsampler.keep(index, None):
+                return
+            payload = sample.payload.to_bytes()
+            self._queue.append(_Sample(msgtype, payload, attachment, arrived))
+            self._queued_bytes += len(payload)
+            while len(self._queue) > 1 and (
+                len(self._queue) > QUEUE_FRAMES or self._queued_bytes > QUEUE_BYTES
+            ):
+                self._queued_bytes -= len(self._queue.popleft().payload)
+                self._count("dropped", "frames come faster than the pipeline takes them")
+            self._ready.notify()
+
+    def _count(self, counter: str, why: str, n: int = 1) -> None:
+        with self._ready:
+            self.counters[counter] += n
+            first = self.counters[counter] == n
+        if first:
+            log.warning(
+                "%s: %s (counted as source.%s; only the first is logged)", self.topic, why, counter
+            )
+
+
+def _open_client(connect: list[str], wait_s: float) -> zenoh.Session:
+    """A Zenoh client session on the robot's router; BusUnreachable if none answers in time."""
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"client"')
+    cfg.insert_json5("connect/endpoints", json.dumps(connect))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            return zenoh.open(cfg)
+        except zenoh.ZError as exc:  # a client's open fails at once while no router answers
+            reason = zenoh_reason(exc)
+        if time.monotonic() > deadline:
+            raise BusUnreachable(
+                f"ros2 source: no Zenoh router answered at {', '.join(connect)} within "
+                f"{wait_s:.0f} s ({reason}): is the robot's rmw_zenohd running there?"
+            )
+        time.sleep(0.25)
