@@ -114,3 +114,102 @@ class Attachment:
         if gid_length != GID_BYTES:
             raise ValueError(f"an attachment whose gid is {gid_length} bytes, not {GID_BYTES}")
         return cls(seq, stamp, gid)
+
+
+# ---- the ROS graph: liveliness tokens (liveliness_utils.cpp) ------------------------------------
+
+ADMIN_SPACE = "@ros2_lv"
+NODE, PUBLISHER, SUBSCRIPTION = "NN", "MP", "MS"
+# the rmw enums' values (rmw/types.h)
+RELIABLE, BEST_EFFORT = 1, 2
+TRANSIENT_LOCAL, VOLATILE = 1, 2
+KEEP_LAST, KEEP_ALL = 1, 2
+
+
+@dataclass(frozen=True)
+class QoS:
+    """A topic's QoS as rmw_zenoh carries it in a token; its defaults are rmw_zenoh's (qos.cpp):
+    reliable, volatile, keep last 42, no deadline, lifespan or lease (automatic liveliness)."""
+
+    reliability: int = RELIABLE
+    durability: int = VOLATILE
+    history: int = KEEP_LAST
+    depth: int = 42
+
+    def chunk(self) -> str:
+        """`<reliability>:<durability>:<history>,<depth>:<deadline s>,<ns>:<lifespan s>,<ns>:
+        <liveliness>,<lease s>,<ns>`, each value left out where it is the default: "::,7:,:,:,,"
+        is keep last 7. Deadline, lifespan and liveliness are always the defaults here."""
+        default = QoS()
+
+        def value(name: str) -> str:
+            own = getattr(self, name)
+            return "" if own == getattr(default, name) else str(own)
+
+        return (
+            f"{value('reliability')}:{value('durability')}:{value('history')},{value('depth')}"
+            ":,:,:,,"
+        )
+
+
+def mangle(name: str) -> str:
+    """A name inside a token: its '/' as '%' ("/" is "%", "/camera/image" is "%camera%image")."""
+    return name.replace("/", "%")
+
+
+def node_token(domain_id: int, zid: str, node_id: int, node: str, namespace: str = "/") -> str:
+    """A node's token, as rclcpp's node declares it (enclave "/")."""
+    return "/".join(
+        [ADMIN_SPACE, str(domain_id), zid, str(node_id), str(node_id), NODE]
+        + [mangle("/"), mangle(namespace), mangle(node)]
+    )
+
+
+def endpoint_token(
+    kind: str,
+    domain_id: int,
+    zid: str,
+    node_id: int,
+    entity_id: int,
+    node: str,
+    topic: str,
+    msgtype: str,
+    type_hash: str,
+    qos: QoS,
+    namespace: str = "/",
+) -> str:
+    """A publisher's (PUBLISHER) or subscription's (SUBSCRIPTION) token: `ros2 topic list` lists
+    its topic, `ros2 topic info` its node, and a publisher counts a subscription of its topic,
+    type and a compatible QoS as matched (some publish only while one is)."""
+    return "/".join(
+        [ADMIN_SPACE, str(domain_id), zid, str(node_id), str(entity_id), kind]
+        + [mangle("/"), mangle(namespace), mangle(node), mangle(topic_name(topic))]
+        + [dds_type(msgtype), type_hash, qos.chunk()]
+    )
+
+
+@dataclass(frozen=True)
+class Endpoint:
+    """What a publisher's or subscription's token says of its topic."""
+
+    kind: str
+    topic: str
+    dds_type: str
+    type_hash: str
+    qos: str  # its QoS chunk, as on the token
+
+
+def topic_tokens(domain_id: int, kind: str, topic: str) -> str:
+    """The key expression of every `kind` endpoint's token on a topic."""
+    return "/".join(
+        [ADMIN_SPACE, str(domain_id), "*", "*", "*", kind, "*", "*", "*"]
+        + [mangle(topic_name(topic)), "*", "*", "*"]
+    )
+
+
+def parse_endpoint_token(key: str) -> Endpoint:
+    """ValueError where `key` is not a publisher's or subscription's token."""
+    parts = key.split("/")
+    if len(parts) != 13 or parts[0] != ADMIN_SPACE or parts[5] not in (PUBLISHER, SUBSCRIPTION):
+        raise ValueError(f"{key!r} is not an rmw_zenoh publisher or subscription token")
+    return Endpoint(parts[5], parts[9].replace("%", "/"), parts[10], parts[11], parts[12])

@@ -22,6 +22,7 @@ from harvestnet.sources.ros2 import QUEUE_FRAMES, Ros2Source
 TOPIC = "/camera/image_raw"
 GID = bytes(range(16))
 T0 = 1_700_000_000_123_456_789  # a header stamp, ns
+SENSOR_QOS = rmw_zenoh.QoS(reliability=rmw_zenoh.BEST_EFFORT, depth=5)  # a camera driver's
 
 
 def test_keys_are_rmw_zenohs():
@@ -69,6 +70,41 @@ def test_the_attachment_is_zenoh_ext_serialization_of_seq_stamp_and_gid():
             rmw_zenoh.Attachment.parse(bad)
 
 
+# rmw_zenoh_cpp 0.2.13's own bytes (Jazzy), as another project captured them: the talker's /chatter
+# publisher's token and the attachment of one of its samples (its gid: XXH3-128 of the token)
+TALKER_CHATTER = (
+    "@ros2_lv/87/78cf7f7f723020cd89f943acf3eb2710/0/11/MP/%/%/talker/%chatter/std_msgs::msg::dds_::"
+    "String_/RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18/::,7:,:,:,,"
+)
+CHATTER_ATTACHMENT = "0300000000000000dca5f02d39ace8181031b1bb10e2fda68e3b7018e216540748"
+
+
+def test_tokens_and_attachments_are_what_rmw_zenoh_cpp_makes():
+    zid = "78cf7f7f723020cd89f943acf3eb2710"
+    string_hash = ros2.type_hash(ros2.STRING)
+    qos = rmw_zenoh.QoS(depth=7)
+    token = rmw_zenoh.endpoint_token(
+        rmw_zenoh.PUBLISHER, 87, zid, 0, 11, "talker", "/chatter", ros2.STRING, string_hash, qos
+    )
+    assert token == TALKER_CHATTER
+    assert zenoh.KeyExpr(rmw_zenoh.topic_tokens(87, "MP", "/chatter")).intersects(
+        zenoh.KeyExpr(token)
+    )
+    assert rmw_zenoh.parse_endpoint_token(token) == rmw_zenoh.Endpoint(
+        "MP", "/chatter", "std_msgs::msg::dds_::String_", string_hash, "::,7:,:,:,,"
+    )
+    with pytest.raises(ValueError):
+        rmw_zenoh.parse_endpoint_token(f"@ros2_lv/87/{zid}/0/0/NN/%/%/talker")
+    assert rmw_zenoh.node_token(87, zid, 0, "talker") == f"@ros2_lv/87/{zid}/0/0/NN/%/%/talker"
+    sample = rmw_zenoh.Attachment.parse(bytes.fromhex(CHATTER_ATTACHMENT))
+    assert sample.sequence_number == 3 and sample.gid.hex() == CHATTER_ATTACHMENT[34:]
+    assert sample.to_bytes().hex() == CHATTER_ATTACHMENT
+    latched = rmw_zenoh.QoS(durability=rmw_zenoh.TRANSIENT_LOCAL, depth=1)
+    assert latched.chunk() == ":1:,1:,:,:,," and rmw_zenoh.QoS().chunk() == "::,:,:,:,,"
+    best_effort = rmw_zenoh.QoS(reliability=rmw_zenoh.BEST_EFFORT, history=rmw_zenoh.KEEP_ALL)
+    assert best_effort.chunk() == "2::2,:,:,:,,"
+
+
 def test_the_spec_checks_topic_and_endpoints():
     spec = parse_source_spec({"kind": "ros2", "topic": "camera/image_raw"})
     assert spec.topic == TOPIC and spec.connect == ["tcp/localhost:7447"]
@@ -86,11 +122,19 @@ class Robot:
     def __init__(self, session: zenoh.Session, topic: str = TOPIC):
         self.session, self.topic, self.seq = session, topic, 0
         self._pubs: dict[str, zenoh.Publisher] = {}
+        self._tokens: list = []
 
     def publisher(self, msgtype: str) -> zenoh.Publisher:
         if msgtype not in self._pubs:
-            key = rmw_zenoh.topic_key(0, self.topic, msgtype, ros2.type_hash(msgtype))
-            self._pubs[msgtype] = self.session.declare_publisher(key)
+            h = ros2.type_hash(msgtype)
+            self._pubs[msgtype] = self.session.declare_publisher(
+                rmw_zenoh.topic_key(0, self.topic, msgtype, h)
+            )
+            token = rmw_zenoh.endpoint_token(
+                *(rmw_zenoh.PUBLISHER, 0, str(self.session.info.zid()), 0, len(self._pubs)),
+                *("camera", self.topic, msgtype, h, SENSOR_QOS),
+            )
+            self._tokens.append(self.session.liveliness().declare_token(token))
         return self._pubs[msgtype]
 
     def heard(self, msgtype: str = ros2.IMAGE) -> None:
@@ -110,8 +154,8 @@ class Robot:
         self.put(ros2.COMPRESSED_IMAGE, ros2.serialize(msg), **kw)
 
     def close(self) -> None:
-        for pub in self._pubs.values():
-            pub.undeclare()
+        for declared in [*self._pubs.values(), *self._tokens]:
+            declared.undeclare()
 
 
 class Reader:
@@ -176,10 +220,29 @@ def test_images_arrive_with_their_pixels_and_stamps_and_bad_messages_are_counted
         source.close()
 
 
+def _graph(session: zenoh.Session, node: str) -> list[str]:
+    """The node's tokens (a session hears its own tokens twice: its own and the router's)."""
+    replies = session.liveliness().get("@ros2_lv/0/**")
+    return sorted(
+        {str(r.ok.key_expr) for r in replies if r.ok and f"/%/%/{node}" in str(r.ok.key_expr)}
+    )
+
+
 def test_frames_the_pipeline_does_not_take_in_time_are_dropped_oldest_first(bus, robot):
+    robot.publisher(ros2.IMAGE)  # on the graph before the source: it subscribes to its type
     source = Ros2Source(TOPIC, 100, connect=[bus.endpoint], size=(4, 3), every_n=2)
     try:
         robot.heard()
+
+        def mine() -> list[str]:
+            return _graph(bus.session, "harvestnet_source")
+
+        assert wait_for(lambda: len(mine()) == 2, 10), mine()
+        node, subscription = mine()
+        assert node.endswith("/0/0/NN/%/%/harvestnet_source")
+        assert rmw_zenoh.parse_endpoint_token(subscription) == rmw_zenoh.Endpoint(
+            "MS", TOPIC, rmw_zenoh.dds_type(ros2.IMAGE), ros2.type_hash(ros2.IMAGE), "2::,4:,:,:,,"
+        )
         for s in range(12):  # nobody reads: the queue keeps the latest
             robot.image(_rgb(s))
         kept = 6  # every_n: 2
@@ -191,6 +254,7 @@ def test_frames_the_pipeline_does_not_take_in_time_are_dropped_oldest_first(bus,
     finally:
         source.interrupt()
         source.close()
+    assert wait_for(lambda: not mine(), 5), mine()
 
 
 LIVE = """

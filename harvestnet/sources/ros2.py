@@ -33,6 +33,10 @@ QUEUE_BYTES = 64 * 2**20
 WAIT_S = 0.1  # a wait for the next frame looks this often whether the stage is stopping
 ROUTER_WAIT_S = 10.0  # as long as a stage waits for its own router
 COUNTERS = ("undecodable", "wrong_type", "dropped", "missed")
+# In the ROS graph: a node with a subscription of each image type the topic's publishers have
+# (a publisher may send only while it has one), best effort so that it matches every publisher.
+NODE = "harvestnet_source"
+SUBSCRIPTION_QOS = rmw_zenoh.QoS(reliability=rmw_zenoh.BEST_EFFORT, depth=QUEUE_FRAMES)
 
 log = logging.getLogger(__name__)
 
@@ -77,10 +81,11 @@ class Ros2Source(Source):
     harvestnet/images.py) or sensor_msgs/msg/CompressedImage (jpeg, png), the type read off each
     message's key. Its own Zenoh session, in client mode, connects to `connect` (the robot's
     rmw_zenohd) and subscribes to the topic of every type and type hash, volatile: what was sent
-    before it subscribed is not asked for. Rounds are consecutive stretches of frames_per_round
-    frames and never run out; there is no truth. A frame keeps its header stamp (the publish time
-    where the stamp is 0, the arrival where that is 0 too); its track is the VIDEO_TRACK_S stretch
-    of that time, as a camera's.
+    before it subscribed is not asked for. In the ROS graph it is node /harvestnet_source with a
+    best-effort subscription of the image type of each of the topic's publishers. Rounds are
+    consecutive stretches of frames_per_round frames and never run out; there is no truth. A frame
+    keeps its header stamp (the publish time where the stamp is 0, the arrival where that is 0
+    too); its track is the VIDEO_TRACK_S stretch of that time, as a camera's.
 
     Counted (`counters`): `undecodable`, a message whose attachment, CDR or pixels do not decode;
     `wrong_type`, a message on the topic that is no image; `dropped`, frames that came faster than
@@ -116,6 +121,14 @@ class Ros2Source(Source):
         self._session = _open_client(list(connect), router_wait_s)
         key = rmw_zenoh.topic_subscription(domain_id, self.topic)
         self._subscriber = self._session.declare_subscriber(key, self._on_sample)
+        self._domain_id, self._zid = domain_id, str(self._session.info.zid())
+        node = rmw_zenoh.node_token(domain_id, self._zid, 0, NODE)
+        self._tokens = {None: self._session.liveliness().declare_token(node)}  # msgtype -> token
+        self._graph = self._session.liveliness().declare_subscriber(
+            rmw_zenoh.topic_tokens(domain_id, rmw_zenoh.PUBLISHER, self.topic),
+            self._on_publisher,
+            history=True,
+        )
 
     @classmethod
     def from_spec(cls, spec: Ros2Spec, run: RunContext) -> Ros2Source:
@@ -160,9 +173,40 @@ class Ros2Source(Source):
         self._stopped = True
 
     def close(self) -> None:
-        self._stopped = True
+        with self._ready:
+            self._stopped = True  # no token is declared past here
+        self._graph.undeclare()
+        for token in self._tokens.values():
+            token.undeclare()
         self._subscriber.undeclare()
         self._session.close()
+
+    def _on_publisher(self, sample: zenoh.Sample) -> None:
+        """On a Zenoh thread: a publisher of the topic came; a subscription of its image type
+        joins the graph, once per type."""
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        try:
+            endpoint = rmw_zenoh.parse_endpoint_token(str(sample.key_expr))
+            msgtype = rmw_zenoh.ros_type(endpoint.dds_type)
+        except ValueError:
+            return  # not rmw_zenoh's: none of our business
+        with self._ready:
+            if msgtype not in ros2.IMAGE_TYPES or msgtype in self._tokens or self._stopped:
+                return
+            token = rmw_zenoh.endpoint_token(
+                rmw_zenoh.SUBSCRIPTION,
+                self._domain_id,
+                self._zid,
+                0,
+                len(self._tokens),
+                NODE,
+                self.topic,
+                msgtype,
+                endpoint.type_hash,
+                SUBSCRIPTION_QOS,
+            )
+            self._tokens[msgtype] = self._session.liveliness().declare_token(token)
 
     def _next(self) -> _Sample | None:
         """The oldest queued frame, waiting for one; None once interrupted."""
