@@ -16,9 +16,15 @@ rmw_zenoh_cpp/src/detail/: attachment_helpers.cpp at commit 534747dc, liveliness
 
 from __future__ import annotations
 
+import json
 import re
 import struct
 from dataclasses import dataclass
+
+import zenoh
+
+# rmw_zenohd's default endpoint, where a robot's ROS 2 nodes find each other
+ROUTER = "tcp/localhost:7447"
 
 # zenoh-ext: int64, int64, then a sequence of 16 uint8 whose length 16 is one LEB128 byte
 _ATTACHMENT = struct.Struct("<qqB16s")
@@ -213,3 +219,13 @@ def parse_endpoint_token(key: str) -> Endpoint:
     if len(parts) != 13 or parts[0] != ADMIN_SPACE or parts[5] not in (PUBLISHER, SUBSCRIPTION):
         raise ValueError(f"{key!r} is not an rmw_zenoh publisher or subscription token")
     return Endpoint(parts[5], parts[9].replace("%", "/"), parts[10], parts[11], parts[12])
+
+
+def client_config(connect: list[str]) -> zenoh.Config:
+    """A Zenoh client of the robot's router (rmw_zenohd) at `connect`, without multicast scouting
+    (rmw_zenoh's nodes find each other through the router, and so do we)."""
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"client"')
+    cfg.insert_json5("connect/endpoints", json.dumps(connect))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    return cfg

@@ -346,7 +346,7 @@ ZENOH_PROTOCOLS = (
 )
 
 
-def _endpoint_problem(endpoint: str) -> str | None:
+def endpoint_problem(endpoint: str) -> str | None:
     """Why a Zenoh endpoint (`tcp/127.0.0.1:7447`) is malformed, or None: its form checked by Zenoh,
     its protocol against Zenoh's."""
     try:
@@ -376,7 +376,7 @@ def check_zenoh(model: TopologyModel, error) -> None:
         ]
     for loc, values in endpoints:
         for i, endpoint in enumerate(values):
-            problem = _endpoint_problem(endpoint)
+            problem = endpoint_problem(endpoint)
             if problem:
                 raise error(loc + (i,), problem)
     sections = [(("zenoh", "config"), z.config), (("zenoh", "router", "config"), z.router.config)]

@@ -37,7 +37,8 @@ def test_decisions_and_theta_reach_ros_topics_with_their_tokens(bus):
     theta.put(encode(schemas.PARAMS, **make.params(version=3, threshold=0.42)))
     bridge = Running(
         "-m",
-        "harvestnet.tools.ros2_bridge",
+        "harvestnet.tools.tap",
+        "ros2",
         *("--connect", bus.endpoint, "--pipeline", "r2b", "--ros-connect", bus.endpoint),
     )
     decisions: list = []

@@ -16,14 +16,13 @@ import hashlib
 import json
 import os
 import re
-import sys
 import time
 from dataclasses import dataclass
 
 import zenoh
 import zenoh.ext as zx
 
-from harvestnet import rmw_zenoh, ros2, topology
+from harvestnet import rmw_zenoh, ros2
 from harvestnet.bus import keys, qos, schemas
 from harvestnet.bus.codec import MalformedMessage, decode_all
 from harvestnet.bus.records import to_json
@@ -33,13 +32,9 @@ from harvestnet.tools.client import (
     Mailbox,
     Stopper,
     ToolError,
-    add_bus_args,
-    bus_from_args,
-    open_client,
 )
 
 HELP = "the decisions, θ and round metrics as ROS 2 topics (rmw_zenoh), for ros2 topic echo"
-ROUTER = "tcp/localhost:7447"  # rmw_zenohd's default
 # A late `ros2 topic echo` gets the θ in force and every round's metrics: those two are transient
 # local, as rmw_zenoh serves that (an advanced publisher's cache); decisions are a stream.
 _STREAM = rmw_zenoh.QoS()
@@ -122,11 +117,8 @@ class RosPublisher:
 
 
 def ros_session(connect: list[str], timeout_s: float) -> zenoh.Session:
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"client"')
-    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg = rmw_zenoh.client_config(connect)
     cfg.insert_json5("timestamping/enabled", "true")  # the transient-local caches stamp samples
-    cfg.insert_json5("connect/endpoints", json.dumps(connect))
     cfg.insert_json5("connect/timeout_ms", json.dumps(int(timeout_s * 1000)))
     try:
         return zenoh.open(cfg)
@@ -153,7 +145,7 @@ def cmd_ros2(session: zenoh.Session, bus: Bus, args: argparse.Namespace, stop: S
     if not NODE_NAME.fullmatch(args.node):
         raise ToolError(f"--node {args.node!r}: a ROS 2 node name is letters, digits and '_'")
     domain = _domain(args.domain_id)
-    connect = args.ros_connect or [ROUTER]
+    connect = args.ros_connect or [rmw_zenoh.ROUTER]
     ros = ros_session(connect, args.connect_timeout)
     zid = str(ros.info.zid())
     node = ros.liveliness().declare_token(rmw_zenoh.node_token(domain, zid, 0, args.node))
@@ -229,39 +221,10 @@ def add_args(p: argparse.ArgumentParser) -> None:
         "--ros-connect",
         action="append",
         metavar="ENDPOINT",
-        help=f"the robot's Zenoh router, rmw_zenohd (default {ROUTER})",
+        help=f"the robot's Zenoh router, rmw_zenohd (default {rmw_zenoh.ROUTER})",
     )
     g.add_argument("--domain-id", type=int, help="the ROS domain (default $ROS_DOMAIN_ID, else 0)")
     g.add_argument("--namespace", default="/harvestnet", help="the topics' (default /harvestnet)")
     g.add_argument(
         "--node", default="harvestnet", help="the bridge's node name (default harvestnet)"
     )
-
-
-def main(argv: list[str] | None = None) -> int:
-    """As `harvestnet-tap ros2`, on its own."""
-    ap = argparse.ArgumentParser(prog="harvestnet-ros2-bridge", description=__doc__)
-    add_args(ap)
-    add_bus_args(ap)
-    args = ap.parse_args(argv)
-    stop = Stopper()
-    try:
-        bus = bus_from_args(args)
-        session = open_client(bus, args.connect_timeout)
-    except topology.TopologyError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except ToolError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    try:
-        return cmd_ros2(session, bus, args, stop)
-    except ToolError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    finally:
-        session.close()
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,12 +1,13 @@
 """harvestnet-tap: look at a running pipeline's bus — which stages are alive, what they publish,
-how fast — record it to MCAP, or serve it live to Foxglove. The tap is a Zenoh client of the
+how fast — record it to MCAP, serve it live to Foxglove, or publish its decisions and θ as ROS 2
+topics. The tap is a Zenoh client of the
 pipeline's router and only listens; what attaching it costs the pipeline is measured in
 docs/tools.md.
 """
 
 # (The docstring is the --help text.) This module is the command line: joining the bus is
 # tools/client.py, the JSON and MCAP form of messages bus/records.py, the Foxglove channels
-# tools/foxglove_bridge.py.
+# tools/foxglove_bridge.py, the ROS 2 topics tools/ros2_bridge.py.
 
 from __future__ import annotations
 
@@ -31,6 +32,7 @@ from harvestnet.bus.codec import MalformedMessage, decode_all, schema_of
 from harvestnet.bus.records import Recorder, to_json
 from harvestnet.bus.schemas import ALL, FRAME
 from harvestnet.bus.session import subscribe_samples
+from harvestnet.tools import ros2_bridge
 from harvestnet.tools.client import (
     Bus,
     Mailbox,
@@ -523,6 +525,7 @@ def parser() -> argparse.ArgumentParser:
         "--port", type=_port, default=8765, help="port to listen on (default 8765; 0: any free one)"
     )
     p.add_argument("--duration", type=float, metavar="S", help="stop after S s (else Ctrl-C)")
+    ros2_bridge.add_args(sub.add_parser("ros2", help=ros2_bridge.HELP))
     for p in sub.choices.values():
         add_bus_args(p)
     return ap
@@ -541,6 +544,7 @@ COMMANDS = {
     "bw": cmd_rates,
     "record": cmd_record,
     "foxglove": cmd_foxglove,
+    "ros2": ros2_bridge.cmd_ros2,
 }
 
 

@@ -4,7 +4,6 @@ heard through the robot's Zenoh router, in rounds of frames_per_round frames tha
 
 from __future__ import annotations
 
-import json
 import logging
 import threading
 import time
@@ -22,10 +21,8 @@ from harvestnet.images import Size, resize
 from harvestnet.sources.base import Source, SourceFrame
 from harvestnet.sources.capture import FrameSubsampler, stretch_start
 from harvestnet.sources.spec import PositiveInt, RunContext, SizeSpec, Spec
-from harvestnet.topology import _endpoint_problem  # the topology's own rule for an endpoint
+from harvestnet.topology import endpoint_problem  # the topology's own rule for an endpoint
 
-# rmw_zenohd's default endpoint, where a robot's ROS 2 nodes find each other
-ROUTER = "tcp/localhost:7447"
 # A camera driver keeps a few frames and drops the oldest: so does this queue (and at most
 # QUEUE_BYTES of them, the newest always kept), so the pipeline takes the latest frames.
 QUEUE_FRAMES = 4
@@ -45,7 +42,7 @@ class Ros2Spec(Spec):
     kind: Literal["ros2"]
     topic: str  # a sensor_msgs/msg/Image or CompressedImage topic, e.g. /camera/image_raw
     domain_id: int = Field(0, ge=0)  # the robot's ROS_DOMAIN_ID
-    connect: list[str] = Field(default_factory=lambda: [ROUTER], min_length=1)
+    connect: list[str] = Field(default_factory=lambda: [rmw_zenoh.ROUTER], min_length=1)
     size: SizeSpec | None = 32
     every_n: PositiveInt = 1
 
@@ -62,7 +59,7 @@ class Ros2Spec(Spec):
     @classmethod
     def _endpoints(cls, v: list[str]) -> list[str]:
         for endpoint in v:
-            problem = _endpoint_problem(endpoint)
+            problem = endpoint_problem(endpoint)
             if problem:
                 raise ValueError(problem)
         return v
@@ -98,7 +95,7 @@ class Ros2Source(Source):
         frames_per_round: int,
         *,
         domain_id: int = 0,
-        connect: list[str] | tuple[str, ...] = (ROUTER,),
+        connect: list[str] | tuple[str, ...] = (rmw_zenoh.ROUTER,),
         size: Size | None = None,
         every_n: int = 1,
         clock=time.time_ns,
@@ -271,10 +268,7 @@ class Ros2Source(Source):
 
 def _open_client(connect: list[str], wait_s: float) -> zenoh.Session:
     """A Zenoh client session on the robot's router; BusUnreachable if none answers in time."""
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"client"')
-    cfg.insert_json5("connect/endpoints", json.dumps(connect))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg = rmw_zenoh.client_config(connect)
     deadline = time.monotonic() + wait_s
     while True:
         try:
