@@ -205,11 +205,11 @@ class Endpoint:
     qos: str  # its QoS chunk, as on the token
 
 
-def topic_tokens(domain_id: int, kind: str, topic: str) -> str:
-    """The key expression of every `kind` endpoint's token on a topic."""
+def topic_tokens(domain_id: int, kind: str, topic: str | None) -> str:
+    """The key expression of every `kind` endpoint's token on a topic (None: on any topic)."""
     return "/".join(
         [ADMIN_SPACE, str(domain_id), "*", "*", "*", kind, "*", "*", "*"]
-        + [mangle(topic_name(topic)), "*", "*", "*"]
+        + ["*" if topic is None else mangle(topic_name(topic)), "*", "*", "*"]
     )
 
 

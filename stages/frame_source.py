@@ -1,9 +1,9 @@
 """frame_source: emits round i's frames, then an end-of-round marker (DESIGN §5 step 1).
 
 Frames come from a source (harvestnet.sources: the built-in scenario, a class-per-folder tree, video
-files, a camera, an MCAP recording); ground truth, where the source has it, rides with the frame.
-In lockstep mode it starts round i+1 only when every stage listed in `ready` holds the model and
-threshold fitted after round i (Algorithm 1: the robot runs f^{i+1}, θ^{i+1} in round i+1).
+files, a camera, an MCAP recording, a ROS 2 bag or live topic); ground truth, where the source has
+it, rides with the frame. In lockstep mode it starts round i+1 only when every stage listed in
+`ready` holds the model and threshold fitted after round i (Algorithm 1: the robot runs f^{i+1}, θ^{i+1} in round i+1).
 
 Restart: before each frame goes out the source notes its round and the next frame's seq in
 `<storage>/robots/<host>/<stage>.progress` (a restart note, stages/notes.py), and after each end marker
@@ -35,7 +35,8 @@ from harvestnet.storage.layout import progress_path
 
 class Params(NoParams):
     source: sources.SourceSpec = sources.BuiltinSpec()
-    """Where frames come from: `{kind: builtin}`, `folder`, `video`, `camera` or `mcap` (see Sources)."""
+    """Where frames come from: `{kind: builtin}`, `folder`, `video`, `camera`, `mcap`, `rosbag` or
+    `ros2` (see Sources)."""
     seed: int = 0
     """The built-in scenario's and a folder source's draws: the same seed plays the same stream."""
     prevalence: list[float] | None = None

@@ -299,3 +299,18 @@ def test_a_frame_source_stage_reports_undecodable_frames_and_stops_on_a_silent_t
         assert "stopping: SIGTERM" in proc.out and "exiting hard" not in proc.out
     finally:
         proc.kill()
+
+
+def test_a_silent_topic_is_logged_with_the_image_topics_that_have_publishers(bus, robot, caplog):
+    robot.publisher(
+        ros2.COMPRESSED_IMAGE
+    )  # the camera publishes .../compressed, not the topic asked
+    source = Ros2Source(TOPIC + "_typo", 3, connect=[bus.endpoint], silent_log_s=0.5)
+    try:
+        Reader(source)
+        said = f"{TOPIC}_typo: no image for 0 s; image topics with a publisher in domain 0: "
+        assert wait_for(lambda: said in caplog.text, 10), caplog.text
+        assert f"{said}{TOPIC} (sensor_msgs/msg/CompressedImage)" in caplog.text
+    finally:
+        source.interrupt()
+        source.close()

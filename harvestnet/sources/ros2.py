@@ -28,6 +28,9 @@ from harvestnet.topology import endpoint_problem  # the topology's own rule for 
 QUEUE_FRAMES = 4
 QUEUE_BYTES = 64 * 2**20
 WAIT_S = 0.1  # a wait for the next frame looks this often whether the stage is stopping
+# A topic silent this long is logged with the image topics that do have publishers (a typo, or
+# the camera's other topic: image_raw/compressed), and again each time as long again has passed.
+SILENT_LOG_S = 30.0
 ROUTER_WAIT_S = 10.0  # as long as a stage waits for its own router
 COUNTERS = ("undecodable", "wrong_type", "dropped", "missed")
 # In the ROS graph: a node with a subscription of each image type the topic's publishers have
@@ -100,6 +103,7 @@ class Ros2Source(Source):
         every_n: int = 1,
         clock=time.time_ns,
         router_wait_s: float = ROUTER_WAIT_S,
+        silent_log_s: float = SILENT_LOG_S,
     ):
         if frames_per_round < 1:
             raise ValueError(f"frames_per_round must be >= 1, got {frames_per_round}")
@@ -109,6 +113,7 @@ class Ros2Source(Source):
         # The heartbeat copies it from its own thread: its keys are all there from the start.
         self.counters: Counter = Counter(dict.fromkeys(COUNTERS, 0))
         self._clock = clock
+        self._silent_log_s = silent_log_s
         self._ready = threading.Condition()
         self._queue: deque[_Sample] = deque()
         self._queued_bytes = 0
@@ -207,14 +212,39 @@ class Ros2Source(Source):
 
     def _next(self) -> _Sample | None:
         """The oldest queued frame, waiting for one; None once interrupted."""
-        with self._ready:
-            while not self._queue:
+        since, silent_for = time.monotonic(), self._silent_log_s
+        while True:
+            with self._ready:
+                if self._queue:
+                    sample = self._queue.popleft()
+                    self._queued_bytes -= len(sample.payload)
+                    return sample
                 if self._stopped:
                     return None
                 self._ready.wait(WAIT_S)
-            sample = self._queue.popleft()
-            self._queued_bytes -= len(sample.payload)
-            return sample
+            if time.monotonic() - since >= silent_for:  # the graph is asked outside the lock
+                log.warning(
+                    "%s: no image for %.0f s; image topics with a publisher in domain %d: %s",
+                    self.topic,
+                    silent_for,
+                    self._domain_id,
+                    self._published_images() or "none",
+                )
+                silent_for += self._silent_log_s
+
+    def _published_images(self) -> str:
+        """The image topics that rmw_zenoh publishers declare in the domain, with their types."""
+        found = set()
+        tokens = rmw_zenoh.topic_tokens(self._domain_id, rmw_zenoh.PUBLISHER, None)
+        for reply in self._session.liveliness().get(tokens, timeout=1.0):
+            try:
+                endpoint = rmw_zenoh.parse_endpoint_token(str(reply.ok.key_expr))
+                msgtype = rmw_zenoh.ros_type(endpoint.dds_type)
+            except (ValueError, AttributeError):  # an error reply, or a token not rmw_zenoh's
+                continue
+            if msgtype in ros2.IMAGE_TYPES:
+                found.add(f"{endpoint.topic} ({msgtype})")
+        return ", ".join(sorted(found))
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         """On a Zenoh thread: checks the key and attachment, and queues the payload undecoded."""
