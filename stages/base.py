@@ -561,7 +561,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(
         level=os.environ.get("HARVESTNET_LOG", "INFO"),
         stream=sys.stderr,
-        format="%(asctime)s.%(msecs)03d %(name)-10s %(levelname)-5s %(message)s",
+        # every record of the process is its stage's, whichever module logged it (a source's)
+        format=f"%(asctime)s.%(msecs)03d {args.stage.replace('%', '%%'):<10} %(levelname)-5s %(message)s",
         datefmt="%H:%M:%S",
     )
     try:
