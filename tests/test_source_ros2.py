@@ -10,12 +10,14 @@ import cv2
 import numpy as np
 import pytest
 import zenoh
-from conftest import start_stage, wait_for
+from conftest import launch, start_stage, wait_for
 from pydantic import ValidationError
+from source_files import needs
 from zenoh.ext import Int64, z_serialize
 
 from harvestnet import rmw_zenoh, ros2, topology
 from harvestnet.bus import keys, schemas
+from harvestnet.images import encode_image
 from harvestnet.sources import parse_source_spec
 from harvestnet.sources.ros2 import QUEUE_FRAMES, Ros2Source
 
@@ -314,3 +316,20 @@ def test_a_silent_topic_is_logged_with_the_image_topics_that_have_publishers(bus
     finally:
         source.interrupt()
         source.close()
+
+
+def test_the_docs_robot_topology_checks_live_and_with_a_bag_in_its_place(tmp_path):
+    needs("dashcam")  # its D^0 and test set
+    run = launch("docs/examples/ros2-robot.yaml", "--check", timeout=120)
+    assert run.returncode == 0, run.stderr
+    image = ros2.compressed_message(encode_image(_rgb(0), "jpeg"), "jpeg", T0)
+    ros2.write_bag(tmp_path / "drive", [("/front_camera/image_raw/compressed", image, T0)])
+    bag = f"{{kind: rosbag, path: {tmp_path / 'drive'}, topic: /front_camera/image_raw/compressed, size: null}}"
+    run = launch(
+        "docs/examples/ros2-robot.yaml",
+        "--check",
+        *("--set", f"stages.source.params.source={bag}"),
+        *("--set", "stages.source.params.fps=native"),
+        timeout=120,
+    )
+    assert run.returncode == 0, run.stderr
