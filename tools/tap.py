@@ -370,12 +370,9 @@ def cmd_record(session: zenoh.Session, bus: Bus, args: argparse.Namespace, stop:
         subs = subscribe_all(session, exprs, mailbox)
         print(f"recording {', '.join(exprs)} to {out}", file=sys.stderr, flush=True)
         try:
-            while not stop and (
-                args.duration is None or time.monotonic() - started < args.duration
-            ):
-                item = mailbox.get(0.1)
-                if item is not None:
-                    malformed += _record_one(recorder, item)
+            malformed = _pump(
+                mailbox, lambda item: _record_one(recorder, item), stop, args, started
+            )
         finally:
             for sub in subs:
                 sub.undeclare()
@@ -398,6 +395,17 @@ def _summary(
     )
     for key, n in sorted(counts.items()):
         print(f"  {n:8d}  {key}", file=sys.stderr)
+
+
+def _pump(mailbox: Mailbox, handle, stop: Stopper, args: argparse.Namespace, started: float) -> int:
+    """Hands each message that arrives to `handle` (which says how many were malformed) until a
+    stop or --duration; returns how many were malformed."""
+    malformed = 0
+    while not stop and (args.duration is None or time.monotonic() - started < args.duration):
+        item = mailbox.get(0.1)
+        if item is not None:
+            malformed += handle(item)
+    return malformed
 
 
 def _record_one(recorder: Recorder, item: Received) -> int:
@@ -444,12 +452,7 @@ def cmd_foxglove(session: zenoh.Session, bus: Bus, args: argparse.Namespace, sto
             flush=True,
         )
         try:
-            while not stop and (
-                args.duration is None or time.monotonic() - started < args.duration
-            ):
-                item = mailbox.get(0.1)
-                if item is not None:
-                    malformed += _serve_one(bridge, item)
+            malformed = _pump(mailbox, lambda item: _serve_one(bridge, item), stop, args, started)
         finally:
             for sub in subs:
                 sub.undeclare()
