@@ -8,10 +8,15 @@ Arrays are always RGB (H, W, 3) uint8 in memory; OpenCV's BGR order is confined 
 
 from __future__ import annotations
 
+import io
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
+import PIL.Image
 
 FORMATS = ("png", "jpeg", "raw")
+_PIL_FORMATS = {"png": "PNG", "jpeg": "JPEG"}
 Size = int | tuple[int, int]  # an int: a square; a pair: (width, height)
 # libjpeg decodes at 1/2, 1/4 or 1/8 scale for much less work than at full size
 _JPEG_REDUCED = (
@@ -73,6 +78,31 @@ def _read_flag(fmt: str, shape, size: Size | None) -> int:
             if shape[1] // factor >= width and shape[0] // factor >= height:
                 return flag
     return cv2.IMREAD_COLOR
+
+
+def encoded_shape(data: bytes, fmt: str) -> tuple[int, int, int]:
+    """The (H, W, 3) a PNG or JPEG decodes to, read off its header (Pillow reads nothing more);
+    ValueError where the bytes are not such an image."""
+    try:
+        with PIL.Image.open(io.BytesIO(data), formats=[_PIL_FORMATS[fmt]]) as image:
+            width, height = image.size
+    except (OSError, KeyError, PIL.UnidentifiedImageError):
+        raise ValueError(f"bytes are not a {fmt} image") from None
+    return height, width, 3
+
+
+@dataclass(frozen=True)
+class Encoded:
+    """An image as it came, still encoded (a ROS camera's JPEG): passed on as it is, it costs
+    neither a decode nor an encode."""
+
+    data: bytes
+    format: str  # png or jpeg
+    shape: tuple[int, int, int]  # (H, W, 3), read off the header
+
+    @classmethod
+    def of(cls, data: bytes, fmt: str) -> Encoded:
+        return cls(data, fmt, encoded_shape(data, fmt))
 
 
 def size_wh(size: Size) -> tuple[int, int]:

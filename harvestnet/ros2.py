@@ -10,12 +10,11 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from harvestnet.images import check_raw_encoding, raw_to_rgb
+from harvestnet.images import Encoded, Size, check_raw_encoding, decode_image, raw_to_rgb, resize
 
 # Jazzy: the first release rmw_zenoh ships with, and whose type hashes its key expressions carry
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -24,7 +23,7 @@ COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 IMAGE_TYPES = (IMAGE, COMPRESSED_IMAGE)
 STRING = "std_msgs/msg/String"
 # CompressedImage.format: "jpeg", "png", or image_transport's "<encoding>; <codec> compressed <...>"
-_CODECS = ("jpeg", "jpg", "png")
+_CODECS = ("jpeg", "png")
 
 
 def deserialize(raw: bytes | memoryview, msgtype: str) -> Any:
@@ -52,18 +51,23 @@ def check_image(msg: Any, msgtype: str) -> None:
         raise ValueError(f"{msgtype} is not an image type ({', '.join(IMAGE_TYPES)})")
 
 
-def to_rgb(msg: Any, msgtype: str) -> np.ndarray:
-    """An image message's pixels as RGB uint8 (H, W, 3); ValueError where they are not readable."""
+def frame_image(
+    msg: Any, msgtype: str, size: Size | None, keep_encoded: bool = True
+) -> tuple[np.ndarray | None, Encoded | None]:
+    """An image message as a source frame's (pixels, encoded image) at `size` (None: its own).
+    A CompressedImage at its own size stays encoded (its header read, not its pixels), unless
+    keep_encoded is False; at another size a JPEG is decoded at a fraction of its size where that
+    still covers it. ValueError where the image is not readable."""
     if msgtype == IMAGE:
-        return raw_to_rgb(
+        pixels = raw_to_rgb(
             msg.data, msg.width, msg.height, msg.step, msg.encoding, bool(msg.is_bigendian)
         )
+        return resize(pixels, size), None
     if msgtype == COMPRESSED_IMAGE:
-        _codec(msg.format)
-        bgr = cv2.imdecode(np.frombuffer(msg.data, dtype=np.uint8), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise ValueError(f"the data of a {msg.format!r} CompressedImage do not decode")
-        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        encoded = Encoded.of(bytes(msg.data), _codec(msg.format))
+        if size is None and keep_encoded:
+            return None, encoded
+        return decode_image(encoded.data, encoded.format, encoded.shape, size), None
     raise ValueError(f"{msgtype} is not an image type ({', '.join(IMAGE_TYPES)})")
 
 
@@ -112,7 +116,9 @@ def type_hash(msgtype: str) -> str:
 
 
 def _codec(fmt: str) -> str:
+    """The codec a CompressedImage's format names, as images.FORMATS names it (png, jpeg)."""
     codec = fmt.split(";")[-1].strip().split(" ")[0].lower()
+    codec = "jpeg" if codec == "jpg" else codec
     if codec not in _CODECS:  # compressedDepth, theora, ...
         raise ValueError(
             f"CompressedImage format {fmt!r} is not readable; readable: jpeg, png "

@@ -336,9 +336,9 @@ class FrameSource(Stage):
                 seq=self.seq,
                 frame_id=f"{self.host}-r{self.round}-{self.seq:06d}",
                 t_ns=frame.captured_ns or time.time_ns(),
-                image=encode_image(frame.image, self.params.encoding, self.params.jpeg_quality),
+                image=self._encoded(frame),
                 format=self.params.encoding,
-                shape=list(frame.image.shape),
+                shape=list(frame.shape),
                 truth=frame.truth,
                 track=frame.track,
             )
@@ -357,6 +357,13 @@ class FrameSource(Stage):
             self.publish("rounds", robot=self.host, round=self.round - 1, event="done", frames=0)
             self.state = "done"
             self.done = True
+
+    def _encoded(self, frame: sources.SourceFrame) -> bytes:
+        """The frame's image in the encoding it travels in: as the source got it, where that is
+        the same (a ROS camera's JPEG: neither decoded nor encoded again)."""
+        if frame.encoded is not None and frame.encoded.format == self.params.encoding:
+            return frame.encoded.data
+        return encode_image(frame.image, self.params.encoding, self.params.jpeg_quality)
 
     def _may_send(self) -> bool:
         now = time.monotonic()

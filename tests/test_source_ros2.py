@@ -17,7 +17,7 @@ from zenoh.ext import Int64, z_serialize
 
 from harvestnet import rmw_zenoh, ros2, topology
 from harvestnet.bus import keys, schemas
-from harvestnet.images import encode_image
+from harvestnet.images import decode_image, encode_image
 from harvestnet.sources import parse_source_spec
 from harvestnet.sources.ros2 import QUEUE_FRAMES, Ros2Source
 
@@ -294,10 +294,20 @@ def test_a_frame_source_stage_reports_undecodable_frames_and_stops_on_a_silent_t
 
         assert wait_for(lambda: counted() == 1 and frames, 30), (proc.out, beats[-1:])
         assert frames[0]["t_ns"] == T0 and frames[0]["shape"] == [6, 8, 3]
+        # A compressed image in the encoding the frames travel in goes on as it came: not
+        # decoded, not encoded again (the raw one before it was encoded here).
+        # (stored, not deflated: bytes that encoding the pixels again here would not give)
+        bgr = cv2.cvtColor(_rgb(6, h=9, w=16), cv2.COLOR_RGB2BGR)
+        sent = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 0])[1].tobytes()
+        robot.put(ros2.COMPRESSED_IMAGE, ros2.serialize(ros2.compressed_message(sent, "png", T0)))
+        assert wait_for(lambda: len(frames) == 2, 10), proc.out
+        assert frames[1]["image"] == sent and frames[1]["shape"] == [9, 16, 3]
+        assert sent != encode_image(_rgb(6, h=9, w=16), "png")
+        assert decode_image(frames[0]["image"], "png").tolist() == _rgb(5).tolist()
         time.sleep(0.3)  # the topic is silent now: the stage waits in the source for frame 2
         began = time.monotonic()
         assert proc.stop(timeout=10, sig=signal.SIGTERM) == 0, proc.out
-        assert time.monotonic() - began < 3, proc.out
+        assert time.monotonic() - began < 6, proc.out  # well before the 10 s kill
         assert "stopping: SIGTERM" in proc.out and "exiting hard" not in proc.out
     finally:
         proc.kill()

@@ -193,3 +193,16 @@ def test_a_bag_in_sqlite_storage_reads_as_one_in_mcap(tmp_path):
     frames = list(RosbagSource(tmp_path / "humble").round_frames(0))
     assert [f.t_ns for f in frames] == [T0, T0 + 1, T0 + 2]
     assert all(np.array_equal(f.image, solid()) for f in frames)
+
+
+def test_a_compressed_image_at_its_own_size_stays_as_it_came_until_its_pixels_are_asked_for(
+    tmp_path,
+):
+    jpeg = encode_image(solid(48, 64), "jpeg", 50)
+    ros2.write_bag(tmp_path / "bag", [("/cam", ros2.compressed_message(jpeg, "jpg", T0), T0)])
+    [native] = list(RosbagSource(tmp_path / "bag").round_frames(0))
+    assert native.pixels is None and native.encoded.data == jpeg
+    assert native.shape == (48, 64, 3) == native.encoded.shape
+    assert np.abs(native.image.astype(int) - COLOUR).max() <= 3 and native.pixels is not None
+    [small] = list(RosbagSource(tmp_path / "bag", size=(16, 12)).round_frames(0))
+    assert small.encoded is None and small.image.shape == (12, 16, 3)

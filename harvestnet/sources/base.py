@@ -8,13 +8,14 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import astuple, dataclass
 from pathlib import Path
 from types import MappingProxyType
 
 import cv2
 import numpy as np
 
+from harvestnet.images import Encoded, decode_image
 from harvestnet.sources.spec import RunContext, Spec
 
 
@@ -24,13 +25,32 @@ class SourceError(ValueError):
 
 @dataclass(frozen=True)
 class SourceFrame:
-    image: np.ndarray  # (H, W, 3) uint8 RGB, already resized
+    # (H, W, 3) uint8 RGB, already resized; None where the frame comes only `encoded`
+    pixels: np.ndarray | None
     truth: int | None  # class index when the source knows it (replayed labelled data)
     t_ns: int | None  # media time within its clip/recording, when known
     ref: str  # where it came from: a path, or "path#frame_index"
     # the physical object / stretch of clip it shows (GTSRB track, VIDEO_TRACK_S of a video)
     track: str | None
     captured_ns: int | None = None  # a live camera's: unix time (ns) at capture
+    # The image as it came, when the source has it encoded at the frame's size: a stage that
+    # sends that format passes the bytes on, neither decoding nor encoding the frame.
+    encoded: Encoded | None = None
+
+    def __post_init__(self):
+        if self.pixels is None and self.encoded is None:
+            raise ValueError("a frame needs its pixels or its encoded image")
+
+    @property
+    def image(self) -> np.ndarray:
+        """The pixels, decoded from `encoded` where the source gave only that."""
+        if self.pixels is None:  # decoded once: a frozen dataclass's own cache
+            object.__setattr__(self, "pixels", decode_image(*astuple(self.encoded)))
+        return self.pixels
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(self.pixels.shape) if self.pixels is not None else self.encoded.shape
 
 
 class Source(ABC):

@@ -17,7 +17,7 @@ from pydantic import Field, field_validator
 
 from harvestnet import rmw_zenoh, ros2
 from harvestnet.bus.session import BusUnreachable, zenoh_reason
-from harvestnet.images import Size, resize
+from harvestnet.images import Size
 from harvestnet.sources.base import Source, SourceFrame
 from harvestnet.sources.capture import FrameSubsampler, stretch_start
 from harvestnet.sources.spec import PositiveInt, RunContext, SizeSpec, Spec
@@ -156,18 +156,19 @@ class Ros2Source(Source):
                 return  # interrupted: the stage is stopping
             try:
                 msg = ros2.deserialize(sample.payload, sample.msgtype)
-                image = ros2.to_rgb(msg, sample.msgtype)
+                pixels, encoded = ros2.frame_image(msg, sample.msgtype, self.size)
             except ValueError as exc:
                 self._count("undecodable", str(exc))
                 continue
             stamp = ros2.stamp_ns(msg) or sample.attachment.source_timestamp_ns or sample.arrived_ns
             yield SourceFrame(
-                resize(image, self.size),
+                pixels,
                 None,
                 None,
                 f"ros2:{self.topic}#{sample.attachment.sequence_number}",
                 f"ros2:{self.topic}@{stretch_start(stamp / 1e9)}s",
                 captured_ns=stamp,
+                encoded=encoded,
             )
             kept += 1
 

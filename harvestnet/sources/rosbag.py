@@ -16,7 +16,7 @@ from pydantic import Field, model_validator
 from rosbags.rosbag2 import Reader
 
 from harvestnet import ros2
-from harvestnet.images import Size, resize
+from harvestnet.images import Size
 from harvestnet.sources.base import Source, SourceError, SourceFrame
 from harvestnet.sources.capture import FrameSubsampler, stretch_start
 from harvestnet.sources.spec import PositiveInt, RunContext, SizeSpec, Spec, resolve
@@ -146,18 +146,19 @@ class RosbagSource(Source):
                         continue
                     try:
                         msg = ros2.deserialize(raw, msgtype)
-                        image = ros2.to_rgb(msg, msgtype)
+                        pixels, encoded = ros2.frame_image(msg, msgtype, self.size)
                     except ValueError:
                         self.counters["undecodable"] += 1
                         continue
                     t_ns = ros2.stamp_ns(msg) or log_ns
                     yield SourceFrame(
-                        resize(image, self.size),
+                        pixels,
                         None,
                         t_ns,
                         f"{bag}#{ordinal}",
                         f"{bag.name}@{stretch_start(t_ns / 1e9)}s",
                         captured_ns=t_ns,
+                        encoded=encoded,
                     )
 
     def _index(self, bag: Path, topic: str | None, subsampler: FrameSubsampler) -> list[_Kept]:
