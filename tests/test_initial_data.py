@@ -139,7 +139,9 @@ def test_trees_of_labelled_clips_give_d0_and_the_test_set_split_by_clip(tmp_path
 
 
 def _check(tmp_path, *args):
-    return launch(str(tmp_path / "topo.yaml"), *args, timeout=120)
+    # the drive carries no truth (no truth_from): a person labels it
+    web = ["--set", "stages.annotator.params.mode=web"]
+    return launch(str(tmp_path / "topo.yaml"), *web, *args, timeout=120)
 
 
 def test_a_trainer_without_d0_is_refused_by_check_and_at_launch_at_the_field_to_set(tmp_path):
