@@ -10,7 +10,7 @@ import time
 
 import msgpack
 import pytest
-from conftest import ROOT, start_stage, wait_for
+from conftest import ROOT, Bus, start_stage, wait_for
 
 from harvestnet import topology
 from harvestnet.bus import keys, schemas
@@ -75,10 +75,11 @@ def wire(port) -> schemas.Schema:
 
 
 class StageUnderTest:
-    """One stage process of the default topology on the test's bus, its heartbeats watched."""
+    """One stage process of the default topology on the test's bus, its heartbeats watched. Each
+    runs in a pipeline of its own (`pipeline`), so stages sharing a router never hear each other."""
 
-    def __init__(self, tmp_path, bus, name):
-        self.overrides = [f"storage.root={tmp_path}", *bus.overrides, *CHEAP]
+    def __init__(self, storage, bus, name, pipeline="demo"):
+        self.overrides = [f"storage.root={storage}", f"pipeline={pipeline}", *bus.overrides, *CHEAP]
         self.topo = topology.load(ROOT / "topology.yaml", self.overrides)
         self.spec = self.topo.stages[name]
         self.bus = bus
@@ -111,19 +112,41 @@ class StageUnderTest:
 
 
 STAGE_OF_KIND = {st.kind: name for name, st in topology.load(ROOT / "topology.yaml").stages.items()}
+FLOODED = (
+    "flooded"  # the flood test's sampler, a second one: its counters must hold the flood alone
+)
+
+
+@pytest.fixture(scope="module")
+def stages(tmp_path_factory):
+    """A stage of every kind and the flood's sampler, all started at once on one router (a process
+    each takes seconds to start: together, the file waits for that once), each fresh and in a
+    pipeline of its own; a test stops the one it used. Up before any test runs, so none is measured
+    while the others start."""
+    bus = Bus()
+    under_test = {}
+    try:
+        for kind in [*registry.KINDS, FLOODED]:
+            name = STAGE_OF_KIND.get(kind, "sampler")
+            storage = tmp_path_factory.mktemp(kind)
+            under_test[kind] = StageUnderTest(storage, bus, name, pipeline=kind)
+        for stage in under_test.values():
+            assert wait_for(
+                lambda: stage.counters() and any(b["state"] != "starting" for b in stage.beats),
+                timeout=120,
+            ), stage.out
+        yield under_test
+    finally:
+        for stage in under_test.values():
+            stage.proc.kill()  # those a failed test left running
+        bus.close()
 
 
 @pytest.mark.parametrize("kind", list(registry.KINDS))
-def test_every_input_counts_drops_and_logs_bad_messages_once_per_kind_and_goes_on(
-    tmp_path, bus, kind
-):
-    stage = StageUnderTest(tmp_path, bus, STAGE_OF_KIND[kind])
+def test_every_input_counts_drops_and_logs_bad_messages_once_per_kind_and_goes_on(stages, kind):
+    stage = stages[kind]
     ports = registry.kind(kind).INPUTS
     try:
-        assert wait_for(
-            lambda: stage.counters() and any(b["state"] != "starting" for b in stage.beats),
-            timeout=120,
-        ), stage.out
         for port, spec in ports.items():
             if port not in stage.spec.inputs:
                 continue
@@ -163,10 +186,10 @@ FLOOD, GOOD_EVERY = (
 )  # garbage messages; a good prediction after every GOOD_EVERY of them
 
 
-def test_a_flood_of_garbage_is_counted_and_the_stage_keeps_deciding(tmp_path, bus):
-    stage = StageUnderTest(tmp_path, bus, "sampler")
+def test_a_flood_of_garbage_is_counted_and_the_stage_keeps_deciding(stages):
+    stage = stages[FLOODED]
     decisions, times = [], []
-    bus.on(
+    stage.bus.on(
         stage.spec.outputs["decisions"],
         lambda k, p: (
             decisions.extend(decode_all(p, schemas.DECISION)[0]),
