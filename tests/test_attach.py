@@ -1,12 +1,8 @@
 """Attaching stages to a running pipeline, and the stage graph."""
 
 import re
-import signal
-import subprocess
-import sys
-import time
 
-from conftest import ROOT, launch, logged, start_launcher, wait_for
+from conftest import launch, logged, start_launcher, wait_for
 from test_runtime import running_launcher
 
 EXTRA = "docs/examples/attach-sampler.yaml"
@@ -64,51 +60,3 @@ def test_graph_is_mermaid_with_an_edge_per_input():
     assert "  cache -- closed → caches --> uploader" in lines
     assert "  annotator -- acks --> uploader" in lines  # the per-robot share: the loop closes
     assert sum(" --> " in ln for ln in lines) == 18  # every input of the default topology
-
-
-def test_doctor_says_what_is_missing(tmp_path, router_endpoint):
-    import os
-
-    from harvestnet.tools import doctor
-
-    down = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "harvestnet.tools.doctor",
-            "--set",
-            f"zenoh.router.listen=[{router_endpoint}]",
-            "--wait",
-            "1",
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert down.returncode == 1
-    assert f"FAIL  router {router_endpoint} does not answer" in down.stdout
-    with running_launcher(tmp_path, router_endpoint) as run:
-        pids = run.pids()
-        os.kill(pids["uploader"], signal.SIGSTOP)  # hung: its token stays, its heartbeat stops
-        time.sleep(4)
-        up = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "harvestnet.tools.doctor",
-                "--set",
-                f"zenoh.router.listen=[{router_endpoint}]",
-            ],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
-        os.kill(pids["uploader"], signal.SIGCONT)
-        run.stop()
-    assert f"ok    router {router_endpoint} accepts connections" in up.stdout, up.stdout + up.stderr
-    assert "ok    stage trainer (trainer) on local" in up.stdout
-    assert "FAIL  stage uploader (uploader, host local) is STALE" in up.stdout, up.stdout
-    assert up.returncode == 1
-    assert doctor.probe("udp/127.0.0.1:1").startswith("not checked")

@@ -1,11 +1,14 @@
-"""The stage runtime (with the stage test kit) and the launcher (real processes on a real Zenoh
-router on loopback)."""
+"""The stage runtime (with the stage test kit), the launcher (real processes on a real Zenoh router
+on loopback) and harvestnet-doctor on a running pipeline."""
 
 import logging
 import os
 import re
 import signal
 import socket
+import subprocess
+import sys
+import time
 
 import msgpack
 from conftest import ROOT, launch, logged, start_launcher
@@ -14,6 +17,8 @@ from harvestnet import topology
 from harvestnet.bus import schemas
 from harvestnet.bus.codec import encode
 from harvestnet.stages.testing import StageKit, make
+from harvestnet.tools.client import STALE_S
+from harvestnet.tools.doctor import probe
 
 
 def prediction(seq: int) -> dict:
@@ -125,24 +130,66 @@ def test_check_validates_and_prints_without_starting_anything(tmp_path):
 
 
 def running_launcher(tmp_path, endpoint, *overrides):
-    """harvestnet-launch of the default topology in the background, once all its stages are up."""
+    """harvestnet-launch of the default topology in the background, once all its stages are up.
+    f^0 trains for a moment only: these tests ask nothing of the model, and its 40 epochs would
+    take the CPU from the stages they watch."""
     run = start_launcher(
         "topology.yaml",
-        overrides=[f"storage.root={tmp_path}", f"zenoh.router.listen=[{endpoint}]", *overrides],
+        overrides=[
+            f"storage.root={tmp_path}",
+            f"zenoh.router.listen=[{endpoint}]",
+            "stages.trainer.params.epochs_bootstrap=2",
+            *overrides,
+        ],
     )
     run.expect("all 8 stages up", timeout=90)
     return run
 
 
-def test_ctrl_c_stops_every_stage_in_pipeline_order(tmp_path, router_endpoint):
+def doctor(endpoint: str, *args: str) -> subprocess.CompletedProcess:
+    """harvestnet-doctor of the default topology on the router at `endpoint`."""
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "harvestnet.tools.doctor",
+            "--set",
+            f"zenoh.router.listen=[{endpoint}]",
+            *args,
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+
+
+def test_doctor_names_a_hung_stage_and_ctrl_c_stops_every_stage_in_pipeline_order(
+    tmp_path, router_endpoint
+):
+    """One pipeline for both: harvestnet-doctor with its uploader hung, then, the uploader resumed,
+    Ctrl-C."""
+    down = doctor(router_endpoint, "--wait", "1")
+    assert down.returncode == 1
+    assert f"FAIL  router {router_endpoint} does not answer" in down.stdout
     with running_launcher(tmp_path, router_endpoint) as run:
-        pids = run.pids().values()
+        pids = run.pids()
+        os.kill(pids["uploader"], signal.SIGSTOP)  # hung: its token stays, its heartbeat stops
+        time.sleep(STALE_S)  # its last beat is older than that by the time the doctor looks
+        up = doctor(router_endpoint)
+        os.kill(pids["uploader"], signal.SIGCONT)
         assert run.stop() == 130
+    assert f"ok    router {router_endpoint} accepts connections" in up.stdout, up.stdout + up.stderr
+    assert "ok    stage trainer (trainer) on local" in up.stdout
+    assert "FAIL  stage uploader (uploader, host local) is STALE" in up.stdout, up.stdout
+    assert up.returncode == 1
+    assert probe("udp/127.0.0.1:1").startswith("not checked")
+
     out = run.out
     order = [name for name in topology.load(ROOT / "topology.yaml").stages]
     stopped = re.findall(r"^\S+ (\S+) +INFO +stopping: SIGINT", out, re.M)
     assert stopped == order, out[-3000:]
-    for pid in pids:  # nothing is left behind
+    for pid in pids.values():  # nothing is left behind
         assert not _alive(pid), f"stage pid {pid} still running"
 
 
