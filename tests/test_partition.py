@@ -24,16 +24,17 @@ def acked(path) -> int:
 @pytest.mark.integration
 def test_a_30_s_partition_mid_upload_loses_nothing_and_the_robot_keeps_sampling(tmp_path):
     robot = "robot-1"
-    # live rounds at 25 frames/s: the robot never waits for the cloud, and a round takes 12 s;
-    # 20 items at 4 KB/s: an upload takes seconds, so the cut lands in the middle of one
+    # live rounds at 25 frames/s: the robot never waits for the cloud, and a round takes 8 s, so
+    # the robot closes rounds during the cut; 20 items (~3 KB each) at 12 KB/s: an upload takes
+    # seconds, so the cut lands in the middle of one, and what waited out the cut goes soon after
     more = [
         f"rounds.count={ROUNDS}",
-        "rounds.frames_per_round=300",
+        "rounds.frames_per_round=200",
         "rounds.mode=live",
         "rounds.deadline_s=300",
         "stages.source-{robot}.params.fps=25",
         "stages.sampler-{robot}.params.cache_size=20",
-        "stages.uploader-{robot}.params.max_bytes_per_s=4000",
+        "stages.uploader-{robot}.params.max_bytes_per_s=12000",
         "stages.uploader-{robot}.params.resend_s=1",
     ]
     with Hosts(["cloud", robot]) as hosts:
@@ -94,7 +95,7 @@ def test_a_30_s_partition_mid_upload_loses_nothing_and_the_robot_keeps_sampling(
         f"{len(closed_during)} round(s) closed on the robot meanwhile; acks again {resumed_after:.1f} s after the "
         f"heal; every cache uploaded and the run done {done_after:.0f} s after it; {len(stored)} items, each once"
     )
-    # docs/design.md, a robot–cloud partition: "Acks resume 0.4 s after the heal; every cache is
-    # uploaded and the run is done 40 s later, at the upload limit" (room for a loaded machine)
+    # docs/design.md, a robot–cloud partition: "Acks resume 0.8 s after the heal; every cache is
+    # uploaded and the run is done 18 s later, at the upload limit" (room for a loaded machine)
     assert resumed_after <= 15, resumed_after
     assert done_after <= 180, done_after
