@@ -195,21 +195,18 @@ def figures(name: str, restart_s: dict, run_s: float, lost: list[int], uncached:
 
 
 @pytest.mark.integration
-def test_kill_9_of_each_robot_stage_mid_round(tmp_path, router_endpoint):
-    victims = [
-        "source",
-        "inference",
-        "sampler",
-        "cache",
-        "uploader",
-    ]  # one per round, in this order
+def test_kill_9_of_each_stage_mid_round(tmp_path, router_endpoint):
+    """One run, one kill per round: the robot's stages in rounds 0-4, then the cloud's."""
+    robot = ["source", "inference", "sampler", "cache", "uploader"]
+    cloud = ["annotator", "trainer", "tuner"]
+    victims = robot + cloud  # round r kills victims[r]
     rounds = len(victims)
     overrides = [
         f"storage.root={tmp_path}",
         f"zenoh.router.listen=[{router_endpoint}]",
         f"rounds.count={rounds}",
         f"rounds.frames_per_round={FRAMES}",
-        "stages.trainer.params.epochs=2",
+        "stages.trainer.params.epochs=4",  # a fine-tune long enough to be killed in the middle
         *SMALL,
     ]
     topo = topology.load(ROOT / "topology.yaml", overrides)
@@ -217,11 +214,8 @@ def test_kill_9_of_each_robot_stage_mid_round(tmp_path, router_endpoint):
     run = launcher(overrides)
     tap = Tap(router_endpoint, topo)
     restart_s, at_kill, journal_before = {}, {}, set()
-    part = (
-        layout.cache_dir(tmp_path, "local")
-        / "sampler"
-        / f"round-{victims.index('cache'):05d}.mcap.part"
-    )
+    cache_round, trainer_round = victims.index("cache"), victims.index("trainer")
+    part = layout.cache_dir(tmp_path, "local") / "sampler" / f"round-{cache_round:05d}.mcap.part"
 
     def snapshot_journal() -> None:
         """What the killed writer had journaled, before its successor writes."""
@@ -230,15 +224,20 @@ def test_kill_9_of_each_robot_stage_mid_round(tmp_path, router_endpoint):
 
     try:
         for r, victim in enumerate(victims):
-            if victim == "uploader":  # mid-upload of the round's cache
+            if victim in ("uploader", "annotator"):  # mid-upload of the round's cache
                 assert wait_for(lambda: tap.acks[r] >= 5, timeout=300), run.out[-3000:]
-            else:
+            elif victim == "trainer":  # while it fine-tunes on the round before's harvest
+                fine_tune = f"v{r + 1} [#####"  # its first epoch is logged
+                assert wait_for(lambda: logged(run.out, "trainer", "INFO", fine_tune), 300), (
+                    run.out[-3000:]
+                )
+            else:  # during the round's frames
                 assert wait_for(lambda: mid_frames(tap, r), timeout=300), run.out[-3000:]
             at_kill[victim] = tap.seq[r]
             restart_s[victim] = kill(
                 run, victim, then=snapshot_journal if victim == "cache" else None
             )
-            if victim != "uploader":
+            if victim in ("source", "inference", "sampler", "cache"):
                 assert at_kill[victim] < FRAMES - 1, (
                     f"{victim}: round {r}'s frames were over at the kill"
                 )
@@ -256,11 +255,13 @@ def test_kill_9_of_each_robot_stage_mid_round(tmp_path, router_endpoint):
         at_kill,
         out[-3000:],
     )
-    cache_round = victims.index("cache")
     assert (
         f"round {cache_round}: resumed from a previous run with {len(journal_before)} items" in out
         or not journal_before
     )
+    # the fine-tune was cut short: the restarted trainer took up the model before it
+    resumed_model = f"resumed model v{trainer_round} (through round {trainer_round - 1})"
+    assert logged(out, "trainer", "INFO", resumed_model), out[-3000:]
     check_the_harvest(tmp_path, rounds, tap, out)
     final = layout.round_cache_path(layout.cache_dir(tmp_path, "local"), "sampler", cache_round)
     assert journal_before <= {it.frame_id for it in read_round_cache(final)}, (
@@ -269,7 +270,7 @@ def test_kill_9_of_each_robot_stage_mid_round(tmp_path, router_endpoint):
     # The source holds while a stage of the frame path is down, and is paced by the sampler's
     # decisions: a kill loses at most the window in flight, not the two thirds of the round to come.
     lost, uncached = frames_lost(tap, rounds), not_in_cache(tap, tmp_path, rounds)
-    figures("robot kills", restart_s, run_s, lost, uncached)
+    figures("kills", restart_s, run_s, lost, uncached)
     window = topo.stages["source"].params.window
     assert max(lost) <= window, lost
     # docs/design.md: "Lost: only what was in flight to the killed stage — for the source, the
@@ -279,8 +280,10 @@ def test_kill_9_of_each_robot_stage_mid_round(tmp_path, router_endpoint):
     assert uncached[cache_round] <= 20, uncached
     # "... every cached decision of its round is in the cache" (the sampler's round included)
     assert [n for r, n in enumerate(uncached) if r != cache_round] == [0] * (rounds - 1), uncached
+    # "... nothing on the cloud side": the robot never noticed the cloud's kills
+    assert lost[len(robot) :] == [0] * len(cloud), lost
     assert max(restart_s.values()) <= RESTART_MAX_S, restart_s
-    assert run_s <= RUN_MAX_S, run_s  # "Runtime: 93–114 s (robot side)"
+    assert run_s <= RUN_MAX_S, run_s  # "Runtime: 93 s for the eight rounds"
 
 
 def with_a_priority_sampler(tmp_path, budget: int, queue: int):
@@ -422,53 +425,6 @@ def test_a_sampler_killed_mid_round_goes_on_with_the_rounds_budget(tmp_path, rou
     assert "over_max_items" not in out, "the cache writer refused frames over N_cache"
     # one put carries the decisions of one batch of predictions: at most that is in flight
     assert max(in_flight.values()) <= Inference.Params().batch_max, in_flight
-    assert max(restart_s.values()) <= RESTART_MAX_S, restart_s
-    assert run_s <= RUN_MAX_S, run_s
-
-
-@pytest.mark.integration
-def test_kill_9_of_each_cloud_stage_mid_round(tmp_path, router_endpoint):
-    victims = ["annotator", "trainer", "tuner"]
-    rounds = len(victims)
-    overrides = [
-        f"storage.root={tmp_path}",
-        f"zenoh.router.listen=[{router_endpoint}]",
-        f"rounds.count={rounds}",
-        f"rounds.frames_per_round={FRAMES}",
-        "stages.trainer.params.epochs=4",
-        *SMALL,
-    ]
-    topo = topology.load(ROOT / "topology.yaml", overrides)
-    started = time.monotonic()
-    run = launcher(overrides)
-    tap = Tap(router_endpoint, topo)
-    restart_s = {}
-    try:
-        # annotator: mid-upload of round 0's cache
-        assert wait_for(lambda: tap.acks[0] >= 5, timeout=300), run.out[-3000:]
-        restart_s["annotator"] = kill(run, "annotator")
-        # trainer: while it fine-tunes on round 1's harvest (its first epoch is logged)
-        assert wait_for(lambda: logged(run.out, "trainer", "INFO", "v2 [#####"), timeout=300), (
-            run.out[-3000:]
-        )
-        restart_s["trainer"] = kill(run, "trainer")
-        # tuner: during round 2's frames
-        assert wait_for(lambda: mid_frames(tap, 2), timeout=300), run.out[-3000:]
-        restart_s["tuner"] = kill(run, "tuner")
-        code = run.wait(timeout=900)
-        run_s = time.monotonic() - started
-    finally:
-        tap.close()
-        run.kill()
-    out = every_victim_restarted_once(run, code, victims)
-    # v2's training was cut short
-    assert logged(out, "trainer", "INFO", "resumed model v1 (through round 0)"), out[-3000:]
-    check_the_harvest(tmp_path, rounds, tap, out)
-    lost, uncached = frames_lost(tap, rounds), not_in_cache(tap, tmp_path, rounds)
-    figures("cloud kills", restart_s, run_s, lost, uncached)
-    # docs/design.md: "annotator, trainer, tuner 4.8–6.1 s; ... nothing [lost] on the cloud side.
-    # Runtime: ... 70–73 s (cloud side)"
-    assert lost == uncached == [0] * rounds  # the robot side never noticed
     assert max(restart_s.values()) <= RESTART_MAX_S, restart_s
     assert run_s <= RUN_MAX_S, run_s
 
