@@ -1,5 +1,13 @@
+import logging
+import os
 import sys
 
 from harvestnet.stages.base import main
 
-sys.exit(main())
+code = main()
+# The stage has closed its files and its session (which sends what it still held). Finalizing the
+# interpreter with torch loaded takes ~0.4 s more, and the launcher stops the stages one by one.
+logging.shutdown()
+sys.stdout.flush()
+sys.stderr.flush()
+os._exit(code)
