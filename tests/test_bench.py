@@ -243,14 +243,12 @@ def test_a_small_bench_runs_every_arm_through_the_pipeline_and_resumes(tmp_path)
         (out / "runs" / "seed-0" / "harvestnet" / "storage" / "logs" / "trainer.log").read_text(),
     )
     assert rounds == [("1", "0.0005"), ("2", "0.0005")], rounds
-    again = subprocess.run(args, capture_output=True, text=True, timeout=300, cwd=ROOT)
-    assert again.returncode == 0, again.stderr
-    assert again.stdout.count("kept from an earlier run") == 2
-    # retrainings only add to the kept runs
+    # run again: the finished runs are kept, and retrainings only add to them
     more = subprocess.run(
         args + ["--set", "retrain_seeds=1"], capture_output=True, text=True, timeout=300, cwd=ROOT
     )
     assert more.returncode == 0, more.stdout[-3000:] + more.stderr[-3000:]
+    assert more.stdout.count("kept from an earlier run") == 2
     assert more.stdout.count("retraining the final model 1 more time(s)") == 2
     run = json.loads((out / "results.json").read_text())["runs"]["0"]
     assert [len(run[arm]["retrained"]) for arm in ("harvestnet", "oracle")] == [1, 1]
