@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from harvestnet import perception, scenario
+from harvestnet import scenario
 from harvestnet.sources import BuiltinSpec, FolderSpec, SourceError
 from harvestnet.sources.tree import Entry, ImageTree, load_arrays, select
 
@@ -110,6 +110,9 @@ def initial_data(topo, params, stage: str = "trainer") -> InitialData:
             ),
             scenario.test_set(cfg, per_class=params.test_per_class),
         )
+    # torch: only the trainer loads the pixels (harvestnet/model_spec.py)
+    from harvestnet import perception
+
     size = perception.ARCHITECTURES[params.arch].INPUT_SIZE
     targets = {t: params.bootstrap_target_tracks for t in params.targets}
     d0 = select(

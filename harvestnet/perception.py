@@ -14,13 +14,11 @@ import os
 import pickle
 import time
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from typing import Literal
 
 import msgpack
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 from torch.nn import functional as F
 
@@ -204,6 +202,7 @@ class ResNet20(PerceptionModel):
         return [nn.Sequential(b.conv1, b.bn1), *b.layer1, *b.layer2, *b.layer3]
 
 
+# their names, for a topology: model_spec.ARCHITECTURES
 ARCHITECTURES: dict[str, type[PerceptionModel]] = {"small_cnn": SmallCNN, "resnet20": ResNet20}
 
 
@@ -238,21 +237,6 @@ class TorchScriptModel(PerceptionModel):
             # would in a backbone's embedding.
             backbone, head = scripted, nn.Identity()
         super().__init__(backbone, head, num_classes, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), input_size)
-
-
-class LocalModel(BaseModel):
-    """A model file a stage's params name (inference's `model`, the annotator's `teacher`), loaded
-    with load_model(..., head="load"). TorchScript carries code, so it is taken from a local file only."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    arch: str = "small_cnn"  # the architecture of a state dict; only a name for TorchScript
-    weights: Path  # relative to the topology file (Topology.path_of)
-    format: Literal["state_dict", "torchscript"] = "state_dict"
-    num_classes: int = Field(ge=2)
-    # the (width, height) frames are resized to for it; None: the architecture's own (32x32),
-    # or 32x32 for a TorchScript file
-    input_size: tuple[int, int] | None = None
 
 
 def load_model(
@@ -376,9 +360,6 @@ def pick_device(name: str = "auto") -> torch.device:
             f"device {name}: not on this host (torch {torch.__version__} sees {', '.join(present)})"
         )
     return device
-
-
-DEVICE_PATTERN = r"^(auto|cpu|mps|cuda(:\d+)?)$"  # what the stages' `device` params accept
 
 
 def device_of(model: nn.Module) -> torch.device:

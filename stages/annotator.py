@@ -14,13 +14,13 @@ import secrets
 from typing import Literal
 
 import numpy as np
-import torch
 from pydantic import Field, field_validator, model_validator
 
-from harvestnet import initial_data, perception, scenario, sources
+from harvestnet import initial_data, scenario, sources
 from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.images import decode_image
+from harvestnet.model_spec import LocalModel
 from harvestnet.stages.base import Buffer, NoParams, Stage
 from harvestnet.stages.web_annotation import QUEUE_BYTES, LabelDesk, Offered, WebServer
 from harvestnet.storage.dataset import Dataset, content_hash
@@ -35,7 +35,7 @@ TOKEN_CHARS = set("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz012345678
 class Params(NoParams):
     mode: Literal["ground_truth", "teacher", "web"] = "ground_truth"
     """Who labels: the truth that rides along, a teacher model, or a person on a web page."""
-    teacher: perception.LocalModel | None = None
+    teacher: LocalModel | None = None
     """Teacher mode: the checkpoint whose predictions are the labels, `{weights: path, num_classes:
     N, arch: small_cnn | resnet20, format: state_dict | torchscript}`."""
     threads: int = Field(1, ge=1)
@@ -123,6 +123,11 @@ class Annotator(Stage):
         self.targets = self._targets()
         self.teacher, self.annotator = None, "ground_truth"
         if self.params.teacher is not None:
+            # torch only for a teacher: the other modes start without it (harvestnet/model_spec.py)
+            import torch
+
+            from harvestnet import perception
+
             torch.set_num_threads(self.params.threads)
             t = self.params.teacher
             path = self.topo.path_of(t.weights)
@@ -215,6 +220,8 @@ class Annotator(Stage):
             return msg["truth"]
         shape = tuple(msg["shape"]) or None
         image = decode_image(msg["image"], msg["format"], shape, self.teacher.input_size)
+        from harvestnet import perception
+
         labels, _, _ = perception.predict(self.teacher, image[np.newaxis])
         return int(labels[0])
 

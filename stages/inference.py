@@ -11,19 +11,21 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import torch
 from pydantic import Field
 
-from harvestnet import perception
 from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.images import decode_image
+from harvestnet.model_spec import DEVICE_PATTERN, LocalModel
 from harvestnet.stages.base import Buffer, MiB, NoParams, payload_bytes
 from harvestnet.stages.rounds import FEEDBACK_WAIT_S, RoundFollower, UntilFeedback
 
+# torch (through perception) is imported where the model runs: topology.load imports every stage
+# kind, and a stage that runs no model starts without it (harvestnet/model_spec.py).
+
 
 class Params(NoParams):
-    model: perception.LocalModel | None = None
+    model: LocalModel | None = None
     """A local model to run until the cloud's first one: `{weights: path, num_classes: N, arch:
     small_cnn | resnet20, format: state_dict | torchscript}`; needed when no `model` input is wired."""
     batch_max: int = Field(32, ge=1)
@@ -34,7 +36,7 @@ class Params(NoParams):
     """How long a batch may wait for more frames; 0: never."""
     threads: int = Field(1, ge=1)
     """torch intra-op threads: the robot shares its CPU with the other stages."""
-    device: str = Field("auto", pattern=perception.DEVICE_PATTERN)
+    device: str = Field("auto", pattern=DEVICE_PATTERN)
     """Where the model runs: `auto` (a CUDA GPU, else Apple's MPS, else the CPU), `cpu`, `cuda`,
     `cuda:N` or `mps`; one that is not there stops the start."""
 
@@ -62,6 +64,10 @@ class Inference(RoundFollower):
     }
 
     def setup(self) -> None:
+        import torch
+
+        from harvestnet import perception
+
         super().setup()
         torch.set_num_threads(self.params.threads)
         self.device = perception.pick_device(self.params.device)
@@ -102,6 +108,8 @@ class Inference(RoundFollower):
         self.log.info("models run on %s", self.device)
 
     def on_model(self, msg: dict) -> None:
+        from harvestnet import perception
+
         if msg["version"] <= max(self.version, self.pending[0] if self.pending else -1):
             return  # a late-joiner replay of what we already hold
         try:
@@ -150,6 +158,8 @@ class Inference(RoundFollower):
             self._flush()
 
     def _flush(self) -> None:
+        from harvestnet import perception
+
         if not self.batch:
             return
         batch, self.batch = self.batch, []

@@ -18,16 +18,18 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-import torch
 from pydantic import Field
 
-from harvestnet import adapt, perception, policies
+from harvestnet import adapt, policies
 from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.stages.base import NoParams, Stage
 from harvestnet.stages.notes import RestartNote
 from harvestnet.storage.dataset import Dataset
 from harvestnet.storage.layout import dataset_path, params_note_path
+
+# torch (through perception) is imported where a model runs: topology.load imports every stage
+# kind, and a stage that runs no model starts without it (harvestnet/model_spec.py).
 
 
 class Params(NoParams):
@@ -63,6 +65,8 @@ class ThresholdTuner(Stage):
         topo.check_same_targets(spec, "model", "trainer")  # the model scored for its targets
 
     def setup(self) -> None:
+        import torch
+
         torch.set_num_threads(self.params.threads)
         self.dataset = Dataset(dataset_path(self.storage))
         self.threshold = self.params.threshold
@@ -92,6 +96,8 @@ class ThresholdTuner(Stage):
             self.last_answer.close()
 
     def on_model(self, msg: dict) -> None:
+        from harvestnet import perception
+
         if msg["version"] <= self.model_version:
             return
         try:
@@ -165,6 +171,8 @@ class ThresholdTuner(Stage):
     def _references(self, model) -> np.ndarray | None:
         """The embeddings of a few training targets. The first draw (the lowest content hashes) is
         kept while those items stay, so the robot compares with the same images under every model."""
+        from harvestnet import perception
+
         images, labels, ids = self.dataset.arrays("train", size=model.input_size)
         targets = {ids[i]: i for i, label in enumerate(labels) if label in self.params.targets}
         self.reference_ids = [i for i in self.reference_ids if i in targets]

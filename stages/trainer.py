@@ -10,23 +10,29 @@ import logging
 import time
 from collections import Counter, defaultdict
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Literal
 
-import torch
 from pydantic import Field, model_validator
 
-from harvestnet import perception, scenario
+from harvestnet import scenario
 from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.initial_data import initial_data, plan
+from harvestnet.model_spec import ARCHITECTURES, DEVICE_PATTERN
 from harvestnet.stages.base import NoParams, Stage
 from harvestnet.storage.dataset import Dataset
 from harvestnet.storage.layout import dataset_path, models_dir
 from harvestnet.storage.models import ModelRegistry
 
+if TYPE_CHECKING:
+    from harvestnet import perception
+
+# torch (through perception) is imported where a model is trained: topology.load imports every
+# stage kind, and a stage that runs no model starts without it (harvestnet/model_spec.py).
+
 
 class Params(NoParams):
-    arch: Literal[tuple(perception.ARCHITECTURES)] = "small_cnn"
+    arch: Literal[ARCHITECTURES] = "small_cnn"
     """The model's architecture."""
     weights: Path | None = None
     """A state dict to start from, e.g. the pretrained ResNet-20
@@ -71,7 +77,7 @@ class Params(NoParams):
     """Weigh the loss by inverse class frequency, so a rare target counts."""
     threads: int = Field(2, ge=1)
     """torch intra-op threads."""
-    device: str = Field("auto", pattern=perception.DEVICE_PATTERN)
+    device: str = Field("auto", pattern=DEVICE_PATTERN)
     """Where training runs: `auto` (a CUDA GPU, else Apple's MPS, else the CPU), `cpu`, `cuda`,
     `cuda:N` or `mps`; one that is not there stops the start."""
     clip_every_n: int = Field(1, ge=1)
@@ -113,6 +119,8 @@ def fit(
     progress=None,
 ) -> dict:
     """Train `model` in place on the dataset's train split, stopping early on its val split."""
+    from harvestnet import perception
+
     size = model.input_size  # the harvest keeps its native size; the model sees its own
     train, val = dataset.arrays("train", size=size), dataset.arrays("val", size=size)
     return perception.train(
@@ -152,6 +160,10 @@ class Trainer(Stage):
                 )
 
     def setup(self) -> None:
+        import torch
+
+        from harvestnet import perception
+
         torch.set_num_threads(self.params.threads)
         self.device = perception.pick_device(self.params.device)
         self.dataset = Dataset(dataset_path(self.storage))
@@ -207,6 +219,10 @@ class Trainer(Stage):
             self._train_round(r)
 
     def _bootstrap(self) -> None:
+        import torch
+
+        from harvestnet import perception
+
         data, self.initial = self.initial, None
         if self.dataset.count() == 0:
             self.dataset.bootstrap(*data.bootstrap, groups=data.bootstrap_tracks)
@@ -310,6 +326,8 @@ class Trainer(Stage):
         return True
 
     def _release(self, model, through_round: int) -> None:
+        from harvestnet import perception
+
         self.model, self.version, self.through_round = model, self.version + 1, through_round
         metrics = perception.evaluate(model, *self.test, target=self.params.targets)
         by_robot = self.harvest.pop(through_round, {})

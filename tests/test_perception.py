@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from harvestnet import model_spec
 from harvestnet.perception import (
     ARCHITECTURES,
     PerceptionModel,
@@ -58,7 +59,8 @@ def _payload(model: torch.nn.Module) -> dict:
 def test_build_and_architecture_parts():
     model = _model()
     assert isinstance(model, SmallCNN) and isinstance(model, PerceptionModel)
-    assert set(ARCHITECTURES) == {"small_cnn", "resnet20"}
+    # every name the topology accepts builds, and every architecture built here is accepted
+    assert tuple(ARCHITECTURES) == model_spec.ARCHITECTURES == ("small_cnn", "resnet20")
     assert model.head.in_features == 32 and model.head.out_features == 4
     assert model.embed(torch.zeros(2, 3, 32, 32)).shape == (2, 32)
     with pytest.raises(ValueError, match="small_cnn"):
