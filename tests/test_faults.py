@@ -283,7 +283,7 @@ def test_kill_9_of_each_stage_mid_round(tmp_path, router_endpoint):
     # "... nothing on the cloud side": the robot never noticed the cloud's kills
     assert lost[len(robot) :] == [0] * len(cloud), lost
     assert max(restart_s.values()) <= RESTART_MAX_S, restart_s
-    assert run_s <= RUN_MAX_S, run_s  # "Runtime: 93 s for the eight rounds"
+    assert run_s <= RUN_MAX_S, run_s  # "Runtime: 60–93 s for the eight rounds"
 
 
 def with_a_priority_sampler(tmp_path, budget: int, queue: int):

@@ -95,7 +95,7 @@ def test_a_30_s_partition_mid_upload_loses_nothing_and_the_robot_keeps_sampling(
         f"{len(closed_during)} round(s) closed on the robot meanwhile; acks again {resumed_after:.1f} s after the "
         f"heal; every cache uploaded and the run done {done_after:.0f} s after it; {len(stored)} items, each once"
     )
-    # docs/design.md, a robot–cloud partition: "Acks resume 0.8 s after the heal; every cache is
-    # uploaded and the run is done 18 s later, at the upload limit" (room for a loaded machine)
+    # docs/design.md, a robot–cloud partition: "Acks resume 0.8–5.0 s after the heal; every cache
+    # is uploaded and the run is done 18–23 s later, at the upload limit" (room for a loaded machine)
     assert resumed_after <= 15, resumed_after
     assert done_after <= 180, done_after
