@@ -410,14 +410,25 @@ def _pump(mailbox: Mailbox, handle, stop: Stopper, args: argparse.Namespace, sta
 
 def _record_one(recorder: Recorder, item: Received) -> int:
     """Record the payload's messages, one MCAP message each; returns how many were malformed."""
+    return _each_message(
+        item,
+        lambda msg: recorder.add(
+            item.key, msg, log_ns=item.recv_ns, publish_ns=own_time(item, msg)
+        ),
+    )
+
+
+def _each_message(item: Received, add: Callable[[dict], None]) -> int:
+    """Hands each of the payload's messages to `add`; returns how many were malformed (a payload
+    that does not decode, or a message `add` refuses: a Frame that is no image)."""
     try:
         messages, malformed = decode_any(item.payload)
     except MalformedMessage:
         return 1
     for msg in messages:
         try:
-            recorder.add(item.key, msg, log_ns=item.recv_ns, publish_ns=own_time(item, msg))
-        except ValueError:  # a Frame that is no image
+            add(msg)
+        except ValueError:
             malformed += 1
     return malformed
 
@@ -464,16 +475,7 @@ def cmd_foxglove(session: zenoh.Session, bus: Bus, args: argparse.Namespace, sto
 
 def _serve_one(bridge: Bridge, item: Received) -> int:
     """Serve the payload's messages, each at its own time; returns how many were malformed."""
-    try:
-        messages, malformed = decode_any(item.payload)
-    except MalformedMessage:
-        return 1
-    for msg in messages:
-        try:
-            bridge.add(item.key, msg, own_time(item, msg))
-        except ValueError:  # a Frame that is no image
-            malformed += 1
-    return malformed
+    return _each_message(item, lambda msg: bridge.add(item.key, msg, own_time(item, msg)))
 
 
 # ---- command line ---------------------------------------------------------------------------------
