@@ -52,12 +52,12 @@ def check_image(msg: Any, msgtype: str) -> None:
 
 
 def frame_image(
-    msg: Any, msgtype: str, size: Size | None, keep_encoded: bool = True
+    msg: Any, msgtype: str, size: Size | None
 ) -> tuple[np.ndarray | None, Encoded | None]:
     """An image message as a source frame's (pixels, encoded image) at `size` (None: its own).
-    A CompressedImage at its own size stays encoded (its header read, not its pixels), unless
-    keep_encoded is False; at another size a JPEG is decoded at a fraction of its size where that
-    still covers it. ValueError where the image is not readable."""
+    A CompressedImage at its own size stays encoded (its header read, not its pixels); at another
+    size a JPEG is decoded at a fraction of its size where that still covers it. ValueError where
+    the image is not readable."""
     if msgtype == IMAGE:
         pixels = raw_to_rgb(
             msg.data, msg.width, msg.height, msg.step, msg.encoding, bool(msg.is_bigendian)
@@ -65,7 +65,7 @@ def frame_image(
         return resize(pixels, size), None
     if msgtype == COMPRESSED_IMAGE:
         encoded = Encoded.of(bytes(msg.data), _codec(msg.format))
-        if size is None and keep_encoded:
+        if size is None:
             return None, encoded
         return decode_image(encoded.data, encoded.format, encoded.shape, size), None
     raise ValueError(f"{msgtype} is not an image type ({', '.join(IMAGE_TYPES)})")
