@@ -32,6 +32,9 @@ from pydantic_core import PydanticCustomError
 from harvestnet import fleet
 from harvestnet.bus import keys
 from harvestnet.bus.session import SECURE_PROTOCOLS, zenoh_reason
+from harvestnet.storage import layout
+from harvestnet.storage.database import check_url
+from harvestnet.storage.database import describe as describe_database
 
 NAME = r"^[A-Za-z0-9_-]+$"  # one Zenoh key chunk, no wildcards or separators
 
@@ -94,6 +97,16 @@ class RoundsConfig(Strict):
 
 class StorageConfig(Strict):
     root: str = "./harvestnet-run"
+    # The cloud's database (storage/database.py): null, a SQLite file under each host's root (one
+    # cloud host); or a PostgreSQL URL, shared by annotators, trainer and tuners on any hosts.
+    database: str | None = None
+
+    @field_validator("database")
+    @classmethod
+    def _server_url(cls, url: str | None) -> str | None:
+        if url is not None and (problem := check_url(url)):
+            raise ValueError(problem)
+        return url
 
 
 class RestartConfig(Strict):
@@ -181,6 +194,11 @@ class Topology:
     def storage_root(self) -> Path:
         root = Path(self.model.storage.root)
         return root if root.is_absolute() else (self.path.parent / root).resolve()
+
+    @property
+    def cloud_database(self) -> Path | str:
+        """Where the cloud stages keep the dataset, the models and θ: a SQLite file or a URL."""
+        return self.model.storage.database or layout.database_path(self.storage_root)
 
     def stages_on(self, host: str | None) -> list[ResolvedStage]:
         return [s for s in self.stages.values() if host is None or s.host == host]
@@ -761,6 +779,7 @@ def describe(topo: Topology, host: str | None = None) -> str:
         f"rounds: {topo.model.rounds.count} x "
         f"{topo.model.rounds.frames_per_round} frames, {topo.model.rounds.mode}",
         f"storage: {topo.storage_root}",
+        f"cloud database: {describe_database(topo.cloud_database)}",
     ]
     z = topo.model.zenoh
     out.append(

@@ -25,7 +25,6 @@ from harvestnet.stages.base import Buffer, NoParams, Stage
 from harvestnet.stages.web_annotation import QUEUE_BYTES, LabelDesk, Offered, WebServer
 from harvestnet.storage.dataset import Dataset, content_hash
 from harvestnet.storage.files import write_atomic
-from harvestnet.storage.layout import dataset_path
 
 WEB_FIELDS = ("host", "port", "token")
 # URL-safe as they are
@@ -128,7 +127,7 @@ class Annotator(Stage):
                 )
 
     def setup(self) -> None:
-        self.dataset = Dataset(dataset_path(self.storage))
+        self.dataset = Dataset(self.topo.cloud_database)
         self.manifests: dict[
             tuple, list[str]
         ] = {}  # (robot, sampler, round) -> the cache's item ids
@@ -159,7 +158,7 @@ class Annotator(Stage):
         self.annotator = "web"
         # a connection of its own, used only under the desk's lock from the server's threads
         self.desk = LabelDesk(
-            Dataset(dataset_path(self.storage), any_thread=True),
+            Dataset(self.topo.cloud_database, any_thread=True),
             class_names(self.topo),
             annotator=self.annotator,
             max_bytes=self.buffer_bytes("queue"),

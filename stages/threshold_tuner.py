@@ -7,10 +7,10 @@ median squared embedding distance to a few target images (then θ is ρ, and the
 embeddings under the new model travel with it: every model has its own embedding space).
 
 Restart: θ v(k+1) answers model v k, and a sampler ignores a version it already holds. A tuner
-restarted within the run is handed model v k again (state replay), but refitting it would put a
-second θ under v(k+1) (the dataset may have grown since, the fallback's previous θ and the
-references are lost), which a sampler that starts later would take. So the tuner notes each θ it
-publishes in `<storage>/cloud/<stage>.params` first, and a restart publishes that one again.
+restarted, or started on another host, is handed model v k again (state replay), but refitting it
+would put a second θ under v(k+1) (the dataset may have grown since), which a sampler that starts
+later would take. So each θ is recorded in the cloud's database before it is published
+(storage/thresholds.py), and a model answered before is answered with that θ again.
 """
 
 from __future__ import annotations
@@ -24,9 +24,9 @@ from harvestnet import adapt, policies
 from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.stages.base import NoParams, Stage
-from harvestnet.stages.notes import RestartNote
+from harvestnet.storage.database import describe
 from harvestnet.storage.dataset import Dataset
-from harvestnet.storage.layout import dataset_path, params_note_path
+from harvestnet.storage.thresholds import ThresholdBook
 
 # torch (through perception) is imported where a model runs: topology.load imports every stage
 # kind, and a stage that runs no model starts without it (harvestnet/model_spec.py).
@@ -68,37 +68,28 @@ class ThresholdTuner(Stage):
         import torch
 
         torch.set_num_threads(self.params.threads)
-        self.dataset = Dataset(dataset_path(self.storage))
+        self.dataset = Dataset(self.topo.cloud_database)
+        self.book = ThresholdBook(self.topo.cloud_database, self.name)
         self.threshold = self.params.threshold
         self.model_version = -1
         self.reference_ids: list[str] = []  # distance: the target images the robot compares with
-        # The params message it published last in this run, with the reference images it chose:
-        # one record, the whole note replaced once a model.
-        self.last_answer = None
-        if self.run_id is not None:
-            self.last_answer = RestartNote(params_note_path(self.storage, self.name), self.run_id)
-            noted = self.last_answer.read()
-            if noted is not None and noted[1]:  # a restart: the model it answered is replayed to it
-                params, self.reference_ids = noted[1][-1]
-                self.model_version, self.threshold = params["model_version"], params["threshold"]
-                self.publish("params", **params)
-                self.log.warning(
-                    "restarted: published θ v%d = %.4f for model v%d again, as before the restart",
-                    params["version"],
-                    params["threshold"],
-                    params["model_version"],
-                )
-                self.state = f"θ v{params['version']}={params['threshold']:.3f}"
+        latest = self.book.latest()
+        if latest is not None:  # the fallback θ and the references go on from its last answer
+            params, self.reference_ids = latest
+            self.threshold = params["threshold"]
 
     def teardown(self) -> None:
         self.dataset.close()
-        if self.last_answer is not None:
-            self.last_answer.close()
+        self.book.close()
 
     def on_model(self, msg: dict) -> None:
         from harvestnet import perception
 
         if msg["version"] <= self.model_version:
+            return
+        recorded = self.book.answer(msg["version"])
+        if recorded is not None:
+            self._answer_again(*recorded)
             return
         try:
             model, _ = perception.model_from_bytes(msg["payload"])
@@ -151,8 +142,10 @@ class ThresholdTuner(Stage):
             score=self.params.score,
             references=None if references is None else [r.tobytes() for r in references],
         )
-        if self.last_answer is not None:  # first: a restart then answers with this θ
-            self.last_answer.replace((params, self.reference_ids))
+        # recorded first: a restart then answers with this θ
+        if not self.book.record(params, self.reference_ids):
+            self._answer_again(*self.book.answer(self.model_version))
+            return
         self.publish("params", **params)
         auc = f"{fit.auc:.3f}" if fit.auc is not None else "n/a"
         self.log.info(
@@ -167,6 +160,19 @@ class ThresholdTuner(Stage):
             f"; kept the previous θ: {fit.fallback}" if fit.fallback else "",
         )
         self.state = f"θ v{self.model_version + 1}={fit.threshold:.3f}"
+
+    def _answer_again(self, params: dict, reference_ids: list[str]) -> None:
+        self.model_version, self.threshold = params["model_version"], params["threshold"]
+        self.reference_ids = reference_ids
+        self.publish("params", **params)
+        self.log.warning(
+            "model v%d answered before: published θ v%d = %.4f again, as recorded in %s",
+            params["model_version"],
+            params["version"],
+            params["threshold"],
+            describe(self.topo.cloud_database),
+        )
+        self.state = f"θ v{params['version']}={params['threshold']:.3f}"
 
     def _references(self, model) -> np.ndarray | None:
         """The embeddings of a few training targets. The first draw (the lowest content hashes) is

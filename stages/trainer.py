@@ -20,8 +20,8 @@ from harvestnet.bus.session import Port
 from harvestnet.initial_data import initial_data, plan
 from harvestnet.model_spec import ARCHITECTURES, DEVICE_PATTERN
 from harvestnet.stages.base import NoParams, Stage
+from harvestnet.storage.database import describe
 from harvestnet.storage.dataset import Dataset
-from harvestnet.storage.layout import dataset_path, models_dir
 from harvestnet.storage.models import ModelRegistry
 
 if TYPE_CHECKING:
@@ -166,8 +166,8 @@ class Trainer(Stage):
 
         torch.set_num_threads(self.params.threads)
         self.device = perception.pick_device(self.params.device)
-        self.dataset = Dataset(dataset_path(self.storage))
-        self.registry = ModelRegistry(models_dir(self.storage))
+        self.dataset = Dataset(self.topo.cloud_database)
+        self.registry = ModelRegistry(self.topo.cloud_database)
         self.model = None
         self.version = -1
         self.through_round = -1
@@ -199,6 +199,7 @@ class Trainer(Stage):
 
     def teardown(self) -> None:
         self.dataset.close()
+        self.registry.close()
 
     def tick(self) -> None:
         if self.model is None:
@@ -240,7 +241,7 @@ class Trainer(Stage):
                 "resumed model v%d (through round %d) from %s",
                 self.version,
                 self.through_round,
-                self.registry.root,
+                describe(self.registry.where),
             )
             self._publish(payload, meta["dataset_version"], meta["metrics"])
             return

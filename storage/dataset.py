@@ -1,29 +1,31 @@
-"""The cloud dataset: annotated images in one SQLite file, keyed by the hash of their encoded bytes."""
+"""The cloud dataset: annotated images, keyed by the hash of their encoded bytes, in the cloud's
+database (storage/database.py: a SQLite file, or a PostgreSQL server)."""
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
-import sqlite3
 import time
 from collections.abc import Iterable, Iterator, Sequence
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
 from harvestnet.images import Size, decode_image, encode_image
+from harvestnet.storage.database import Database
 
 SPLITS = ("train", "val", "test")
 BOOTSTRAP_ROUND = -1
 _EXTENSIONS = {"png": "png", "jpeg": "jpg", "raw": "png"}  # raw images are exported as PNG
+_CHUNK = 256  # ids in one IN (...), items in one page
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS items (
-    seq INTEGER PRIMARY KEY,  -- rowid: insertion order, and max(seq) is the dataset version
+    seq {seq},  -- insertion order, and max(seq) is the dataset version
     id TEXT NOT NULL UNIQUE,  -- sha256 of the encoded image
-    image BLOB NOT NULL,
+    image {blob} NOT NULL,
     image_format TEXT NOT NULL,
     shape TEXT,               -- JSON [H, W, 3]; required to decode raw images
     label INTEGER NOT NULL,
@@ -32,7 +34,7 @@ CREATE TABLE IF NOT EXISTS items (
     robot TEXT NOT NULL,
     annotator TEXT NOT NULL,
     source TEXT NOT NULL,
-    added_at REAL NOT NULL    -- unix time
+    added_at {real} NOT NULL  -- unix time
 );
 CREATE INDEX IF NOT EXISTS items_split ON items (split, seq);
 CREATE INDEX IF NOT EXISTS items_round ON items (round);
@@ -51,26 +53,28 @@ def content_hash(image: bytes) -> str:
     return hashlib.sha256(image).hexdigest()
 
 
+def _retried(method):
+    """A method that is one transaction (or reads) runs again whole if the server's link broke."""
+
+    @functools.wraps(method)
+    def run(self, *args, **kwargs):
+        return self._db.retrying(lambda: method(self, *args, **kwargs))
+
+    return run
+
+
 class Dataset:
-    def __init__(self, path: Path, *, val_fraction: float = 0.2, any_thread: bool = False):
-        """any_thread: the connection may be used from threads other than the one that opened it;
-        the caller then makes sure only one thread uses it at a time (the web annotator's lock)."""
+    def __init__(self, where: Path | str, *, val_fraction: float = 0.2, any_thread: bool = False):
+        """where: a SQLite file, or a PostgreSQL URL (storage/database.py). any_thread: the
+        connection may be used from threads other than the one that opened it; the caller then
+        makes sure only one thread uses it at a time (the web annotator's lock)."""
         if not 0.0 <= val_fraction <= 1.0:
             raise ValueError(f"val_fraction must lie in [0, 1], got {val_fraction}")
         self._val_fraction = val_fraction
-        # Every cloud stage may be the first to open it (the tuner raced the trainer here).
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        # Autocommit mode: transactions are opened explicitly by _transaction().
-        self._conn = sqlite3.connect(path, isolation_level=None, check_same_thread=not any_thread)
-        # Set first, so even switching to WAL waits for another process instead of failing.
-        self._conn.execute("PRAGMA busy_timeout = 30000")
-        # WAL: readers in other processes (the trainer) never block the annotator, nor it them.
-        _wal(self._conn)
-        # FULL fsyncs the WAL at every commit. Once an item is committed, the robot may drop its
-        # cache; NORMAL would keep the file consistent but could lose the last commits on power loss.
-        self._conn.execute("PRAGMA synchronous = FULL")
-        self._conn.executescript(_SCHEMA)  # idempotent statements: safe for concurrent openers
+        self._db = Database(where, any_thread=any_thread)
+        self._db.create(_SCHEMA)
 
+    @_retried
     def add(
         self,
         *,
@@ -93,7 +97,7 @@ class Dataset:
         or of the image when its track is not known; "test" only via add_test_set.
         """
         _refuse_test(split)
-        with self._transaction():
+        with self._db.transaction():
             return self._insert(
                 image=image,
                 image_format=image_format,
@@ -107,15 +111,17 @@ class Dataset:
                 track=track,
             )
 
+    @_retried
     def add_many(self, items: Iterable[dict]) -> int:
         """Adds items (dicts of add's keyword arguments) in one transaction; returns how many were new."""
-        with self._transaction():
+        with self._db.transaction():
             new = 0
             for item in items:
                 _refuse_test(item.get("split"))
                 new += self._insert(**item)[1]
             return new
 
+    @_retried
     def bootstrap(
         self,
         images: np.ndarray,
@@ -134,11 +140,12 @@ class Dataset:
             _encoded(images, labels, image_format, source="bootstrap", splits=splits)
         )
 
+    @_retried
     def add_test_set(
         self, images: np.ndarray, labels: np.ndarray, *, image_format: str = "png"
     ) -> int:
         """Adds the independent test set (split "test"); idempotent. Returns how many were new."""
-        with self._transaction():
+        with self._db.transaction():
             return sum(
                 self._insert(**item)[1]
                 for item in _encoded(
@@ -146,6 +153,7 @@ class Dataset:
                 )
             )
 
+    @_retried
     def arrays(
         self,
         split: str | Sequence[str],
@@ -159,9 +167,10 @@ class Dataset:
         and is needed when the sizes differ. No items gives images of shape (0, 0, 0, 3)."""
         where, params = _split_filter(split)
         if robots is not None:
-            where += f" AND (source != 'harvest' OR robot IN ({','.join('?' * len(robots))}))"
+            within = f"robot IN ({','.join('?' * len(robots))})" if robots else "FALSE"
+            where += f" AND (source != 'harvest' OR {within})"
             params += list(robots)
-        rows = self._conn.execute(
+        rows = self._db.execute(
             f"SELECT id, image, image_format, shape, label FROM items WHERE {where} ORDER BY seq",
             params,
         ).fetchall()
@@ -180,6 +189,7 @@ class Dataset:
         labels = np.array([row[4] for row in rows], dtype=np.int64)
         return images, labels, [row[0] for row in rows]
 
+    @_retried
     def count(
         self,
         split: str | Sequence[str] | None = None,
@@ -187,7 +197,7 @@ class Dataset:
         round_index: int | None = None,
         source: str | None = None,
     ) -> int:
-        where, params = ["1"], []
+        where, params = ["TRUE"], []
         if split is not None:
             clause, splits = _split_filter(split)
             where.append(clause)
@@ -196,36 +206,41 @@ class Dataset:
             if value is not None:
                 where.append(f"{column} = ?")
                 params.append(value)
-        return self._conn.execute(
+        return self._db.execute(
             f"SELECT COUNT(*) FROM items WHERE {' AND '.join(where)}", params
         ).fetchone()[0]
 
+    @_retried
     def contains(self, item_id: str) -> bool:
         return (
-            self._conn.execute("SELECT 1 FROM items WHERE id = ?", (item_id,)).fetchone()
-            is not None
+            self._db.execute("SELECT 1 FROM items WHERE id = ?", (item_id,)).fetchone() is not None
         )
 
+    @_retried
     def labels(self, item_ids: Iterable[str]) -> dict[str, int]:
         """Label of each of the given items that is stored; absent ones are left out."""
-        labels = {}
-        for item_id in item_ids:
-            row = self._conn.execute("SELECT label FROM items WHERE id = ?", (item_id,)).fetchone()
-            if row is not None:
-                labels[item_id] = row[0]
+        ids, labels = list(item_ids), {}
+        for at in range(0, len(ids), _CHUNK):
+            chunk = ids[at : at + _CHUNK]
+            labels.update(
+                self._db.execute(
+                    f"SELECT id, label FROM items WHERE id IN ({','.join('?' * len(chunk))})", chunk
+                ).fetchall()
+            )
         return labels
 
+    @_retried
     def relabel(self, item_id: str, label: int, *, annotator: str) -> bool:
         """Gives a stored item another label (a person undid and corrected theirs); returns whether
         the label changed. The test set is never relabelled.
 
-        A changed item moves to a new seq, max(seq) + 1, in the same statement, so version() grows
+        A changed item moves to a new seq above every other, in the same statement, so version() grows
         and a model tagged with the old version is known to predate the change. Deleting and
         re-inserting would not do that for the newest item: SQLite would hand its seq out again.
         The item then counts as added last (insertion order, added_at).
         """
-        with self._transaction():
-            row = self._conn.execute(
+        with self._db.transaction():
+            row = self._db.execute(
                 "SELECT label, split FROM items WHERE id = ?", (item_id,)
             ).fetchone()
             if row is None:
@@ -234,21 +249,23 @@ class Dataset:
                 raise ValueError(f"item {item_id} is in the test set, which is never relabelled")
             if row[0] == int(label):
                 return False
-            self._conn.execute(
-                "UPDATE items SET seq = (SELECT MAX(seq) FROM items) + 1, label = ?, annotator = ?, added_at = ?"
+            self._db.execute(
+                "UPDATE items SET seq = {next_seq}, label = ?, annotator = ?, added_at = ?"
                 " WHERE id = ?",
                 (int(label), annotator, time.time(), item_id),
             )
             return True
 
+    @_retried
     def version(self) -> int:
         """Grows with every new item and every relabel (items are never deleted): tags a model with
         the data it saw."""
-        return self._conn.execute("SELECT COALESCE(MAX(seq), 0) FROM items").fetchone()[0]
+        return self._db.execute("SELECT COALESCE(MAX(seq), 0) FROM items").fetchone()[0]
 
+    @_retried
     def rounds_summary(self) -> list[dict]:
         """Per round, in round order: {"round", "items", "labels": {label: count}}; the test set is left out."""
-        rows = self._conn.execute(
+        rows = self._db.execute(
             "SELECT round, label, COUNT(*) FROM items WHERE split != 'test'"
             " GROUP BY round, label ORDER BY round, label"
         ).fetchall()
@@ -287,29 +304,28 @@ class Dataset:
 
     def items(self, splits: Sequence[str] = SPLITS) -> Iterator[dict]:
         """The items of `splits` in the order they were added, each a dict of its columns (shape
-        as a tuple or None)."""
+        as a tuple or None). Read a page at a time: a server's client would hold every image."""
         where, params = _split_filter(splits)
-        cursor = self._conn.execute(f"SELECT * FROM items WHERE {where} ORDER BY seq", params)
-        columns = [c[0] for c in cursor.description]
-        for row in cursor:
-            item = dict(zip(columns, row))
-            item["shape"] = _shape(item["shape"])
-            yield item
+        after = None
+        while True:
+            page = self._db.retrying(
+                lambda: self._db.execute(
+                    f"SELECT * FROM items WHERE {where} AND seq > ? ORDER BY seq LIMIT {_CHUNK}",
+                    [*params, -1 if after is None else after],
+                )
+            )
+            columns = [c[0] for c in page.description]
+            rows = page.fetchall()
+            for row in rows:
+                item = dict(zip(columns, row))
+                item["shape"] = _shape(item["shape"])
+                yield item
+            if len(rows) < _CHUNK:
+                return
+            after = item["seq"]
 
     def close(self) -> None:
-        self._conn.close()
-
-    @contextmanager
-    def _transaction(self) -> Iterator[None]:
-        # IMMEDIATE takes the write lock up front, so a busy database is waited for (busy_timeout)
-        # at BEGIN rather than failing midway; a crash or error before COMMIT leaves nothing behind.
-        self._conn.execute("BEGIN IMMEDIATE")
-        try:
-            yield
-        except BaseException:
-            self._conn.execute("ROLLBACK")
-            raise
-        self._conn.execute("COMMIT")
+        self._db.close()
 
     def _insert(
         self,
@@ -333,7 +349,7 @@ class Dataset:
             raise ValueError(f"unknown image format {image_format!r}")
         if image_format == "raw" and shape is None:
             raise ValueError("a raw image needs its shape")
-        cursor = self._conn.execute(
+        cursor = self._db.execute(
             _INSERT,
             (
                 item_id,
@@ -372,21 +388,6 @@ class Dataset:
             "val" if (int(label), str(group)) in val else "train"
             for label, group in zip(labels, groups)
         ]
-
-
-def _wal(conn: sqlite3.Connection, wait_s: float = 30.0) -> None:
-    """Switch to WAL. A stage opening the file while another is still creating it (the trainer
-    writing D^0) can get "database is locked" here at once: SQLite does not call the busy handler
-    for every lock this pragma needs (seen in CI: the annotator's start failed so). Retried."""
-    deadline = time.monotonic() + wait_s
-    while True:
-        try:
-            conn.execute("PRAGMA journal_mode = WAL")
-            return
-        except sqlite3.OperationalError as exc:
-            if "locked" not in str(exc) or time.monotonic() > deadline:
-                raise
-            time.sleep(0.05)
 
 
 def _refuse_test(split: str | None) -> None:

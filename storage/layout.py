@@ -27,17 +27,10 @@ def cache_dir(root: Path, robot: str) -> Path:
     return root / "robots" / robot / "caches"
 
 
-def dataset_path(root: Path) -> Path:
+def database_path(root: Path) -> Path:
+    """The cloud's database when it is embedded (storage.database null): the dataset, the models,
+    each tuner's θ and the annotators' claims, in one SQLite file (storage/database.py)."""
     return root / "cloud" / "dataset.sqlite"
-
-
-def models_dir(root: Path) -> Path:
-    return root / "cloud" / "models"
-
-
-def params_note_path(root: Path, stage: str) -> Path:
-    """Where a threshold tuner notes the θ it published last, so a restart publishes the same again."""
-    return root / "cloud" / f"{stage}.params"
 
 
 def logs_dir(root: Path) -> Path:

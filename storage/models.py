@@ -1,59 +1,80 @@
-"""Versioned models on disk: <root>/v000003.model (opaque bytes) beside v000003.json (its meta).
+"""Versioned models in the cloud's database (storage/database.py), beside the dataset: each
+version's bytes, their sha256 and its meta (the data it saw, its test metrics).
 
-The .json is written last and marks the version as saved: a crash between the two files leaves
-a .model without meta, which is not listed and may be overwritten by the next save.
+A version is written once. Saving it again with the same bytes is a no-op; with other bytes, an
+error. So a trainer that starts on a host of its own (its disk empty) resumes from the latest
+version in the database and goes on with the next number, never reusing one.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import re
 from datetime import UTC, datetime
 from pathlib import Path
 
-from harvestnet.storage.files import write_atomic
+from harvestnet.storage.database import Database
 
-_META_NAME = re.compile(r"v(\d{6,})\.json")
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS models (
+    version INTEGER PRIMARY KEY,
+    payload {blob} NOT NULL,  -- opaque bytes (harvestnet.perception.model_to_bytes)
+    sha256 TEXT NOT NULL,
+    meta TEXT NOT NULL        -- JSON, with version, sha256, size and saved_at
+);
+"""
 
 
 class ModelRegistry:
-    def __init__(self, root: Path):
-        self._root = Path(root)
-        self._root.mkdir(parents=True, exist_ok=True)
+    def __init__(self, where: Path | str):
+        """where: the cloud's database, a SQLite file or a PostgreSQL URL."""
+        self._db = Database(where)
+        self._db.create(_SCHEMA)
+        self.where = where
 
-    @property
-    def root(self) -> Path:
-        return self._root
-
-    def save(self, version: int, payload: bytes, meta: dict) -> Path:
-        """Stores a version; returns the .model path. Saving the same bytes again is a no-op,
-        other bytes for a saved version raise ValueError."""
+    def save(self, version: int, payload: bytes, meta: dict) -> None:
+        """Stores a version. Saving the same bytes again is a no-op, other bytes for a saved
+        version raise ValueError."""
         if version < 0:
             raise ValueError(f"a version is a non-negative integer, got {version}")
-        model_path, meta_path = self._paths(version)
         digest = hashlib.sha256(payload).hexdigest()
         # The registry records these; meta may carry them too, but only with the same values.
         own = {"version": version, "sha256": digest, "size": len(payload)}
         if clash := {key: meta[key] for key in own if key in meta and meta[key] != own[key]}:
             raise ValueError(f"meta {clash} disagrees with the saved model's {own}")
-        if meta_path.exists():
-            if json.loads(meta_path.read_text())["sha256"] != digest:
-                raise ValueError(f"model version {version} is already saved with other bytes")
-            return model_path
-        record = {**meta, **own, "saved_at": datetime.now(UTC).isoformat()}
-        meta_bytes = json.dumps(record, indent=2).encode()  # fails before anything is written
-        write_atomic(model_path, bytes(payload), durable=True)
-        write_atomic(meta_path, meta_bytes, durable=True)
-        return model_path
+        record = json.dumps({**meta, **own, "saved_at": datetime.now(UTC).isoformat()})
+
+        def save() -> None:
+            with self._db.transaction():
+                inserted = self._db.execute(
+                    "INSERT INTO models (version, payload, sha256, meta) VALUES (?, ?, ?, ?)"
+                    " ON CONFLICT (version) DO NOTHING",
+                    (version, bytes(payload), digest, record),
+                ).rowcount
+                if not inserted:
+                    saved = self._db.execute(
+                        "SELECT sha256 FROM models WHERE version = ?", (version,)
+                    ).fetchone()[0]
+                    if saved != digest:
+                        raise ValueError(
+                            f"model version {version} is already saved with other bytes"
+                        )
+
+        self._db.retrying(save)
 
     def load(self, version: int) -> tuple[bytes, dict]:
-        """The payload and meta of a saved version; ValueError if the payload fails its checksum."""
-        model_path, meta_path = self._paths(version)
-        meta = json.loads(meta_path.read_text())
-        payload = model_path.read_bytes()
-        if hashlib.sha256(payload).hexdigest() != meta["sha256"]:
-            raise ValueError(f"{model_path} does not match the sha256 in {meta_path.name}")
+        """The payload and meta of a saved version; KeyError if there is none, ValueError if the
+        payload fails its checksum."""
+        row = self._db.retrying(
+            lambda: self._db.execute(
+                "SELECT payload, sha256, meta FROM models WHERE version = ?", (version,)
+            ).fetchone()
+        )
+        if row is None:
+            raise KeyError(f"no model version {version} in {self.where}")
+        payload, digest, meta = bytes(row[0]), row[1], json.loads(row[2])
+        if hashlib.sha256(payload).hexdigest() != digest:
+            raise ValueError(f"model version {version} does not match its sha256")
         return payload, meta
 
     def latest(self) -> tuple[int, bytes, dict] | None:
@@ -64,10 +85,10 @@ class ModelRegistry:
 
     def versions(self) -> list[int]:
         """Saved versions, ascending."""
-        return sorted(
-            int(m.group(1)) for p in self._root.iterdir() if (m := _META_NAME.fullmatch(p.name))
+        rows = self._db.retrying(
+            lambda: self._db.execute("SELECT version FROM models ORDER BY version").fetchall()
         )
+        return [row[0] for row in rows]
 
-    def _paths(self, version: int) -> tuple[Path, Path]:
-        stem = self._root / f"v{version:06d}"
-        return stem.with_suffix(".model"), stem.with_suffix(".json")
+    def close(self) -> None:
+        self._db.close()

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from pgserver import PostgresServer
 
 from harvestnet import topology
 from harvestnet.bus.codec import decode_all
@@ -23,6 +24,25 @@ from harvestnet.tools.bench.common import free_endpoint, free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared"
+
+
+@pytest.fixture(scope="session")
+def postgres():
+    """A real PostgreSQL server for the session (tests/pgserver.py); skipped where there is none."""
+    server = PostgresServer()
+    yield server
+    server.close()
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def new_database(request, tmp_path):
+    """Makes a new, empty cloud database on each call, in each engine: a SQLite file, or a
+    database of its own on the PostgreSQL server. Returns where it is (a path, or a URL)."""
+    made = iter(range(1000))
+    if request.param == "sqlite":
+        return lambda: tmp_path / f"cloud-{next(made)}.sqlite"
+    server = request.getfixturevalue("postgres")
+    return server.new_database
 
 
 @pytest.fixture

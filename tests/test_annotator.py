@@ -39,7 +39,7 @@ def test_teacher_mode_labels_the_harvest_with_the_teachers_predictions(tmp_path,
     run = launch("topology.yaml", *sum((["--set", o] for o in overrides), []), timeout=600)
     assert run.returncode == 0, (run.stdout + run.stderr)[-4000:]
 
-    db = sqlite3.connect(layout.dataset_path(tmp_path / "run"))
+    db = sqlite3.connect(layout.database_path(tmp_path / "run"))
     rows = db.execute(
         "SELECT image, image_format, shape, label, annotator, id FROM items WHERE round >= 0"
     ).fetchall()

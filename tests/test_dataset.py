@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from harvestnet.images import decode_image, encode_image
+from harvestnet.storage.database import Database
 from harvestnet.storage.dataset import Dataset, content_hash
 
 
@@ -24,18 +25,21 @@ def harvested(rgb: np.ndarray, label: int, round_index: int = 0, **extra) -> dic
 
 
 @pytest.fixture
-def dataset(tmp_path):
-    ds = Dataset(tmp_path / "data.sqlite")
+def dataset(new_database):
+    """A dataset in each engine: a SQLite file, and a database on a real PostgreSQL server."""
+    ds = Dataset(new_database())
     yield ds
     ds.close()
 
 
-def test_wal_mode_and_busy_timeout(dataset, tmp_path):
+def test_wal_mode_and_busy_timeout(tmp_path):
+    dataset = Dataset(tmp_path / "data.sqlite")
     conn = sqlite3.connect(tmp_path / "data.sqlite")
     assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"  # persistent in the file
     conn.close()
-    assert dataset._conn.execute("PRAGMA busy_timeout").fetchone()[0] > 0
-    assert dataset._conn.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
+    assert dataset._db.execute("PRAGMA busy_timeout").fetchone()[0] > 0
+    assert dataset._db.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
+    dataset.close()
 
 
 def test_add_is_idempotent_by_content(dataset):
@@ -79,9 +83,9 @@ def test_failed_batch_leaves_nothing_behind(dataset):
     assert dataset.count() == 0 and dataset.version() == 0
 
 
-def test_split_is_deterministic_and_near_val_fraction(tmp_path):
+def test_split_is_deterministic_and_near_val_fraction(new_database):
     rgbs = images(400, seed=1)
-    first, second = Dataset(tmp_path / "a.sqlite"), Dataset(tmp_path / "b.sqlite", val_fraction=0.2)
+    first, second = Dataset(new_database()), Dataset(new_database(), val_fraction=0.2)
     first.add_many(harvested(rgb, 0) for rgb in rgbs)
     second.add_many(harvested(rgb, 0) for rgb in rgbs[::-1])
     val_ids = first.arrays("val")[2]
@@ -204,9 +208,9 @@ def test_empty_split_arrays(dataset):
     assert x.shape == (0, 0, 0, 3) and y.shape == (0,) and ids == []
 
 
-def test_two_connections_see_each_others_commits(tmp_path):
-    path = tmp_path / "shared.sqlite"
-    writer, reader = Dataset(path), Dataset(path)
+def test_two_connections_see_each_others_commits(new_database):
+    where = new_database()
+    writer, reader = Dataset(where), Dataset(where)
     rgbs = images(3, seed=6)
     writer.add(**harvested(rgbs[0], 0))
     assert reader.count() == 1
@@ -214,11 +218,12 @@ def test_two_connections_see_each_others_commits(tmp_path):
     assert writer.count() == 2 and writer.version() == reader.version()
 
     # A write transaction held open elsewhere neither blocks the reader nor shows it uncommitted rows.
-    other = sqlite3.connect(path, isolation_level=None)
-    other.execute("BEGIN IMMEDIATE")
-    other.execute("DELETE FROM items")
+    other = Database(where)
+    with pytest.raises(RuntimeError), other.transaction():
+        other.execute("DELETE FROM items")
+        assert reader.count() == 2
+        raise RuntimeError("roll back")
     assert reader.count() == 2
-    other.execute("ROLLBACK")
     other.close()
     writer.close()
     reader.close()

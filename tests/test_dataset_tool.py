@@ -26,10 +26,12 @@ def tool(*args: str) -> subprocess.CompletedProcess:
     )
 
 
-def make_run(root, classes=("road", "vehicle", "road_work")):
+def make_run(root, classes=("road", "vehicle", "road_work"), where=None):
+    """A run's cloud database: in the storage root's file, or `where` (a server's URL)."""
+    where = where or layout.database_path(root)
     rng = np.random.default_rng(0)
     rgbs = rng.integers(0, 256, size=(5, 8, 8, 3), dtype=np.uint8)
-    ds = Dataset(layout.dataset_path(root))
+    ds = Dataset(where)
     ds.bootstrap(rgbs[:2], np.array([0, 1]))
     ds.add(
         image=encode_image(rgbs[2], "png"),
@@ -50,7 +52,10 @@ def make_run(root, classes=("road", "vehicle", "road_work")):
     ds.add_test_set(rgbs[4:], np.array([1]))
     ds.close()
     if classes:
-        ModelRegistry(layout.models_dir(root)).save(1, b"model", {"classes": list(classes)})
+        registry = ModelRegistry(where)
+        registry.save(1, b"model", {"classes": list(classes)})
+        registry.save(2, b"model v2", {"classes": list(classes), "through_round": 1})
+        registry.close()
     return rgbs
 
 
@@ -97,6 +102,24 @@ def test_summary_per_round(tmp_path):
     assert lines[0].startswith("5 items") and "test 1" in lines[0]
     assert "D0:" in lines[1] and "road 1" in lines[1] and "vehicle 1" in lines[1]
     assert "round 1:" in lines[3] and "road_work 1" in lines[3]
+
+
+def test_summary_and_a_model_from_a_postgresql_server(tmp_path, postgres):
+    url = postgres.new_database()
+    make_run(None, where=url)
+    done = tool("summary", "--database", url)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith("5 items") and "road_work 1" in done.stdout
+    out = tmp_path / "v1.model"
+    done = tool("model", str(out), "--database", url, "--version", "1")
+    assert done.returncode == 0, done.stderr
+    assert out.read_bytes() == b"model" and "wrote model v1" in done.stdout
+    done = tool("model", str(out), "--database", url)  # the latest
+    assert out.read_bytes() == b"model v2" and "wrote model v2 (through round 1" in done.stdout
+    done = tool("model", str(out), "--database", url, "--version", "7")
+    assert (done.returncode, done.stderr) == (1, "error: no model v7; the registry holds v1..v2\n")
+    done = tool("summary", "--database", "postgresql://me:secret@localhost/x")
+    assert done.returncode == 1 and "holds a password" in done.stderr
 
 
 def test_no_dataset_is_a_clear_error(tmp_path):

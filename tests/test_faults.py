@@ -34,6 +34,7 @@ from harvestnet.bus.codec import decode_all, encode
 from harvestnet.stages.inference import Inference
 from harvestnet.stages.testing import make
 from harvestnet.storage import layout
+from harvestnet.storage.database import Database
 from harvestnet.storage.dataset import Dataset, content_hash
 from harvestnet.storage.round_cache import read_journal, read_round_cache
 
@@ -150,7 +151,7 @@ def check_the_harvest(storage, rounds: int, tap: Tap, out: str) -> dict[int, set
         cached[r] = {content_hash(it.image) for it in items}
         frame_ids += [it.frame_id for it in items]
     assert len(frame_ids) == len(set(frame_ids)), "a frame is in the caches twice"
-    db = sqlite3.connect(layout.dataset_path(storage))
+    db = sqlite3.connect(layout.database_path(storage))
     rows = db.execute("SELECT id, round FROM items WHERE round >= 0").fetchall()
     db.close()
     harvested = set().union(*cached.values())
@@ -470,7 +471,7 @@ def test_the_router_restarts_mid_round_and_the_loop_goes_on(tmp_path, mode):
     assert sorted(int(r) for r in report["rows"]) == list(range(-1, rounds)), out[-3000:]
     caches = layout.round_caches(layout.cache_dir(tmp_path, "local") / "sampler")
     harvested = {content_hash(it.image) for c in caches for it in read_round_cache(c)}
-    db = sqlite3.connect(layout.dataset_path(tmp_path))
+    db = sqlite3.connect(layout.database_path(tmp_path))
     stored = [i for (i,) in db.execute("SELECT id FROM items WHERE round >= 0")]
     db.close()
     assert len(caches) == rounds and sorted(stored) == sorted(harvested)
@@ -515,7 +516,7 @@ def test_a_restarted_tuner_answers_a_model_again_with_the_theta_it_published(tmp
     )
     conf = perception.predict(model, images)[1][:, 3]
     order = np.argsort(conf)
-    dataset = Dataset(layout.dataset_path(tmp_path))
+    dataset = Dataset(layout.database_path(tmp_path))
     # labelled so that the targets are the frames the model is surest of: a fit with a clear boundary
     first = order[::2]
     dataset.bootstrap(images[first], np.where(conf[first] > np.median(conf), 3, 0))
@@ -550,16 +551,26 @@ def test_a_restarted_tuner_answers_a_model_again_with_the_theta_it_published(tmp
         tuner.kill()
         out = tuner.out
         assert (
-            f"restarted: published θ v2 = {published['threshold']:.4f} for model v1 again" in out
+            f"model v1 answered before: published θ v2 = {published['threshold']:.4f} again" in out
         ), out[-3000:]
 
-        # A new run (another run id) fits afresh, and on the grown dataset that is another θ: what the
-        # restart above would have published without its note.
+        # Another run on the same database (its model registry resumed) answers alike: θ v2 is
+        # recorded beside the models, not in the run.
         answered = len(got)
         tuner = start_tuner("another-run")
         assert wait_for(lambda: len(got) > answered, timeout=120), (
             "the new run's tuner published nothing"
         )
+        assert got[-1]["threshold"] == published["threshold"]
+        tuner.kill()
+        # With no θ recorded, a fit on the grown dataset is another θ: what the restart above would
+        # have published without the record.
+        db = Database(layout.database_path(tmp_path))
+        db.execute("DELETE FROM thresholds")
+        db.close()
+        answered = len(got)
+        tuner = start_tuner("a-third-run")
+        assert wait_for(lambda: len(got) > answered, timeout=120), "the refit published nothing"
         refit = got[-1]
         assert refit["version"] == 2 and refit["threshold"] != published["threshold"], (
             published,

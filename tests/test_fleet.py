@@ -212,7 +212,7 @@ def harvest_of(storage: Path, robot: str) -> set[str]:
 
 
 def dataset_items(cloud: Path) -> list[tuple[str, str]]:
-    db = sqlite3.connect(layout.dataset_path(cloud))
+    db = sqlite3.connect(layout.database_path(cloud))
     try:
         return db.execute("SELECT id, robot FROM items WHERE source = 'harvest'").fetchall()
     finally:

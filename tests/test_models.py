@@ -1,16 +1,16 @@
-import json
+"""The model registry, in each engine: a SQLite file and a database on a real PostgreSQL server."""
 
 import pytest
 
+from harvestnet.storage.database import Database
 from harvestnet.storage.models import ModelRegistry
 
 
-def test_save_load_latest(tmp_path):
-    registry = ModelRegistry(tmp_path / "models")
+def test_save_load_latest(new_database):
+    where = new_database()
+    registry = ModelRegistry(where)
     assert registry.latest() is None and registry.versions() == []
-    path = registry.save(3, b"weights-3", {"dataset_version": 120, "accuracy": 0.81})
-    assert path == tmp_path / "models" / "v000003.model"
-    assert path.read_bytes() == b"weights-3"
+    registry.save(3, b"weights-3", {"dataset_version": 120, "accuracy": 0.81})
     registry.save(1, b"weights-1", {"dataset_version": 40})
     registry.save(12, b"weights-12", {"dataset_version": 300})
     assert registry.versions() == [1, 3, 12]
@@ -24,63 +24,51 @@ def test_save_load_latest(tmp_path):
         and len(meta["sha256"]) == 64
         and meta["saved_at"]
     )
-    assert json.loads((tmp_path / "models" / "v000003.json").read_text()) == meta
-
     version, payload, meta = registry.latest()
     assert (version, payload, meta["dataset_version"]) == (12, b"weights-12", 300)
-    # Another registry on the same folder (another process) sees the same versions.
-    assert ModelRegistry(tmp_path / "models").versions() == [1, 3, 12]
+    # Another registry on the same database (a trainer on another host) sees the same versions.
+    assert ModelRegistry(where).versions() == [1, 3, 12]
+    with pytest.raises(KeyError):
+        registry.load(2)
 
 
-def test_no_temporary_files_left(tmp_path):
-    registry = ModelRegistry(tmp_path)
-    for version in range(3):
-        registry.save(version, bytes([version]) * 1000, {})
-    assert sorted(p.name for p in tmp_path.iterdir()) == [
-        f"v{v:06d}.{ext}" for v in range(3) for ext in ("json", "model")
-    ]
-
-
-def test_unserialisable_meta_writes_nothing(tmp_path):
-    registry = ModelRegistry(tmp_path)
+def test_unserialisable_meta_saves_nothing(new_database):
+    registry = ModelRegistry(new_database())
     with pytest.raises(TypeError):
         registry.save(1, b"w", {"bad": object()})
-    assert list(tmp_path.iterdir()) == []
+    assert registry.versions() == []
 
 
-def test_checksum_mismatch_detected(tmp_path):
-    registry = ModelRegistry(tmp_path)
-    path = registry.save(2, b"good weights", {})
-    path.write_bytes(b"bad weights!")
+def test_checksum_mismatch_detected(new_database):
+    where = new_database()
+    registry = ModelRegistry(where)
+    registry.save(2, b"good weights", {})
+    db = Database(where)
+    db.execute("UPDATE models SET payload = ? WHERE version = 2", (b"bad weights!",))
+    db.close()
     with pytest.raises(ValueError, match="sha256"):
         registry.load(2)
     with pytest.raises(ValueError):
         registry.latest()
 
 
-def test_overwrite_with_other_bytes_refused(tmp_path):
-    registry = ModelRegistry(tmp_path)
+def test_a_version_is_never_saved_twice_with_other_bytes(new_database):
+    where = new_database()
+    registry = ModelRegistry(where)
     registry.save(5, b"first", {"note": "a"})
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="already saved"):
         registry.save(5, b"second", {})
+    # ... not from another trainer's connection either
+    with pytest.raises(ValueError, match="already saved"):
+        ModelRegistry(where).save(5, b"second", {})
     # The same bytes again is a harmless resend: nothing changes.
-    assert registry.save(5, b"first", {"note": "b"}) == tmp_path / "v000005.model"
+    registry.save(5, b"first", {"note": "b"})
     payload, meta = registry.load(5)
     assert payload == b"first" and meta["note"] == "a"
 
 
-def test_model_without_meta_is_an_unsaved_version(tmp_path):
-    # A crash between writing the .model and its .json.
-    registry = ModelRegistry(tmp_path)
-    (tmp_path / "v000004.model").write_bytes(b"half saved")
-    assert registry.versions() == []
-    registry.save(4, b"saved properly", {})
-    assert registry.load(4)[0] == b"saved properly"
-
-
-def test_meta_may_repeat_but_not_contradict_registry_fields(tmp_path):
-    registry = ModelRegistry(tmp_path)
-    assert registry.root == tmp_path
+def test_meta_may_repeat_but_not_contradict_registry_fields(new_database):
+    registry = ModelRegistry(new_database())
     registry.save(1, b"w", {"version": 1, "through_round": 0})
     assert registry.load(1)[1]["through_round"] == 0
     with pytest.raises(ValueError):

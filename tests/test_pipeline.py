@@ -75,7 +75,7 @@ def test_default_topology_closes_the_loop(tmp_path, router_endpoint):
     assert sum(map(len, cached_ids.values())) > 0, "the sampler cached nothing at all"
 
     # the dataset grew by exactly what was cached (items are keyed by content)
-    ds = Dataset(layout.dataset_path(tmp_path))
+    ds = Dataset(layout.database_path(tmp_path))
     for r in range(ROUNDS):
         assert ds.count(round_index=r) == len(
             cached_ids[r] - set().union(*(cached_ids[q] for q in range(r)))
@@ -84,7 +84,7 @@ def test_default_topology_closes_the_loop(tmp_path, router_endpoint):
     ds.close()
 
     # one model per round after the bootstrap
-    assert ModelRegistry(layout.models_dir(tmp_path)).versions() == list(range(ROUNDS + 1))
+    assert ModelRegistry(layout.database_path(tmp_path)).versions() == list(range(ROUNDS + 1))
 
     # each decision records the θ version it used; round r ran θ fitted after round r-1
     by_round = {}
@@ -133,7 +133,7 @@ def test_a_folder_source_s_tracks_ride_to_the_dataset_and_keep_each_track_on_one
                 it.track
             )  # the frame's own track
             track_of[content_hash(it.image)] = it.track
-    ds = Dataset(layout.dataset_path(tmp_path / "run"))
+    ds = Dataset(layout.database_path(tmp_path / "run"))
     split_of = {
         i: split
         for split in ("train", "val")
@@ -183,9 +183,9 @@ def test_720p_clips_go_through_all_eight_stages_at_full_size(tmp_path, router_en
     ]
     assert len(cached) == 2 * 10
     assert {decode_image(it.image, it.image_format).shape for it in cached} == {(720, 1280, 3)}
-    ds = Dataset(layout.dataset_path(tmp_path / "run"))
+    ds = Dataset(layout.database_path(tmp_path / "run"))
     try:
-        rows = ds._conn.execute("SELECT source, image, image_format FROM items").fetchall()
+        rows = ds._db.execute("SELECT source, image, image_format FROM items").fetchall()
     finally:
         ds.close()
     harvest = [decode_image(image, fmt) for source, image, fmt in rows if source == "harvest"]

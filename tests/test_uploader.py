@@ -69,7 +69,7 @@ def test_a_bandwidth_limit_holds_the_upload_to_its_rate_and_loses_nothing(tmp_pa
     finally:
         for p in procs:
             p.stop(timeout=30, sig=signal.SIGTERM)
-    db = sqlite3.connect(layout.dataset_path(tmp_path))
+    db = sqlite3.connect(layout.database_path(tmp_path))
     stored = [
         t for (t,) in db.execute("SELECT added_at FROM items WHERE round = 0 ORDER BY added_at")
     ]
@@ -121,7 +121,7 @@ def test_uploads_survive_a_cloud_outage_and_kill_9_of_both_ends_and_store_each_i
     assert re.search(
         r"round 0: queued round-00000\.mcap \(30 items, [1-9]\d* already acknowledged\)", log
     ), log
-    db = sqlite3.connect(layout.dataset_path(tmp_path))
+    db = sqlite3.connect(layout.database_path(tmp_path))
     rows = db.execute("SELECT id, round FROM items WHERE round >= 0").fetchall()
     db.close()
     assert sorted(i for i, _ in rows) == sorted(item_ids)  # every item, each once

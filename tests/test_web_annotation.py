@@ -93,7 +93,7 @@ def base_of(server: WebServer) -> str:
 def stored(path, item_id):
     db = Dataset(path)
     try:
-        row = db._conn.execute(
+        row = db._db.execute(
             "SELECT label, annotator, round FROM items WHERE id = ?", (item_id,)
         ).fetchone()
         return row, db.version(), db.count()
@@ -265,7 +265,7 @@ def test_relabel_grows_the_version_even_for_the_newest_item(tmp_path):
     with pytest.raises(KeyError, match="no item"):
         db.relabel("0" * 64, 1, annotator="web")
     db.add_test_set(np.zeros((1, 4, 4, 3), np.uint8), np.array([1]))
-    test_id = db._conn.execute("SELECT id FROM items WHERE split = 'test'").fetchone()[0]
+    test_id = db._db.execute("SELECT id FROM items WHERE split = 'test'").fetchone()[0]
     with pytest.raises(ValueError, match="test set"):
         db.relabel(test_id, 0, annotator="web")
     db.close()
@@ -457,8 +457,8 @@ def test_web_mode_labels_a_round_through_the_pipeline(tmp_path, router_endpoint)
     assert len(labelled) == 4, out[-4000:]
     assert "round 0 from local/sampler labelled: 4 items" in out
     assert not url_file.exists(), "the URL is removed once the page is gone"
-    db = Dataset(layout.dataset_path(run_root))
-    rows = db._conn.execute("SELECT id, label, annotator FROM items WHERE round >= 0").fetchall()
+    db = Dataset(layout.database_path(run_root))
+    rows = db._db.execute("SELECT id, label, annotator FROM items WHERE round >= 0").fetchall()
     db.close()
     assert sorted(rows) == sorted((item_id, label, "web") for item_id, label in labelled)
     cache = layout.round_cache_path(layout.cache_dir(run_root, "local"), "sampler", 0)

@@ -1,11 +1,14 @@
 """harvestnet-dataset: look into the cloud dataset of a run, and export it as a class-per-folder tree.
 
-    harvestnet-dataset summary [--topology FILE | --storage DIR]
-    harvestnet-dataset export OUT [--topology FILE | --storage DIR] [--split train val test] [--numbers]
-                              [--format folder | rosbag2]
+    harvestnet-dataset summary [--topology FILE | --storage DIR | --database URL]
+    harvestnet-dataset export OUT [--topology FILE | --storage DIR | --database URL]
+                              [--split train val test] [--numbers] [--format folder | rosbag2]
+    harvestnet-dataset model OUT [--version N] [--topology FILE | --storage DIR | --database URL]
 
-The dataset is the SQLite file under the topology's storage root (docs/design.md); reading it
-while the pipeline runs is safe (WAL). Classes are named as the latest model in the registry names
+The dataset is in the cloud's database: the SQLite file under the topology's storage root, or the
+PostgreSQL server its `storage.database` names (docs/design.md); reading it while the pipeline runs
+is safe. `model` writes a model version's file (the latest by default), which
+`harvestnet.perception.model_from_bytes` loads. Classes are named as the latest model in the registry names
 them (the trainer records them), else by number. The export writes OUT/<split>/<class>/<id>.png|jpg,
 the layout a folder source or any training script reads back; `--format rosbag2` writes OUT as a
 ROS 2 bag (MCAP) that ROS tools, Foxglove and the rosbag source read: each item's image on
@@ -22,6 +25,7 @@ from pathlib import Path
 
 from harvestnet.images import decode_image
 from harvestnet.storage import layout
+from harvestnet.storage.database import DatabaseUnreachable, check_url, is_server_url
 from harvestnet.storage.dataset import SPLITS, Dataset
 from harvestnet.storage.models import ModelRegistry
 
@@ -30,31 +34,56 @@ class DatasetError(Exception):
     pass
 
 
-def storage_root(topology_file: str | None, storage: str | None) -> Path:
+def cloud_database(topology_file: str | None, storage: str | None, url: str | None) -> Path | str:
+    """Where the run's cloud database is: a server's URL, a storage root's file, or the topology's."""
+    if url is not None:
+        if problem := check_url(url):
+            raise DatasetError(f"--database: {problem}")
+        return url
     if storage is not None:
-        return Path(storage)
+        return layout.database_path(Path(storage))
     from harvestnet import (
         topology,
     )  # imports every stage kind (torch): only when a topology is read
 
     try:
-        return topology.load(topology_file or "topology.yaml").storage_root
+        return topology.load(topology_file or "topology.yaml").cloud_database
     except (topology.TopologyError, OSError) as exc:
         raise DatasetError(str(exc)) from None
 
 
-def open_dataset(root: Path) -> Dataset:
-    path = layout.dataset_path(root)
-    if not path.is_file():  # Dataset() would create an empty one: say where we looked instead
-        raise DatasetError(f"no dataset at {path} (has the pipeline run with storage.root {root}?)")
-    return Dataset(path)
+def open_database(where: Path | str) -> tuple[Dataset, ModelRegistry]:
+    if not is_server_url(where) and not Path(where).is_file():
+        # Dataset() would create an empty one: say where we looked instead
+        raise DatasetError(f"no dataset at {where} (has the pipeline run with this storage root?)")
+    try:
+        return Dataset(where), ModelRegistry(where)
+    except (ValueError, DatabaseUnreachable) as exc:
+        raise DatasetError(str(exc)) from None
 
 
-def class_names(root: Path) -> list[str] | None:
+def class_names(registry: ModelRegistry) -> list[str] | None:
     """The classes as the trainer named them in its latest model's meta, or None."""
-    models = layout.models_dir(root)
-    latest = ModelRegistry(models).latest() if models.is_dir() else None
+    latest = registry.latest()
     return latest[2].get("classes") if latest else None
+
+
+def write_model(registry: ModelRegistry, out: Path, version: int | None) -> str:
+    versions = registry.versions()
+    if not versions:
+        raise DatasetError("the registry holds no model yet")
+    version = versions[-1] if version is None else version
+    if version not in versions:
+        raise DatasetError(
+            f"no model v{version}; the registry holds v{versions[0]}..v{versions[-1]}"
+        )
+    payload, meta = registry.load(version)
+    out.write_bytes(payload)
+    metrics = meta.get("metrics", {})
+    return (
+        f"wrote model v{version} (through round {meta.get('through_round')}, target F1 "
+        f"{metrics.get('target_f1', float('nan')):.3f}) to {out}: {len(payload)} bytes"
+    )
 
 
 def summary(dataset: Dataset, names: list[str] | None) -> list[str]:
@@ -128,7 +157,10 @@ def main(argv: list[str] | None = None) -> int:
             "summary", help="items per split and per round, with their classes"
         ),
         "export": sub.add_parser("export", help="write a class-per-folder tree"),
+        "model": sub.add_parser("model", help="write a model version's file"),
     }
+    commands["model"].add_argument("out", type=Path, help="the file to write")
+    commands["model"].add_argument("--version", type=int, help="default: the latest")
     commands["export"].add_argument("out", type=Path, help="a new or empty folder")
     commands["export"].add_argument("--split", nargs="+", choices=SPLITS, default=list(SPLITS))
     commands["export"].add_argument(
@@ -143,20 +175,27 @@ def main(argv: list[str] | None = None) -> int:
             "--topology", help="the run's topology (default topology.yaml): its storage root"
         )
         where.add_argument("--storage", help="the storage root itself")
-        p.add_argument("--numbers", action="store_true", help="name class folders by label number")
+        where.add_argument("--database", help="the PostgreSQL server's URL")
+        if p is not commands["model"]:
+            p.add_argument(
+                "--numbers", action="store_true", help="name class folders by label number"
+            )
     args = ap.parse_args(argv)
     try:
-        root = storage_root(args.topology, args.storage)
-        names = None if args.numbers else class_names(root)
-        dataset = open_dataset(root)
+        where = cloud_database(args.topology, args.storage, args.database)
+        dataset, registry = open_database(where)
         try:
+            names = None if getattr(args, "numbers", False) else class_names(registry)
             if args.command == "summary":
                 print("\n".join(summary(dataset, names)))
+            elif args.command == "model":
+                print(write_model(registry, args.out, args.version))
             else:
                 n = export(dataset, args.out, names, args.split, args.format)
                 print(f"wrote {n} images to {args.out} ({', '.join(args.split)})")
         finally:
             dataset.close()
+            registry.close()
     except DatasetError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

@@ -22,6 +22,7 @@ from harvestnet.bus.session import BusUnreachable, open_router, open_session, ro
 from harvestnet.stages import registry
 from harvestnet.stages.base import EXIT_CANNOT_START
 from harvestnet.storage import layout
+from harvestnet.storage.database import describe as describe_database
 from harvestnet.tools.doctor import probe
 from harvestnet.tools.kinds import kinds_markdown
 from harvestnet.tools.report import HEADER, RoundReport
@@ -364,8 +365,7 @@ class Launcher:
             f"  target F1 {s['f1_first']:.3f} (f^0) -> {s['f1_last']:.3f} (v{s['final_model_version']}); "
             f"accuracy {s['accuracy_first']:.3f} -> {s['accuracy_last']:.3f}",
             f"  caches:  {root / 'robots'}",
-            f"  dataset: {layout.dataset_path(root)}",
-            f"  models:  {layout.models_dir(root)}",
+            f"  dataset and models: {describe_database(self.topo.cloud_database)}",
             f"  logs:    {layout.logs_dir(root)}",
             f"  report:  {root / 'report.json'}",
         )

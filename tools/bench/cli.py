@@ -107,9 +107,12 @@ class Bench:
         """Train f^0 on D^0 with the trainer stage alone; every arm of the seed starts from a copy."""
         folder = self.out / "runs" / f"seed-{seed}" / "f0"
         storage = folder / "storage"
-        registry = layout.models_dir(storage)
-        if (registry / "v000000.json").exists():
-            return storage
+        if layout.database_path(storage).is_file():
+            registry = ModelRegistry(layout.database_path(storage))
+            done = 0 in registry.versions()
+            registry.close()
+            if done:
+                return storage
         shutil.rmtree(folder, ignore_errors=True)
         path = self._topology(seed, "harvestnet", folder)
         topo = topology.load(path)
@@ -186,15 +189,12 @@ class Bench:
 
 
 def _copy_cloud(f0: Path, storage: Path) -> None:
-    """D^0, the test set and f^0 of the seed: the dataset by SQLite's backup (consistent even if a
-    WAL is left), the registry's v0 as files."""
-    models = layout.models_dir(storage)
-    models.mkdir(parents=True, exist_ok=True)
-    for f in layout.models_dir(f0).glob("v000000.*"):
-        shutil.copy2(f, models / f.name)
+    """D^0, the test set and f^0 of the seed (the f0 run's whole cloud database), by SQLite's
+    backup: consistent even if a WAL is left."""
+    layout.database_path(storage).parent.mkdir(parents=True, exist_ok=True)
     src, dst = (
-        sqlite3.connect(layout.dataset_path(f0)),
-        sqlite3.connect(layout.dataset_path(storage)),
+        sqlite3.connect(layout.database_path(f0)),
+        sqlite3.connect(layout.database_path(storage)),
     )
     try:
         src.backup(dst)
@@ -311,10 +311,11 @@ def collect(storage: Path, tap: Tap, targets: list[int]) -> dict:
     the model trained after it (metrics[0] is f^0's)."""
     report = json.loads((storage / "report.json").read_text())
     rows = {int(r): row for r, row in report["rows"].items()}
-    registry = ModelRegistry(layout.models_dir(storage))
+    registry = ModelRegistry(layout.database_path(storage))
     metrics = [registry.load(v)[1]["metrics"] for v in registry.versions()]
+    registry.close()
     tapped = tap.per_round(report["rounds"])
-    db = sqlite3.connect(layout.dataset_path(storage))
+    db = sqlite3.connect(layout.database_path(storage))
     try:
         stored = dict(
             db.execute(

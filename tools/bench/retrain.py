@@ -13,7 +13,7 @@ import torch
 from harvestnet import perception, topology
 from harvestnet.stages.trainer import fit, round_lr, training_seed
 from harvestnet.storage.dataset import Dataset
-from harvestnet.storage.layout import dataset_path, models_dir
+from harvestnet.storage.layout import database_path
 from harvestnet.storage.models import ModelRegistry
 
 
@@ -27,12 +27,12 @@ def retrain_final(
     storage = storage or topo.storage_root
     params = topo.stages["trainer"].params  # a bench topology's
     torch.set_num_threads(params.threads)
-    registry = ModelRegistry(models_dir(storage))
+    registry = ModelRegistry(database_path(storage))
     last = registry.versions()[-1]
     if last < 1:
         raise ValueError(f"{topology_path}: the run has no model after a round to retrain")
     previous, _ = registry.load(last - 1)
-    dataset = Dataset(dataset_path(storage))
+    dataset = Dataset(database_path(storage))
     try:
         test = dataset.arrays("test")[:2]
         scores = []
