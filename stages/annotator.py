@@ -5,12 +5,18 @@ teacher mode with the prediction of a larger model from a local checkpoint; web 
 label it on a page served on localhost (stages/web_annotation.py), each label stored as it is given.
 Every item is acknowledged once it is in the dataset (a resent item is stored once: items are
 keyed by content); when all items of a cache's manifest are in, the round's cache is `labelled`.
+
+Several annotators (two people, each at the page of an annotator stage on their own host) split one
+harvest through the cloud's database: an item waits on one page at a time (storage/claims.py), a
+label is stored once, and each annotator watches the dataset for the items of its manifests that
+another one labelled, so a cache is `labelled` when all its items are in, whoever labelled them.
 """
 
 from __future__ import annotations
 
 import os
 import secrets
+import time
 from typing import Literal
 
 import numpy as np
@@ -23,6 +29,7 @@ from harvestnet.images import decode_image
 from harvestnet.model_spec import LocalModel
 from harvestnet.stages.base import Buffer, NoParams, Stage
 from harvestnet.stages.web_annotation import QUEUE_BYTES, LabelDesk, Offered, WebServer
+from harvestnet.storage.claims import LEASE_S, Claims
 from harvestnet.storage.dataset import Dataset, content_hash
 from harvestnet.storage.files import write_atomic
 
@@ -110,6 +117,7 @@ class Annotator(Stage):
         )
     }
     WEB_TICK_S = 0.1  # web mode: how soon a label given on the page is acknowledged on the bus
+    WATCH_S = 1.0  # how often the dataset is asked for the items another annotator labelled
 
     @classmethod
     def check(cls, topo, spec) -> None:
@@ -149,13 +157,16 @@ class Annotator(Stage):
                 t.arch, t.num_classes, path, t.format, head="load", input_size=t.input_size
             )
             self.annotator = f"teacher:{path.name}"
-        self.desk = self.web = None
+        self.watched_at = 0.0
+        self.desk = self.web = self.claims = None
         if self.params.mode == "web":
             self._serve_page()
 
     def _serve_page(self) -> None:
         """Starts the page's server; its URL, token included, goes to a file only this user can read."""
         self.annotator = "web"
+        self.claims = Claims(self.topo.cloud_database, self.name)
+        self.renewed_at = time.monotonic()
         # a connection of its own, used only under the desk's lock from the server's threads
         self.desk = LabelDesk(
             Dataset(self.topo.cloud_database, any_thread=True),
@@ -200,21 +211,48 @@ class Annotator(Stage):
             self.web.close()
             self.url_file.unlink(missing_ok=True)  # the URL is dead now; a stale file would mislead
             self.tick()  # acknowledge the labels given up to the end
+            self.claims.release_all()  # what waits here goes to another annotator's page at once
+            self.claims.close()
             self.desk.close()
         self.dataset.close()
 
     def tick(self) -> None:
-        if self.desk is None:
-            return
+        now = time.monotonic()
+        if self.desk is not None:
+            self._take_labels(now)
+        if now - self.watched_at >= self.WATCH_S:  # after its own, which it acknowledges
+            self.watched_at = now
+            self._watch_others()
+
+    def _take_labels(self, now: float) -> None:
+        """Web mode: acknowledge the labels the page stored, and keep the page's claims."""
+        taken = []
         for stored in self.desk.take_stored():
             # acknowledged already; the dataset's version grew for the trainer
+            taken.append(stored.item_id)
             if stored.relabelled:
                 self.counters["relabelled"] += 1
                 self.log.info("item %s relabelled %d", stored.item_id, stored.label)
             else:
                 self._stored(stored.msg, stored.item_id, stored.inserted)
+        self.claims.release(taken)
+        if now - self.renewed_at >= LEASE_S / 3:  # the page's items stay this page's
+            self.renewed_at = now
+            self.claims.renew(self.desk.waiting_ids())
         self.counters["waiting"] = self.desk.progress()["waiting"]
         self.counters["bytes.queue"], self.counters["peak_bytes.queue"] = self.desk.held_bytes()
+
+    def _watch_others(self) -> None:
+        """The items of open caches that are in the dataset now: labelled by another annotator
+        (or by this one before a restart). They count as new, as they were not in at the manifest."""
+        for cache, missing in self.missing.items():
+            if cache in self.done or not missing:
+                continue
+            for item_id in self.dataset.labels(missing):
+                missing.discard(item_id)
+                self.new_items[cache] += 1
+                self.counters["labelled_elsewhere"] += 1
+            self._maybe_done(cache)
 
     def on_manifests(self, msg: dict) -> None:
         cache = (msg["robot"], msg["sampler"], msg["round"])
@@ -290,7 +328,12 @@ class Annotator(Stage):
         if self.dataset.contains(item_id):
             self._stored(msg, item_id, inserted=False)
             return
+        if not self.claims.claim(item_id):  # on another annotator's page: it acknowledges it
+            self.counters["offered_elsewhere"] += 1
+            return
         offered = self.desk.offer(msg)
+        if offered in (Offered.ALREADY_STORED, Offered.FULL):
+            self.claims.release([item_id])
         if offered is Offered.ALREADY_STORED:
             self._stored(msg, item_id, inserted=False)
         elif offered is Offered.QUEUED:
@@ -316,9 +359,10 @@ class Annotator(Stage):
         self.counters["stored" if inserted else "duplicates"] += 1
         self._ack(msg, item_id, "stored" if inserted else "duplicate")
         cache = (msg["robot"], msg["sampler"], msg["round"])
-        if cache in self.missing:
+        if item_id in self.missing.get(cache, ()):
             self.missing[cache].discard(item_id)
             self.new_items[cache] += inserted
+        if cache in self.missing:
             self._maybe_done(cache)
 
     def _ack(self, msg: dict, item_id: str, status: str) -> None:

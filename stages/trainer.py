@@ -142,7 +142,8 @@ def fit(
 class Trainer(Stage):
     kind = "trainer"
     Params = Params
-    INPUTS = {"labelled": Port(schemas.LABELLED, required=True)}
+    # many: every annotator's; a cache announced by several counts once
+    INPUTS = {"labelled": Port(schemas.LABELLED, required=True, many=True)}
     OUTPUTS = {"model": Port(schemas.MODEL), "metrics": Port(schemas.METRICS)}
 
     @classmethod

@@ -67,7 +67,8 @@ class Uploader(Stage):
     # SCAN_S, so caches of writers it is not wired to (an attached sampler's) go up as well.
     INPUTS = {
         "caches": Port(schemas.CACHE_CLOSED, many=True),
-        "acks": Port(schemas.ACK, required=True, per_robot=True),
+        # many: every annotator's (several people label one harvest)
+        "acks": Port(schemas.ACK, required=True, per_robot=True, many=True),
     }
     OUTPUTS = {"manifests": Port(schemas.MANIFEST), "items": Port(schemas.ITEM)}
     TICK_S = 0.25

@@ -124,6 +124,10 @@ class LabelDesk:
         with self._lock:
             return item_id in self._waiting
 
+    def waiting_ids(self) -> list[str]:
+        with self._lock:
+            return list(self._waiting)
+
     def next(self) -> dict:
         """What the page shows: the head of the queue (or None), its classes, progress, undo."""
         with self._lock:
