@@ -30,9 +30,11 @@ class Delivery:
 
 # Two: the source's `done` follows its last round's `end` at once, and a replay must hold that `end`.
 MARKER_HISTORY = 2
-# A restarted trainer must learn which caches are labelled already: the annotator's last few
-# `labelled` announcements (one per cache; a handful of rounds of several samplers) are replayed.
-LABELLED_HISTORY = 32
+# The last few rounds' announcements are replayed: a restarted trainer learns which caches are
+# labelled already (one `labelled` per cache; a handful of rounds of several samplers), and a
+# launcher whose host was cut off the metrics of the models trained meanwhile (its round table
+# waits for each round's).
+ROUNDS_HISTORY = 32
 
 _STREAM, _STATE = Delivery("stream"), Delivery("state")
 BY_SCHEMA: dict[str, Delivery] = {
@@ -44,9 +46,9 @@ BY_SCHEMA: dict[str, Delivery] = {
     schemas.MANIFEST.name: _STREAM,
     schemas.ITEM.name: _STREAM,
     schemas.ACK.name: _STREAM,
-    schemas.LABELLED.name: Delivery("state", LABELLED_HISTORY),
+    schemas.LABELLED.name: Delivery("state", ROUNDS_HISTORY),
     schemas.MODEL.name: _STATE,
-    schemas.METRICS.name: _STREAM,
+    schemas.METRICS.name: Delivery("state", ROUNDS_HISTORY),
     schemas.PARAMS.name: _STATE,
     schemas.READY.name: _STATE,
     schemas.HEARTBEAT.name: _STATE,

@@ -734,6 +734,10 @@ def _message(error: dict, model: type[BaseModel] | None = None) -> str:
         return f"should be a mapping, got {_yaml_type(error['input'])}"
     if error["type"] in ("byte_size", "byte_size_unit"):
         return f"should be a size in bytes (e.g. 192 MiB, 1.5 GB), got {_yaml_type(error['input'])}"
+    if error["type"] == "value_error" and "error" in error.get("ctx", {}):
+        return str(
+            error["ctx"]["error"]
+        )  # our validator's words, without pydantic's "Value error, "
     return error["msg"]
 
 

@@ -164,7 +164,7 @@ class Annotator(Stage):
 
     def _serve_page(self) -> None:
         """Starts the page's server; its URL, token included, goes to a file only this user can read."""
-        self.annotator = "web"
+        self.annotator = f"web:{self.name}"  # which page (which person) gave each label
         self.claims = Claims(self.topo.cloud_database, self.name)
         self.renewed_at = time.monotonic()
         # a connection of its own, used only under the desk's lock from the server's threads

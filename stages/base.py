@@ -38,6 +38,7 @@ from harvestnet.bus.session import (
     open_session,
     subscribe,
 )
+from harvestnet.storage.database import DatabaseUnreachable
 
 HEARTBEAT_S = 1.0
 EXIT_CANNOT_START = 2  # bad configuration (a missing file, a wrong path): restarting will not help
@@ -602,4 +603,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_CANNOT_START
     except BusUnreachable as exc:
         logging.getLogger(stage.name).error("cannot start: %s", exc)
+        return 1
+    except DatabaseUnreachable as exc:  # the server may come back: the restart policy decides
+        logging.getLogger(stage.name).error("%s", exc)
         return 1

@@ -83,6 +83,9 @@ def check_url(url: str) -> str | None:
     if params.get("password"):
         # the topology is printed, logged and committed: the secret goes where libpq looks for it
         return "holds a password: put it in ~/.pgpass or PGPASSWORD instead, where libpq finds it"
+    port = params.get("port", "5432")
+    if not all(p.isdigit() and 0 < int(p) < 65536 for p in port.split(",")):
+        return f"port {port!r} is not a TCP port (1-65535)"
     return None
 
 
@@ -94,6 +97,20 @@ def describe(where: Path | str) -> str:
 
     p = psycopg.conninfo.conninfo_to_dict(where)
     return f"postgresql://{p.get('host', 'localhost')}:{p.get('port', 5432)}/{p.get('dbname', '')}"
+
+
+def server_endpoint(where: Path | str) -> str | None:
+    """The server's TCP endpoint as Zenoh spells one (`tcp/host:port`, for a probe), or None (a
+    file, or a server reached over a Unix socket)."""
+    if not is_server_url(where):
+        return None
+    import psycopg.conninfo
+
+    p = psycopg.conninfo.conninfo_to_dict(where)
+    host = p.get("host", "localhost").split(",")[0]
+    if host.startswith("/"):
+        return None
+    return f"tcp/{host}:{p.get('port', '5432').split(',')[0]}"
 
 
 class Database:
@@ -211,17 +228,23 @@ class Database:
                 return
             except psycopg.OperationalError as exc:
                 reason = _first_line(exc)
-                if (
-                    exc.sqlstate is not None
-                    or "authentication" in reason
-                    or "does not exist" in reason
-                ):
+                if _refused(reason):
                     raise ValueError(f"database {describe(self.where)}: {reason}") from None
                 if time.monotonic() > deadline:
                     raise DatabaseUnreachable(
                         f"database {describe(self.where)} did not answer within {wait_s:.0f} s: {reason}"
                     ) from None
                 time.sleep(1.0)
+
+
+# FATAL replies that pass: the server is starting, stopping or full, not refusing us
+_PASSING = ("starting up", "shutting down", "too many", "recovery")
+
+
+def _refused(reason: str) -> bool:
+    """The server answered and refused (no such database or role, a wrong password, pg_hba.conf):
+    a configuration error, which retrying will not mend."""
+    return "FATAL:" in reason and not any(p in reason for p in _PASSING)
 
 
 def _first_line(exc: Exception) -> str:

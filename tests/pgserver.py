@@ -61,6 +61,9 @@ class PostgresServer:
                 "--no-sync",
             ]
         )
+        if prefix is not None:  # hosts in namespaces reach it over their private network
+            with open(self.data / "pg_hba.conf", "a") as hba:
+                hba.write(f"host all all {host}/24 trust\n")
         self.proc = subprocess.Popen(
             [
                 *self.prefix,
@@ -100,14 +103,19 @@ class PostgresServer:
         raise RuntimeError("postgres did not become ready within 30 s")
 
     def url(self, dbname: str = "postgres") -> str:
+        """Over TCP, at the server's address (in its namespace, where it has one of its own)."""
         return f"postgresql://postgres@{self.host}:{self.port}/{dbname}"
 
+    def socket_url(self, dbname: str = "postgres") -> str:
+        """Over its Unix socket: from this machine, whatever network namespace it listens in."""
+        return f"postgresql://postgres@/{dbname}?host={self.root}&port={self.port}"
+
     def new_database(self) -> str:
-        """A fresh, empty database on the server; its URL."""
+        """A fresh, empty database on the server; its URL (TCP)."""
         import psycopg
 
         name = f"t{uuid.uuid4().hex[:12]}"
-        with psycopg.connect(self.url(), autocommit=True) as conn:
+        with psycopg.connect(self.socket_url(), autocommit=True) as conn:
             conn.execute(f"CREATE DATABASE {name}")
         return self.url(name)
 

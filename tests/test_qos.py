@@ -18,11 +18,12 @@ def test_every_schema_has_a_delivery_and_a_view_travels_as_what_it_reads():
 
 def test_the_state_that_late_joiners_need_is_state():
     assert qos.delivery_of(schemas.ROUND) == qos.Delivery("state", qos.MARKER_HISTORY)
-    assert qos.delivery_of(schemas.LABELLED) == qos.Delivery("state", qos.LABELLED_HISTORY)
+    assert qos.delivery_of(schemas.LABELLED) == qos.Delivery("state", qos.ROUNDS_HISTORY)
+    assert qos.delivery_of(schemas.METRICS) == qos.Delivery("state", qos.ROUNDS_HISTORY)
     for schema in (schemas.MODEL, schemas.PARAMS, schemas.READY, schemas.HEARTBEAT):
         assert qos.delivery_of(schema) == qos.Delivery("state")
     assert qos.delivery_of(schemas.FRAME).qos == "frames"
-    assert qos.DEEPEST_HISTORY == qos.LABELLED_HISTORY
+    assert qos.DEEPEST_HISTORY == qos.ROUNDS_HISTORY
 
 
 def test_replay_publishes_as_the_stages_do():

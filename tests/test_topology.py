@@ -283,6 +283,30 @@ BAD_FILES = [
         "harvestnet/demo/local/trainer/metrics",
     ),
     (
+        "a password in the database URL",
+        (
+            "  root: ./harvestnet-run",
+            "  root: ./harvestnet-run\n  database: postgresql://hn:secret@db/hn",
+        ),
+        "database:",
+        "storage.database: holds a password: put it in ~/.pgpass or PGPASSWORD instead, where libpq finds it",
+    ),
+    (
+        "a database URL of another engine",
+        ("  root: ./harvestnet-run", "  root: ./harvestnet-run\n  database: mysql://hn@db/hn"),
+        "database:",
+        "storage.database: a PostgreSQL URL starts with postgresql:// or postgres://, got 'mysql://hn@db/hn'",
+    ),
+    (
+        "a database URL's port out of range",
+        (
+            "  root: ./harvestnet-run",
+            "  root: ./harvestnet-run\n  database: postgresql://hn@db:99999/hn",
+        ),
+        "database:",
+        "storage.database: port '99999' is not a TCP port (1-65535)",
+    ),
+    (
         "not a key expression",
         ("model: trainer.model}", "model: harvestnet//model}"),
         "harvestnet//model",
@@ -333,6 +357,37 @@ def test_an_unreachable_router_is_named_at_once_and_the_launch_fails_within_seco
     assert not (tmp_path / "logs").exists() or not any((tmp_path / "logs").iterdir()), (
         "a stage was started"
     )
+
+
+def test_an_unreachable_cloud_database_is_named_at_once_and_its_stages_say_so_in_one_line(
+    tmp_path, router_endpoint
+):
+    port = closed_port()
+    out, code = launch_until(
+        [
+            "topology.yaml",
+            "--set",
+            f"storage.root={tmp_path}",
+            "--set",
+            f"zenoh.router.listen=[{router_endpoint}]",
+            "--set",
+            f"storage.database=postgresql://harvestnet@127.0.0.1:{port}/harvestnet",
+        ],
+        "[launch] stage trainer exited with 1",
+        timeout=180,
+    )
+    lines = out.splitlines()
+    assert lines[1] == (
+        f"[launch] warning: the cloud database at tcp/127.0.0.1:{port} does not answer "
+        "(Connection refused): its stages wait up to 30 s for it at each start"
+    ), out
+    said = [line for line in lines if " trainer " in line and "ERROR" in line]
+    assert said and said[0].endswith(
+        f"ERROR database postgresql://127.0.0.1:{port}/harvestnet did not answer within 30 s: "
+        "Is the server running on that host and accepting TCP/IP connections?"
+    ), out
+    assert "Traceback" not in out
+    assert code == 130, out  # stopped by the Ctrl-C
 
 
 def test_an_unreachable_host_link_is_named_before_the_stages_start(tmp_path, router_endpoint):

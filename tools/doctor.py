@@ -11,6 +11,7 @@ import socket
 import sys
 
 from harvestnet import topology
+from harvestnet.storage.database import server_endpoint
 from harvestnet.tools.client import Bus, Stopper, ToolError, live_stages, open_client, tool_config
 
 TCP_BASED = ("tcp", "tls", "ws")  # endpoints a plain TCP connect can probe
@@ -37,6 +38,8 @@ def endpoints(topo: topology.Topology) -> list[tuple[str, str]]:
     for name, host in topo.model.hosts.items():
         out += [(f"host {name}'s router", e) for e in host.router]
         out += [(f"host {name} connects to", e) for e in host.connect]
+    if database := server_endpoint(topo.cloud_database):
+        out.append(("cloud database", database))
     return out
 
 
@@ -50,10 +53,11 @@ def diagnose(topo: topology.Topology, wait_s: float) -> list[str]:
         elif why.startswith("not checked"):
             print(f"skip  {what} {ep}: {why}")
         else:
-            hint = (
-                f"is the pipeline running? start it with `harvestnet-launch {topo.path.name}`"
-                if what == "router"
-                else "is the machine it names up, and listening there?"
+            hint = {
+                "router": f"is the pipeline running? start it with `harvestnet-launch {topo.path.name}`",
+                "cloud database": "is the PostgreSQL server up, and listening there (listen_addresses)?",
+            }.get(
+                what, "is the machine it names up, and listening there?"
             )  # a host's own extra link
             problems.append(f"{what} {ep} does not answer ({why}): {hint}")
     z = topo.model.zenoh

@@ -22,10 +22,13 @@ from harvestnet.bus.session import BusUnreachable, open_router, open_session, ro
 from harvestnet.stages import registry
 from harvestnet.stages.base import EXIT_CANNOT_START
 from harvestnet.storage import layout
+from harvestnet.storage.database import START_WAIT_S, server_endpoint
 from harvestnet.storage.database import describe as describe_database
 from harvestnet.tools.doctor import probe
 from harvestnet.tools.kinds import kinds_markdown
 from harvestnet.tools.report import HEADER, RoundReport
+
+CLOUD_KINDS = ("annotator", "trainer", "threshold_tuner")
 
 SIGTERM_GRACE_S = 3.0  # after SIGTERM, how long before SIGKILL
 CONNECT_WAIT_S = 10.0  # how long open_session waits for a router (its default)
@@ -147,9 +150,15 @@ class Launcher:
         for st in self.topo.stages.values():
             if st.kind in handlers:
                 port, schema, handler = handlers[st.kind]
-                qos = registry.kind(st.kind).OUTPUTS[port].qos
+                out = registry.kind(st.kind).OUTPUTS[port]
                 self._subs.append(
-                    subscribe(session, st.outputs[port], qos, self._on(st.name, schema, handler))
+                    subscribe(
+                        session,
+                        st.outputs[port],
+                        out.qos,
+                        self._on(st.name, schema, handler),
+                        history=out.history,
+                    )
                 )
 
     def _watch_liveliness(self, session) -> None:
@@ -224,6 +233,10 @@ class Launcher:
                 (f"host {h}'s link to", e, "its stages reach the others only through the router")
                 for e in self.topo.model.hosts[h].connect
             ]
+        database = server_endpoint(self.topo.cloud_database)
+        if database and any(s.kind in CLOUD_KINDS for s in self.stages):
+            wait = f"its stages wait up to {START_WAIT_S:.0f} s for it at each start"
+            ends.append(("the cloud database at", database, wait))
         for what, endpoint, meaning in ends:
             why = probe(endpoint)
             if why is not None and not why.startswith("not checked"):
@@ -273,7 +286,8 @@ class Launcher:
             session.close()
 
     def _supervise(self) -> int:
-        track = any(s.kind == "trainer" for s in self.stages)
+        # A host with a cloud stage is done with the run: the last model and θ are out
+        track = any(s.kind in CLOUD_KINDS for s in self.stages)
         while True:
             if self.interrupted:
                 say("[launch] interrupted: stopping stages in order")

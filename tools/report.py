@@ -68,7 +68,9 @@ class RoundReport:
 
     def complete(self, r: int) -> bool:
         row = self.rows.get(r)
-        if row is None or row.metrics is None or row.params is None:
+        # a θ fitted after a later round stands for this one's (missed while this host was cut off)
+        theta = any(self.rows[q].params is not None for q in self.rows if q >= r)
+        if row is None or row.metrics is None or not theta:
             return False
         # a cache the trainer went on without (a robot past the round's deadline) is not waited for either
         missing = len(row.metrics.get("caches_missing", []))
