@@ -9,6 +9,7 @@ the config's seed.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
@@ -38,8 +39,7 @@ class ScenarioConfig:
     prevalence: tuple[float, ...] = (0.05, 0.0, 0.10, 0.06, 0.08, 0.12)
     # How far the target's look moves per round (the look runs from 0, D0's, to 1 and then holds).
     drift: float = 0.2
-    # The run's length: the held-out test set covers the looks of these rounds, i.e. what the
-    # robot will meet, not looks no round of the run shows.
+    # The run's length (the built-in source's rounds). The test set does not depend on it.
     rounds: int = 6
     # Objects stay in view for a run of frames, growing as the robot approaches.
     track_length: tuple[int, int] = (4, 10)
@@ -98,12 +98,19 @@ def bootstrap_set(
     return _still_images(rng, cfg, counts, looks)
 
 
+def look_rounds(cfg: ScenarioConfig) -> int:
+    """How many rounds show a look of their own: the look moves by cfg.drift a round up to 1 and
+    then holds (6 at the default drift of 0.2)."""
+    return 1 if cfg.drift == 0 else math.ceil(round(1.0 / cfg.drift, 9)) + 1
+
+
 def test_set(cfg: ScenarioConfig, per_class: int = 100) -> tuple[np.ndarray, np.ndarray]:
-    """An independent held-out set, balanced over classes, with targets in the look of every round
-    of the run (cfg.rounds)."""
+    """An independent held-out set, balanced over classes, with targets in every look the scenario
+    shows. Not in the looks of the run's rounds: then runs of different lengths would be scored on
+    different sets, and their F1 could not be compared."""
     rng = _rng(cfg, _TEST_STREAM)
     counts = [per_class] * len(CLASSES)
-    rounds = np.arange(per_class * len(CLASSES)) % cfg.rounds  # an even spread of looks
+    rounds = np.arange(per_class * len(CLASSES)) % look_rounds(cfg)  # an even spread of looks
     looks = np.array([round_look(cfg, int(r)) for r in rounds])
     return _still_images(rng, cfg, counts, looks)
 

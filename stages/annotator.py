@@ -30,7 +30,7 @@ from harvestnet.model_spec import LocalModel
 from harvestnet.stages.base import Buffer, NoParams, Stage
 from harvestnet.stages.web_annotation import QUEUE_BYTES, LabelDesk, Offered, WebServer
 from harvestnet.storage.claims import LEASE_S, Claims
-from harvestnet.storage.dataset import Dataset, content_hash
+from harvestnet.storage.dataset import Dataset, content_hash, harvest_fields
 from harvestnet.storage.files import write_atomic
 
 WEB_FIELDS = ("host", "port", "token")
@@ -295,14 +295,7 @@ class Annotator(Stage):
             )
             return
         item_id, inserted = self.dataset.add(
-            image=msg["image"],
-            image_format=msg["format"],
-            label=label,
-            round_index=msg["round"],
-            robot=msg["robot"],
-            annotator=self.annotator,
-            shape=tuple(msg["shape"]) or None,
-            track=msg.get("track"),
+            **harvest_fields(msg), label=label, annotator=self.annotator
         )
         if item_id != msg["item_id"]:
             self._hash_mismatch(msg, item_id)

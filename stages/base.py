@@ -226,6 +226,7 @@ class Stage:
         self.counters: Counter = Counter()
         self.state = "starting"
         self._stop_reason: str | None = None
+        self.in_setup = False  # inside setup(), where a stop ends the process
         self._exit_code = 0
         self._publishers: dict[str, Publisher] = {}  # by port
         self._robot_publishers: dict[str, Publisher] = {}  # a per-robot port's, by key
@@ -382,11 +383,14 @@ class Stage:
             keys.heartbeat_key(self.topo.pipeline, self.host, self.name), "state"
         )
         try:
+            self.in_setup = True  # a stop now ends the process at once (main's signal handler)
             self.setup()
         except (ValueError, FileNotFoundError, NotADirectoryError, PermissionError) as exc:
             # a source folder that does not exist, a bad model file; other OSErrors may pass
             # (a busy device, a full disk) and take the restart policy
             raise CannotStart(str(exc)) from exc
+        finally:
+            self.in_setup = False
         for port in self.spec.inputs:
             spec = self.INPUTS[port]
             if spec.qos == "frames":
@@ -558,12 +562,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--restart", type=int, default=0, help="how often the launcher restarted this stage"
     )
+    ap.add_argument(
+        "--name-width", type=int, default=10, help="the log's name column: the longest stage name"
+    )
     args = ap.parse_args(argv)
+    name = args.stage.replace("%", "%%")
     logging.basicConfig(
         level=os.environ.get("HARVESTNET_LOG", "INFO"),
         stream=sys.stderr,
         # every record of the process is its stage's, whichever module logged it (a source's)
-        format=f"%(asctime)s.%(msecs)03d {args.stage.replace('%', '%%'):<10} %(levelname)-5s %(message)s",
+        format=f"%(asctime)s.%(msecs)03d {name:<{args.name_width}} %(levelname)-5s %(message)s",
         datefmt="%H:%M:%S",
     )
     try:
@@ -580,6 +588,10 @@ def main(argv: list[str] | None = None) -> int:
     deadline = spec.config.stop_timeout_s
 
     def on_signal(signum, _frame):
+        if stage.in_setup:
+            # setup() may wait long (a database that does not answer yet, f^0's training) and has
+            # nothing to hand on: stop there, as a stop while still importing does (__main__)
+            raise KeyboardInterrupt
         stage.stop(signal.Signals(signum).name)
         # The stop always arrives: past the deadline the process ends whatever the loop is doing.
         t = threading.Timer(

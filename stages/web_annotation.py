@@ -35,7 +35,7 @@ from urllib.parse import parse_qs, quote, urlsplit
 
 from harvestnet.images import decode_image, encode_image
 from harvestnet.stages.base import MiB, payload_bytes
-from harvestnet.storage.dataset import Dataset
+from harvestnet.storage.dataset import Dataset, harvest_fields
 
 TOKEN_HEADER = "X-Harvestnet-Token"
 # Digits first (1..9, 0), then letters; u and U are undo's, so they name no class.
@@ -169,14 +169,7 @@ class LabelDesk:
             msg = waiting.msg
             if waiting.stored_label is None:
                 stored_id, inserted = self._dataset.add(
-                    image=msg["image"],
-                    image_format=msg["format"],
-                    label=label,
-                    round_index=msg["round"],
-                    robot=msg["robot"],
-                    annotator=self._annotator,
-                    shape=tuple(msg["shape"]) or None,
-                    track=msg.get("track"),
+                    **harvest_fields(msg), label=label, annotator=self._annotator
                 )
                 if stored_id != item_id:  # offer() takes only items whose hash the stage checked
                     raise RuntimeError(f"item {item_id} was stored as {stored_id}")

@@ -145,6 +145,21 @@ class Database:
 
         self.retrying(create)
 
+    def add_columns(self, table: str, columns: dict[str, str]) -> None:
+        """Adds the columns (name -> type, braces as in SPELLING) a table made by an earlier
+        version lacks; any number of openers at once."""
+
+        def add() -> None:
+            with self.transaction():  # SQLite: the write lock; PostgreSQL: the lock create() takes
+                if self.engine == "postgresql":
+                    self._conn.execute("SELECT pg_advisory_xact_lock(7447)")
+                have = {c[0] for c in self.execute(f"SELECT * FROM {table} LIMIT 0").description}
+                for name, kind in columns.items():
+                    if name not in have:
+                        self.execute(f"ALTER TABLE {table} ADD COLUMN {name} {kind}")
+
+        self.retrying(add)
+
     def execute(self, sql: str, params=()):
         """One statement (a cursor to fetch from); `?` placeholders, braces as in SPELLING."""
         if "{" in sql:

@@ -3,6 +3,7 @@ database (storage/database.py: a SQLite file, or a PostgreSQL server)."""
 
 from __future__ import annotations
 
+import csv
 import functools
 import hashlib
 import json
@@ -20,6 +21,22 @@ SPLITS = ("train", "val", "test")
 BOOTSTRAP_ROUND = -1
 _EXTENSIONS = {"png": "png", "jpeg": "jpg", "raw": "png"}  # raw images are exported as PNG
 _CHUNK = 256  # ids in one IN (...), items in one page
+# An export's files beside its images: a row per image, and the class names in label order.
+MANIFEST, CLASSES = "manifest.csv", "classes.txt"
+MANIFEST_COLUMNS = (
+    "path",
+    "id",
+    "split",
+    "round",
+    "robot",
+    "label",
+    "class",
+    "prediction",
+    "confidence",
+    "track",
+    "sampler",
+    "annotator",
+)
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS items (
@@ -34,7 +51,11 @@ CREATE TABLE IF NOT EXISTS items (
     robot TEXT NOT NULL,
     annotator TEXT NOT NULL,
     source TEXT NOT NULL,
-    added_at {real} NOT NULL  -- unix time
+    added_at {real} NOT NULL,  -- unix time
+    sampler TEXT,             -- the harvest's: which sampler cached it (NULL for D0 and test)
+    track TEXT,               -- the track the frame came with, if any
+    prediction INTEGER,       -- the robot's predicted class
+    confidence {real}         -- the robot's softmax confidence in it
 );
 CREATE INDEX IF NOT EXISTS items_split ON items (split, seq);
 CREATE INDEX IF NOT EXISTS items_round ON items (round);
@@ -43,10 +64,42 @@ CREATE INDEX IF NOT EXISTS items_round ON items (round);
 # ON CONFLICT(id) rather than INSERT OR IGNORE: OR IGNORE would also silently drop rows that break
 # the NOT NULL and CHECK constraints.
 _INSERT = """
-INSERT INTO items (id, image, image_format, shape, label, split, round, robot, annotator, source, added_at)
-VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
+INSERT INTO items (id, image, image_format, shape, label, split, round, robot, annotator, source,
+                   added_at, sampler, track, prediction, confidence)
+VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
 ON CONFLICT (id) DO NOTHING
 """
+# Columns a dataset made by an earlier version lacks; added when it is opened.
+_LATER_COLUMNS = {
+    "sampler": "TEXT",
+    "track": "TEXT",
+    "prediction": "INTEGER",
+    "confidence": "{real}",
+}
+
+
+def harvest_fields(item: dict) -> dict:
+    """add()'s keyword arguments that come with a harvested Item message (bus/schemas.py), all
+    but the label and the annotator, which are the annotator's."""
+    prediction = item.get("prediction") or {}
+    label, confidences = prediction.get("label"), prediction.get("confidences")
+    known = isinstance(label, int) and not isinstance(label, bool) and label >= 0
+    confidence = (
+        confidences[label]
+        if known and isinstance(confidences, list) and label < len(confidences)
+        else None
+    )
+    return dict(
+        image=item["image"],
+        image_format=item["format"],
+        round_index=item["round"],
+        robot=item["robot"],
+        sampler=item["sampler"],
+        shape=tuple(item["shape"]) or None,
+        track=item.get("track"),
+        prediction=label if known else None,
+        confidence=float(confidence) if isinstance(confidence, (int, float)) else None,
+    )
 
 
 def content_hash(image: bytes) -> str:
@@ -73,6 +126,7 @@ class Dataset:
         self._val_fraction = val_fraction
         self._db = Database(where, any_thread=any_thread)
         self._db.create(_SCHEMA)
+        self._db.add_columns("items", _LATER_COLUMNS)
 
     @_retried
     def add(
@@ -88,6 +142,9 @@ class Dataset:
         source: str = "harvest",
         split: str | None = None,
         track: str | None = None,
+        sampler: str | None = None,
+        prediction: int | None = None,
+        confidence: float | None = None,
     ) -> tuple[str, bool]:
         """Stores one annotated image; returns (item id, whether it was new).
 
@@ -109,6 +166,9 @@ class Dataset:
                 source=source,
                 split=split,
                 track=track,
+                sampler=sampler,
+                prediction=prediction,
+                confidence=confidence,
             )
 
     @_retried
@@ -283,24 +343,55 @@ class Dataset:
         directory: Path,
         class_names: Sequence[str] | None = None,
         splits: Sequence[str] = SPLITS,
+        *,
+        folder_names: bool = True,
     ) -> int:
-        """Writes <directory>/<split>/<class>/<item id>.png|jpg for the items of `splits`, class
-        named by class_names[label] or the label number; returns how many files were written."""
+        """Writes <directory>/<split>/<NN-class>/<item id>.png|jpg for the items of `splits`, with
+        MANIFEST (a row per file: what the dataset knows of it) and CLASSES (the names in label
+        order); returns how many images were written. A folder is the label, zero-padded so that
+        the folders sort in label order (what torchvision's ImageFolder numbers them by), then the
+        class's name (folder_names=False: the number alone)."""
+        directory = Path(directory)
+        names = list(class_names) if class_names is not None else None
+        top = max(len(names or ()) - 1, self._max_label())
+        width = len(str(top))
         written = 0
-        for item in self.items(splits):
-            label = item["label"]
-            folder = (
-                Path(directory)
-                / item["split"]
-                / (class_names[label] if class_names is not None else str(label))
-            )
-            folder.mkdir(parents=True, exist_ok=True)
-            image, fmt = item["image"], item["image_format"]
-            if fmt == "raw":
-                image = encode_image(decode_image(image, fmt, item["shape"]), "png")
-            (folder / f"{item['id']}.{_EXTENSIONS[fmt]}").write_bytes(image)
-            written += 1
+        directory.mkdir(parents=True, exist_ok=True)
+        with open(directory / MANIFEST, "w", newline="") as f:
+            manifest = csv.DictWriter(f, MANIFEST_COLUMNS, extrasaction="ignore")
+            manifest.writeheader()
+            for item in self.items(splits):
+                label = item["label"]
+                folder = f"{label:0{width}d}"
+                if names is not None and folder_names:
+                    folder += f"-{names[label]}"
+                path = (
+                    Path(item["split"])
+                    / folder
+                    / f"{item['id']}.{_EXTENSIONS[item['image_format']]}"
+                )
+                (directory / path.parent).mkdir(parents=True, exist_ok=True)
+                image = item["image"]
+                if item["image_format"] == "raw":
+                    image = encode_image(decode_image(image, "raw", item["shape"]), "png")
+                (directory / path).write_bytes(image)
+                manifest.writerow(
+                    {
+                        **item,
+                        "path": path.as_posix(),
+                        "class": names[label] if names is not None else label,
+                    }
+                )
+                written += 1
+        (directory / CLASSES).write_text(
+            "".join(f"{n}\n" for n in (names if names is not None else range(top + 1)))
+        )
         return written
+
+    def _max_label(self) -> int:
+        return self._db.retrying(
+            lambda: self._db.execute("SELECT COALESCE(MAX(label), 0) FROM items").fetchone()[0]
+        )
 
     def items(self, splits: Sequence[str] = SPLITS) -> Iterator[dict]:
         """The items of `splits` in the order they were added, each a dict of its columns (shape
@@ -340,6 +431,9 @@ class Dataset:
         source: str = "harvest",
         split: str | None = None,
         track: str | None = None,
+        sampler: str | None = None,
+        prediction: int | None = None,
+        confidence: float | None = None,
     ) -> tuple[str, bool]:
         item_id = content_hash(image)
         if split is None:
@@ -363,6 +457,10 @@ class Dataset:
                 annotator,
                 source,
                 time.time(),
+                sampler,
+                track,
+                prediction,
+                confidence,
             ),
         )
         return item_id, cursor.rowcount == 1

@@ -1,11 +1,14 @@
+import csv
 import sqlite3
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from harvestnet.images import decode_image, encode_image
+from harvestnet.stages.testing import make
 from harvestnet.storage.database import Database
-from harvestnet.storage.dataset import Dataset, content_hash
+from harvestnet.storage.dataset import Dataset, content_hash, harvest_fields
 
 
 def images(n: int, seed: int = 0) -> np.ndarray:
@@ -263,13 +266,27 @@ def test_export_tree(dataset, tmp_path):
     dataset.add_test_set(rgbs[3:], np.array([2]), image_format="jpeg")
     out = tmp_path / "export"
     assert dataset.export(out, class_names=["cat", "dog", "cow"]) == 4
-    files = sorted(p.relative_to(out).parent.as_posix() + "/" + p.suffix for p in out.rglob("*.*"))
-    assert files == ["test/cow/.jpg", "train/cat/.png", "train/dog/.png", "val/dog/.png"]
-    raw_file = next((out / "train" / "dog").iterdir())
+    exported = sorted(p.relative_to(out) for p in out.rglob("*.*g"))
+    files = sorted(p.parent.as_posix() + "/" + p.suffix for p in exported)
+    assert files == ["test/2-cow/.jpg", "train/0-cat/.png", "train/1-dog/.png", "val/1-dog/.png"]
+    raw_file = next((out / "train" / "1-dog").iterdir())
     assert np.array_equal(decode_image(raw_file.read_bytes(), "png"), rgbs[2])
     assert raw_file.stem == content_hash(encode_image(rgbs[2], "raw"))
+    assert (out / "classes.txt").read_text() == "cat\ndog\ncow\n"
+    with open(out / "manifest.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert sorted(Path(r["path"]) for r in rows) == exported
+    raw = next(r for r in rows if r["path"] == raw_file.relative_to(out).as_posix())
+    assert (raw["label"], raw["class"], raw["split"], raw["round"], raw["robot"]) == (
+        "1",
+        "dog",
+        "train",
+        "0",
+        "r",
+    )
     assert dataset.export(tmp_path / "numbered") == 4
     assert (tmp_path / "numbered" / "train" / "0").is_dir()
+    assert (tmp_path / "numbered" / "classes.txt").read_text() == "0\n1\n2\n"
 
 
 def test_the_first_stage_to_open_it_creates_its_folder(tmp_path):
@@ -290,3 +307,37 @@ def test_arrays_of_some_robots_hold_their_harvest_and_d0(dataset):
         dataset.arrays(["train", "val"], robots=[])[2]
     )  # robots=[]: D0 alone
     assert len(dataset.arrays(["train", "val"])[2]) == 10  # None: everyone's
+
+
+def test_a_harvested_item_keeps_what_the_robot_said_of_it(dataset):
+    msg = make.item(
+        sampler="sampler-2",
+        track="clip-3",
+        prediction={"label": 2, "confidences": [0.1, 0.2, 0.7]},
+    )
+    item_id, _ = dataset.add(**harvest_fields(msg), label=1, annotator="web:annotator")
+    row = next(dataset.items())
+    assert row["id"] == item_id and row["sampler"] == "sampler-2" and row["track"] == "clip-3"
+    assert row["prediction"] == 2 and row["confidence"] == pytest.approx(0.7)
+    bare = harvest_fields(make.item(item_id="other", round=1, prediction={}))
+    assert (bare["prediction"], bare["confidence"], bare["track"]) == (None, None, None)
+
+
+def test_a_dataset_of_an_earlier_version_gains_the_new_columns_and_keeps_its_rows(tmp_path):
+    path = tmp_path / "dataset.sqlite"
+    old = sqlite3.connect(path)
+    old.executescript(
+        "CREATE TABLE items (seq INTEGER PRIMARY KEY AUTOINCREMENT, id TEXT NOT NULL UNIQUE,"
+        " image BLOB NOT NULL, image_format TEXT NOT NULL, shape TEXT, label INTEGER NOT NULL,"
+        " split TEXT NOT NULL, round INTEGER NOT NULL, robot TEXT NOT NULL,"
+        " annotator TEXT NOT NULL, source TEXT NOT NULL, added_at REAL NOT NULL);"
+        " INSERT INTO items VALUES (1, 'a', x'00', 'png', NULL, 0, 'train', 0, 'r', 'gt', 'harvest', 0);"
+    )
+    old.commit()
+    old.close()
+    ds = Dataset(path)
+    assert ds.count() == 1
+    ds.add(**harvested(images(1)[0], 1, sampler="s"))
+    rows = list(ds.items())
+    assert [(r["id"], r["sampler"]) for r in rows] == [("a", None), (rows[1]["id"], "s")]
+    ds.close()

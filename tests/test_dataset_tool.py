@@ -59,25 +59,69 @@ def make_run(root, classes=("road", "vehicle", "road_work"), where=None):
     return rgbs
 
 
-def test_export_names_classes_as_the_trainer_did(tmp_path):
+def test_export_names_classes_as_the_trainer_did_in_folders_that_sort_by_label(tmp_path):
     rgbs = make_run(tmp_path / "run")
     out = tmp_path / "tree"
     done = tool("export", str(out), "--storage", str(tmp_path / "run"))
     assert done.returncode == 0, done.stderr
-    assert "wrote 5 images" in done.stdout
-    files = {p.relative_to(out).parent.as_posix() for p in out.rglob("*.*")}
+    assert "wrote 5 images" in done.stdout and "manifest.csv and classes.txt" in done.stdout
+    files = {p.relative_to(out).parent.as_posix() for p in out.rglob("*.*g")}
     assert files <= {
-        "train/road",
-        "train/vehicle",
-        "train/road_work",
-        "val/road",
-        "val/vehicle",
-        "val/road_work",
-        "test/vehicle",
-    }
-    assert "test/vehicle" in files
-    test_file = next((out / "test" / "vehicle").iterdir())
+        f"{split}/{folder}"
+        for split in ("train", "val")
+        for folder in ("0-road", "1-vehicle", "2-road_work")
+    } | {"test/1-vehicle"}
+    assert "test/1-vehicle" in files
+    test_file = next((out / "test" / "1-vehicle").iterdir())
     assert np.array_equal(decode_image(test_file.read_bytes(), "png"), rgbs[4])
+    assert (out / "classes.txt").read_text().split() == ["road", "vehicle", "road_work"]
+
+
+def test_the_manifest_is_what_a_torch_dataset_reads(tmp_path):
+    import csv
+
+    import torch
+
+    rgbs = make_run(tmp_path / "run")
+    out = tmp_path / "tree"
+    assert tool("export", str(out), "--storage", str(tmp_path / "run")).returncode == 0
+
+    class Exported(torch.utils.data.Dataset):  # what the docs show a user
+        def __init__(self, root, split):
+            with open(root / "manifest.csv") as f:
+                self.rows = [r for r in csv.DictReader(f) if r["split"] == split]
+            self.root = root
+
+        def __len__(self):
+            return len(self.rows)
+
+        def __getitem__(self, i):
+            row = self.rows[i]
+            image = decode_image((self.root / row["path"]).read_bytes(), "png")
+            return torch.from_numpy(image).permute(2, 0, 1), int(row["label"])
+
+    test = Exported(out, "test")
+    image, label = test[0]
+    assert (
+        len(test) == 1
+        and label == 1
+        and torch.equal(image.permute(1, 2, 0), torch.from_numpy(rgbs[4]))
+    )
+    with open(out / "manifest.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 5 and {r["round"] for r in rows} == {"-1", "0", "1"}
+    assert {r["class"] for r in rows if r["round"] == "1"} == {"road_work"}
+
+
+def test_export_takes_the_topologys_overrides(tmp_path):
+    make_run(tmp_path / "run")
+    done = tool(
+        "summary", "--topology", "topology.yaml", "--set", f"storage.root={tmp_path / 'run'}"
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith("5 items")
+    done = tool("summary", "--storage", str(tmp_path / "run"), "--set", "rounds.count=2")
+    assert done.returncode == 1 and "--set changes the topology" in done.stderr
 
 
 def test_export_one_split_by_number_and_refuses_a_full_folder(tmp_path):
@@ -87,11 +131,11 @@ def test_export_one_split_by_number_and_refuses_a_full_folder(tmp_path):
         "export", str(out), "--storage", str(tmp_path / "run"), "--split", "test", "--numbers"
     )
     assert done.returncode == 0, done.stderr
-    assert [p.relative_to(out).parent.as_posix() for p in out.rglob("*.*")] == ["test/1"]
+    assert [p.relative_to(out).parent.as_posix() for p in out.rglob("*.png")] == ["test/1"]
     again = tool("export", str(out), "--storage", str(tmp_path / "run"))
     assert again.returncode == 1
     assert f"error: {out} is not empty" in again.stderr
-    assert len(list(out.rglob("*.*"))) == 1  # nothing added to the first export
+    assert len(list(out.rglob("*.png"))) == 1  # nothing added to the first export
 
 
 def test_summary_per_round(tmp_path):

@@ -18,6 +18,7 @@ from harvestnet.storage import layout
 from harvestnet.storage.dataset import Dataset, content_hash
 from harvestnet.storage.models import ModelRegistry
 from harvestnet.storage.round_cache import read_round_cache
+from harvestnet.tools import console
 
 ROUNDS, FRAMES, N_CACHE = 4, 600, 40
 
@@ -45,13 +46,24 @@ def test_default_topology_closes_the_loop(tmp_path, router_endpoint):
     )
     listener.start()
     try:
-        run = launch("topology.yaml", *sum((["--set", o] for o in overrides), []), timeout=600)
+        run = launch(
+            "topology.yaml", "--quiet", *sum((["--set", o] for o in overrides), []), timeout=600
+        )
     finally:
         stop.set()
         listener.join()
     out = run.stdout + run.stderr
     assert run.returncode == 0, out[-4000:]
     assert "[launch] all 8 stages up" in out
+    # --quiet: no stage's INFO line on the console, all of them in its log
+    assert not [line for line in run.stdout.splitlines() if console.level_of(line) == "INFO"]
+    assert "INFO" in (tmp_path / "logs" / "trainer.log").read_text()
+    # the round table again, whole, just before the summary
+    lines = run.stdout.splitlines()
+    summary = next(i for i, line in enumerate(lines) if line.startswith("Summary:"))
+    table = lines[summary - ROUNDS - 3 : summary - 1]  # a blank line before the summary
+    assert table[0].startswith("[round] round model") and len(table) == ROUNDS + 2, lines[-20:]
+    assert [row.split()[1] for row in table[1:]] == ["D0", *map(str, range(ROUNDS))]
 
     report = json.loads((tmp_path / "report.json").read_text())
     assert sorted(int(r) for r in report["rows"]) == list(range(-1, ROUNDS)), (

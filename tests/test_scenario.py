@@ -11,6 +11,7 @@ from harvestnet.scenario import (
     TARGET_CLASS,
     ScenarioConfig,
     bootstrap_set,
+    look_rounds,
     round_look,
     round_stream,
     test_set,
@@ -146,6 +147,14 @@ def test_test_set_is_balanced_covers_all_looks_and_is_independent():
         f.tobytes() for r in range(3) for f in _round(CFG, r)[0]
     }
     assert not any(f.tobytes() in seen for f in images)
+
+
+def test_the_test_set_does_not_depend_on_the_runs_length():
+    # runs of 2 and 30 rounds are scored on one set, so their F1 can be compared
+    sets = [test_set(ScenarioConfig(seed=4, rounds=n), per_class=20) for n in (2, 6, 30)]
+    assert all(np.array_equal(s[0], sets[0][0]) for s in sets)
+    assert look_rounds(CFG) == 6 and look_rounds(ScenarioConfig(drift=0.0)) == 1
+    assert look_rounds(ScenarioConfig(drift=0.3)) == 5  # looks 0, .3, .6, .9, 1
 
 
 def test_rendering_is_fast():

@@ -373,7 +373,7 @@ def test_an_unreachable_cloud_database_is_named_at_once_and_its_stages_say_so_in
             "--set",
             f"storage.database=postgresql://harvestnet@127.0.0.1:{port}/harvestnet",
         ],
-        "[launch] stage trainer exited with 1",
+        "[launch] stage annotator exited with 1",
         timeout=180,
     )
     lines = out.splitlines()
@@ -381,12 +381,12 @@ def test_an_unreachable_cloud_database_is_named_at_once_and_its_stages_say_so_in
         f"[launch] warning: the cloud database at tcp/127.0.0.1:{port} does not answer "
         "(Connection refused): its stages wait up to 30 s for it at each start"
     ), out
-    said = [line for line in lines if " trainer " in line and "ERROR" in line]
+    said = [line for line in lines if " annotator " in line and "ERROR" in line]
     assert said and said[0].endswith(
         f"ERROR database postgresql://127.0.0.1:{port}/harvestnet did not answer within 30 s: "
         "Is the server running on that host and accepting TCP/IP connections?"
     ), out
-    assert "Traceback" not in out
+    assert "Traceback" not in out and "did not stop" not in out  # those waiting stop at once
     assert code == 130, out  # stopped by the Ctrl-C
 
 

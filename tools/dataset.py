@@ -1,6 +1,6 @@
 """harvestnet-dataset: look into the cloud dataset of a run, and export it as a class-per-folder tree.
 
-    harvestnet-dataset summary [--topology FILE | --storage DIR | --database URL]
+    harvestnet-dataset summary [--topology FILE [--set KEY=VALUE] | --storage DIR | --database URL]
     harvestnet-dataset export OUT [--topology FILE | --storage DIR | --database URL]
                               [--split train val test] [--numbers] [--format folder | rosbag2]
     harvestnet-dataset model OUT [--version N] [--topology FILE | --storage DIR | --database URL]
@@ -9,11 +9,13 @@ The dataset is in the cloud's database: the SQLite file under the topology's sto
 PostgreSQL server its `storage.database` names (docs/design.md); reading it while the pipeline runs
 is safe. `model` writes a model version's file (the latest by default), which
 `harvestnet.perception.model_from_bytes` loads. Classes are named as the latest model in the registry names
-them (the trainer records them), else by number. The export writes OUT/<split>/<class>/<id>.png|jpg,
-the layout a folder source or any training script reads back; `--format rosbag2` writes OUT as a
-ROS 2 bag (MCAP) that ROS tools, Foxglove and the rosbag source read: each item's image on
-/harvestnet/image (sensor_msgs/CompressedImage as stored; a raw one as sensor_msgs/Image) and its
-label on /harvestnet/label (std_msgs/String, JSON), both stamped with when it was added.
+them (the trainer records them), else by number. The export writes OUT/<split>/<label>-<class>/<id>.png|jpg
+(folders that sort in label order), OUT/classes.txt and OUT/manifest.csv (a row per image: split,
+round, robot, label, the robot's prediction and confidence, track, sampler; docs/tools.md).
+`--format rosbag2` writes OUT as a ROS 2 bag (MCAP) that ROS tools, Foxglove and the rosbag
+source read: each item's image on /harvestnet/image (sensor_msgs/CompressedImage as stored; a raw
+one as sensor_msgs/Image) and its label on /harvestnet/label (std_msgs/String, JSON: the manifest's
+fields), both stamped with when it was added.
 """
 
 from __future__ import annotations
@@ -26,15 +28,18 @@ from pathlib import Path
 from harvestnet.images import decode_image
 from harvestnet.storage import layout
 from harvestnet.storage.database import DatabaseUnreachable, check_url, is_server_url
-from harvestnet.storage.dataset import SPLITS, Dataset
+from harvestnet.storage.dataset import CLASSES, MANIFEST, MANIFEST_COLUMNS, SPLITS, Dataset
 from harvestnet.storage.models import ModelRegistry
+from harvestnet.tools.console import add_version
 
 
 class DatasetError(Exception):
     pass
 
 
-def cloud_database(topology_file: str | None, storage: str | None, url: str | None) -> Path | str:
+def cloud_database(
+    topology_file: str | None, storage: str | None, url: str | None, overrides: list[str] = ()
+) -> Path | str:
     """Where the run's cloud database is: a server's URL, a storage root's file, or the topology's."""
     if url is not None:
         if problem := check_url(url):
@@ -47,7 +52,7 @@ def cloud_database(topology_file: str | None, storage: str | None, url: str | No
     )  # imports every stage kind (torch): only when a topology is read
 
     try:
-        return topology.load(topology_file or "topology.yaml").cloud_database
+        return topology.load(topology_file or "topology.yaml", list(overrides)).cloud_database
     except (topology.TopologyError, OSError) as exc:
         raise DatasetError(str(exc)) from None
 
@@ -141,7 +146,7 @@ def export_rosbag(dataset: Dataset, out: Path, names: list[str] | None, splits: 
             else:
                 msg = ros2.compressed_message(image, fmt, t_ns, "camera")
             label = item["label"]
-            about = {k: item[k] for k in ("id", "label", "split", "round", "robot", "annotator")}
+            about = {k: item[k] for k in MANIFEST_COLUMNS if k in item}  # as an export's manifest
             about["class"] = names[label] if names is not None else str(label)
             yield IMAGE_TOPIC, msg, t_ns
             yield LABEL_TOPIC, String(data=json.dumps(about)), t_ns
@@ -151,6 +156,7 @@ def export_rosbag(dataset: Dataset, out: Path, names: list[str] | None, splits: 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="harvestnet-dataset", description=__doc__.split("\n\n")[0])
+    add_version(ap)
     sub = ap.add_subparsers(dest="command", required=True)
     commands = {
         "summary": sub.add_parser(
@@ -176,13 +182,24 @@ def main(argv: list[str] | None = None) -> int:
         )
         where.add_argument("--storage", help="the storage root itself")
         where.add_argument("--database", help="the PostgreSQL server's URL")
+        p.add_argument(
+            "--set",
+            action="append",
+            default=[],
+            metavar="KEY=VALUE",
+            help="override a topology value, as harvestnet-launch does (e.g. storage.root=...)",
+        )
         if p is not commands["model"]:
             p.add_argument(
                 "--numbers", action="store_true", help="name class folders by label number"
             )
     args = ap.parse_args(argv)
     try:
-        where = cloud_database(args.topology, args.storage, args.database)
+        if args.set and (args.storage or args.database):
+            raise DatasetError(
+                "--set changes the topology: it goes with --topology, not --storage or --database"
+            )
+        where = cloud_database(args.topology, args.storage, args.database, args.set)
         dataset, registry = open_database(where)
         try:
             names = None if getattr(args, "numbers", False) else class_names(registry)
@@ -192,7 +209,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(write_model(registry, args.out, args.version))
             else:
                 n = export(dataset, args.out, names, args.split, args.format)
-                print(f"wrote {n} images to {args.out} ({', '.join(args.split)})")
+                print(f"wrote {n} images to {args.out} ({', '.join(args.split)})", end="")
+                print("" if args.format == "rosbag2" else f", with {MANIFEST} and {CLASSES}")
         finally:
             dataset.close()
             registry.close()

@@ -13,6 +13,7 @@ import sys
 from harvestnet import topology
 from harvestnet.storage.database import server_endpoint
 from harvestnet.tools.client import Bus, Stopper, ToolError, live_stages, open_client, tool_config
+from harvestnet.tools.console import add_version
 
 TCP_BASED = ("tcp", "tls", "ws")  # endpoints a plain TCP connect can probe
 
@@ -93,6 +94,7 @@ def diagnose(topo: topology.Topology, wait_s: float) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="harvestnet-doctor", description=__doc__)
+    add_version(ap)
     ap.add_argument("topology", nargs="?", default="topology.yaml")
     ap.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE", help="override a topology value"

@@ -24,6 +24,7 @@ from harvestnet.stages.base import EXIT_CANNOT_START
 from harvestnet.storage import layout
 from harvestnet.storage.database import START_WAIT_S, server_endpoint
 from harvestnet.storage.database import describe as describe_database
+from harvestnet.tools.console import LEVELS, Console, add_version
 from harvestnet.tools.doctor import probe
 from harvestnet.tools.kinds import kinds_markdown
 from harvestnet.tools.report import HEADER, RoundReport
@@ -35,13 +36,11 @@ CONNECT_WAIT_S = 10.0  # how long open_session waits for a router (its default)
 ATTACH_LOOK_S = 2.0  # how long an attach looks for stages of the same names on the bus
 
 
+_console = Console()  # main() sets --quiet on it
+
+
 def say(*lines: str) -> None:
-    with _print_lock:
-        for line in lines:
-            print(line, flush=True)
-
-
-_print_lock = threading.Lock()
+    _console.say(*lines)
 
 
 @dataclass
@@ -82,7 +81,7 @@ class StageProcess:
             for raw in proc.stdout:
                 line = raw.decode(errors="replace").rstrip("\n")
                 log.write(line + "\n")
-                say(line)
+                _console.stage_line(line)
 
     def signal(self, sig: int) -> None:
         if self.proc and self.proc.poll() is None:
@@ -127,6 +126,8 @@ class Launcher:
             str(os.getpid()),
             "--run-id",
             self.run_id,
+            "--name-width",
+            str(max(len(n) for n in self.topo.stages)),
         ]
         for s in self.topo.overrides:
             argv += ["--set", s]
@@ -277,8 +278,14 @@ class Launcher:
             )
             code = self._supervise()
             self._stop_all()
+            if not self.topo.attached and self.report.printed:  # the whole table, far from its rows
+                say("", f"[round] {HEADER}", *(f"[round] {line}" for line in self.report.table()))
             if code == 0 and self.report.done:
                 self._summarise()
+            elif self.report.printed:
+                say(
+                    f"[launch] stopped after {len(self.report.printed) - 1} of {self.report.rounds} rounds"
+                )
             return code
         finally:
             for sub in self._subs:
@@ -414,7 +421,22 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="print every stage kind's ports and params (docs/topology.md holds this text)",
     )
+    ap.add_argument(
+        "--quiet",
+        action="store_true",
+        help="show only the stages' warnings and errors (logs keep all)",
+    )
+    ap.add_argument(
+        "--log-level",
+        choices=LEVELS,
+        type=str.upper,
+        help="the stages' log level (default INFO; HARVESTNET_LOG sets it too)",
+    )
+    add_version(ap)
     args = ap.parse_args(argv)
+    _console.quiet = args.quiet
+    if args.log_level:
+        os.environ["HARVESTNET_LOG"] = args.log_level  # the stages' processes inherit it
     if args.kinds:
         print(kinds_markdown(), end="")
         return 0

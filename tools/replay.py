@@ -25,6 +25,7 @@ from harvestnet.tools.client import (
     open_client,
     resolve,
 )
+from harvestnet.tools.console import add_version
 
 SETTLE_KEY = "harvestnet/replay-settle"  # matches no token; only the round trip matters
 
@@ -132,6 +133,7 @@ def settle(session: zenoh.Session, timeout_s: float = 5.0) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="harvestnet-replay", description=__doc__)
+    add_version(ap)
     ap.add_argument("recording", help="an MCAP file written by harvestnet-tap record")
     ap.add_argument(
         "--rate", type=float, default=1.0, help="speed factor; 0 = as fast as possible (default 1)"

@@ -96,6 +96,10 @@ class RoundReport:
             out.append(self.format(r))
         return out
 
+    def table(self) -> list[str]:
+        """Every row printed so far, in round order."""
+        return [self.format(r) for r in sorted(self.printed)]
+
     def format(self, r: int) -> str:
         row = self.rows[r]
         m = row.metrics

@@ -45,6 +45,7 @@ from harvestnet.tools.client import (
     open_client,
     resolve,
 )
+from harvestnet.tools.console import add_version
 from harvestnet.tools.foxglove_bridge import Bridge
 
 FLOAT32_FIELDS = ("conf", "embedding")  # bytes fields that carry float32 arrays (bus/schemas.py)
@@ -483,6 +484,7 @@ def _serve_one(bridge: Bridge, item: Received) -> int:
 
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="harvestnet-tap", description=__doc__)
+    add_version(ap)
     sub = ap.add_subparsers(dest="command", required=True)
     p = sub.add_parser("list", help="the live stages: liveliness tokens joined with heartbeats")
     p.add_argument(

@@ -35,6 +35,7 @@ from harvestnet.tools.bench import report as bench_report
 from harvestnet.tools.bench import retrain as bench_retrain
 from harvestnet.tools.bench import spec as bench_spec
 from harvestnet.tools.bench.common import free_endpoint, write_topology
+from harvestnet.tools.console import add_version
 
 BOOTSTRAP_POLL_S = 0.5
 PORT_ATTEMPTS = 3
@@ -42,6 +43,17 @@ PORT_ATTEMPTS = 3
 
 def say(line: str) -> None:
     print(f"[bench] {line}", flush=True)
+
+
+def _holds_f0(storage: Path) -> bool:
+    """The storage root's cloud database holds model v0 (the trainer saved f^0)."""
+    if not layout.database_path(storage).is_file():
+        return False
+    registry = ModelRegistry(layout.database_path(storage))
+    try:
+        return 0 in registry.versions()
+    finally:
+        registry.close()
 
 
 class Bench:
@@ -107,12 +119,8 @@ class Bench:
         """Train f^0 on D^0 with the trainer stage alone; every arm of the seed starts from a copy."""
         folder = self.out / "runs" / f"seed-{seed}" / "f0"
         storage = folder / "storage"
-        if layout.database_path(storage).is_file():
-            registry = ModelRegistry(layout.database_path(storage))
-            done = 0 in registry.versions()
-            registry.close()
-            if done:
-                return storage
+        if _holds_f0(storage):
+            return storage
         shutil.rmtree(folder, ignore_errors=True)
         path = self._topology(seed, "harvestnet", folder)
         topo = topology.load(path)
@@ -126,7 +134,7 @@ class Bench:
             stderr=subprocess.STDOUT,
         )
         try:
-            while not (registry / "v000000.json").exists():
+            while not _holds_f0(storage):
                 if proc.poll() is not None:
                     raise RuntimeError(
                         f"the trainer exited with {proc.returncode} before f^0; see {log.name}"
@@ -389,6 +397,7 @@ def overrides_from(args) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="harvestnet-bench", description=__doc__.split("\n\n")[0])
+    add_version(ap)
     ap.add_argument("spec", help="the bench spec (docs/bench.md)")
     ap.add_argument("--seeds", type=int, nargs="+")
     ap.add_argument("--arms", nargs="+", choices=bench_spec.ARMS)
