@@ -184,6 +184,7 @@ PARAMS = _s(
 READY = _s("Ready", stage=str, through_round=int, version=int)
 HEARTBEAT = _s(
     "Heartbeat",
+    optional={"run": (str, Optional)},  # the launcher's run id: which run a tool reached
     stage=str,
     kind=str,
     host=str,

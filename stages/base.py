@@ -539,6 +539,7 @@ class Stage:
                 uptime_s=round(now - started, 3),
                 state=self.state,
                 counters=self.heartbeat_counters(),
+                run=self.run_id,
             )
         )
 

@@ -33,6 +33,12 @@ def database_path(root: Path) -> Path:
     return root / "cloud" / "dataset.sqlite"
 
 
+def bus_facts_path(root: Path) -> Path:
+    """While a launcher runs the pipeline: its router's endpoints, pipeline and run id, where the
+    tools run beside the topology find them (tools/client.py)."""
+    return root / "bus.json"
+
+
 def logs_dir(root: Path) -> Path:
     return root / "logs"
 

@@ -1,8 +1,13 @@
-"""Attaching stages to a running pipeline, and the stage graph."""
+"""Attaching stages to a running pipeline, finding its bus from the tools, and the stage graph."""
 
+import json
+import os
 import re
+import socket
+import subprocess
+import sys
 
-from conftest import launch, logged, start_launcher, wait_for
+from conftest import ROOT, launch, logged, start_launcher, wait_for
 from test_runtime import running_launcher
 
 EXTRA = "docs/examples/attach-sampler.yaml"
@@ -26,6 +31,51 @@ def test_attach_a_sampler_live_then_detach_it(tmp_path, router_endpoint):
                 ),
                 timeout=20,
             ), extra.out
+            # the tools find the running launcher's bus from its storage root, port and run id
+            # included, with no --set of the port
+            facts = json.loads((tmp_path / "bus.json").read_text())
+            listed = subprocess.run(
+                [sys.executable, "-m", "harvestnet.tools.tap", "list", "--json"]
+                + ["--set", f"storage.root={tmp_path}"],
+                capture_output=True,
+                text=True,
+                timeout=60,
+                cwd=ROOT,
+            )
+            assert listed.returncode == 0, listed.stderr
+            assert listed.stderr.splitlines()[0] == (
+                f"[bus] {router_endpoint}, pipeline demo, run {facts['run']} "
+                f"(from {tmp_path / 'bus.json'})"
+            )
+            assert {r["run"] for r in json.loads(listed.stdout)} == {facts["run"]}
+            # a storage root whose launcher started another run on that router: refused
+            other = tmp_path / "other"
+            other.mkdir()
+            (other / "bus.json").write_text(
+                json.dumps(
+                    {
+                        **facts,
+                        "run": "another-run",
+                        "launcher_pid": os.getpid(),
+                        "host": socket.gethostname(),
+                    }
+                )
+            )
+            elsewhere = launch(
+                "topology.yaml",
+                "--attach",
+                EXTRA,
+                "--set",
+                f"storage.root={other}",
+                "--set",
+                f"zenoh.router.listen=[{router_endpoint}]",
+                timeout=60,
+            )
+            assert elsewhere.returncode == 1
+            assert (
+                "not of run another-run that this topology's launcher started: attach refused"
+                in (elsewhere.stderr)
+            ), elsewhere.stderr
             again = launch(
                 "topology.yaml",
                 "--attach",
@@ -45,6 +95,7 @@ def test_attach_a_sampler_live_then_detach_it(tmp_path, router_endpoint):
             )
             assert extra.stop(timeout=60) == 130
         assert base.wait(timeout=300) == 0, base.out[-3000:]  # the pipeline went on undisturbed
+    assert not (tmp_path / "bus.json").exists()  # its router is gone: the facts too
     out = extra.out
     assert logged(out, "sampler_small", "INFO", "stopping: SIGINT")
     assert logged(out, "cache_small", "INFO", "stopping: SIGINT")

@@ -286,5 +286,6 @@ def test_a_port_in_use_is_one_clear_line(bus):
         )
     assert done.returncode == 1
     assert done.stderr.splitlines() == [
-        f"error: cannot serve Foxglove on 127.0.0.1:{port}: Address already in use (os error 98)"
+        f"[bus] {endpoint}, pipeline demo, run not known (from --connect)",
+        f"error: cannot serve Foxglove on 127.0.0.1:{port}: Address already in use (os error 98)",
     ]

@@ -8,12 +8,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
+import socket
+import sys
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import zenoh
@@ -25,6 +29,8 @@ from harvestnet.bus.schemas import HEARTBEAT
 from harvestnet.bus.session import raw_keys, subscribe_samples, wire_of
 from harvestnet.stages import registry
 from harvestnet.stages.base import HEARTBEAT_S
+from harvestnet.storage import layout
+from harvestnet.storage.files import write_atomic
 
 STALE_S = 3 * HEARTBEAT_S  # three missed beats
 # past this much unprocessed data a tool drops (and counts) instead of growing
@@ -44,10 +50,72 @@ class Bus:
     endpoints: list[str]  # the router's
     topo: topology.Topology | None  # None with --connect: shorthands then match any host
     config: dict[str, Any]  # raw Zenoh keys from the topology (TLS, ...)
+    run: str | None = None  # the launched run's id, where its bus facts were found
+    found: str = "the topology"  # where the tool learned all this, for its first line
+
+    def describe(self) -> str:
+        run = f"run {self.run}" if self.run else "run not known"
+        return f"{', '.join(self.endpoints)}, pipeline {self.pipeline}, {run} (from {self.found})"
+
+
+# ---- bus facts: what a running launcher tells the tools ----
+
+BUS_ENV = "HARVESTNET_BUS"  # a bus facts file (or the storage root holding one)
+
+
+def write_bus_facts(topo: topology.Topology, run_id: str) -> Path:
+    """The launcher's: its router's endpoints as the tools reach them (overrides applied), the
+    pipeline, the run, and the topology, where tools beside the topology find them."""
+    path = layout.bus_facts_path(topo.storage_root)
+    facts = {
+        "pipeline": topo.pipeline,
+        "endpoints": topo.model.zenoh.router_endpoints,
+        "run": run_id,
+        "launcher_pid": os.getpid(),
+        "host": socket.gethostname(),
+        "topology": str(topo.path.resolve()),
+        "overrides": list(topo.overrides),
+        "config": tool_config(topo),
+    }
+    write_atomic(path, json.dumps(facts, indent=2).encode())
+    return path
+
+
+def read_bus_facts(path: Path) -> dict | None:
+    """The facts of a launcher that is still running (None when the file is not there, or its
+    launcher has gone); a ToolError for a file that is not bus facts."""
+    if path.is_dir():
+        path = layout.bus_facts_path(path)
+    try:
+        facts = json.loads(path.read_text())
+        pid, host = int(facts["launcher_pid"]), facts["host"]
+        facts["pipeline"], facts["endpoints"], facts["run"]  # noqa: B018 - each is required
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ToolError(f"{path} is not a launcher's bus facts ({exc})") from None
+    if host == socket.gethostname() and not _alive(pid):
+        return None  # a launcher that was killed left it: its router is gone too
+    return facts
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        pass
+    return True
 
 
 def add_bus_args(ap: argparse.ArgumentParser) -> None:
     g = ap.add_argument_group("where the bus is")
+    g.add_argument(
+        "--bus",
+        metavar="FILE",
+        help=f"a running launcher's bus facts (<storage root>/bus.json, or that folder); also {BUS_ENV}",
+    )
     g.add_argument(
         "--topology", help="the pipeline's topology file (default: topology.yaml, unless --connect)"
     )
@@ -74,6 +142,15 @@ def add_bus_args(ap: argparse.ArgumentParser) -> None:
 
 
 def bus_from_args(args: argparse.Namespace) -> Bus:
+    """Where the bus is: `--bus` / HARVESTNET_BUS (a running launcher's facts), else `--connect`,
+    else the topology, with the facts its running launcher left beside its storage (so a port
+    given to the launcher with --set need not be given again)."""
+    named = getattr(args, "bus", None) or os.environ.get(BUS_ENV)
+    if named:
+        facts = read_bus_facts(Path(named))
+        if facts is None:
+            raise ToolError(f"no running launcher's bus facts at {named}")
+        return _bus_of(facts, named)
     topo = None
     if args.topology or not args.connect:
         topo = topology.load(args.topology or "topology.yaml", args.set)
@@ -81,10 +158,41 @@ def bus_from_args(args: argparse.Namespace) -> Bus:
     if pipeline is None:
         raise ToolError("--connect needs --pipeline NAME (or --topology FILE)")
     if args.connect:
-        endpoints = args.connect
-    else:
-        endpoints = topo.model.zenoh.router_endpoints
-    return Bus(pipeline, endpoints, topo, tool_config(topo) if topo else {})
+        return Bus(
+            pipeline, args.connect, topo, tool_config(topo) if topo else {}, found="--connect"
+        )
+    return bus_of_topology(topo)
+
+
+def bus_of_topology(topo: topology.Topology) -> Bus:
+    """The topology's bus; its router's endpoints as its running launcher gave them, if one runs
+    beside it (with the run's id)."""
+    facts_path = layout.bus_facts_path(topo.storage_root)
+    facts = read_bus_facts(facts_path)
+    if facts is not None and facts["pipeline"] == topo.pipeline:
+        return Bus(
+            topo.pipeline,
+            facts["endpoints"],
+            topo,
+            tool_config(topo),
+            facts["run"],
+            str(facts_path),
+        )
+    endpoints = topo.model.zenoh.router_endpoints
+    return Bus(topo.pipeline, endpoints, topo, tool_config(topo), found=str(topo.path))
+
+
+def _bus_of(facts: dict, named: str) -> Bus:
+    path = Path(facts.get("topology", ""))
+    topo = topology.load(path, facts.get("overrides", [])) if path.is_file() else None
+    return Bus(
+        facts["pipeline"], facts["endpoints"], topo, facts.get("config", {}), facts["run"], named
+    )
+
+
+def announce(bus: Bus) -> None:
+    """Every tool's first line (on stderr, so stdout stays the data): which bus it reached."""
+    print(f"[bus] {bus.describe()}", file=sys.stderr, flush=True)
 
 
 def tool_config(topo: topology.Topology) -> dict[str, Any]:
@@ -223,7 +331,7 @@ class Stopper:
 
 
 def live_stages(
-    session: zenoh.Session, bus: Bus, wait_s: float, stop: Stopper
+    session: zenoh.Session, bus: Bus, wait_s: float, stop: Stopper | None = None
 ) -> list[dict[str, Any]]:
     """Liveliness tokens joined with each stage's last heartbeat.
 
@@ -248,7 +356,7 @@ def live_stages(
     # once every token has a beat, a moment for beats without a token to arrive too
     settle_at = None
     try:
-        while not stop and time.monotonic() < min(deadline, settle_at or deadline):
+        while not stop and time.monotonic() < min(deadline, settle_at or deadline):  # None: never
             item = mailbox.get(0.05)
             if item is not None:
                 try:
@@ -294,6 +402,7 @@ def _row(
         "status": status,
         "state": msg.get("state"),
         "pid": msg.get("pid"),
+        "run": msg.get("run"),
         "uptime_s": msg.get("uptime_s"),
         "heartbeat_age_s": None if age is None else round(age, 3),
         "token": token,

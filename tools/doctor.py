@@ -12,7 +12,7 @@ import sys
 
 from harvestnet import topology
 from harvestnet.storage.database import server_endpoint
-from harvestnet.tools.client import Bus, Stopper, ToolError, live_stages, open_client, tool_config
+from harvestnet.tools.client import Stopper, ToolError, bus_of_topology, live_stages, open_client
 from harvestnet.tools.console import add_version
 
 TCP_BASED = ("tcp", "tls", "ws")  # endpoints a plain TCP connect can probe
@@ -44,6 +44,11 @@ def endpoints(topo: topology.Topology) -> list[tuple[str, str]]:
     return out
 
 
+def launch_command(topo: topology.Topology) -> str:
+    """The command that starts this topology as the doctor was given it, overrides included."""
+    return " ".join(["harvestnet-launch", topo.path.name, *(f"--set {s}" for s in topo.overrides)])
+
+
 def diagnose(topo: topology.Topology, wait_s: float) -> list[str]:
     """Problems found, one plain sentence each; empty when all is well."""
     problems = []
@@ -55,25 +60,25 @@ def diagnose(topo: topology.Topology, wait_s: float) -> list[str]:
             print(f"skip  {what} {ep}: {why}")
         else:
             hint = {
-                "router": f"is the pipeline running? start it with `harvestnet-launch {topo.path.name}`",
+                "router": f"is the pipeline running? start it with `{launch_command(topo)}`",
                 "cloud database": "is the PostgreSQL server up, and listening there (listen_addresses)?",
             }.get(
                 what, "is the machine it names up, and listening there?"
             )  # a host's own extra link
             problems.append(f"{what} {ep} does not answer ({why}): {hint}")
-    z = topo.model.zenoh
-    bus = Bus(topo.pipeline, z.router_endpoints, topo, tool_config(topo))
+    bus = bus_of_topology(topo)
     try:
         session = open_client(bus, wait_s)
     except ToolError as exc:
         return problems + [str(exc)]
+    print(f"ok    reached {bus.describe()}")
     try:
         rows = {r["stage"]: r for r in live_stages(session, bus, wait_s, Stopper())}
     finally:
         session.close()
     for st in topo.stages.values():
         row = rows.pop(st.name, None)
-        start = f"`harvestnet-launch {topo.path.name} --host {st.host}`"
+        start = f"`{launch_command(topo)} --host {st.host}`"
         if row is None:
             problems.append(
                 f"stage {st.name} ({st.kind}, host {st.host}) is not on the bus: start it with {start}"

@@ -24,6 +24,13 @@ from harvestnet.stages.base import EXIT_CANNOT_START
 from harvestnet.storage import layout
 from harvestnet.storage.database import START_WAIT_S, server_endpoint
 from harvestnet.storage.database import describe as describe_database
+from harvestnet.tools.client import (
+    STALE_S,
+    bus_of_topology,
+    live_stages,
+    read_bus_facts,
+    write_bus_facts,
+)
 from harvestnet.tools.console import LEVELS, Console, add_version
 from harvestnet.tools.doctor import probe
 from harvestnet.tools.kinds import kinds_markdown
@@ -103,6 +110,7 @@ class Launcher:
         # Restarts of a stage within this run share it, so a restarted stage can tell its own progress
         # on disk from an earlier run's.
         self.run_id = f"{os.getpid()}-{time.time_ns()}"
+        self.facts: Path | None = None  # the bus facts this launcher wrote
         self.procs = [
             StageProcess(s, self._argv(s.name), layout.logs_dir(root) / f"{s.name}.log")
             for s in self.stages
@@ -197,6 +205,39 @@ class Launcher:
             else:
                 self.alive.discard(stage)
 
+    def _refuse_other_run(self, session) -> None:
+        """Attach only to the run this topology's launcher started: the router the topology names
+        may be another pipeline's of the same name (a second run on this machine, on that port)."""
+        facts = read_bus_facts(layout.bus_facts_path(self.topo.storage_root))
+        bus = bus_of_topology(self.topo)
+        runs: set[str] = set()
+        end = time.monotonic() + 3 * ATTACH_LOOK_S
+        while not runs and time.monotonic() < end:  # a new peer session hears beats in a moment
+            runs = {
+                r["run"]
+                for r in live_stages(session, bus, ATTACH_LOOK_S)
+                if r["run"] and (r["heartbeat_age_s"] or STALE_S + 1) <= STALE_S
+            }
+        where = ", ".join(bus.endpoints)
+        if not runs:
+            raise RuntimeError(
+                f"no stage of pipeline {self.topo.pipeline!r} answers at {where}: nothing to attach to"
+            )
+        if facts is not None and runs != {facts["run"]}:
+            raise RuntimeError(
+                f"the stages at {where} are of run {', '.join(sorted(runs))}, not of run "
+                f"{facts['run']} that this topology's launcher started: attach refused"
+            )
+        if facts is None and len(runs) > 1:
+            raise RuntimeError(
+                f"stages of {len(runs)} runs answer at {where} (runs {', '.join(sorted(runs))}): "
+                "attach refused"
+            )
+        # the attached stages join that run: the tools see one run, and its id in their beats
+        (self.run_id,) = runs
+        for p in self.procs:
+            p.argv = self._argv(p.name)
+
     def _refuse_running(self, session) -> None:
         """Attaching a stage that is already on the bus would run it twice: refuse."""
         # A new session learns the existing tokens only after the router has told it: ask for a while.
@@ -266,8 +307,10 @@ class Launcher:
             )
         try:
             if self.topo.attached:
+                self._refuse_other_run(session)
                 self._refuse_running(session)
             else:
+                self.facts = write_bus_facts(self.topo, self.run_id)  # the tools find the bus here
                 self._watch_rounds(session)
             self._watch_liveliness(session)
             for p in self.procs:
@@ -288,6 +331,8 @@ class Launcher:
                 )
             return code
         finally:
+            if self.facts is not None:
+                self.facts.unlink(missing_ok=True)  # the router goes with this launcher
             for sub in self._subs:
                 sub.undeclare()
             session.close()

@@ -21,6 +21,7 @@ from harvestnet.tools.client import (
     Stopper,
     ToolError,
     add_bus_args,
+    announce,
     bus_from_args,
     open_client,
     resolve,
@@ -167,6 +168,7 @@ def main(argv: list[str] | None = None) -> int:
         bus = bus_from_args(args)
         selected = selector([resolve(e, bus) for e in args.topics])
         session = open_client(bus, args.connect_timeout)
+        announce(bus)
     except topology.TopologyError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -40,6 +40,7 @@ from harvestnet.tools.client import (
     Stopper,
     ToolError,
     add_bus_args,
+    announce,
     bus_from_args,
     live_stages,
     open_client,
@@ -143,6 +144,9 @@ def cmd_list(session: zenoh.Session, bus: Bus, args: argparse.Namespace, stop: S
         print(f"no stages of pipeline {bus.pipeline!r} on the bus")
     else:
         print_table(rows)
+        others = sorted({r["run"] for r in rows if r["run"] and r["run"] != bus.run})
+        if bus.run and others:  # same pipeline name, another launch: not the run named above
+            print(f"warning: stages of another run ({', '.join(others)}) answer on this bus")
     return 0
 
 
@@ -561,6 +565,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         bus = bus_from_args(args)
         session = open_client(bus, args.connect_timeout)
+        announce(bus)
     except topology.TopologyError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
