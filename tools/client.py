@@ -52,6 +52,7 @@ class Bus:
     config: dict[str, Any]  # raw Zenoh keys from the topology (TLS, ...)
     run: str | None = None  # the launched run's id, where its bus facts were found
     found: str = "the topology"  # where the tool learned all this, for its first line
+    run_hosts: tuple[str, ...] = ()  # the hosts whose stages that run's launcher started
 
     def describe(self) -> str:
         run = f"run {self.run}" if self.run else "run not known"
@@ -63,9 +64,10 @@ class Bus:
 BUS_ENV = "HARVESTNET_BUS"  # a bus facts file (or the storage root holding one)
 
 
-def write_bus_facts(topo: topology.Topology, run_id: str) -> Path:
+def write_bus_facts(topo: topology.Topology, run_id: str, hosts: list[str]) -> Path:
     """The launcher's: its router's endpoints as the tools reach them (overrides applied), the
-    pipeline, the run, and the topology, where tools beside the topology find them."""
+    pipeline, the run and the hosts whose stages it started (each host's launcher has a run of
+    its own), and the topology, where tools beside the topology find them."""
     path = layout.bus_facts_path(topo.storage_root)
     facts = {
         "pipeline": topo.pipeline,
@@ -74,6 +76,7 @@ def write_bus_facts(topo: topology.Topology, run_id: str) -> Path:
         "launcher_pid": os.getpid(),
         "host": socket.gethostname(),
         "topology": str(topo.path.resolve()),
+        "hosts": sorted(hosts),
         "overrides": list(topo.overrides),
         "config": tool_config(topo),
     }
@@ -186,7 +189,13 @@ def _bus_of(facts: dict, named: str) -> Bus:
     path = Path(facts.get("topology", ""))
     topo = topology.load(path, facts.get("overrides", [])) if path.is_file() else None
     return Bus(
-        facts["pipeline"], facts["endpoints"], topo, facts.get("config", {}), facts["run"], named
+        facts["pipeline"],
+        facts["endpoints"],
+        topo,
+        facts.get("config", {}),
+        facts["run"],
+        named,
+        tuple(facts.get("hosts", ())),
     )
 
 

@@ -210,7 +210,7 @@ class Launcher:
         may be another pipeline's of the same name (a second run on this machine, on that port)."""
         facts = read_bus_facts(layout.bus_facts_path(self.topo.storage_root))
         bus = bus_of_topology(self.topo)
-        runs: set[str] = set()
+        runs: set[str] = set()  # the run ids the live stages beat with
         end = time.monotonic() + 3 * ATTACH_LOOK_S
         while not runs and time.monotonic() < end:  # a new peer session hears beats in a moment
             runs = {
@@ -223,18 +223,15 @@ class Launcher:
             raise RuntimeError(
                 f"no stage of pipeline {self.topo.pipeline!r} answers at {where}: nothing to attach to"
             )
-        if facts is not None and runs != {facts["run"]}:
+        if facts is None:  # attaching from another host: that host's launcher's run cannot be told
+            return
+        if facts["run"] not in runs:  # other hosts' stages may beat with their launchers' runs
             raise RuntimeError(
                 f"the stages at {where} are of run {', '.join(sorted(runs))}, not of run "
                 f"{facts['run']} that this topology's launcher started: attach refused"
             )
-        if facts is None and len(runs) > 1:
-            raise RuntimeError(
-                f"stages of {len(runs)} runs answer at {where} (runs {', '.join(sorted(runs))}): "
-                "attach refused"
-            )
         # the attached stages join that run: the tools see one run, and its id in their beats
-        (self.run_id,) = runs
+        self.run_id = facts["run"]
         for p in self.procs:
             p.argv = self._argv(p.name)
 
@@ -310,7 +307,10 @@ class Launcher:
                 self._refuse_other_run(session)
                 self._refuse_running(session)
             else:
-                self.facts = write_bus_facts(self.topo, self.run_id)  # the tools find the bus here
+                # the tools find the bus here
+                self.facts = write_bus_facts(
+                    self.topo, self.run_id, sorted({s.host for s in self.stages})
+                )
                 self._watch_rounds(session)
             self._watch_liveliness(session)
             for p in self.procs:

@@ -144,8 +144,16 @@ def cmd_list(session: zenoh.Session, bus: Bus, args: argparse.Namespace, stop: S
         print(f"no stages of pipeline {bus.pipeline!r} on the bus")
     else:
         print_table(rows)
-        others = sorted({r["run"] for r in rows if r["run"] and r["run"] != bus.run})
-        if bus.run and others:  # same pipeline name, another launch: not the run named above
+        # on the hosts that run's launcher started, a stage of another run: the same pipeline
+        # name, launched again elsewhere (another host's launcher has a run of its own)
+        others = sorted(
+            {
+                r["run"]
+                for r in rows
+                if r["host"] in bus.run_hosts and r["run"] not in (None, bus.run)
+            }
+        )
+        if others:
             print(f"warning: stages of another run ({', '.join(others)}) answer on this bus")
     return 0
 
