@@ -28,7 +28,13 @@ from harvestnet.bus.session import Port
 from harvestnet.images import decode_image
 from harvestnet.model_spec import LocalModel
 from harvestnet.stages.base import Buffer, NoParams, Stage
-from harvestnet.stages.web_annotation import QUEUE_BYTES, LabelDesk, Offered, WebServer
+from harvestnet.stages.web_annotation import (
+    QUEUE_BYTES,
+    LabelDesk,
+    Offered,
+    RoundProgress,
+    WebServer,
+)
 from harvestnet.storage.claims import LEASE_S, Claims
 from harvestnet.storage.dataset import Dataset, content_hash, harvest_fields
 from harvestnet.storage.files import write_atomic
@@ -117,6 +123,7 @@ class Annotator(Stage):
         )
     }
     WEB_TICK_S = 0.1  # web mode: how soon a label given on the page is acknowledged on the bus
+    REMIND_S = 120.0  # web mode: how often the log says again that a round's items await labels
     WATCH_S = 1.0  # how often the dataset is asked for the items another annotator labelled
 
     @classmethod
@@ -142,6 +149,10 @@ class Annotator(Stage):
         self.missing: dict[tuple, set[str]] = {}  # ... and those not yet in the dataset
         self.new_items: dict[tuple, int] = {}
         self.done: set[tuple] = set()
+        self.round_arrived: dict[
+            int, float
+        ] = {}  # round -> when its first manifest came (monotonic)
+        self.reminded_at = 0.0
         self.targets = self._targets()
         self.teacher, self.annotator = None, "ground_truth"
         if self.params.teacher is not None:
@@ -241,6 +252,48 @@ class Annotator(Stage):
             self.claims.renew(self.desk.waiting_ids())
         self.counters["waiting"] = self.desk.progress()["waiting"]
         self.counters["bytes.queue"], self.counters["peak_bytes.queue"] = self.desk.held_bytes()
+        rounds = self._open_rounds()
+        self.desk.set_rounds(rounds)
+        if rounds and now - self.reminded_at >= self.REMIND_S:
+            self.reminded_at = now
+            for r in rounds:
+                self._say_awaiting(r, now)
+
+    def _open_rounds(self) -> list[RoundProgress]:
+        """The rounds with caches that still miss labels (here or on another page), and when the
+        robot stops waiting for each (lockstep: rounds.deadline_s, counted from the round's first
+        manifest here, so a little after the source began to wait)."""
+        items: dict[int, int] = {}
+        to_go: dict[int, int] = {}
+        for cache, missing in self.missing.items():
+            if cache in self.done:
+                continue
+            r = cache[2]
+            items[r] = items.get(r, 0) + len(self.manifests[cache])
+            to_go[r] = to_go.get(r, 0) + len(missing)
+        lockstep = self.rounds.mode == "lockstep"
+        return [
+            RoundProgress(
+                r,
+                items[r],
+                to_go[r],
+                self.round_arrived[r] + self.rounds.deadline_s if lockstep else None,
+            )
+            for r in sorted(items)
+        ]
+
+    def _say_awaiting(self, r: RoundProgress, now: float) -> None:
+        """Where the person is needed; the token stays out of the log (log files are not private)."""
+        left = "" if r.deadline is None else f", {max(0.0, r.deadline - now):.0f} s to the deadline"
+        self.log.info(
+            "round %d: %d of %d items await labels at %s (with the token in %s%s)",
+            r.round,
+            r.to_go,
+            r.items,
+            self.web.url.split("?")[0],
+            self.url_file,
+            left,
+        )
 
     def _watch_others(self) -> None:
         """The items of open caches that are in the dataset now: labelled by another annotator
@@ -260,6 +313,9 @@ class Annotator(Stage):
             self.manifests[cache] = list(msg["item_ids"])
             self.missing[cache] = {i for i in msg["item_ids"] if not self.dataset.contains(i)}
             self.new_items[cache] = 0
+            self.round_arrived.setdefault(cache[2], time.monotonic())
+            if self.desk is not None and self.missing[cache]:
+                self.reminded_at = 0.0  # say so at the next tick, with the round's count
         # The manifest is acknowledged only once its cache is complete (in _maybe_done): until then the
         # uploader resends it, so an annotator restarted mid-cache learns the cache again.
         if cache in self.done:

@@ -7,9 +7,11 @@ from a `ThreadingHTTPServer` in a daemon thread. Every request must carry the to
 parameter `token` or the header `X-Harvestnet-Token`; anything else gets 403.
 
     GET  /?token=...           the page (inline HTML, CSS and JS: it loads nothing from elsewhere)
-    GET  /api/next             the item at the head of the queue, the classes, progress
+    GET  /api/next             the item at the head of the queue, the ones after it (small images
+                               are shown as a grid of them), the classes, progress per round
     GET  /api/image/<id>       a waiting item's image (raw images as PNG)
     POST /api/label            {"item_id": ..., "label": <class index>}: store it, show the next
+    POST /api/skip             {"item_id": ...}: to the back of the queue, labelled later
     POST /api/undo             the last label's item goes back to the front; its next label replaces it
 
 Waiting items live in memory only: an item is acknowledged once labelled, so after a restart the
@@ -22,10 +24,12 @@ it is not acknowledged, so it stays in the robot's cache and the uploader sends 
 from __future__ import annotations
 
 import hmac
+import itertools
 import json
 import logging
 import socket
 import threading
+import time
 from collections import OrderedDict, deque
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -38,12 +42,37 @@ from harvestnet.stages.base import MiB, payload_bytes
 from harvestnet.storage.dataset import Dataset, harvest_fields
 
 TOKEN_HEADER = "X-Harvestnet-Token"
-# Digits first (1..9, 0), then letters; u and U are undo's, so they name no class.
-SHORTCUTS = "1234567890" + "abcdefghijklmnopqrstvwxyz" + "ABCDEFGHIJKLMNOPQRSTVWXYZ"
+# Class i's key: its digit for the first ten (the key is the index the model and the export use),
+# then letters; u and U are undo's, so they name no class.
+SHORTCUTS = "0123456789" + "abcdefghijklmnopqrstvwxyz" + "ABCDEFGHIJKLMNOPQRSTVWXYZ"
+# An image this small (its longer side, in pixels) is shown in a grid with the items after it, so a
+# person sees a track's frames side by side and labels a selection at once.
+GRID_SIDE = 128
+GRID_ITEMS = 48  # the head and the items after it in the grid
 UNDO_DEPTH = 100  # how many labels back undo can go
 QUEUE_BYTES = 256 * MiB  # the desk's images: ~1,700 720p JPEGs, or 97 raw 720p frames
 MAX_BODY = 16 * 1024  # a label request is a few dozen bytes
 _CONTENT_TYPES = {"png": "image/png", "jpeg": "image/jpeg", "raw": "image/png"}
+
+
+@dataclass(frozen=True)
+class RoundProgress:
+    """One open round as the page shows it: its caches' items, how many still lack a label (here or
+    on another page), and when the robot stops waiting for its feedback (lockstep; monotonic)."""
+
+    round: int
+    items: int
+    to_go: int
+    deadline: float | None = None
+
+    def view(self, now: float) -> dict:
+        left = None if self.deadline is None else max(0.0, self.deadline - now)
+        return {
+            "round": self.round,
+            "items": self.items,
+            "to_go": self.to_go,
+            "seconds_left": None if left is None else round(left),
+        }
 
 
 class Offered(Enum):
@@ -95,6 +124,7 @@ class LabelDesk:
         self._undo_depth = undo_depth
         self._stored: list[Stored] = []
         self._labelled = 0
+        self._rounds: list[RoundProgress] = []  # the stage's view of the open rounds (set_rounds)
         # the images held, waiting or in the undo history (a message moves between the two)
         self.max_bytes, self._bytes, self.peak_bytes = max_bytes, 0, 0
 
@@ -129,20 +159,38 @@ class LabelDesk:
             return list(self._waiting)
 
     def next(self) -> dict:
-        """What the page shows: the head of the queue (or None), its classes, progress, undo."""
+        """What the page shows: the head of the queue (or None) and, for small images, the items
+        after it (`grid`); the classes, progress here and per open round, undo."""
         with self._lock:
-            head = next(iter(self._waiting.values()), None)
+            heads = list(itertools.islice(self._waiting.values(), GRID_ITEMS))
+            head = heads[0] if heads else None
             classes = self._classes(head.msg) if head is not None else (self._class_names or ())
-            view = {
+            grid = head is not None and _small(head.msg["shape"])
+            now = time.monotonic()
+            return {
                 "item": None if head is None else _item_view(head, classes),
+                "grid": [_item_view(w, classes) for w in heads] if grid else [],
                 "classes": [
                     {"label": i, "name": name, "key": SHORTCUTS[i] if i < len(SHORTCUTS) else None}
                     for i, name in enumerate(classes)
                 ],
                 "can_undo": bool(self._history),
+                "progress": self._progress(),
+                "rounds": [r.view(now) for r in self._rounds],
             }
-            view["progress"] = self._progress()
-            return view
+
+    def set_rounds(self, rounds: list[RoundProgress]) -> None:
+        """The stage's: the rounds whose caches still miss labels, for the page's progress."""
+        with self._lock:
+            self._rounds = list(rounds)
+
+    def skip(self, item_id: object) -> None:
+        """Sends a waiting item to the back of the queue (the person is unsure: later, or another
+        page after a restart). LookupError: the item is not waiting."""
+        with self._lock:
+            if not isinstance(item_id, str) or item_id not in self._waiting:
+                raise LookupError(f"item {item_id!r} is not waiting for a label")
+            self._waiting.move_to_end(item_id)
 
     def label(self, item_id: object, label: object) -> Stored:
         """Stores the label of a waiting item. LookupError: the item is not waiting; ValueError: not a class."""
@@ -242,6 +290,13 @@ class LabelDesk:
         )
 
 
+def _small(shape: list) -> bool:
+    """Whether an image of this (H, W, ...) shape goes in the grid; a compressed image sent without
+    its shape is not."""
+    sides = shape[:2]
+    return len(sides) == 2 and all(isinstance(n, int) and 0 < n <= GRID_SIDE for n in sides)
+
+
 def _item_view(waiting: _Waiting, classes: Sequence[str]) -> dict:
     msg = waiting.msg
     return {
@@ -249,6 +304,7 @@ def _item_view(waiting: _Waiting, classes: Sequence[str]) -> dict:
         "robot": msg["robot"],
         "sampler": msg["sampler"],
         "round": msg["round"],
+        "shape": msg["shape"],
         "prediction": _prediction(msg.get("prediction"), classes),
         "stored_label": waiting.stored_label,
     }
@@ -351,6 +407,12 @@ class _Handler(BaseHTTPRequestHandler):
                     "progress": self.desk.progress(),
                 },
             )
+        elif path == "/api/skip":
+            try:
+                self.desk.skip(body.get("item_id"))
+            except LookupError as exc:
+                raise _ApiError(404, str(exc)) from None
+            self._json(200, {"item_id": body["item_id"], "progress": self.desk.progress()})
         elif path == "/api/undo":
             try:
                 item_id = self.desk.undo()
@@ -456,37 +518,77 @@ PAGE = b"""<!doctype html>
 <meta name="viewport" content="width=device-width, initial-scale=1">
 <style>
  [hidden] { display: none !important; }
- body { font: 16px system-ui, sans-serif; margin: 0; background: #1d1f21; color: #e8e8e8; }
- header { display: flex; justify-content: space-between; padding: .6em 1em; background: #2a2d30; }
- main { display: flex; flex-direction: column; align-items: center; gap: .8em; padding: 1em; }
- #image { width: min(111vh, 94vw); height: min(62vh, 53vw); object-fit: contain;
-          background: #000; border: 1px solid #444; }
- #image.small { image-rendering: pixelated; }  /* a thumbnail blown up: crisp pixels, not blur */
- #empty { height: min(62vh, 53vw); display: flex; align-items: center; color: #aaa; }
- #prediction { font-size: 1.2em; } #prediction b { color: #ffd479; }
- #meta, #status { color: #aaa; font-size: .9em; min-height: 1.2em; } #status.error { color: #ff8080; }
- #classes { display: flex; flex-wrap: wrap; justify-content: center; gap: .5em; max-width: 60em; }
- button { font: inherit; padding: .5em .9em; border-radius: .4em; border: 1px solid #555; background: #33373b;
+ html, body { height: 100%; }
+ body { font: 16px system-ui, sans-serif; margin: 0; background: #1d1f21; color: #e8e8e8;
+        display: flex; flex-direction: column; }
+ header { display: flex; flex-wrap: wrap; align-items: center; gap: .4em 1.2em; padding: .4em 1em;
+          background: #2a2d30; }
+ header .grow { flex: 1; } #rounds { color: #ffd479; }
+ main { flex: 1; min-height: 0; display: flex; flex-direction: column; align-items: center;
+        gap: .6em; padding: .8em 1em; }
+ /* the image takes what the rest leaves: the classes and actions stay on screen at any size */
+ #view { flex: 1; min-height: 6em; width: 100%; display: flex; justify-content: center; }
+ #image { width: 100%; height: 100%; object-fit: contain; background: #000; border: 1px solid #444; }
+ #image.small, #grid img { image-rendering: pixelated; }  /* thumbnails blown up: crisp, not blur */
+ #grid { width: 100%; overflow: auto; display: grid; gap: .4em; align-content: start;
+         grid-template-columns: repeat(auto-fill, minmax(7em, 1fr)); }
+ #grid figure { margin: 0; padding: .25em; border: 2px solid #444; border-radius: .3em; cursor: pointer;
+                background: #26292c; }
+ #grid img { width: 100%; aspect-ratio: 1; object-fit: contain; background: #000; display: block; }
+ #grid figcaption { font-size: .75em; color: #bbb; text-align: center; white-space: nowrap;
+                    overflow: hidden; text-overflow: ellipsis; }
+ #grid figure.current { border-color: #ffd479; } #grid figure.selected { border-color: #6cb6ff;
+                background: #203448; }
+ #empty { flex: 1; display: flex; align-items: center; color: #aaa; }
+ #prediction { font-size: 1.1em; } #prediction b { color: #ffd479; }
+ #meta, #status { color: #aaa; font-size: .9em; min-height: 1.2em; text-align: center; }
+ #status.error { color: #ff8080; }
+ #classes { display: flex; flex-wrap: wrap; justify-content: center; gap: .4em; max-width: 70em; }
+ button { font: inherit; padding: .4em .8em; border-radius: .4em; border: 1px solid #555; background: #33373b;
           color: inherit; cursor: pointer; } button:hover:enabled { background: #45494e; }
  button.predicted { border-color: #ffd479; } button:disabled { opacity: .4; cursor: default; }
  kbd { font: .8em monospace; padding: .1em .35em; border: 1px solid #777; border-radius: .25em; margin-right: .3em; }
+ #help { position: fixed; inset: 0; background: #000c; display: flex; align-items: center;
+         justify-content: center; } #help div { background: #2a2d30; padding: 1em 2em; border-radius: .5em; }
+ #help td { padding: .2em .8em; }
 </style></head>
 <body>
-<header><span>HarvestNet annotator</span><span id="progress">&hellip;</span></header>
+<header>
+ <span>HarvestNet annotator</span><span id="progress">&hellip;</span><span id="rounds"></span>
+ <span class="grow"></span>
+ <button id="accept" disabled><kbd>Enter</kbd>Accept</button>
+ <button id="skip" disabled><kbd>Space</kbd>Skip</button>
+ <button id="undo" disabled><kbd>u</kbd>Undo</button>
+ <button id="help-button"><kbd>?</kbd>Help</button>
+</header>
 <main>
- <img id="image" alt="the item to label" hidden>
+ <div id="view" hidden><img id="image" alt="the item to label"></div>
+ <div id="grid" hidden></div>
  <div id="empty">Loading&hellip;</div>
  <div id="prediction"></div>
  <div id="meta"></div>
  <div id="classes"></div>
- <button id="undo" disabled><kbd>u</kbd>Undo last label</button>
  <div id="status"></div>
 </main>
+<div id="help" hidden><div>
+ <h3>Keys</h3>
+ <table>
+  <tr><td><kbd>0</kbd>&hellip;<kbd>9</kbd>, letters</td><td>label with the class the button shows</td></tr>
+  <tr><td><kbd>Enter</kbd></td><td>accept the robot's prediction</td></tr>
+  <tr><td><kbd>Space</kbd></td><td>skip: to the back of the queue</td></tr>
+  <tr><td><kbd>u</kbd> or <kbd>Backspace</kbd></td><td>undo the last label</td></tr>
+  <tr><td>click, <kbd>Shift</kbd>+click</td><td>grid: select images (a key then labels them all)</td></tr>
+  <tr><td><kbd>Esc</kbd></td><td>clear the selection; close this help</td></tr>
+  <tr><td><kbd>?</kbd></td><td>this help</td></tr>
+ </table>
+</div></div>
 <script>
 "use strict";
 const token = new URLSearchParams(location.search).get("token") || "";
 const $ = (id) => document.getElementById(id);
-let current = null, busy = false, keys = {}, classesShown = "";
+let current = null, busy = false, acted = 0, keys = {}, classesShown = "", gridShown = "", view = null;
+let selected = new Set(), anchor = null;
+const imageUrl = (id) => "/api/image/" + encodeURIComponent(id) + "?token=" + encodeURIComponent(token);
 
 async function api(method, path, body) {
   const headers = {"X-Harvestnet-Token": token, "Content-Type": "application/json"};
@@ -498,6 +600,11 @@ async function api(method, path, body) {
 }
 
 function status(text, isError) { $("status").textContent = text; $("status").className = isError ? "error" : ""; }
+
+function clock(seconds) {
+  const m = Math.floor(seconds / 60), s = seconds % 60;
+  return m + ":" + String(s).padStart(2, "0");
+}
 
 function showClasses(classes, predicted) {
   const signature = JSON.stringify(classes);
@@ -521,20 +628,65 @@ function showClasses(classes, predicted) {
   }
 }
 
-function show(view) {
+function showGrid(items) {
+  const ids = items.map((i) => i.id);
+  selected = new Set([...selected].filter((id) => ids.includes(id)));
+  const signature = JSON.stringify(items.map((i) => [i.id, i.prediction && i.prediction.label]));
+  if (signature !== gridShown) {
+    gridShown = signature;
+    const old = new Map([...$("grid").children].map((f) => [f.dataset.id, f]));
+    $("grid").replaceChildren(...items.map((item) => old.get(item.id) || cell(item)));
+  }
+  for (const figure of $("grid").children) {
+    figure.classList.toggle("current", current !== null && figure.dataset.id === current.id);
+    figure.classList.toggle("selected", selected.has(figure.dataset.id));
+  }
+}
+
+function cell(item) {
+  const figure = document.createElement("figure"), img = document.createElement("img");
+  const caption = document.createElement("figcaption");
+  figure.dataset.id = item.id;
+  img.src = imageUrl(item.id); img.alt = "item " + item.id;
+  caption.textContent = item.prediction ? item.prediction.name : "?";
+  figure.append(img, caption);
+  figure.addEventListener("click", (event) => select(item.id, event.shiftKey));
+  return figure;
+}
+
+function select(id, range) {
+  const ids = [...$("grid").children].map((f) => f.dataset.id);
+  if (range && anchor !== null && ids.includes(anchor)) {
+    const [a, b] = [ids.indexOf(anchor), ids.indexOf(id)].sort((x, y) => x - y);
+    for (const i of ids.slice(a, b + 1)) selected.add(i);
+  } else {
+    if (selected.has(id)) selected.delete(id); else selected.add(id);
+    anchor = id;
+  }
+  showGrid(view.grid);
+  showMeta();
+}
+
+function show(next) {
+  view = next;
   const p = view.progress;
-  $("progress").textContent = p.labelled + " labelled / " + p.waiting + " waiting";
+  $("progress").textContent = p.labelled + " labelled here \\u00b7 " + p.waiting + " waiting";
+  $("rounds").textContent = view.rounds.map((r) => "round " + r.round + ": " + r.to_go + " of "
+    + r.items + " to go" + (r.seconds_left === null ? ""
+      : r.seconds_left > 0 ? " \\u00b7 " + clock(r.seconds_left) + " left" : " \\u00b7 deadline passed")).join("  |  ");
   $("undo").disabled = !view.can_undo;
-  const item = view.item;
+  const item = view.item, grid = view.grid.length > 0;
   const changed = (item && item.id) !== (current && current.id)
     || (item && current && item.stored_label !== current.stored_label);
   current = item;
+  $("accept").disabled = $("skip").disabled = !item;
+  $("view").hidden = !item || grid; $("grid").hidden = !grid; $("empty").hidden = !!item;
+  $("empty").textContent = "Nothing waiting: new uploads appear here by themselves.";
+  if (grid) showGrid(view.grid); else { selected.clear(); gridShown = ""; $("grid").replaceChildren(); }
   if (changed) {
-    $("image").hidden = !item; $("empty").hidden = !!item;
-    $("empty").textContent = "Nothing waiting: new uploads appear here by themselves.";
     // a camera frame at its own size; only an image smaller than the box is shown pixelated
     $("image").onload = e => e.target.classList.toggle("small", e.target.naturalWidth < e.target.clientWidth);
-    if (item) $("image").src = "/api/image/" + encodeURIComponent(item.id) + "?token=" + encodeURIComponent(token);
+    if (item && !grid) $("image").src = imageUrl(item.id);
     const pred = item && item.prediction;
     $("prediction").replaceChildren();
     if (pred) {
@@ -544,47 +696,105 @@ function show(view) {
     } else if (item) {
       $("prediction").textContent = "No prediction came with this item";
     }
-    let meta = item ? "round " + item.round + " \\u00b7 " + item.robot + "/" + item.sampler : "";
-    if (item && pred && pred.model_version !== null) meta += " \\u00b7 model v" + pred.model_version;
-    if (item && item.stored_label !== null) {
-      const before = view.classes[item.stored_label];
-      meta += " \\u00b7 undone: you had labelled it " + (before ? before.name : item.stored_label)
-        + "; your next label replaces that";
-    }
-    $("meta").textContent = meta;
   }
+  showMeta();
   showClasses(view.classes, item && item.prediction ? item.prediction.label : null);
 }
 
+function showMeta() {
+  const item = current, pred = item && item.prediction;
+  let meta = item ? "round " + item.round + " \\u00b7 " + item.robot + "/" + item.sampler : "";
+  if (item && pred && pred.model_version !== null) meta += " \\u00b7 model v" + pred.model_version;
+  if (item && item.stored_label !== null) {
+    const before = view.classes[item.stored_label];
+    meta += " \\u00b7 undone: you had labelled it " + (before ? before.name : item.stored_label)
+      + "; your next label replaces that";
+  }
+  if (selected.size) {
+    meta = selected.size + " selected: a class key labels them all, Enter accepts each one's prediction";
+  }
+  $("meta").textContent = meta;
+}
+
 async function act(work) {
-  if (busy) return;  // one action at a time: a label always belongs to the image on screen
-  busy = true;
+  if (busy) return;  // one action at a time: a label always belongs to the images on screen
+  busy = true; acted += 1;
   try {
-    const text = await work();
-    if (text !== undefined) status(text, false);  // a plain refresh leaves the last message standing
+    status(await work(), false);
     show(await api("GET", "/api/next"));
   }
   catch (error) { status(error.message, true); }
   finally { busy = false; }
 }
 
-function label(index) {
-  if (!current) return;
-  const item = current;
-  act(async () => { await api("POST", "/api/label", {item_id: item.id, label: index}); return ""; });
+// New uploads and other pages' labels show up without a reload. A refresh never holds up a key
+// (that key would be lost), and one that an action overtook is not shown.
+async function refresh() {
+  if (busy) return;
+  const before = acted;
+  try {
+    const next = await api("GET", "/api/next");
+    if (!busy && before === acted) show(next);
+  } catch (error) { if (!busy && before === acted) status(error.message, true); }
+}
+
+// What a key or button acts on: the grid's selection, in grid order, else the item on screen.
+function targets() {
+  if (!current) return [];
+  if (!selected.size) return [current];
+  return view.grid.filter((item) => selected.has(item.id));
+}
+
+function labelEach(pick) {
+  const items = targets();
+  if (!items.length) return;
+  act(async () => {
+    let unlabelled = 0;
+    for (const item of items) {
+      const index = pick(item);
+      if (index === null) { unlabelled += 1; continue; }
+      await api("POST", "/api/label", {item_id: item.id, label: index});
+      selected.delete(item.id);
+    }
+    return unlabelled ? unlabelled + " had no prediction to accept: pick their class" : "";
+  });
+}
+
+const label = (index) => labelEach(() => index);
+const accept = () => labelEach((item) => item.prediction ? item.prediction.label : null);
+
+function skip() {
+  const items = targets();
+  if (!items.length) return;
+  act(async () => {
+    for (const item of items) { await api("POST", "/api/skip", {item_id: item.id}); selected.delete(item.id); }
+    return "Skipped " + items.length + ": back of the queue";
+  });
 }
 
 function undo() { act(async () => { await api("POST", "/api/undo", {}); return "Undone: label it again"; }); }
 
+function help(open) { $("help").hidden = !open; }
+
+// A clicked button keeps no focus, so Space and Enter stay the page's keys and never press it again.
+document.addEventListener("mousedown", (event) => { if (event.target.closest("button")) event.preventDefault(); });
 $("undo").addEventListener("click", undo);
+$("skip").addEventListener("click", skip);
+$("accept").addEventListener("click", accept);
+$("help-button").addEventListener("click", () => help(true));
+$("help").addEventListener("click", () => help(false));
 document.addEventListener("keydown", (event) => {
   if (event.ctrlKey || event.metaKey || event.altKey) return;
+  if (event.key === "?") { event.preventDefault(); help($("help").hidden); return; }
+  if (event.key === "Escape") { help(false); selected.clear(); if (view) show(view); return; }
+  if (!$("help").hidden) return;
   if (event.key === "u" || event.key === "U" || event.key === "Backspace") { event.preventDefault(); undo(); }
+  else if (event.key === "Enter") { event.preventDefault(); accept(); }
+  else if (event.key === " ") { event.preventDefault(); skip(); }
   else if (event.key in keys) { event.preventDefault(); label(keys[event.key]); }
 });
-// New uploads and other tabs' labels show up without a reload.
-setInterval(() => { if (!busy) act(async () => undefined); }, 1500);
-act(async () => undefined);
+setInterval(refresh, 1500);
+refresh();
 </script>
 </body></html>
 """

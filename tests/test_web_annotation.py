@@ -4,6 +4,7 @@ Chromium, and the mode through the launcher until a round is labelled by "a pers
 import json
 import logging
 import os
+import re
 import stat
 import time
 import urllib.error
@@ -18,7 +19,14 @@ from pydantic import ValidationError
 from harvestnet import scenario, topology
 from harvestnet.images import decode_image, encode_image
 from harvestnet.stages.annotator import Params, class_names
-from harvestnet.stages.web_annotation import TOKEN_HEADER, LabelDesk, Offered, WebServer
+from harvestnet.stages.web_annotation import (
+    GRID_ITEMS,
+    TOKEN_HEADER,
+    LabelDesk,
+    Offered,
+    RoundProgress,
+    WebServer,
+)
 from harvestnet.storage import layout
 from harvestnet.storage.dataset import Dataset, content_hash
 
@@ -26,9 +34,11 @@ TOKEN = "test-token-0123456789"
 CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
 
 
-def item_msg(seed: int, *, round_index: int = 0, predicted: int = 3, fmt: str = "png") -> dict:
+def item_msg(
+    seed: int, *, round_index: int = 0, predicted: int = 3, fmt: str = "png", side: int = 32
+) -> dict:
     """An Item message as the uploader sends it, with the prediction the cache kept."""
-    rgb = np.random.default_rng(seed).integers(0, 256, size=(32, 32, 3), dtype=np.uint8)
+    rgb = np.random.default_rng(seed).integers(0, 256, size=(side, side, 3), dtype=np.uint8)
     image = encode_image(rgb, fmt)
     confidences = [0.1, 0.1, 0.1, 0.1]
     confidences[predicted] = 0.7
@@ -144,11 +154,11 @@ def test_a_label_is_stored_as_it_is_given_and_handed_to_the_stage(server, desk, 
         "model_version": 2,
     }
     assert [(c["name"], c["key"]) for c in view["classes"]] == [
-        ("road", "1"),
-        ("vehicle", "2"),
-        ("pedestrian", "3"),
-        ("road_work", "4"),
-    ]
+        ("road", "0"),
+        ("vehicle", "1"),
+        ("pedestrian", "2"),
+        ("road_work", "3"),
+    ], "class i's key is its index, as the model and the export number it"
     assert view["progress"] == {"labelled": 0, "waiting": 2} and not view["can_undo"]
     status, image = call(base, "GET", f"/api/image/{first['item_id']}")
     assert status == 200 and image == first["image"]
@@ -190,6 +200,56 @@ def test_undo_puts_the_item_back_first_and_its_next_label_replaces_the_stored_on
     assert new_version > version, "the trainer must see the dataset changed"
     assert [(s.label, s.relabelled) for s in desk.take_stored()] == [(1, False), (3, True)]
     assert call(base, "POST", "/api/undo", {})[0] == 200  # undo goes back more than one label too
+
+
+def test_skip_sends_the_item_to_the_back_of_the_queue(server, desk):
+    items = [item_msg(i) for i in range(3)]
+    for msg in items:
+        desk.offer(msg)
+    base = base_of(server)
+    status, answer = call(base, "POST", "/api/skip", {"item_id": items[0]["item_id"]})
+    assert status == 200 and answer["progress"] == {"labelled": 0, "waiting": 3}
+    assert desk.waiting_ids() == [items[1]["item_id"], items[2]["item_id"], items[0]["item_id"]]
+    assert call(base, "GET", "/api/next")[1]["item"]["id"] == items[1]["item_id"]
+    assert desk.take_stored() == [], "a skip stores nothing"
+    assert call(base, "POST", "/api/skip", {"item_id": "f" * 64})[0] == 404
+
+
+def test_small_images_come_as_a_grid_of_the_items_that_wait(tmp_path):
+    desk = LabelDesk(Dataset(tmp_path / "dataset.sqlite", any_thread=True), scenario.CLASSES)
+    thumbnails = [item_msg(i) for i in range(GRID_ITEMS + 5)]
+    for msg in thumbnails:
+        desk.offer(msg)
+    grid = desk.next()["grid"]
+    assert [g["id"] for g in grid] == [m["item_id"] for m in thumbnails[:GRID_ITEMS]]
+    assert grid[0] == desk.next()["item"], "the head leads the grid"
+    assert grid[1]["prediction"]["name"] == "road_work"
+    desk.close()
+
+    desk = LabelDesk(Dataset(tmp_path / "frames.sqlite", any_thread=True), scenario.CLASSES)
+    frame = np.zeros((720, 1280, 3), np.uint8)
+    image = encode_image(frame, "jpeg")
+    desk.offer(
+        {
+            **item_msg(0),
+            "image": image,
+            "item_id": content_hash(image),
+            "format": "jpeg",
+            "shape": [720, 1280, 3],
+        }
+    )
+    assert desk.next()["item"] is not None and desk.next()["grid"] == [], "a frame is shown alone"
+    desk.close()
+
+
+def test_the_page_shows_each_open_rounds_progress_and_time_left(desk):
+    desk.set_rounds([RoundProgress(3, 40, 28, time.monotonic() + 125.4), RoundProgress(4, 9, 9)])
+    assert desk.next()["rounds"] == [
+        {"round": 3, "items": 40, "to_go": 28, "seconds_left": 125},
+        {"round": 4, "items": 9, "to_go": 9, "seconds_left": None},
+    ]
+    desk.set_rounds([RoundProgress(3, 40, 28, time.monotonic() - 5)])
+    assert desk.next()["rounds"][0]["seconds_left"] == 0, "past the deadline: none left, not less"
 
 
 def test_bad_requests_get_a_clear_4xx_and_the_server_goes_on(server, desk):
@@ -319,31 +379,41 @@ def browser(tmp_path):
 
 def test_a_person_labels_in_the_browser_with_keys_clicks_and_undo(server, desk, browser, tmp_path):
     from selenium.webdriver.common.by import By
+    from selenium.webdriver.common.keys import Keys
     from selenium.webdriver.support.ui import WebDriverWait
 
-    items = [item_msg(0, predicted=3), item_msg(1, predicted=1), item_msg(2, predicted=0)]
+    # over GRID_SIDE: one image at a time, large
+    items = [item_msg(i, predicted=p, side=160) for i, p in enumerate((3, 1, 0, 2, 2))]
     for msg in items:
         desk.offer(msg)
+    desk.set_rounds([RoundProgress(0, 5, 5, time.monotonic() + 300)])
     wait = WebDriverWait(browser, 15)
+    browser.set_window_size(800, 600)  # a laptop's small window: every control stays on screen
     browser.get(server.url)
     image_loaded = "const i = document.getElementById('image'); return !i.hidden && i.complete && i.naturalWidth"
-    wait.until(lambda d: d.execute_script(image_loaded) == 32)
+    wait.until(lambda d: d.execute_script(image_loaded) == 160)
     assert items[0]["item_id"] in browser.find_element(By.ID, "image").get_attribute("src")
-    assert (
-        browser.find_element(By.ID, "image").value_of_css_property("image-rendering") == "pixelated"
-    )
     assert (
         browser.find_element(By.ID, "prediction").text == "Robot says road_work (70.0 % confident)"
     )
-    assert browser.find_element(By.ID, "progress").text == "0 labelled / 3 waiting"
+    assert browser.find_element(By.ID, "progress").text == "0 labelled here \u00b7 5 waiting"
+    assert re.fullmatch(
+        r"round 0: 5 of 5 to go \u00b7 [45]:\d\d left", browser.find_element(By.ID, "rounds").text
+    )
     buttons = browser.find_elements(By.CSS_SELECTOR, "#classes button")
-    # each button shows its shortcut key, then the class name
+    # each button shows its key, then the class name: class i's key is i
     assert [(b.find_element(By.TAG_NAME, "kbd").text, b.text) for b in buttons] == [
-        ("1", "1road"),
-        ("2", "2vehicle"),
-        ("3", "3pedestrian"),
-        ("4", "4road_work"),
+        ("0", "0road"),
+        ("1", "1vehicle"),
+        ("2", "2pedestrian"),
+        ("3", "3road_work"),
     ]
+    on_screen = (
+        "const r = arguments[0].getBoundingClientRect();"
+        "return r.top >= 0 && r.bottom <= innerHeight && r.right <= innerWidth"
+    )
+    for control in [*buttons, *browser.find_elements(By.CSS_SELECTOR, "header button")]:
+        assert browser.execute_script(on_screen, control), control.text
     body = browser.find_element(By.TAG_NAME, "body")
     db_path = tmp_path / "dataset.sqlite"
 
@@ -354,7 +424,7 @@ def test_a_person_labels_in_the_browser_with_keys_clicks_and_undo(server, desk, 
     def showing(msg):
         return lambda d: msg["item_id"] in d.find_element(By.ID, "image").get_attribute("src")
 
-    body.send_keys("2")  # the keyboard shortcut of "vehicle"
+    body.send_keys("1")  # the key of "vehicle", class 1
     wait.until(showing(items[1]))
     assert label_of(items[0]) == 1
     assert browser.find_element(By.ID, "prediction").text == "Robot says vehicle (70.0 % confident)"
@@ -362,22 +432,93 @@ def test_a_person_labels_in_the_browser_with_keys_clicks_and_undo(server, desk, 
     buttons[3].click()  # road_work, with the mouse
     wait.until(showing(items[2]))
     assert label_of(items[1]) == 3
-    wait.until(lambda d: d.find_element(By.ID, "progress").text == "2 labelled / 1 waiting")
+    wait.until(
+        lambda d: d.find_element(By.ID, "progress").text == "2 labelled here \u00b7 3 waiting"
+    )
 
     body.send_keys("u")  # undo: the last labelled item comes back, with what it was labelled
     wait.until(showing(items[1]))
     assert "you had labelled it road_work" in browser.find_element(By.ID, "meta").text
-    assert browser.find_element(By.ID, "progress").text == "1 labelled / 2 waiting"
-    body.send_keys("1")  # relabelled: road
+    assert browser.find_element(By.ID, "progress").text == "1 labelled here \u00b7 4 waiting"
+    body.send_keys("0")  # relabelled: road
     wait.until(showing(items[2]))
     assert label_of(items[1]) == 0
 
-    body.send_keys("3")
+    body.send_keys(Keys.ENTER)  # the robot's guess (road) taken as it is
+    wait.until(showing(items[3]))
+    assert label_of(items[2]) == 0
+    body.send_keys(Keys.SPACE)  # unsure: skipped to the back, nothing stored
+    wait.until(showing(items[4]))
+    assert label_of(items[3]) is None and desk.waiting_ids()[-1] == items[3]["item_id"]
+
+    body.send_keys("?")
+    help_box = browser.find_element(By.ID, "help")
+    wait.until(lambda d: help_box.is_displayed())
+    assert "accept the robot's prediction" in help_box.text and "skip" in help_box.text
+    body.send_keys("2")  # keys do nothing while the help is open
+    body.send_keys(Keys.ESCAPE)
+    wait.until(lambda d: not help_box.is_displayed())
+    assert label_of(items[4]) is None
+
+    body.send_keys("2")
+    wait.until(showing(items[3]))  # the skipped one comes round again
+    body.send_keys("2")
     wait.until(lambda d: d.find_element(By.ID, "empty").is_displayed())
     assert "Nothing waiting" in browser.find_element(By.ID, "empty").text
-    assert browser.find_element(By.ID, "progress").text == "3 labelled / 0 waiting"
-    assert [label_of(m) for m in items] == [1, 0, 2]
-    assert stored(db_path, items[0]["item_id"])[2] == 3, "three items, relabelled in place"
+    assert browser.find_element(By.ID, "progress").text == "5 labelled here \u00b7 0 waiting"
+    assert [label_of(m) for m in items] == [1, 0, 0, 2, 2]
+    assert stored(db_path, items[0]["item_id"])[2] == 5, "five items, relabelled in place"
+
+
+def test_thumbnails_are_labelled_in_a_grid_a_selection_at_once(server, desk, browser, tmp_path):
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.common.keys import Keys
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    items = [item_msg(i, predicted=i % 4) for i in range(8)]  # 32 x 32: a GTSRB-sized thumbnail
+    for msg in items:
+        desk.offer(msg)
+    wait = WebDriverWait(browser, 15)
+    browser.get(server.url)
+    cells = "return [...document.querySelectorAll('#grid figure')].map(f => f.dataset.id)"
+    wait.until(lambda d: d.execute_script(cells) == [m["item_id"] for m in items])
+    loaded = "return [...document.querySelectorAll('#grid img')].every(i => i.complete && i.naturalWidth == 32)"
+    wait.until(lambda d: d.execute_script(loaded))
+    assert not browser.find_element(By.ID, "image").is_displayed()
+
+    def figure(msg):
+        return browser.find_element(By.CSS_SELECTOR, f"figure[data-id='{msg['item_id']}']")
+
+    assert "current" in figure(items[0]).get_attribute("class")
+    assert figure(items[3]).text == "road_work"  # each thumbnail's caption: the robot's guess
+    db_path = tmp_path / "dataset.sqlite"
+
+    def label_of(msg):
+        row = stored(db_path, msg["item_id"])[0]
+        return None if row is None else row[0]
+
+    def waiting():
+        return lambda d: d.execute_script(cells) == desk.waiting_ids()
+
+    body = browser.find_element(By.TAG_NAME, "body")
+    body.send_keys("3")  # no selection: the current (first) one
+    wait.until(lambda d: label_of(items[0]) == 3)
+    wait.until(waiting())
+    figure(items[2]).click()
+    figure(items[5]).click()
+    assert "2 selected" in browser.find_element(By.ID, "meta").text
+    body.send_keys("1")  # both at once
+    wait.until(lambda d: label_of(items[2]) == 1 and label_of(items[5]) == 1)
+    wait.until(waiting())
+    assert label_of(items[1]) is None
+    figure(items[3]).click()
+    ActionChains(browser).key_down(Keys.SHIFT).click(figure(items[6])).key_up(Keys.SHIFT).perform()
+    assert "3 selected" in browser.find_element(By.ID, "meta").text  # 3, 4 and 6 (5 is labelled)
+    body.send_keys(Keys.ENTER)  # each takes its own prediction
+    wait.until(lambda d: [label_of(items[i]) for i in (3, 4, 6)] == [3, 0, 2])
+    wait.until(waiting())
+    assert desk.waiting_ids() == [items[1]["item_id"], items[7]["item_id"]]
 
 
 def test_a_camera_frame_is_shown_at_its_full_size(server, desk, browser):
@@ -456,6 +597,10 @@ def test_web_mode_labels_a_round_through_the_pipeline(tmp_path, router_endpoint)
     assert code == 0, out[-4000:]
     assert len(labelled) == 4, out[-4000:]
     assert "round 0 from local/sampler labelled: 4 items" in out
+    # where the person is needed, in the launcher's console: the URL, never its token (the count is
+    # what the manifest found unlabelled: this quick "person" may have labelled some before it came)
+    assert re.search(r"round 0: [1-4] of 4 items await labels at http://127\.0\.0\.1:\d+/ ", out)
+    assert TOKEN not in out
     assert not url_file.exists(), "the URL is removed once the page is gone"
     db = Dataset(layout.database_path(run_root))
     rows = db._db.execute("SELECT id, label, annotator FROM items WHERE round >= 0").fetchall()
