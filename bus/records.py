@@ -1,7 +1,8 @@
 """The JSON and MCAP form of the bus's messages: what harvestnet-tap record writes, what
 harvestnet-replay and an MCAP frame source read back.
 
-A message's JSON form has its schema's bytes fields as base64 strings and any other bytes tagged
+A message's JSON form has its schema's float32 arrays (a Prediction's confidences and embedding)
+as lists of numbers, its other bytes fields as base64 strings and any other bytes tagged
 ({"$base64": ...}), so from_json restores every byte. A recorded Frame is also a Foxglove image
 (frame_image: a CompressedImage, or a RawImage when raw, its image under `data`, a `timestamp`
 from t_ns). A recording is MCAP: one channel per key, JSON messages with JSON schemas
@@ -15,6 +16,7 @@ import json
 from collections import defaultdict
 from typing import Any
 
+import numpy as np
 from mcap.writer import Writer
 
 from harvestnet.bus.codec import Wire, encode
@@ -27,20 +29,34 @@ BYTES_TAG = "$base64"  # bytes outside a schema's bytes fields, in JSON: {"$base
 
 
 def to_json(msg: dict[str, Any]) -> dict[str, Any]:
-    """Schema bytes fields as base64 strings; any other bytes tagged, so from_json restores them exactly."""
-    fields = ALL[msg["schema"]].fields
-    return {
-        k: base64.b64encode(v).decode("ascii") if fields.get(k) is bytes else _tag_bytes(v)
-        for k, v in msg.items()
-    }
+    """Float32 arrays as numbers, other schema bytes fields as base64 strings; any other bytes
+    tagged, so from_json restores them exactly."""
+    schema = ALL[msg["schema"]]
+    return {k: _field_to_json(schema, k, v) for k, v in msg.items()}
 
 
 def from_json(body: dict[str, Any]) -> dict[str, Any]:
-    fields = ALL[body["schema"]].fields
-    return {
-        k: base64.b64decode(v, validate=True) if fields.get(k) is bytes else _untag_bytes(v)
-        for k, v in body.items()
-    }
+    schema = ALL[body["schema"]]
+    return {k: _field_from_json(schema, k, v) for k, v in body.items()}
+
+
+def _field_to_json(schema: Schema, name: str, value: Any) -> Any:
+    if schema.fields.get(name) is not bytes:
+        return _tag_bytes(value)
+    if name in schema.float32:
+        # float32 -> float64 -> JSON's shortest repr -> float32 is exact
+        return np.frombuffer(value, "<f4").tolist()
+    return base64.b64encode(value).decode("ascii")
+
+
+def _field_from_json(schema: Schema, name: str, value: Any) -> Any:
+    if schema.fields.get(name) is not bytes:
+        return _untag_bytes(value)
+    if name in schema.float32 and isinstance(value, list):  # an older recording's are base64
+        if not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in value):
+            raise ValueError(f"{name}: not a list of numbers")
+        return np.asarray(value, "<f4").tobytes()
+    return base64.b64decode(value, validate=True)
 
 
 def _tag_bytes(value: Any) -> Any:
@@ -121,12 +137,17 @@ _TIME = {
     },
 }
 _UINT32 = {"type": "integer", "minimum": 0}
+FLOAT_ARRAY = {
+    "type": "array",
+    "items": {"type": "number"},
+}  # a float32 array, in both MCAP writers
 
 # Foxglove's image schemas in their JSON form (times {sec, nsec}, bytes base64), field for field as
 # the foxglove-sdk package ships them (tests/test_foxglove_schemas.py). Foxglove recognises an
 # image only by the schema name; our own name is the JSON schema's title and every message's
 # "schema" field.
 COMPRESSED_IMAGE, RAW_IMAGE = "foxglove.CompressedImage", "foxglove.RawImage"
+COMPRESSED_FORMATS = ("png", "jpeg")  # what a CompressedImage holds as it is
 FOXGLOVE_IMAGES: dict[str, dict[str, Any]] = {
     COMPRESSED_IMAGE: {
         "timestamp": _TIME,
@@ -156,22 +177,34 @@ def image_schema(frame: dict[str, Any]) -> str:
 def frame_image(frame: dict[str, Any]) -> tuple[str, dict[str, Any]]:
     """(schema name, fields) of the Foxglove image a Frame is, `data` its image bytes unchanged and
     `timestamp` its t_ns; ValueError for a raw Frame whose bytes do not fill its (H, W, 3) shape."""
-    stamp = {"sec": frame["t_ns"] // 1_000_000_000, "nsec": frame["t_ns"] % 1_000_000_000}
-    image, name = frame["image"], image_schema(frame)
-    if name == COMPRESSED_IMAGE:
-        return name, {
+    return foxglove_image(
+        frame["frame_id"], frame["t_ns"], frame["image"], frame["format"], frame["shape"]
+    )
+
+
+def foxglove_image(
+    frame_id: str, t_ns: int, image: bytes, fmt: str, shape: Any
+) -> tuple[str, dict[str, Any]]:
+    """(schema name, fields) of an image as both MCAP writers (recordings and round caches) write
+    it: png and jpeg as a CompressedImage, raw RGB as an rgb8 RawImage; ValueError for raw bytes
+    that do not fill an (H, W, 3) shape, or a format neither takes."""
+    stamp = {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000}
+    if fmt in COMPRESSED_FORMATS:
+        return COMPRESSED_IMAGE, {
             "timestamp": stamp,
-            "frame_id": frame["frame_id"],
+            "frame_id": frame_id,
             "data": image,
-            "format": frame["format"],
+            "format": fmt,
         }
-    shape = frame["shape"]
+    if fmt != "raw":
+        raise ValueError(f"unknown image format {fmt!r}")
+    shape = list(shape or ())
     if len(shape) != 3 or shape[2] != 3 or len(image) != shape[0] * shape[1] * 3:
         raise ValueError(f"a raw frame of {len(image)} bytes is no RGB image of shape {shape}")
     height, width, _ = shape
-    return name, {
+    return RAW_IMAGE, {
         "timestamp": stamp,
-        "frame_id": frame["frame_id"],
+        "frame_id": frame_id,
         "width": width,
         "height": height,
         "encoding": "rgb8",
@@ -185,7 +218,10 @@ def record_schema(schema: Schema, image: str | None = None) -> tuple[str, dict[s
     Foxglove `image` schema (image_schema; default a CompressedImage)."""
     props: dict[str, Any] = {"schema": {"const": schema.name}, "v": {"const": schema.version}}
     for field, types in (schema.fields | schema.optional).items():
-        props[field] = dict(_BASE64) if types is bytes else _json_type(types)
+        if field in schema.float32:
+            props[field] = dict(FLOAT_ARRAY)
+        else:
+            props[field] = dict(_BASE64) if types is bytes else _json_type(types)
     name = schema.name
     if schema is FRAME:
         name = image or COMPRESSED_IMAGE

@@ -23,6 +23,8 @@ class Schema:
     optional: dict[str, type | tuple[type, ...]] = field(default_factory=dict)
     # A reader's view (never published): the messages of these schemas, read by the fields above.
     reads: tuple[str, ...] = ()
+    # bytes fields that hold a float32 array (little-endian): numbers in the JSON form (bus/records.py)
+    float32: frozenset[str] = frozenset()
 
     @property
     def accepted(self) -> tuple[str, ...]:
@@ -30,8 +32,16 @@ class Schema:
         return self.reads or (self.name,)
 
 
-def _s(name: str, max_bytes: int = 1 << 20, optional: dict | None = None, **fields) -> Schema:
-    return Schema(f"harvestnet.{name}", 1, fields, max_bytes, optional or {})
+def _s(
+    name: str,
+    max_bytes: int = 1 << 20,
+    optional: dict | None = None,
+    float32: tuple[str, ...] = (),
+    **fields,
+) -> Schema:
+    return Schema(
+        f"harvestnet.{name}", 1, fields, max_bytes, optional or {}, float32=frozenset(float32)
+    )
 
 
 MiB = 1 << 20
@@ -90,6 +100,7 @@ def marker_values(marker: dict) -> dict:
 
 PREDICTION = _s(
     "Prediction",
+    float32=("conf", "embedding"),
     robot=str,
     round=int,
     seq=int,
@@ -97,11 +108,12 @@ PREDICTION = _s(
     label=int,
     conf=bytes,
     embedding=bytes,
-    model_version=int,  # conf, embedding: float32 arrays
+    model_version=int,
     truth=(int, Optional),
 )  # the frame's truth, passed on for the oracle sampler only
 DECISION = _s(
     "Decision",
+    float32=("conf",),
     robot=str,
     sampler=str,
     round=int,

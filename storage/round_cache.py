@@ -1,7 +1,8 @@
 """The robot's per-round cache: one MCAP file per (sampler, round), readable by MCAP tools and Foxglove.
 
 Each cached item is a run of JSON messages: the image ("/camera/image" as foxglove.CompressedImage,
-or "/camera/image_raw" as foxglove.RawImage), "/prediction", "/ground_truth" (only when the truth is
+or "/camera/image_raw" as foxglove.RawImage, written as a recording writes a frame), "/prediction"
+(its confidences as `conf`, numbers, as in a recording), "/ground_truth" (only when the truth is
 known), "/track" (only when the source named the frame's track) and "/decision". The decision
 comes last and is the item's commit marker: after a crash an item counts only if its decision was
 written whole.
@@ -52,7 +53,13 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 from zstandard import ZstdError
 
-from harvestnet.bus.records import COMPRESSED_IMAGE, FOXGLOVE_IMAGES, RAW_IMAGE
+from harvestnet.bus.records import (
+    COMPRESSED_IMAGE,
+    FLOAT_ARRAY,
+    FOXGLOVE_IMAGES,
+    RAW_IMAGE,
+    foxglove_image,
+)
 from harvestnet.storage.layout import (
     cache_of_journal,
     compacting_path,
@@ -61,7 +68,6 @@ from harvestnet.storage.layout import (
 )
 
 METADATA_NAME = "harvestnet.round"
-COMPRESSED_FORMATS = ("png", "jpeg")
 # The final file's layout. zstd takes about a quarter off base64 images (its entropy coder undoes
 # base64's 8-bits-for-6); see docs/design.md for the measured cost.
 CHUNK_SIZE = 1024 * 1024
@@ -77,7 +83,7 @@ _CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
             "frame_id": {"type": "string"},
             "seq": {"type": "integer"},
             "label": {"type": "integer"},
-            "confidences": {"type": "array", "items": {"type": "number"}},
+            "conf": FLOAT_ARRAY,
             "model_version": {"type": "integer"},
         },
     ),
@@ -113,7 +119,10 @@ _EVICTED = "/evicted"
 _EVICTION = ("harvestnet.Eviction", {"frame_id": {"type": "string"}, "by": {"type": "string"}})
 _REFUSED = "/refused"
 _REFUSAL = ("harvestnet.Refusal", {"frame_id": {"type": "string"}, "why": {"type": "string"}})
-_IMAGE_TOPICS = ("/camera/image", "/camera/image_raw")
+_IMAGE_TOPIC = {COMPRESSED_IMAGE: "/camera/image", RAW_IMAGE: "/camera/image_raw"}
+_IMAGE_TOPICS = tuple(_IMAGE_TOPIC.values())
+# a Prediction's confidences, by the bus's name for them (recordings write that name too)
+CONF_FIELD = "conf"
 
 # Keys of the prediction/decision messages that the writer fills in from the item itself.
 _PREDICTION_OWN = ("frame_id", "seq")
@@ -677,42 +686,14 @@ def _empty_final_size(meta: dict[str, str]) -> int:
 
 def _item_messages(item: CachedItem) -> list[tuple[str, bytes]]:
     """(topic, JSON bytes) in write order; the decision last, as the item's commit marker."""
-    stamp = {"sec": item.t_ns // 1_000_000_000, "nsec": item.t_ns % 1_000_000_000}
-    data = base64.b64encode(item.image).decode("ascii")
-    if item.image_format == "raw":
-        if item.shape is None or len(item.shape) != 3 or item.shape[2] != 3:
-            raise ValueError(f"a raw image needs an (H, W, 3) shape, got {item.shape}")
-        height, width, _ = item.shape
-        if len(item.image) != height * width * 3:
-            raise ValueError(
-                f"raw image has {len(item.image)} bytes, shape {item.shape} needs {height * width * 3}"
-            )
-        image = (
-            "/camera/image_raw",
-            {
-                "timestamp": stamp,
-                "frame_id": item.frame_id,
-                "width": width,
-                "height": height,
-                "encoding": "rgb8",
-                "step": width * 3,
-                "data": data,
-            },
-        )
-    elif item.image_format in COMPRESSED_FORMATS:
-        image = (
-            "/camera/image",
-            {
-                "timestamp": stamp,
-                "frame_id": item.frame_id,
-                "data": data,
-                "format": item.image_format,
-            },
-        )
-    else:
-        raise ValueError(f"unknown image format {item.image_format!r}")
+    schema, fields = foxglove_image(
+        item.frame_id, item.t_ns, item.image, item.image_format, item.shape
+    )
+    image = (_IMAGE_TOPIC[schema], fields | {"data": base64.b64encode(item.image).decode("ascii")})
     own = {"frame_id": item.frame_id, "seq": item.seq}
-    messages = [image, ("/prediction", _with_own(item.prediction, own))]
+    prediction = _with_own(item.prediction, own)
+    prediction[CONF_FIELD] = prediction.pop("confidences")  # as a recording's Prediction names it
+    messages = [image, ("/prediction", prediction)]
     if item.truth is not None:
         messages.append(("/ground_truth", {"frame_id": item.frame_id, "label": item.truth}))
     if item.track is not None:
@@ -848,6 +829,15 @@ def _scan_items(
             raise
 
 
+def _prediction_of(message: dict[str, Any]) -> dict[str, Any]:
+    """A cached item's prediction (label, confidences, model_version) from its /prediction message;
+    a cache written before the field took a recording's name has `confidences`."""
+    prediction = {k: v for k, v in message.items() if k not in _PREDICTION_OWN}
+    if CONF_FIELD in prediction:
+        prediction["confidences"] = prediction.pop(CONF_FIELD)
+    return prediction
+
+
 def _item(parts: dict[str, Any]) -> CachedItem:
     if "/camera/image_raw" in parts:
         image = parts["/camera/image_raw"]
@@ -865,7 +855,7 @@ def _item(parts: dict[str, Any]) -> CachedItem:
         image_format=fmt,
         shape=shape,
         truth=None if truth is None else truth["label"],
-        prediction={k: v for k, v in prediction.items() if k not in _PREDICTION_OWN},
+        prediction=_prediction_of(prediction),
         decision={k: v for k, v in decision.items() if k not in _DECISION_OWN},
         track=None if track is None else track["track"],
     )

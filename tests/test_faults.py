@@ -413,7 +413,10 @@ def test_a_sampler_killed_mid_round_goes_on_with_the_rounds_budget(tmp_path, rou
         missing = log_line(writer, "WARNING", rf"round {r}: (\d+) cached frames never arrived")
         missing = missing.search(out)
         in_flight[arm] = int(missing.group(1)) if missing else 0
-        assert len(items) + in_flight[arm] == size[arm], (len(items), in_flight[arm])
+        if arm == "sampler":  # no evictions: each decision lost at the kill is a frame short
+            assert len(items) + in_flight[arm] == size[arm], (len(items), in_flight[arm])
+        else:  # a full queue: a lost decision took its eviction with it, so its victim stayed
+            assert size[arm] - in_flight[arm] <= len(items) <= size[arm], (len(items), in_flight)
     print(
         f"\n[sampler kills] run {run_s:.0f} s; restart (kill -9 to 'up' again): "
         + ", ".join(f"{s} {t:.1f} s" for s, t in restart_s.items())

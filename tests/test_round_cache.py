@@ -172,8 +172,16 @@ def test_readable_by_standard_mcap_reader_chunked_and_indexed(tmp_path):
         )
         for _, m in by_topic["/camera/image_raw"]
     ] == [(i.frame_id, 12, 8, "rgb8", 36, i.image) for i in raw]
+    # the confidences under the name (and as the numbers) a recording's Prediction has them
     assert [m for _, m in by_topic["/prediction"]] == [
-        {**i.prediction, "frame_id": i.frame_id, "seq": i.seq} for i in items
+        {
+            "label": i.prediction["label"],
+            "conf": i.prediction["confidences"],
+            "model_version": i.prediction["model_version"],
+            "frame_id": i.frame_id,
+            "seq": i.seq,
+        }
+        for i in items
     ]
     assert [m for _, m in by_topic["/decision"]] == [
         {**i.decision, "frame_id": i.frame_id, "seq": i.seq, "cached": True} for i in items
@@ -710,3 +718,47 @@ def test_a_journal_that_cannot_be_cut_back_takes_no_more_writes(tmp_path, monkey
         writer.add(make_item(2))
     assert (writer.count, writer.arrived) == (1, 3)
     assert read_round_cache(writer.close()) == [make_item(0)]
+
+
+def test_tap_info_describes_a_cache_its_journal_and_a_cut_file(tmp_path):
+    """harvestnet-tap info, a file and no bus: the cache from its summary, the journal and a file cut
+    mid-record by scanning as far as they are whole; what is no MCAP is one line, exit 1."""
+    writer = open_writer(tmp_path)
+    for i in range(4):
+        writer.add(make_item(i, fmt="raw" if i == 3 else "png", truth=1))
+    part = part_of(tmp_path)
+    journal = tmp_path / "journal.mcap.part"
+    journal.write_bytes(part.read_bytes())
+    path = writer.close()
+
+    def info(file: Path, *flags: str) -> subprocess.CompletedProcess:
+        argv = [sys.executable, "-m", "harvestnet.tools.tap", "info", str(file), *flags]
+        return subprocess.run(argv, capture_output=True, text=True, timeout=60)
+
+    described = info(path, "--json")
+    assert described.returncode == 0, described.stderr
+    body = json.loads(described.stdout)
+    assert body["summary"] is True and body["messages"] == 4 * 4
+    assert body["metadata"][round_cache.METADATA_NAME] == {
+        "robot": "robot-7",
+        "sampler": "entropy",
+        "round": "3",
+    }
+    counts = {c["topic"]: (c["schema"], c["messages"]) for c in body["channels"]}
+    assert counts["/camera/image"] == ("foxglove.CompressedImage", 3)
+    assert counts["/camera/image_raw"] == ("foxglove.RawImage", 1)
+    assert counts["/prediction"] == ("harvestnet.Prediction", 4)
+    assert body["duration_s"] == pytest.approx(3 * 0.05)
+
+    scanned = json.loads(info(journal, "--json").stdout)
+    assert scanned["summary"] is False and scanned["truncated"] is None
+    assert scanned["messages"] == body["messages"] and scanned["metadata"] == body["metadata"]
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(journal.read_bytes()[: journal.stat().st_size - 10])
+    text = info(cut)
+    assert text.returncode == 0 and "a damaged or cut-off record follows" in text.stdout
+    assert "messages on 6 channels" in text.stdout.splitlines()[0]
+
+    not_mcap = info(Path(__file__))
+    assert not_mcap.returncode == 1 and not_mcap.stderr.startswith("error: ")
+    assert "is not an MCAP file" in not_mcap.stderr and len(not_mcap.stderr.splitlines()) == 1

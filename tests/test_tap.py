@@ -18,7 +18,7 @@ from conftest import ROOT, free_port, wait_for
 from mcap.reader import make_reader
 
 from harvestnet import topology
-from harvestnet.bus import keys, records, schemas
+from harvestnet.bus import keys, qos, records, schemas
 from harvestnet.bus.codec import decode, decode_all, encode, encode_batch
 from harvestnet.bus.session import Publisher, open_router, open_session, subscribe
 from harvestnet.images import decode_image, encode_image
@@ -296,7 +296,7 @@ def test_echo_decodes_real_messages_and_summarises_bytes(bus):
     assert seqs == sorted(seqs) and len(set(seqs)) == 3
     for m in msgs:
         assert m["msg"]["schema"] == "harvestnet.Decision" and m["msg"]["cached"] in (True, False)
-        assert np.array_equal(np.frombuffer(base64.b64decode(m["msg"]["conf"]), np.float32), CONF)
+        assert m["msg"]["conf"] == CONF.tolist(), "a float32 array as numbers, exactly"
 
     assert junk.returncode == 0 and junk.stdout.rstrip().endswith(
         f"<malformed: {len(JUNK)} bytes>"
@@ -515,6 +515,12 @@ def zero_filled(schema: schemas.Schema, **given) -> dict:
     return decode(encode(schema, **given), schema)
 
 
+def reencode(msg: dict):
+    """The wire form of a decoded message (zero_filled's)."""
+    fields = {k: v for k, v in msg.items() if k not in ("schema", "v")}
+    return encode(schemas.ALL[msg["schema"]], **fields)
+
+
 def test_replayed_state_reaches_a_stage_that_joins_late_and_a_late_recording(bus, tmp_path):
     """Round markers and `labelled` are state (bus/qos.py): replayed, a stage that subscribes after
     they went out is still handed the last of them, as it would be by the stages themselves; and a
@@ -589,6 +595,87 @@ def test_replayed_state_reaches_a_stage_that_joins_late_and_a_late_recording(bus
         tool_session.close()
 
 
+def test_a_recording_started_late_on_a_busy_machine_holds_every_state_value(bus, tmp_path):
+    """State published first, then the machine made busy (two spinning processes per core), then
+    three recordings of 1.5 s at once: each holds every state key's late-joiner history whole (issue
+    23 saw recordings without θ on a loaded machine; this is what rules that out)."""
+    pipeline = "loaded"
+    weights = np.random.default_rng(1).integers(0, 256, 1 << 20, np.uint8).tobytes()
+    state = {
+        keys.port_key(pipeline, "cloud", "tuner", "params"): [
+            zero_filled(schemas.PARAMS, version=v, threshold=0.1 * v) for v in (1, 2)
+        ],
+        keys.port_key(pipeline, "local", "sampler", "ready"): [
+            zero_filled(schemas.READY, stage="sampler", version=2)
+        ],
+        keys.port_key(pipeline, "local", "source", "rounds"): [
+            zero_filled(schemas.ROUND, robot="local", round=r, event=e)
+            for r, e in ((2, "end"), (3, "start"), (3, "end"))
+        ],
+        keys.port_key(pipeline, "cloud", "annotator", "labelled"): [
+            zero_filled(schemas.LABELLED, robot="local", sampler="s", round=r) for r in range(6)
+        ],
+        keys.port_key(pipeline, "cloud", "trainer", "model"): [
+            zero_filled(schemas.MODEL, version=3, payload=weights)
+        ],
+    }
+    expected = {}
+    publishers = []
+    for key, messages in state.items():
+        schema = schemas.ALL[messages[0]["schema"]]
+        how = qos.delivery_of(schema)
+        publishers.append(Publisher(bus.session, key, how.qos, history=how.history))
+        for msg in messages:
+            publishers[-1].put(reencode(msg))
+        expected[key] = messages[-how.history :]  # what a late joiner is handed
+    time.sleep(0.5)  # out of this process
+    spinners = [
+        subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        for _ in range(2 * (os.cpu_count() or 1))
+    ]
+    try:
+        time.sleep(1.0)
+        files = [tmp_path / f"late-{i}.mcap" for i in range(3)]
+        results = run_all(
+            *(
+                ["record", "-o", str(f), f"harvestnet/{pipeline}/**", "--duration", "1.5"]
+                + bus.connect(pipeline)
+                for f in files
+            ),
+            timeout=120,
+        )
+    finally:
+        for spinner in spinners:
+            spinner.kill()
+            spinner.wait()
+        for pub in publishers:
+            pub.undeclare()
+    for f, rec in zip(files, results):
+        assert rec.returncode == 0, rec.stderr
+        with open(f, "rb") as fh:
+            got: dict[str, list] = {}
+            for _, ch, m in make_reader(fh).iter_messages(log_time_order=False):
+                got.setdefault(ch.topic, []).append(records.from_record(json.loads(m.data)))
+        assert got == expected, f.name
+
+
+def test_record_warns_of_state_keys_that_never_came(bus, tmp_path):
+    params_key = bus.key("tuner", "params")
+    params = Publisher(bus.session, params_key, "state")
+    params.put(reencode(zero_filled(schemas.PARAMS, version=1, threshold=0.4)))
+    try:
+        (rec,) = run_all(
+            ["record", "-o", str(tmp_path / "r.mcap"), "--duration", "1.5", *bus.topology()]
+        )
+    finally:
+        params.undeclare()
+    assert rec.returncode == 0, rec.stderr
+    warned = rec.stderr.split("warning: nothing came on", 1)[1]
+    assert bus.key("trainer", "model") in warned and bus.key("trainer", "metrics") in warned
+    assert params_key not in warned, "θ came"
+    assert bus.key("sampler", "decisions") not in warned, "a stream, not state"
+
+
 def test_no_router_is_one_clear_line():
     port = free_port()
     (run,) = run_all(
@@ -649,6 +736,18 @@ def test_recorded_json_restores_every_byte_and_shorthands_are_checked(bus):
         "extra": {"blob": b"\x01\x02", "list": [b"\x03"]},
     }
     assert records.from_record(json.loads(json.dumps(records.to_record(item)))) == item
+    # float32 arrays as numbers (what Foxglove plots), read back bit for bit; an older recording's
+    # base64 form still reads
+    conf, embedding = np.float32([1 / 3, 1e-8, 0.9]), np.float32(np.linspace(-2, 2, 7) / 3)
+    prediction = {"schema": schemas.PREDICTION.name, "v": 1, "conf": conf.tobytes()}
+    prediction["embedding"] = embedding.tobytes()
+    body = json.loads(json.dumps(records.to_record(prediction)))
+    assert body["conf"] == conf.tolist() and body["embedding"] == embedding.tolist()
+    assert records.from_record(body) == prediction
+    older = body | {"conf": base64.b64encode(conf.tobytes()).decode()}
+    assert records.from_record(older) == prediction
+    with pytest.raises(ValueError, match="conf: not a list of numbers"):
+        records.from_record(body | {"conf": [0.5, "x"]})
 
     b = client.Bus("demo", [bus.endpoint], bus.topo, {})
     assert client.resolve("sampler.decisions", b) == bus.key("sampler", "decisions")

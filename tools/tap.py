@@ -32,7 +32,8 @@ from harvestnet.bus.codec import MalformedMessage, decode_all, schema_of
 from harvestnet.bus.records import Recorder, to_json
 from harvestnet.bus.schemas import ALL, FRAME
 from harvestnet.bus.session import subscribe_samples
-from harvestnet.tools import ros2_bridge
+from harvestnet.stages import registry
+from harvestnet.tools import mcap_info, ros2_bridge
 from harvestnet.tools.client import (
     Bus,
     Mailbox,
@@ -49,7 +50,6 @@ from harvestnet.tools.client import (
 from harvestnet.tools.console import add_version
 from harvestnet.tools.foxglove_bridge import Bridge
 
-FLOAT32_FIELDS = ("conf", "embedding")  # bytes fields that carry float32 arrays (bus/schemas.py)
 SHORT_FLOATS = 8  # float arrays up to this long are printed in full
 
 
@@ -91,7 +91,7 @@ def summarise_bytes(field: str, value: bytes, msg: dict[str, Any]) -> str:
     if field == "image" and "format" in msg:
         shape = "x".join(str(d) for d in msg.get("shape") or [])
         return f"<{msg['format']}{' ' + shape if shape else ''}, {size(len(value))}>"
-    if field in FLOAT32_FIELDS and len(value) % 4 == 0:
+    if field in ALL[msg["schema"]].float32 and len(value) % 4 == 0:
         floats = np.frombuffer(value, dtype=np.float32)
         if len(floats) <= SHORT_FLOATS:
             return "[" + ", ".join(f"{x:.3g}" for x in floats) + "]"
@@ -393,7 +393,33 @@ def cmd_record(session: zenoh.Session, bus: Bus, args: argparse.Namespace, stop:
                 malformed += _record_one(recorder, item)
             recorder.finish()
     _summary("recorded", f"to {out}", started, recorder.counts, malformed, mailbox.dropped)
+    absent = [k for k in expected_state(bus, exprs) if k not in recorder.counts]
+    if absent:
+        print(
+            f"warning: nothing came on {len(absent)} state key(s) that a stage joining now is "
+            "handed (not published yet, or missed):",
+            file=sys.stderr,
+        )
+        for key in absent:
+            print(f"            {key}", file=sys.stderr)
     return 0
+
+
+def expected_state(bus: Bus, exprs: list[str]) -> list[str]:
+    """The topology's state keys (each stage's latest model, θ, ready, markers, ...) that the
+    expressions record: a recording should hold each, as a late joiner would get them. Per-robot
+    shares and unknown topologies (--connect) name none."""
+    if bus.topo is None:
+        return []
+    find = owner(exprs)
+    return [
+        key
+        for st in bus.topo.stages.values()
+        for port, key in st.outputs.items()
+        if (spec := registry.kind(st.kind).OUTPUTS[port]).qos == "state"
+        and not spec.per_robot
+        and find(key) is not None
+    ]
 
 
 def _summary(
@@ -547,6 +573,9 @@ def parser() -> argparse.ArgumentParser:
     ros2_bridge.add_args(sub.add_parser("ros2", help=ros2_bridge.HELP))
     for p in sub.choices.values():
         add_bus_args(p)
+    p = sub.add_parser("info", help="what an MCAP file holds (a recording or a round cache)")
+    p.add_argument("file", help="an MCAP file: harvestnet-tap record's, or a round cache")
+    p.add_argument("--json", action="store_true", help="machine output: one JSON object")
     return ap
 
 
@@ -569,6 +598,8 @@ COMMANDS = {
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
+    if args.command == "info":  # a file, no bus
+        return _quiet_on_broken_pipe(lambda: mcap_info.main(args.file, args.json))
     stop = Stopper()
     try:
         bus = bus_from_args(args)
@@ -581,15 +612,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     try:
-        return COMMANDS[args.command](session, bus, args, stop)
+        return _quiet_on_broken_pipe(lambda: COMMANDS[args.command](session, bus, args, stop))
     except ToolError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    finally:
+        session.close()
+
+
+def _quiet_on_broken_pipe(command: Callable[[], int]) -> int:
+    try:
+        return command()
     except BrokenPipeError:  # `harvestnet-tap echo ... | head`: the reader left, which is fine
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
-    finally:
-        session.close()
 
 
 if __name__ == "__main__":
