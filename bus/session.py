@@ -228,7 +228,8 @@ def open_router(topo) -> zenoh.Session:
         return zenoh.open(zenoh_config(topo, None, router=True))
     except zenoh.ZError as exc:
         reason = (
-            "the port is taken (another pipeline running?)"
+            "the port is taken (another pipeline running? Give this one a port of its own: "
+            "--set zenoh.router.listen=[tcp/127.0.0.1:PORT]; its tools find it in its bus.json)"
             if "in use" in str(exc)
             else zenoh_reason(exc)
         )

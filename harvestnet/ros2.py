@@ -6,18 +6,26 @@ the rosbag2 export all go through here; how the pixels of a raw image become RGB
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from rosbags.rosbag2 import StoragePlugin, Writer
-from rosbags.typesys import Stores, get_typestore
 
 from harvestnet.images import Encoded, Size, check_raw_encoding, decode_image, raw_to_rgb, resize
 
-# Jazzy: the first release rmw_zenoh ships with, and whose type hashes its key expressions carry
-TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+
+@functools.cache
+def typestore():
+    """Jazzy's message definitions: the first release rmw_zenoh ships with, and whose type hashes
+    its key expressions carry. Built at first use (0.2 s of imports): a topology that names a ROS 2
+    source is checked without it."""
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
 IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 IMAGE_TYPES = (IMAGE, COMPRESSED_IMAGE)
@@ -30,7 +38,7 @@ def deserialize(raw: bytes | memoryview, msgtype: str) -> Any:
     """A CDR message (with its 4-byte encapsulation header) as rosbags' message object;
     ValueError where the bytes are not one."""
     try:
-        return TYPESTORE.deserialize_cdr(raw, msgtype)
+        return typestore().deserialize_cdr(raw, msgtype)
     except Exception as exc:  # rosbags raises struct, index and assertion errors alike
         raise ValueError(f"not a CDR {msgtype}: {type(exc).__name__}: {exc}") from None
 
@@ -74,7 +82,7 @@ def frame_image(
 def image_message(rgb: np.ndarray, t_ns: int, frame_id: str = "camera") -> Any:
     """sensor_msgs/msg/Image (rgb8) of an RGB uint8 array."""
     h, w = rgb.shape[:2]
-    Image = TYPESTORE.types[IMAGE]
+    Image = typestore().types[IMAGE]
     return Image(
         header=header(t_ns, frame_id),
         height=h,
@@ -88,7 +96,7 @@ def image_message(rgb: np.ndarray, t_ns: int, frame_id: str = "camera") -> Any:
 
 def compressed_message(data: bytes, fmt: str, t_ns: int, frame_id: str = "camera") -> Any:
     """sensor_msgs/msg/CompressedImage of encoded bytes (fmt: "jpeg" or "png")."""
-    CompressedImage = TYPESTORE.types[COMPRESSED_IMAGE]
+    CompressedImage = typestore().types[COMPRESSED_IMAGE]
     return CompressedImage(
         header=header(t_ns, frame_id),
         format=fmt,
@@ -98,8 +106,8 @@ def compressed_message(data: bytes, fmt: str, t_ns: int, frame_id: str = "camera
 
 def header(t_ns: int, frame_id: str) -> Any:
     Header, Time = (
-        TYPESTORE.types["std_msgs/msg/Header"],
-        TYPESTORE.types["builtin_interfaces/msg/Time"],
+        typestore().types["std_msgs/msg/Header"],
+        typestore().types["builtin_interfaces/msg/Time"],
     )
     sec, nanosec = divmod(int(t_ns), 1_000_000_000)
     return Header(stamp=Time(sec=sec, nanosec=nanosec), frame_id=frame_id)
@@ -107,12 +115,12 @@ def header(t_ns: int, frame_id: str) -> Any:
 
 def serialize(msg: Any) -> bytes:
     """A message in CDR (little endian, with its encapsulation header)."""
-    return bytes(TYPESTORE.serialize_cdr(msg, msg.__msgtype__))
+    return bytes(typestore().serialize_cdr(msg, msg.__msgtype__))
 
 
 def type_hash(msgtype: str) -> str:
     """ROS 2's type hash of a message type ("RIHS01_<sha256>"), as Jazzy computes it."""
-    return TYPESTORE.hash_rihs01(msgtype)
+    return typestore().hash_rihs01(msgtype)
 
 
 def _codec(fmt: str) -> str:
@@ -133,11 +141,13 @@ def write_bag(path: str | Path, messages: Iterable[tuple[str, Any, int]]) -> int
     Returns how many messages it holds."""
     connections: dict[str, Any] = {}
     count = 0
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
     with Writer(Path(path), version=9, storage_plugin=StoragePlugin.MCAP) as writer:
         for topic, msg, log_ns in messages:
             if topic not in connections:
                 connections[topic] = writer.add_connection(
-                    topic, msg.__msgtype__, typestore=TYPESTORE
+                    topic, msg.__msgtype__, typestore=typestore()
                 )
             writer.write(connections[topic], int(log_ns), serialize(msg))
             count += 1

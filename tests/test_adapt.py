@@ -100,13 +100,16 @@ def test_rejects_bad_arguments():
 
 
 def test_loading_the_topology_does_not_import_the_fitting_code():
-    # Every stage process validates the topology, which imports every stage kind, the tuner's
-    # included; only the tuner fits, so the others must not pay for scikit-learn's models.
+    # Every stage process and every bus tool validates the topology, which imports every stage kind
+    # and source; only the tuner fits, the trainer and inference run models, and only ROS 2 sources
+    # read messages, so the others must not pay for scikit-learn, torch or rosbags' typestore.
     topology = Path(__file__).resolve().parents[1] / "topology.yaml"
+    heavy = "('sklearn', 'torch', 'rosbags')"
     code = (
-        "import sys; import harvestnet.adapt; assert not [m for m in sys.modules if m.startswith('sklearn')]; "
+        "import sys; import harvestnet.adapt, harvestnet.ros2; "
+        f"assert not [m for m in sys.modules if m.startswith({heavy})]; "
         f"from harvestnet import topology; topology.load({str(topology)!r}); "
-        "print(' '.join(m for m in sys.modules if m.startswith('sklearn')))"
+        f"print(' '.join(m for m in sys.modules if m.startswith({heavy})))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr

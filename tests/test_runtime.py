@@ -1,6 +1,7 @@
 """The stage runtime (with the stage test kit), the launcher (real processes on a real Zenoh router
 on loopback) and harvestnet-doctor on a running pipeline."""
 
+import json
 import logging
 import os
 import re
@@ -11,12 +12,14 @@ import sys
 import time
 
 import msgpack
-from conftest import ROOT, launch, logged, start_launcher
+from conftest import ROOT, free_port, launch, logged, start_launcher
 
 from harvestnet import topology
 from harvestnet.bus import schemas
 from harvestnet.bus.codec import encode
 from harvestnet.stages.testing import StageKit, make
+from harvestnet.storage import layout
+from harvestnet.tools import client
 from harvestnet.tools.client import STALE_S
 from harvestnet.tools.doctor import probe
 
@@ -95,6 +98,26 @@ def test_launcher_says_clearly_when_the_router_port_is_taken(tmp_path):
         f"cannot start the embedded Zenoh router on tcp/127.0.0.1:{port}: the port is taken"
         in run.stderr
     )
+
+
+def test_a_second_run_on_a_storage_root_in_use_refuses_and_names_the_first(tmp_path):
+    """Two runs on one root would share a dataset and caches. The first run's launcher is this test
+    process here: its bus facts, written as a launcher writes them, name a live pid."""
+    topo = topology.load(ROOT / "topology.yaml", [f"storage.root={tmp_path}"])
+    client.write_bus_facts(topo, "run-first", ["local"])
+    run = launch(
+        "topology.yaml",
+        "--set",
+        f"storage.root={tmp_path}",
+        "--set",
+        f"zenoh.router.listen=[tcp/127.0.0.1:{free_port()}]",
+        timeout=60,
+    )
+    assert run.returncode == 1 and len(run.stderr.splitlines()) == 1, run.stderr
+    assert run.stderr.startswith(f"error: storage root {tmp_path} is in use by run run-first")
+    assert "--set storage.root=DIR" in run.stderr
+    assert not any((tmp_path / "logs").iterdir()), "no stage of the second run started"
+    assert json.loads(layout.bus_facts_path(tmp_path).read_text())["run"] == "run-first"
 
 
 def test_a_stage_that_keeps_failing_stops_the_pipeline(tmp_path, router_endpoint):

@@ -29,7 +29,7 @@ def raw(encoding: str, pixels: np.ndarray, t_ns: int, step: int | None = None):
     step = step or row.shape[1]
     data = np.zeros((h, step), np.uint8)
     data[:, : row.shape[1]] = row
-    Image = ros2.TYPESTORE.types[ros2.IMAGE]
+    Image = ros2.typestore().types[ros2.IMAGE]
     return Image(
         header=ros2.header(t_ns, "cam"),
         height=h,
@@ -116,7 +116,7 @@ def test_a_missing_topic_or_unreadable_encoding_is_refused_naming_what_the_bag_h
         [
             ("/left", ros2.image_message(solid(), T0), T0),
             ("/depth", raw("32FC1", np.zeros((6, 8, 4), np.uint8), T0), T0),
-            ("/chatter", ros2.TYPESTORE.types[ros2.STRING](data="hi"), T0),
+            ("/chatter", ros2.typestore().types[ros2.STRING](data="hi"), T0),
         ],
     )
     listed = r"image topics: /depth \(sensor_msgs/msg/Image\), /left \(sensor_msgs/msg/Image\)"
@@ -187,7 +187,7 @@ def test_check_names_the_bag_topics_and_the_annotator_that_cannot_label_a_bag(tm
 def test_a_bag_in_sqlite_storage_reads_as_one_in_mcap(tmp_path):
     """Humble's default storage (.db3), written by the same library."""
     with Writer(tmp_path / "humble", version=8, storage_plugin=StoragePlugin.SQLITE3) as writer:
-        conn = writer.add_connection("/cam", ros2.IMAGE, typestore=ros2.TYPESTORE)
+        conn = writer.add_connection("/cam", ros2.IMAGE, typestore=ros2.typestore())
         for i in range(3):
             writer.write(conn, T0 + i, ros2.serialize(ros2.image_message(solid(), T0 + i)))
     frames = list(RosbagSource(tmp_path / "humble").round_frames(0))

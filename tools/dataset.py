@@ -132,7 +132,7 @@ def export_rosbag(dataset: Dataset, out: Path, names: list[str] | None, splits: 
     """The items as a ROS 2 bag; returns how many images it holds."""
     from harvestnet import ros2  # rosbags' typestore: only for this format
 
-    String = ros2.TYPESTORE.types[ros2.STRING]
+    String = ros2.typestore().types[ros2.STRING]
 
     def messages():
         last = 0

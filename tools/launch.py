@@ -8,6 +8,7 @@ import argparse
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -291,8 +292,22 @@ class Launcher:
         )
 
     # ---- running ----
+    def _refuse_shared_root(self) -> None:
+        """Two runs on one storage root would write one dataset and one set of caches: a second
+        launcher of this machine on a root whose launcher still runs refuses, saying whose it is."""
+        facts = read_bus_facts(layout.bus_facts_path(self.topo.storage_root))
+        if facts is not None and facts["host"] == socket.gethostname():
+            raise RuntimeError(
+                f"storage root {self.topo.storage_root} is in use by run {facts['run']} "
+                f"(pipeline {facts['pipeline']!r} on {', '.join(facts['endpoints'])}, launcher "
+                f"pid {facts['launcher_pid']}): stop that run, or give this one a root of its own "
+                "(--set storage.root=DIR)"
+            )
+
     def run(self) -> int:
         z = self.topo.model.zenoh
+        if not self.topo.attached:
+            self._refuse_shared_root()
         if self._runs_router():
             session = open_router(self.topo)
             say(f"[launch] embedded Zenoh router listening on {', '.join(z.router.listen)}")

@@ -107,7 +107,7 @@ class RosPublisher:
 
     def put(self, text: str) -> None:
         self.seq += 1
-        msg = ros2.TYPESTORE.types[ros2.STRING](data=text)
+        msg = ros2.typestore().types[ros2.STRING](data=text)
         attachment = rmw_zenoh.Attachment(self.seq, time.time_ns(), self.gid)
         self._pub.put(ros2.serialize(msg), attachment=attachment.to_bytes())
 

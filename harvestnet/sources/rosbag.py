@@ -10,16 +10,18 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from statistics import median
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Literal
 
 from pydantic import Field, model_validator
-from rosbags.rosbag2 import Reader
 
 from harvestnet import ros2
 from harvestnet.images import Size
 from harvestnet.sources.base import Source, SourceError, SourceFrame
 from harvestnet.sources.capture import FrameSubsampler, stretch_start
 from harvestnet.sources.spec import PositiveInt, RunContext, SizeSpec, Spec, resolve
+
+if TYPE_CHECKING:
+    from rosbags.rosbag2 import Reader
 
 BAG_METADATA = "metadata.yaml"  # what makes a folder one rosbag2 bag
 BAG_FILES = (".mcap", ".db3")  # a bag's storage files, each readable on its own
@@ -195,6 +197,8 @@ def _image_topic(bag: Path, reader: Reader, topic: str | None) -> tuple[str, str
 
 @contextmanager
 def _open(bag: Path) -> Iterator[Reader]:
+    from rosbags.rosbag2 import Reader  # at the first bag read: checking a topology needs none
+
     try:
         reader = Reader(bag)
         reader.open()
