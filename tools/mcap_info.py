@@ -141,7 +141,8 @@ def lines(info: Info) -> list[str]:
         width = max(len(c["schema"]) for c in info.channels)
         out.append(f"  {'messages':>8}  {'rate':>8}  {'schema':<{width}}  topic")
         for c in info.channels:
-            rate = f"{c['messages'] / info.duration_s:.1f}/s" if info.duration_s > 0 else "-"
+            # over less than a second a rate says nothing
+            rate = f"{c['messages'] / info.duration_s:.1f}/s" if info.duration_s >= 1 else "-"
             out.append(f"  {c['messages']:8d}  {rate:>8}  {c['schema']:<{width}}  {c['topic']}")
     return out
 
