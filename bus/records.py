@@ -137,10 +137,8 @@ _TIME = {
     },
 }
 _UINT32 = {"type": "integer", "minimum": 0}
-FLOAT_ARRAY = {
-    "type": "array",
-    "items": {"type": "number"},
-}  # a float32 array, in both MCAP writers
+# a float32 array (Schema.float32), in both MCAP writers
+FLOAT_ARRAY = {"type": "array", "items": {"type": "number"}}
 
 # Foxglove's image schemas in their JSON form (times {sec, nsec}, bytes base64), field for field as
 # the foxglove-sdk package ships them (tests/test_foxglove_schemas.py). Foxglove recognises an

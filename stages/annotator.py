@@ -149,9 +149,8 @@ class Annotator(Stage):
         self.missing: dict[tuple, set[str]] = {}  # ... and those not yet in the dataset
         self.new_items: dict[tuple, int] = {}
         self.done: set[tuple] = set()
-        self.round_arrived: dict[
-            int, float
-        ] = {}  # round -> when its first manifest came (monotonic)
+        # round -> when its first manifest came here (monotonic): the page's deadline counts from it
+        self.round_arrived: dict[int, float] = {}
         self.reminded_at = 0.0
         self.targets = self._targets()
         self.teacher, self.annotator = None, "ground_truth"

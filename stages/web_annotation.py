@@ -28,6 +28,7 @@ import itertools
 import json
 import logging
 import socket
+import sys
 import threading
 import time
 from collections import OrderedDict, deque
@@ -52,6 +53,14 @@ GRID_ITEMS = 48  # the head and the items after it in the grid
 UNDO_DEPTH = 100  # how many labels back undo can go
 QUEUE_BYTES = 256 * MiB  # the desk's images: ~1,700 720p JPEGs, or 97 raw 720p frames
 MAX_BODY = 16 * 1024  # a label request is a few dozen bytes
+# A person's page makes a request or two at a time: these bound what stalled or hostile clients hold.
+WORKERS = 16  # requests served at once; past that a connection gets 503 at once
+REQUEST_TIMEOUT_S = 10.0  # a connection that sends nothing for this long is closed
+_BUSY = b'{"error": "too many requests at once: try again"}'
+BUSY_RESPONSE = (
+    b"HTTP/1.1 503 Service Unavailable\r\nContent-Type: application/json\r\n"
+    b"Connection: close\r\nContent-Length: %d\r\n\r\n%s" % (len(_BUSY), _BUSY)
+)
 _CONTENT_TYPES = {"png": "image/png", "jpeg": "image/jpeg", "raw": "image/png"}
 
 
@@ -347,6 +356,7 @@ class _Handler(BaseHTTPRequestHandler):
 
     server_version = "harvestnet-annotator"
     sys_version = ""
+    timeout: float  # the socket's, set per server: a stalled client is let go
 
     def do_GET(self) -> None:
         self._serve(self._get)
@@ -360,7 +370,17 @@ class _Handler(BaseHTTPRequestHandler):
             self._check_token(url.query)
             route(url.path)
         except _ApiError as exc:
+            if exc.status == 403:  # one short line: who knocked without the token, and where
+                self.log.warning(
+                    "web annotator: refused %s %s from %s: %s",
+                    self.command,
+                    url.path,
+                    self.client_address[0],
+                    exc,
+                )
             self._json(exc.status, {"error": str(exc)})
+        except _CLIENT_GONE:
+            raise  # the server's handle_error says so in one line
         except Exception as exc:  # a bug must not take the server down; the person sees what failed
             self.log.exception("web annotator: %s %s failed", self.command, url.path)
             self._json(500, {"error": f"internal error: {exc}"})
@@ -434,6 +454,8 @@ class _Handler(BaseHTTPRequestHandler):
             body = json.loads(raw)
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise _ApiError(400, f"the body is not JSON: {exc}") from None
+        except RecursionError:  # nested deeper than the parser goes: no request of ours is
+            raise _ApiError(400, "the body is not a label request: nested too deep") from None
         if not isinstance(body, dict):
             raise _ApiError(400, "the body must be a JSON object")
         return body
@@ -460,19 +482,92 @@ class _Handler(BaseHTTPRequestHandler):
 
     def log_message(self, fmt: str, *args) -> None:
         # the default writes every request to stderr, query string (the token) included
-        self.log.debug("web annotator: %s %s", self.command, urlsplit(self.path).path)
+        # (a request that timed out before its request line has no command or path yet)
+        path = urlsplit(getattr(self, "path", "")).path
+        self.log.debug("web annotator: %s %s: %s", getattr(self, "command", "-"), path, fmt % args)
 
 
-class _Server6(ThreadingHTTPServer):
+# a client that went away mid-request: a reset, a broken pipe, a timed-out read
+_CLIENT_GONE = (ConnectionError, TimeoutError)
+
+
+class _Server(ThreadingHTTPServer):
+    """At most WORKERS requests at once, each on a thread of its own: past that a connection is
+    answered 503 at once, so stalled clients cannot pile up threads. A client that goes away
+    mid-request is one short line, not a traceback."""
+
+    log: logging.Logger
+    request_queue_size = 64  # the listen backlog: a burst is taken (and answered) at once
+    BUSY_LOG_S = 10.0  # at most one line this often about connections refused as busy
+
+    def __init__(self, address, handler) -> None:
+        super().__init__(address, handler)
+        self._slots = threading.BoundedSemaphore(WORKERS)
+        self._busy, self._busy_said = 0, -self.BUSY_LOG_S
+
+    def process_request(self, request, client_address) -> None:
+        if not self._slots.acquire(blocking=False):
+            self._busy += 1
+            if time.monotonic() - self._busy_said >= self.BUSY_LOG_S:
+                self._busy_said = time.monotonic()
+                self.log.warning(
+                    "web annotator: refused %d connection(s), the last from %s: %d requests at "
+                    "once already",
+                    self._busy,
+                    client_address[0],
+                    WORKERS,
+                )
+                self._busy = 0
+            try:
+                request.sendall(BUSY_RESPONSE)
+            except OSError:
+                pass
+            self.shutdown_request(request)
+            return
+        super().process_request(request, client_address)
+
+    def process_request_thread(self, request, client_address) -> None:
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self._slots.release()
+
+    def handle_error(self, request, client_address) -> None:
+        exc = sys.exc_info()[1]
+        if isinstance(exc, _CLIENT_GONE):
+            self.log.info(
+                "web annotator: a request from %s ended early: %s",
+                client_address[0],
+                type(exc).__name__,
+            )
+        else:
+            self.log.exception("web annotator: a request from %s failed", client_address[0])
+
+
+class _Server6(_Server):
     address_family = socket.AF_INET6
 
 
 class WebServer:
     """Serves a LabelDesk's page on host:port (port 0: a free one) from a daemon thread."""
 
-    def __init__(self, desk: LabelDesk, *, host: str, port: int, token: str, log: logging.Logger):
-        handler = type("Handler", (_Handler,), {"desk": desk, "token": token.encode(), "log": log})
-        self._httpd = (_Server6 if ":" in host else ThreadingHTTPServer)((host, port), handler)
+    def __init__(
+        self,
+        desk: LabelDesk,
+        *,
+        host: str,
+        port: int,
+        token: str,
+        log: logging.Logger,
+        request_timeout_s: float = REQUEST_TIMEOUT_S,
+    ):
+        handler = type(
+            "Handler",
+            (_Handler,),
+            {"desk": desk, "token": token.encode(), "log": log, "timeout": request_timeout_s},
+        )
+        server = type("Server", (_Server6 if ":" in host else _Server,), {"log": log})
+        self._httpd = server((host, port), handler)
         self._token = token
         self._thread = threading.Thread(
             target=self._httpd.serve_forever,

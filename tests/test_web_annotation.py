@@ -5,7 +5,10 @@ import json
 import logging
 import os
 import re
+import socket
 import stat
+import struct
+import threading
 import time
 import urllib.error
 import urllib.request
@@ -22,6 +25,7 @@ from harvestnet.stages.annotator import Params, class_names
 from harvestnet.stages.web_annotation import (
     GRID_ITEMS,
     TOKEN_HEADER,
+    WORKERS,
     LabelDesk,
     Offered,
     RoundProgress,
@@ -279,8 +283,56 @@ def test_bad_requests_get_a_clear_4xx_and_the_server_goes_on(server, desk):
         assert (status, message in payload["error"]) == (expected, True), (path, body, payload)
     status, payload = call(base, "POST", "/api/label", raw=b"{not json")
     assert status == 400 and "not JSON" in payload["error"]
+    status, payload = call(base, "POST", "/api/label", raw=b"[" * 7000 + b"]" * 7000)
+    assert status == 400 and "nested too deep" in payload["error"], "not a 500"
     assert desk.progress() == {"labelled": 0, "waiting": 1}
     assert call(base, "POST", "/api/label", {"item_id": msg["item_id"], "label": 0})[0] == 200
+
+
+def test_stalled_and_aborted_clients_cannot_pile_up_threads_or_tracebacks(desk, caplog):
+    """Each connection that sends nothing is let go after the request timeout; past WORKERS at
+    once a connection gets 503 at once; a client that resets mid-request is one short line."""
+    log = logging.getLogger("web-test")
+    web = WebServer(desk, host="127.0.0.1", port=0, token=TOKEN, log=log, request_timeout_s=1.0)
+    web.start()
+    base, address = base_of(web), ("127.0.0.1", web.port)
+    threads = threading.active_count()
+    stalled = []
+    try:
+        with caplog.at_level(logging.INFO, logger="web-test"):
+            for _ in range(WORKERS + 40):  # half a request each, then silence
+                s = socket.create_connection(address)
+                s.sendall(b"POST /api/label HTTP/1.1\r\nContent-Length: 100\r\n")
+                stalled.append(s)
+            time.sleep(0.3)
+            assert threading.active_count() <= threads + WORKERS, "one thread per request, bounded"
+            extra = socket.create_connection(address)
+            extra.settimeout(5)
+            assert extra.recv(4096).startswith(b"HTTP/1.1 503 "), "busy: said at once"
+            extra.close()
+            # a few clients that reset the connection in the middle of their request
+            for _ in range(5):
+                s = socket.create_connection(address)
+                s.sendall(b"GET /api/next?token=" + TOKEN.encode() + b" HTTP/1.1\r\n")
+                s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+                s.close()  # an RST, not a FIN
+            assert wait_for(lambda: threading.active_count() <= threads + 1, timeout=10), (
+                "each stalled connection timed out and its thread ended"
+            )
+            assert call(base, "GET", "/api/next")[0] == 200, "and the page is served again"
+            assert call(base, "GET", "/api/next", token="wrong-token-0123456789")[0] == 403
+    finally:
+        for s in stalled:
+            s.close()
+        web.close()
+    assert not [r for r in caplog.records if r.exc_info], "no traceback for a client's doing"
+    assert all(len(r.getMessage()) < 200 for r in caplog.records)
+    refused = [r.getMessage() for r in caplog.records if "refused GET" in r.getMessage()]
+    assert refused == [
+        "web annotator: refused GET /api/next from 127.0.0.1: missing or wrong token: open the "
+        "URL the annotator wrote to its .url file"
+    ]
+    assert any("requests at once already" in r.getMessage() for r in caplog.records)
 
 
 def test_raw_images_are_served_as_png(server, desk):
@@ -573,6 +625,9 @@ def test_web_mode_labels_a_round_through_the_pipeline(tmp_path, router_endpoint)
         url = url_file.read_text().strip()
         assert url.startswith("http://127.0.0.1:") and url.endswith(f"/?token={TOKEN}")
         base = url.split("/?")[0]
+        # the person starts when the console says the round's items await labels, and where:
+        # the URL, never its token
+        launcher.expect(f"round 0: 4 of 4 items await labels at {base}/ ", timeout=150)
         deadline = time.monotonic() + 150
         while launcher.proc.poll() is None and time.monotonic() < deadline:
             try:
@@ -597,9 +652,6 @@ def test_web_mode_labels_a_round_through_the_pipeline(tmp_path, router_endpoint)
     assert code == 0, out[-4000:]
     assert len(labelled) == 4, out[-4000:]
     assert "round 0 from local/sampler labelled: 4 items" in out
-    # where the person is needed, in the launcher's console: the URL, never its token (the count is
-    # what the manifest found unlabelled: this quick "person" may have labelled some before it came)
-    assert re.search(r"round 0: [1-4] of 4 items await labels at http://127\.0\.0\.1:\d+/ ", out)
     assert TOKEN not in out
     assert not url_file.exists(), "the URL is removed once the page is gone"
     db = Dataset(layout.database_path(run_root))

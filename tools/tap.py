@@ -1,6 +1,6 @@
 """harvestnet-tap: look at a running pipeline's bus — which stages are alive, what they publish,
 how fast — record it to MCAP, serve it live to Foxglove, or publish its decisions and θ as ROS 2
-topics. The tap is a Zenoh client of the
+topics; `info` describes an MCAP file (a recording or a round cache). The tap is a Zenoh client of the
 pipeline's router and only listens; what attaching it costs the pipeline is measured in
 docs/tools.md.
 """
