@@ -91,6 +91,30 @@ def encoded_shape(data: bytes, fmt: str) -> tuple[int, int, int]:
     return height, width, 3
 
 
+# Past 8K (33 MP) no camera's frame: an image whose header claims more is refused before it is
+# decoded (a few KB of PNG can claim gigabytes of pixels).
+MAX_PIXELS = 40_000_000
+
+
+def checked_shape(data: bytes, fmt: str, shape) -> tuple[int, int, int]:
+    """The (H, W, 3) an item's image decodes to, having decoded it whole; ValueError naming what
+    is wrong: bytes that are not the image they say, a shape (empty: none given) they do not have,
+    more than MAX_PIXELS."""
+    declared = tuple(shape or ())
+    if fmt == "raw":
+        if len(declared) != 3 or declared[2] != 3:
+            raise ValueError(f"a raw image needs an (H, W, 3) shape, got {list(declared)}")
+        found = declared
+    else:
+        found = encoded_shape(data, fmt) if fmt in _PIL_FORMATS else _decode(data, fmt, None, None)
+        if declared and declared != found:
+            raise ValueError(f"it decodes to {found}, not the {declared} it says")
+    if found[0] * found[1] > MAX_PIXELS:
+        raise ValueError(f"{found[1]}x{found[0]} pixels is more than any camera's ({MAX_PIXELS})")
+    _decode(data, fmt, found if fmt == "raw" else None, None)  # every byte of it
+    return found
+
+
 @dataclass(frozen=True)
 class Encoded:
     """An image as it came, still encoded (a ROS camera's JPEG): passed on as it is, it costs

@@ -25,7 +25,7 @@ from pydantic import Field, field_validator, model_validator
 from harvestnet import initial_data, scenario, sources
 from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
-from harvestnet.images import decode_image
+from harvestnet.images import checked_shape, decode_image
 from harvestnet.model_spec import LocalModel
 from harvestnet.stages.base import Buffer, NoParams, Stage
 from harvestnet.stages.web_annotation import (
@@ -153,6 +153,8 @@ class Annotator(Stage):
         self.round_arrived: dict[int, float] = {}
         self.reminded_at = 0.0
         self.targets = self._targets()
+        # the model's classes: a label beyond them is refused (unknown: any label from 0 is taken)
+        self.classes = class_names(self.topo) or ()
         self.teacher, self.annotator = None, "ground_truth"
         if self.params.teacher is not None:
             # torch only for a teacher: the other modes start without it (harvestnet/model_spec.py)
@@ -180,7 +182,7 @@ class Annotator(Stage):
         # a connection of its own, used only under the desk's lock from the server's threads
         self.desk = LabelDesk(
             Dataset(self.topo.cloud_database, any_thread=True),
-            class_names(self.topo),
+            self.classes or None,
             annotator=self.annotator,
             max_bytes=self.buffer_bytes("queue"),
         )
@@ -323,6 +325,7 @@ class Annotator(Stage):
             self._maybe_done(cache)
 
     def _label(self, msg: dict) -> int | None:
+        """The item's label (its image decodes: _storable)."""
         if self.teacher is None:
             return msg["truth"]
         shape = tuple(msg["shape"]) or None
@@ -336,26 +339,47 @@ class Annotator(Stage):
         if self.desk is not None:
             self._offer(msg)
             return
-        try:
-            label = self._label(msg)
-        except (
-            ValueError
-        ) as exc:  # an image the teacher cannot decode: not acknowledged, kept robot-side
-            self.counters["undecodable"] += 1
-            self.log.warning("item %s: %s", msg["item_id"], exc)
+        if not self._storable(msg):
             return
+        label = self._label(msg)
         if label is None:
-            self.counters["unlabellable"] += (
-                1  # no ground truth: not acknowledged, so it is kept robot-side
-            )
+            # no ground truth: not acknowledged, so it is kept robot-side
+            self.counters["unlabellable"] += 1
+            return
+        if isinstance(label, bool) or not 0 <= label < (len(self.classes) or label + 1):
+            self._refuse(msg, "unknown_label", f"label {label!r} is no class of the model's")
             return
         item_id, inserted = self.dataset.add(
             **harvest_fields(msg), label=label, annotator=self.annotator
         )
+        self._stored(msg, item_id, inserted)
+
+    def _storable(self, msg: dict) -> bool:
+        """What goes into the dataset is checked first: one bad row would fail every training
+        after it. The content must hash to its id and the image decode whole, at the shape the item
+        says and a camera's size (else it is refused, counted and not acknowledged: the robot keeps
+        it)."""
+        item_id = content_hash(msg["image"])
         if item_id != msg["item_id"]:
             self._hash_mismatch(msg, item_id)
-            return
-        self._stored(msg, item_id, inserted)
+            return False
+        try:
+            checked_shape(msg["image"], msg["format"], msg["shape"])
+        except (ValueError, TypeError) as exc:
+            self._refuse(msg, "bad_image", str(exc))
+            return False
+        return True
+
+    def _refuse(self, msg: dict, kind: str, why: str) -> None:
+        """Counted; logged once per kind (a flood of them is one line and a counter)."""
+        self.counters[kind] += 1
+        if self.counters[kind] == 1:
+            self.log.warning(
+                "item %s not stored: %s (further such items are counted as %s)",
+                msg["item_id"],
+                why,
+                kind,
+            )
 
     def _offer(self, msg: dict) -> None:
         """Web mode: the item waits for a person, unless the dataset has it already."""
@@ -363,16 +387,9 @@ class Annotator(Stage):
             msg["item_id"]
         ):  # the uploader resends until the person has labelled it
             return
-        item_id = content_hash(msg["image"])
-        if item_id != msg["item_id"]:
-            self._hash_mismatch(msg, item_id)
+        if not self._storable(msg):  # and the person must see the image
             return
-        try:  # the person must see the image: refuse what no browser could show
-            decode_image(msg["image"], msg["format"], tuple(msg["shape"]) or None)
-        except ValueError as exc:
-            self.counters["undecodable"] += 1
-            self.log.warning("item %s: %s", msg["item_id"], exc)
-            return
+        item_id = msg["item_id"]
         if self.dataset.contains(item_id):
             self._stored(msg, item_id, inserted=False)
             return
