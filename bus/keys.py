@@ -2,7 +2,18 @@
 
 from __future__ import annotations
 
+import re
+
 ROOT = "harvestnet"
+# A pipeline, host, robot, stage or sampler name: one key chunk (no wildcards or separators), and
+# so also a safe folder name (no "/", no "..").
+NAME = r"^[A-Za-z0-9_-]+$"
+
+
+def is_name(value: object) -> bool:
+    return isinstance(value, str) and re.fullmatch(NAME, value) is not None
+
+
 ALIVE = "alive"  # liveliness token of a stage
 HEARTBEAT = "heartbeat"  # periodic health and counters of a stage
 

@@ -21,12 +21,12 @@ or `--set stages.source-robot-2.params.seed=7`) refines that robot's copy, key b
 
 from __future__ import annotations
 
-import re
 from collections.abc import Callable
 from typing import Any
 
+from harvestnet.bus import keys
+
 ROBOT, INDEX = "{robot}", "{robot_index}"
-NAME = re.compile(r"^[A-Za-z0-9_-]+$")
 
 Error = Callable[[tuple, str], Exception]
 
@@ -46,7 +46,7 @@ def expand(data: dict, lines: dict, error: Error) -> None:
     if not isinstance(robots, list) or not robots:
         raise error(("robots",), "should be a non-empty list of robot names")
     for i, robot in enumerate(robots):
-        if not isinstance(robot, str) or not NAME.match(robot):
+        if not keys.is_name(robot):
             raise error(("robots", i), "a robot name may hold only letters, digits, '_' and '-'")
         if robot in robots[:i]:
             raise error(("robots", i), f"robot {robot!r} is listed twice")

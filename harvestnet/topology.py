@@ -36,7 +36,7 @@ from harvestnet.storage import layout
 from harvestnet.storage.database import check_url
 from harvestnet.storage.database import describe as describe_database
 
-NAME = r"^[A-Za-z0-9_-]+$"  # one Zenoh key chunk, no wildcards or separators
+NAME = keys.NAME
 
 
 class TopologyError(ValueError):
@@ -565,6 +565,9 @@ def load(
 
     if not model.hosts:
         raise error(("hosts",), "at least one host is needed")
+    for name in model.hosts:  # a key chunk, and a robot's folder name
+        if not re.match(NAME, name):
+            raise error(("hosts", name), "a host name may hold only letters, digits, '_' and '-'")
     check_zenoh(model, error)
     if model.zenoh.router.host is not None and model.zenoh.router.host not in model.hosts:
         raise error(

@@ -41,6 +41,8 @@ from harvestnet.bus.session import (
 from harvestnet.storage.database import DatabaseUnreachable
 
 HEARTBEAT_S = 1.0
+# message fields that name a robot or a sampler: each must be a plain name (bus/keys.py NAME)
+NAMED_FIELDS = ("robot", "sampler")
 EXIT_CANNOT_START = 2  # bad configuration (a missing file, a wrong path): restarting will not help
 
 
@@ -480,6 +482,16 @@ class Stage:
             messages, malformed = decode_all(payload, self.INPUTS[port].schema)
         except MalformedMessage as exc:
             messages, malformed = [], [exc]
+        malformed, named = list(malformed), []
+        for msg in messages:
+            field = next((f for f in NAMED_FIELDS if f in msg and not keys.is_name(msg[f])), None)
+            if field is None:
+                named.append(msg)
+            else:  # a name becomes a folder and a key chunk: "../../x" must not lead anywhere
+                malformed.append(
+                    MalformedMessage("bad_name", f"{field} {msg[field]!r} is no plain name")
+                )
+        messages = named
         for exc in malformed:
             tag = f"malformed.{port}.{exc.kind}"
             self.counters[tag] += 1

@@ -14,6 +14,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+from harvestnet.bus import keys
+
 ROUND_CACHE_GLOB = "round-*.mcap"
 JOURNAL_SUFFIX = ".part"
 COMPACTING_SUFFIX = ".compacting"
@@ -23,7 +25,10 @@ _ROUND_CACHE = re.compile(r"round-(\d+)\.mcap")
 
 
 def cache_dir(root: Path, robot: str) -> Path:
-    """A robot's round caches: <root>/robots/<robot>/caches/<sampler>/round-NNNNN.mcap."""
+    """A robot's round caches: <root>/robots/<robot>/caches/<sampler>/round-NNNNN.mcap.
+    ValueError for a robot that is no plain name (it must not lead out of the root)."""
+    if not keys.is_name(robot):
+        raise ValueError(f"{robot!r} is no robot name")
     return root / "robots" / robot / "caches"
 
 
@@ -60,6 +65,8 @@ def sampler_cache_dirs(root: Path, sampler: str) -> list[Path]:
 
 def round_cache_path(directory: Path, sampler: str, round_index: int) -> Path:
     """Round r's cache; `directory` is a robot's cache_dir."""
+    if not keys.is_name(sampler):
+        raise ValueError(f"{sampler!r} is no sampler name")
     return Path(directory) / sampler / f"round-{round_index:05d}.mcap"
 
 

@@ -197,6 +197,32 @@ def test_an_end_marker_that_overtakes_its_rounds_first_item_still_closes_the_rou
 
 
 @pytest.mark.integration
+def test_a_robot_or_sampler_that_is_no_plain_name_leads_nowhere(writer, tmp_path):
+    """Issue 24: a forged decision with robot "../../../../x" made the writer create a journal
+    outside the storage root. A name is checked at the port (every stage's): counted, dropped."""
+    for forged in (
+        {"robot": "../../../../x"},
+        {"sampler": "../escape"},
+        {"robot": "a/b"},
+        {"robot": ".."},
+    ):
+        writer.kit.feed("decisions", make.decision(round=77, seq=0, **forged))
+        writer.kit.feed("frames", make.frame(round=77, seq=0, **forged))
+    writer.item(0, 0)
+    writer.kit.drain()
+    escape = (writer.kit.topo.storage_root / "robots" / "../../../../x").resolve()
+    assert not escape.exists(), escape
+    assert not list(tmp_path.rglob("*round-00077*"))
+    counters = writer.kit.counters()
+    assert counters["malformed.decisions.bad_name"] == 4, counters
+    assert counters["malformed.frames.bad_name"] == 4, counters
+    assert writer.journal(0)[0] == [fid(0, 0)], "the good item went on"
+    warned = [m for m in writer.kit.logs() if "bad_name" in m]
+    assert len(warned) == 2 and "robot '../../../../x' is no plain name" in warned[0], warned
+    with pytest.raises(ValueError, match="no robot name"):
+        cache_dir(tmp_path, "../x")
+
+
 def test_a_full_disk_drops_the_frames_it_cannot_write_and_the_writer_keeps_going(tmp_path, bus):
     path = tmp_path / "topology.yaml"
     path.write_text(topology_text(tmp_path, bus.endpoint))

@@ -154,6 +154,13 @@ def test_set_overrides_are_typed_and_validated(tmp_path):
             "pipeline",
             "should match pattern",
         ),
+        (  # a host is a key chunk and a robot's folder: no dots, no slashes
+            "  local: {}",
+            "  local.1: {}",
+            "local.1: {}",
+            "hosts.local.1",
+            "a host name may hold only letters, digits, '_' and '-'",
+        ),
     ],
 )
 def test_errors_name_file_line_and_field(tmp_path, old, new, needle, field, message):
