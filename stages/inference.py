@@ -9,6 +9,7 @@ frame of a later round switches to it.
 from __future__ import annotations
 
 import time
+from collections import Counter
 
 import numpy as np
 from pydantic import Field
@@ -76,6 +77,7 @@ class Inference(RoundFollower):
         self.pending = None  # (version, through_round, model) waiting for the round boundary
         self.round = None  # the round being processed
         self.batch: list[dict] = []
+        self.undecodable: Counter = Counter()  # per round: frames whose image did not decode
         self.batch_due = 0.0  # when the batch being gathered must run
         local = self.params.model
         # a restarted inference: frames may come before the replay of the cloud's latest model
@@ -167,17 +169,24 @@ class Inference(RoundFollower):
         # in memory at full size
         size = self.model.input_size
         c0 = time.process_time()
-        images = np.stack(
-            [decode_image(m["image"], m["format"], tuple(m["shape"]), size) for m in batch]
-        )
+        images, frames = [], []
+        for m in batch:
+            try:
+                images.append(decode_image(m["image"], m["format"], tuple(m["shape"]), size))
+                frames.append(m)
+            except (ValueError, TypeError) as exc:  # one bad image: dropped, its batch goes on
+                self._undecodable(m, exc)
+        if not frames:
+            self.handled(batch[0]["round"], len(batch))
+            return
         c1 = time.process_time()
-        labels, conf, emb = perception.predict(self.model, images)
+        labels, conf, emb = perception.predict(self.model, np.stack(images))
         # CPU of the decode and of the model, apart: what the rest of the stage costs is the difference
         self.counters["decode_cpu_us"] += round((c1 - c0) * 1e6)
         self.counters["model_cpu_us"] += round((time.process_time() - c1) * 1e6)
         conf, emb = conf.astype(np.float32, copy=False), emb.astype(np.float32, copy=False)
         with self.batched():  # the batch's predictions in one put
-            for m, label, c, e in zip(batch, labels.tolist(), conf, emb):
+            for m, label, c, e in zip(frames, labels.tolist(), conf, emb):
                 self.publish(
                     "predictions",
                     robot=m["robot"],
@@ -193,6 +202,19 @@ class Inference(RoundFollower):
             self.counters["batches"] += 1
             # a batch is one round's frames: on_frames flushes it when a later round's comes
             self.handled(batch[0]["round"], len(batch))
+
+    def _undecodable(self, frame: dict, exc: Exception) -> None:
+        """Counted per round: the round's end marker promises no prediction for it, and says it is
+        lost (the sampler waits for none)."""
+        self.undecodable[frame["round"]] += 1
+        self.counters["undecodable"] += 1
+        if self.counters["undecodable"] == 1:
+            self.log.warning(
+                "frame %s: its image does not decode (%s); dropped, and further such frames are "
+                "counted as undecodable",
+                frame["frame_id"],
+                exc,
+            )
 
     def _no_model_in_time(self) -> None:
         if self.early.expired():
@@ -224,12 +246,13 @@ class Inference(RoundFollower):
             )
         elif missing:
             self.log.warning("round %d: %d frames never arrived (latest-wins link)", r, missing)
+        bad = self.undecodable.pop(r, 0)
         self.publish(
             "rounds",
             robot=robot,
             round=r,
             event="end",
-            frames=self.closer.handled[r],
+            frames=self.closer.handled[r] - bad,  # the predictions sent
             model_version=self.version,
-            lost=missing,
+            lost=missing + bad,
         )

@@ -101,3 +101,42 @@ def test_a_device_that_is_not_there_stops_the_start_with_one_line(tmp_path):
         kit.start()
     kit.close()
     assert perception.pick_device("auto").type == "cpu"
+
+
+@pytest.mark.filterwarnings("ignore:`torch.jit.trace:DeprecationWarning")
+@pytest.mark.filterwarnings("ignore:`torch.jit.load:DeprecationWarning")
+def test_a_frame_whose_image_does_not_decode_is_dropped_and_its_batch_goes_on(tmp_path):
+    """Issue 24: a schema-valid frame with a bad image crashed inference and lost its batch."""
+    model = perception.build("small_cnn", 4).eval()
+    traced = torch.jit.trace(model, torch.zeros(1, 3, 32, 32))
+    traced.save(str(tmp_path / "detector.pt"))
+    overrides = [
+        "stages.inference.inputs={frames: source.frames, rounds: source.rounds}",
+        f"stages.inference.params.model={{format: torchscript, weights: {tmp_path / 'detector.pt'}, "
+        "num_classes: 4}",
+        "stages.inference.params.batch_wait_ms=50",  # the six frames go as one batch
+    ]
+    kit = StageKit((ROOT / "topology.yaml").read_text(), "inference", tmp_path, overrides=overrides)
+    threads = torch.get_num_threads()
+    try:
+        kit.start()
+        for seq in range(6):
+            frame = make.frame(seq=seq, frame_id=f"f{seq}")
+            if seq in (2, 4):  # a PNG that is not, and raw bytes short of their shape
+                frame |= {"image": b"\x89PNG garbage"} if seq == 2 else {"format": "raw"}
+            kit.feed("frames", frame)
+        kit.feed("rounds", make.marker(frames=6))
+        assert wait_for(lambda: kit.tick() or kit.published("rounds"), timeout=10), kit.logs()
+        predicted = sorted(p["seq"] for p in kit.published("predictions"))
+        [marker] = kit.published("rounds")
+        counters, logs = kit.counters(), kit.logs()
+        assert kit.stage.state != "failed"
+        kit.stop()
+    finally:
+        kit.close()
+        torch.set_num_threads(threads)
+    assert predicted == [0, 1, 3, 5], "the good frames of the batch"
+    assert (marker["frames"], marker["lost"]) == (4, 2), "the sampler waits for 4 predictions"
+    assert counters["undecodable"] == 2 and counters.get("batches") == 1, counters
+    assert len([m for m in logs if "does not decode" in m]) == 1, "logged once"
+    assert not [m for m in logs if "never arrived" in m], "not blamed on the link"
