@@ -261,6 +261,9 @@ class Topology:
 # ---- YAML with line numbers -------------------------------------------------------------------
 
 _SCALARS = yaml.SafeLoader("")  # only its scalar constructors are used
+MAX_VALUES = (
+    100_000  # a topology holds hundreds; a fleet of a thousand robots some tens of thousands
+)
 
 
 Lines = dict[tuple, tuple[str, int | None]]  # a value's path -> (file, line); "--set" for overrides
@@ -285,9 +288,32 @@ def _compose(text: str, file: str) -> tuple[Any, Lines]:
             file, mark.line + 1 if mark else None, "", f"not valid YAML: {problem}"
         ) from None
     lines: Lines = {}
+    inside: set[int] = set()  # the nodes being built: an alias to one of them is a loop
 
     def build(node: yaml.Node, path: tuple) -> Any:
         lines[path] = (file, node.start_mark.line + 1)
+        # aliases are shared nodes: a loop never ends, and nested ones ("billion laughs") expand
+        # exponentially; a topology has hundreds of values
+        if id(node) in inside:
+            raise TopologyError(
+                file, node.start_mark.line + 1, _dotted(path), "a YAML alias that contains itself"
+            )
+        if len(lines) > MAX_VALUES:
+            raise TopologyError(
+                file,
+                node.start_mark.line + 1,
+                _dotted(path),
+                f"more than {MAX_VALUES} values once its aliases are expanded",
+            )
+        if isinstance(node, yaml.CollectionNode):
+            inside.add(id(node))
+            try:
+                return build_collection(node, path)
+            finally:
+                inside.discard(id(node))
+        return _SCALARS.construct_object(node)
+
+    def build_collection(node: yaml.CollectionNode, path: tuple) -> Any:
         if isinstance(node, yaml.MappingNode):
             out = {}
             for k, v in node.value:
@@ -307,9 +333,7 @@ def _compose(text: str, file: str) -> tuple[Any, Lines]:
                 out[key] = build(v, path + (key,))
                 lines[path + (key,)] = (file, k.start_mark.line + 1)
             return out
-        if isinstance(node, yaml.SequenceNode):
-            return [build(v, path + (i,)) for i, v in enumerate(node.value)]
-        return _SCALARS.construct_object(node)
+        return [build(v, path + (i,)) for i, v in enumerate(node.value)]
 
     return (build(root, ()) if root is not None else None), lines
 

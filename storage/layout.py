@@ -11,6 +11,7 @@ A round's cache and the files beside it (<root>/robots/<robot>/caches/<sampler>/
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
@@ -22,6 +23,21 @@ COMPACTING_SUFFIX = ".compacting"
 ACKS_SUFFIX = ".acks"
 UPLOADED_SUFFIX = ".uploaded"
 _ROUND_CACHE = re.compile(r"round-(\d+)\.mcap")
+
+
+def root_problem(root: Path) -> str | None:
+    """Why the storage root cannot hold a run (a file in its place, a folder this user may not
+    write, or one that cannot be made), or None."""
+    if root.exists():
+        if not root.is_dir():
+            return f"{root} is a file, not a folder"
+        if not os.access(root, os.W_OK | os.X_OK):
+            return f"{root} is a folder this user may not write to"
+        return None
+    parent = next(p for p in root.parents if p.exists())
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        return f"{root} cannot be made: {parent} is not a folder this user may write to"
+    return None
 
 
 def cache_dir(root: Path, robot: str) -> Path:

@@ -320,6 +320,23 @@ BAD_FILES = [
         "stages.inference.inputs.model: 'harvestnet//model' is not a Zenoh key expression: Invalid Key Expr "
         "`harvestnet//model`: empty chunks are forbidden, as well as leading and trailing slashes",
     ),
+    (
+        "a YAML alias that contains itself",  # was a RecursionError traceback
+        ("rounds:\n", "loop: &loop [*loop]\nrounds:\n"),
+        "loop: &loop",
+        "loop.0: a YAML alias that contains itself",
+    ),
+    (
+        "aliases that expand past any topology",  # a "billion laughs" file: --check hung
+        (
+            "rounds:\n",
+            "l0: &l0 [x, x, x, x, x, x, x, x, x, x]\n"
+            + "".join(f"l{i}: &l{i} [{', '.join([f'*l{i - 1}'] * 10)}]\n" for i in range(1, 9))
+            + "rounds:\n",
+        ),
+        "l0: &l0",
+        "l4.7.8.8.8.0: more than 100000 values once its aliases are expanded",
+    ),
 ]
 
 
@@ -337,6 +354,18 @@ def test_a_bad_topology_file_is_refused_with_its_line_and_a_plain_message(
     with pytest.raises(TopologyError) as err:
         topology.load(path)
     assert str(err.value) == expected
+
+
+def test_a_storage_root_that_cannot_hold_a_run_is_refused_by_check(tmp_path):
+    """It was a raw NotADirectoryError traceback at run time."""
+    (tmp_path / "a-file").write_text("")
+    for root, why in (
+        (tmp_path / "a-file", f"{tmp_path / 'a-file'} is a file, not a folder"),
+        (tmp_path / "a-file" / "run", "cannot be made: " + str(tmp_path / "a-file")),
+    ):
+        run = launch("topology.yaml", "--check", "--set", f"storage.root={root}", timeout=60)
+        assert run.returncode == 2 and run.stderr.startswith("error: --set: storage.root: ")
+        assert why in run.stderr and len(run.stderr.splitlines()) == 1, run.stderr
 
 
 def test_an_unreachable_router_is_named_at_once_and_the_launch_fails_within_seconds(tmp_path):

@@ -522,6 +522,8 @@ def main(argv: list[str] | None = None) -> int:
             )
         for st in topo.stages_on(args.host):  # another host's files are not here to check
             registry.kind(st.kind).check(topo, st)
+        if problem := layout.root_problem(topo.storage_root):
+            raise topo.error(("storage", "root"), problem)
     except topology.TopologyError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
