@@ -489,7 +489,10 @@ def _tensor(name: str, spec: object, shape: tuple[int, ...]) -> torch.Tensor:
             f"tensor {name!r} has {len(spec['data'])} bytes, {spec['dtype']} {list(shape)} needs "
             f"{int(np.prod(shape)) * dtype.itemsize}"
         )
-    return torch.from_numpy(np.frombuffer(spec["data"], dtype=dtype).reshape(shape).copy())
+    array = np.frombuffer(spec["data"], dtype=dtype).reshape(shape)
+    if dtype.kind == "f" and not np.isfinite(array).all():  # it would predict NaN for every frame
+        raise ValueError(f"tensor {name!r} holds NaN or infinite values")
+    return torch.from_numpy(array.copy())
 
 
 def balanced_weights(labels: np.ndarray, num_classes: int) -> np.ndarray:

@@ -16,6 +16,7 @@ decorate it with `@register`; tests/test_policies.py then runs it through the re
 from __future__ import annotations
 
 import heapq
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import ClassVar, Literal
@@ -169,6 +170,12 @@ class ScoreKind:
     # the target images' embeddings (from the tuner), and each frame's own
     needs_references: bool = False
     fitted_by_tuner: bool = True  # the tuner fits its θ; otherwise θ is the topology's
+    # the values a score (and so a θ worth applying) can take; a θ outside is refused
+    low: float = 0.0
+    high: float = 1.0
+
+    def holds(self, threshold: float) -> bool:
+        return math.isfinite(threshold) and self.low <= threshold <= self.high
 
 
 SCORES: dict[str, ScoreKind] = {
@@ -181,6 +188,7 @@ SCORES: dict[str, ScoreKind] = {
         "median squared L2 from the embedding to the target images' (the references)",
         lower_is_better=True,
         needs_references=True,
+        high=math.inf,
     ),
     "entropy": ScoreKind(
         lambda conf, embedding, targets, references: normalised_entropy(conf),

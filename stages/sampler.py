@@ -133,6 +133,18 @@ class Sampler(RoundFollower):
         if self.params.score == "distance" and not msg["references"]:
             self.counters["params_without_references"] += 1
             return
+        if not policies.SCORES[self.params.score].holds(msg["threshold"]):
+            # a θ no score reaches (NaN, -5, 1e9) would cache all or nothing from now on
+            self.counters["threshold_out_of_range"] += 1
+            if self.counters["threshold_out_of_range"] == 1:
+                self.log.warning(
+                    "θ v%d = %r is no %s threshold: not applied (further ones are counted as "
+                    "threshold_out_of_range)",
+                    msg["version"],
+                    msg["threshold"],
+                    self.params.score,
+                )
+            return
         if msg["version"] <= max(self.version, self.pending["version"] if self.pending else 0):
             return
         self.pending = msg

@@ -103,6 +103,18 @@ def test_serialisation_round_trip_gives_identical_outputs(trained, d0):
         assert np.array_equal(x, y)
 
 
+def test_a_model_with_a_nan_or_infinite_weight_is_rejected(trained):
+    """Issue 24: inference took a NaN-weight model, and the tuner went silent on it."""
+    for bad in (float("nan"), float("inf")):
+        model = build("small_cnn", **CONFIG)
+        model.load_state_dict(trained.state_dict())
+        with torch.no_grad():
+            next(model.parameters()).view(-1)[7] = bad
+        data = model_to_bytes(model, "small_cnn", CONFIG, {})
+        with pytest.raises(ValueError, match="holds NaN or infinite values"):
+            model_from_bytes(data)
+
+
 def test_random_bytes_are_rejected():
     with pytest.raises(ValueError):
         model_from_bytes(np.random.default_rng(0).bytes(256))

@@ -117,3 +117,22 @@ def test_each_policy_fills_its_own_cache_as_it_should(tmp_path, router_endpoint)
     report = json.loads((tmp_path / "run" / "report.json").read_text())
     for r in range(ROUNDS):
         assert set(report["rows"][str(r)]["caches"]) == {"sampler", *ARMS}
+
+
+def test_a_threshold_no_score_reaches_is_not_applied(tmp_path):
+    """Issue 24: θ of -5, NaN or 1e9 was taken as it came, caching all or nothing from then on."""
+    from harvestnet.stages.testing import StageKit, make
+
+    kit = StageKit((ROOT / "topology.yaml").read_text(), "sampler", tmp_path)
+    kit.start()
+    try:
+        for version, theta in enumerate((float("nan"), -5.0, 1e9, float("inf")), start=1):
+            kit.feed("params", make.params(version=version, threshold=theta))
+        kit.feed("params", make.params(version=5, threshold=0.6))
+        kit.drain()
+        assert [r["version"] for r in kit.published("ready")] == [5], "ready only for a real θ"
+        assert kit.stage.threshold == 0.6 and kit.stage.version == 5
+        assert kit.counters()["threshold_out_of_range"] == 4
+        assert len([m for m in kit.logs() if "is no confidence threshold" in m]) == 1
+    finally:
+        kit.close()
