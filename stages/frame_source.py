@@ -259,7 +259,11 @@ class FrameSource(Stage):
         if base is None or msg["robot"] != self.host:
             return  # a round this start sent nothing of, or another robot's frame
         # A frame this stage sent before a restart has an index below 0: not in this window.
-        self.taken = max(self.taken, base + msg["seq"] + 1)
+        taken = base + msg["seq"] + 1
+        if taken > self.sent:  # a frame not sent yet: taken as the last one sent, so a forged
+            self.counters["progress_ahead"] += 1  # seq of 2^62 cannot turn the pacing off
+            taken = self.sent
+        self.taken = max(self.taken, taken)
         self._pump()
 
     def tick(self) -> None:

@@ -16,7 +16,7 @@ from harvestnet.stages.testing import make
 
 pytestmark = pytest.mark.integration
 
-WINDOW, FRAMES = 8, 16
+WINDOW, FRAMES = 8, 24
 READY = "harvestnet/fstest/local/tester/ready"  # a stage of no topology: the test
 TOPOLOGY = """
 pipeline: fstest
@@ -123,7 +123,12 @@ def test_the_window_bounds_the_frames_in_flight_and_a_pause_between_rounds_is_no
     consumer.wait_frames(0, WINDOW + 4)
     consumer.took(0, 3)  # a repeat frees nothing
     consumer.wait_frames(0, WINDOW + 4)
-    consumer.took(0, FRAMES - 1)  # the rest of the round
+    consumer.took(0, 2**62)  # a seq never sent (forged): it frees what is in flight, no more
+    consumer.wait_frames(0, 2 * WINDOW + 4)
+    assert FRAMES > 2 * WINDOW + 4, "else the round's end, not the window, would stop it"
+    consumer.took(0, 2 * WINDOW + 3)  # all sent so far: the rest of the round may go
+    consumer.wait_frames(0, FRAMES)
+    consumer.took(0, FRAMES - 1)
     assert wait_for(lambda: 0 in consumer.ends, timeout=10), consumer.out
     assert consumer.of_round(0) == FRAMES
 
@@ -135,11 +140,10 @@ def test_the_window_bounds_the_frames_in_flight_and_a_pause_between_rounds_is_no
     consumer.wait_frames(1, WINDOW)
     assert "window has been full" not in consumer.out
     # A consumer that takes nothing for 2 s with the window full has lost frames: the source goes on
-    # (twice: the round's last window too waits to be taken before its end marker).
-    assert wait_for(lambda: 1 in consumer.ends, timeout=10), (consumer.frames, consumer.out)
-    assert consumer.out.count("window has been full for 2 s; taking its 8 frames as lost") == 2, (
-        consumer.out
-    )
+    # (for each window: the round's last one too waits to be taken before its end marker).
+    assert wait_for(lambda: 1 in consumer.ends, timeout=15), (consumer.frames, consumer.out)
+    stalls = consumer.out.count("window has been full for 2 s; taking its 8 frames as lost")
+    assert stalls == FRAMES // WINDOW, consumer.out
     assert consumer.frames == [(r, s) for r in range(2) for s in range(FRAMES)]
 
 

@@ -127,3 +127,25 @@ def test_a_marker_value_of_the_wrong_type_is_refused_on_the_bus():
     payload = encode(schemas.ROUND, robot="local", round=0, event="end", frames=9, cached="3")
     with pytest.raises(MalformedMessage, match="RoundMarker.cached is str"):
         decode(payload, schemas.ROUND)
+
+
+def test_messages_of_no_round_of_the_run_or_without_scores_leave_the_table_alone():
+    """Issue 24: Metrics with empty values for round -1 crashed the launcher's summary (KeyError,
+    no report.json); a round far outside the run made rows of its own."""
+    report = RoundReport(rounds=2, samplers=1)
+    for r in (-1, 0, 1):
+        finish(report, r)
+    forged = [
+        {"model_version": 9, "through_round": -1, "values": {}},
+        {"model_version": 9, "through_round": 0, "values": {"accuracy": "high", "target_f1": 2}},
+        {"model_version": 9, "through_round": 10**9, "values": {"accuracy": 1, "target_f1": 1}},
+    ]
+    for msg in forged:
+        report.on_metrics(msg)
+    report.on_params({"through_round": -7, "version": 99, "threshold": 0.5})
+    report.on_cache_closed({"round": 2, "sampler": "sampler", "items": 1, "targets": 1})
+    report.on_source_round({"event": "done", "round": -5, "robot": "local", "frames": 0})
+    assert report.ignored == 6 and sorted(report.rows) == [-1, 0, 1]
+    assert report.rows[-1].metrics["model_version"] == 0, "the real f^0's"
+    assert report.done and report.rounds == 2
+    assert report.summary()["f1_first"] == 0.5

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 from harvestnet.bus import schemas
 
+SCORES = ("accuracy", "target_f1")  # the metrics the table shows: each in [0, 1]
 HEADER = (
     f"{'round':>5} {'model':>5} {'θ (ver)':>12} {'seen':>6} {'cached':>6} {'targets':>7} "
     f"{'acc':>6} {'F1':>6}   (acc, F1: held-out test set, model trained after the round)"
@@ -37,34 +38,50 @@ class RoundReport:
         self.rounds, self.samplers, self.clock = rounds, samplers, clock
         self.rows: dict[int, Row] = {}
         self.printed: set[int] = set()
+        self.ignored = 0  # messages of no round of this run, or metrics without scores
 
     def _row(self, r: int) -> Row:
         return self.rows.setdefault(r, Row(r))
 
+    def _in_run(self, r: int) -> bool:
+        """A round of this run (or -1, the bootstrap): what names another is not put in the table
+        (counted in `ignored`)."""
+        if -1 <= r < self.rounds:
+            return True
+        self.ignored += 1
+        return False
+
     def on_source_round(self, msg: dict) -> None:
         """A source with fewer rounds than the topology asks for (a folder of two days' clips) ends
         the run early: its `done` marker names the last round."""
-        if msg["event"] == "done":
+        if msg["event"] == "done" and self._in_run(msg["round"]):
             self.rounds = min(self.rounds, msg["round"] + 1)
 
     def on_sampler_round(self, stage: str, msg: dict) -> None:
-        if msg["event"] == "end":  # the first: a restarted sampler may close a round again, empty
+        # the first: a restarted sampler may close a round again, empty
+        if msg["event"] == "end" and self._in_run(msg["round"]):
             self._row(msg["round"]).sampler.setdefault(
                 stage, {"seen": msg["frames"], "robot": msg["robot"], **schemas.marker_values(msg)}
             )
 
     def on_cache_closed(self, msg: dict) -> None:
-        self._row(msg["round"]).caches[msg["sampler"]] = msg
+        if self._in_run(msg["round"]):
+            self._row(msg["round"]).caches[msg["sampler"]] = msg
 
     def on_metrics(self, msg: dict) -> None:
-        row = self._row(msg["through_round"])
-        row.metrics, row.metrics_at = (
-            {"model_version": msg["model_version"], **msg["values"]},
-            self.clock(),
-        )
+        values = msg["values"]
+        scores = [values.get(k) for k in SCORES]
+        if not all(isinstance(v, (int, float)) and 0 <= v <= 1 for v in scores):
+            self.ignored += 1  # the table and the summary print these: a score or nothing
+            return
+        if self._in_run(msg["through_round"]):
+            row = self._row(msg["through_round"])
+            row.metrics = {"model_version": msg["model_version"], **values}
+            row.metrics_at = self.clock()
 
     def on_params(self, msg: dict) -> None:
-        self._row(msg["through_round"]).params = msg
+        if self._in_run(msg["through_round"]):
+            self._row(msg["through_round"]).params = msg
 
     def complete(self, r: int) -> bool:
         row = self.rows.get(r)
