@@ -38,7 +38,7 @@ from enum import Enum
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from urllib.parse import parse_qs, quote, urlsplit
 
-from harvestnet.images import decode_image, encode_image
+from harvestnet.images import decode_image, encode_image, encoded_shape
 from harvestnet.stages.base import MiB, payload_bytes
 from harvestnet.storage.dataset import Dataset, harvest_fields
 
@@ -107,6 +107,15 @@ class _Waiting:
     msg: dict
     stored_label: int | None = None  # set after an undo: the item is in the dataset with this label
 
+    @property
+    def shape(self) -> list:
+        """(H, W, 3): the item's own, else its image header's (a cache's PNG and JPEG items
+        travel without one)."""
+        shape = self.msg["shape"]
+        if not shape and self.msg["format"] != "raw":
+            shape = list(encoded_shape(self.msg["image"], self.msg["format"]))
+        return shape
+
 
 class LabelDesk:
     """The queue of items waiting for a person, shared by the stage's thread and the web threads.
@@ -174,7 +183,7 @@ class LabelDesk:
             heads = list(itertools.islice(self._waiting.values(), GRID_ITEMS))
             head = heads[0] if heads else None
             classes = self._classes(head.msg) if head is not None else (self._class_names or ())
-            grid = head is not None and _small(head.msg["shape"])
+            grid = head is not None and _small(head.shape)
             now = time.monotonic()
             return {
                 "item": None if head is None else _item_view(head, classes),
@@ -313,7 +322,7 @@ def _item_view(waiting: _Waiting, classes: Sequence[str]) -> dict:
         "robot": msg["robot"],
         "sampler": msg["sampler"],
         "round": msg["round"],
-        "shape": msg["shape"],
+        "shape": waiting.shape,
         "prediction": _prediction(msg.get("prediction"), classes),
         "stored_label": waiting.stored_label,
     }

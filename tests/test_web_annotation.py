@@ -221,12 +221,14 @@ def test_skip_sends_the_item_to_the_back_of_the_queue(server, desk):
 
 def test_small_images_come_as_a_grid_of_the_items_that_wait(tmp_path):
     desk = LabelDesk(Dataset(tmp_path / "dataset.sqlite", any_thread=True), scenario.CLASSES)
-    thumbnails = [item_msg(i) for i in range(GRID_ITEMS + 5)]
+    # as the uploader sends a cache's PNGs: without a shape (the page reads it off the header)
+    thumbnails = [item_msg(i) | {"shape": []} for i in range(GRID_ITEMS + 5)]
     for msg in thumbnails:
         desk.offer(msg)
     grid = desk.next()["grid"]
     assert [g["id"] for g in grid] == [m["item_id"] for m in thumbnails[:GRID_ITEMS]]
     assert grid[0] == desk.next()["item"], "the head leads the grid"
+    assert grid[0]["shape"] == [32, 32, 3]
     assert grid[1]["prediction"]["name"] == "road_work"
     desk.close()
 
@@ -528,7 +530,8 @@ def test_thumbnails_are_labelled_in_a_grid_a_selection_at_once(server, desk, bro
     from selenium.webdriver.common.keys import Keys
     from selenium.webdriver.support.ui import WebDriverWait
 
-    items = [item_msg(i, predicted=i % 4) for i in range(8)]  # 32 x 32: a GTSRB-sized thumbnail
+    # 32 x 32: a GTSRB-sized thumbnail, without a shape, as the uploader sends a cache's PNGs
+    items = [item_msg(i, predicted=i % 4) | {"shape": []} for i in range(8)]
     for msg in items:
         desk.offer(msg)
     wait = WebDriverWait(browser, 15)
