@@ -371,15 +371,7 @@ class Annotator(Stage):
         return True
 
     def _refuse(self, msg: dict, kind: str, why: str) -> None:
-        """Counted; logged once per kind (a flood of them is one line and a counter)."""
-        self.counters[kind] += 1
-        if self.counters[kind] == 1:
-            self.log.warning(
-                "item %s not stored: %s (further such items are counted as %s)",
-                msg["item_id"],
-                why,
-                kind,
-            )
+        self.count_dropped(kind, "item %s not stored: %s", msg["item_id"], why)
 
     def _offer(self, msg: dict) -> None:
         """Web mode: the item waits for a person, unless the dataset has it already."""

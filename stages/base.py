@@ -287,6 +287,13 @@ class Stage:
         """Run tick() no later than time.monotonic() value `at` (sooner than TICK_S if need be)."""
         self._next_tick = min(self._next_tick, at)
 
+    def count_dropped(self, kind: str, message: str, *args: Any) -> None:
+        """An input dropped as `kind`: counted, and the first of each kind logged (a flood of them
+        is one line and a counter)."""
+        self.counters[kind] += 1
+        if self.counters[kind] == 1:
+            self.log.warning(f"{message} (dropped; further ones are counted as {kind})", *args)
+
     def publish(self, port: str, **fields: Any) -> None:
         self.counters[f"out.{port}"] += 1
         if self._held is not None and self.output_qos(port) == "stream":

@@ -207,14 +207,9 @@ class Inference(RoundFollower):
         """Counted per round: the round's end marker promises no prediction for it, and says it is
         lost (the sampler waits for none)."""
         self.undecodable[frame["round"]] += 1
-        self.counters["undecodable"] += 1
-        if self.counters["undecodable"] == 1:
-            self.log.warning(
-                "frame %s: its image does not decode (%s); dropped, and further such frames are "
-                "counted as undecodable",
-                frame["frame_id"],
-                exc,
-            )
+        self.count_dropped(
+            "undecodable", "frame %s: its image does not decode (%s)", frame["frame_id"], exc
+        )
 
     def _no_model_in_time(self) -> None:
         if self.early.expired():

@@ -135,15 +135,13 @@ class Sampler(RoundFollower):
             return
         if not policies.SCORES[self.params.score].holds(msg["threshold"]):
             # a θ no score reaches (NaN, -5, 1e9) would cache all or nothing from now on
-            self.counters["threshold_out_of_range"] += 1
-            if self.counters["threshold_out_of_range"] == 1:
-                self.log.warning(
-                    "θ v%d = %r is no %s threshold: not applied (further ones are counted as "
-                    "threshold_out_of_range)",
-                    msg["version"],
-                    msg["threshold"],
-                    self.params.score,
-                )
+            self.count_dropped(
+                "threshold_out_of_range",
+                "θ v%d = %r is no %s threshold",
+                msg["version"],
+                msg["threshold"],
+                self.params.score,
+            )
             return
         if msg["version"] <= max(self.version, self.pending["version"] if self.pending else 0):
             return

@@ -59,6 +59,18 @@ def item_msg(
     }
 
 
+def camera_item(rgb: np.ndarray) -> dict:
+    """An Item of a camera frame: a JPEG at its full size."""
+    image = encode_image(rgb, "jpeg")
+    return {
+        **item_msg(0),
+        "image": image,
+        "item_id": content_hash(image),
+        "format": "jpeg",
+        "shape": list(rgb.shape),
+    }
+
+
 @pytest.fixture
 def desk(tmp_path):
     desk = LabelDesk(Dataset(tmp_path / "dataset.sqlite", any_thread=True), scenario.CLASSES)
@@ -233,17 +245,7 @@ def test_small_images_come_as_a_grid_of_the_items_that_wait(tmp_path):
     desk.close()
 
     desk = LabelDesk(Dataset(tmp_path / "frames.sqlite", any_thread=True), scenario.CLASSES)
-    frame = np.zeros((720, 1280, 3), np.uint8)
-    image = encode_image(frame, "jpeg")
-    desk.offer(
-        {
-            **item_msg(0),
-            "image": image,
-            "item_id": content_hash(image),
-            "format": "jpeg",
-            "shape": [720, 1280, 3],
-        }
-    )
+    desk.offer(camera_item(np.zeros((720, 1280, 3), np.uint8)))
     assert desk.next()["item"] is not None and desk.next()["grid"] == [], "a frame is shown alone"
     desk.close()
 
@@ -581,16 +583,7 @@ def test_a_camera_frame_is_shown_at_its_full_size(server, desk, browser):
     from selenium.webdriver.support.ui import WebDriverWait
 
     rgb = cv2.resize(np.random.default_rng(0).integers(0, 256, (9, 16, 3), np.uint8), (1280, 720))
-    image = encode_image(rgb, "jpeg")
-    desk.offer(
-        {
-            **item_msg(0),
-            "image": image,
-            "item_id": content_hash(image),
-            "format": "jpeg",
-            "shape": [720, 1280, 3],
-        }
-    )
+    desk.offer(camera_item(rgb))
     browser.get(server.url)
     loaded = "const i = document.getElementById('image'); return i.complete && i.naturalWidth"
     WebDriverWait(browser, 15).until(lambda d: d.execute_script(loaded) == 1280)
