@@ -154,7 +154,7 @@ class CacheWriter(RoundFollower):
             self.saw(r)  # its marker may be a replay: it is this writer's round all the same
             self.writers[r] = writer
             self.unended[r] = writer.robot
-            self.closer.handled[r] = writer.arrived
+            self.closer.count(r, writer.arrived)
             self.counters["rounds_resumed"] += 1
             self.log.warning(
                 "round %d: resumed from a previous run with %d items (%d evicted); continuing it",

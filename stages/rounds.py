@@ -68,6 +68,7 @@ class RoundCloser:
     def __init__(self, grace_s: float = 5.0):
         self.grace_s = grace_s
         self.handled: Counter = Counter()
+        self.newest: int | None = None  # the latest round with an item handled
         self._expected: dict[int, int] = {}
         self._last_progress: dict[int, float] = {}
         self.closed: set[int] = set()
@@ -76,6 +77,7 @@ class RoundCloser:
         if items:
             self.handled[round_index] += items
             self._last_progress[round_index] = time.monotonic()
+            self.newest = max(round_index, self.newest if self.newest is not None else round_index)
 
     def expect(self, round_index: int, items: int) -> bool:
         """Takes the upstream count for a round; False (and nothing changes) for a round already
@@ -88,16 +90,23 @@ class RoundCloser:
         return True
 
     def due(self) -> list[tuple[int, int]]:
-        """Rounds ready to close, oldest first, as (round, items missing); each is returned once."""
+        """Rounds ready to close, oldest first, as (round, items missing); each is returned once.
+
+        Rounds close in order: a round waits while an earlier one may still get items. Items of a
+        later round mean none of an earlier one can still come (each key delivers in order), so that
+        round closes at once. This is what keeps a restarted stage's re-closes of replayed rounds
+        ahead of its current round's close: downstream, a marker history holds the newest rounds."""
         now = time.monotonic()
         out = []
         for r in sorted(self._expected):
             missing = max(0, self._expected[r] - self.handled[r])
-            if missing == 0 or now - self._last_progress[r] > self.grace_s:
-                out.append((r, missing))
-                del self._expected[r]
-                self._last_progress.pop(r, None)
-                self.closed.add(r)
+            later_items = self.newest is not None and self.newest > r
+            if not (missing == 0 or later_items or now - self._last_progress[r] > self.grace_s):
+                break
+            out.append((r, missing))
+            del self._expected[r]
+            self._last_progress.pop(r, None)
+            self.closed.add(r)
         return out
 
 

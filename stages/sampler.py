@@ -95,7 +95,7 @@ class Sampler(RoundFollower):
                 self.resumed = (*noted[0], noted[1])
         if self.resumed is not None:
             r, seen, cached = self.resumed
-            self.closer.handled[r] = seen  # the frames the previous start decided: not missing
+            self.closer.count(r, seen)  # the frames the previous start decided: not missing
             self.decided[r] = len(cached)
             self.evicted[r] = sum(evicts is not None for _, _, evicts in cached)
             self.log.warning(

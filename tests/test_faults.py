@@ -197,7 +197,10 @@ def figures(name: str, restart_s: dict, run_s: float, lost: list[int], uncached:
 
 @pytest.mark.integration
 def test_kill_9_of_each_stage_mid_round(tmp_path, router_endpoint):
-    """One run, one kill per round: the robot's stages in rounds 0-4, then the cloud's."""
+    """One run, one kill per round: the robot's stages in rounds 0-4, then the cloud's. In the
+    cache writer's round the sampler is killed first, and the writer as soon as the sampler is up
+    again: the restarted sampler's re-closes of replayed rounds once pushed the round's own end
+    marker out of the history the restarted writer is handed (issue 24, item 2)."""
     robot = ["source", "inference", "sampler", "cache", "uploader"]
     cloud = ["annotator", "trainer", "tuner"]
     victims = robot + cloud  # round r kills victims[r]
@@ -235,6 +238,8 @@ def test_kill_9_of_each_stage_mid_round(tmp_path, router_endpoint):
             else:  # during the round's frames
                 assert wait_for(lambda: mid_frames(tap, r), timeout=300), run.out[-3000:]
             at_kill[victim] = tap.seq[r]
+            if victim == "cache":  # restarts in quick succession
+                restart_s["sampler again"] = kill(run, "sampler")
             restart_s[victim] = kill(
                 run, victim, then=snapshot_journal if victim == "cache" else None
             )
@@ -284,6 +289,7 @@ def test_kill_9_of_each_stage_mid_round(tmp_path, router_endpoint):
     # "... nothing on the cloud side": the robot never noticed the cloud's kills
     assert lost[len(robot) :] == [0] * len(cloud), lost
     assert max(restart_s.values()) <= RESTART_MAX_S, restart_s
+    assert "missed the deadline" not in out, out[-3000:]  # no round waited out deadline_s
     assert run_s <= RUN_MAX_S, run_s  # "Runtime: 60–93 s for the eight rounds"
 
 
@@ -430,6 +436,7 @@ def test_a_sampler_killed_mid_round_goes_on_with_the_rounds_budget(tmp_path, rou
     # one put carries the decisions of one batch of predictions: at most that is in flight
     assert max(in_flight.values()) <= Inference.Params().batch_max, in_flight
     assert max(restart_s.values()) <= RESTART_MAX_S, restart_s
+    assert "missed the deadline" not in out, out[-3000:]  # no round waited out deadline_s
     assert run_s <= RUN_MAX_S, run_s
 
 

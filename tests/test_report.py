@@ -149,3 +149,19 @@ def test_messages_of_no_round_of_the_run_or_without_scores_leave_the_table_alone
     assert report.rows[-1].metrics["model_version"] == 0, "the real f^0's"
     assert report.done and report.rounds == 2
     assert report.summary()["f1_first"] == 0.5
+
+
+def test_frames_cached_but_never_written_are_counted_in_the_table():
+    """Issue 24, item 2: items a killed cache writer never wrote went unreported."""
+    report = RoundReport(rounds=1, samplers=1)
+    finish(report, -1)
+    finish(report, 0)
+    marker = dict(threshold=0.5, params_version=1, model_version=0, cached=5, decided=5)
+    report.rows[0].sampler.clear()
+    report.on_sampler_round(
+        "sampler", {"event": "end", "robot": "local", "round": 0, "frames": 10, **marker}
+    )
+    assert report.format(0).endswith("   4 cached but not written")  # the cache holds 1 of 5
+    assert report.summary()["frames_cached_not_written"] == 4
+    report.on_cache_closed({"round": 0, "sampler": "sampler", "items": 5, "targets": 1})
+    assert "not written" not in report.format(0)

@@ -136,3 +136,37 @@ def test_a_threshold_no_score_reaches_is_not_applied(tmp_path):
         assert len([m for m in kit.logs() if "is no confidence threshold" in m]) == 1
     finally:
         kit.close()
+
+
+def test_a_restarted_sampler_closes_replayed_rounds_before_its_own(tmp_path):
+    """Issue 24, item 2: a restarted sampler re-closed the two rounds of inference's replayed
+    markers only after the grace period, so their markers went out after the current round's
+    and pushed it out of the 2-deep marker history: a cache writer restarted then never heard its
+    round end, and lockstep stalled until the deadline."""
+    from harvestnet.stages.testing import StageKit, make
+
+    kit = StageKit((ROOT / "topology.yaml").read_text(), "sampler", tmp_path, run_id="run-1")
+    kit.start()
+    try:
+        kit.feed("params", make.params(version=1, threshold=0.6))
+        for r in (0, 1):
+            kit.feed("predictions", *(make.prediction(round=r, seq=s) for s in range(3)))
+            kit.feed("rounds", make.marker(round=r, frames=3))
+        kit.feed("predictions", *(make.prediction(round=2, seq=s) for s in range(2)))
+        kit.drain()
+        assert [m["round"] for m in kit.published("rounds")] == [0, 1]
+
+        kit.restart()  # killed mid-round 2
+        before = len(kit.published("rounds"))
+        kit.feed(
+            "params", make.params(version=1, threshold=0.6)
+        )  # the replays of its inputs' state
+        kit.feed("rounds", make.marker(round=0, frames=3), make.marker(round=1, frames=3))
+        kit.feed("predictions", *(make.prediction(round=2, seq=s) for s in (2, 3)))
+        kit.feed("rounds", make.marker(round=2, frames=4))
+        kit.drain()
+        after = kit.published("rounds")[before:]
+        assert [m["round"] for m in after] == [0, 1, 2], "round 2's marker must go out last"
+        assert after[-1]["frames"] == 4 and after[-1]["lost"] == 0
+    finally:
+        kit.close()

@@ -132,9 +132,21 @@ class RoundReport:
         else:  # as labelled in the cloud
             cached, targets = m.get("labelled", "?"), m.get("targets_labelled", "?")
         missing = f"   without {', '.join(m['caches_missing'])}" if m.get("caches_missing") else ""
+        if unwritten := self.unwritten(r):
+            missing += f"   {unwritten} cached but not written"
         return (
             f"{r:>5} {model:>5} {theta:>12} {self.seen(r) if s else '?':>6} {cached:>6} {targets:>7} "
             f"{scores}{missing}"
+        )
+
+    def unwritten(self, r: int) -> int:
+        """Frames the samplers cached in round r that their closed caches do not hold: lost with a
+        killed cache writer's process, or refused over its budget."""
+        row = self.rows[r]
+        return sum(
+            max(0, s.get("cached", 0) - row.caches[name]["items"])
+            for name, s in row.sampler.items()
+            if name in row.caches
         )
 
     def seen(self, r: int) -> int:
@@ -152,6 +164,7 @@ class RoundReport:
             "frames_cached": sum(
                 c["items"] for r in range(self.rounds) for c in self.rows[r].caches.values()
             ),
+            "frames_cached_not_written": sum(self.unwritten(r) for r in range(self.rounds)),
             "targets_cached": sum(
                 c["targets"] or 0 for r in range(self.rounds) for c in self.rows[r].caches.values()
             ),
