@@ -19,7 +19,12 @@ from harvestnet.bus.session import Port
 from harvestnet.images import decode_image
 from harvestnet.model_spec import DEVICE_PATTERN, LocalModel
 from harvestnet.stages.base import Buffer, MiB, NoParams, payload_bytes
-from harvestnet.stages.rounds import FEEDBACK_WAIT_S, RoundFollower, UntilFeedback
+from harvestnet.stages.rounds import (
+    FEEDBACK_WAIT_S,
+    RoundFollower,
+    UntilFeedback,
+    out_of_run,
+)
 
 # torch (through perception) is imported where the model runs: topology.load imports every stage
 # kind, and a stage that runs no model starts without it (harvestnet/model_spec.py).
@@ -112,6 +117,9 @@ class Inference(RoundFollower):
     def on_model(self, msg: dict) -> None:
         from harvestnet import perception
 
+        if problem := out_of_run("model", msg, self.rounds.count):
+            self.count_dropped("model_out_of_run", "refused: %s", problem)
+            return
         if msg["version"] <= max(self.version, self.pending[0] if self.pending else -1):
             return  # a late-joiner replay of what we already hold
         try:

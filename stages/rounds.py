@@ -19,6 +19,25 @@ from harvestnet.stages.base import Stage
 FEEDBACK_WAIT_S = 10.0  # how long a restarted stage's items wait for the feedback's replay
 
 
+# The version of the cloud's feedback fitted after round r (round -1: D^0) is r + this: f^0 is v0,
+# θ v1 is fitted for it, and each round adds one to both.
+VERSION_AFTER_ROUND = {"model": 1, "θ": 2}
+
+
+def out_of_run(what: str, msg: dict, rounds: int) -> str | None:
+    """Why a model or θ (`what`) from the bus cannot be one this run's trainer or tuner made (None:
+    it may be): its version must be the one fitted after its round, and no round lies past the
+    run's last. So a forged v901 cannot hold the real versions out; a forged version within the
+    run is for the secure topology's access control to keep off the bus (only the cloud may write
+    the trainer's and the tuner's keys)."""
+    r, version = msg["through_round"], msg["version"]
+    if version != r + VERSION_AFTER_ROUND[what]:
+        return f"{what} v{version} cannot be fitted through round {r}"
+    if not -1 <= r < rounds:
+        return f"{what} v{version} is fitted through round {r}: the run has rounds 0-{rounds - 1}"
+    return None
+
+
 class UntilFeedback:
     """Items that reach a restarted stage before the replay of the cloud's latest feedback it runs
     on (the model, θ): they wait here for it, at most FEEDBACK_WAIT_S, then go on as they always

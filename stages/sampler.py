@@ -24,7 +24,7 @@ from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.stages.base import NoParams
 from harvestnet.stages.notes import RestartNote
-from harvestnet.stages.rounds import FEEDBACK_WAIT_S, RoundFollower, UntilFeedback
+from harvestnet.stages.rounds import FEEDBACK_WAIT_S, RoundFollower, UntilFeedback, out_of_run
 from harvestnet.storage.layout import round_notes_path
 
 
@@ -132,6 +132,9 @@ class Sampler(RoundFollower):
             return
         if self.params.score == "distance" and not msg["references"]:
             self.counters["params_without_references"] += 1
+            return
+        if problem := out_of_run("θ", msg, self.rounds.count):
+            self.count_dropped("params_out_of_run", "refused: %s", problem)
             return
         if not policies.SCORES[self.params.score].holds(msg["threshold"]):
             # a θ no score reaches (NaN, -5, 1e9) would cache all or nothing from now on

@@ -381,12 +381,13 @@ class make:  # lower case: read as a namespace, make.frame(...), make.decision(.
         )
 
     @staticmethod
-    def params(version=1, model_version=0, **fields) -> dict:
+    def params(version=1, **fields) -> dict:
+        """θ v`version`, as the tuner fits it: for model v`version`-1, through the round before."""
         return _with(
             dict(
                 version=version,
-                through_round=version - 1,
-                model_version=model_version,
+                through_round=version - 2,
+                model_version=version - 1,
                 targets=[3],
                 threshold=0.5,
                 method="fixed",

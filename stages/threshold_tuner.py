@@ -24,6 +24,7 @@ from harvestnet import adapt, policies
 from harvestnet.bus import schemas
 from harvestnet.bus.session import Port
 from harvestnet.stages.base import NoParams, Stage
+from harvestnet.stages.rounds import out_of_run
 from harvestnet.storage.database import describe
 from harvestnet.storage.dataset import Dataset
 from harvestnet.storage.thresholds import ThresholdBook
@@ -85,6 +86,9 @@ class ThresholdTuner(Stage):
     def on_model(self, msg: dict) -> None:
         from harvestnet import perception
 
+        if problem := out_of_run("model", msg, self.rounds.count):
+            self.count_dropped("model_out_of_run", "refused: %s", problem)
+            return
         if msg["version"] <= self.model_version:
             return
         recorded = self.book.answer(msg["version"])

@@ -140,3 +140,24 @@ def test_a_frame_whose_image_does_not_decode_is_dropped_and_its_batch_goes_on(tm
     assert counters["undecodable"] == 2 and counters.get("batches") == 1, counters
     assert len([m for m in logs if "does not decode" in m]) == 1, "logged once"
     assert not [m for m in logs if "never arrived" in m], "not blamed on the link"
+
+
+def test_a_model_version_no_trainer_of_this_run_makes_is_refused(tmp_path):
+    """Issue 24, item 5: a forged v901 locked inference out of every real model."""
+    model = perception.build("small_cnn", 4)
+    payload = perception.model_to_bytes(model, "small_cnn", {"num_classes": 4}, {})
+    kit = StageKit((ROOT / "topology.yaml").read_text(), "inference", tmp_path)
+    threads = torch.get_num_threads()
+    try:
+        kit.start()
+        kit.feed("model", make.model(version=901, payload=payload))  # through round 900 of 6
+        kit.feed("model", make.model(version=5, through_round=1, payload=payload))
+        kit.feed("model", make.model(version=1, payload=payload))  # the trainer's, after round 0
+        kit.drain()
+        assert [r["version"] for r in kit.published("ready")] == [1]
+        assert kit.stage.version == 1 and kit.counters()["model_out_of_run"] == 2
+        [refused] = [m for m in kit.logs() if "refused" in m]
+        assert "model v901 is fitted through round 900: the run has rounds 0-5" in refused
+    finally:
+        kit.close()
+        torch.set_num_threads(threads)

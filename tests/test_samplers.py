@@ -138,6 +138,23 @@ def test_a_threshold_no_score_reaches_is_not_applied(tmp_path):
         kit.close()
 
 
+def test_a_theta_version_no_tuner_of_this_run_fits_is_not_applied(tmp_path):
+    """Issue 24, item 5: a forged θ v900 would have held every real θ out for the rest of the run."""
+    from harvestnet.stages.testing import StageKit, make
+
+    kit = StageKit((ROOT / "topology.yaml").read_text(), "sampler", tmp_path)
+    kit.start()
+    try:
+        kit.feed("params", make.params(version=900, threshold=0.9))  # through round 898 of 6
+        kit.feed("params", make.params(version=4, through_round=0, threshold=0.9))
+        kit.feed("params", make.params(version=2, threshold=0.6))  # the tuner's, after round 0
+        kit.drain()
+        assert [r["version"] for r in kit.published("ready")] == [2]
+        assert kit.stage.threshold == 0.6 and kit.counters()["params_out_of_run"] == 2
+    finally:
+        kit.close()
+
+
 def test_a_restarted_sampler_closes_replayed_rounds_before_its_own(tmp_path):
     """Issue 24, item 2: a restarted sampler re-closed the two rounds of inference's replayed
     markers only after the grace period, so their markers went out after the current round's
