@@ -196,7 +196,9 @@ PARAMS = _s(
 READY = _s("Ready", stage=str, through_round=int, version=int)
 HEARTBEAT = _s(
     "Heartbeat",
-    optional={"run": (str, Optional)},  # the launcher's run id: which run a tool reached
+    # run: the launcher's run id (which run a tool reached); disk_low: why the stage's storage
+    # root has too little room (storage/space.py), while it has
+    optional={"run": (str, Optional), "disk_low": (str, Optional)},
     stage=str,
     kind=str,
     host=str,

@@ -100,6 +100,9 @@ class StorageConfig(Strict):
     # The cloud's database (storage/database.py): null, a SQLite file under each host's root (one
     # cloud host); or a PostgreSQL URL, shared by annotators, trainer and tuners on any hosts.
     database: str | None = None
+    # Below this much free space under the root a stage says so and the source holds its round
+    # until there is room again (storage/space.py); 0: never.
+    min_free: ByteSize = ByteSize(64 << 20)
 
     @field_validator("database")
     @classmethod

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import os
 import secrets
+import sqlite3
 import time
 from typing import Literal
 
@@ -349,9 +350,16 @@ class Annotator(Stage):
         if isinstance(label, bool) or not 0 <= label < (len(self.classes) or label + 1):
             self._refuse(msg, "unknown_label", f"label {label!r} is no class of the model's")
             return
-        item_id, inserted = self.dataset.add(
-            **harvest_fields(msg), label=label, annotator=self.annotator
-        )
+        if self.disk_low:  # not acknowledged: the uploader sends it again, once there is room
+            self.counters["held_for_disk_space"] += 1
+            return
+        try:
+            item_id, inserted = self.dataset.add(
+                **harvest_fields(msg), label=label, annotator=self.annotator
+            )
+        except (OSError, sqlite3.OperationalError) as exc:  # a full disk between two heartbeats
+            self.count_dropped("store_failed", "item %s not stored: %s", msg["item_id"], exc)
+            return
         self._stored(msg, item_id, inserted)
 
     def _storable(self, msg: dict) -> bool:

@@ -38,6 +38,7 @@ from harvestnet.bus.session import (
     open_session,
     subscribe,
 )
+from harvestnet.storage import space
 from harvestnet.storage.database import DatabaseUnreachable
 
 HEARTBEAT_S = 1.0
@@ -217,6 +218,8 @@ class Stage:
     TICK_S: ClassVar[float] = 0.5
     # the kind's own buffers beyond the inbox and its frames rings (see buffers())
     BUFFERS: ClassVar[dict[str, Buffer]] = {}
+    # whether it writes under the storage root: then each heartbeat says how much room is left there
+    WRITES: ClassVar[bool] = True
 
     def __init__(self, topo, spec) -> None:
         self.topo = topo
@@ -245,6 +248,7 @@ class Stage:
         self._beat_seq = 0
         self._loop_at = 0.0
         self._next_tick = 0.0
+        self.disk_low: str | None = None  # while the storage root's disk has too little room: why
 
     @classmethod
     def buffers(cls) -> dict[str, Buffer]:
@@ -543,8 +547,30 @@ class Stage:
         )
         return counters
 
+    def check_room(self) -> None:
+        """Measure the room left where this stage writes; say once when it falls below
+        storage.min_free and once when it is back (the frame source holds meanwhile)."""
+        needed = self.topo.model.storage.min_free
+        if not self.WRITES or not needed:
+            return
+        try:
+            room = space.room(self.storage, needed)
+        except OSError as exc:  # the disk went away: a state to report like a full one
+            low = f"{self.storage}: {exc.strerror or exc}"
+        else:
+            self.counters["disk_free_mib"] = int(room.free / MiB)
+            low = room.describe() if room.low else None
+        if low and not self.disk_low:
+            self.log.warning("disk low: %s; the pipeline holds until there is room", low)
+        elif self.disk_low and not low:
+            self.log.warning(
+                "disk: %s has room again (%s MiB free)", self.storage, room.free // MiB
+            )
+        self.disk_low = low
+
     def beat(self, started: float) -> None:
         """Publish one heartbeat; `started`: the time.monotonic() of the start, for the uptime."""
+        self.check_room()
         self._beat_seq += 1
         now = time.monotonic()
         self._heartbeat_publisher.put(
@@ -559,6 +585,7 @@ class Stage:
                 state=self.state,
                 counters=self.heartbeat_counters(),
                 run=self.run_id,
+                disk_low=self.disk_low,
             )
         )
 

@@ -24,7 +24,8 @@ from pydantic import Field, field_validator
 
 from harvestnet import sources
 from harvestnet.bus import keys, schemas
-from harvestnet.bus.session import Port
+from harvestnet.bus.codec import MalformedMessage, decode
+from harvestnet.bus.session import Port, subscribe
 from harvestnet.images import encode_image
 from harvestnet.initial_data import builtin_scenario
 from harvestnet.sources.spec import resolve
@@ -156,6 +157,16 @@ class FrameSource(Stage):
         }
         self.held_since: float | None = None
         self.held_for: list[str] = []  # the stages it waits for
+        # stage -> (its host, why the disk it writes to has too little room), from its heartbeat
+        self.low_disks: dict[str, tuple[str, str]] = {}
+        self.disk_held_since: float | None = None
+        self.next_disk_log = 0.0
+        self._beats = subscribe(
+            self.session,
+            keys.pipeline_wildcard(self.topo.pipeline, keys.HEARTBEAT),
+            "state",
+            self._on_heartbeat,
+        )
         self.gave_up = False  # ... past the deadline
         # Where the source is, a head of (phase, round, next seq) rewritten before each frame.
         self.progress = None
@@ -227,6 +238,57 @@ class FrameSource(Stage):
             self.gave_up = True
         return True
 
+    def _on_heartbeat(self, key: str, payload) -> None:  # a Zenoh thread: dict operations only
+        try:
+            beat = decode(payload, schemas.HEARTBEAT)
+        except MalformedMessage:
+            return  # counted by whoever reads heartbeats for what they say (harvestnet-tap)
+        if beat["disk_low"]:
+            self.low_disks[beat["stage"]] = (beat["host"], beat["disk_low"])
+        else:
+            self.low_disks.pop(beat["stage"], None)
+
+    def _room_everywhere(self, now: float) -> bool:
+        """False while a stage this source waits for (itself included) says its disk is low: its
+        next writes would fail. Held with one line per host, again every WAIT_LOG_S, and one at the
+        end."""
+        low = {s: at for s, at in list(self.low_disks.items()) if s in self.alive}
+        if self.disk_low:
+            low[self.name] = (self.host, self.disk_low)
+        by_host: dict[str, tuple[list[str], str]] = {}
+        for stage, (host, why) in sorted(low.items()):
+            if stage in self.waits_for or stage == self.name:
+                by_host.setdefault(host, ([], why))[0].append(stage)
+        if not by_host:
+            if self.disk_held_since is not None:
+                self.log.warning(
+                    "round %d: every disk has room again after %.0f s; going on at frame %d",
+                    self.round,
+                    now - self.disk_held_since,
+                    self.seq,
+                )
+                self.disk_held_since = None
+            return True
+        if self.disk_held_since is None or now >= self.next_disk_log:
+            first = self.disk_held_since is None
+            if first:
+                self.disk_held_since = now
+                self.counters["disk_holds"] += 1
+            self.next_disk_log = now + self.WAIT_LOG_S
+            self.state = f"round {self.round}: holding: disk low"
+            for host, (stages, why) in sorted(by_host.items()):
+                self.log.warning(
+                    "round %d: %s at frame %d%s: disk low on %s (%s): %s",
+                    self.round,
+                    "holding" if first else "still holding",
+                    self.seq,
+                    "" if first else f" after {now - self.disk_held_since:.0f} s",
+                    host,
+                    ", ".join(stages),
+                    why,
+                )
+        return False
+
     def _on_token(self, sample) -> None:  # a Zenoh thread: set operations only
         stage = keys.parse(str(sample.key_expr))[2]
         if str(sample.kind).endswith("PUT"):
@@ -242,6 +304,7 @@ class FrameSource(Stage):
 
     def teardown(self) -> None:
         self._tokens.undeclare()
+        self._beats.undeclare()
         self.source.close()
         if self.progress is not None:
             self.progress.close()
@@ -372,6 +435,8 @@ class FrameSource(Stage):
     def _may_send(self) -> bool:
         now = time.monotonic()
         if self.holds and not self._path_up(now):
+            return False
+        if not self._room_everywhere(now):
             return False
         if self.interval and now < self.next_frame_at:
             self.tick_by(self.next_frame_at)  # wake at the slot, not up to TICK_S after it

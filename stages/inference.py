@@ -49,6 +49,7 @@ class Params(NoParams):
 
 class Inference(RoundFollower):
     kind = "inference"
+    WRITES = False  # nothing of its own on disk
     Params = Params
     INPUTS = {
         "frames": Port(schemas.FRAME, required=True, ring=256),

@@ -206,6 +206,9 @@ class Trainer(Stage):
         if self.model is None:
             self._bootstrap()
         r = self.through_round + 1
+        self._train_if_complete(r)  # one held while the disk was low
+        if self.through_round >= r or self.disk_low:
+            return
         waited = time.monotonic() - self.first_label_at.get(r, time.monotonic())
         if self.labelled.get(r) and waited > self.rounds.deadline_s:
             missing = sorted(self.expected - self.labelled[r])
@@ -268,11 +271,13 @@ class Trainer(Stage):
             labelled=msg["items"], new_items=msg["new_items"], targets_labelled=msg["targets"]
         )
         self.first_label_at.setdefault(r, time.monotonic())
-        if (
-            self.model is not None
-            and r == self.through_round + 1
-            and self.labelled[r] >= self.expected
-        ):
+        if self.model is not None and r == self.through_round + 1:
+            self._train_if_complete(r)
+
+    def _train_if_complete(self, r: int) -> None:
+        # not while the disk is low: the model could not be stored (tick() tries again)
+        ready = self.labelled.get(r, set()) >= self.expected
+        if ready and not self.disk_low and not self.stopping:
             self._train_round(r)
 
     def _train_round(self, r: int) -> None:
@@ -282,8 +287,7 @@ class Trainer(Stage):
         ):
             return
         self._release(model, through_round=r)
-        if self.labelled.get(r + 1, set()) >= self.expected:
-            self._train_round(r + 1)
+        self._train_if_complete(r + 1)
 
     def _fit(self, model, epochs: int, lr: float, fine_tune: perception.FineTune) -> bool:
         """Train in place; False when a stop arrived mid-training (the model is then discarded)."""

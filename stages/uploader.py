@@ -122,12 +122,18 @@ class Uploader(Stage):
             ):
                 if msg["item_id"] in up.pending:
                     up.acked.add(msg["item_id"])
-                    with open(layout.acks_path(up.path), "a") as f:
-                        f.write(msg["item_id"] + "\n")
+                    self._journal_ack(up, msg["item_id"])
                     self.counters["acked"] += 1
                 if not up.pending:
                     self._finish(up)
                 return
+
+    def _journal_ack(self, up: Upload, item_id: str) -> None:
+        try:
+            with open(layout.acks_path(up.path), "a") as f:
+                f.write(item_id + "\n")
+        except OSError as exc:  # a full disk: a restart sends the item again, answered `duplicate`
+            self.count_dropped("ack_not_journaled", "ack of %s not journaled: %s", item_id, exc)
 
     def _finish(self, up: Upload) -> None:
         marker = layout.uploaded_path(up.path)

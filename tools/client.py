@@ -402,6 +402,8 @@ def _row(
         status = "gone"  # a beat but no token: the stage is closing (or the beat is a replayed one)
     elif age is None or age > STALE_S:
         status = "STALE"
+    elif msg.get("disk_low"):
+        status = "DISK LOW"  # alive, but its writes are held: the pipeline waits for room
     else:
         status = "ok"
     return {
@@ -416,4 +418,5 @@ def _row(
         "heartbeat_age_s": None if age is None else round(age, 3),
         "token": token,
         "counters": msg.get("counters", {}),
+        "disk_low": msg.get("disk_low"),
     }

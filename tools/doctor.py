@@ -83,6 +83,8 @@ def diagnose(topo: topology.Topology, wait_s: float) -> list[str]:
             problems.append(
                 f"stage {st.name} ({st.kind}, host {st.host}) is not on the bus: start it with {start}"
             )
+        elif row["disk_low"]:
+            problems.append(f"stage {st.name} ({st.kind}, host {st.host}): {row['disk_low']}")
         elif row["status"] != "ok":
             problems.append(
                 f"stage {st.name} ({st.kind}, host {st.host}) is {row['status']}: its last heartbeat is "

@@ -85,11 +85,27 @@ class StageProcess:
         self.threads.append(t)
 
     def _pump(self, proc: subprocess.Popen) -> None:
-        with open(self.log_path, "a", buffering=1) as log:
-            for raw in proc.stdout:
-                line = raw.decode(errors="replace").rstrip("\n")
-                log.write(line + "\n")
-                _console.stage_line(line)
+        """The stage's output to its log file and the console. The pipe is drained whatever the
+        file does, or the stage would block on its next line: lines that cannot be written (a full
+        disk) go to the console only, said once, and the file goes on when they can."""
+        log, unwritten = None, 0
+        for raw in proc.stdout:
+            line = raw.decode(errors="replace").rstrip("\n")
+            try:
+                if log is None:
+                    log = os.open(self.log_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+                os.write(log, (line + "\n").encode())
+            except OSError as exc:
+                if not unwritten:
+                    say(f"[launch] cannot write {self.log_path} ({exc.strerror}): console only")
+                unwritten += 1
+            else:
+                if unwritten:
+                    say(f"[launch] writing {self.log_path} again ({unwritten} lines not in it)")
+                    unwritten = 0
+            _console.stage_line(line)
+        if log is not None:
+            os.close(log)
 
     def signal(self, sig: int) -> None:
         if self.proc and self.proc.poll() is None:
