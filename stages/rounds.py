@@ -87,7 +87,6 @@ class RoundCloser:
     def __init__(self, grace_s: float = 5.0):
         self.grace_s = grace_s
         self.handled: Counter = Counter()
-        self.newest: int | None = None  # the latest round with an item handled
         self._expected: dict[int, int] = {}
         self._last_progress: dict[int, float] = {}
         self.closed: set[int] = set()
@@ -96,7 +95,6 @@ class RoundCloser:
         if items:
             self.handled[round_index] += items
             self._last_progress[round_index] = time.monotonic()
-            self.newest = max(round_index, self.newest if self.newest is not None else round_index)
 
     def expect(self, round_index: int, items: int) -> bool:
         """Takes the upstream count for a round; False (and nothing changes) for a round already
@@ -108,19 +106,19 @@ class RoundCloser:
         self._last_progress[round_index] = max(self._last_progress[round_index], time.monotonic())
         return True
 
-    def due(self) -> list[tuple[int, int]]:
+    def due(self, replayed_before: int | None = None) -> list[tuple[int, int]]:
         """Rounds ready to close, oldest first, as (round, items missing); each is returned once.
 
-        Rounds close in order: a round waits while an earlier one may still get items. Items of a
-        later round mean none of an earlier one can still come (each key delivers in order), so that
-        round closes at once. This is what keeps a restarted stage's re-closes of replayed rounds
-        ahead of its current round's close: downstream, a marker history holds the newest rounds."""
+        Rounds close in order: a round waits while an earlier one may still get items. A restarted
+        stage names the round it went on with (`replayed_before`): rounds before it are over, and
+        their replayed markers close at once. Waiting out the grace for them put their markers
+        after the current round's, which a 2-deep marker history then lost downstream."""
         now = time.monotonic()
         out = []
         for r in sorted(self._expected):
             missing = max(0, self._expected[r] - self.handled[r])
-            later_items = self.newest is not None and self.newest > r
-            if not (missing == 0 or later_items or now - self._last_progress[r] > self.grace_s):
+            over = replayed_before is not None and r < replayed_before
+            if not (missing == 0 or over or now - self._last_progress[r] > self.grace_s):
                 break
             out.append((r, missing))
             del self._expected[r]
@@ -205,5 +203,5 @@ class RoundFollower(Stage):
     def close_due(self) -> None:
         if self.busy():
             return
-        for r, missing in self.closer.due():
+        for r, missing in self.closer.due(self.first_round if self.restarts else None):
             self.close_round(r, self._robots.pop(r), missing)

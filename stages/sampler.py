@@ -96,6 +96,7 @@ class Sampler(RoundFollower):
         if self.resumed is not None:
             r, seen, cached = self.resumed
             self.closer.count(r, seen)  # the frames the previous start decided: not missing
+            self.saw(r)  # this start's first round: replayed markers of rounds before it are over
             self.decided[r] = len(cached)
             self.evicted[r] = sum(evicts is not None for _, _, evicts in cached)
             self.log.warning(

@@ -187,3 +187,26 @@ def test_a_restarted_sampler_closes_replayed_rounds_before_its_own(tmp_path):
         assert after[-1]["frames"] == 4 and after[-1]["lost"] == 0
     finally:
         kit.close()
+
+
+def test_an_item_of_a_later_round_does_not_cut_the_round_short(tmp_path):
+    """Only a restart says that rounds before its own are over: a prediction that names a later
+    round (a forged one) leaves the round open for the frames still to come."""
+    from harvestnet.stages.testing import StageKit, make
+
+    kit = StageKit((ROOT / "topology.yaml").read_text(), "sampler", tmp_path)
+    kit.start()
+    try:
+        kit.feed("params", make.params(version=1, threshold=0.6))
+        kit.feed("predictions", *(make.prediction(round=0, seq=s) for s in range(2)))
+        kit.feed("rounds", make.marker(round=0, frames=4))
+        kit.feed("predictions", make.prediction(round=5, seq=0))
+        kit.drain()
+        assert kit.published("rounds") == []
+        kit.feed("predictions", *(make.prediction(round=0, seq=s) for s in (2, 3)))
+        kit.drain()
+        assert [(m["round"], m["frames"], m["lost"]) for m in kit.published("rounds")] == [
+            (0, 4, 0)
+        ]
+    finally:
+        kit.close()
