@@ -493,16 +493,11 @@ class Stage:
             messages, malformed = decode_all(payload, self.INPUTS[port].schema)
         except MalformedMessage as exc:
             messages, malformed = [], [exc]
-        malformed, named = list(malformed), []
+        malformed, fit = list(malformed), []
         for msg in messages:
-            field = next((f for f in NAMED_FIELDS if f in msg and not keys.is_name(msg[f])), None)
-            if field is None:
-                named.append(msg)
-            else:  # a name becomes a folder and a key chunk: "../../x" must not lead anywhere
-                malformed.append(
-                    MalformedMessage("bad_name", f"{field} {msg[field]!r} is no plain name")
-                )
-        messages = named
+            problem = self._unfit(msg)
+            (fit if problem is None else malformed).append(problem or msg)
+        messages = fit
         for exc in malformed:
             tag = f"malformed.{port}.{exc.kind}"
             self.counters[tag] += 1
@@ -514,6 +509,20 @@ class Stage:
             with self.batched():  # what a batch of input makes goes out batched too
                 for msg in messages:
                     self._handle(port, key, msg)
+
+    def _unfit(self, msg: dict) -> MalformedMessage | None:
+        """What a schema cannot say of a message's fields: a name becomes a folder and a key chunk
+        ("../../x" must not lead anywhere), and a round a budget, a file and a closing (one of no
+        round of the run would start a round of its own)."""
+        field = next((f for f in NAMED_FIELDS if f in msg and not keys.is_name(msg[f])), None)
+        if field is not None:
+            return MalformedMessage("bad_name", f"{field} {msg[field]!r} is no plain name")
+        rounds = self.rounds.count
+        if "round" in msg and not 0 <= msg["round"] < rounds:
+            return MalformedMessage(
+                "bad_round", f"round {msg['round']} is none of the run's (0-{rounds - 1})"
+            )
+        return None
 
     def _handle(self, port: str, key: str, msg: dict) -> None:
         self.counters[f"in.{port}"] += 1

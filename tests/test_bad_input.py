@@ -1,6 +1,7 @@
 """Bad input on every input of every stage kind, as real stage processes on a real router: random
 bytes, another schema, another version, a missing or mistyped field, a payload over the schema's
-size limit, an attachment the wire form has no place for, and a flood. Each is counted as
+size limit, an attachment the wire form has no place for, a robot name that is no plain name, a
+round the run does not have, and a flood. Each is counted as
 malformed.<port>.<kind>, dropped, logged once per kind, and the stage goes on handling good
 messages."""
 
@@ -54,19 +55,25 @@ def bad_payloads(schema) -> dict[str, bytes | Wire]:
     """One payload per kind of malformed message, keyed by the kind the stage counts it as."""
     first_field = next(iter(schema.fields))
     other = schemas.READY if schema is not schemas.READY else schemas.ACK
-    return {
-        "not-msgpack": os.urandom(200)
-        + b"\xc1",  # 0xc1 is never valid msgpack: random bytes that stay bad
-        "not-a-map": msgpack.packb([1, 2, 3]),
-        "wrong-schema": encode(other, **GOOD[other.name]),
-        "wrong-version": packed(schema, v=schema.version + 1),
-        "missing-field": packed(schema, **{first_field: ...}),
-        "wrong-type": packed(schema, **{first_field: 1.5}),
-        "oversized": b"\x00" * (schema.max_bytes + 1),
-        # a header as the attachment that holds every field: only an image may ride apart, and
-        # then not also in the header (bus/codec.py)
-        "wrong-form": Wire(b"x", packed(schema)),
-    }
+    return (
+        {
+            "not-msgpack": os.urandom(200)
+            + b"\xc1",  # 0xc1 is never valid msgpack: random bytes that stay bad
+            "not-a-map": msgpack.packb([1, 2, 3]),
+            "wrong-schema": encode(other, **GOOD[other.name]),
+            "wrong-version": packed(schema, v=schema.version + 1),
+            "missing-field": packed(schema, **{first_field: ...}),
+            "wrong-type": packed(schema, **{first_field: 1.5}),
+            "oversized": b"\x00" * (schema.max_bytes + 1),
+            # a header as the attachment that holds every field: only an image may ride apart, and
+            # then not also in the header (bus/codec.py)
+            "wrong-form": Wire(b"x", packed(schema)),
+        }
+        | (  # well-formed, but a name that leads out of a folder, a round of no run
+            {"bad_name": packed(schema, robot="../../x")} if "robot" in schema.fields else {}
+        )
+        | ({"bad_round": packed(schema, round=10**6)} if "round" in schema.fields else {})
+    )
 
 
 def wire(port) -> schemas.Schema:

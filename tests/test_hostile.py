@@ -58,6 +58,8 @@ def catalogue(before_round_0: bool) -> list[tuple[str, str, dict]]:
         ("trainer.metrics", "METRICS", make.metrics(through_round=999, model_version=1000)),
         ("tuner.params", "PARAMS", make.params(version=900, threshold=0.9)),
         ("sampler.decisions", "DECISION", make.decision(robot="../../../../x", round=1)),
+        # a round of no run: it would have started a round of its own, budget and all
+        ("inference.predictions", "PREDICTION", make.prediction(round=99, seq=0)),
         # progress far ahead: the source must not take it for frames taken
         ("sampler.decisions", "DECISION", make.decision(seq=2**62, cached=False)),
         ("uploader.items", "ITEM", item(png, shape=[32, 32, 3], truth=1)),  # not its shape
@@ -83,7 +85,7 @@ def catalogue(before_round_0: bool) -> list[tuple[str, str, dict]]:
 COUNTED = {
     "inference": ["model_out_of_run", "rejected_models", "undecodable"],
     "tuner": ["model_out_of_run", "rejected_models"],
-    "sampler": ["params_out_of_run", "threshold_out_of_range"],
+    "sampler": ["params_out_of_run", "threshold_out_of_range", "malformed.predictions.bad_round"],
     "cache": ["malformed.decisions.bad_name"],
     "source": ["progress_ahead"],
     "annotator": ["bad_image", "unknown_label", "hash_mismatch"],
