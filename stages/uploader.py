@@ -77,6 +77,7 @@ class Uploader(Stage):
     def setup(self) -> None:
         self.root = layout.cache_dir(self.storage, self.host)
         self.uploads: dict[Path, Upload] = {}
+        self.out_of_run: set[Path] = set()  # caches of rounds this run does not have
         self.scanned_at = 0.0
         # token bucket: up to one second's worth of bytes may go at once, then the rate holds
         self.allowance = self.params.max_bytes_per_s or 0.0
@@ -88,6 +89,13 @@ class Uploader(Stage):
         self.scanned_at = time.monotonic()
         for path in sorted(self.root.glob("*/" + layout.ROUND_CACHE_GLOB)):
             if path in self.uploads or layout.uploaded_path(path).exists():
+                continue
+            if not 0 <= layout.round_of(path) < self.rounds.count:  # an earlier, longer run's
+                if path not in self.out_of_run:  # the cloud drops its messages (bad_round)
+                    self.out_of_run.add(path)
+                    self.log.warning(
+                        "%s: this run has rounds 0-%d; not uploaded", path, self.rounds.count - 1
+                    )
                 continue
             items = {
                 content_hash(it.image): ItemRef(it.frame_id, it.t_ns, len(it.image))

@@ -176,3 +176,27 @@ def test_each_uploader_hears_only_its_own_robot_s_acks(tmp_path, bus):
     finally:
         for p in procs:
             p.stop(timeout=30, sig=signal.SIGTERM)
+
+
+def test_a_cache_of_a_round_the_run_does_not_have_is_left_as_it_is(tmp_path):
+    """An earlier, longer run's cache on the same root: the cloud would drop its messages
+    (bad_round) and the uploader resend them for ever; it is named once and left."""
+    from harvestnet.stages.testing import StageKit
+
+    write_cache(tmp_path, 2, round_index=0)
+    old, _ = write_cache(tmp_path, 2, round_index=9)
+    kit = StageKit(
+        (ROOT / "topology.yaml").read_text(),
+        "uploader",
+        tmp_path,
+        overrides=[f"storage.root={tmp_path}", "rounds.count=2"],
+    )
+    kit.start()
+    try:
+        kit.tick()
+        kit.stage._scan()  # a rescan names it no second time
+        assert {m["round"] for m in kit.published("manifests")} == {0}
+        assert len([m for m in kit.logs() if "this run has rounds 0-1" in m]) == 1
+        assert old.exists() and not layout.uploaded_path(old).exists()
+    finally:
+        kit.close()
