@@ -121,8 +121,11 @@ def fit(
     """Train `model` in place on the dataset's train split, stopping early on its val split."""
     from harvestnet import perception
 
-    size = model.input_size  # the harvest keeps its native size; the model sees its own
-    train, val = dataset.arrays("train", size=size), dataset.arrays("val", size=size)
+    # the harvest keeps its native size, the model sees its own; a row it cannot learn from is
+    # quarantined (Dataset.arrays)
+    size, classes = model.input_size, model.num_classes
+    train = dataset.arrays("train", size=size, classes=classes)
+    val = dataset.arrays("val", size=size, classes=classes)
     return perception.train(
         model,
         train[0],

@@ -7,6 +7,7 @@ import csv
 import functools
 import hashlib
 import json
+import logging
 import math
 import time
 from collections.abc import Iterable, Iterator, Sequence
@@ -17,6 +18,7 @@ import numpy as np
 from harvestnet.images import Size, decode_image, encode_image
 from harvestnet.storage.database import Database
 
+log = logging.getLogger(__name__)
 SPLITS = ("train", "val", "test")
 BOOTSTRAP_ROUND = -1
 _EXTENSIONS = {"png": "png", "jpeg": "jpg", "raw": "png"}  # raw images are exported as PNG
@@ -59,6 +61,13 @@ CREATE TABLE IF NOT EXISTS items (
 );
 CREATE INDEX IF NOT EXISTS items_split ON items (split, seq);
 CREATE INDEX IF NOT EXISTS items_round ON items (round);
+-- rows no model can be trained on (an image that does not decode, a label of no class): kept, and
+-- left out of every training from then on
+CREATE TABLE IF NOT EXISTS quarantined (
+    id TEXT PRIMARY KEY,
+    reason TEXT NOT NULL,
+    at {real} NOT NULL
+);
 """
 
 # ON CONFLICT(id) rather than INSERT OR IGNORE: OR IGNORE would also silently drop rows that break
@@ -220,12 +229,18 @@ class Dataset:
         *,
         robots: Sequence[str] | None = None,
         size: Size | None = None,
+        classes: int | None = None,
     ) -> tuple[np.ndarray, np.ndarray, list[str]]:
         """Decoded images (N, H, W, 3) uint8, labels int64 and item ids of the splits, in insertion
         order; with `robots`, only what those robots harvested (and D0). Items keep the size they
         came at (a 720p harvest beside a 32x32 D^0): `size` (a model's input) decodes each to it,
-        and is needed when the sizes differ. No items gives images of shape (0, 0, 0, 3)."""
+        and is needed when the sizes differ. No items gives images of shape (0, 0, 0, 3).
+
+        A row whose image does not decode, or whose label is none of `classes` classes, is
+        quarantined (logged once, left out from then on): one poisoned row must not fail every
+        training after it."""
         where, params = _split_filter(split)
+        where += " AND id NOT IN (SELECT id FROM quarantined)"
         if robots is not None:
             within = f"robot IN ({','.join('?' * len(robots))})" if robots else "FALSE"
             where += f" AND (source != 'harvest' OR {within})"
@@ -234,11 +249,20 @@ class Dataset:
             f"SELECT id, image, image_format, shape, label FROM items WHERE {where} ORDER BY seq",
             params,
         ).fetchall()
+        decoded, kept = [], []
+        for row in rows:
+            item_id, image, fmt, shape, label = row
+            try:
+                if classes is not None and not 0 <= label < classes:
+                    raise ValueError(f"label {label} is none of the {classes} classes")
+                decoded.append(decode_image(image, fmt, _shape(shape), size))
+            except ValueError as exc:
+                self._quarantine(item_id, str(exc))
+            else:
+                kept.append(row)
+        rows = kept
         if not rows:
             return np.zeros((0, 0, 0, 3), np.uint8), np.zeros(0, np.int64), []
-        decoded = [
-            decode_image(image, fmt, _shape(shape), size) for _, image, fmt, shape, _ in rows
-        ]
         sizes = {image.shape for image in decoded}
         if len(sizes) > 1:
             raise ValueError(
@@ -248,6 +272,18 @@ class Dataset:
         images = np.stack(decoded)
         labels = np.array([row[4] for row in rows], dtype=np.int64)
         return images, labels, [row[0] for row in rows]
+
+    def _quarantine(self, item_id: str, reason: str) -> None:
+        self._db.execute(
+            "INSERT INTO quarantined (id, reason, at) VALUES (?, ?, ?) ON CONFLICT (id) DO NOTHING",
+            (item_id, reason, time.time()),
+        )
+        log.warning("item %s quarantined: %s; left out of training from now on", item_id, reason)
+
+    @_retried
+    def quarantined(self) -> dict[str, str]:
+        """Item id -> why it is left out of training."""
+        return dict(self._db.execute("SELECT id, reason FROM quarantined").fetchall())
 
     @_retried
     def count(

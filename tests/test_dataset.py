@@ -341,3 +341,26 @@ def test_a_dataset_of_an_earlier_version_gains_the_new_columns_and_keeps_its_row
     rows = list(ds.items())
     assert [(r["id"], r["sampler"]) for r in rows] == [("a", None), (rows[1]["id"], "s")]
     ds.close()
+
+
+def test_a_row_no_model_can_learn_from_is_quarantined_once_and_training_goes_on(dataset, caplog):
+    """Issue 24: one poisoned row (stored before the annotator checked items) failed every
+    training after it. Now it is set aside with its reason, logged once, and kept."""
+    good = [dataset.add(**harvested(rgb, label=1), split="train")[0] for rgb in images(3)]
+    undecodable = dataset.add(
+        **{**harvested(images(1, 1)[0], label=1), "image": b"\x89PNG not an image"},
+        split="train",
+    )[0]
+    no_class = dataset.add(**harvested(images(1, 2)[0], label=99), split="train")[0]
+    for _ in range(2):  # the second reading finds them set aside, and says nothing
+        with caplog.at_level("WARNING", logger="harvestnet.storage.dataset"):
+            got, labels, ids = dataset.arrays("train", classes=4)
+        assert ids == good and got.shape == (3, 6, 5, 3) and labels.tolist() == [1, 1, 1]
+    assert [r.getMessage().split(" quarantined")[0] for r in caplog.records] == [
+        f"item {undecodable}",
+        f"item {no_class}",
+    ]
+    reasons = dataset.quarantined()
+    assert reasons[no_class] == "label 99 is none of the 4 classes"
+    assert "not a decodable png image" in reasons[undecodable]
+    assert dataset.count("train") == 5 and dataset.contains(undecodable)  # kept, not retried
