@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import sqlite3
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -23,6 +24,22 @@ CREATE TABLE IF NOT EXISTS models (
     meta TEXT NOT NULL        -- JSON, with version, sha256, size and saved_at
 );
 """
+
+
+def trained_versions(sqlite_file: Path) -> list[int]:
+    """The versions past f^0 in an embedded cloud database, read without changing it ([] when
+    there is none): models trained on a harvest, so on some run's rounds."""
+    if not sqlite_file.is_file():
+        return []
+    try:
+        conn = sqlite3.connect(f"file:{sqlite_file}?mode=ro", uri=True)
+        try:
+            rows = conn.execute("SELECT version FROM models WHERE version > 0 ORDER BY version")
+            return [v for (v,) in rows]
+        finally:
+            conn.close()
+    except sqlite3.Error:  # no models table yet (or no database): nothing trained
+        return []
 
 
 class ModelRegistry:

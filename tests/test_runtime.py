@@ -120,6 +120,28 @@ def test_a_second_run_on_a_storage_root_in_use_refuses_and_names_the_first(tmp_p
     assert json.loads(layout.bus_facts_path(tmp_path).read_text())["run"] == "run-first"
 
 
+def test_a_run_on_a_root_that_holds_an_earlier_run_refuses_in_one_line(tmp_path):
+    """The README's first command run twice stalled: the second run's trainer resumed the first
+    run's last model, past every round of its own, and trained none of them. (A root with f^0
+    alone is not refused: the bench starts each arm from a copy of it, tests/test_bench.py.)"""
+    from harvestnet.storage.models import ModelRegistry
+
+    layout.database_path(tmp_path).parent.mkdir(parents=True)
+    registry = ModelRegistry(layout.database_path(tmp_path))
+    for version in (0, 1, 2):
+        registry.save(version, b"v%d" % version, {"through_round": version - 1})
+    registry.close()
+    args = ("--set", f"storage.root={tmp_path}", "--set", "rounds.count=1")
+    router = ("--set", f"zenoh.router.listen=[tcp/127.0.0.1:{free_port()}]")
+    assert launch("topology.yaml", "--check", *args, timeout=60).returncode == 0  # sound
+    run = launch("topology.yaml", *args, *router, timeout=60)
+    assert run.returncode == 1 and run.stderr == (
+        f"error: storage root {tmp_path} holds an earlier run (models v1-v2 trained on its "
+        "rounds): remove it, or give this run a root of its own (--set storage.root=DIR)\n"
+    )
+    assert not any((tmp_path / "logs").iterdir()), "no stage started"
+
+
 def test_a_stage_that_keeps_failing_stops_the_pipeline(tmp_path, router_endpoint):
     (tmp_path / "cloud").write_text(
         "a file where the cloud folder should be"

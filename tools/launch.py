@@ -22,7 +22,7 @@ from harvestnet.bus.codec import MalformedMessage, decode_all
 from harvestnet.bus.session import BusUnreachable, open_router, open_session, routers_of, subscribe
 from harvestnet.stages import registry
 from harvestnet.stages.base import EXIT_CANNOT_START
-from harvestnet.storage import layout
+from harvestnet.storage import layout, models
 from harvestnet.storage.database import START_WAIT_S, server_endpoint
 from harvestnet.storage.database import describe as describe_database
 from harvestnet.tools.client import (
@@ -320,10 +320,26 @@ class Launcher:
                 "(--set storage.root=DIR)"
             )
 
+    def _refuse_earlier_run(self) -> None:
+        """A root whose embedded cloud database holds models an earlier run trained on its rounds
+        cannot hold this run: its trainer would resume past this run's rounds and train none of
+        them (it stalled). f^0 alone may stay: a run starts from it (as the bench's arms do). A
+        server's database is not this host's to judge. Not a --check: the topology is sound."""
+        if self.topo.model.storage.database is not None:
+            return
+        trained = models.trained_versions(layout.database_path(self.topo.storage_root))
+        if trained:
+            raise RuntimeError(
+                f"storage root {self.topo.storage_root} holds an earlier run (models "
+                f"v{trained[0]}-v{trained[-1]} trained on its rounds): remove it, or give this "
+                "run a root of its own (--set storage.root=DIR)"
+            )
+
     def run(self) -> int:
         z = self.topo.model.zenoh
         if not self.topo.attached:
-            self._refuse_shared_root()
+            self._refuse_shared_root()  # first: a root in use says whose run it is
+            self._refuse_earlier_run()
         if self._runs_router():
             session = open_router(self.topo)
             say(f"[launch] embedded Zenoh router listening on {', '.join(z.router.listen)}")
