@@ -309,6 +309,26 @@ def start_stage(
 # ---- logs ------------------------------------------------------------------------------------
 
 
+def assert_every_round_in_a_dataset_equal_to_the_caches(root, rounds: int) -> None:
+    """A default run's outcome: every round in report.json, a cache per round, and the dataset's
+    harvest exactly the caches' items, each once."""
+    import sqlite3
+
+    from harvestnet.storage import layout
+    from harvestnet.storage.dataset import content_hash
+    from harvestnet.storage.round_cache import read_round_cache
+
+    report = json.loads((root / "report.json").read_text())
+    assert sorted(int(r) for r in report["rows"]) == list(range(-1, rounds))
+    caches = layout.round_caches(layout.cache_dir(root, "local") / "sampler")
+    assert len(caches) == rounds
+    harvested = {content_hash(it.image) for c in caches for it in read_round_cache(c)}
+    db = sqlite3.connect(layout.database_path(root))
+    stored = [i for (i,) in db.execute("SELECT id FROM items WHERE round >= 0")]
+    db.close()
+    assert sorted(stored) == sorted(harvested), "an item is missing, stored twice, or not cached"
+
+
 def log_line(stage: str, level: str, message: str) -> re.Pattern:
     """A stage's log line (`HH:MM:SS.mmm <stage> <LEVEL> <message>`) whose message starts with the
     regular expression `message`; the padding between the fields is the format's business."""

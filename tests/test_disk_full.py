@@ -6,20 +6,20 @@ back the run goes on and ends with every round's cache labelled, each item once.
 launcher's log writer survives a disk that is full to the last byte (it once died there, and a
 stage whose output is not drained blocks)."""
 
-import json
 import os
 import re
-import sqlite3
 import subprocess
 import sys
 import time
 
 import pytest
-from conftest import ROOT, logged, start_launcher, wait_for
-
-from harvestnet.storage import layout
-from harvestnet.storage.dataset import content_hash
-from harvestnet.storage.round_cache import read_round_cache
+from conftest import (
+    ROOT,
+    assert_every_round_in_a_dataset_equal_to_the_caches,
+    logged,
+    start_launcher,
+    wait_for,
+)
 
 MiB = 1 << 20
 DISK = 96 * MiB
@@ -98,16 +98,8 @@ def test_a_disk_below_min_free_holds_the_run_until_there_is_room(small_disk, rou
         run.kill()
     assert code == 0, run.out[-3000:]
     print(f"\n[disk full] room back to the source going on: {resumed_s:.1f} s")
-    assert resumed_s <= 10, resumed_s  # docs/design.md: "within 1-3 s (a heartbeat or two)"
-    report = json.loads((root / "report.json").read_text())
-    assert sorted(int(r) for r in report["rows"]) == list(range(-1, ROUNDS))
-    caches = layout.round_caches(layout.cache_dir(root, "local") / "sampler")
-    assert len(caches) == ROUNDS
-    harvested = {content_hash(it.image) for c in caches for it in read_round_cache(c)}
-    db = sqlite3.connect(layout.database_path(root))
-    stored = [i for (i,) in db.execute("SELECT id FROM items WHERE round >= 0")]
-    db.close()
-    assert sorted(stored) == sorted(harvested), "an item is missing or stored twice"
+    assert resumed_s <= 10, resumed_s  # docs/design.md: 1.0 s (a heartbeat)
+    assert_every_round_in_a_dataset_equal_to_the_caches(root, ROUNDS)
 
 
 def test_the_launchers_log_writer_outlives_a_disk_full_to_the_last_byte(

@@ -6,23 +6,26 @@ once per kind by the stage it reached. Forged round markers, done markers and La
 it: only the secure topology's access control (docs/examples/secure.yaml) keeps those off the bus,
 as it keeps a robot from writing the cloud's keys."""
 
-import json
-import sqlite3
 from collections import Counter, defaultdict
 
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT, Client, logged, start_launcher, wait_for
+from conftest import (
+    ROOT,
+    Client,
+    assert_every_round_in_a_dataset_equal_to_the_caches,
+    logged,
+    start_launcher,
+    wait_for,
+)
 
 from harvestnet import perception, topology
 from harvestnet.bus import keys, schemas
 from harvestnet.bus.codec import encode
 from harvestnet.images import encode_image
 from harvestnet.stages.testing import make
-from harvestnet.storage import layout
 from harvestnet.storage.dataset import content_hash
-from harvestnet.storage.round_cache import read_round_cache
 
 ROUNDS, FRAMES, N_CACHE = 3, 300, 20
 SMALL = [
@@ -146,12 +149,4 @@ def test_a_run_under_hostile_messages_ends_as_an_undisturbed_one(tmp_path, route
         versions[d["round"]].add((d["model_version"], d["params_version"]))
     assert dict(versions) == {r: {(r, r + 1)} for r in range(ROUNDS)}
 
-    report = json.loads((tmp_path / "report.json").read_text())
-    assert sorted(int(r) for r in report["rows"]) == list(range(-1, ROUNDS))
-    caches = layout.round_caches(layout.cache_dir(tmp_path, "local") / "sampler")
-    assert len(caches) == ROUNDS
-    harvested = {content_hash(it.image) for c in caches for it in read_round_cache(c)}
-    db = sqlite3.connect(layout.database_path(tmp_path))
-    stored = [i for (i,) in db.execute("SELECT id FROM items WHERE round >= 0")]
-    db.close()
-    assert sorted(stored) == sorted(harvested), "a forged item is in the dataset, or one is missing"
+    assert_every_round_in_a_dataset_equal_to_the_caches(tmp_path, ROUNDS)
