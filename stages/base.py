@@ -495,8 +495,10 @@ class Stage:
             messages, malformed = [], [exc]
         malformed, fit = list(malformed), []
         for msg in messages:
-            problem = self._unfit(msg)
-            (fit if problem is None else malformed).append(problem or msg)
+            if (problem := self._unfit(msg)) is None:
+                fit.append(msg)
+            else:
+                malformed.append(problem)
         messages = fit
         for exc in malformed:
             tag = f"malformed.{port}.{exc.kind}"

@@ -314,7 +314,11 @@ class FrameSource(Stage):
             self.progress.head(phase, round_index, next_seq)
 
     def on_ready(self, msg: dict) -> None:
-        self.ready[msg["stage"]] = max(msg["through_round"], self.ready.get(msg["stage"], -2))
+        r = msg["through_round"]
+        if not -1 <= r < self.n_rounds:  # a forged 10^9 would let every round start unfed
+            self.count_dropped("ready_out_of_run", "ready through round %d refused", r)
+            return
+        self.ready[msg["stage"]] = max(r, self.ready.get(msg["stage"], -2))
         self._pump()
 
     def on_progress(self, msg: dict) -> None:

@@ -60,6 +60,8 @@ def catalogue(before_round_0: bool) -> list[tuple[str, str, dict]]:
         ("trainer.metrics", "METRICS", make.metrics(through_round=-1)),  # no scores
         ("trainer.metrics", "METRICS", make.metrics(through_round=999, model_version=1000)),
         ("tuner.params", "PARAMS", make.params(version=900, threshold=0.9)),
+        # feedback "held" through a round of no run: every round would start without its own
+        ("sampler.ready", "READY", make.ready(through_round=10**6, version=10**6)),
         ("sampler.decisions", "DECISION", make.decision(robot="../../../../x", round=1)),
         # a round of no run: it would have started a round of its own, budget and all
         ("inference.predictions", "PREDICTION", make.prediction(round=99, seq=0)),
@@ -90,7 +92,7 @@ COUNTED = {
     "tuner": ["model_out_of_run", "rejected_models"],
     "sampler": ["params_out_of_run", "threshold_out_of_range", "malformed.predictions.bad_round"],
     "cache": ["malformed.decisions.bad_name"],
-    "source": ["progress_ahead"],
+    "source": ["progress_ahead", "ready_out_of_run"],
     "annotator": ["bad_image", "unknown_label", "hash_mismatch"],
 }
 
