@@ -1,14 +1,18 @@
-import logging
-import os
-import sys
+# `_signal`, not `signal`: importing signal imports enum, long enough for a stop to land in it
+import _signal
 
-try:
-    from harvestnet.stages.base import main
+from harvestnet.stages import stop_before_up
 
-    code = main()
-except KeyboardInterrupt:  # a stop that came while the stage was still loading (importing torch)
-    logging.getLogger().info("stopping: SIGINT, before it was up")
-    code = 0
+_signal.signal(_signal.SIGINT, stop_before_up)  # main() installs the stage's own once it is built
+_signal.signal(_signal.SIGTERM, stop_before_up)
+
+import logging  # noqa: E402 (after the handlers: the imports take long)
+import os  # noqa: E402
+import sys  # noqa: E402
+
+from harvestnet.stages.base import main  # noqa: E402
+
+code = main()
 # The stage has closed its files and its session (which sends what it still held). Finalizing the
 # interpreter with torch loaded takes ~0.4 s more, and the launcher stops the stages one by one.
 logging.shutdown()

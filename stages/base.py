@@ -38,6 +38,7 @@ from harvestnet.bus.session import (
     open_session,
     subscribe,
 )
+from harvestnet.stages import stop_before_up
 from harvestnet.storage import space
 from harvestnet.storage.database import DatabaseUnreachable
 
@@ -648,8 +649,8 @@ def main(argv: list[str] | None = None) -> int:
     def on_signal(signum, _frame):
         if stage.in_setup:
             # setup() may wait long (a database that does not answer yet, f^0's training) and has
-            # nothing to hand on: stop there, as a stop while still importing does (__main__)
-            raise KeyboardInterrupt
+            # nothing to hand on: stop there, as a stop while still importing does
+            stop_before_up(signum)
         stage.stop(signal.Signals(signum).name)
         # The stop always arrives: past the deadline the process ends whatever the loop is doing.
         t = threading.Timer(
