@@ -10,7 +10,8 @@ A new policy is one class here: subclass `FirstPassing` (the first N frames it w
 `BestRanked` (the round's N best by its own ranking) or `Policy` itself, give it a `name`, a
 one-line `description` and what it needs (`uses_threshold`, `uses_truth`, `draws`), implement
 what its base leaves open (`decide`, `restore`: what `resume` replays, `kept`, `state`), and
-decorate it with `@register`; tests/test_policies.py then runs it through the resume tests.
+decorate it with `@register`; tests/test_policies.py then runs it through the resume tests. A
+policy's options (`fill`, `diverse`) select one of its `variants`, a class of its own.
 """
 
 from __future__ import annotations
@@ -137,12 +138,78 @@ class PriorityCache:
             return False, None
         return True, heapq.heapreplace(self._heap, entry)[2]
 
+    def pop_weakest(self) -> str:
+        return heapq.heappop(self._heap)[2]
+
     def __len__(self) -> int:
         return len(self._heap)
 
     def ranked(self) -> list[str]:
         """The frames kept, weakest first."""
         return [frame_id for *_, frame_id in sorted(self._heap)]
+
+
+class SpreadSet:
+    """Up to `size` embeddings kept far apart (max-min diversity, decided online): once full, a
+    newcomer takes the place of one end of the closest pair of members if it lies farther from
+    every other member than that pair lies apart. So the closest pair never comes closer, and 30
+    near-copies of one sign give way to frames of other signs as those come. Squared L2 distances:
+    the rule compares distances with distances, so the embedding's scale does not matter."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self.ids: list[str] = []  # by slot
+        self._emb: np.ndarray | None = None  # (size, D), allocated at the first member
+        # (size, size) pairwise squared distances, inf off the set
+        self._d: np.ndarray | None = None
+        self._closest: tuple[int, int, float] | None = None  # the pair, once full; None: to find
+
+    @property
+    def dim(self) -> int | None:
+        return None if self._emb is None else self._emb.shape[1]
+
+    def offer(self, frame_id: str, embedding: np.ndarray) -> tuple[bool, str | None]:
+        """(kept, frame_id of the member it replaced)."""
+        if self.size == 0:
+            return False, None
+        if self._emb is None:
+            self._emb = np.zeros((self.size, len(embedding)), dtype=np.float32)
+            self._d = np.full((self.size, self.size), np.inf, dtype=np.float32)
+        n = len(self.ids)
+        diff = self._emb[:n] - embedding
+        to_new = np.einsum("kd,kd->k", diff, diff)
+        if n < self.size:
+            self.ids.append(frame_id)
+            self._put(n, embedding, to_new)
+            return True, None
+        if self._closest is None:
+            flat = int(self._d.argmin())
+            self._closest = (*divmod(flat, self.size), float(self._d.flat[flat]))
+        i, j, apart = self._closest
+        # the newcomer's distance to the rest once one of the pair is gone: its nearest member's,
+        # unless that member is the one given up
+        nearest = int(to_new.argmin())
+        if nearest in (i, j):
+            victim = nearest  # give that one up: the newcomer all but replaces it
+            reach = float(np.partition(to_new, 1)[1]) if self.size > 1 else math.inf
+        else:
+            victim, reach = i, float(to_new[nearest])
+        if reach <= apart:
+            return False, None
+        evicted, self.ids[victim] = self.ids[victim], frame_id
+        self._put(victim, embedding, to_new)
+        return True, evicted
+
+    def _put(self, slot: int, embedding: np.ndarray, to_new: np.ndarray) -> None:
+        self._emb[slot] = embedding
+        row = np.full(self.size, np.inf, dtype=np.float32)
+        row[: len(to_new)] = to_new
+        row[slot] = np.inf
+        self._d[slot, :], self._d[:, slot] = row, row
+        self._closest = None
+
+    def __len__(self) -> int:
+        return len(self.ids)
 
 
 @dataclass(frozen=True)
@@ -152,8 +219,9 @@ class Choice:
     evicts: str | None = None
 
 
-# One cached decision as a restarted sampler noted it: (frame id, score, the frame it evicted).
-Noted = tuple[str, float, str | None]
+# One cached decision as a restarted sampler noted it: (frame id, score, the frame it evicted), and
+# for a policy that uses embeddings the frame's (float32 bytes).
+Noted = tuple[str, float, str | None] | tuple[str, float, str | None, bytes]
 
 
 # ---- the score table ----
@@ -214,7 +282,10 @@ class Policy:
     uses_truth: ClassVar[bool] = False  # decides on the ground truth (and not on the score)
     draws: ClassVar[bool] = False  # draws once a frame from the round's random generator
     evicts: ClassVar[bool] = False  # may give up a cached frame later in the round
-    fill_variant: ClassVar[type[Policy] | None] = None  # what `fill: true` selects; None: no effect
+    uses_embedding: ClassVar[bool] = False  # decides on the frame's embedding, whatever its score
+    # what the options select, by the sorted names of those set: {("fill",): ThresholdFill, ...};
+    # `fill` on a policy without a fill variant has no effect
+    variants: ClassVar[dict[tuple[str, ...], type[Policy]]] = {}
 
     def __init__(
         self,
@@ -264,8 +335,19 @@ class Policy:
         self.seen = seen
         if self.draws:
             self.rng.random(seen)  # one draw a frame: draw on from where the other process stopped
-        for frame_id, score, evicts in cached:
-            self.restore(frame_id, score, evicts)
+        for frame_id, score, evicts, *more in cached:
+            self.restore(frame_id, score, evicts, *more)
+
+    def embedding_size(self, embedding: np.ndarray) -> int:
+        """The size this round's embeddings must have: the references' for a distance score,
+        otherwise whatever the first has (see ThresholdDiverse)."""
+        if SCORES[self.score_kind].needs_references:
+            return self.references.shape[1]
+        return len(embedding)
+
+    def noted(self, frame_id: str, choice: Choice, embedding: np.ndarray | None) -> Noted:
+        """What the sampler notes of a cached decision: what restore takes back."""
+        return frame_id, choice.score, choice.evicts
 
     def restore(self, frame_id: str, score: float, evicts: str | None) -> None:
         """Take back one of the round's cached decisions, in order (see resume)."""
@@ -367,12 +449,82 @@ class ThresholdFill(BestRanked):
         return 0, -s if self.lower_is_better else s
 
 
+class ThresholdDiverse(Policy):
+    """`threshold` with `diverse`: the frames that pass θ make up the round's cache as a SpreadSet of
+    their embeddings, so once N_cache have passed a later one that passes replaces a near-copy
+    when it is new evidence. With fill the free slots hold the best frames below θ, as with fill
+    alone, each given up to a frame that passes."""
+
+    name = "threshold"
+    description = (
+        "with `diverse: true` (the threshold policy's): the frames that pass θ are kept spread "
+        "out on the model's embedding; once N_cache have passed, a later one replaces one of the "
+        "two closest cached frames if it lies farther from the rest than they lie apart (with "
+        "`fill`, free slots hold the best frames below θ as well)"
+    )
+    uses_threshold = True
+    uses_embedding = True
+    evicts = True
+    fill = False
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.spread = SpreadSet(self.cache_size)
+        self.below = PriorityCache(self.cache_size)  # fill: the best frames below θ, in free slots
+
+    def decide(self, frame_id, conf, embedding=None, truth=None) -> Choice:
+        s = self.score(conf, embedding, truth)
+        self.seen += 1
+        return self._choose(frame_id, s, embedding)
+
+    def _choose(self, frame_id: str, s: float, embedding: np.ndarray) -> Choice:
+        if passes(s, self.threshold, self.lower_is_better):
+            if len(self.below) and self.kept >= self.cache_size:  # a near miss gives way
+                evicted = self.below.pop_weakest()
+                self.spread.offer(frame_id, embedding)  # not full now: a slot of its own
+                return Choice(True, s, evicted)
+            kept, evicted = self.spread.offer(frame_id, embedding)
+            return Choice(kept, s, evicted)
+        if not self.fill:
+            return Choice(False, s)
+        self.below.size = self.cache_size - len(self.spread)  # the slots no passing frame holds
+        kept, evicted = self.below.offer(frame_id, -s if self.lower_is_better else s)
+        return Choice(kept, s, evicted)
+
+    def embedding_size(self, embedding: np.ndarray) -> int:
+        return super().embedding_size(embedding) if self.spread.dim is None else self.spread.dim
+
+    def noted(self, frame_id, choice, embedding) -> Noted:
+        return frame_id, choice.score, choice.evicts, np.asarray(embedding, np.float32).tobytes()
+
+    def restore(self, frame_id, score, evicts, embedding: bytes = b"") -> None:
+        # decided again in order, every cached decision and its eviction come out the same (a
+        # decision that caches nothing changes nothing)
+        self._choose(frame_id, score, np.frombuffer(embedding, dtype=np.float32))
+
+    @property
+    def kept(self) -> int:
+        return len(self.spread) + len(self.below)
+
+    def state(self) -> dict:
+        return {**super().state(), "spread": list(self.spread.ids), "below": self.below.ranked()}
+
+
+class ThresholdDiverseFill(ThresholdDiverse):
+    description = "with `diverse: true` and `fill: true`: both"
+    fill = True
+
+
 @register
 class Threshold(FirstPassing):
     name = "threshold"
     description = "HarvestNet: score > θ (distance: < ρ), the first N_cache that pass"
     uses_threshold = True
-    fill_variant = ThresholdFill
+    variants = {
+        ("fill",): ThresholdFill,
+        ("diverse",): ThresholdDiverse,
+        ("diverse", "fill"): ThresholdDiverseFill,
+    }
 
     def wants(self, s: float) -> bool:
         return passes(s, self.threshold, self.lower_is_better)
@@ -473,14 +625,22 @@ def choices(table: dict) -> str:
     return "; ".join(f"`{name}`: {entry.description}" for name, entry in table.items())
 
 
-def policy_class(name: str, fill: bool = False) -> type[Policy]:
-    """The class a sampler's `policy` (and `fill`) selects."""
+def policy_class(name: str, fill: bool = False, diverse: bool = False) -> type[Policy]:
+    """The class a sampler's `policy` (and its options) selects."""
     if name not in POLICIES:
         raise ValueError(f"unknown policy {name!r}; the policies: {', '.join(POLICIES)}")
     cls = POLICIES[name]
-    return cls.fill_variant if fill and cls.fill_variant is not None else cls
+    options = tuple(option for option, on in (("diverse", diverse), ("fill", fill)) if on)
+    if options in cls.variants:
+        return cls.variants[options]
+    if diverse:
+        having = [n for n, c in POLICIES.items() if ("diverse",) in c.variants]
+        raise ValueError(
+            f"diverse: the {name} policy has no diverse variant (only {', '.join(having)})"
+        )
+    return cls
 
 
-def build(name: str, *args, fill: bool = False, **kwargs) -> Policy:
+def build(name: str, *args, fill: bool = False, diverse: bool = False, **kwargs) -> Policy:
     """A fresh round of the named policy; the other arguments are Policy's."""
-    return policy_class(name, fill)(*args, **kwargs)
+    return policy_class(name, fill, diverse)(*args, **kwargs)

@@ -40,7 +40,8 @@ class Params(NoParams):
     """N_cache: frames cached per round."""
     threshold: float = 0.5
     """θ (ρ for distances) until the tuner publishes one."""
-    fill: bool = Field(False, description=policies.Threshold.fill_variant.description)
+    fill: bool = Field(False, description=policies.Threshold.variants[("fill",)].description)
+    diverse: bool = Field(False, description=policies.Threshold.variants[("diverse",)].description)
     seed: int = 0
     """Random and non-adaptive draws, per round, so a rerun decides alike."""
 
@@ -50,7 +51,12 @@ class Params(NoParams):
             raise ValueError(
                 f"threshold must be in [0, 1] for the {self.score} score, got {self.threshold}"
             )
+        policies.policy_class(self.policy, self.fill, self.diverse)  # refuses an option it lacks
         return self
+
+    @property
+    def policy_class(self) -> type[policies.Policy]:
+        return policies.policy_class(self.policy, self.fill, self.diverse)
 
 
 class Sampler(RoundFollower):
@@ -98,7 +104,7 @@ class Sampler(RoundFollower):
             self.closer.count(r, seen)  # the frames the previous start decided: not missing
             self.saw(r)  # this start's first round: replayed markers of rounds before it are over
             self.decided[r] = len(cached)
-            self.evicted[r] = sum(evicts is not None for _, _, evicts in cached)
+            self.evicted[r] = sum(noted[2] is not None for noted in cached)
             self.log.warning(
                 "restarted: round %d goes on after %d frames decided, %d cached (%d evicted)",
                 r,
@@ -114,8 +120,7 @@ class Sampler(RoundFollower):
     @property
     def uses_cloud_params(self) -> bool:
         """Whether θ or the references from the tuner enter this sampler's decisions."""
-        p = self.params
-        return policies.policy_class(p.policy, p.fill).uses_cloud_params(p.score)
+        return self.params.policy_class.uses_cloud_params(self.params.score)
 
     def on_params(self, msg: dict) -> None:
         if (
@@ -183,8 +188,7 @@ class Sampler(RoundFollower):
             )
             self.policy = None
         else:
-            self.policy = policies.build(
-                self.params.policy,
+            self.policy = self.params.policy_class(
                 self.params.score,
                 self.params.targets,
                 self.params.cache_size,
@@ -192,7 +196,6 @@ class Sampler(RoundFollower):
                 np.random.default_rng([self.params.seed, r]),
                 references=self.references,
                 history=self.history,
-                fill=self.params.fill,
             )
         resumed, self.resumed = self.resumed, None
         if resumed is not None and resumed[0] == r:
@@ -212,11 +215,11 @@ class Sampler(RoundFollower):
             return
         if msg["round"] != self.round:
             self._start_round(msg["round"], msg["model_version"])
-        choice = self._decide(msg)
+        choice, embedding = self._decide(msg)
         if self.notes is not None:
             # noted before it goes out: a kill in between loses this decision rather than overspend the budget
             if choice.cached:
-                self.notes.append((msg["frame_id"], choice.score, choice.evicts))
+                self.notes.append(self.policy.noted(msg["frame_id"], choice, embedding))
             self.notes.head(msg["round"], self.closer.handled[msg["round"]] + 1)
         self.publish(
             "decisions",
@@ -241,19 +244,25 @@ class Sampler(RoundFollower):
         self.evicted[msg["round"]] += choice.evicts is not None
         self.handled(msg["round"])
 
-    def _decide(self, msg: dict) -> policies.Choice:
+    def _decide(self, msg: dict) -> tuple[policies.Choice, np.ndarray | None]:
+        """The policy's choice, and the embedding it was made on (None: the policy needs none)."""
+        skip = policies.Choice(False, float("nan"))
+        if self.policy is None:
+            return skip, None
         conf = np.frombuffer(msg["conf"], dtype=np.float32)
         embedding = None
-        if self.params.score == "distance":
+        if self.params.score == "distance" or self.policy.uses_embedding:
             embedding = np.frombuffer(msg["embedding"], dtype=np.float32)
-            if self.policy is not None and embedding.shape[0] != self.references.shape[1]:
-                self.counters["embedding_size_mismatch"] += (
-                    1  # a model the references were not made with
+            # a model the references, or the round's earlier embeddings, were not made with
+            if len(embedding) == 0 or len(embedding) != self.policy.embedding_size(embedding):
+                self.count_dropped(
+                    "embedding_size_mismatch",
+                    "a prediction's embedding has %d values, the round's %d: not cached",
+                    len(embedding),
+                    self.policy.embedding_size(embedding),
                 )
-                return policies.Choice(False, float("nan"))
-        if self.policy is None:
-            return policies.Choice(False, float("nan"))
-        return self.policy.decide(msg["frame_id"], conf, embedding, msg["truth"])
+                return skip, None
+        return self.policy.decide(msg["frame_id"], conf, embedding, msg["truth"]), embedding
 
     def close_round(self, r: int, robot: str, missing: int) -> None:
         used = self.in_force.pop(

@@ -86,8 +86,10 @@ def test_every_arm_s_topology_is_valid_and_differs_only_in_the_sampler_s_rule(tm
         loaded = topology.load(path)
         sampler = loaded.stages["sampler"].params
         assert sampler.policy == bench_spec.SAMPLER[arm].get("policy", "threshold")
-        assert sampler.fill == (arm == "harvestnet_fill")
-        assert sampler.cache_size == (0 if arm == "no_harvest" else 7)
+        assert sampler.fill == (arm in ("harvestnet_fill", "harvestnet_diverse"))
+        assert sampler.diverse == (arm == "harvestnet_diverse")
+        # everything: a reservoir as long as the round keeps every frame
+        assert sampler.cache_size == {"no_harvest": 0, "everything": 1500}.get(arm, 7)
         source = loaded.stages["source"].params
         assert source.seed == 4 and source.source.root == tmp_path / "tree"
         assert source.source.targets == [1] and source.source.prevalence == [0.1, 0.0]
@@ -96,6 +98,7 @@ def test_every_arm_s_topology_is_valid_and_differs_only_in_the_sampler_s_rule(tm
     for topo in topos.values():
         topo["stages"]["sampler"]["params"].pop("policy")
         topo["stages"]["sampler"]["params"].pop("fill")
+        topo["stages"]["sampler"]["params"].pop("diverse", None)
         topo["stages"]["sampler"]["params"].pop("cache_size")
         topo.pop("pipeline")
         topo.pop("storage")
@@ -156,6 +159,49 @@ def test_aggregate_means_sds_ratios_and_costs(tmp_path):
     assert "| 1 | 0.700 ± 0.100 | 0.500 ± 0.100 |" in text
     assert "| harvestnet | 0.700 ± 0.100 | 0.675 ± 0.025 |" in text
     assert "| 16 (92.0% less) |" in text
+
+
+def test_paired_differences_label_efficiency_and_goals():
+    """Three seeds of three arms: harvestnet_diverse wins on every seed against random; labels are
+    what each round's cache added; the goals are judged on them and on the everything arm."""
+    spec = bench_spec.BenchSpec(
+        arms=["harvestnet_diverse", "random", "everything"], seeds=[0, 1, 2], rounds=2
+    )
+    runs = {
+        s: {
+            "harvestnet_diverse": fake_run([0.5, 0.8 + d, 0.9 + d], [10, 10], [8, 8]),
+            "random": fake_run([0.5, 0.5 + d, 0.8 + d], [10, 10], [1, 1]),
+            "everything": fake_run([0.5, 0.9, 0.92 + d], [100, 100], [9, 9]),
+        }
+        for s, d in ((0, 0.0), (1, 0.02), (2, -0.01))
+    }
+    agg = bench_report.aggregate(spec, runs)
+    final = agg["paired"]["harvestnet_diverse"]["random"]["final round"]
+    assert (final["wins"], final["n"], final["mean"]) == (3, 3, pytest.approx(0.1))
+    assert final["low"] == final["high"] == pytest.approx(0.1)  # the same difference each seed
+    over = agg["paired"]["harvestnet_diverse"]["random"]["mean over rounds"]
+    assert over["mean"] == pytest.approx(0.2)
+    curve = agg["label_curves"]["harvestnet_diverse"]
+    assert curve["labels"] == [0, 10, 20]
+    assert bench_report.labels_to_reach(curve, 0.8 + 0.01 / 3) == 10
+    assert bench_report.labels_to_reach(curve, 0.99) is None
+    goals = agg["goals"]["harvestnet_diverse"]
+    assert all(g["met"] for name, g in goals.items() if "beats random" in name)
+    # 95% of everything's 0.923 is 0.877: reached with 20 of its 200 labels, 10% > 3%: missed
+    (everything,) = [g for name, g in goals.items() if "everything" in name]
+    assert not everything["met"] and everything["figure"] == "20 labels, 10.0% of 200"
+    # random reaches its final 0.803 with 20 labels, harvestnet_diverse with 10: half, not a third
+    (third,) = [g for name, g in goals.items() if "random's labels" in name]
+    assert not third["met"] and "10 labels against random's 20" in third["figure"]
+    text = bench_report.tables(spec, agg)
+    assert "| harvestnet_diverse | random | final round | 3 of 3 | +0.100 |" in text
+    assert "| 1 | 20: 0.903 | 20: 0.803 | 200: 0.923 |" in text
+    assert (
+        "| harvestnet_diverse | beats random on every seed, final round | met | 3 of 3 seeds |"
+        in text
+    )
+    sweep = bench_report.sweep_table(spec, {10: agg, 30: agg})
+    assert "| 30 | 0.903 | 0.803 | 0.923 | +0.100 [+0.100, +0.100], 3/3 |" in sweep
 
 
 def test_the_retrained_final_round_is_summed_up_per_arm_only_when_every_run_has_it():

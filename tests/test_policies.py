@@ -23,7 +23,16 @@ def conf_with(target_conf: float, classes: int = 4, target: int = 3) -> np.ndarr
     return conf
 
 
-def policy(rule, score="confidence", size=3, threshold=0.5, seed=0, references=None, fill=False):
+def policy(
+    rule,
+    score="confidence",
+    size=3,
+    threshold=0.5,
+    seed=0,
+    references=None,
+    fill=False,
+    diverse=False,
+):
     return policies.build(
         rule,
         score,
@@ -33,6 +42,7 @@ def policy(rule, score="confidence", size=3, threshold=0.5, seed=0, references=N
         np.random.default_rng(seed),
         references=references,
         fill=fill,
+        diverse=diverse,
     )
 
 
@@ -143,6 +153,63 @@ def test_fill_with_a_distance_keeps_the_nearest_below_rho():
     assert not p.decide("nearer still", conf_with(0.5), np.array([0.05, 0], np.float32)).cached
 
 
+def test_a_spread_set_gives_up_a_near_copy_for_new_evidence_and_never_draws_closer():
+    from harvestnet.policies import SpreadSet
+
+    spread = SpreadSet(3)
+    for i, x in enumerate([0.0, 0.1, 5.0]):  # two near-copies and one far frame
+        assert spread.offer(f"f{i}", np.array([x, 0], np.float32)) == (True, None)
+    assert spread.offer("copy", np.array([0.05, 0], np.float32)) == (False, None)
+    kept, evicted = spread.offer("new", np.array([0, 5.0], np.float32))
+    assert kept and evicted in ("f0", "f1")  # one end of the closest pair
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(200, 4)).astype(np.float32)
+    spread, closest = SpreadSet(10), []
+    for i, p in enumerate(points):
+        spread.offer(str(i), p)
+        if len(spread) == 10:
+            kept_points = points[[int(f) for f in spread.ids]]
+            d = ((kept_points[:, None] - kept_points[None]) ** 2).sum(-1)
+            closest.append(d[~np.eye(10, dtype=bool)].min())
+    assert np.all(np.diff(closest) >= -1e-5) and closest[-1] > closest[0]
+    assert SpreadSet(0).offer("x", points[0]) == (False, None)
+
+
+def test_diverse_spends_the_budget_on_distinct_frames_that_pass():
+    """Three tracks of near-copies, all passing θ: the first rule caches the first track's frames
+    only; diverse ends with frames of every track, and nothing below θ."""
+    rng = np.random.default_rng(1)
+    tracks = [rng.normal(size=8) * 10 for _ in range(3)]
+    stream = [
+        (f"t{k}-{i}", conf_with(0.9 if i % 2 else 0.2), (tracks[k] + rng.normal(size=8) * 0.1))
+        for k in range(3)
+        for i in range(20)
+    ]
+    for options, want in (({}, {"t0"}), ({"diverse": True}, {"t0", "t1", "t2"})):
+        p = policy("threshold", size=6, threshold=0.6, **options)
+        cache = set()
+        for f, conf, emb in stream:
+            c = p.decide(f, conf, emb.astype(np.float32))
+            cache |= {f} if c.cached else set()
+            cache.discard(c.evicts)
+        assert len(cache) == p.kept == 6
+        assert {f.split("-")[0] for f in cache} == want
+        assert all(int(f.split("-")[1]) % 2 for f in cache)  # every one passed θ
+
+
+def test_diverse_with_fill_holds_the_best_below_theta_in_free_slots():
+    p = policy("threshold", size=3, threshold=0.6, fill=True, diverse=True)
+    e = [np.array([float(i), 0], np.float32) for i in range(8)]
+    first = [p.decide(str(i), conf_with(c), e[i]) for i, c in enumerate([0.3, 0.5, 0.1, 0.4])]
+    assert [c.cached for c in first] == [True] * 4 and first[3].evicts == "2"
+    passing = p.decide("4", conf_with(0.7), e[4])
+    assert passing.cached and passing.evicts == "0"  # the weakest near miss gives way
+    assert p.decide("5", conf_with(0.9), e[5]).evicts == "3"
+    assert p.decide("6", conf_with(0.95), e[6]).evicts == "1"
+    assert p.kept == 3 and len(p.below) == 0 and p.spread.ids == ["4", "5", "6"]
+    assert not p.decide("7", conf_with(0.2), e[7]).cached  # below θ, no free slot left
+
+
 def test_fill_applies_to_the_threshold_rule_only():
     p = policy("oracle", size=2, fill=True)
     assert [
@@ -230,19 +297,26 @@ def test_recent_scores_keeps_the_last_n():
     assert sorted(r.values()) == [2.0, 3.0, 4.0]
 
 
-# every class a sampler can select: each registered policy, and its fill variant if it has one
-VARIANTS = [(name, False) for name in policies.POLICIES] + [
-    (name, True) for name, cls in policies.POLICIES.items() if cls.fill_variant is not None
+# every class a sampler can select: each registered policy, and each of its variants, as
+# (rule, options)
+VARIANTS = [(name, {}) for name in policies.POLICIES] + [
+    (name, {option: True for option in options})
+    for name, cls in policies.POLICIES.items()
+    for options in cls.variants
 ]
 
 
 def test_the_registry_holds_every_policy_a_topology_names():
     assert list(policies.POLICIES) == ["threshold", "priority", "non_adaptive", "random", "oracle"]
-    assert ("threshold", True) in VARIANTS
-    for name, fill in VARIANTS:
-        cls = policies.policy_class(name, fill)
+    assert ("threshold", {"fill": True, "diverse": True}) in VARIANTS
+    for name, options in VARIANTS:
+        cls = policies.policy_class(name, **options)
         assert cls.name == name and cls.description
     assert policies.policy_class("threshold", fill=True) is policies.ThresholdFill
+    assert policies.policy_class("threshold", diverse=True, fill=True).fill
+    assert policies.policy_class("random", fill=True) is policies.Random  # fill: no effect
+    with pytest.raises(ValueError, match="the random policy has no diverse variant"):
+        policies.policy_class("random", diverse=True)
     assert policies.policy_class("priority", fill=True) is policies.Priority  # fill: no effect
 
 
@@ -267,19 +341,22 @@ def test_the_sampler_params_accept_the_registered_policies_only():
 
 
 @pytest.mark.parametrize("score", list(policies.SCORES))
-@pytest.mark.parametrize("rule, fill", VARIANTS)
-def test_the_tuners_answer_matters_to_a_threshold_it_fits_and_to_every_distance(rule, fill, score):
-    cls = policies.policy_class(rule, fill)
+@pytest.mark.parametrize("rule, options", VARIANTS)
+def test_the_tuners_answer_matters_to_a_threshold_it_fits_and_to_every_distance(
+    rule, options, score
+):
+    cls = policies.policy_class(rule, **options)
     expected = score == "distance" or (rule == "threshold" and score == "confidence")
     assert cls.uses_cloud_params(score) == expected
 
 
 @pytest.mark.parametrize("stopped_at", [5, 40, 299])
 @pytest.mark.parametrize("score", list(policies.SCORES))
-@pytest.mark.parametrize("rule, fill", VARIANTS)
-def test_every_policy_resumes_the_state_it_had(rule, fill, score, stopped_at):
-    """Whatever a policy holds for the rest of its round (budget, queue, reservoir, random draws),
-    resume rebuilds it from what the sampler noted: frames decided and cached decisions in order."""
+@pytest.mark.parametrize("rule, options", VARIANTS)
+def test_every_policy_resumes_the_state_it_had(rule, options, score, stopped_at):
+    """Whatever a policy holds for the rest of its round (budget, queue, reservoir, random draws,
+    embeddings), resume rebuilds it from what the sampler noted: frames decided and cached
+    decisions in order."""
     rng = np.random.default_rng(11)
     refs = rng.normal(size=(3, 4)).astype(np.float32)
     frames = [
@@ -287,50 +364,51 @@ def test_every_policy_resumes_the_state_it_had(rule, fill, score, stopped_at):
         for i, t in enumerate(rng.integers(0, 5, 300))
     ]
     threshold = 4.0 if score == "distance" else 0.5
-    before = policy(rule, score, size=10, threshold=threshold, seed=2, references=refs, fill=fill)
-    noted = [
-        (f, c.score, c.evicts)
-        for f, conf, emb, t in frames[:stopped_at]
-        if (c := before.decide(f, conf, emb.astype(np.float32), truth=t)).cached
-    ]
-    resumed = policy(rule, score, size=10, threshold=threshold, seed=2, references=refs, fill=fill)
+    args = dict(size=10, threshold=threshold, seed=2, references=refs, **options)
+    before = policy(rule, score, **args)
+    noted = []
+    for f, conf, emb, t in frames[:stopped_at]:
+        emb = emb.astype(np.float32)
+        if (c := before.decide(f, conf, emb, truth=t)).cached:
+            noted.append(before.noted(f, c, emb))
+    resumed = policy(rule, score, **args)
     resumed.resume(stopped_at, noted)
     assert resumed.state() == before.state()
     assert resumed.kept == before.kept <= 10
-    assert type(resumed) is policies.policy_class(rule, fill)
+    assert type(resumed) is policies.policy_class(rule, **options)
 
 
-@pytest.mark.parametrize("rule, fill", VARIANTS)
-def test_a_resumed_round_decides_as_if_it_had_never_stopped(rule, fill):
+@pytest.mark.parametrize("rule, options", VARIANTS)
+def test_a_resumed_round_decides_as_if_it_had_never_stopped(rule, options):
     """A restarted sampler hands Policy.resume what it noted (frames decided, cached decisions in
     order); a policy that goes on from there decides the rest of the round as one that never stopped,
     so the round never caches past N_cache. A fresh policy in its place would."""
     rng = np.random.default_rng(3)
     frames = [
-        (f"f{i}", conf_with(float(c)), int(t))
+        (f"f{i}", conf_with(float(c)), rng.normal(size=8).astype(np.float32), int(t))
         for i, (c, t) in enumerate(zip(rng.uniform(0.3, 0.9, 300), rng.integers(0, 5, 300)))
     ]
-    whole = policy(rule, size=20, seed=5, fill=fill)
-    expected = [whole.decide(f, conf, truth=t) for f, conf, t in frames]
+    whole = policy(rule, size=20, seed=5, **options)
+    expected = [whole.decide(f, conf, emb, truth=t) for f, conf, emb, t in frames]
     stopped_at = 40  # within the budget for some rules, past it for others
-    before = policy(rule, size=20, seed=5, fill=fill)
+    before = policy(rule, size=20, seed=5, **options)
     noted = [
-        (f, c.score, c.evicts)
-        for f, conf, t in frames[:stopped_at]
-        if (c := before.decide(f, conf, truth=t)).cached
+        before.noted(f, c, emb)
+        for f, conf, emb, t in frames[:stopped_at]
+        if (c := before.decide(f, conf, emb, truth=t)).cached
     ]
-    resumed = policy(rule, size=20, seed=5, fill=fill)
+    resumed = policy(rule, size=20, seed=5, **options)
     resumed.resume(stopped_at, noted)
-    assert [resumed.decide(f, conf, truth=t) for f, conf, t in frames[stopped_at:]] == expected[
-        stopped_at:
-    ]
+    assert [
+        resumed.decide(f, conf, emb, truth=t) for f, conf, emb, t in frames[stopped_at:]
+    ] == expected[stopped_at:]
     assert resumed.kept == whole.kept <= 20
 
-    fresh = policy(rule, size=20, seed=5, fill=fill)
-    after = [fresh.decide(f, conf, truth=t) for f, conf, t in frames[stopped_at:]]
+    fresh = policy(rule, size=20, seed=5, **options)
+    after = [fresh.decide(f, conf, emb, truth=t) for f, conf, emb, t in frames[stopped_at:]]
     live = (
         len(noted)
-        - sum(e is not None for _, _, e in noted)
+        - sum(n[2] is not None for n in noted)
         + sum(c.cached for c in after)
         - sum(c.evicts is not None for c in after)
     )

@@ -13,7 +13,13 @@ from harvestnet.storage import layout
 from harvestnet.storage.round_cache import read_round_cache
 
 ROUNDS, FRAMES, N = 2, 400, 8
-ARMS = {"pq": "priority", "rand": "random", "oracle": "oracle", "near": "threshold"}
+ARMS = {
+    "pq": "priority",
+    "rand": "random",
+    "oracle": "oracle",
+    "near": "threshold",
+    "spread": "threshold, diverse: true, fill: true",
+}
 
 
 def topology_with_arms(tmp_path):
@@ -103,6 +109,13 @@ def test_each_policy_fills_its_own_cache_as_it_should(tmp_path, router_endpoint)
             d["seq"] for d in sorted(seen["oracle"], key=lambda d: d["seq"]) if d["cached"]
         ]
         assert sorted(it.seq for it in items["oracle"]) == first_targets
+
+        # diverse with fill: a full cache, of exactly the frames its decisions left in it
+        held = set()
+        for d in sorted(seen["spread"], key=lambda d: d["seq"]):
+            held |= {d["frame_id"]} if d["cached"] else set()
+            held.discard(d["evicts"])
+        assert {it.frame_id for it in items["spread"]} == held and len(held) == N
 
         # distance threshold: every frame got a distance; it cached exactly those below ρ (within N)
         near = sorted(seen["near"], key=lambda d: d["seq"])
@@ -210,3 +223,64 @@ def test_an_item_of_a_later_round_does_not_cut_the_round_short(tmp_path):
         ]
     finally:
         kit.close()
+
+
+def test_a_diverse_sampler_restarted_mid_round_decides_the_rest_as_if_it_never_stopped(tmp_path):
+    """Issue 22: the diverse rule keeps its round's embeddings, so its restart note holds them; a
+    restart (kill, no teardown) goes on with the same cache and decides every later frame as a
+    sampler that never stopped. An embedding of another size is counted, not cached."""
+    import numpy as np
+
+    from harvestnet.stages.testing import StageKit, make
+
+    rng = np.random.default_rng(4)
+    tracks = rng.normal(size=(6, 16)).astype(np.float32) * 5
+    frames = [
+        make.prediction(
+            seq=s,
+            conf=np.array([0.02, 0.02, 0.01, 0.95], np.float32).tobytes(),  # every frame passes
+            embedding=(tracks[s // 10] + rng.normal(size=16) * 0.1).astype(np.float32).tobytes(),
+        )
+        for s in range(60)
+    ]
+    overrides = [
+        "stages.sampler.params.diverse=true",
+        "stages.sampler.params.fill=true",
+        "stages.sampler.params.cache_size=5",
+    ]
+
+    def decide(kit, batch):
+        before = len(kit.published("decisions"))
+        kit.feed("predictions", *batch)
+        kit.drain()
+        return [(d["cached"], d["evicts"]) for d in kit.published("decisions")[before:]]
+
+    whole = StageKit(
+        (ROOT / "topology.yaml").read_text(), "sampler", tmp_path / "a", overrides=overrides
+    )
+    killed = StageKit(
+        (ROOT / "topology.yaml").read_text(),
+        "sampler",
+        tmp_path / "b",
+        overrides=overrides,
+        run_id="run-1",
+    )
+    try:
+        for kit in (whole, killed):
+            kit.start()
+            kit.feed("params", make.params(version=1, threshold=0.6))
+        expected = decide(whole, frames)
+        assert sum(c for c, _ in expected) - sum(e is not None for _, e in expected) == 5
+        assert sum(e is not None for _, e in expected) > 0  # later tracks displaced near-copies
+        assert decide(killed, frames[:25]) == expected[:25]
+        killed.restart()
+        killed.feed("params", make.params(version=1, threshold=0.6))  # the tuner's replay
+        assert decide(killed, frames[25:]) == expected[25:]
+        odd = make.prediction(seq=60, embedding=np.zeros(8, np.float32).tobytes())
+        killed.feed("predictions", odd)
+        killed.drain()
+        assert not killed.published("decisions")[-1]["cached"]
+        assert killed.counters()["embedding_size_mismatch"] == 1
+    finally:
+        whole.close()
+        killed.close()

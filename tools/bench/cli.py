@@ -57,8 +57,12 @@ def _holds_f0(storage: Path) -> bool:
 
 
 class Bench:
-    def __init__(self, spec: bench_spec.BenchSpec, base: Path, out: Path):
+    def __init__(
+        self, spec: bench_spec.BenchSpec, base: Path, out: Path, f0_root: Path | None = None
+    ):
+        """`f0_root`: where each seed's f^0 lives (default `out`); a budget sweep shares one."""
         self.spec, self.base, self.out = spec, base, out
+        self.f0_root = f0_root or out
         self.classes = bench_spec.class_names(spec, base)
         self.targets = bench_spec.target_indices(spec, self.classes)
 
@@ -117,7 +121,7 @@ class Bench:
     # ---- f^0, once per seed ----
     def _bootstrap(self, seed: int) -> Path:
         """Train f^0 on D^0 with the trainer stage alone; every arm of the seed starts from a copy."""
-        folder = self.out / "runs" / f"seed-{seed}" / "f0"
+        folder = self.f0_root / "runs" / f"seed-{seed}" / "f0"
         storage = folder / "storage"
         if _holds_f0(storage):
             return storage
@@ -356,9 +360,10 @@ def collect(storage: Path, tap: Tap, targets: list[int]) -> dict:
     return {"metrics": metrics, "rounds": rounds, "tap_malformed": tap.malformed}
 
 
-def keep_only_runs_of(out: Path, spec: bench_spec.BenchSpec) -> None:
+def keep_only_runs_of(out: Path, spec: bench_spec.BenchSpec, free: tuple[str, ...] = ()) -> None:
     """Finished runs are reused only under the spec that made them: any change but the seeds and
-    arms asked for (and the retrainings, which only add to a run) would mix two experiments in one table."""
+    arms asked for (and the retrainings, which only add to a run) would mix two experiments in one
+    table. `free`: more fields that may change (a sweep's shared f^0 does not depend on N_cache)."""
     out.mkdir(parents=True, exist_ok=True)
     saved = out / "spec.json"
     mine = json.loads(spec.model_dump_json())
@@ -367,7 +372,7 @@ def keep_only_runs_of(out: Path, spec: bench_spec.BenchSpec) -> None:
         changed = sorted(
             k
             for k in mine.keys() | theirs.keys()
-            if k not in ("seeds", "arms", "retrain_seeds") and mine.get(k) != theirs.get(k)
+            if k not in ("seeds", "arms", "retrain_seeds", *free) and mine.get(k) != theirs.get(k)
         )
         if changed:
             raise ValueError(
@@ -383,9 +388,11 @@ def overrides_from(args) -> list[str]:
     for flag, field in (("seeds", "seeds"), ("arms", "arms")):
         if getattr(args, flag):
             sets.append(f"{field}={json.dumps(getattr(args, flag))}")
-    for flag in ("rounds", "frames_per_round", "cache_size"):
+    for flag in ("rounds", "frames_per_round"):
         if getattr(args, flag) is not None:
             sets.append(f"{flag}={getattr(args, flag)}")
+    if args.cache_size and len(args.cache_size) == 1:  # several: a sweep, one spec each
+        sets.append(f"cache_size={args.cache_size[0]}")
     if args.data:
         sets.append(
             "data=" + json.dumps({"kind": "folder", "root": str(Path(args.data).resolve())})
@@ -403,7 +410,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--arms", nargs="+", choices=bench_spec.ARMS)
     ap.add_argument("--rounds", type=int)
     ap.add_argument("--frames-per-round", type=int)
-    ap.add_argument("--cache-size", type=int)
+    ap.add_argument(
+        "--cache-size",
+        type=int,
+        nargs="+",
+        help="N_cache; several: a budget sweep, one bench each in OUT/cache-N and sweep.md",
+    )
     ap.add_argument("--data", help="a class-per-folder tree to replay instead of the spec's data")
     ap.add_argument("--target", nargs="+", help="the target class folder name(s)")
     ap.add_argument(
@@ -411,31 +423,45 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--out", type=Path, help="output folder (default bench-out/<name>)")
     args = ap.parse_args(argv)
+    sizes = args.cache_size if args.cache_size and len(args.cache_size) > 1 else [None]
     try:
         spec, base = bench_spec.load(args.spec, overrides_from(args))
-        bench = Bench(spec, base, (args.out or Path("bench-out") / spec.name).resolve())
+        out = (args.out or Path("bench-out") / spec.name).resolve()
+        benches = []
+        for size in sizes:
+            each = spec if size is None else spec.model_copy(update={"cache_size": size})
+            each = bench_spec.BenchSpec.model_validate(each.model_dump())  # checks the size
+            folder = out if size is None else out / f"cache-{size}"
+            benches.append(Bench(each, base, folder, f0_root=out))
+        if len(benches) > 1:
+            keep_only_runs_of(out, spec, free=("cache_size",))  # the shared f^0
+        for bench in benches:
+            keep_only_runs_of(bench.out, bench.spec)
     except (topology.TopologyError, ValueError, OSError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    try:
-        keep_only_runs_of(bench.out, spec)
-    except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     say(
         f"{spec.name}: {len(spec.seeds)} seed(s) x {len(spec.arms)} arms ({', '.join(spec.arms)}), "
-        f"{spec.rounds} rounds of {spec.frames_per_round} frames, N_cache {spec.cache_size}; output in {bench.out}"
+        f"{spec.rounds} rounds of {spec.frames_per_round} frames, N_cache "
+        f"{', '.join(str(b.spec.cache_size) for b in benches)}; output in {out}"
     )
     started = time.monotonic()
-    try:
-        runs = bench.run()
-    except (RuntimeError, topology.TopologyError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        say("interrupted; finished runs are kept, run the same command to go on")
-        return 130
-    summary = bench_report.write(bench.out, spec, bench.targets, bench.classes, runs)
+    summaries = {}
+    for bench in benches:
+        try:
+            runs = bench.run()
+        except (RuntimeError, topology.TopologyError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
+        except KeyboardInterrupt:
+            say("interrupted; finished runs are kept, run the same command to go on")
+            return 130
+        summaries[bench.spec.cache_size] = bench_report.write(
+            bench.out, bench.spec, bench.targets, bench.classes, runs
+        )
     say(f"done in {time.monotonic() - started:.0f} s")
-    print(summary, flush=True)
+    if len(benches) == 1:
+        print(summaries[spec.cache_size], flush=True)
+    else:
+        print(bench_report.write_sweep(out, spec, [b.out for b in benches]), flush=True)
     return 0

@@ -1,5 +1,6 @@
 """harvestnet-bench's output: per-round tables (mean ± sd over seeds), the final-round ratios, the
-cost table (the paper's Table I), PNG plots (Figs. 5-7) and results.json with every number.
+paired differences per seed, label efficiency and the goals, the cost table (the paper's Table I),
+PNG plots (Figs. 5-7 and F1 against labels) and results.json with every number.
 
 Row "f0" is the model trained on D^0 before any round; row i is the model trained after round i's
 cache was labelled, scored on the independent test set.
@@ -12,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from harvestnet.tools.bench.spec import HARVESTNET
+from harvestnet.tools.bench.spec import BASELINES, HARVESTNET, cache_size
 
 SCORES = (
     ("target_f1", "target F1"),
@@ -22,6 +23,11 @@ SCORES = (
     # the ROC AUC of conf[target] on the test set: how well the score separates targets, whatever θ
     ("target_auc", "target AUC"),
 )
+CONFIDENCE = 0.95  # of the paired differences' t intervals
+# issue 22's goals for the best HarvestNet arm, read against the everything and random arms
+GOAL_SHARE_OF_EVERYTHING_F1 = 0.95
+GOAL_SHARE_OF_EVERYTHING_LABELS = 0.03
+GOAL_SHARE_OF_RANDOM_LABELS = 1 / 3
 
 
 def aggregate(spec, runs: dict[int, dict[str, dict]]) -> dict:
@@ -53,7 +59,7 @@ def aggregate(spec, runs: dict[int, dict[str, dict]]) -> dict:
             # within one seed a round's model moved by up to 0.17 F1 from the last (GTSRB), so the final
             # round alone is a noisy read: the mean over every round's model is the steadier one
             "mean_target_f1": {"mean": float(f1.mean()), "sd": float(f1.mean(1).std())},
-            "cache_fullness": float(cached.mean() / spec.cache_size),
+            "cache_fullness": float(cached.mean() / max(cache_size(spec, arm), 1)),
             "target_share_of_cached": float(targets.sum() / max(cached.sum(), 1)),
             "thresholds": [[rd["threshold"] for rd in r["rounds"]] for r in results],
             "costs": _mean_costs(results),
@@ -65,7 +71,11 @@ def aggregate(spec, runs: dict[int, dict[str, dict]]) -> dict:
     ratios_over_rounds = _ratios(over_rounds)
     everything = _mean_costs([runs[s][spec.arms[0]] for s in seeds], everything=True)
     retrained = _retrained(spec, runs)
+    curves = {arm: _label_curve(arms[arm], [runs[s][arm] for s in seeds]) for arm in arms}
     return {
+        "paired": _paired(arms, retrained),
+        "label_curves": curves,
+        "goals": _goals(arms, curves),
         "seeds": seeds,
         "arms": arms,
         "final_target_f1": final,
@@ -103,6 +113,108 @@ def _retrained(spec, runs: dict[int, dict[str, dict]]) -> dict:
             "sd_within_seed": float(f1.std(1).mean()),
             "per_seed": f1.tolist(),
         }
+    return out
+
+
+def _per_seed_f1(arm: dict, retrained: dict | None = None) -> dict[str, np.ndarray]:
+    """Each seed's target F1 at the final round and over every round's model (and, with
+    retrainings, the final round's mean of the run and its retrainings)."""
+    f1 = np.array(arm["scores"]["target_f1"]["per_seed"])
+    out = {"final round": f1[:, -1], "mean over rounds": f1[:, 1:].mean(1)}
+    if retrained:
+        out["final round with its retrainings"] = np.array(retrained["per_seed"]).mean(1)
+    return out
+
+
+def difference(diffs: np.ndarray) -> dict:
+    """Paired per-seed differences: how many seeds are won (difference > 0), the mean difference and
+    its t interval (none from one seed)."""
+    from scipy import stats  # scikit-learn's dependency: no import cost for the rest of the bench
+
+    n, mean = len(diffs), float(np.mean(diffs))
+    half = None
+    if n > 1:
+        half = float(stats.t.ppf((1 + CONFIDENCE) / 2, n - 1) * np.std(diffs, ddof=1) / np.sqrt(n))
+    return {
+        "wins": int((diffs > 0).sum()),
+        "n": n,
+        "mean": mean,
+        "low": None if half is None else mean - half,
+        "high": None if half is None else mean + half,
+        "per_seed": diffs.tolist(),
+    }
+
+
+def _paired(arms: dict, retrained: dict) -> dict:
+    """Per HarvestNet arm and baseline: the per-seed differences of target F1. Every arm of a seed
+    shares its stream and f^0, so the difference takes the seed's own luck out."""
+    out = {}
+    for hn in (a for a in arms if a in HARVESTNET):
+        mine = _per_seed_f1(arms[hn], retrained.get(hn))
+        out[hn] = {}
+        for base in (b for b in BASELINES if b in arms):
+            theirs = _per_seed_f1(arms[base], retrained.get(base))
+            out[hn][base] = {
+                when: difference(mine[when] - theirs[when]) for when in mine if when in theirs
+            }
+    return out
+
+
+def _label_curve(arm: dict, results: list[dict]) -> dict:
+    """Mean over seeds, per row (f0, then each round's model): the labels spent so far on the
+    harvest (D^0, the same for every arm, not counted) and the target F1."""
+    labelled = np.array([[rd["labelled"] for rd in r["rounds"]] for r in results], dtype=float)
+    spent = np.concatenate([np.zeros((len(results), 1)), labelled.cumsum(1)], axis=1)
+    return {"labels": spent.mean(0).tolist(), "target_f1": arm["scores"]["target_f1"]["mean"]}
+
+
+def labels_to_reach(curve: dict, goal: float) -> float | None:
+    """The labels spent by the first model whose mean target F1 reaches `goal`; None: none does."""
+    for labels, f1 in zip(curve["labels"], curve["target_f1"]):
+        if f1 >= goal - 1e-9:
+            return labels
+    return None
+
+
+def _goals(arms: dict, curves: dict) -> dict:
+    """Issue 22's goals, per HarvestNet arm: True (met), False (missed) or None (its reference arm
+    did not run), with the figures they were judged on."""
+    out = {}
+    every = curves.get("everything")
+    rand = curves.get("random")
+    for hn in (a for a in arms if a in HARVESTNET):
+        goals = {}
+        if "random" in arms:
+            mine, theirs = _per_seed_f1(arms[hn]), _per_seed_f1(arms["random"])
+            for when in ("final round", "mean over rounds"):
+                wins = int((mine[when] > theirs[when]).sum())
+                goals[f"beats random on every seed, {when}"] = {
+                    "met": wins == len(mine[when]),
+                    "figure": f"{wins} of {len(mine[when])} seeds",
+                }
+        if every is not None:
+            goal = GOAL_SHARE_OF_EVERYTHING_F1 * every["target_f1"][-1]
+            need, total = labels_to_reach(curves[hn], goal), every["labels"][-1]
+            goals[
+                f"{GOAL_SHARE_OF_EVERYTHING_F1:.0%} of everything's final F1 ({goal:.3f}) with "
+                f"≤ {GOAL_SHARE_OF_EVERYTHING_LABELS:.0%} of its labels"
+            ] = {
+                "met": need is not None and need <= GOAL_SHARE_OF_EVERYTHING_LABELS * total,
+                "figure": "not reached"
+                if need is None
+                else f"{need:,.0f} labels, {need / total:.1%} of {total:,.0f}",
+            }
+        if rand is not None:
+            goal = rand["target_f1"][-1]
+            need, theirs = labels_to_reach(curves[hn], goal), labels_to_reach(rand, goal)
+            goals[f"≤ 1/3 of random's labels to reach random's final F1 ({goal:.3f})"] = {
+                "met": need is not None and need <= GOAL_SHARE_OF_RANDOM_LABELS * theirs,
+                "figure": "not reached"
+                if need is None
+                else f"{need:,.0f} labels against random's {theirs:,.0f}"
+                + (f" ({need / theirs:.2f}x)" if theirs else ""),
+            }
+        out[hn] = goals
     return out
 
 
@@ -235,6 +347,7 @@ def tables(spec, agg: dict) -> str:
                     "" if a == hn else "-" if over[a] is None else f"{over[a]:.2f}" for a in arms
                 ]
                 out.append(f"| {hn} | " + " | ".join(cells) + " |")
+    out += _paired_table(agg) + _label_table(spec, agg) + _goal_table(agg)
     out += [
         "",
         "## The caches",
@@ -256,8 +369,9 @@ def tables(spec, agg: dict) -> str:
         "",
         "| arm | frames seen | cached | uploaded | labelled | stored | training time |",
         "|---|---|---|---|---|---|---|",
-        f"| everything | {every['seen']:,.0f} | {every['cached']:,.0f} | {_mb(every['uploaded_bytes'])} | "
-        f"{every['labelled']:,.0f} | {_mb(every['stored_bytes'])} | not run |",
+        f"| all frames seen (counted) | {every['seen']:,.0f} | {every['cached']:,.0f} | "
+        f"{_mb(every['uploaded_bytes'])} | {every['labelled']:,.0f} | {_mb(every['stored_bytes'])} | "
+        "- |",
     ]
     for a in arms:
         c = agg["arms"][a]["costs"]
@@ -268,6 +382,96 @@ def tables(spec, agg: dict) -> str:
             f"{c['train_s']:.0f} s |"
         )
     return "\n".join(out) + "\n"
+
+
+def _paired_table(agg: dict) -> list[str]:
+    if not any(agg["paired"].values()):
+        return []
+    out = [
+        "",
+        "## Paired differences of target F1, per seed",
+        "",
+        "Every arm of a seed sees the same stream and starts from the same f^0, so each seed's "
+        f"difference is the fair comparison: seeds won, and the mean difference with its "
+        f"{CONFIDENCE:.0%} t interval.",
+        "",
+        "| arm | against | when | seeds won | mean difference | interval |",
+        "|---|---|---|---|---|---|",
+    ]
+    for hn, against in agg["paired"].items():
+        for base, whens in against.items():
+            for when, d in whens.items():
+                interval = "-" if d["low"] is None else f"{d['low']:+.3f} to {d['high']:+.3f}"
+                out.append(
+                    f"| {hn} | {base} | {when} | {d['wins']} of {d['n']} | {d['mean']:+.3f} | "
+                    f"{interval} |"
+                )
+    return out
+
+
+def _label_table(spec, agg: dict) -> list[str]:
+    curves = agg["label_curves"]
+    rows = len(next(iter(curves.values()))["labels"])
+    out = [
+        "",
+        "## Label efficiency: labels spent on the harvest so far, and the target F1 they bought",
+        "",
+        "Mean over seeds; D^0's labels, the same for every arm, are not counted. "
+        "(target_f1_per_label.png plots it.)",
+        "",
+        "| round | " + " | ".join(spec.arms) + " |",
+        "|---" * (len(spec.arms) + 1) + "|",
+    ]
+    for i in range(rows):
+        cells = [
+            f"{curves[a]['labels'][i]:,.0f}: {curves[a]['target_f1'][i]:.3f}" for a in spec.arms
+        ]
+        out.append(f"| {'f0' if i == 0 else i - 1} | " + " | ".join(cells) + " |")
+    goals = []
+    if "random" in curves:
+        goals.append(("random's final F1", curves["random"]["target_f1"][-1]))
+    if "everything" in curves:
+        goals.append(
+            (
+                f"{GOAL_SHARE_OF_EVERYTHING_F1:.0%} of everything's",
+                GOAL_SHARE_OF_EVERYTHING_F1 * curves["everything"]["target_f1"][-1],
+            )
+        )
+    if goals:
+        out += [
+            "",
+            "Labels each arm spent by its first model (mean over seeds) that reached:",
+            "",
+            "| arm | " + " | ".join(f"{name} ({goal:.3f})" for name, goal in goals) + " |",
+            "|---" * (len(goals) + 1) + "|",
+        ]
+        for a in spec.arms:
+            cells = []
+            for _, goal in goals:
+                need = labels_to_reach(curves[a], goal)
+                cells.append("not reached" if need is None else f"{need:,.0f}")
+            out.append(f"| {a} | " + " | ".join(cells) + " |")
+    return out
+
+
+def _goal_table(agg: dict) -> list[str]:
+    if not any(agg["goals"].values()):
+        return []
+    final = agg["final_target_f1"]
+    best = max(agg["goals"], key=lambda a: final[a])
+    out = [
+        "",
+        "## Goals (issue 22)",
+        "",
+        f"The best HarvestNet arm by final target F1: {best}.",
+        "",
+        "| arm | goal | met | measured |",
+        "|---|---|---|---|",
+    ]
+    for hn, goals in agg["goals"].items():
+        for goal, g in goals.items():
+            out.append(f"| {hn} | {goal} | {'met' if g['met'] else 'missed'} | {g['figure']} |")
+    return out
 
 
 def _mb(n: float) -> str:
@@ -301,12 +505,39 @@ def plots(out: Path, spec, agg: dict, runs: dict) -> list[Path]:
         fig.savefig(path, dpi=110)
         plt.close(fig)
         written.append(path)
+    written.append(_label_efficiency(out, spec, agg, plt))
     adaptive = [a for a in spec.arms if a in HARVESTNET]
     if adaptive:
         written.append(
             _score_distributions(out, spec, adaptive[0], runs[agg["seeds"][0]][adaptive[0]], plt)
         )
     return written
+
+
+def _label_efficiency(out: Path, spec, agg: dict, plt) -> Path:
+    """Target F1 against the labels spent on the harvest so far (the paper's accuracy per label)."""
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for a in spec.arms:
+        curve = agg["label_curves"][a]
+        ax.plot(
+            curve["labels"],
+            curve["target_f1"],
+            marker="o",
+            label=a,
+            linewidth=2.5 if a in HARVESTNET else 1.5,
+        )
+    # symlog: f0 at 0 labels, and the everything arm a hundred times further out
+    ax.set_xscale("symlog", linthresh=max(spec.cache_size, 1))
+    ax.set_xlabel("labels spent on the harvest so far (mean over seeds)")
+    ax.set_ylabel("target F1")
+    ax.set_title(f"{spec.name}: target F1 per label, {len(agg['seeds'])} seed(s)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    path = out / "target_f1_per_label.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def _score_distributions(out: Path, spec, arm: str, run: dict, plt) -> Path:
@@ -381,3 +612,40 @@ def write(out: Path, spec, targets: list[int], classes, runs: dict) -> str:
         + ", ".join(str(p) for p in pngs)
         + f"\nevery number: {out / 'results.json'}"
     )
+
+
+def sweep_table(spec, summaries: dict[int, dict]) -> str:
+    """A budget sweep in one table: per N_cache, each arm's final target F1 (mean over seeds) and
+    each HarvestNet arm's paired difference from random: where the advantage holds, where it
+    vanishes."""
+    arms = spec.arms
+    pairs = [hn for hn in arms if hn in HARVESTNET and "random" in arms]
+    out = [
+        f"# harvestnet-bench budget sweep: {spec.name}",
+        "",
+        f"N_cache {', '.join(map(str, summaries))}; {len(spec.seeds)} seed(s) {spec.seeds}, "
+        f"{spec.rounds} rounds × {spec.frames_per_round} frames. Final-round target F1, mean over "
+        "seeds; a difference is paired per seed, with seeds won and its "
+        f"{CONFIDENCE:.0%} t interval. Each N_cache's report: cache-N/report.md.",
+        "",
+        "| N_cache | " + " | ".join(arms + [f"{hn} − random" for hn in pairs]) + " |",
+        "|---" * (len(arms) + len(pairs) + 1) + "|",
+    ]
+    for size, agg in summaries.items():
+        cells = [f"{agg['final_target_f1'][a]:.3f}" for a in arms]
+        for hn in pairs:
+            d = agg["paired"][hn]["random"]["final round"]
+            interval = "" if d["low"] is None else f" [{d['low']:+.3f}, {d['high']:+.3f}]"
+            cells.append(f"{d['mean']:+.3f}{interval}, {d['wins']}/{d['n']}")
+        out.append(f"| {size} | " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
+
+
+def write_sweep(out: Path, spec, folders: list[Path]) -> str:
+    summaries = {}
+    for folder in folders:
+        saved = json.loads((folder / "results.json").read_text())
+        summaries[saved["spec"]["cache_size"]] = saved["summary"]
+    text = sweep_table(spec, summaries)
+    (out / "sweep.md").write_text(text)
+    return text + f"\nwritten to {out / 'sweep.md'}"

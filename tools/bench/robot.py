@@ -25,7 +25,8 @@ from harvestnet.stages.notes import RestartNote
 from harvestnet.tools.bench.common import machine_line
 
 CLASSES = len(scenario.CLASSES)
-EMBEDDING = 64
+EMBEDDING = 64  # ResNet-20's
+CACHE_SIZE = 60  # N_cache of the GTSRB bench
 
 
 def best_of(repeats: int, fn) -> float:
@@ -45,24 +46,35 @@ def sampler_costs(frames: int, repeats: int) -> list[tuple[str, float]]:
     refs = rng.normal(size=(5, EMBEDDING)).astype(np.float32)
     truth = rng.integers(0, CLASSES, size=frames)
     ids = [f"f{i}" for i in range(frames)]
+    variants = [(rule, ()) for rule in policies.POLICIES] + [
+        (rule, options) for rule, cls in policies.POLICIES.items() for options in cls.variants
+    ]
+    cases = [
+        (rule, options, score, 0.5 if score != "distance" else 60.0)
+        for rule, options in variants
+        for score in (("confidence",) if policies.POLICIES[rule].uses_truth else policies.SCORES)
+    ]
+    # diverse's worst case: every frame passes θ, so every frame is weighed against the cache
+    cases.append(("threshold", ("diverse",), "confidence", 0.0))
     rows = []
-    for rule, cls in policies.POLICIES.items():
-        for score in ("confidence",) if cls.uses_truth else policies.SCORES:
+    for rule, options, score, threshold in cases:
 
-            def run():
-                p = policies.build(
-                    rule,
-                    score,
-                    [3],
-                    40,
-                    0.5 if score != "distance" else 60.0,
-                    np.random.default_rng(0),
-                    references=refs,
-                )
-                for i in range(frames):
-                    p.decide(ids[i], conf[i], emb[i], int(truth[i]))
+        def run():
+            p = policies.build(
+                rule,
+                score,
+                [3],
+                CACHE_SIZE,
+                threshold,
+                np.random.default_rng(0),
+                references=refs,
+                **dict.fromkeys(options, True),
+            )
+            for i in range(frames):
+                p.decide(ids[i], conf[i], emb[i], int(truth[i]))
 
-            rows.append((f"{rule}/{score}", best_of(repeats, run) / frames))
+        name = "+".join((rule, *options)) + f"/{score}" + (", all pass" if threshold == 0 else "")
+        rows.append((name, best_of(repeats, run) / frames))
     return rows
 
 
@@ -171,15 +183,24 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     print(f"# {machine_line()}, {args.threads} thread(s)")
 
-    print("\n## sampler: decision cost per frame (in-process)")
-    print(f"{'policy (rule/score)':32s} {'µs/frame':>9s} {'decisions/s':>12s}")
-    for name, cost in sampler_costs(args.frames, args.repeats):
-        print(f"{name:32s} {cost * 1e6:9.2f} {1 / cost:12,.0f}")
+    print(
+        f"\n## sampler: decision cost per frame (in-process; N_cache {CACHE_SIZE}, "
+        f"{EMBEDDING}-d embeddings)"
+    )
+    print(f"{'policy (rule+options/score)':40s} {'µs/frame':>9s} {'decisions/s':>12s}")
+    costs = dict(sampler_costs(args.frames, args.repeats))
+    for name, cost in costs.items():
+        print(f"{name:40s} {cost * 1e6:9.2f} {1 / cost:12,.0f}")
+    worst = costs["threshold+diverse/confidence, all pass"]
+    print(
+        f"diverse, every frame passing: {worst * 1e6:.1f} µs a frame (goal ≤ 20), "
+        f"{worst / costs['threshold/confidence']:.1f}x plain threshold's"
+    )
     cost = sampler_message_cost(args.frames, args.repeats)
-    print(f"{'stage work: decode+decide+encode':32s} {cost * 1e6:9.2f} {1 / cost:12,.0f}")
+    print(f"{'stage work: decode+decide+encode':40s} {cost * 1e6:9.2f} {1 / cost:12,.0f}")
     per_frame, per_cached = restart_note_costs(args.frames, args.repeats)
     print(
-        f"{'+ its restart note':32s} {per_frame * 1e6:9.2f}   (+{per_cached * 1e6:.2f} µs per "
+        f"{'+ its restart note':40s} {per_frame * 1e6:9.2f}   (+{per_cached * 1e6:.2f} µs per "
         "cached frame)"
     )
 

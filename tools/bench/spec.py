@@ -5,12 +5,16 @@ runs the same pipeline on the same stream, and differs only in its sampler's pol
 
     harvestnet    θ on the score, re-fitted every round by AdaptThresh (the tuner)
     harvestnet_fill  the same θ, the cache topped up with the round's best frames below it
+    harvestnet_diverse  the same θ and fill, the frames that pass kept spread out on the model's
+                  embedding (distinct evidence, not near-copies of one sign)
     random        a uniform reservoir of N_cache frames per round
     non_adaptive  cache with probability = confidence (a distance score: its quantile)
     priority      keep the N_cache best-scored frames of the round
     oracle        the first N_cache true targets (needs ground truth: an upper bound on the harvest's purity)
     no_harvest    caches nothing: each round retrains on D^0 alone, so it shows what retraining gives
                   without any new data (the share of every other arm's gain that is not the harvest's)
+    everything    every frame of every round labelled and added (the paper's all-cloud case): the
+                  bound the other arms are read against, at its label, storage and training cost
 
 Errors name the spec file, the line and the field, as the topology's do.
 """
@@ -24,21 +28,24 @@ from pydantic import Field, model_validator
 
 from harvestnet import scenario, sources, topology
 
-# each arm's sampler params over the spec's (policy threshold, N_cache, no fill)
+EVERY_FRAME = None  # an arm's cache_size: the round's length, so every frame is cached
+# each arm's sampler params over the spec's (policy threshold, N_cache, no options)
 SAMPLER = {
     "harvestnet": {},
     "harvestnet_fill": {"fill": True},
+    "harvestnet_diverse": {"fill": True, "diverse": True},
     "random": {"policy": "random"},
     "non_adaptive": {"policy": "non_adaptive"},
     "priority": {"policy": "priority"},
     "oracle": {"policy": "oracle"},
     "no_harvest": {"cache_size": 0},
+    # a reservoir as large as the round keeps every frame
+    "everything": {"policy": "random", "cache_size": EVERY_FRAME},
 }
 ARMS = tuple(SAMPLER)
-HARVESTNET = (
-    "harvestnet",
-    "harvestnet_fill",
-)  # the arms whose θ the tuner fits: the ones measured against the rest
+# the arms whose θ the tuner fits: the ones measured against the rest
+HARVESTNET = ("harvestnet", "harvestnet_fill", "harvestnet_diverse")
+BASELINES = ("random", "non_adaptive")  # what the paired differences are taken against
 
 
 class InitialDataSpec(topology.Strict):
@@ -118,6 +125,12 @@ def target_indices(spec: BenchSpec, classes: tuple[str, ...] | None) -> list[int
     return indices
 
 
+def cache_size(spec: BenchSpec, arm: str) -> int:
+    """The arm's N_cache: the spec's, or its own (no_harvest's 0, everything's round length)."""
+    size = SAMPLER[arm].get("cache_size", spec.cache_size)
+    return spec.frames_per_round if size is EVERY_FRAME else size
+
+
 def topology_for(
     spec: BenchSpec,
     base: Path,
@@ -165,6 +178,7 @@ def topology_for(
         "fill": False,
         **SAMPLER[arm],
     }
+    sampler["cache_size"] = cache_size(spec, arm)
     tuner = {
         "method": "logistic",
         "class_weight": "balanced",
