@@ -179,6 +179,8 @@ def test_paired_differences_label_efficiency_and_goals():
     final = agg["paired"]["harvestnet_diverse"]["random"]["final round"]
     assert (final["wins"], final["n"], final["mean"]) == (3, 3, pytest.approx(0.1))
     assert final["low"] == final["high"] == pytest.approx(0.1)  # the same difference each seed
+    tied = bench_report.difference(np.array([0.1, 0.0, -0.1]))
+    assert (tied["wins"], tied["ties"], tied["mean"]) == (1, 1, 0.0) and tied["low"] < 0
     over = agg["paired"]["harvestnet_diverse"]["random"]["mean over rounds"]
     assert over["mean"] == pytest.approx(0.2)
     curve = agg["label_curves"]["harvestnet_diverse"]
@@ -194,11 +196,11 @@ def test_paired_differences_label_efficiency_and_goals():
     (third,) = [g for name, g in goals.items() if "random's labels" in name]
     assert not third["met"] and "10 labels against random's 20" in third["figure"]
     text = bench_report.tables(spec, agg)
-    assert "| harvestnet_diverse | random | final round | 3 of 3 | +0.100 |" in text
+    assert "| harvestnet_diverse | random | final round | 3 of 3 (0) | +0.100 |" in text
     assert "| 1 | 20: 0.903 | 20: 0.803 | 200: 0.923 |" in text
     assert (
-        "| harvestnet_diverse | beats random on every seed, final round | met | 3 of 3 seeds |"
-        in text
+        "| harvestnet_diverse | beats random on every seed, final round | met | won 3 of 3 seeds, "
+        "tied 0 |" in text
     )
     sweep = bench_report.sweep_table(spec, {10: agg, 30: agg})
     assert "| 30 | 0.903 | 0.803 | 0.923 | +0.100 [+0.100, +0.100], 3/3 |" in sweep
@@ -305,6 +307,49 @@ def test_a_small_bench_runs_every_arm_through_the_pipeline_and_resumes(tmp_path)
     )
     scores = ("accuracy", "target_f1")
     assert {k: own[0][k] for k in scores} == {k: hn["metrics"][-1][k] for k in scores}
+
+
+def test_a_budget_sweep_runs_one_bench_per_size_on_one_f0_and_writes_one_table(tmp_path):
+    out = tmp_path / "sweep"
+    args = [
+        sys.executable,
+        "-m",
+        "harvestnet.tools.bench",
+        "docs/examples/bench-builtin.yaml",
+        "--seeds",
+        "0",
+        "--arms",
+        "harvestnet_diverse",
+        "random",
+        "--rounds",
+        "1",
+        "--frames-per-round",
+        "150",
+        "--cache-size",
+        "3",
+        "6",
+        "--set",
+        "trainer.epochs_bootstrap=2",
+        "--set",
+        "trainer.epochs=1",
+        "--set",
+        "d0.per_class=30",
+        "--set",
+        "test_per_class=20",
+        "--out",
+        str(out),
+    ]
+    done = subprocess.run(args, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert done.stdout.count("training f^0 on D^0") == 1  # one f^0 for both sizes
+    for size in (3, 6):
+        results = json.loads((out / f"cache-{size}" / "results.json").read_text())
+        assert results["spec"]["cache_size"] == size
+        assert [r["cached"] for r in results["runs"]["0"]["random"]["rounds"]] == [size]
+    sweep = (out / "sweep.md").read_text()
+    assert "| N_cache | harvestnet_diverse | random | harvestnet_diverse − random |" in sweep
+    assert re.search(r"^\| 3 \| [0-9.]+ \| [0-9.]+ \| [+-][0-9.]+, [01]/1 \|$", sweep, re.M), sweep
+    assert re.search(r"^\| 6 \| ", sweep, re.M) and sweep in done.stdout
 
 
 def test_runs_are_reused_only_under_the_spec_that_made_them(tmp_path):

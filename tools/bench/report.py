@@ -127,8 +127,8 @@ def _per_seed_f1(arm: dict, retrained: dict | None = None) -> dict[str, np.ndarr
 
 
 def difference(diffs: np.ndarray) -> dict:
-    """Paired per-seed differences: how many seeds are won (difference > 0), the mean difference and
-    its t interval (none from one seed)."""
+    """Paired per-seed differences: how many seeds are won (difference > 0) and tied (0: a small
+    test set's F1 takes few values), the mean difference and its t interval (none from one seed)."""
     from scipy import stats  # scikit-learn's dependency: no import cost for the rest of the bench
 
     n, mean = len(diffs), float(np.mean(diffs))
@@ -137,6 +137,7 @@ def difference(diffs: np.ndarray) -> dict:
         half = float(stats.t.ppf((1 + CONFIDENCE) / 2, n - 1) * np.std(diffs, ddof=1) / np.sqrt(n))
     return {
         "wins": int((diffs > 0).sum()),
+        "ties": int((np.abs(diffs) < 1e-9).sum()),
         "n": n,
         "mean": mean,
         "low": None if half is None else mean - half,
@@ -187,10 +188,10 @@ def _goals(arms: dict, curves: dict) -> dict:
         if "random" in arms:
             mine, theirs = _per_seed_f1(arms[hn]), _per_seed_f1(arms["random"])
             for when in ("final round", "mean over rounds"):
-                wins = int((mine[when] > theirs[when]).sum())
+                d = difference(mine[when] - theirs[when])
                 goals[f"beats random on every seed, {when}"] = {
-                    "met": wins == len(mine[when]),
-                    "figure": f"{wins} of {len(mine[when])} seeds",
+                    "met": d["wins"] == d["n"],
+                    "figure": f"won {d['wins']} of {d['n']} seeds, tied {d['ties']}",
                 }
         if every is not None:
             goal = GOAL_SHARE_OF_EVERYTHING_F1 * every["target_f1"][-1]
@@ -395,7 +396,7 @@ def _paired_table(agg: dict) -> list[str]:
         f"difference is the fair comparison: seeds won, and the mean difference with its "
         f"{CONFIDENCE:.0%} t interval.",
         "",
-        "| arm | against | when | seeds won | mean difference | interval |",
+        "| arm | against | when | seeds won (tied) | mean difference | interval |",
         "|---|---|---|---|---|---|",
     ]
     for hn, against in agg["paired"].items():
@@ -403,7 +404,8 @@ def _paired_table(agg: dict) -> list[str]:
             for when, d in whens.items():
                 interval = "-" if d["low"] is None else f"{d['low']:+.3f} to {d['high']:+.3f}"
                 out.append(
-                    f"| {hn} | {base} | {when} | {d['wins']} of {d['n']} | {d['mean']:+.3f} | "
+                    f"| {hn} | {base} | {when} | {d['wins']} of {d['n']} ({d['ties']}) | "
+                    f"{d['mean']:+.3f} | "
                     f"{interval} |"
                 )
     return out
