@@ -238,15 +238,25 @@ def test_the_retrained_final_round_is_summed_up_per_arm_only_when_every_run_has_
     assert f"| harvestnet | 0.800 | {4.9 / 6:.3f} |" in bench_report.tables(spec, agg)
 
 
-def test_a_small_bench_runs_every_arm_through_the_pipeline_and_resumes(tmp_path):
-    out = tmp_path / "out"
-    args = [
+def bench_command(out, *flags: str) -> list[str]:
+    """harvestnet-bench on the built-in spec, seed 0, into `out`; `flags` say the rest."""
+    return [
         sys.executable,
         "-m",
         "harvestnet.tools.bench",
         "docs/examples/bench-builtin.yaml",
         "--seeds",
         "0",
+        "--out",
+        str(out),
+        *flags,
+    ]
+
+
+def test_a_small_bench_runs_every_arm_through_the_pipeline_and_resumes(tmp_path):
+    out = tmp_path / "out"
+    args = bench_command(
+        out,
         "--arms",
         "harvestnet",
         "oracle",
@@ -264,9 +274,7 @@ def test_a_small_bench_runs_every_arm_through_the_pipeline_and_resumes(tmp_path)
         "d0.per_class=60",
         "--set",
         "test_per_class=40",
-        "--out",
-        str(out),
-    ]
+    )
     done = subprocess.run(args, capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     results = json.loads((out / "results.json").read_text())
@@ -311,13 +319,8 @@ def test_a_small_bench_runs_every_arm_through_the_pipeline_and_resumes(tmp_path)
 
 def test_a_budget_sweep_runs_one_bench_per_size_on_one_f0_and_writes_one_table(tmp_path):
     out = tmp_path / "sweep"
-    args = [
-        sys.executable,
-        "-m",
-        "harvestnet.tools.bench",
-        "docs/examples/bench-builtin.yaml",
-        "--seeds",
-        "0",
+    args = bench_command(
+        out,
         "--arms",
         "harvestnet_diverse",
         "random",
@@ -336,9 +339,7 @@ def test_a_budget_sweep_runs_one_bench_per_size_on_one_f0_and_writes_one_table(t
         "d0.per_class=30",
         "--set",
         "test_per_class=20",
-        "--out",
-        str(out),
-    ]
+    )
     done = subprocess.run(args, capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert done.stdout.count("training f^0 on D^0") == 1  # one f^0 for both sizes
