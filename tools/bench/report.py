@@ -73,9 +73,9 @@ def aggregate(spec, runs: dict[int, dict[str, dict]]) -> dict:
     retrained = _retrained(spec, runs)
     curves = {arm: _label_curve(arms[arm], [runs[s][arm] for s in seeds]) for arm in arms}
     return {
-        "paired": _paired(arms, retrained),
+        "paired": (paired := _paired(arms, retrained)),
         "label_curves": curves,
-        "goals": _goals(arms, curves),
+        "goals": _goals(paired, curves),
         "seeds": seeds,
         "arms": arms,
         "final_target_f1": final,
@@ -177,18 +177,16 @@ def labels_to_reach(curve: dict, goal: float) -> float | None:
     return None
 
 
-def _goals(arms: dict, curves: dict) -> dict:
-    """Issue 22's goals, per HarvestNet arm: True (met), False (missed) or None (its reference arm
-    did not run), with the figures they were judged on."""
+def _goals(paired: dict, curves: dict) -> dict:
+    """Issue 22's goals, per HarvestNet arm: each met or missed, with the figure it was judged on;
+    a goal whose reference arm (random, everything) did not run is left out."""
     out = {}
     every = curves.get("everything")
     rand = curves.get("random")
-    for hn in (a for a in arms if a in HARVESTNET):
+    for hn, against in paired.items():
         goals = {}
-        if "random" in arms:
-            mine, theirs = _per_seed_f1(arms[hn]), _per_seed_f1(arms["random"])
-            for when in ("final round", "mean over rounds"):
-                d = difference(mine[when] - theirs[when])
+        for when, d in against.get("random", {}).items():
+            if when != "final round with its retrainings":
                 goals[f"beats random on every seed, {when}"] = {
                     "met": d["wins"] == d["n"],
                     "figure": f"won {d['wins']} of {d['n']} seeds, tied {d['ties']}",
