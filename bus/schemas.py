@@ -113,6 +113,7 @@ PREDICTION = _s(
 )  # the frame's truth, passed on for the oracle sampler only
 DECISION = _s(
     "Decision",
+    optional={"resent": bool},  # sent again by a restarted sampler (stages/sampler.py)
     float32=("conf",),
     robot=str,
     sampler=str,

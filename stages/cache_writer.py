@@ -14,6 +14,8 @@ The contract with the sampler:
 - The sampler's end-of-round marker carries ``cached``, the frames its closed cache must hold
   (cached decisions less evictions), and ``decided``, its decisions with ``cached=True``
   (bus/schemas.py ROUND_VALUES; a marker without ``decided`` promises nothing).
+- A restarted sampler sends its round's cached decisions again, marked ``resent``: the writer
+  takes only those it has not dealt with (one the killed sampler noted but never sent).
 - The writer closes the round once it has dealt with ``decided`` frames — each written, refused
   (over a budget, or its write failed), or made unnecessary by its eviction coming first — or, if
   some never arrived, once the marker is in and nothing of the round came for the grace period
@@ -218,6 +220,9 @@ class CacheWriter(RoundFollower):
     def on_decisions(self, msg: dict) -> None:
         self.saw(msg["round"])
         self._later_round(msg["round"], by_frame=False)
+        if msg.get("resent") and self._had(msg):
+            self.counters["resent_had"] += 1
+            return
         frame = self._unhold(msg["frame_id"])
         dropped = self.join_dropped.pop(msg["frame_id"], None) is not None
         if not msg["cached"]:
@@ -230,6 +235,13 @@ class CacheWriter(RoundFollower):
             self.waiting[msg["frame_id"]] = msg
         else:
             self._write(frame, msg)
+
+    def _had(self, decision: dict) -> bool:
+        """Whether this writer has dealt with the decision already: its frame and its eviction."""
+        writer = self.writers.get(decision["round"])
+        if writer is None or not writer.dealt_with(decision["frame_id"]):
+            return decision["frame_id"] in self.waiting
+        return decision["evicts"] is None or writer.evicted(decision["evicts"])
 
     def _lost_in_join(self, decision: dict) -> None:
         """A cached decision for a frame the join buffer's bound let go: refused in the journal, so

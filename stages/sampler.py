@@ -7,9 +7,11 @@ policy's decision names the earlier frame it evicts, so the cache writer drops t
 
 Restart: before each decision goes out the sampler notes it in `<storage>/robots/<host>/<stage>.round`
 (a restart note, stages/notes.py: a head of round and frames decided, rewritten after each
-decision, and one record per cached decision: frame id, score, the frame it evicted), so a restart
-within the run goes on with the round's budget, queue or reservoir instead of starting them afresh,
-which would cache past N_cache. One write a frame, two for a cached one.
+decision, and one record per cached decision: what the policy takes back — frame id, score, the
+frame it evicted — and the decision as sent), so a restart within the run goes on with the round's
+budget, queue or reservoir instead of starting them afresh, which would cache past N_cache. One
+write a frame, two for a cached one. The restart then sends the round's cached decisions again
+(`resent`): one the kill caught between its note and its send reaches the cache writer after all.
 """
 
 from __future__ import annotations
@@ -104,7 +106,7 @@ class Sampler(RoundFollower):
             self.closer.count(r, seen)  # the frames the previous start decided: not missing
             self.saw(r)  # this start's first round: replayed markers of rounds before it are over
             self.decided[r] = len(cached)
-            self.evicted[r] = sum(noted[2] is not None for noted in cached)
+            self.evicted[r] = sum(noted[2] is not None for noted, _ in cached)
             self.log.warning(
                 "restarted: round %d goes on after %d frames decided, %d cached (%d evicted)",
                 r,
@@ -200,7 +202,8 @@ class Sampler(RoundFollower):
         resumed, self.resumed = self.resumed, None
         if resumed is not None and resumed[0] == r:
             if self.policy is not None:
-                self.policy.resume(*resumed[1:])
+                self.policy.resume(resumed[1], [noted for noted, _ in resumed[2]])
+            self._resend(r, [decision for _, decision in resumed[2]])
         elif self.notes is not None:
             self.notes.reset(r, 0)
         self.in_force[r] = {
@@ -209,6 +212,16 @@ class Sampler(RoundFollower):
             "model_version": model_version,
         }
 
+    def _resend(self, r: int, decisions: list[dict]) -> None:
+        """Sends the round's noted cached decisions again, marked `resent`: the killed process may have
+        noted some it never sent. The cache writer takes only those it has not had; without this, an
+        eviction lost so would keep its victim in the cache, and a later cached frame would find the
+        cache over N_cache. (A round that ended while this sampler was down is closed as it stands.)"""
+        for decision in decisions:
+            self.publish("decisions", **decision, resent=True)
+        self.counters["resent"] += len(decisions)
+        self.log.info("round %d: sent its %d noted cached decisions again", r, len(decisions))
+
     def on_predictions(self, msg: dict) -> None:
         self._no_params_in_time()
         if self.version == 0 and self.pending is None and self.early.hold(msg):
@@ -216,28 +229,29 @@ class Sampler(RoundFollower):
         if msg["round"] != self.round:
             self._start_round(msg["round"], msg["model_version"])
         choice, embedding = self._decide(msg)
+        decision = {
+            "robot": msg["robot"],
+            "sampler": self.name,
+            "round": msg["round"],
+            "seq": msg["seq"],
+            "frame_id": msg["frame_id"],
+            "cached": choice.cached,
+            "score": choice.score,
+            "threshold": self.threshold,
+            "params_version": self.version,
+            "model_version": msg["model_version"],
+            "policy": self.params.policy,
+            "label": msg["label"],
+            "conf": msg["conf"],
+            "evicts": choice.evicts,
+        }
         if self.notes is not None:
-            # noted before it goes out: a kill in between loses this decision rather than overspend the budget
+            # noted before it goes out: a kill in between loses the message, not the budget it
+            # spent, and a restart sends it again (_resend)
             if choice.cached:
-                self.notes.append(self.policy.noted(msg["frame_id"], choice, embedding))
+                self.notes.append([self.policy.noted(msg["frame_id"], choice, embedding), decision])
             self.notes.head(msg["round"], self.closer.handled[msg["round"]] + 1)
-        self.publish(
-            "decisions",
-            robot=msg["robot"],
-            sampler=self.name,
-            round=msg["round"],
-            seq=msg["seq"],
-            frame_id=msg["frame_id"],
-            cached=choice.cached,
-            score=choice.score,
-            threshold=self.threshold,
-            params_version=self.version,
-            model_version=msg["model_version"],
-            policy=self.params.policy,
-            label=msg["label"],
-            conf=msg["conf"],
-            evicts=choice.evicts,
-        )
+        self.publish("decisions", **decision)
         self.counters["cached" if choice.cached else "skipped"] += 1
         self.counters["evicted"] += choice.evicts is not None
         self.decided[msg["round"]] += choice.cached

@@ -272,6 +272,13 @@ class RoundCacheWriter:
         unnecessary by an eviction that came first. A resumed writer counts what its journal proves."""
         return len(self._written | self._evicted.keys() | self._refused)
 
+    def dealt_with(self, frame_id: str) -> bool:
+        """Whether a cached frame counts in `arrived`."""
+        return frame_id in self._written or frame_id in self._evicted or frame_id in self._refused
+
+    def evicted(self, frame_id: str) -> bool:
+        return frame_id in self._evicted
+
     @property
     def truths(self) -> list[int | None]:
         return [live.truth for live in self._live.values()]

@@ -62,8 +62,12 @@ class Writer:
     def frame(self, r: int, seq: int) -> None:
         self.kit.feed("frames", make.frame(round=r, seq=seq))
 
-    def decide(self, r: int, seq: int, cached: bool = True, evicts: int | None = None) -> None:
-        self.kit.feed("decisions", make.decision(round=r, seq=seq, cached=cached, evicts=evicts))
+    def decide(
+        self, r: int, seq: int, cached: bool = True, evicts: int | None = None, **more
+    ) -> None:
+        self.kit.feed(
+            "decisions", make.decision(round=r, seq=seq, cached=cached, evicts=evicts, **more)
+        )
 
     def item(self, r: int, seq: int, evicts: int | None = None) -> None:
         self.decide(r, seq, evicts=evicts)
@@ -131,6 +135,31 @@ def test_priority_queue_evictions_in_either_order_leave_the_evicted_frames_out(w
     assert counters["in.frames"] == 6
     assert counters["cached"] == 4  # 0, 1, 3 and 5: frame 4 came after its eviction and was dropped
     assert "frames_missing" not in counters
+    writer.kit.stop()
+
+
+def test_decisions_a_restarted_sampler_sends_again_bring_back_only_the_one_it_never_sent(writer):
+    """The flaky kill test's race (issue 24): the priority sampler noted a cached decision that evicts
+    a frame, and was killed before sending it. Its restart sends the round's cached decisions again;
+    the writer takes the lost one (its eviction too) and leaves the rest, so a later eviction of that
+    frame never finds the cache over N_cache."""
+    for seq in range(CACHE_SIZE):
+        writer.item(0, seq)
+    writer.item(0, 6, evicts=0)
+    writer.frame(0, 7)  # its decision (cached, evicting 1) was noted, then the sampler was killed
+    sent = [(s, None) for s in range(CACHE_SIZE)] + [(6, 0), (7, 1)]
+    for seq, evicts in sent:  # the restart
+        writer.decide(0, seq, evicts=evicts, resent=True)
+    assert writer.kit.counters()["resent_had"] == len(sent) - 1
+    assert writer.journal(0)[1] == {fid(0, 0), fid(0, 1)}
+    writer.item(0, 8, evicts=7)  # the queue drops the frame the lost decision cached
+    writer.end(0, frames=9, cached=CACHE_SIZE, decided=len(sent) + 1)
+
+    assert writer.closed_round(0)["items"] == CACHE_SIZE
+    assert writer.cached_ids(0) == [fid(0, s) for s in (2, 3, 4, 5, 6, 8)]
+    counters = writer.kit.counters()
+    assert "over_max_items" not in counters and "frames_missing" not in counters, counters
+    assert counters["evicted"] == 3  # each eviction once, however often it was sent
     writer.kit.stop()
 
 

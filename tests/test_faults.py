@@ -355,22 +355,21 @@ def test_a_sampler_killed_mid_round_goes_on_with_the_rounds_budget(tmp_path, rou
     tap = Client(router_endpoint)  # waits for the launcher's router
     decisions = tap.listen(keys.pipeline_wildcard(topo.pipeline, "decisions"), schemas.DECISION)
 
-    def of(arm: str, r: int) -> list[dict]:
-        return [d for d in list(decisions) if d["sampler"] == arm and d["round"] == r]
+    def of(arm: str, r: int, resent: bool = False) -> list[dict]:
+        return [
+            d
+            for d in list(decisions)
+            if d["sampler"] == arm and d["round"] == r and d.get("resent", False) == resent
+        ]
 
     restart_s = {}
     try:
-        for arm, r, due in (
-            (
-                "sampler",
-                0,
-                lambda: sum(d["cached"] for d in of("sampler", 0)) >= size["sampler"] // 3,
-            ),
-            ("pq", 1, lambda: len(of("pq", 1)) >= frames // 3),
+        for arm, due in (
+            ("sampler", lambda: sum(d["cached"] for d in of("sampler", 0)) >= size["sampler"] // 3),
+            ("pq", lambda: len(of("pq", 1)) >= frames // 3),
         ):
             assert wait_for(due, timeout=300), run.out[-3000:]
             restart_s[arm] = kill(run, arm)
-            assert len(of(arm, r)) < frames - 1, f"{arm}: round {r}'s frames were over at the kill"
         code = run.wait(timeout=600)
         run_s = time.monotonic() - started
     finally:
@@ -391,6 +390,8 @@ def test_a_sampler_killed_mid_round_goes_on_with_the_rounds_budget(tmp_path, rou
         )
     }
     assert set(resumed) == {"sampler", "pq"}, out[-3000:]
+    for arm, (_, seen, _, _) in resumed.items():
+        assert seen < frames - 1, f"{arm}: its round's frames were over at the kill"
     r0, seen, cached, evicted = resumed["sampler"]
     assert r0 == 0 and 0 < cached < size["sampler"] and evicted == 0, (
         resumed
@@ -402,7 +403,7 @@ def test_a_sampler_killed_mid_round_goes_on_with_the_rounds_budget(tmp_path, rou
 
     report = json.loads((tmp_path / "run" / "report.json").read_text())
     caches = layout.cache_dir(tmp_path / "run", "local")
-    overspent, in_flight = {}, {}
+    overspent, in_flight, caught = {}, {}, {}
     for arm, writer, r in (("sampler", "cache", 0), ("pq", "pq_cache", 1)):
         assert f"[launch] stage {arm} exited with -9; restart 1/3 in 1.0 s" in out
         mine = of(arm, r)
@@ -411,30 +412,31 @@ def test_a_sampler_killed_mid_round_goes_on_with_the_rounds_budget(tmp_path, rou
         assert overspent[arm] <= 0, (
             f"{arm} asked round {r}'s cache for {overspent[arm]} frames over N_cache"
         )
+        # The restart sent the round's cached decisions again, those the kill caught unsent among them
+        resent = {d["frame_id"] for d in of(arm, r, resent=True)}
+        assert len(resent) == resumed[arm][2], (arm, len(resent), resumed[arm])
+        caught[arm] = len(resent - {d["frame_id"] for d in mine})
         # The marker counts the whole round, the frames decided before the kill included. A decision
-        # noted but still in the killed process's send queue reached no one: the writer counts it missing.
+        # noted but still in the killed process's send queue went out again with the restart.
         info = report["rows"][str(r)]["sampler"][arm]
         assert info["seen"] + info["lost"] == frames and info["cached"] == size[arm], info
         items = read_round_cache(layout.round_cache_path(caches, arm, r))
         missing = log_line(writer, "WARNING", rf"round {r}: (\d+) cached frames never arrived")
         missing = missing.search(out)
         in_flight[arm] = int(missing.group(1)) if missing else 0
-        if arm == "sampler":  # no evictions: each decision lost at the kill is a frame short
-            assert len(items) + in_flight[arm] == size[arm], (len(items), in_flight[arm])
-        else:  # a full queue: a lost decision took its eviction with it, so its victim stayed
-            assert size[arm] - in_flight[arm] <= len(items) <= size[arm], (len(items), in_flight)
+        assert (len(items), in_flight[arm]) == (size[arm], 0), arm
     print(
         f"\n[sampler kills] run {run_s:.0f} s; restart (kill -9 to 'up' again): "
         + ", ".join(f"{s} {t:.1f} s" for s, t in restart_s.items())
         + f"; at the restart (round, frames decided, cached, evicted): {resumed}; frames over N_cache: "
-        f"{overspent}; cached decisions lost in flight at the kill: {in_flight}"
+        f"{overspent}; cached decisions the kill caught unsent: {caught}"
     )
     # docs/design.md, kill -9 of a sampler: "the writer refused nothing, and every cache came out
     # full (43–46 s a run ...). A decision still in the killed process's send queue is lost to
     # everyone ... at most one batch (inference's `batch_max`, 32)"
     assert "over_max_items" not in out, "the cache writer refused frames over N_cache"
     # one put carries the decisions of one batch of predictions: at most that is in flight
-    assert max(in_flight.values()) <= Inference.Params().batch_max, in_flight
+    assert max(caught.values()) <= Inference.Params().batch_max, caught
     assert max(restart_s.values()) <= RESTART_MAX_S, restart_s
     assert "missed the deadline" not in out, out[-3000:]  # no round waited out deadline_s
     assert run_s <= RUN_MAX_S, run_s

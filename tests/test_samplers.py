@@ -202,6 +202,43 @@ def test_a_restarted_sampler_closes_replayed_rounds_before_its_own(tmp_path):
         kit.close()
 
 
+def test_a_restarted_sampler_sends_its_rounds_cached_decisions_again(tmp_path):
+    """A decision noted but still unsent at a kill would otherwise reach no one, and with it the
+    eviction it carried: the restart sends each of the round's cached decisions again, as noted and
+    marked `resent`, before it decides on (the cache writer keeps the ones it had: test_cache_writer)."""
+    import numpy as np
+
+    from harvestnet.stages.testing import StageKit, make
+
+    def prediction(seq):
+        conf = np.array([0.1, 0.1, 0.1, seq / 10], np.float32)  # later frames score higher
+        return make.prediction(seq=seq, conf=conf.tobytes())
+
+    overrides = ["stages.sampler.params.policy=priority", "stages.sampler.params.cache_size=3"]
+    text = (ROOT / "topology.yaml").read_text()
+    kit = StageKit(text, "sampler", tmp_path, overrides=overrides, run_id="run-1")
+    kit.start()
+    try:
+        kit.feed("params", make.params(version=1, threshold=0.6))
+        kit.feed("predictions", *(prediction(s) for s in range(5)))
+        kit.drain()
+        cached = [d for d in kit.published("decisions") if d["cached"]]
+        assert [d["evicts"] is not None for d in cached] == [False] * 3 + [True] * 2
+
+        kit.restart()
+        kit.feed("params", make.params(version=1, threshold=0.6))
+        before = len(kit.published("decisions"))
+        kit.feed("predictions", prediction(5))
+        kit.drain()
+        *resent, decided = kit.published("decisions")[before:]
+        assert [d.pop("resent") for d in resent] == [True] * len(cached)
+        assert resent == cached
+        assert "resent" not in decided and decided["seq"] == 5 and decided["evicts"] is not None
+        assert kit.counters()["resent"] == len(cached)
+    finally:
+        kit.close()
+
+
 def test_an_item_of_a_later_round_does_not_cut_the_round_short(tmp_path):
     """Only a restart says that rounds before its own are over: a prediction that names a later
     round (a forged one) leaves the round open for the frames still to come."""
@@ -253,7 +290,8 @@ def test_a_diverse_sampler_restarted_mid_round_decides_the_rest_as_if_it_never_s
         before = len(kit.published("decisions"))
         kit.feed("predictions", *batch)
         kit.drain()
-        return [(d["cached"], d["evicts"]) for d in kit.published("decisions")[before:]]
+        decided = [d for d in kit.published("decisions")[before:] if not d.get("resent")]
+        return [(d["cached"], d["evicts"]) for d in decided]
 
     whole = StageKit(
         (ROOT / "topology.yaml").read_text(), "sampler", tmp_path / "a", overrides=overrides

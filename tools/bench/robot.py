@@ -22,6 +22,7 @@ from harvestnet.bus import schemas
 from harvestnet.bus.codec import decode, encode
 from harvestnet.images import decode_image, encode_image
 from harvestnet.stages.notes import RestartNote
+from harvestnet.stages.testing import make
 from harvestnet.tools.bench.common import machine_line
 
 CLASSES = len(scenario.CLASSES)
@@ -145,6 +146,8 @@ def restart_note_costs(frames: int, repeats: int) -> tuple[float, float]:
     """What a launched sampler adds to each decision by noting it (stages/sampler.py): the head
     rewritten per frame, and a record appended per cached frame. (per frame, extra per cached)."""
     folder = Path(tempfile.mkdtemp(prefix="harvestnet-note-"))
+    # the decision as sent, noted beside what the policy takes back: the built-in scenario's 10 classes
+    decision = make.decision(conf=np.full(10, 0.1, np.float32).tobytes())
 
     def noting(cached_every: int):
         note = RestartNote(folder / "sampler.round", "run-0123456789abcdef", head=(int, int))
@@ -153,7 +156,7 @@ def restart_note_costs(frames: int, repeats: int) -> tuple[float, float]:
         def run():
             for i in range(frames):
                 if i % cached_every == 0:
-                    note.append((f"r-r0-{i:06d}", 0.73, None))
+                    note.append([(decision["frame_id"], 0.73, None), decision])
                 note.head(0, i + 1)
 
         return note, run
