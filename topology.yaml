@@ -49,7 +49,7 @@ stages:
   trainer:
     kind: trainer
     params: {arch: small_cnn, targets: [3], fine_tune: all}
-    inputs: {labelled: annotator.labelled}
+    inputs: {labelled: annotator.labelled, rounds: source.rounds}   # rounds: the deadline counts from their end
   tuner:
     kind: threshold_tuner
     params: {method: logistic, class_weight: balanced, targets: [3]}

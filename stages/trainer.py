@@ -146,7 +146,11 @@ class Trainer(Stage):
     kind = "trainer"
     Params = Params
     # many: every annotator's; a cache announced by several counts once
-    INPUTS = {"labelled": Port(schemas.LABELLED, required=True, many=True)}
+    INPUTS = {
+        "labelled": Port(schemas.LABELLED, required=True, many=True),
+        # the robots' round markers: a round's caches are waited for from its end there
+        "rounds": Port(schemas.ROUND, many=True),
+    }
     OUTPUTS = {"model": Port(schemas.MODEL), "metrics": Port(schemas.METRICS)}
 
     @classmethod
@@ -176,7 +180,10 @@ class Trainer(Stage):
         self.version = -1
         self.through_round = -1
         self.labelled: dict[int, set[str]] = {}  # round -> caches labelled
-        self.first_label_at: dict[int, float] = {}
+        self.ended: set[int] = set()  # rounds a robot has said are over
+        # round -> when the wait for its caches began (monotonic): its end on the first robot, or
+        # its first label if that came first (or the topology wires no robot's round markers)
+        self.waiting_since: dict[int, float] = {}
         # round -> robot -> items labelled, new to the dataset, targets among them
         self.harvest: defaultdict[int, defaultdict[str, Counter]] = defaultdict(
             lambda: defaultdict(Counter)
@@ -212,16 +219,17 @@ class Trainer(Stage):
         self._train_if_complete(r)  # one held while the disk was low
         if self.through_round >= r or self.disk_low:
             return
-        waited = time.monotonic() - self.first_label_at.get(r, time.monotonic())
-        if self.labelled.get(r) and waited > self.rounds.deadline_s:
-            missing = sorted(self.expected - self.labelled[r])
+        waited = time.monotonic() - self.waiting_since.get(r, time.monotonic())
+        if waited > self.rounds.deadline_s:
+            labelled = self.labelled.get(r, set())
             self.log.warning(
-                "round %d: %s missed the deadline (%.0f s after the first cache): training with %d "
-                "of %d caches; theirs join the dataset when they come",
+                "round %d: %s missed the deadline (%.0f s after %s): training with %d of %d "
+                "caches; theirs join the dataset when they come",
                 r,
-                ", ".join(f"{self.robot_of[c]} ({c})" for c in missing),
+                ", ".join(f"{self.robot_of[c]} ({c})" for c in sorted(self.expected - labelled)),
                 self.rounds.deadline_s,
-                len(self.labelled[r]),
+                "the round ended" if r in self.ended else "its first cache",
+                len(labelled),
                 len(self.expected),
             )
             self._train_round(r)
@@ -273,9 +281,19 @@ class Trainer(Stage):
         self.harvest[r][msg["robot"]].update(
             labelled=msg["items"], new_items=msg["new_items"], targets_labelled=msg["targets"]
         )
-        self.first_label_at.setdefault(r, time.monotonic())
+        self.waiting_since.setdefault(r, time.monotonic())
         if self.model is not None and r == self.through_round + 1:
             self._train_if_complete(r)
+
+    def on_rounds(self, msg: dict) -> None:
+        # A robot's frames of the round are over: its cache is on its way. A replay to a restarted
+        # trainer starts the clock late, never early; the rounds taken are the one being waited
+        # for and the next (a live robot runs one ahead while the trainer trains), so a forged
+        # marker cannot start the clock of a round far ahead.
+        r = msg["round"]
+        if msg["event"] == "end" and self.through_round < r <= self.through_round + 2:
+            self.ended.add(r)
+            self.waiting_since.setdefault(r, time.monotonic())
 
     def _train_if_complete(self, r: int) -> None:
         # not while the disk is low: the model could not be stored (tick() tries again)

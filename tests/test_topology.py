@@ -141,7 +141,7 @@ def test_set_overrides_are_typed_and_validated(tmp_path):
             "unknown host 'mars'",
         ),
         (
-            "inputs: {labelled: annotator.labelled}",
+            "inputs: {labelled: annotator.labelled, rounds: source.rounds}",
             "inputs: {}",
             "inputs: {}",
             "stages.trainer.inputs",

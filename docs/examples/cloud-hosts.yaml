@@ -77,7 +77,7 @@ stages:
     kind: trainer
     host: gpu
     params: {arch: small_cnn, targets: [3], fine_tune: all, device: auto}
-    inputs: {labelled: [annotator-1.labelled, annotator-2.labelled]}
+    inputs: {labelled: [annotator-1.labelled, annotator-2.labelled], rounds: source.rounds}
   tuner:
     kind: threshold_tuner
     host: tuning

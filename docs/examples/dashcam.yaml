@@ -58,7 +58,7 @@ stages:
       bootstrap_per_class: 150
       bootstrap_target_tracks: 2
       clip_every_n: 2
-    inputs: {labelled: annotator.labelled}
+    inputs: {labelled: annotator.labelled, rounds: source.rounds}   # rounds: the deadline counts from their end
   tuner:
     kind: threshold_tuner
     params: {method: logistic, class_weight: balanced, targets: [1]}

@@ -61,7 +61,7 @@ stages:
       epochs_bootstrap: 10
       epochs: 4
       fine_tune: 3                       # rounds: the last 3 ResNet blocks and the head
-    inputs: {labelled: annotator.labelled}
+    inputs: {labelled: annotator.labelled, rounds: source.rounds}   # rounds: the deadline counts from their end
   tuner:
     kind: threshold_tuner
     params: {method: logistic, class_weight: balanced, targets: [25]}

@@ -102,7 +102,7 @@ stages:
     kind: trainer
     host: cloud
     params: {arch: small_cnn, targets: [3], fine_tune: all}
-    inputs: {labelled: annotator.labelled}
+    inputs: {labelled: annotator.labelled, rounds: source.rounds}   # rounds: the deadline counts from their end
   tuner:
     kind: threshold_tuner
     host: cloud
