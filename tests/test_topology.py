@@ -204,6 +204,23 @@ def test_the_gtsrb_example_is_a_valid_topology():
     assert topo.stages["source"].params.source.targets == ["00025"]  # quoted, so not the octal 21
 
 
+EXAMPLES = [ROOT / "topology.yaml"] + sorted(
+    p
+    for p in (ROOT / "docs" / "examples").glob("*.yaml")
+    if p.read_text().startswith("#")
+    and "\npipeline:" in p.read_text()  # not a bench spec or an attach file
+)
+
+
+@pytest.mark.parametrize("path", EXAMPLES, ids=[p.stem for p in EXAMPLES])
+def test_every_example_topology_loads_and_times_its_trainer_from_the_robots(path):
+    topo = topology.load(path)
+    sources = {s.name for s in topo.stages.values() if s.kind == "frame_source"}
+    for trainer in [s for s in topo.stages.values() if s.kind == "trainer"]:
+        wired = {key.rsplit("/", 2)[-2] for key in trainer.inputs["rounds"]}
+        assert wired == sources, (trainer.name, wired)
+
+
 def closed_port() -> int:
     with socket.socket() as s:  # bound, then closed: nothing listens there
         s.bind(("127.0.0.1", 0))

@@ -77,7 +77,7 @@ stages:
     kind: trainer
     host: cloud
     params: {arch: small_cnn, targets: [3], fine_tune: all}
-    inputs: {labelled: annotator.labelled, rounds: source-{robot}.rounds}   # every robot's
+    inputs: {labelled: annotator.labelled, rounds: "source-{robot}.rounds"}   # every robot's
   tuner:
     kind: threshold_tuner
     host: cloud
