@@ -101,8 +101,10 @@ class Sampler(RoundFollower):
             noted = self.notes.read()  # (round, frames decided), cached decisions
             if noted is not None:
                 self.resumed = (*noted[0], noted[1])
+        self.unsent: tuple[int, list[dict]] | None = None  # (round, its decisions to send again)
         if self.resumed is not None:
             r, seen, cached = self.resumed
+            self.unsent = (r, [decision for _, decision in cached])
             self.closer.count(r, seen)  # the frames the previous start decided: not missing
             self.saw(r)  # this start's first round: replayed markers of rounds before it are over
             self.decided[r] = len(cached)
@@ -203,7 +205,7 @@ class Sampler(RoundFollower):
         if resumed is not None and resumed[0] == r:
             if self.policy is not None:
                 self.policy.resume(resumed[1], [noted for noted, _ in resumed[2]])
-            self._resend(r, [decision for _, decision in resumed[2]])
+            self._resend(r)
         elif self.notes is not None:
             self.notes.reset(r, 0)
         self.in_force[r] = {
@@ -212,11 +214,15 @@ class Sampler(RoundFollower):
             "model_version": model_version,
         }
 
-    def _resend(self, r: int, decisions: list[dict]) -> None:
-        """Sends the round's noted cached decisions again, marked `resent`: the killed process may have
-        noted some it never sent. The cache writer takes only those it has not had; without this, an
-        eviction lost so would keep its victim in the cache, and a later cached frame would find the
-        cache over N_cache. (A round that ended while this sampler was down is closed as it stands.)"""
+    def _resend(self, r: int) -> None:
+        """Sends the resumed round's noted cached decisions again, marked `resent`, once: as it goes
+        on, or as it closes. The killed process may have noted some it never sent; the cache writer
+        takes only those it has not had. Without this, an eviction lost so kept its victim in the
+        cache, and a later cached frame found the cache over N_cache."""
+        if self.unsent is None or self.unsent[0] != r:
+            return
+        _, decisions = self.unsent
+        self.unsent = None
         for decision in decisions:
             self.publish("decisions", **decision, resent=True)
         self.counters["resent"] += len(decisions)
@@ -279,6 +285,7 @@ class Sampler(RoundFollower):
         return self.policy.decide(msg["frame_id"], conf, embedding, msg["truth"]), embedding
 
     def close_round(self, r: int, robot: str, missing: int) -> None:
+        self._resend(r)  # a resumed round that ended while this sampler was down: before its marker
         used = self.in_force.pop(
             r, {"threshold": self.threshold, "params_version": self.version, "model_version": -1}
         )

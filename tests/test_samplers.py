@@ -235,6 +235,19 @@ def test_a_restarted_sampler_sends_its_rounds_cached_decisions_again(tmp_path):
         assert resent == cached
         assert "resent" not in decided and decided["seq"] == 5 and decided["evicts"] is not None
         assert kit.counters()["resent"] == len(cached)
+
+        kit.restart()  # killed again, after the round's last frame: it only ends
+        before = len(kit.sent)
+        kit.feed("rounds", make.marker(round=0, frames=6))
+        sent = [
+            (put.port, m.get("resent"), m.get("seq"))
+            for put in kit.sent[before:]
+            for m in put.messages
+        ]
+        assert [x for x in sent if x[0] in ("decisions", "rounds")] == [
+            *(("decisions", True, d["seq"]) for d in [*cached, decided]),
+            ("rounds", None, None),
+        ], "each cached decision again, then the marker"
     finally:
         kit.close()
 
