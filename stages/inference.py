@@ -84,6 +84,7 @@ class Inference(RoundFollower):
         self.round = None  # the round being processed
         self.batch: list[dict] = []
         self.undecodable: Counter = Counter()  # per round: frames whose image did not decode
+        self.unpredicted: Counter = Counter()  # per round: frames that came before any model
         self.batch_due = 0.0  # when the batch being gathered must run
         local = self.params.model
         # a restarted inference: frames may come before the replay of the cloud's latest model
@@ -156,8 +157,10 @@ class Inference(RoundFollower):
         if msg["round"] != self.round and self.pending is not None:
             self._swap()  # the round boundary: Algorithm 1 runs f^{i} for all of round i
         self.round = msg["round"]
-        if self.model is None:
+        if self.model is None:  # held past FEEDBACK_WAIT_S, or the source went on at its deadline
             self.counters["no_model"] += 1
+            self.unpredicted[msg["round"]] += 1
+            self.handled(msg["round"])  # not missing: the marker counts it lost
             return
         if not self.batch:
             self.batch_due = time.monotonic() + self.params.batch_wait_ms / 1000
@@ -250,7 +253,13 @@ class Inference(RoundFollower):
             )
         elif missing:
             self.log.warning("round %d: %d frames never arrived (latest-wins link)", r, missing)
-        bad = self.undecodable.pop(r, 0)
+        if self.unpredicted[r]:
+            self.log.warning(
+                "round %d: %d frames came before any model and were not predicted",
+                r,
+                self.unpredicted[r],
+            )
+        bad = self.undecodable.pop(r, 0) + self.unpredicted.pop(r, 0)
         self.publish(
             "rounds",
             robot=robot,

@@ -161,3 +161,21 @@ def test_a_model_version_no_trainer_of_this_run_makes_is_refused(tmp_path):
     finally:
         kit.close()
         torch.set_num_threads(threads)
+
+
+def test_frames_that_come_before_any_model_are_counted_lost_not_blamed_on_the_link(tmp_path):
+    """A source that went on at its deadline while f^0 still trained: inference has nothing to
+    predict with. The round's marker says those frames are lost, so the sampler waits for none."""
+    kit = StageKit((ROOT / "topology.yaml").read_text(), "inference", tmp_path)
+    try:
+        kit.start()
+        kit.feed("frames", *(make.frame(seq=seq) for seq in range(3)))
+        kit.feed("rounds", make.marker(frames=3))
+        kit.stage.close_due()
+        [marker] = kit.published("rounds")
+        logs = kit.logs()
+    finally:
+        kit.close()
+    assert (marker["frames"], marker["lost"]) == (0, 3)
+    assert any("3 frames came before any model and were not predicted" in m for m in logs), logs
+    assert not [m for m in logs if "never arrived" in m], "not blamed on the link"
