@@ -12,6 +12,7 @@ from conftest import ROOT
 
 from harvestnet import topology
 from harvestnet.images import encode_image
+from harvestnet.tools.bench import looks as bench_looks
 from harvestnet.tools.bench import report as bench_report
 from harvestnet.tools.bench import retrain as bench_retrain
 from harvestnet.tools.bench import spec as bench_spec
@@ -289,6 +290,15 @@ def test_a_small_bench_runs_every_arm_through_the_pipeline_and_resumes(tmp_path)
     for name in ("report.md", "target_f1.png", "accuracy.png", "score_distributions.png"):
         assert (out / name).stat().st_size > 0
     assert "## Cost (the paper's Table I)" in (out / "report.md").read_text()
+    # recall per look: over the looks, weighted by their targets, it is the final model's recall
+    recalls, counts = bench_looks.recall_per_look(
+        out / "runs" / "seed-0" / "harvestnet" / "topology.yaml"
+    )
+    assert len(counts) == 6 and sum(counts) == 40
+    weighted = sum(r * n for r, n in zip(recalls, counts)) / sum(counts)
+    assert weighted == pytest.approx(hn["metrics"][-1]["target_recall"], abs=1e-9)
+    rows = bench_looks.table(out).splitlines()[2:]
+    assert [row.split(" | ")[0] for row in rows] == ["| harvestnet", "| oracle"]
     # f^0 at lr, every round at round_lr
     assert re.search(
         r"model v0 \(through round -1\): \d+ epochs \(best \d+\) at lr 0.001 ",
