@@ -180,10 +180,9 @@ class Trainer(Stage):
         self.version = -1
         self.through_round = -1
         self.labelled: dict[int, set[str]] = {}  # round -> caches labelled
-        self.ended: set[int] = set()  # rounds a robot has said are over
-        # round -> when the wait for its caches began (monotonic): its end on the first robot, or
-        # its first label if that came first (or the topology wires no robot's round markers)
-        self.waiting_since: dict[int, float] = {}
+        # round -> when the wait for its caches began (monotonic) and on what: its end on the first
+        # robot, or its first label if that came first (or the topology wires no robot's markers)
+        self.waiting_since: dict[int, tuple[float, str]] = {}
         # round -> robot -> items labelled, new to the dataset, targets among them
         self.harvest: defaultdict[int, defaultdict[str, Counter]] = defaultdict(
             lambda: defaultdict(Counter)
@@ -219,8 +218,8 @@ class Trainer(Stage):
         self._train_if_complete(r)  # one held while the disk was low
         if self.through_round >= r or self.disk_low:
             return
-        waited = time.monotonic() - self.waiting_since.get(r, time.monotonic())
-        if waited > self.rounds.deadline_s:
+        since, began = self.waiting_since.get(r, (time.monotonic(), ""))
+        if time.monotonic() - since > self.rounds.deadline_s:
             labelled = self.labelled.get(r, set())
             self.log.warning(
                 "round %d: %s missed the deadline (%.0f s after %s): training with %d of %d "
@@ -228,7 +227,7 @@ class Trainer(Stage):
                 r,
                 ", ".join(f"{self.robot_of[c]} ({c})" for c in sorted(self.expected - labelled)),
                 self.rounds.deadline_s,
-                "the round ended" if r in self.ended else "its first cache",
+                began,
                 len(labelled),
                 len(self.expected),
             )
@@ -281,7 +280,7 @@ class Trainer(Stage):
         self.harvest[r][msg["robot"]].update(
             labelled=msg["items"], new_items=msg["new_items"], targets_labelled=msg["targets"]
         )
-        self.waiting_since.setdefault(r, time.monotonic())
+        self.waiting_since.setdefault(r, (time.monotonic(), "its first cache"))
         if self.model is not None and r == self.through_round + 1:
             self._train_if_complete(r)
 
@@ -292,8 +291,7 @@ class Trainer(Stage):
         # marker cannot start the clock of a round far ahead.
         r = msg["round"]
         if msg["event"] == "end" and self.through_round < r <= self.through_round + 2:
-            self.ended.add(r)
-            self.waiting_since.setdefault(r, time.monotonic())
+            self.waiting_since.setdefault(r, (time.monotonic(), "the round ended"))
 
     def _train_if_complete(self, r: int) -> None:
         # not while the disk is low: the model could not be stored (tick() tries again)

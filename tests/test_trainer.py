@@ -48,7 +48,7 @@ def test_a_round_whose_cache_never_comes_is_trained_at_the_deadline_from_its_end
         time.sleep(DEADLINE_S * 1.5)
         kit.tick()
         assert len(kit.published("model")) == 2  # round 1 has not ended
-        assert kit.stage.ended == {0}
+        assert set(kit.stage.waiting_since) == {0}  # round 3's was not taken
     finally:
         kit.close()
 
