@@ -425,3 +425,8 @@ def test_the_realtime_bench_plays_a_video_through_the_stages_and_reports_every_f
     assert len(run["latency_ms"]) == 2 and run["latency_samples"] > 0
     assert {"video_decode", "jpeg_encode", "jpeg_decode", "predict"} <= set(run["alone"])
     assert {"fps", "dropped", "p99", "non_model", "non_model_core"} <= set(run["goals"])
+
+
+def test_recall_per_look_is_refused_for_a_stream_without_looks():
+    with pytest.raises(ValueError, match="not the built-in scenario"):
+        bench_looks.recall_per_look(ROOT / "docs" / "examples" / "gtsrb-road-work.yaml")

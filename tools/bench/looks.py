@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 
 from harvestnet import scenario, topology
-from harvestnet.initial_data import builtin_scenario
+from harvestnet.initial_data import builtin_scenario, source_params
 
 
 def recall_per_look(run_topology: Path) -> tuple[list[float], list[int]]:
@@ -25,6 +26,11 @@ def recall_per_look(run_topology: Path) -> tuple[list[float], list[int]]:
     from harvestnet.storage.models import ModelRegistry
 
     topo = topology.load(run_topology)
+    source = source_params(topo)
+    if source is None or source.source.kind != "builtin":
+        raise ValueError(
+            f"{run_topology}: its source is not the built-in scenario, which has looks"
+        )
     cfg = builtin_scenario(topo)
     trainer = next(s for s in topo.stages.values() if s.kind == "trainer")
     images, labels = scenario.test_set(cfg, per_class=trainer.params.test_per_class)
@@ -69,7 +75,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("out", type=Path, help="a harvestnet-bench output folder (built-in data)")
     args = parser.parse_args(argv)
-    print(table(args.out))
+    try:
+        print(table(args.out))
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 
