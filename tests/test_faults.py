@@ -117,7 +117,12 @@ class Tap(Client):
         st = topo.stages
         self.on(st["inference"].outputs["predictions"], self._on_prediction)
         self.on(keys.robot_key(st["annotator"].outputs["acks"], "*"), self._on_ack)
-        self.decisions = self.listen(st["sampler"].outputs["decisions"], schemas.DECISION)
+        self._decisions = self.listen(st["sampler"].outputs["decisions"], schemas.DECISION)
+
+    @property
+    def decisions(self) -> list[dict]:
+        """Each decision as first sent (a restarted sampler sends its round's again, `resent`)."""
+        return [d for d in list(self._decisions) if not d.get("resent")]
 
     def _on_prediction(self, _key, payload) -> None:
         for msg in decode_all(payload, schemas.PREDICTION)[0]:
