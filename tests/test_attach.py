@@ -110,4 +110,5 @@ def test_graph_is_mermaid_with_an_edge_per_input():
     assert "  source -- frames --> inference" in lines
     assert "  cache -- closed → caches --> uploader" in lines
     assert "  annotator -- acks --> uploader" in lines  # the per-robot share: the loop closes
-    assert sum(" --> " in ln for ln in lines) == 18  # every input of the default topology
+    assert sum(" --> " in ln for ln in lines) == 19  # every input of the default topology
+    assert "  source -- rounds --> trainer" in lines  # the deadline counts from the round's end
