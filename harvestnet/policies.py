@@ -11,7 +11,7 @@ A new policy is one class here: subclass `FirstPassing` (the first N frames it w
 one-line `description` and what it needs (`uses_threshold`, `uses_truth`, `draws`), implement
 what its base leaves open (`decide`, `restore`: what `resume` replays, `kept`, `state`), and
 decorate it with `@register`; tests/test_policies.py then runs it through the resume tests. A
-policy's options (`fill`, `diverse`) select one of its `variants`, a class of its own.
+policy's options (`fill`, `diverse`, `explore`) select one of its `variants`, a class of its own.
 """
 
 from __future__ import annotations
@@ -90,6 +90,18 @@ class RecentScores:
 
     def values(self) -> np.ndarray:
         return self._ring[: min(self._n, len(self._ring))]
+
+
+def lottery_key(u: float, weight: float) -> float:
+    """A weighted reservoir's key (Efraimidis and Spirakis' A-Res, as log u / w): the N highest keys
+    of a stream are a sample of it drawn with probability in proportion to each frame's weight,
+    decided online. A frame of weight 0 ranks below every other."""
+    return math.log(u) / weight if u > 0 and weight > 0 else -math.inf
+
+
+def reserved_slots(cache_size: int, explore: float) -> int:
+    """explore's share of N_cache: the slots frames that pass θ may not take."""
+    return min(cache_size, round(explore * cache_size))
 
 
 def reservoir_slot(seen: int, size: int, u: float) -> int | None:
@@ -217,11 +229,13 @@ class Choice:
     cached: bool
     score: float
     evicts: str | None = None
+    key: float | None = None  # explore: the lottery key it was ranked by below θ (noted)
 
 
-# One cached decision as a restarted sampler noted it: (frame id, score, the frame it evicted), and
-# for a policy that uses embeddings the frame's (float32 bytes).
-Noted = tuple[str, float, str | None] | tuple[str, float, str | None, bytes]
+# One cached decision as a restarted sampler noted it: (frame id, score, the frame it evicted), then
+# what else its policy ranks it by: for diverse the frame's embedding (float32 bytes), for explore
+# its lottery key.
+Noted = tuple
 
 
 # ---- the score table ----
@@ -283,6 +297,7 @@ class Policy:
     draws: ClassVar[bool] = False  # draws once a frame from the round's random generator
     evicts: ClassVar[bool] = False  # may give up a cached frame later in the round
     uses_embedding: ClassVar[bool] = False  # decides on the frame's embedding, whatever its score
+    explores: ClassVar[bool] = False  # keeps `explore`'s share of N_cache for frames below θ
     # what the options select, by the sorted names of those set: {("fill",): ThresholdFill, ...};
     # `fill` on a policy without a fill variant has no effect
     variants: ClassVar[dict[tuple[str, ...], type[Policy]]] = {}
@@ -296,6 +311,7 @@ class Policy:
         rng: np.random.Generator,
         references: np.ndarray | None = None,
         history: RecentScores | None = None,
+        explore: float = 0.0,
     ) -> None:
         if score not in SCORES:
             raise ValueError(f"unknown score {score!r}; the scores: {', '.join(SCORES)}")
@@ -309,6 +325,7 @@ class Policy:
         self.seen = 0
         # distances remembered for the non-adaptive quantile; the stage keeps one across rounds
         self.history = history if history is not None else RecentScores()
+        self.reserved = reserved_slots(cache_size, explore) if self.explores else 0
 
     @classmethod
     def uses_cloud_params(cls, score: str) -> bool:
@@ -449,6 +466,67 @@ class ThresholdFill(BestRanked):
         return 0, -s if self.lower_is_better else s
 
 
+class Explores(Policy):
+    """explore's sample below θ, for a threshold variant: each frame draws a lottery ticket weighted
+    by non-adaptive's caching probability (the confidence; a distance's quantile), and the slots no
+    frame that passed θ holds (at least the reserved share) keep the round's highest keys. So the
+    targets the model is unsure of, which a threshold on its own confidence never passes, get
+    labels too, in proportion to how likely the model thinks them."""
+
+    explores = True
+    draws = True
+
+    def below_rank(self, s: float) -> float:
+        """One draw every frame, as resume replays them; the key matters only below θ."""
+        u = self.rng.random()
+        weight = cache_probability(s, self.lower_is_better, self.history.values())
+        if self.lower_is_better:
+            self.history.add(s)
+        return lottery_key(u, weight)
+
+    def noted(self, frame_id, choice, embedding) -> Noted:
+        return (*super().noted(frame_id, choice, embedding), choice.key)
+
+
+class ThresholdExplore(Explores, ThresholdFill):
+    """`threshold` with `explore`: the first frames that pass θ, up to N_cache less the reserved
+    share, are cached and never given up; every other slot holds explore's sample below θ, each of
+    those given up to a later frame that passes while the passing ones have room."""
+
+    description = (
+        "with `explore: share` (0 < share < 1): the frames that pass θ may take at most "
+        "(1 − share)·N_cache slots, first come; the other slots hold a sample of the round's frames "
+        "below θ drawn in proportion to non-adaptive's caching probability (the confidence), so "
+        "targets the model is unsure of are labelled too"
+    )
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.passed = 0  # frames that passed θ, cached
+
+    def decide(self, frame_id, conf, embedding=None, truth=None) -> Choice:
+        s = self.score(conf, embedding, truth)
+        self.seen += 1
+        return self._choose(frame_id, s, self.below_rank(s))
+
+    def _choose(self, frame_id: str, s: float, key: float) -> Choice:
+        if passes(s, self.threshold, self.lower_is_better):
+            if self.passed >= self.cache_size - self.reserved:
+                return Choice(False, s, key=key)
+            self.passed += 1
+            rank = (1, 0.0)  # outranks every frame below θ: the weakest of those gives way
+        else:
+            rank = (0, key)
+        kept, evicted = self.queue.offer(frame_id, rank)
+        return Choice(kept, s, evicted, key)
+
+    def restore(self, frame_id, score, evicts, key: float = -math.inf) -> None:
+        self._choose(frame_id, score, key)
+
+    def state(self) -> dict:
+        return {**super().state(), "passed": self.passed}
+
+
 class ThresholdDiverse(Policy):
     """`threshold` with `diverse`: the frames that pass θ make up the round's cache as a SpreadSet of
     their embeddings, so once N_cache have passed a later one that passes replaces a near-copy
@@ -469,27 +547,33 @@ class ThresholdDiverse(Policy):
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        self.spread = SpreadSet(self.cache_size)
-        self.below = PriorityCache(self.cache_size)  # fill: the best frames below θ, in free slots
+        self.spread = SpreadSet(self.cache_size - self.reserved)
+        # fill (explore): the best frames below θ (explore's sample), in the slots the spread leaves
+        self.below = PriorityCache(self.cache_size)
+
+    def below_rank(self, s: float) -> float:
+        return -s if self.lower_is_better else s
 
     def decide(self, frame_id, conf, embedding=None, truth=None) -> Choice:
         s = self.score(conf, embedding, truth)
         self.seen += 1
-        return self._choose(frame_id, s, embedding)
+        return self._choose(frame_id, s, embedding, self.below_rank(s))
 
-    def _choose(self, frame_id: str, s: float, embedding: np.ndarray) -> Choice:
+    def _choose(self, frame_id: str, s: float, embedding: np.ndarray, rank: float) -> Choice:
+        """rank: what the frame ranks by below θ (below_rank)."""
+        key = rank if self.explores else None  # a lottery key is noted: a restart cannot redraw it
         if passes(s, self.threshold, self.lower_is_better):
-            if len(self.below) and self.kept >= self.cache_size:  # a near miss gives way
-                evicted = self.below.pop_weakest()
-                self.spread.offer(frame_id, embedding)  # not full now: a slot of its own
-                return Choice(True, s, evicted)
+            if len(self.spread) < self.spread.size and self.kept >= self.cache_size:
+                evicted = self.below.pop_weakest()  # a frame below θ gives way
+                self.spread.offer(frame_id, embedding)  # not full: a slot of its own
+                return Choice(True, s, evicted, key)
             kept, evicted = self.spread.offer(frame_id, embedding)
-            return Choice(kept, s, evicted)
-        if not self.fill:
+            return Choice(kept, s, evicted, key)
+        if not (self.fill or self.explores):
             return Choice(False, s)
         self.below.size = self.cache_size - len(self.spread)  # the slots no passing frame holds
-        kept, evicted = self.below.offer(frame_id, -s if self.lower_is_better else s)
-        return Choice(kept, s, evicted)
+        kept, evicted = self.below.offer(frame_id, rank)
+        return Choice(kept, s, evicted, key)
 
     def embedding_size(self, embedding: np.ndarray) -> int:
         return super().embedding_size(embedding) if self.spread.dim is None else self.spread.dim
@@ -497,10 +581,11 @@ class ThresholdDiverse(Policy):
     def noted(self, frame_id, choice, embedding) -> Noted:
         return frame_id, choice.score, choice.evicts, np.asarray(embedding, np.float32).tobytes()
 
-    def restore(self, frame_id, score, evicts, embedding: bytes = b"") -> None:
+    def restore(self, frame_id, score, evicts, embedding: bytes = b"", key=None) -> None:
         # decided again in order, every cached decision and its eviction come out the same (a
         # decision that caches nothing changes nothing)
-        self._choose(frame_id, score, np.frombuffer(embedding, dtype=np.float32))
+        embedding = np.frombuffer(embedding, dtype=np.float32)
+        self._choose(frame_id, score, embedding, self.below_rank(score) if key is None else key)
 
     @property
     def kept(self) -> int:
@@ -515,6 +600,12 @@ class ThresholdDiverseFill(ThresholdDiverse):
     fill = True
 
 
+class ThresholdDiverseExplore(Explores, ThresholdDiverse):
+    description = (
+        "with `diverse: true` and `explore`: both (the spread holds at most (1 − share)·N_cache)"
+    )
+
+
 @register
 class Threshold(FirstPassing):
     name = "threshold"
@@ -524,6 +615,8 @@ class Threshold(FirstPassing):
         ("fill",): ThresholdFill,
         ("diverse",): ThresholdDiverse,
         ("diverse", "fill"): ThresholdDiverseFill,
+        ("explore",): ThresholdExplore,
+        ("diverse", "explore"): ThresholdDiverseExplore,
     }
 
     def wants(self, s: float) -> bool:
@@ -625,22 +718,42 @@ def choices(table: dict) -> str:
     return "; ".join(f"`{name}`: {entry.description}" for name, entry in table.items())
 
 
-def policy_class(name: str, fill: bool = False, diverse: bool = False) -> type[Policy]:
+# explore's share of N_cache in the bench's explore arms (docs/results: measured against others)
+EXPLORE_SHARE = 0.25
+
+
+def switched_on(options: tuple[str, ...]) -> dict:
+    """The keyword arguments that set these options: True, or for explore the bench's share."""
+    return {option: EXPLORE_SHARE if option == "explore" else True for option in options}
+
+
+def policy_class(
+    name: str, fill: bool = False, diverse: bool = False, explore: float = 0.0
+) -> type[Policy]:
     """The class a sampler's `policy` (and its options) selects."""
     if name not in POLICIES:
         raise ValueError(f"unknown policy {name!r}; the policies: {', '.join(POLICIES)}")
+    if fill and explore:
+        raise ValueError(
+            "fill: explore fills the slots no passing frame holds already, with its sample below θ;"
+            " set one of them"
+        )
     cls = POLICIES[name]
-    options = tuple(option for option, on in (("diverse", diverse), ("fill", fill)) if on)
+    set_ = (("diverse", diverse), ("explore", explore), ("fill", fill))
+    options = tuple(option for option, on in set_ if on)
     if options in cls.variants:
         return cls.variants[options]
-    if diverse:
-        having = [n for n, c in POLICIES.items() if ("diverse",) in c.variants]
-        raise ValueError(
-            f"diverse: the {name} policy has no diverse variant (only {', '.join(having)})"
-        )
+    for option in ("diverse", "explore"):
+        if option in options:
+            having = [n for n, c in POLICIES.items() if (option,) in c.variants]
+            raise ValueError(
+                f"{option}: the {name} policy has no {option} variant (only {', '.join(having)})"
+            )
     return cls
 
 
-def build(name: str, *args, fill: bool = False, diverse: bool = False, **kwargs) -> Policy:
+def build(
+    name: str, *args, fill: bool = False, diverse: bool = False, explore: float = 0.0, **kwargs
+) -> Policy:
     """A fresh round of the named policy; the other arguments are Policy's."""
-    return policy_class(name, fill, diverse)(*args, **kwargs)
+    return policy_class(name, fill, diverse, explore)(*args, explore=explore, **kwargs)

@@ -44,6 +44,9 @@ class Params(NoParams):
     """θ (ρ for distances) until the tuner publishes one."""
     fill: bool = Field(False, description=policies.Threshold.variants[("fill",)].description)
     diverse: bool = Field(False, description=policies.Threshold.variants[("diverse",)].description)
+    explore: float = Field(
+        0.0, ge=0.0, lt=1.0, description=policies.Threshold.variants[("explore",)].description
+    )
     seed: int = 0
     """Random and non-adaptive draws, per round, so a rerun decides alike."""
 
@@ -53,12 +56,12 @@ class Params(NoParams):
             raise ValueError(
                 f"threshold must be in [0, 1] for the {self.score} score, got {self.threshold}"
             )
-        policies.policy_class(self.policy, self.fill, self.diverse)  # refuses an option it lacks
+        _ = self.policy_class  # refuses an option it lacks
         return self
 
     @property
     def policy_class(self) -> type[policies.Policy]:
-        return policies.policy_class(self.policy, self.fill, self.diverse)
+        return policies.policy_class(self.policy, self.fill, self.diverse, self.explore)
 
 
 class Sampler(RoundFollower):
@@ -200,6 +203,7 @@ class Sampler(RoundFollower):
                 np.random.default_rng([self.params.seed, r]),
                 references=self.references,
                 history=self.history,
+                explore=self.params.explore,
             )
         resumed, self.resumed = self.resumed, None
         if resumed is not None and resumed[0] == r:

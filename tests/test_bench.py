@@ -88,7 +88,8 @@ def test_every_arm_s_topology_is_valid_and_differs_only_in_the_sampler_s_rule(tm
         sampler = loaded.stages["sampler"].params
         assert sampler.policy == bench_spec.SAMPLER[arm].get("policy", "threshold")
         assert sampler.fill == (arm in ("harvestnet_fill", "harvestnet_diverse"))
-        assert sampler.diverse == (arm == "harvestnet_diverse")
+        assert sampler.diverse == (arm in ("harvestnet_diverse", "harvestnet_diverse_explore"))
+        assert sampler.explore == (0.25 if arm.endswith("explore") else 0.0)  # the spec's default
         # everything: a reservoir as long as the round keeps every frame
         assert sampler.cache_size == {"no_harvest": 0, "everything": 1500}.get(arm, 7)
         source = loaded.stages["source"].params
@@ -100,6 +101,7 @@ def test_every_arm_s_topology_is_valid_and_differs_only_in_the_sampler_s_rule(tm
         topo["stages"]["sampler"]["params"].pop("policy")
         topo["stages"]["sampler"]["params"].pop("fill")
         topo["stages"]["sampler"]["params"].pop("diverse", None)
+        topo["stages"]["sampler"]["params"].pop("explore", None)
         topo["stages"]["sampler"]["params"].pop("cache_size")
         topo.pop("pipeline")
         topo.pop("storage")

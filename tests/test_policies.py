@@ -1,3 +1,4 @@
+import math
 from collections import Counter
 
 import numpy as np
@@ -32,6 +33,7 @@ def policy(
     references=None,
     fill=False,
     diverse=False,
+    explore=0.0,
 ):
     return policies.build(
         rule,
@@ -43,6 +45,7 @@ def policy(
         references=references,
         fill=fill,
         diverse=diverse,
+        explore=explore,
     )
 
 
@@ -210,6 +213,63 @@ def test_diverse_with_fill_holds_the_best_below_theta_in_free_slots():
     assert not p.decide("7", conf_with(0.2), e[7]).cached  # below θ, no free slot left
 
 
+def test_explore_keeps_its_share_for_frames_below_theta():
+    """explore 0.5 of 4 slots: at most 2 frames that pass θ, first come; the other slots hold frames
+    below θ, and a passing frame takes a slot from one of those while the passing ones have room."""
+    p = policy("threshold", size=4, threshold=0.6, explore=0.5)
+    assert p.reserved == 2
+    below = [p.decide(f"b{i}", conf_with(c)) for i, c in enumerate([0.3, 0.5, 0.1, 0.4])]
+    assert all(c.cached and c.key is not None for c in below) and p.kept == 4
+    first = p.decide("p0", conf_with(0.9))
+    assert first.cached and first.evicts in {"b0", "b1", "b2", "b3"}
+    assert p.decide("p1", conf_with(0.8)).cached
+    assert not p.decide("p2", conf_with(0.99)).cached  # the passing frames' share is spent
+    assert p.kept == 4 and p.passed == 2
+    held = [f for f in p.queue.ranked() if f.startswith("b")]
+    assert len(held) == 2
+
+
+def test_explore_samples_below_theta_in_proportion_to_the_confidence():
+    """Frames below θ of confidence 0.05 and 0.2, as many of each: explore's sample holds 4× as
+    many of the confident ones (best-ranked fill would hold those only, random half and half)."""
+    confident = []
+    for seed in range(40):
+        p = policy("threshold", size=10, threshold=0.9, seed=seed, explore=0.5)
+        for i in range(1000):
+            p.decide(f"{i % 2}-{i}", conf_with(0.2 if i % 2 else 0.05))
+        kept = p.queue.ranked()
+        assert len(kept) == 10  # no frame passed: every slot holds the sample
+        confident.append(sum(f.startswith("1") for f in kept) / 10)
+    assert 0.72 < np.mean(confident) < 0.88  # 0.2 / (0.2 + 0.05) = 0.8
+
+
+def test_explore_weighs_a_distance_by_the_share_of_recent_distances_it_beats():
+    refs = np.zeros((1, 1), np.float32)
+    p = policy("threshold", score="distance", size=2, threshold=0.01, references=refs, explore=0.5)
+    for i, x in enumerate([3.0, 2.0, 1.0]):
+        p.decide(str(i), conf_with(0.5), np.array([x], np.float32))
+    assert p.history.values().tolist() == [9.0, 4.0, 1.0]
+    far = p.decide("far", conf_with(0.5), np.array([5.0], np.float32))
+    assert far.key == -math.inf and not far.cached  # beats none of them: weight 0
+
+
+def test_explore_with_diverse_keeps_the_spread_to_its_share():
+    p = policy("threshold", size=4, threshold=0.6, diverse=True, explore=0.25)
+    assert p.spread.size == 3
+    for i in range(20):
+        p.decide(f"p{i}", conf_with(0.9), np.array([float(i), 0], np.float32))
+    assert len(p.spread) == 3 and p.kept == 3  # the reserved slot is not given to passing frames
+    assert p.decide("b", conf_with(0.3), np.zeros(2, np.float32)).cached and p.kept == 4
+
+
+def test_explore_is_refused_with_fill_and_on_rules_without_it():
+    with pytest.raises(ValueError, match="fill: explore fills the slots"):
+        policies.policy_class("threshold", fill=True, explore=0.25)
+    with pytest.raises(ValueError, match="explore: the random policy has no explore variant"):
+        policies.policy_class("random", explore=0.25)
+    assert policies.policy_class("threshold", explore=0.25) is policies.ThresholdExplore
+
+
 def test_fill_applies_to_the_threshold_rule_only():
     p = policy("oracle", size=2, fill=True)
     assert [
@@ -300,7 +360,7 @@ def test_recent_scores_keeps_the_last_n():
 # every class a sampler can select: each registered policy, and each of its variants, as
 # (rule, options)
 VARIANTS = [(name, {}) for name in policies.POLICIES] + [
-    (name, {option: True for option in options})
+    (name, policies.switched_on(options))
     for name, cls in policies.POLICIES.items()
     for options in cls.variants
 ]

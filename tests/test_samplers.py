@@ -19,6 +19,7 @@ ARMS = {
     "oracle": "oracle",
     "near": "threshold",
     "spread": "threshold, diverse: true, fill: true",
+    "explore": "threshold, explore: 0.25",
 }
 
 
@@ -47,6 +48,15 @@ def topology_with_arms(tmp_path):
     path = tmp_path / "arms.yaml"
     path.write_text(text)
     return path
+
+
+def left_in_cache(decisions: list[dict]) -> set[str]:
+    """The frames a round's decisions cached and did not evict later."""
+    held = set()
+    for d in sorted(decisions, key=lambda d: d["seq"]):
+        held |= {d["frame_id"]} if d["cached"] else set()
+        held.discard(d["evicts"])
+    return held
 
 
 @pytest.mark.integration
@@ -110,12 +120,13 @@ def test_each_policy_fills_its_own_cache_as_it_should(tmp_path, router_endpoint)
         ]
         assert sorted(it.seq for it in items["oracle"]) == first_targets
 
-        # diverse with fill: a full cache, of exactly the frames its decisions left in it
-        held = set()
-        for d in sorted(seen["spread"], key=lambda d: d["seq"]):
-            held |= {d["frame_id"]} if d["cached"] else set()
-            held.discard(d["evicts"])
-        assert {it.frame_id for it in items["spread"]} == held and len(held) == N
+        # diverse with fill, and explore: a full cache, of exactly the frames its decisions left
+        for arm in ("spread", "explore"):
+            held = left_in_cache(seen[arm])
+            assert {it.frame_id for it in items[arm]} == held and len(held) == N
+        # explore: a quarter of it never given to frames that pass θ
+        passed = {d["frame_id"] for d in seen["explore"] if d["score"] > d["threshold"]}
+        assert len(held & passed) <= N - N // 4
 
         # distance threshold: every frame got a distance; it cached exactly those below ρ (within N)
         near = sorted(seen["near"], key=lambda d: d["seq"])
@@ -275,28 +286,34 @@ def test_an_item_of_a_later_round_does_not_cut_the_round_short(tmp_path):
         kit.close()
 
 
-def test_a_diverse_sampler_restarted_mid_round_decides_the_rest_as_if_it_never_stopped(tmp_path):
-    """Issue 22: the diverse rule keeps its round's embeddings, so its restart note holds them; a
-    restart (kill, no teardown) goes on with the same cache and decides every later frame as a
-    sampler that never stopped. An embedding of another size is counted, not cached."""
+@pytest.mark.parametrize(
+    "options", [["diverse=true", "fill=true"], ["explore=0.25"], ["diverse=true", "explore=0.25"]]
+)
+def test_a_diverse_or_exploring_sampler_restarted_mid_round_decides_the_rest_alike(
+    tmp_path, options
+):
+    """Issue 22: the diverse rule keeps its round's embeddings, explore its frames' lottery keys, so
+    the restart note holds them; a restart (kill, no teardown) goes on with the same cache and
+    decides every later frame as a sampler that never stopped. For diverse, an embedding of another
+    size is counted, not cached."""
     import numpy as np
 
     from harvestnet.stages.testing import StageKit, make
 
     rng = np.random.default_rng(4)
     tracks = rng.normal(size=(6, 16)).astype(np.float32) * 5
+    passing = np.array([0.02, 0.02, 0.01, 0.95], np.float32)
+    below = np.array([0.3, 0.3, 0.1, 0.3], np.float32)
     frames = [
         make.prediction(
             seq=s,
-            conf=np.array([0.02, 0.02, 0.01, 0.95], np.float32).tobytes(),  # every frame passes
+            conf=(below if s % 3 == 0 else passing).tobytes(),
             embedding=(tracks[s // 10] + rng.normal(size=16) * 0.1).astype(np.float32).tobytes(),
         )
         for s in range(60)
     ]
-    overrides = [
-        "stages.sampler.params.diverse=true",
-        "stages.sampler.params.fill=true",
-        "stages.sampler.params.cache_size=5",
+    overrides = [f"stages.sampler.params.{o}" for o in options] + [
+        "stages.sampler.params.cache_size=5"
     ]
 
     def decide(kit, batch):
@@ -322,11 +339,13 @@ def test_a_diverse_sampler_restarted_mid_round_decides_the_rest_as_if_it_never_s
             kit.feed("params", make.params(version=1, threshold=0.6))
         expected = decide(whole, frames)
         assert sum(c for c, _ in expected) - sum(e is not None for _, e in expected) == 5
-        assert sum(e is not None for _, e in expected) > 0  # later tracks displaced near-copies
+        assert sum(e is not None for _, e in expected) > 0  # later frames displaced earlier ones
         assert decide(killed, frames[:25]) == expected[:25]
         killed.restart()
         killed.feed("params", make.params(version=1, threshold=0.6))  # the tuner's replay
         assert decide(killed, frames[25:]) == expected[25:]
+        if "diverse=true" not in options:
+            return
         odd = make.prediction(seq=60, embedding=np.zeros(8, np.float32).tobytes())
         killed.feed("predictions", odd)
         killed.drain()

@@ -131,7 +131,7 @@ def test_set_overrides_are_typed_and_validated(tmp_path):
             "threshold: 0.5, colour: red}",
             "colour: red",
             "stages.sampler.params.colour",
-            "unknown field; fields: policy, score, targets, cache_size, threshold, fill, diverse, seed",
+            "unknown field; fields: policy, score, targets, cache_size, threshold, fill, diverse, explore, seed",
         ),
         (
             "  trainer:\n    kind: trainer\n",
@@ -510,7 +510,7 @@ def test_an_unreachable_host_link_is_named_before_the_stages_start(tmp_path, rou
         (
             "stages.sampler.params.cahce_size=3",
             "--set: stages.sampler.params.cahce_size: unknown field (did you mean 'cache_size'?); "
-            "fields: policy, score, targets, cache_size, threshold, fill, diverse, seed",
+            "fields: policy, score, targets, cache_size, threshold, fill, diverse, explore, seed",
         ),
         (
             "rounds.cuont=3",

@@ -69,7 +69,7 @@ def sampler_costs(frames: int, repeats: int) -> list[tuple[str, float]]:
                 threshold,
                 np.random.default_rng(0),
                 references=refs,
-                **dict.fromkeys(options, True),
+                **policies.switched_on(options),
             )
             for i in range(frames):
                 p.decide(ids[i], conf[i], emb[i], int(truth[i]))

@@ -7,6 +7,9 @@ runs the same pipeline on the same stream, and differs only in its sampler's pol
     harvestnet_fill  the same θ, the cache topped up with the round's best frames below it
     harvestnet_diverse  the same θ and fill, the frames that pass kept spread out on the model's
                   embedding (distinct evidence, not near-copies of one sign)
+    harvestnet_explore  the same θ, a share of the cache (the spec's `explore`) kept for a sample
+                  of the frames below it, drawn in proportion to non-adaptive's caching probability
+    harvestnet_diverse_explore  both
     random        a uniform reservoir of N_cache frames per round
     non_adaptive  cache with probability = confidence (a distance score: its quantile)
     priority      keep the N_cache best-scored frames of the round
@@ -26,7 +29,7 @@ from typing import Any, Literal
 
 from pydantic import Field, model_validator
 
-from harvestnet import scenario, sources, topology
+from harvestnet import policies, scenario, sources, topology
 
 EVERY_FRAME = None  # an arm's cache_size: the round's length, so every frame is cached
 # each arm's sampler params over the spec's (policy threshold, N_cache, no options)
@@ -34,6 +37,8 @@ SAMPLER = {
     "harvestnet": {},
     "harvestnet_fill": {"fill": True},
     "harvestnet_diverse": {"fill": True, "diverse": True},
+    "harvestnet_explore": {"explore": True},  # True: the spec's share
+    "harvestnet_diverse_explore": {"diverse": True, "explore": True},
     "random": {"policy": "random"},
     "non_adaptive": {"policy": "non_adaptive"},
     "priority": {"policy": "priority"},
@@ -44,7 +49,7 @@ SAMPLER = {
 }
 ARMS = tuple(SAMPLER)
 # the arms whose θ the tuner fits: the ones measured against the rest
-HARVESTNET = ("harvestnet", "harvestnet_fill", "harvestnet_diverse")
+HARVESTNET = tuple(arm for arm in ARMS if arm.startswith("harvestnet"))
 BASELINES = ("random", "non_adaptive")  # what the paired differences are taken against
 
 
@@ -69,6 +74,8 @@ class BenchSpec(topology.Strict):
     # target share per round, cycled; None: the data's own
     prevalence: list[sources.spec.Share] | None = None
     cache_size: int = Field(40, ge=1)
+    # the explore arms' share of N_cache for frames below θ
+    explore: float = Field(policies.EXPLORE_SHARE, gt=0.0, lt=1.0)
     seeds: list[int] = Field(default_factory=lambda: [0], min_length=1)
     arms: list[Literal[ARMS]] = Field(default_factory=lambda: list(ARMS), min_length=1)
     score: Literal["confidence", "distance"] = "confidence"
@@ -179,6 +186,8 @@ def topology_for(
         **SAMPLER[arm],
     }
     sampler["cache_size"] = cache_size(spec, arm)
+    if sampler.get("explore") is True:
+        sampler["explore"] = spec.explore
     tuner = {
         "method": "logistic",
         "class_weight": "balanced",
