@@ -235,7 +235,7 @@ class Choice:
 # One cached decision as a restarted sampler noted it: (frame id, score, the frame it evicted), then
 # what else its policy ranks it by: for diverse the frame's embedding (float32 bytes), for explore
 # its lottery key.
-Noted = tuple
+Noted = tuple[str, float, str | None, *tuple[bytes | float, ...]]
 
 
 # ---- the score table ----
@@ -520,7 +520,7 @@ class ThresholdExplore(Explores, ThresholdFill):
         kept, evicted = self.queue.offer(frame_id, rank)
         return Choice(kept, s, evicted, key)
 
-    def restore(self, frame_id, score, evicts, key: float = -math.inf) -> None:
+    def restore(self, frame_id, score, evicts, key: float) -> None:
         self._choose(frame_id, score, key)
 
     def state(self) -> dict:
@@ -581,7 +581,9 @@ class ThresholdDiverse(Policy):
     def noted(self, frame_id, choice, embedding) -> Noted:
         return frame_id, choice.score, choice.evicts, np.asarray(embedding, np.float32).tobytes()
 
-    def restore(self, frame_id, score, evicts, embedding: bytes = b"", key=None) -> None:
+    def restore(
+        self, frame_id, score, evicts, embedding: bytes = b"", key: float | None = None
+    ) -> None:
         # decided again in order, every cached decision and its eviction come out the same (a
         # decision that caches nothing changes nothing)
         embedding = np.frombuffer(embedding, dtype=np.float32)
@@ -718,8 +720,9 @@ def choices(table: dict) -> str:
     return "; ".join(f"`{name}`: {entry.description}" for name, entry in table.items())
 
 
-# explore's share of N_cache in the bench's explore arms (docs/results: measured against others)
-EXPLORE_SHARE = 0.25
+# explore's share of N_cache in the bench's explore arms: on the built-in scenario 0.5 beat 0.25 on
+# seeds 0-2, and beat random on seeds 3-4 too (docs/results/README.md, 2026-12-24)
+EXPLORE_SHARE = 0.5
 
 
 def switched_on(options: tuple[str, ...]) -> dict:

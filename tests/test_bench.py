@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from conftest import ROOT
 
-from harvestnet import topology
+from harvestnet import policies, topology
 from harvestnet.images import encode_image
 from harvestnet.tools.bench import looks as bench_looks
 from harvestnet.tools.bench import report as bench_report
@@ -89,7 +89,7 @@ def test_every_arm_s_topology_is_valid_and_differs_only_in_the_sampler_s_rule(tm
         assert sampler.policy == bench_spec.SAMPLER[arm].get("policy", "threshold")
         assert sampler.fill == (arm in ("harvestnet_fill", "harvestnet_diverse"))
         assert sampler.diverse == (arm in ("harvestnet_diverse", "harvestnet_diverse_explore"))
-        assert sampler.explore == (0.25 if arm.endswith("explore") else 0.0)  # the spec's default
+        assert sampler.explore == (policies.EXPLORE_SHARE if arm.endswith("explore") else 0.0)
         # everything: a reservoir as long as the round keeps every frame
         assert sampler.cache_size == {"no_harvest": 0, "everything": 1500}.get(arm, 7)
         source = loaded.stages["source"].params

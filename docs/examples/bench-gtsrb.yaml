@@ -15,7 +15,7 @@ prevalence: [0.01, 0.0, 0.03, 0.02, 0.005, 0.04]
 cache_size: 60
 seeds: [0, 1, 2]
 retrain_seeds: 3                                  # each final model trained 3 more times: the retraining noise
-arms: [harvestnet, harvestnet_fill, harvestnet_diverse, random, non_adaptive, priority, oracle, no_harvest, everything]
+arms: [harvestnet, harvestnet_fill, harvestnet_diverse, harvestnet_explore, harvestnet_diverse_explore, random, non_adaptive, priority, oracle, no_harvest, everything]
 d0: {per_class: 150, target_tracks: 2}            # every class, but only 2 road-work tracks
 test_per_class: 100
 trainer:

@@ -18,7 +18,7 @@ prevalence: [0.05]                  # 5 of each round's 100 frames are the targe
 cache_size: 10
 seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]      # 10 images a person: one seed reads a test image or two, so many seeds
 retrain_seeds: 3                    # each final model trained 3 more times: the retraining noise
-arms: [harvestnet, harvestnet_fill, harvestnet_diverse, random, non_adaptive, priority, oracle, no_harvest, everything]
+arms: [harvestnet, harvestnet_fill, harvestnet_diverse, harvestnet_explore, harvestnet_diverse_explore, random, non_adaptive, priority, oracle, no_harvest, everything]
 d0: {per_class: 4, target_tracks: 2}    # the target's 2 images are the references
 test_per_class: 3
 trainer: {arch: small_cnn, epochs_bootstrap: 30, epochs: 10, patience: 10}
