@@ -126,7 +126,7 @@ def test_each_policy_fills_its_own_cache_as_it_should(tmp_path, router_endpoint)
             assert {it.frame_id for it in items[arm]} == held and len(held) == N
         # explore: a quarter of it never given to frames that pass θ
         passed = {d["frame_id"] for d in seen["explore"] if d["score"] > d["threshold"]}
-        assert len(held & passed) <= N - N // 4
+        assert len(left_in_cache(seen["explore"]) & passed) <= N - N // 4
 
         # distance threshold: every frame got a distance; it cached exactly those below ρ (within N)
         near = sorted(seen["near"], key=lambda d: d["seq"])
