@@ -190,6 +190,11 @@ class Inbox:
                     return None
                 self._cv.wait(left)
 
+    def waiting(self) -> int:
+        """How many messages wait now, in the FIFO and the rings."""
+        with self._cv:
+            return len(self._fifo) + sum(len(ring.items) for ring in self._rings.values())
+
     def drop_counts(self) -> tuple[dict, dict]:
         """(dropped, oversized) per port, copied under the lock: Zenoh threads add to them."""
         with self._cv:
@@ -445,14 +450,20 @@ class Stage:
             )
             beating.start()
             self._next_tick = 0.0
+            # What came in during a tick is handled before the next one: after a tick longer than
+            # TICK_S the next is due at once, and one message a tick went through (an uploader
+            # resending 3,000 items took in one ack a pass).
+            backlog = 0
             while not self.stopping:
                 # _loop_at: when the work in hand began (0 while waiting), for the heartbeat's loop lag
                 self._loop_at = now = time.monotonic()
-                if now >= self._next_tick:
+                if now >= self._next_tick and backlog <= 0:
                     self._next_tick = now + self.TICK_S
                     self.tick()
+                    backlog = self.inbox.waiting()
                 self._loop_at = 0.0
                 item = self.inbox.get(timeout=max(0.0, self._next_tick - time.monotonic()))
+                backlog -= 1
                 if item is not None:
                     self._loop_at = time.monotonic()
                     self.dispatch(*item)

@@ -6,8 +6,9 @@ pending, so nothing is lost across restarts. Each item is resent until the cloud
 cache is marked uploaded only when the manifest and every item are acknowledged.
 
 The queue holds references, not images: each item's frame id and time, by which its image is read
-back from the cache file (through its chunk index) when it is sent. So a backlog of rounds (a long
-partition) costs a few hundred bytes an item, and the images in memory are one item's at a time.
+back from the cache file (through its chunk index) when it is sent, the items due at a tick in one
+pass that decompresses each chunk once. So a backlog of rounds (a long partition) costs a few
+hundred bytes an item, and the images in memory are one chunk's and one item's at a time.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from harvestnet.bus.session import Port
 from harvestnet.stages.base import NoParams, Stage
 from harvestnet.storage import layout
 from harvestnet.storage.dataset import content_hash
-from harvestnet.storage.round_cache import iter_round_cache, read_round_cache_item
+from harvestnet.storage.round_cache import iter_round_cache, read_round_cache_items
 
 MANIFEST = ""  # the item id an ack of the manifest carries
 
@@ -58,6 +59,13 @@ class Upload:
     @property
     def pending(self) -> set[str]:
         return (set(self.items) | {MANIFEST}) - self.acked
+
+    def is_pending(self, item_id: str) -> bool:  # without building `pending`: one call an ack
+        return item_id not in self.acked and (item_id == MANIFEST or item_id in self.items)
+
+    @property
+    def complete(self) -> bool:  # acked holds only the items and the manifest
+        return len(self.acked) == len(self.items) + 1
 
 
 class Uploader(Stage):
@@ -128,11 +136,11 @@ class Uploader(Stage):
                 and up.round == msg["round"]
                 and msg["robot"] == self.host
             ):
-                if msg["item_id"] in up.pending:
+                if up.is_pending(msg["item_id"]):
                     up.acked.add(msg["item_id"])
                     self._journal_ack(up, msg["item_id"])
                     self.counters["acked"] += 1
-                if not up.pending:
+                if up.complete:
                     self._finish(up)
                 return
 
@@ -171,31 +179,49 @@ class Uploader(Stage):
             self.allowance = min(rate, self.allowance + rate * (now - self.refilled_at))
             self.refilled_at = now
         for up in list(self.uploads.values()):
-            for item_id in sorted(up.pending):
-                if now - up.sent_at.get(item_id, -1e9) < self.params.resend_s:
-                    continue
-                if rate and item_id != MANIFEST and self.allowance <= 0:
-                    self.counters["rate_limited"] += 1
-                    return  # the next tick goes on where this one stopped
-                if item_id in up.sent_at:
-                    self.counters["resent"] += 1
-                up.sent_at[item_id] = now
-                if item_id == MANIFEST:
-                    self.publish(
-                        "manifests",
-                        robot=self.host,
-                        sampler=up.sampler,
-                        round=up.round,
-                        item_ids=sorted(up.items),
-                    )
-                    continue
-                ref = up.items[item_id]
-                try:
-                    it = read_round_cache_item(up.path, ref.frame_id, ref.t_ns)
-                except (OSError, KeyError, ValueError) as exc:  # the file changed under us
-                    self.counters["unreadable"] += 1
-                    self.log.error("round %d: cannot read %s back (%s)", up.round, item_id, exc)
-                    continue
+            due = [i for i in up.pending if now - up.sent_at.get(i, -1e9) >= self.params.resend_s]
+            if MANIFEST in due:
+                self._mark_sent(up, MANIFEST, now)
+                self.publish(
+                    "manifests",
+                    robot=self.host,
+                    sampler=up.sampler,
+                    round=up.round,
+                    item_ids=sorted(up.items),
+                )
+            batch, cut_short = self._afforded(
+                up, sorted((i for i in due if i != MANIFEST), key=lambda i: up.items[i].t_ns)
+            )
+            for item_id in batch:
+                self._mark_sent(up, item_id, now)
+            self._send_items(up, batch)
+            if cut_short:
+                self.counters["rate_limited"] += 1
+                return  # the next tick goes on where this one stopped
+
+    def _afforded(self, up: Upload, item_ids: list[str]) -> tuple[list[str], bool]:
+        """The items the token bucket lets go now (the last may overdraw it), and whether others
+        must wait for it."""
+        if not self.params.max_bytes_per_s:
+            return item_ids, False
+        left = self.allowance
+        for n, item_id in enumerate(item_ids):
+            if left <= 0:
+                return item_ids[:n], True
+            left -= up.items[item_id].size
+        return item_ids, False
+
+    def _mark_sent(self, up: Upload, item_id: str, now: float) -> None:
+        if item_id in up.sent_at:
+            self.counters["resent"] += 1
+        up.sent_at[item_id] = now
+
+    def _send_items(self, up: Upload, item_ids: list[str]) -> None:
+        """Read back from the cache file in one pass (read_round_cache_items), and published."""
+        by_ref = {(up.items[i].frame_id, up.items[i].t_ns): i for i in item_ids}
+        try:
+            for it in read_round_cache_items(up.path, by_ref):
+                item_id = by_ref.pop((it.frame_id, it.t_ns))
                 self.publish(
                     "items",
                     robot=self.host,
@@ -211,3 +237,9 @@ class Uploader(Stage):
                 )
                 self.counters["bytes_sent"] += len(it.image)
                 self.allowance -= len(it.image)
+            why = "not in the file"
+        except (OSError, ValueError) as exc:  # the file changed under us
+            why = str(exc)
+        if by_ref:  # they stay pending, tried again after resend_s
+            self.counters["unreadable"] += len(by_ref)
+            self.log.error("round %d: cannot read %d items back (%s)", up.round, len(by_ref), why)

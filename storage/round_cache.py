@@ -35,11 +35,12 @@ OSError: the journal stays a run of whole items, and later writes may succeed.
 from __future__ import annotations
 
 import base64
+import bisect
 import errno
 import io
 import json
 import os
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
@@ -421,22 +422,53 @@ def iter_round_cache(path: Path) -> Iterator[CachedItem]:
             ) from None
 
 
-def read_round_cache_item(path: Path, frame_id: str, t_ns: int) -> CachedItem:
-    """One item of a closed round cache, found through the file's chunk index by its log time
-    (the frame's t_ns): only the chunks around it are read. KeyError when it is not there."""
-    parts: dict[str, Any] = {"messages": []}
+def read_round_cache_items(path: Path, wanted: Iterable[tuple[str, int]]) -> Iterator[CachedItem]:
+    """These items of a closed round cache, by (frame id, log time), in log-time order; those the
+    file does not hold are left out. They are found through its chunk index, and each chunk that
+    holds some of them is decompressed once, not once per item: 3,000 thumbnails of a round, 8
+    chunks, take one read of each (a read per item took 14 ms, so 42 s)."""
+    wanted = set(wanted)
     with open(path, "rb") as f:
         reader = SeekingReader(f, validate_crcs=True)
-        for _, channel, message in reader.iter_messages(starting_at=t_ns, ending_at=t_ns):
-            body = json.loads(message.data)
-            if body.get("frame_id") == frame_id and channel.topic in _CHANNELS:
+        summary = reader.get_summary()
+        starts = sorted(c.message_start_time for c in summary.chunk_indexes) if summary else []
+        for lo, hi in _spans(sorted({t for _, t in wanted}), starts):
+            at: dict[str, dict[str, Any]] = {}  # the wanted items at log time t, as they come
+            t = lo
+            for _, channel, message in reader.iter_messages(starting_at=lo, ending_at=hi):
+                if channel.topic not in _CHANNELS:
+                    continue
+                if message.log_time != t:  # an item's messages share its log time
+                    yield from _whole_items(at.values())
+                    at, t = {}, message.log_time
+                body = json.loads(message.data)
+                if (body.get("frame_id"), t) not in wanted:
+                    continue
+                parts = at.setdefault(body["frame_id"], {"messages": [], "t_ns": t})
                 parts[channel.topic] = body
                 parts["messages"].append((channel.topic, message))
-                if channel.topic in _IMAGE_TOPICS:
-                    parts["t_ns"] = message.log_time
-    if "/decision" not in parts or not any(t in parts for t in _IMAGE_TOPICS):
-        raise KeyError(f"{path} holds no item {frame_id!r} at {t_ns}")
-    return _item(parts)
+            yield from _whole_items(at.values())
+
+
+def _spans(times: list[int], chunk_starts: list[int]) -> list[tuple[int, int]]:
+    """Sorted log times as spans to read, so that a span never covers a whole chunk that holds
+    none of them: consecutive times share a span when they lie in the same or adjacent chunks."""
+    spans: list[tuple[int, int]] = []
+    chunk = -2
+    for t in times:
+        at = bisect.bisect_right(chunk_starts, t) - 1
+        if spans and at - chunk <= 1:
+            spans[-1] = (spans[-1][0], t)
+        else:
+            spans.append((t, t))
+        chunk = at
+    return spans
+
+
+def _whole_items(found: Iterable[dict[str, Any]]) -> Iterator[CachedItem]:
+    for parts in found:
+        if "/decision" in parts and any(t in parts for t in _IMAGE_TOPICS):
+            yield _item(parts)
 
 
 def read_journal(part: Path) -> tuple[list[CachedItem], set[str]]:

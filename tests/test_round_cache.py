@@ -1,4 +1,5 @@
 import base64
+import dataclasses
 import errno
 import io
 import json
@@ -7,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import mcap.reader as mcap_reader
 import numpy as np
 import pytest
 from mcap.exceptions import McapError
@@ -362,6 +364,40 @@ def test_final_size_bound_holds_across_chunks(tmp_path, monkeypatch, compression
     with open(path, "rb") as f:
         assert len(make_reader(f).get_summary().chunk_indexes) > 10
     assert path.stat().st_size <= bound
+
+
+def test_items_read_back_by_reference_decompress_each_chunk_once(tmp_path, monkeypatch):
+    """The uploader's read: any set of items by (frame id, log time), each chunk that holds some of
+    them decompressed once; a reference the file does not hold is left out."""
+    monkeypatch.setattr(round_cache, "CHUNK_SIZE", 2048)
+    items = sample_items(30)
+    writer = open_writer(tmp_path)
+    for item in items:
+        writer.add(item)
+    path = writer.close()
+    with open(path, "rb") as f:
+        chunks = len(make_reader(f).get_summary().chunk_indexes)
+    assert chunks > 10
+    decompressed = []
+    breakup = mcap_reader.breakup_chunk
+    monkeypatch.setattr(
+        mcap_reader, "breakup_chunk", lambda c, **kw: decompressed.append(c) or breakup(c, **kw)
+    )
+
+    def read(wanted):
+        decompressed.clear()
+        return list(
+            round_cache.read_round_cache_items(path, [(i.frame_id, i.t_ns) for i in wanted])
+        )
+
+    assert read(items) == items and len(decompressed) == chunks
+    assert read(items[::-1]) == items  # in log-time order, whatever the order asked
+    assert read([items[4], items[25]]) == [items[4], items[25]] and len(decompressed) <= 4
+    assert read([items[7]]) == [items[7]] and len(decompressed) <= 2
+    stranger = dataclasses.replace(items[3], frame_id="not-cached")
+    elsewhen = dataclasses.replace(items[5], t_ns=items[5].t_ns + 1)
+    assert read([items[2], stranger, elsewhen]) == [items[2]]
+    assert read([]) == []
 
 
 # ---- duplicates, bad items, corruption --------------------------------------------------------

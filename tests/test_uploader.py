@@ -131,6 +131,37 @@ def test_uploads_survive_a_cloud_outage_and_kill_9_of_both_ends_and_store_each_i
     )
 
 
+def test_a_cache_of_thousands_of_items_goes_up_in_one_pass_with_its_acks_taken_between_sends(
+    tmp_path, bus
+):
+    """An upload-everything round: 2,000 items. Read back one at a time (a 1 MB chunk decompressed
+    per item) a pass outlasted resend_s, and the stage loop took in one ack a tick, so every item
+    went out again each pass and the cache never finished. One read of the file a pass, and the
+    acks taken in between: up once, and hardly anything resent."""
+    n = 2000
+    cache, _ = write_cache(tmp_path, n)
+    overrides = [f"storage.root={tmp_path}", *bus.overrides]
+    topo = topology.load(ROOT / "topology.yaml", overrides)
+    beats = bus.listen(
+        keys.heartbeat_key(topo.pipeline, "local", "uploader"), schemas.HEARTBEAT, "state"
+    )
+    procs = [start_stage("annotator", overrides), start_stage("uploader", overrides)]
+    try:
+        assert wait_for(lambda: layout.uploaded_path(cache).exists(), timeout=120), len(
+            acked(cache)
+        )
+        assert wait_for(lambda: beats and beats[-1]["counters"].get("caches_uploaded"), timeout=10)
+    finally:
+        for p in procs:
+            p.stop(timeout=30, sig=signal.SIGTERM)
+    counters = beats[-1]["counters"]
+    assert counters["acked"] == n + 1, counters
+    assert counters.get("resent", 0) < n / 10, counters
+    db = sqlite3.connect(layout.database_path(tmp_path))
+    assert db.execute("SELECT COUNT(*) FROM items WHERE round = 0").fetchone() == (n,)
+    db.close()
+
+
 def test_each_uploader_hears_only_its_own_robot_s_acks(tmp_path, bus):
     """A second robot's items reach the same annotator: their acks go to that robot's key, and the
     real uploader of robot `local` receives its own acks and none of the other's."""
