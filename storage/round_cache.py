@@ -428,6 +428,8 @@ def read_round_cache_items(path: Path, wanted: Iterable[tuple[str, int]]) -> Ite
     holds some of them is decompressed once, not once per item: 3,000 thumbnails of a round, 8
     chunks, take one read of each (a read per item took 14 ms, so 42 s)."""
     wanted = set(wanted)
+    if not wanted:  # a tick with nothing due opens no file
+        return
     with open(path, "rb") as f:
         reader = SeekingReader(f, validate_crcs=True)
         summary = reader.get_summary()
