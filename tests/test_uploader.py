@@ -136,9 +136,10 @@ def test_a_cache_of_thousands_of_items_goes_up_in_one_pass_with_its_acks_taken_b
 ):
     """An upload-everything round: 2,000 items. Read back one at a time (a 1 MB chunk decompressed
     per item) a pass outlasted resend_s, and the stage loop took in one ack a tick, so every item
-    went out again each pass and the cache never finished. One read of the file a pass, and the
-    acks taken in between: up once, and hardly anything resent. resend_s is 10 s, so an annotator
-    slowed by a busy machine (storing 2,000 items) is not what makes items go again."""
+    went out again each pass and the cache never finished. One read of the file a pass: up once,
+    and hardly anything resent. resend_s is 10 s, so an annotator slowed by a busy machine (storing
+    2,000 items) is not what makes items go again; at 10 s this guards the read path (a pass was
+    28 s), not the stage loop's fairness, which has no test of its own yet."""
     n = 2000
     cache, _ = write_cache(tmp_path, n)
     overrides = [f"storage.root={tmp_path}", *bus.overrides, "stages.uploader.params.resend_s=10"]
